@@ -1,0 +1,7 @@
+"""PREFAIL-JAX: proactive failure prediction for fast non-prehensile robot manipulation.
+
+Subpackages: ``prefail_jax.sim`` (randomized UR5 lift-and-place rollouts on MJX and C MuJoCo),
+``prefail_jax.labeling`` (historical-backtracking labels) and ``prefail_jax.model`` (the risk network).
+"""
+
+__version__ = "0.1.0"

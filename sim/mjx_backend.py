@@ -1,0 +1,96 @@
+"""The ``mjx`` backend: MuJoCo XLA, jit + vmap over worlds + ``lax.scan`` over frames and substeps.
+
+Per-world physics lives in batched model fields (``world.physics_updates``); ``vmap`` maps over them with
+the rest of the model shared. One compiled function per shape bucket, batch size and frame count;
+batches are padded to a few fixed sizes so that repeated calls (labelling rounds) reuse compilations.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+from prefail_jax.sim import motion, world
+from prefail_jax.sim.config import SimConfig
+from prefail_jax.sim.scene import compile_scene
+from prefail_jax.sim.types import Scenario, SimState
+
+
+def padded_size(n: int) -> int:
+    """Batch sizes are rounded up so that few distinct shapes get compiled."""
+    if n <= 8:
+        return 8
+    step = 64 if n <= 1024 else 512
+    return -(-n // step) * step
+
+
+class MjxRunner:
+    """Runs batches of worlds of one shape bucket on MJX (the default JAX device)."""
+
+    def __init__(self, cfg: SimConfig, unroll: int = 1):
+        self.cfg = cfg
+        self.unroll = unroll
+        self._models: dict[str, mjx.Model] = {}
+        self._fns = {}
+
+    def _model(self, family: str) -> mjx.Model:
+        if family not in self._models:
+            self._models[family] = mjx.put_model(compile_scene(self.cfg, family).model)
+        return self._models[family]
+
+    def _fn(self, family: str, num_frames: int):
+        key = (family, num_frames)
+        if key not in self._fns:
+            self._fns[key] = jax.jit(functools.partial(
+                _simulate, self.cfg, family, self._model(family), num_frames, self.unroll))
+        return self._fns[key]
+
+    def run_bucket(self, family: str, scn: Scenario, state: SimState, start_frame: int,
+                   num_frames: int, stop_time: np.ndarray, progress=None):
+        b = scn.batch_size
+        n = padded_size(b)
+        pad = lambda x: jnp.concatenate([x, jnp.repeat(x[:1], n - b, axis=0)]) if n > b else x
+        scn_p = jax.tree.map(lambda x: pad(jnp.asarray(x)), scn)
+        qpos0 = pad(jnp.asarray(state.qpos, jnp.float32))
+        qvel0 = pad(jnp.asarray(state.qvel, jnp.float32))
+        stop = pad(jnp.asarray(stop_time, jnp.float32))
+        qpos, qvel = self._fn(family, num_frames)(scn_p, qpos0, qvel0, jnp.int32(start_frame), stop)
+        if progress is not None:
+            jax.block_until_ready(qpos)
+            progress(b)
+        return qpos[:b], qvel[:b]
+
+
+def _simulate(cfg: SimConfig, family: str, model: mjx.Model, num_frames: int, unroll: int,
+              scn: Scenario, qpos0, qvel0, start_frame, stop_time):
+    """Rolls B worlds forward, returning the state at each of ``num_frames`` frames."""
+    info = compile_scene(cfg, family)
+    ph = cfg.physics
+    fields = world.batched_fields(info, scn, cfg)
+    batched = model.tree_replace(fields)
+    in_axes = jax.tree.map(lambda _: None, model).tree_replace({k: 0 for k in fields})
+    step = jax.vmap(mjx.step, in_axes=(in_axes, 0))
+
+    data = jax.vmap(lambda q, v: mjx.make_data(model).replace(qpos=q, qvel=v))(qpos0, qvel0)
+    sub = jnp.arange(ph.substeps)
+    ctrl_fn = jax.vmap(lambda s, t, st: motion.controls(s, t, st, cfg.estop), in_axes=(0, None, 0))
+
+    def frame(d, f):
+        times = (f * ph.substeps + sub) * ph.timestep
+        ctrl = ctrl_fn(scn, times, stop_time)  # (B, substeps, 6)
+
+        def substep(d, u):
+            return step(batched, d.replace(ctrl=u)), None
+
+        d, _ = jax.lax.scan(substep, d, jnp.swapaxes(ctrl, 0, 1), unroll=unroll)
+        return d, (d.qpos, d.qvel)
+
+    frames = start_frame + jnp.arange(num_frames - 1)
+    _, (qpos, qvel) = jax.lax.scan(frame, data, frames)
+    qpos = jnp.concatenate([qpos0[None], qpos], axis=0)
+    qvel = jnp.concatenate([qvel0[None], qvel], axis=0)
+    return jnp.swapaxes(qpos, 0, 1), jnp.swapaxes(qvel, 0, 1)

@@ -1,0 +1,89 @@
+"""The ``native`` backend: C MuJoCo through ``mujoco.rollout``, multi-threaded, one model per world."""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import rollout as mj_rollout
+
+from prefail_jax.sim import motion, world
+from prefail_jax.sim.config import SimConfig
+from prefail_jax.sim.scene import compile_scene
+from prefail_jax.sim.types import Scenario, SimState
+
+
+def default_threads() -> int:
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+
+
+@functools.partial(jax.jit, static_argnames=("estop",))
+def _controls(scn: Scenario, times: jax.Array, stop_time: jax.Array, estop):
+    return jax.vmap(lambda s, st: motion.controls(s, times, st, estop))(scn, stop_time)
+
+
+class NativeRunner:
+    """Runs batches of worlds of one shape bucket on C MuJoCo; keeps one thread pool alive."""
+
+    def __init__(self, cfg: SimConfig, nthread: int | None = None, chunk_size: int | None = None):
+        self.cfg = cfg
+        self.nthread = nthread or default_threads()
+        # Enough worlds per call to keep every thread busy; bounded so the per-step state output
+        # (worlds x steps x state) stays a few hundred MB.
+        self.chunk_size = chunk_size or max(64, 32 * self.nthread)
+        self._pool = mj_rollout.Rollout(nthread=self.nthread)
+        self._datas: dict[str, list[mujoco.MjData]] = {}
+
+    def close(self):
+        self._pool.close() if hasattr(self._pool, "close") else None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def run_bucket(self, family: str, scn: Scenario, state: SimState, start_frame: int,
+                   num_frames: int, stop_time: np.ndarray, progress=None) -> tuple[np.ndarray, np.ndarray]:
+        """Simulates ``num_frames`` frames from ``state`` at ``start_frame``; returns the state at every
+        frame, ``qpos`` (B, T, nq) and ``qvel`` (B, T, nv), float64."""
+        cfg, info = self.cfg, compile_scene(self.cfg, family)
+        ph = cfg.physics
+        b = scn.batch_size
+        s = ph.substeps
+        nstate = mujoco.mj_stateSize(info.model, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        if nstate != 1 + info.nq + info.nv:
+            raise RuntimeError(f"unexpected state layout: {nstate} != 1 + nq + nv")
+        if family not in self._datas:
+            self._datas[family] = [mujoco.MjData(info.model) for _ in range(self.nthread)]
+        datas = self._datas[family]
+        qpos_out = np.empty((b, num_frames, info.nq))
+        qvel_out = np.empty((b, num_frames, info.nv))
+        scn = jax.tree.map(np.asarray, scn)
+        updates = world.physics_updates(info, scn, cfg)
+        steps = (start_frame * s + np.arange((num_frames - 1) * s)) * ph.timestep
+        for lo in range(0, b, self.chunk_size):
+            hi = min(b, lo + self.chunk_size)
+            models = [world.world_model(info, scn, cfg, i, updates) for i in range(lo, hi)]
+            # Pad every chunk to chunk_size so the control function compiles once per horizon.
+            rows = np.minimum(np.arange(lo, lo + self.chunk_size), hi - 1)
+            ctrl = np.asarray(_controls(scn.take(rows), jnp.asarray(steps), jnp.asarray(stop_time[rows]),
+                                        cfg.estop), np.float64)[: hi - lo]
+            init = np.concatenate([
+                np.full((hi - lo, 1), start_frame / ph.frame_rate_hz),
+                np.asarray(state.qpos[lo:hi], np.float64), np.asarray(state.qvel[lo:hi], np.float64)], 1)
+            qpos_out[lo:hi, 0] = init[:, 1:1 + info.nq]
+            qvel_out[lo:hi, 0] = init[:, 1 + info.nq:]
+            if num_frames > 1:
+                out, _ = self._pool.rollout(models, datas, init, ctrl)
+                # out[:, k] is the state after step k: frame f > 0 is the state after step f * s - 1.
+                ends = out[:, s - 1::s]
+                qpos_out[lo:hi, 1:] = ends[..., 1:1 + info.nq]
+                qvel_out[lo:hi, 1:] = ends[..., 1 + info.nq:]
+            if progress is not None:
+                progress(hi - lo)
+        return qpos_out, qvel_out

@@ -1,0 +1,254 @@
+"""The PREFAIL scene, generated as MJCF in code: a UR5 (CB3) carrying a flat panel with a free object.
+
+Kinematics, masses and limits follow FACTS section 1 (ROS description offsets, solid-cylinder inertias,
+affine PD actuators as in MuJoCo Menagerie with 150 / 28 N m torque limits). Gravity compensation is
+routed through the actuators (``actuatorgravcomp``), so it counts against the torque limits as a real
+UR controller's model-based feed-forward would.
+
+Solver settings, chosen for MJX speed and stability:
+
+- Newton solver, few iterations (``PhysicsConfig``), elliptic cone with ``impratio`` 10 against
+  friction creep, ``implicitfast`` integrator, ``eulerdamp`` off.
+- Only explicit contact pairs (object-carrier, object-floor); every other geom has contype 0, so MJX
+  collides exactly two pairs per world. The arm never reaches the floor on the sampled waypoints, so
+  no carrier-floor pair is needed; the falling object passes through arm links (they have no contacts).
+- Warm start disabled: a frame's state is then exactly (qpos, qvel), so a replay from a saved frame
+  reproduces the rollout bit for bit on C MuJoCo (and the MJX solver does not depend on hidden state).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import mujoco
+import numpy as np
+
+from prefail_jax.sim import shapes
+from prefail_jax.sim.config import SimConfig
+
+JOINT_NAMES = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
+ARM_DOF = 6
+# Affine PD gains: tau = kp (u - q) - kd qdot, with kp as in MuJoCo Menagerie's UR5e. The Euler
+# integrator treats actuator damping explicitly, which is stable only while kd * dt / I stays well
+# below 2 (I: joint inertia incl. armature); Menagerie's kd 400 / 100 on armature 0.1 sits right at
+# that limit at a 2 ms step and makes the carrier chatter under a light object. Gear-reflected rotor
+# inertia (armature) of 0.5 / 0.2 kg m^2 with kd 200 / 40 keeps kd * dt / I below 0.8.
+KP = np.array([2000.0, 2000.0, 2000.0, 500.0, 500.0, 500.0])
+KD = np.array([200.0, 200.0, 200.0, 40.0, 40.0, 40.0])
+ARMATURE = np.array([0.5, 0.5, 0.5, 0.2, 0.2, 0.2])
+TORQUE_LIMIT = np.array([150.0, 150.0, 150.0, 28.0, 28.0, 28.0])
+HOME_QPOS = np.array([-math.pi / 2, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0])
+OBJECT_FLOOR_FRICTION = 0.8
+INITIAL_GAP = 2e-4  # metres between object and panel at reset, so no contact starts in penetration
+
+# (name, parent offset, child frame quaternion, joint axis, mass, COM, (radius, length)) per link.
+_Q_PITCH = "0.70710678 0 0.70710678 0"
+_LINKS = (
+    ("shoulder_link", "0 0 0.089159", "1 0 0 0", "0 0 1", 3.7, (0, 0, 0), (0.06, 0.15)),
+    ("upper_arm_link", "0 0.13585 0", _Q_PITCH, "0 1 0", 8.393, (0, 0, 0.2125), (0.06, 0.425)),
+    ("forearm_link", "0 -0.1197 0.425", "1 0 0 0", "0 1 0", 2.275, (0, 0, 0.196), (0.05, 0.392)),
+    ("wrist_1_link", "0 0 0.39225", _Q_PITCH, "0 1 0", 1.219, (0, 0, 0), (0.04, 0.12)),
+    ("wrist_2_link", "0 0.093 0", "1 0 0 0", "0 0 1", 1.219, (0, 0, 0), (0.04, 0.12)),
+    ("wrist_3_link", "0 0 0.09465", "1 0 0 0", "0 1 0", 0.1879, (0, 0, 0), (0.04, 0.04)),
+)
+
+
+def _cylinder_inertia(mass: float, radius: float, length: float) -> str:
+    axial = 0.5 * mass * radius**2
+    transverse = mass * (3 * radius**2 + length**2) / 12.0
+    return f"{transverse:.6g} {transverse:.6g} {axial:.6g}"
+
+
+def _fmt(v) -> str:
+    return " ".join(f"{x:.9g}" for x in np.ravel(v))
+
+
+def scene_xml(cfg: SimConfig, family: str) -> str:
+    """The MJCF of the scene with an object of ``family`` (box geometry at its largest size)."""
+    ph, pan, vis = cfg.physics, cfg.panel, cfg.visual
+    half_t = pan.thickness / 2
+    # Compile the resizable boxes at their largest size, so bounding radii stay conservative when a
+    # world shrinks them through geom_size.
+    panel_size = f"{pan.half_size_x[1]} {pan.half_size_y[1]} {half_t}"
+    if family == "box":
+        h = cfg.object.box_half_size[1]
+        object_geom = f'<geom name="object" type="box" size="{h} {h} {h}"/>'
+        assets = ""
+    else:
+        mesh = shapes.mesh_shape(family, cfg.object.hull_seed)
+        assets = f'<mesh name="object_mesh" vertex="{_fmt(mesh.vertices)}" maxhullvert="32"/>'
+        object_geom = '<geom name="object" type="mesh" mesh="object_mesh"/>'
+
+    arm = []
+    for i, (name, pos, quat, axis, mass, com, (radius, length)) in enumerate(_LINKS):
+        joint = JOINT_NAMES[i]
+        arm.append(
+            f'<body name="{name}" pos="{pos}" quat="{quat}" gravcomp="1">'
+            f'<inertial pos="{_fmt(com)}" mass="{mass}" diaginertia="{_cylinder_inertia(mass, radius, length)}"/>'
+            f'<joint name="{joint}" axis="{axis}" armature="{ARMATURE[i]}" actuatorfrcrange="{-TORQUE_LIMIT[i]} {TORQUE_LIMIT[i]}" actuatorgravcomp="true"/>'
+            f'<geom class="visual" type="capsule" size="{radius * 0.8}" fromto="0 0 0 {_fmt(2 * np.array(com) if any(com) else (0, 0, 0.01))}"/>')
+    tail = "</body>" * len(_LINKS)
+    carrier = (
+        '<body name="flange" pos="0 0.0823 0" quat="0.70710678 -0.70710678 0 0" gravcomp="1">'
+        '<site name="ee"/>'
+        f'<body name="carrier" pos="0 0 {half_t}" gravcomp="1">'
+        f'<inertial pos="0 0 0" mass="{pan.mass}" diaginertia="{_cylinder_inertia(pan.mass, 0.12, 0.01)}"/>'
+        f'<geom name="carrier" type="box" size="{panel_size}" rgba="0.8 0.3 0.5 1"/>'
+        '</body></body>')
+    actuators = "".join(
+        f'<general name="{j}" joint="{j}" gainprm="{KP[i]}" biastype="affine" biasprm="0 {-KP[i]} {-KD[i]}" '
+        f'forcerange="{-TORQUE_LIMIT[i]} {TORQUE_LIMIT[i]}"/>' for i, j in enumerate(JOINT_NAMES))
+    materials = "".join(
+        f'<texture name="floor_tex{i}" type="2d" builtin="{b}" rgb1="{r1}" rgb2="{r2}" width="64" height="64"/>'
+        f'<material name="floor_mat{i}" texture="floor_tex{i}" texrepeat="4 4" reflectance="0.1"/>'
+        for i, (b, r1, r2) in enumerate(_FLOOR_TEXTURES[: vis.num_floor_textures]))
+    solref = f"{ph.contact_timeconst} 1"
+    fovy = vis.camera_fovy_deg
+    return f"""
+<mujoco model="prefail_ur5_{family}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{ph.timestep:.10g}" integrator="Euler" solver="Newton" cone="elliptic"
+          impratio="{ph.impratio}" iterations="{ph.solver_iterations}" ls_iterations="{ph.ls_iterations}">
+    <flag eulerdamp="disable" warmstart="disable"/>
+  </option>
+  <default><default class="visual"><geom contype="0" conaffinity="0" group="1" rgba="0.6 0.6 0.65 1"/></default>
+    <geom contype="0" conaffinity="0"/></default>
+  <visual><global offwidth="{max(640, vis.image_size)}" offheight="{max(480, vis.image_size)}"/></visual>
+  <asset>{materials}{assets}</asset>
+  <worldbody>
+    <light pos="0 0 3" dir="0 0 -1" directional="true"/>
+    <geom name="floor" type="plane" size="0 0 0.05" material="floor_mat0"/>
+    <camera name="top" pos="{_fmt(vis.top_camera_pos)}" xyaxes="0 -1 0 1 0 0" fovy="{fovy}"/>
+    <camera name="side" pos="{_fmt(vis.side_camera_pos)}" xyaxes="0 1 0 0 0 1" fovy="{fovy}"/>
+    <body name="base_link"><geom class="visual" type="cylinder" size="0.075 0.045" pos="0 0 0.045"/>
+      {"".join(arm)}{carrier}{tail}
+    </body>
+    <body name="object" pos="0 0 1"><freejoint name="object"/>
+      <!-- A non-zero compiled COM offset keeps the body out of MuJoCo's "inertia frame equals body
+           frame" fast path, so the per-world COM offsets written into body_ipos take effect. -->
+      <inertial pos="1e-4 0 0" mass="0.5" diaginertia="1e-4 1e-4 1e-4"/>
+      {object_geom}
+    </body>
+  </worldbody>
+  <contact>
+    <pair name="object_carrier" geom1="object" geom2="carrier" condim="3" solref="{solref}"
+          friction="0.6 0.6 0.005 0.0001 0.0001"/>
+    <pair name="object_floor" geom1="object" geom2="floor" condim="3" solref="{solref}"
+          friction="{OBJECT_FLOOR_FRICTION} {OBJECT_FLOOR_FRICTION} 0.005 0.0001 0.0001"/>
+  </contact>
+  <actuator>{actuators}</actuator>
+</mujoco>"""
+
+
+_FLOOR_TEXTURES = (
+    ("checker", "0.45 0.45 0.45", "0.3 0.3 0.3"),
+    ("checker", "0.55 0.42 0.3", "0.4 0.3 0.2"),
+    ("gradient", "0.5 0.55 0.6", "0.2 0.22 0.25"),
+    ("checker", "0.35 0.4 0.35", "0.25 0.3 0.25"),
+    ("flat", "0.5 0.5 0.45", "0.5 0.5 0.45"),
+    ("gradient", "0.6 0.5 0.4", "0.3 0.25 0.2"),
+    ("checker", "0.6 0.6 0.62", "0.5 0.5 0.52"),
+    ("flat", "0.3 0.32 0.35", "0.3 0.32 0.35"),
+) * 2
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneInfo:
+    """Compiled model of one shape bucket plus the indices and geometry the simulator needs."""
+
+    family: str
+    model: mujoco.MjModel
+    arm_qpos_adr: np.ndarray
+    arm_dof_adr: np.ndarray
+    object_qpos_adr: int
+    object_dof_adr: int
+    object_body: int
+    carrier_body: int
+    flange_body: int
+    object_geom: int
+    carrier_geom: int
+    floor_geom: int
+    pair_object_carrier: int
+    pair_object_floor: int
+    ee_site: int
+    object_vertices: np.ndarray
+    """Object vertices in the object body frame (box: the 8 corners at unit half-size)."""
+    object_bottom: float
+    """Depth of the object's lowest point below its body origin, for resting it on the panel (box:
+    per unit half-size)."""
+    unit_inertia: np.ndarray
+    """Solid-body diagonal inertia per kg (box: per kg and unit half-size squared, per axis pair)."""
+
+    @property
+    def nq(self) -> int:
+        return self.model.nq
+
+    @property
+    def nv(self) -> int:
+        return self.model.nv
+
+
+def _config_key(cfg: SimConfig) -> str:
+    import json
+    return json.dumps({k: cfg.to_dict()[k] for k in ("physics", "panel", "object", "visual")},
+                      sort_keys=True)
+
+
+@functools.lru_cache(maxsize=32)
+def _compile(cfg_key: str, family: str) -> SceneInfo:
+    import json
+    cfg = SimConfig.from_dict(json.loads(cfg_key))
+    model = mujoco.MjModel.from_xml_string(scene_xml(cfg, family))
+    name = lambda obj, n: mujoco.mj_name2id(model, obj, n)
+    joints = [name(mujoco.mjtObj.mjOBJ_JOINT, j) for j in JOINT_NAMES]
+    obj_joint = name(mujoco.mjtObj.mjOBJ_JOINT, "object")
+    obj_geom = name(mujoco.mjtObj.mjOBJ_GEOM, "object")
+    if family == "box":
+        verts = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
+        bottom = 1.0
+        unit_inertia = np.array([2.0, 2.0, 2.0]) / 3.0  # m/3 (b^2 + c^2) at unit half-sizes
+    else:
+        # MuJoCo moves a mesh into its inertial frame; express its vertices in the body frame.
+        mid = model.geom_dataid[obj_geom]
+        adr, num = model.mesh_vertadr[mid], model.mesh_vertnum[mid]
+        local = model.mesh_vert[adr:adr + num].astype(np.float64)
+        rot = np.zeros(9)
+        mujoco.mju_quat2Mat(rot, model.geom_quat[obj_geom])
+        verts = local @ rot.reshape(3, 3).T + model.geom_pos[obj_geom]
+        bottom = float(-verts[:, 2].min())
+        unit_inertia = _hull_unit_inertia(cfg, family)
+    return SceneInfo(
+        family=family, model=model,
+        arm_qpos_adr=model.jnt_qposadr[joints].copy(), arm_dof_adr=model.jnt_dofadr[joints].copy(),
+        object_qpos_adr=int(model.jnt_qposadr[obj_joint]), object_dof_adr=int(model.jnt_dofadr[obj_joint]),
+        object_body=name(mujoco.mjtObj.mjOBJ_BODY, "object"),
+        carrier_body=name(mujoco.mjtObj.mjOBJ_BODY, "carrier"),
+        flange_body=name(mujoco.mjtObj.mjOBJ_BODY, "flange"),
+        object_geom=obj_geom, carrier_geom=name(mujoco.mjtObj.mjOBJ_GEOM, "carrier"),
+        floor_geom=name(mujoco.mjtObj.mjOBJ_GEOM, "floor"),
+        pair_object_carrier=name(mujoco.mjtObj.mjOBJ_PAIR, "object_carrier"),
+        pair_object_floor=name(mujoco.mjtObj.mjOBJ_PAIR, "object_floor"),
+        ee_site=name(mujoco.mjtObj.mjOBJ_SITE, "ee"),
+        object_vertices=verts, object_bottom=bottom, unit_inertia=unit_inertia)
+
+
+def _hull_unit_inertia(cfg: SimConfig, family: str) -> np.ndarray:
+    """Inertia per kg of the solid hull about its centroid, from MuJoCo's own mesh inertia."""
+    mesh = shapes.mesh_shape(family, cfg.object.hull_seed)
+    xml = (f'<mujoco><asset><mesh name="m" vertex="{_fmt(mesh.vertices)}" maxhullvert="32"/></asset>'
+           '<worldbody><body><freejoint/><geom type="mesh" mesh="m" mass="1"/></body></worldbody></mujoco>')
+    m = mujoco.MjModel.from_xml_string(xml)
+    # Principal inertia, re-ordered onto the body axes through the geom frame rotation.
+    rot = np.zeros(9)
+    mujoco.mju_quat2Mat(rot, m.body_iquat[1])
+    full = rot.reshape(3, 3) @ np.diag(m.body_inertia[1]) @ rot.reshape(3, 3).T
+    return np.diag(full).copy()
+
+
+def compile_scene(cfg: SimConfig, family: str) -> SceneInfo:
+    """The compiled scene for one shape bucket (cached per configuration and family)."""
+    if family not in cfg.object.families:
+        raise ValueError(f"family {family!r} is not in object.families {cfg.object.families}")
+    return _compile(_config_key(cfg), family)

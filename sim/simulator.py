@@ -1,0 +1,125 @@
+"""One interface over both backends: ``Simulator(cfg, backend).rollout(scenarios)``.
+
+``rollout`` runs scenarios from their reset state over the whole horizon. ``replay`` continues saved
+states from a given frame, optionally with an e-stop pressed at a given time per world: the labeller's
+counterfactual replays. Both return a ``Rollout`` with identical layout on either backend.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from prefail_jax.sim import world
+from prefail_jax.sim.config import SimConfig
+from prefail_jax.sim.motion import NEVER
+from prefail_jax.sim.scenario import validate_scenarios
+from prefail_jax.sim.types import Rollout, Scenario, SimState
+
+BACKENDS = ("mjx", "native")
+
+
+def default_backend() -> str:
+    """``mjx`` when JAX sees an accelerator, ``native`` (C MuJoCo) otherwise."""
+    return "mjx" if jax.default_backend() in ("gpu", "cuda", "rocm", "tpu") else "native"
+
+
+class Simulator:
+    """Simulates scenario batches on ``backend`` (``"mjx"``, ``"native"`` or ``None`` for the default).
+
+    Holds the backend's compiled functions or thread pool, so reuse one instance for many calls.
+    ``stats`` accumulates simulated steps and seconds for throughput reports.
+    """
+
+    def __init__(self, cfg: SimConfig | None = None, backend: str | None = None, *,
+                 nthread: int | None = None, unroll: int = 1):
+        self.cfg = cfg or SimConfig()
+        self.backend = backend or default_backend()
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend: unknown {self.backend!r}; choose from {BACKENDS}")
+        if self.backend == "mjx":
+            from prefail_jax.sim.mjx_backend import MjxRunner
+            self._runner = MjxRunner(self.cfg, unroll=unroll)
+        else:
+            from prefail_jax.sim.native import NativeRunner
+            self._runner = NativeRunner(self.cfg, nthread=nthread)
+        self.stats = {"steps": 0, "seconds": 0.0}
+
+    @property
+    def num_frames(self) -> int:
+        return self.cfg.physics.num_frames
+
+    def rollout(self, scn: Scenario, progress: Callable[[int], None] | None = None) -> Rollout:
+        """Simulates every scenario from its reset state for ``cfg.physics.horizon_s``."""
+        validate_scenarios(scn, self.cfg)
+        state = world.reset_state(self.cfg, scn)
+        return self.replay(scn, state, 0, self.num_frames, progress=progress, _validated=True)
+
+    def replay(self, scn: Scenario, state: SimState, start_frame, num_frames: int,
+               stop_time=None, progress: Callable[[int], None] | None = None,
+               _validated: bool = False) -> Rollout:
+        """Continues ``state`` (saved at ``start_frame``, an int) for ``num_frames`` frames.
+
+        ``stop_time`` (B,) is when each world's e-stop is pressed (seconds; ``None`` or ``inf``: never);
+        frame 0 of the result is ``state`` itself.
+        """
+        if not _validated:
+            validate_scenarios(scn, self.cfg)
+        b = scn.batch_size
+        start_frame = int(start_frame)
+        if num_frames < 1:
+            raise ValueError(f"num_frames must be at least 1, got {num_frames}")
+        qpos0, qvel0 = np.asarray(state.qpos), np.asarray(state.qvel)
+        info = world.compile_scene(self.cfg, self.cfg.object.families[0])
+        if qpos0.shape != (b, info.nq) or qvel0.shape != (b, info.nv):
+            raise ValueError(f"state: expected qpos {(b, info.nq)} and qvel {(b, info.nv)}, got "
+                             f"{qpos0.shape} and {qvel0.shape}")
+        stop = np.full(b, NEVER) if stop_time is None else np.asarray(stop_time, np.float64)
+        if stop.shape != (b,):
+            raise ValueError(f"stop_time: expected shape ({b},), got {stop.shape}")
+        stop = np.where(np.isfinite(stop), np.minimum(stop, NEVER), NEVER)
+
+        scn = jax.tree.map(np.asarray, scn)  # host copy: per-bucket selection stays off the device
+        bucket = scn.bucket
+        dtype = np.float64 if self.backend == "native" else np.float32
+        qpos = np.empty((b, num_frames, info.nq), dtype)
+        qvel = np.empty((b, num_frames, info.nv), dtype)
+        t0 = time.perf_counter()
+        for k, family in enumerate(self.cfg.object.families):
+            idx = np.flatnonzero(bucket == k)
+            if idx.size == 0:
+                continue
+            sub_state = SimState(qpos0[idx], qvel0[idx])
+            qp, qv = self._runner.run_bucket(family, scn.take(idx), sub_state, start_frame, num_frames,
+                                             stop[idx], progress=progress)
+            qpos[idx], qvel[idx] = np.asarray(qp), np.asarray(qv)
+        self.stats["seconds"] += time.perf_counter() - t0
+        self.stats["steps"] += b * (num_frames - 1) * self.cfg.physics.substeps
+        return outputs(self.cfg, scn, qpos, qvel, start_frame)
+
+
+def outputs(cfg: SimConfig, scn: Scenario, qpos: np.ndarray, qvel: np.ndarray, start_frame: int = 0,
+            chunk: int = 2048) -> Rollout:
+    """Per-frame outputs, computed in chunks of rollouts; the saved states keep their dtype."""
+    parts = []
+    for lo in range(0, qpos.shape[0], chunk):
+        sl = slice(lo, lo + chunk)
+        out = _outputs_jit(cfg, scn.take(sl), jnp.asarray(qpos[sl]), jnp.asarray(qvel[sl]), start_frame)
+        parts.append(jax.tree.map(np.asarray, out))
+    merged = jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
+    return merged.replace(qpos=qpos, qvel=qvel)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _outputs_jit(cfg, scn, qpos, qvel, start_frame):
+    return world.frame_outputs(cfg, scn, qpos, qvel, start_frame)
+
+
+def simulate(scn: Scenario, cfg: SimConfig | None = None, backend: str | None = None) -> Rollout:
+    """Convenience: ``Simulator(cfg, backend).rollout(scn)``."""
+    return Simulator(cfg, backend).rollout(scn)

@@ -1,0 +1,193 @@
+"""What both backends share: per-world model fields, the reset state and per-frame outputs.
+
+The physical per-world variation is a handful of model entries (``physics_updates``); both backends write
+exactly these, so MJX (batched fields under ``vmap``) and C MuJoCo (one ``MjModel`` copy per world)
+simulate the same worlds. Visual fields (colours, floor material, cameras) only matter for rendering.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from prefail_jax.sim import motion
+from prefail_jax.sim.config import SimConfig
+from prefail_jax.sim.scene import INITIAL_GAP, SceneInfo, compile_scene
+from prefail_jax.sim.types import Rollout, Scenario, SimState
+
+def physics_updates(info: SceneInfo, scn: Scenario, cfg: SimConfig) -> list[tuple[str, tuple, Any]]:
+    """The per-world model entries of scenarios of this bucket, as ``(field, index, values)`` with
+    ``values`` of shape (B, ...). NumPy in, NumPy out (C MuJoCo); JAX in, JAX out (MJX under jit)."""
+    xp = np if isinstance(scn.object_mass, np.ndarray) else jnp
+    b = scn.object_mass.shape[0]
+    carrier = xp.concatenate([scn.panel_half_size, xp.full((b, 1), cfg.panel.thickness / 2)], axis=1)
+    mu = scn.contact_friction
+    updates = [
+        ("geom_size", (info.carrier_geom,), carrier),
+        ("body_mass", (info.object_body,), scn.object_mass),
+        ("body_inertia", (info.object_body,), scn.object_inertia),
+        ("body_ipos", (info.object_body,), scn.object_com),
+        # Contact softness scales with the body's inverse weight; MuJoCo computes it at compile time
+        # from the compiled mass, so it is updated with the mass (free body: 1/m, mean of 1/I).
+        ("body_invweight0", (info.object_body,),
+         xp.stack([1.0 / scn.object_mass, xp.mean(1.0 / scn.object_inertia, axis=1)], axis=1)),
+        ("pair_friction", (info.pair_object_carrier, slice(0, 2)), xp.stack([mu, mu], axis=1)),
+        ("body_subtreemass", (info.object_body,), scn.object_mass),
+        # The diagonal of the mass matrix at qpos0 enters the constraint solver; a stale value makes
+        # light objects lose friction. Free joint: m for translation, the inertia about the body
+        # origin (parallel-axis shift of the COM offset) for the body-frame rotations.
+        ("dof_M0", (slice(info.object_dof_adr, info.object_dof_adr + 6),), xp.concatenate([
+            xp.repeat(scn.object_mass[:, None], 3, axis=1),
+            scn.object_inertia + scn.object_mass[:, None] * (
+                xp.sum(scn.object_com ** 2, axis=1, keepdims=True) - scn.object_com ** 2)], axis=1)),
+    ]
+    if info.family == "box":
+        updates.append(("geom_size", (info.object_geom,), scn.object_half_size))
+    return updates
+
+
+def batched_fields(info: SceneInfo, scn: Scenario, cfg: SimConfig) -> dict[str, jax.Array]:
+    """Full per-world copies (B, *shape) of the fields that ``physics_updates`` touches (JAX)."""
+    b = scn.object_mass.shape[0]
+    fields: dict[str, jax.Array] = {}
+    for name, index, values in physics_updates(info, scn, cfg):
+        if name not in fields:
+            base = jnp.asarray(getattr(info.model, name), jnp.float32)
+            fields[name] = jnp.broadcast_to(base, (b,) + base.shape)
+        fields[name] = fields[name].at[(slice(None),) + index].set(values)
+    return fields
+
+
+def apply_visuals(model: mujoco.MjModel, info: SceneInfo, scn: Scenario, i: int) -> None:
+    """Writes scenario ``i``'s colours, floor material and camera positions into a model copy."""
+    model.geom_rgba[info.carrier_geom, :3] = np.asarray(scn.panel_rgb[i])
+    model.geom_rgba[info.object_geom, :3] = np.asarray(scn.object_rgb[i])
+    mat = int(scn.floor_texture[i])
+    model.geom_matid[info.floor_geom] = mat
+    model.mat_texrepeat[mat] = float(scn.floor_texrepeat[i])
+    model.mat_reflectance[mat] = float(scn.floor_reflectance[i])
+    model.mat_rgba[mat, :3] = np.clip(1.0 + np.asarray(scn.floor_rgb_noise[i]), 0.0, 2.0)
+    top = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "top")
+    side = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "side")
+    model.cam_pos[top] = np.asarray(scn.top_camera_pos[i])
+    model.cam_pos[side] = np.asarray(scn.side_camera_pos[i])
+
+
+def world_model(info: SceneInfo, scn: Scenario, cfg: SimConfig, i: int,
+                updates: list | None = None) -> mujoco.MjModel:
+    """A C MuJoCo model of scenario ``i`` (physics and visuals); ``scn`` holds NumPy arrays.
+    Pass ``updates = physics_updates(info, scn, cfg)`` when building many worlds of one batch."""
+    updates = updates if updates is not None else physics_updates(info, scn, cfg)
+    model = copy.copy(info.model)
+    for name, index, values in updates:
+        getattr(model, name)[index] = values[i]
+    apply_visuals(model, info, scn, i)
+    return model
+
+
+def _arm_fk(info: SceneInfo):
+    """Forward kinematics of the arm chain in plain JAX: arm joint angles (6,) -> carrier position,
+    carrier quaternion (wxyz) and flange position. Reads offsets and axes from the compiled model, so
+    it is MuJoCo's kinematics restricted to the chain (an oracle test checks it against C MuJoCo)."""
+    m = info.model
+    chain = []
+    body = info.carrier_body
+    while body != 0:
+        chain.append(body)
+        body = int(m.body_parentid[body])
+    chain = chain[::-1]
+    dof_of_body = {int(m.jnt_bodyid[j]): k for k, j in enumerate(
+        [int(np.flatnonzero(m.jnt_qposadr == a)[0]) for a in info.arm_qpos_adr])}
+    offsets = [jnp.asarray(m.body_pos[b], jnp.float32) for b in chain]
+    rotations = [jnp.asarray(m.body_quat[b], jnp.float32) for b in chain]
+    axes = {b: jnp.asarray(m.jnt_axis[int(np.flatnonzero(m.jnt_bodyid == b)[0])], jnp.float32)
+            for b in chain if b in dof_of_body}
+    ee_offset = jnp.asarray(m.site_pos[info.ee_site], jnp.float32)
+
+    def fk(arm_qpos):
+        pos = jnp.zeros(3, arm_qpos.dtype)
+        quat = jnp.array([1.0, 0.0, 0.0, 0.0], arm_qpos.dtype)
+        flange = pos
+        for b, offset, rot in zip(chain, offsets, rotations):
+            pos = pos + _rotate(quat, offset)
+            quat = _quat_mul(quat, rot)
+            if b in dof_of_body:
+                half = 0.5 * arm_qpos[dof_of_body[b]]
+                quat = _quat_mul(quat, jnp.concatenate([jnp.cos(half)[None], jnp.sin(half) * axes[b]]))
+            if b == info.flange_body:
+                flange = pos + _rotate(quat, ee_offset)
+            # Materialise each level: XLA would otherwise fuse the whole chain and recompute every
+            # parent product per use (exponential in the chain depth on CPU).
+            pos, quat = jax.lax.optimization_barrier((pos, quat))
+        return pos, quat, flange
+
+    return fk
+
+
+def _quat_mul(a, b):
+    w1, x1, y1, z1 = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    w2, x2, y2, z2 = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return jnp.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], -1)
+
+
+def _rotate(q, v):
+    qv = jnp.concatenate([jnp.zeros(v.shape[:-1] + (1,), v.dtype), v], -1)
+    conj = q * jnp.array([1.0, -1.0, -1.0, -1.0], q.dtype)
+    return _quat_mul(_quat_mul(q, qv), conj)[..., 1:]
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def reset_state(cfg: SimConfig, scn: Scenario) -> SimState:
+    """The initial state: the arm at rest on its first reference pose, the object resting on the
+    panel at its sampled position and yaw (jittable; every shape bucket shares the arm)."""
+    info = compile_scene(cfg, cfg.object.families[0])
+    tables_bottom = _bottoms(cfg)
+    arm_q, _ = jax.vmap(lambda s: motion.reference(s, 0.0, estop=cfg.estop))(scn)
+    carrier_pos, carrier_quat, _ = jax.vmap(_arm_fk(info))(arm_q)
+    is_box = jnp.asarray(np.array([f == "box" for f in cfg.object.families]))[scn.bucket]
+    bottom = jnp.where(is_box, scn.object_half_size[:, 2], jnp.asarray(tables_bottom)[scn.bucket])
+    height = cfg.panel.thickness / 2 + bottom + INITIAL_GAP
+    local = jnp.concatenate([scn.object_xy, height[:, None]], axis=1)
+    object_pos = carrier_pos + _rotate(carrier_quat, local)
+    half_yaw = 0.5 * scn.object_yaw
+    yaw_quat = jnp.stack([jnp.cos(half_yaw), jnp.zeros_like(half_yaw), jnp.zeros_like(half_yaw),
+                          jnp.sin(half_yaw)], axis=1)
+    object_quat = _quat_mul(carrier_quat, yaw_quat)
+    qpos = jnp.concatenate([arm_q, object_pos, object_quat], axis=1)
+    qvel = jnp.zeros((qpos.shape[0], info.nv), qpos.dtype)
+    return SimState(qpos=qpos, qvel=qvel)
+
+
+def _bottoms(cfg: SimConfig) -> np.ndarray:
+    return np.array([compile_scene(cfg, f).object_bottom for f in cfg.object.families])
+
+
+def frame_outputs(cfg: SimConfig, scn: Scenario, qpos: jax.Array, qvel: jax.Array,
+                  start_frame: int = 0) -> Rollout:
+    """Per-frame outputs from the saved states ``qpos`` (B, T, nq) and ``qvel`` (B, T, nv)."""
+    info = compile_scene(cfg, cfg.object.families[0])
+    b, t = qpos.shape[:2]
+    arm = info.arm_qpos_adr
+    o = info.object_qpos_adr
+    carrier_pos, carrier_quat, ee = jax.vmap(jax.vmap(_arm_fk(info)))(qpos[..., arm])
+    object_pos, object_quat = qpos[..., o:o + 3], qpos[..., o + 3:o + 7]
+    com = object_pos + _rotate(object_quat, jnp.broadcast_to(scn.object_com[:, None], (b, t, 3)))
+    lin_speed = jnp.linalg.norm(qvel[..., info.object_dof_adr:info.object_dof_adr + 3], axis=-1)
+    finite = jnp.all(jnp.isfinite(qpos), axis=(1, 2)) & jnp.all(jnp.isfinite(qvel), axis=(1, 2))
+    valid = finite & jnp.all(lin_speed <= cfg.physics.max_speed, axis=1)
+    frames = start_frame + jnp.arange(t)
+    fallen = com[..., 2] < carrier_pos[..., 2]
+    first = jnp.where(jnp.any(fallen, axis=1), start_frame + jnp.argmax(fallen, axis=1), -1)
+    return Rollout(
+        time=jnp.broadcast_to(frames / cfg.physics.frame_rate_hz, (b, t)).astype(jnp.float32),
+        joint_pos=qpos[..., arm], joint_vel=qvel[..., info.arm_dof_adr], ee_pos=ee,
+        object_pos=object_pos, object_quat=object_quat, carrier_pos=carrier_pos,
+        carrier_quat=carrier_quat, object_com_z=com[..., 2], carrier_com_z=carrier_pos[..., 2],
+        qpos=qpos, qvel=qvel, valid=valid, fail_frame=jnp.where(valid, first, -1).astype(jnp.int32))
