@@ -1,0 +1,5 @@
+import sys
+
+from prefail_jax.sim.cli import main
+
+sys.exit(main())
