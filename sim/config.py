@@ -95,7 +95,7 @@ class PanelConfig:
     half_size_y: Range = (0.10, 0.16)
     thickness: float = 0.012
     mass: float = 0.6
-    friction: Range = (0.4, 0.95)
+    friction: Range = (0.45, 1.0)
     tilt_deg: Range = (0.0, 22.0)
     """Target tilt of the panel (degrees), reached by wrist_1 during the motion."""
     tilt_speed_dps: Range = (30.0, 150.0)
@@ -135,7 +135,7 @@ class ObjectConfig:
     """Per-axis factor on the solid-body inertia of the shape at the sampled mass."""
     com_offset_frac: Range = (-0.25, 0.25)
     """Centre-of-mass offset per axis, as a fraction of the shape's half-extent."""
-    friction: Range = (0.4, 0.95)
+    friction: Range = (0.45, 1.0)
     position_frac: Range = (-0.6, 0.6)
     """Initial position on the carrier, per axis, as a fraction of the room left at the panel's edge."""
     yaw_deg: Range = (-180.0, 180.0)
@@ -195,7 +195,7 @@ class TrajectoryConfig:
     """Perturbation of wrist_1 and wrist_2 around the level pose (rad)."""
     speed_frac: Range = (0.55, 1.0)
     """Peak joint speed as a fraction of the 180 deg/s joint limit."""
-    accel: Range = (4.0, 18.0)
+    accel: Range = (3.0, 14.0)
     """Joint acceleration of the trapezoidal profile (rad/s^2); the UR5 publishes no limit."""
     pause_s: Range = (0.05, 0.4)
     initial_hold_s: float = 0.3

@@ -109,7 +109,7 @@ def scene_xml(cfg: SimConfig, family: str) -> str:
     return f"""
 <mujoco model="prefail_ur5_{family}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{ph.timestep:.10g}" integrator="Euler" solver="Newton" cone="elliptic"
+  <option timestep="{ph.timestep:.10g}" integrator="Euler" solver="Newton" cone="pyramidal"
           impratio="{ph.impratio}" iterations="{ph.solver_iterations}" ls_iterations="{ph.ls_iterations}">
     <flag eulerdamp="disable" warmstart="disable"/>
   </option>

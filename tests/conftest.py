@@ -1,0 +1,34 @@
+"""Shared fixtures: small configs and compiled simulators, built once per session."""
+
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+
+import jax
+import numpy as np
+import pytest
+
+from prefail_jax.sim import SimConfig, Simulator, sample_scenarios
+
+
+def box_config(**overrides) -> SimConfig:
+    """Boxes only: one shape bucket, so MJX compiles once."""
+    return SimConfig().with_overrides({"object.families": ["box"], "object.box_fraction": 1.0,
+                                       **overrides})
+
+
+@pytest.fixture(scope="session")
+def default_cfg() -> SimConfig:
+    return SimConfig()
+
+
+@pytest.fixture(scope="session")
+def native_sim(default_cfg) -> Simulator:
+    return Simulator(default_cfg, "native")
+
+
+@pytest.fixture(scope="session")
+def native_batch(default_cfg, native_sim):
+    """24 mixed-family scenarios simulated natively over the default 5 s horizon."""
+    scn = sample_scenarios(jax.random.key(11), default_cfg, 24)
+    return scn, native_sim.rollout(scn)

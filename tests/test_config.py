@@ -1,0 +1,86 @@
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from prefail_jax.sim import ConfigError, SimConfig, sample_scenarios, validate_scenarios
+
+
+def test_default_config_is_valid_and_round_trips():
+    cfg = SimConfig()
+    assert SimConfig.from_dict(cfg.to_dict()) == cfg
+    assert 0.001 <= cfg.physics.timestep <= 0.002
+    assert cfg.physics.num_frames == 150
+
+
+@pytest.mark.parametrize("overrides, field", [
+    ({"object.mass": [-1.0, 1.0]}, "object.mass"),
+    ({"panel.friction": [0.01, 0.5]}, "panel.friction"),
+    ({"object.friction": [0.04, 0.5]}, "object.friction"),
+    ({"trajectory.speed_frac": [0.5, 1.2]}, "trajectory.speed_frac"),
+    ({"panel.tilt_speed_dps": [10.0, 200.0]}, "panel.tilt_speed_dps"),
+    ({"physics.substeps": 5}, "physics.substeps"),
+    ({"physics.contact_timeconst": 0.001}, "physics.contact_timeconst"),
+    ({"estop.ramp_s": 0.05}, "estop.ramp_s"),
+    ({"object.families": ["box", "torus"]}, "object.families"),
+    ({"trajectory.accel": [5.0, 1.0]}, "trajectory.accel"),
+])
+def test_out_of_range_values_name_the_field(overrides, field):
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+        SimConfig().with_overrides(overrides)
+
+
+def test_unknown_keys_are_rejected():
+    with pytest.raises(ConfigError, match="unknown field"):
+        SimConfig().with_overrides(["physics.timestepp=0.002"])
+    with pytest.raises(ConfigError, match="unknown section"):
+        SimConfig.from_dict({"phisics": {}})
+    with pytest.raises(ConfigError, match=r"unknown field\(s\) \['bogus'\]"):
+        SimConfig.from_dict({"panel": {"bogus": 1}})
+
+
+def test_sampling_is_deterministic_and_within_ranges():
+    cfg = SimConfig()
+    a = sample_scenarios(jax.random.key(3), cfg, 64)
+    b = sample_scenarios(jax.random.key(3), cfg, 64)
+    c = sample_scenarios(jax.random.key(4), cfg, 64)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert not np.array_equal(np.asarray(a.object_mass), np.asarray(c.object_mass))
+    validate_scenarios(a, cfg)
+    assert np.all((a.object_mass >= cfg.object.mass[0]) & (a.object_mass <= cfg.object.mass[1]))
+    assert np.all(a.speed <= math.pi + 1e-6)
+    np.testing.assert_allclose(a.object_rgb, 1.0 - a.panel_rgb, atol=1e-6)
+    assert np.all(np.abs(a.tilt_angle) <= math.radians(cfg.panel.tilt_deg[1]) + 1e-6)
+    # The object's footprint stays on the panel.
+    reach = np.abs(np.asarray(a.object_xy)) + np.linalg.norm(np.asarray(a.object_half_size)[:, :2], axis=1,
+                                                              keepdims=True)
+    assert np.all(reach <= np.asarray(a.panel_half_size) + 1e-6)
+    # Waypoints keep the carrier level up to the configured perturbation.
+    wp = np.asarray(a.waypoints)
+    level = wp[..., 1] + wp[..., 2] + wp[..., 3] + math.pi / 2
+    assert np.all(np.abs(level) <= cfg.trajectory.level_perturbation[1] + 1e-5)
+
+
+def test_every_family_is_sampled():
+    cfg = SimConfig()
+    scn = sample_scenarios(jax.random.key(0), cfg, 600)
+    counts = np.bincount(np.asarray(scn.bucket), minlength=len(cfg.object.families))
+    assert np.all(counts > 0)
+    assert abs(counts[0] / 600 - cfg.object.box_fraction) < 0.05
+
+
+def test_bad_scenarios_get_clear_errors():
+    cfg = SimConfig()
+    scn = jax.tree.map(np.asarray, sample_scenarios(jax.random.key(0), cfg, 4))
+    with pytest.raises(ValueError, match="object_mass: must be positive"):
+        validate_scenarios(scn.replace(object_mass=-scn.object_mass), cfg)
+    with pytest.raises(ValueError, match="panel_friction"):
+        validate_scenarios(scn.replace(panel_friction=np.full(4, 0.01, np.float32)), cfg)
+    with pytest.raises(ValueError, match="speed"):
+        validate_scenarios(scn.replace(speed=np.full(4, 4.0, np.float32)), cfg)
+    with pytest.raises(ValueError, match=r"object_com: expected shape \(4, 3\)"):
+        validate_scenarios(scn.replace(object_com=scn.object_com[:3]), cfg)
+    with pytest.raises(ValueError, match="NaN"):
+        validate_scenarios(scn.replace(accel=np.full(4, np.nan, np.float32)), cfg)

@@ -1,0 +1,100 @@
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from prefail_jax.sim import SimConfig, compile_scene, sample_scenarios
+from prefail_jax.sim import world
+from prefail_jax.sim.scene import JOINT_NAMES, TORQUE_LIMIT
+from prefail_jax.sim.shapes import MAX_HULL_VERTICES
+
+
+@pytest.mark.parametrize("family", SimConfig().object.families)
+def test_every_bucket_compiles_with_the_mjx_friendly_settings(family):
+    info = compile_scene(SimConfig(), family)
+    m = info.model
+    assert (m.nq, m.nv, m.nu) == (13, 12, 6)
+    assert m.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
+    assert m.opt.solver == mujoco.mjtSolver.mjSOL_NEWTON
+    assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_WARMSTART
+    assert m.npair == 2 and np.all(m.geom_contype == 0) and np.all(m.geom_conaffinity == 0)
+    np.testing.assert_allclose(np.abs(m.actuator_forcerange[:, 1]), TORQUE_LIMIT)
+    assert [m.joint(i).name for i in range(6)] == list(JOINT_NAMES)
+    if family != "box":
+        assert m.mesh_vertnum[0] <= MAX_HULL_VERTICES
+    # The contact time constant is at least twice the physics step.
+    assert np.all(m.pair_solref[:, 0] >= 2 * m.opt.timestep)
+
+
+def _dh_flange(q):
+    """UR5 forward kinematics from the published DH table (FACTS section 1)."""
+    d = [0.089159, 0.0, 0.0, 0.10915, 0.09465, 0.0823]
+    a = [0.0, -0.425, -0.39225, 0.0, 0.0, 0.0]
+    alpha = [np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0]
+    t = np.eye(4)
+    for i in range(6):
+        ct, st, ca, sa = np.cos(q[i]), np.sin(q[i]), np.cos(alpha[i]), np.sin(alpha[i])
+        t = t @ np.array([[ct, -st * ca, st * sa, a[i] * ct], [st, ct * ca, -ct * sa, a[i] * st],
+                          [0.0, sa, ca, d[i]], [0.0, 0.0, 0.0, 1.0]])
+    return t[:3, 3]
+
+
+def test_ur5_kinematics_match_the_dh_table():
+    """The chain built from the ROS offsets reproduces the DH flange position (the ROS base_link is
+    the DH base turned by pi about z)."""
+    info = compile_scene(SimConfig(), "box")
+    d = mujoco.MjData(info.model)
+    for q in np.random.default_rng(3).uniform(-3.0, 3.0, (8, 6)):
+        d.qpos[:6] = q
+        mujoco.mj_kinematics(info.model, d)
+        expected = _dh_flange(q) * np.array([-1.0, -1.0, 1.0])
+        np.testing.assert_allclose(d.site_xpos[info.ee_site], expected, atol=1e-6)
+
+
+def test_arm_forward_kinematics_match_mujoco():
+    info = compile_scene(SimConfig(), "wedge")
+    d = mujoco.MjData(info.model)
+    fk = jax.jit(jax.vmap(world._arm_fk(info)))
+    q = np.random.default_rng(0).uniform(-3.0, 3.0, (16, 6))
+    pos, quat, flange = (np.asarray(x) for x in fk(jnp.asarray(q, jnp.float32)))
+    for i in range(16):
+        d.qpos[:6] = q[i]
+        mujoco.mj_kinematics(info.model, d)
+        np.testing.assert_allclose(pos[i], d.xpos[info.carrier_body], atol=2e-6)
+        np.testing.assert_allclose(np.abs(quat[i] @ d.xquat[info.carrier_body]), 1.0, atol=2e-6)
+        np.testing.assert_allclose(flange[i], d.site_xpos[info.ee_site], atol=2e-6)
+
+
+def test_per_world_fields_match_what_mujoco_derives():
+    """The derived quantities we write per world equal MuJoCo's own (mj_setConst) for that world."""
+    cfg = SimConfig()
+    scn = jax.tree.map(np.asarray, sample_scenarios(jax.random.key(1), cfg, 12))
+    for i in range(12):
+        info = compile_scene(cfg, cfg.object.families[scn.bucket[i]])
+        ours = world.world_model(info, scn, cfg, i)
+        ref = world.world_model(info, scn, cfg, i)
+        mujoco.mj_setConst(ref, mujoco.MjData(ref))
+        np.testing.assert_allclose(ours.dof_M0, ref.dof_M0, rtol=1e-5)
+        np.testing.assert_allclose(ours.body_subtreemass[1:], ref.body_subtreemass[1:], rtol=1e-6)
+        np.testing.assert_allclose(ours.body_invweight0, ref.body_invweight0, rtol=1e-4)
+        assert ours.body_mass[info.object_body] == pytest.approx(float(scn.object_mass[i]))
+        mu = np.sqrt(scn.object_friction[i] * scn.panel_friction[i])
+        assert ours.pair_friction[info.pair_object_carrier, 0] == pytest.approx(mu, rel=1e-6)
+
+
+def test_reset_rests_the_object_on_the_panel():
+    cfg = SimConfig()
+    scn = sample_scenarios(jax.random.key(2), cfg, 12)
+    state = world.reset_state(cfg, scn)
+    host = jax.tree.map(np.asarray, scn)
+    for i in range(12):
+        info = compile_scene(cfg, cfg.object.families[host.bucket[i]])
+        m = world.world_model(info, host, cfg, i)
+        d = mujoco.MjData(m)
+        d.qpos[:] = np.asarray(state.qpos[i])
+        mujoco.mj_forward(m, d)
+        # Just above the panel: no contact yet, and within a millimetre of touching it.
+        assert d.ncon == 0
+        dist = mujoco.mj_geomDistance(m, d, info.object_geom, info.carrier_geom, 0.01, None)
+        assert 0.0 < dist < 1e-3
