@@ -7,12 +7,16 @@ batches are padded to a few fixed sizes so that repeated calls (labelling rounds
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import io
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from mujoco import mjx
+
+with contextlib.redirect_stdout(io.StringIO()):  # MJX prints a notice when the optional Warp is absent
+    from mujoco import mjx
 
 from prefail_jax.sim import motion, world
 from prefail_jax.sim.config import SimConfig
@@ -22,9 +26,7 @@ from prefail_jax.sim.types import Scenario, SimState
 
 def padded_size(n: int) -> int:
     """Batch sizes are rounded up so that few distinct shapes get compiled."""
-    if n <= 8:
-        return 8
-    step = 64 if n <= 1024 else 512
+    step = 8 if n <= 64 else 64 if n <= 1024 else 512
     return -(-n // step) * step
 
 

@@ -1,0 +1,49 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from prefail_jax.sim import load_batch
+from prefail_jax.sim.cli import main
+
+
+def test_cli_writes_a_loadable_batch(tmp_path, capsys):
+    out = tmp_path / "batch"
+    assert main(["--n", "6", "--out", str(out), "--backend", "native",
+                 "--set", "physics.horizon_s=1.0"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["rollouts"] == 6 and summary["backend"] == "native"
+    cfg, scn, rollout, meta = load_batch(out)
+    assert cfg.physics.horizon_s == 1.0
+    assert rollout.qpos.shape == (6, 30, 13) and scn.object_mass.shape == (6,)
+    assert meta["summary"]["rollouts"] == 6
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary left
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--n", "0"], "--n must be at least 1"),
+    (["--set", "object.mass=[-1, 1]"], "object.mass"),
+    (["--set", "physics.bogus=1"], "unknown field 'bogus'"),
+])
+def test_cli_rejects_bad_input_and_writes_nothing(tmp_path, capsys, args, message):
+    out = tmp_path / "batch"
+    assert main(args + ["--out", str(out), "--backend", "native"]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_existing_output_is_never_overwritten(tmp_path, capsys):
+    out = tmp_path / "batch"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    assert main(["--n", "2", "--out", str(out), "--backend", "native",
+                 "--set", "physics.horizon_s=0.5"]) == 2
+    assert (out / "keep.txt").read_text() == "mine"
+
+
+def test_module_entry_point_prints_help():
+    res = subprocess.run([sys.executable, "-m", "prefail_jax.sim", "--help"], capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 0 and "--backend" in res.stdout

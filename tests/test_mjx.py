@@ -1,0 +1,59 @@
+"""MJX backend against C MuJoCo. MJX on CPU is slow (minutes to compile, ~1k steps/s), so every
+test here shares one compiled simulator and one batch of box scenarios (one shape bucket)."""
+
+import jax
+import numpy as np
+import pytest
+
+from conftest import box_config
+from prefail_jax.sim import Simulator, sample_scenarios
+
+N_WORLDS = 32
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    # 3 s rollouts: most failures happen in the first two seconds, and MJX on CPU is slow.
+    return box_config(**{"physics.horizon_s": 3.0})
+
+
+@pytest.fixture(scope="module")
+def both(cfg):
+    scn = sample_scenarios(jax.random.key(21), cfg, N_WORLDS)
+    mjx_sim = Simulator(cfg, "mjx")
+    return scn, mjx_sim, mjx_sim.rollout(scn), Simulator(cfg, "native").rollout(scn)
+
+
+def test_backends_agree_on_outcomes(both):
+    scn, _, mjx_r, native_r = both
+    assert np.all(mjx_r.valid) and np.all(native_r.valid)
+    agree = np.mean(mjx_r.failed == native_r.failed)
+    assert agree >= 0.9
+    both_failed = mjx_r.failed & native_r.failed
+    assert both_failed.sum() >= 5
+    gap = np.abs(mjx_r.fail_frame - native_r.fail_frame)[both_failed]
+    assert np.median(gap) <= 3
+
+
+def test_outputs_have_the_same_layout(both):
+    _, _, mjx_r, native_r = both
+    for name in ("time", "joint_pos", "object_quat", "qpos", "qvel", "fail_frame"):
+        assert getattr(mjx_r, name).shape == getattr(native_r, name).shape, name
+    np.testing.assert_allclose(mjx_r.time, native_r.time)
+    # Before anything can differ much (the first second), the arm follows the same path.
+    np.testing.assert_allclose(mjx_r.joint_pos[:, :30], native_r.joint_pos[:, :30], atol=2e-3)
+
+
+def test_replay_reproduces_t_fail(both, cfg):
+    scn, mjx_sim, mjx_r, _ = both
+    frame = 25
+    # Replay eight worlds whose object is still on the carrier at `frame`, failures first.
+    alive = np.flatnonzero((mjx_r.fail_frame < 0) | (mjx_r.fail_frame > frame))
+    pick = np.concatenate([alive[mjx_r.failed[alive]], alive[~mjx_r.failed[alive]]])[:8]
+    state = mjx_r.state_at(frame)
+    rep = mjx_sim.replay(scn.take(pick), type(state)(state.qpos[pick], state.qvel[pick]), frame,
+                         cfg.physics.num_frames - frame)
+    assert mjx_r.failed[pick].sum() >= 3
+    np.testing.assert_array_equal(rep.failed, mjx_r.failed[pick])
+    fell = rep.failed
+    assert np.all(np.abs(rep.fail_frame[fell] - mjx_r.fail_frame[pick][fell]) <= 1)
