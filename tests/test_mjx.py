@@ -45,15 +45,14 @@ def test_outputs_have_the_same_layout(both):
 
 
 def test_replay_reproduces_t_fail(both, cfg):
+    """From the saved state of frame 25 the nominal rollout continues as before. The replay keeps the
+    original batch: a different batch size compiles differently, and float32 rounding differences grow
+    chaotically near the slipping threshold."""
     scn, mjx_sim, mjx_r, _ = both
     frame = 25
-    # Replay eight worlds whose object is still on the carrier at `frame`, failures first.
-    alive = np.flatnonzero((mjx_r.fail_frame < 0) | (mjx_r.fail_frame > frame))
-    pick = np.concatenate([alive[mjx_r.failed[alive]], alive[~mjx_r.failed[alive]]])[:8]
-    state = mjx_r.state_at(frame)
-    rep = mjx_sim.replay(scn.take(pick), type(state)(state.qpos[pick], state.qvel[pick]), frame,
-                         cfg.physics.num_frames - frame)
-    assert mjx_r.failed[pick].sum() >= 3
-    np.testing.assert_array_equal(rep.failed, mjx_r.failed[pick])
-    fell = rep.failed
-    assert np.all(np.abs(rep.fail_frame[fell] - mjx_r.fail_frame[pick][fell]) <= 1)
+    rep = mjx_sim.replay(scn, mjx_r.state_at(frame), frame, cfg.physics.num_frames - frame)
+    later = (mjx_r.fail_frame < 0) | (mjx_r.fail_frame > frame)
+    assert (mjx_r.failed & later).sum() >= 3
+    np.testing.assert_array_equal(rep.failed[later], mjx_r.failed[later])
+    fell = later & mjx_r.failed
+    assert np.all(np.abs(rep.fail_frame[fell] - mjx_r.fail_frame[fell]) <= 1)
