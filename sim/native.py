@@ -39,7 +39,7 @@ class NativeRunner:
         self._datas: dict[str, list[mujoco.MjData]] = {}
 
     def close(self):
-        self._pool.close() if hasattr(self._pool, "close") else None
+        self._pool.close()
 
     def __enter__(self):
         return self
