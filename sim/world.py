@@ -18,8 +18,10 @@ import numpy as np
 
 from prefail_jax.sim import motion
 from prefail_jax.sim.config import SimConfig
+from prefail_jax.sim.scenario import bucket_tables
 from prefail_jax.sim.scene import INITIAL_GAP, SceneInfo, compile_scene
 from prefail_jax.sim.types import Rollout, Scenario, SimState
+
 
 def physics_updates(info: SceneInfo, scn: Scenario, cfg: SimConfig) -> list[tuple[str, tuple, Any]]:
     """The per-world model entries of scenarios of this bucket, as ``(field, index, values)`` with
@@ -148,11 +150,11 @@ def reset_state(cfg: SimConfig, scn: Scenario) -> SimState:
     """The initial state: the arm at rest on its first reference pose, the object resting on the
     panel at its sampled position and yaw (jittable; every shape bucket shares the arm)."""
     info = compile_scene(cfg, cfg.object.families[0])
-    tables_bottom = _bottoms(cfg)
+    bottoms = bucket_tables(cfg)["bottom"]
     arm_q, _ = jax.vmap(lambda s: motion.reference(s, 0.0, estop=cfg.estop))(scn)
     carrier_pos, carrier_quat, _ = jax.vmap(_arm_fk(info))(arm_q)
     is_box = jnp.asarray(np.array([f == "box" for f in cfg.object.families]))[scn.bucket]
-    bottom = jnp.where(is_box, scn.object_half_size[:, 2], jnp.asarray(tables_bottom)[scn.bucket])
+    bottom = jnp.where(is_box, scn.object_half_size[:, 2], jnp.asarray(bottoms)[scn.bucket])
     height = cfg.panel.thickness / 2 + bottom + INITIAL_GAP
     local = jnp.concatenate([scn.object_xy, height[:, None]], axis=1)
     object_pos = carrier_pos + _rotate(carrier_quat, local)
@@ -163,10 +165,6 @@ def reset_state(cfg: SimConfig, scn: Scenario) -> SimState:
     qpos = jnp.concatenate([arm_q, object_pos, object_quat], axis=1)
     qvel = jnp.zeros((qpos.shape[0], info.nv), qpos.dtype)
     return SimState(qpos=qpos, qvel=qvel)
-
-
-def _bottoms(cfg: SimConfig) -> np.ndarray:
-    return np.array([compile_scene(cfg, f).object_bottom for f in cfg.object.families])
 
 
 def frame_outputs(cfg: SimConfig, scn: Scenario, qpos: jax.Array, qvel: jax.Array,
