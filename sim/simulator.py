@@ -58,18 +58,20 @@ class Simulator:
         """Simulates every scenario from its reset state for ``cfg.physics.horizon_s``."""
         validate_scenarios(scn, self.cfg)
         state = world.reset_state(self.cfg, scn)
-        return self.replay(scn, state, 0, self.num_frames, progress=progress, _validated=True)
+        return self._run(scn, state, 0, self.num_frames, None, progress)
 
     def replay(self, scn: Scenario, state: SimState, start_frame, num_frames: int,
-               stop_time=None, progress: Callable[[int], None] | None = None,
-               _validated: bool = False) -> Rollout:
+               stop_time=None, progress: Callable[[int], None] | None = None) -> Rollout:
         """Continues ``state`` (saved at ``start_frame``, an int) for ``num_frames`` frames.
 
         ``stop_time`` (B,) is when each world's e-stop is pressed (seconds; ``None`` or ``inf``: never);
         frame 0 of the result is ``state`` itself.
         """
-        if not _validated:
-            validate_scenarios(scn, self.cfg)
+        validate_scenarios(scn, self.cfg)
+        return self._run(scn, state, start_frame, num_frames, stop_time, progress)
+
+    def _run(self, scn: Scenario, state: SimState, start_frame, num_frames: int, stop_time,
+             progress) -> Rollout:
         b = scn.batch_size
         start_frame = int(start_frame)
         if num_frames < 1:
