@@ -47,3 +47,19 @@ def test_module_entry_point_prints_help():
     res = subprocess.run([sys.executable, "-m", "prefail_jax.sim", "--help"], capture_output=True,
                          text=True, timeout=120)
     assert res.returncode == 0 and "--backend" in res.stdout
+
+
+def test_load_batch_rejects_incomplete_directories(tmp_path, capsys):
+    out = tmp_path / "batch"
+    assert main(["--n", "2", "--out", str(out), "--backend", "native",
+                 "--set", "physics.horizon_s=0.5"]) == 0
+    (out / "rollout" / "qpos.npy").unlink()
+    with pytest.raises(ValueError, match="missing rollout/qpos.npy"):
+        load_batch(out)
+    meta = json.loads((out / "batch.json").read_text())
+    meta["schema_version"] = 99
+    (out / "batch.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="schema version 99"):
+        load_batch(out)
+    with pytest.raises(FileNotFoundError, match="no batch.json"):
+        load_batch(tmp_path)
