@@ -9,7 +9,6 @@ the pipeline on its default: it samples a batch of randomized lift-and-place sce
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path

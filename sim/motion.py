@@ -7,7 +7,6 @@ All functions take one scenario (no batch axis); ``jax.vmap`` them over a batch.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from prefail_jax.sim.config import EStopConfig

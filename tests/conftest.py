@@ -5,7 +5,6 @@ import os
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
 
 import jax
-import numpy as np
 import pytest
 
 from prefail_jax.sim import SimConfig, Simulator, sample_scenarios
