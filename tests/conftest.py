@@ -1,9 +1,5 @@
 """Shared fixtures: small configs and compiled simulators, built once per session."""
 
-import os
-
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
-
 import jax
 import pytest
 
