@@ -48,10 +48,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None, help="also write the rows as JSON here")
     args = p.parse_args(argv)
 
-    overrides = {"object.families": args.families,
-                 "object.box_fraction": 1.0 if args.families == ["box"] else
-                 (0.1 if "box" in args.families else 0.0)}
-    cfg = SimConfig().with_overrides(overrides).with_overrides(args.set)
+    cfg = SimConfig().with_families(args.families).with_overrides(args.set)
     rows = []
     threads = default_threads()
     for label, nthread, n in (("native 1 thread", 1, args.native_single_worlds),

@@ -35,11 +35,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=5)
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
-    cfg = SimConfig()
-    if args.families:
-        cfg = cfg.with_overrides({"object.families": args.families,
-                                  "object.box_fraction": 1.0 if args.families == ["box"] else
-                                  (0.1 if "box" in args.families else 0.0)})
+    cfg = SimConfig().with_families(args.families) if args.families else SimConfig()
     scn = sample_scenarios(jax.random.key(args.seed), cfg, args.n)
     result = compare(Simulator(cfg, "native").rollout(scn), Simulator(cfg, "mjx").rollout(scn))
     print(json.dumps(result, indent=2))

@@ -297,6 +297,14 @@ class SimConfig:
                 kwargs[f.name] = _build_section(f.name, type(f.default), data[f.name])
         return cls(**kwargs)
 
+    def with_families(self, families: Sequence[str]) -> "SimConfig":
+        """Returns a copy that samples only ``families``, with a box share that fits them: all boxes
+        for ``["box"]``, none without ``"box"``, else the current ``object.box_fraction``."""
+        families = list(families)
+        fraction = (1.0 if families == ["box"] else
+                    self.object.box_fraction if "box" in families else 0.0)
+        return self.with_overrides({"object.families": families, "object.box_fraction": fraction})
+
     def with_overrides(self, overrides: Sequence[str] | Mapping[str, Any]) -> "SimConfig":
         """Returns a copy with ``section.field=value`` overrides applied (values parsed as JSON)."""
         items = overrides.items() if isinstance(overrides, Mapping) else [_split_override(o) for o in overrides]

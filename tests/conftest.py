@@ -8,8 +8,7 @@ from prefail_jax.sim import SimConfig, Simulator, sample_scenarios
 
 def box_config(**overrides) -> SimConfig:
     """Boxes only: one shape bucket, so MJX compiles once."""
-    return SimConfig().with_overrides({"object.families": ["box"], "object.box_fraction": 1.0,
-                                       **overrides})
+    return SimConfig().with_families(["box"]).with_overrides(overrides)
 
 
 @pytest.fixture(scope="session")

@@ -84,3 +84,12 @@ def test_bad_scenarios_get_clear_errors():
         validate_scenarios(scn.replace(object_com=scn.object_com[:3]), cfg)
     with pytest.raises(ValueError, match="NaN"):
         validate_scenarios(scn.replace(accel=np.full(4, np.nan, np.float32)), cfg)
+
+
+def test_with_families_keeps_the_box_share_consistent():
+    cfg = SimConfig()
+    assert cfg.with_families(["box"]).object.box_fraction == 1.0
+    assert cfg.with_families(["wedge", "cylinder"]).object.box_fraction == 0.0
+    mixed = cfg.with_families(["box", "wedge"])
+    assert mixed.object.families == ("box", "wedge")
+    assert mixed.object.box_fraction == cfg.object.box_fraction
