@@ -15,7 +15,8 @@ from prefail_jax.sim.types import Scenario
 
 
 def bucket_tables(cfg: SimConfig) -> dict[str, np.ndarray]:
-    """Static per-family geometry: half-extent, resting depth and unit inertia (box rows unused)."""
+    """Static per-family geometry: half-extent, resting depth and unit inertia (box rows unused), and
+    which family is the resizable box."""
     half, bottom, inertia = [], [], []
     for family in cfg.object.families:
         info = scene.compile_scene(cfg, family)
@@ -26,7 +27,8 @@ def bucket_tables(cfg: SimConfig) -> dict[str, np.ndarray]:
             half.append(0.5 * (info.object_vertices.max(0) - info.object_vertices.min(0)))
             bottom.append(info.object_bottom)
         inertia.append(info.unit_inertia)
-    return {"half": np.array(half), "bottom": np.array(bottom), "inertia": np.array(inertia)}
+    return {"half": np.array(half), "bottom": np.array(bottom), "inertia": np.array(inertia),
+            "is_box": np.array([f == "box" for f in cfg.object.families])}
 
 
 def _uniform(key, rng, shape=()):
@@ -52,7 +54,7 @@ def sample_scenarios(key: jax.Array, cfg: SimConfig, num: int) -> Scenario:
     if mesh_ids:
         probs[mesh_ids] = (1.0 - oc.box_fraction) / len(mesh_ids)
     bucket = jax.random.choice(nk(), len(families), (num,), p=jnp.asarray(probs / probs.sum()))
-    is_box = jnp.asarray(np.array([f == "box" for f in families]))[bucket]
+    is_box = jnp.asarray(tables["is_box"])[bucket]
 
     box_half = _uniform(nk(), oc.box_half_size, (num, 3))
     half = jnp.where(is_box[:, None], box_half, jnp.asarray(tables["half"])[bucket])

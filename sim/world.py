@@ -150,11 +150,11 @@ def reset_state(cfg: SimConfig, scn: Scenario) -> SimState:
     """The initial state: the arm at rest on its first reference pose, the object resting on the
     panel at its sampled position and yaw (jittable; every shape bucket shares the arm)."""
     info = compile_scene(cfg, cfg.object.families[0])
-    bottoms = bucket_tables(cfg)["bottom"]
+    tables = bucket_tables(cfg)
     arm_q, _ = jax.vmap(lambda s: motion.reference(s, 0.0, estop=cfg.estop))(scn)
     carrier_pos, carrier_quat, _ = jax.vmap(_arm_fk(info))(arm_q)
-    is_box = jnp.asarray(np.array([f == "box" for f in cfg.object.families]))[scn.bucket]
-    bottom = jnp.where(is_box, scn.object_half_size[:, 2], jnp.asarray(bottoms)[scn.bucket])
+    is_box = jnp.asarray(tables["is_box"])[scn.bucket]
+    bottom = jnp.where(is_box, scn.object_half_size[:, 2], jnp.asarray(tables["bottom"])[scn.bucket])
     height = cfg.panel.thickness / 2 + bottom + INITIAL_GAP
     local = jnp.concatenate([scn.object_xy, height[:, None]], axis=1)
     object_pos = carrier_pos + _rotate(carrier_quat, local)
