@@ -19,15 +19,10 @@ with contextlib.redirect_stdout(io.StringIO()):  # MJX prints a notice when the 
     from mujoco import mjx
 
 from prefail_jax.sim import motion, world
+from prefail_jax.sim.world import padded_size
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.scene import compile_scene
 from prefail_jax.sim.types import Scenario, SimState
-
-
-def padded_size(n: int) -> int:
-    """Batch sizes are rounded up so that few distinct shapes get compiled."""
-    step = 8 if n <= 64 else 64 if n <= 1024 else 512
-    return -(-n // step) * step
 
 
 class MjxRunner:
@@ -51,7 +46,7 @@ class MjxRunner:
                 _simulate, self.cfg, family, self._model(family), num_frames, self.unroll))
         return self._fns[key]
 
-    def run_bucket(self, family: str, scn: Scenario, state: SimState, start_frame: int,
+    def run_bucket(self, family: str, scn: Scenario, state: SimState, start_frame: np.ndarray,
                    num_frames: int, stop_time: np.ndarray, progress=None):
         b = scn.batch_size
         n = padded_size(b)
@@ -60,7 +55,8 @@ class MjxRunner:
         qpos0 = pad(jnp.asarray(state.qpos, jnp.float32))
         qvel0 = pad(jnp.asarray(state.qvel, jnp.float32))
         stop = pad(jnp.asarray(stop_time, jnp.float32))
-        qpos, qvel = self._fn(family, num_frames)(scn_p, qpos0, qvel0, jnp.int32(start_frame), stop)
+        start = pad(jnp.asarray(start_frame, jnp.int32))
+        qpos, qvel = self._fn(family, num_frames)(scn_p, qpos0, qvel0, start, stop)
         if progress is not None:
             jax.block_until_ready(qpos)
             progress(b)
@@ -69,7 +65,8 @@ class MjxRunner:
 
 def _simulate(cfg: SimConfig, family: str, model: mjx.Model, num_frames: int, unroll: int,
               scn: Scenario, qpos0, qvel0, start_frame, stop_time):
-    """Rolls B worlds forward, returning the state at each of ``num_frames`` frames."""
+    """Rolls B worlds forward from their own ``start_frame`` (B,), returning the state at each of
+    ``num_frames`` frames."""
     info = compile_scene(cfg, family)
     ph = cfg.physics
     fields = world.batched_fields(info, scn, cfg)
@@ -79,10 +76,10 @@ def _simulate(cfg: SimConfig, family: str, model: mjx.Model, num_frames: int, un
 
     data = jax.vmap(lambda q, v: mjx.make_data(model).replace(qpos=q, qvel=v))(qpos0, qvel0)
     sub = jnp.arange(ph.substeps)
-    ctrl_fn = jax.vmap(lambda s, t, st: motion.controls(s, t, st, cfg.estop), in_axes=(0, None, 0))
+    ctrl_fn = jax.vmap(lambda s, t, st: motion.controls(s, t, st, cfg.estop))
 
-    def frame(d, f):
-        times = (f * ph.substeps + sub) * ph.timestep
+    def frame(d, k):
+        times = ((start_frame[:, None] + k) * ph.substeps + sub) * ph.timestep  # (B, substeps)
         ctrl = ctrl_fn(scn, times, stop_time)  # (B, substeps, 6)
 
         def substep(d, u):
@@ -91,8 +88,7 @@ def _simulate(cfg: SimConfig, family: str, model: mjx.Model, num_frames: int, un
         d, _ = jax.lax.scan(substep, d, jnp.swapaxes(ctrl, 0, 1), unroll=unroll)
         return d, (d.qpos, d.qvel)
 
-    frames = start_frame + jnp.arange(num_frames - 1)
-    _, (qpos, qvel) = jax.lax.scan(frame, data, frames)
+    _, (qpos, qvel) = jax.lax.scan(frame, data, jnp.arange(num_frames - 1))
     qpos = jnp.concatenate([qpos0[None], qpos], axis=0)
     qvel = jnp.concatenate([qvel0[None], qvel], axis=0)
     return jnp.swapaxes(qpos, 0, 1), jnp.swapaxes(qvel, 0, 1)

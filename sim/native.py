@@ -23,7 +23,8 @@ def default_threads() -> int:
 
 @functools.partial(jax.jit, static_argnames=("estop",))
 def _controls(scn: Scenario, times: jax.Array, stop_time: jax.Array, estop):
-    return jax.vmap(lambda s, st: motion.controls(s, times, st, estop))(scn, stop_time)
+    """Set-points (B, steps, 6) at per-world step times ``times`` (B, steps)."""
+    return jax.vmap(lambda s, t, st: motion.controls(s, t, st, estop))(scn, times, stop_time)
 
 
 class NativeRunner:
@@ -47,10 +48,10 @@ class NativeRunner:
     def __exit__(self, *exc):
         self.close()
 
-    def run_bucket(self, family: str, scn: Scenario, state: SimState, start_frame: int,
+    def run_bucket(self, family: str, scn: Scenario, state: SimState, start_frame: np.ndarray,
                    num_frames: int, stop_time: np.ndarray, progress=None) -> tuple[np.ndarray, np.ndarray]:
-        """Simulates ``num_frames`` frames from ``state`` at ``start_frame``; returns the state at every
-        frame, ``qpos`` (B, T, nq) and ``qvel`` (B, T, nv), float64."""
+        """Simulates ``num_frames`` frames from ``state`` at per-world ``start_frame`` (B,); returns the
+        state at every frame, ``qpos`` (B, T, nq) and ``qvel`` (B, T, nv), float64."""
         cfg, info = self.cfg, compile_scene(self.cfg, family)
         ph = cfg.physics
         b = scn.batch_size
@@ -65,16 +66,18 @@ class NativeRunner:
         qvel_out = np.empty((b, num_frames, info.nv))
         scn = jax.tree.map(np.asarray, scn)
         updates = world.physics_updates(info, scn, cfg)
-        steps = (start_frame * s + np.arange((num_frames - 1) * s)) * ph.timestep
+        # Step times in float64 from integer step counts, as C MuJoCo advances its own clock.
+        steps = (start_frame[:, None] * s + np.arange((num_frames - 1) * s)) * ph.timestep
         for lo in range(0, b, self.chunk_size):
             hi = min(b, lo + self.chunk_size)
             models = [world.world_model(info, scn, cfg, i, updates) for i in range(lo, hi)]
             # Pad every chunk to chunk_size so the control function compiles once per horizon.
             rows = np.minimum(np.arange(lo, lo + self.chunk_size), hi - 1)
-            ctrl = np.asarray(_controls(scn.take(rows), jnp.asarray(steps), jnp.asarray(stop_time[rows]),
-                                        cfg.estop), np.float64)[: hi - lo]
+            ctrl = np.asarray(_controls(scn.take(rows), jnp.asarray(steps[rows].astype(np.float32)),
+                                        jnp.asarray(stop_time[rows].astype(np.float32)), cfg.estop),
+                              np.float64)[: hi - lo]
             init = np.concatenate([
-                np.full((hi - lo, 1), start_frame / ph.frame_rate_hz),
+                (start_frame[lo:hi, None] * s * ph.timestep).astype(np.float64),
                 np.asarray(state.qpos[lo:hi], np.float64), np.asarray(state.qvel[lo:hi], np.float64)], 1)
             qpos_out[lo:hi, 0] = init[:, 1:1 + info.nq]
             qvel_out[lo:hi, 0] = init[:, 1 + info.nq:]

@@ -62,10 +62,11 @@ class Simulator:
 
     def replay(self, scn: Scenario, state: SimState, start_frame, num_frames: int,
                stop_time=None, progress: Callable[[int], None] | None = None) -> Rollout:
-        """Continues ``state`` (saved at ``start_frame``, an int) for ``num_frames`` frames.
+        """Continues ``state`` (saved at ``start_frame``: an int, or (B,) ints, one per world) for
+        ``num_frames`` frames.
 
         ``stop_time`` (B,) is when each world's e-stop is pressed (seconds; ``None`` or ``inf``: never);
-        frame 0 of the result is ``state`` itself.
+        frame 0 of the result is ``state`` itself, and ``fail_frame`` counts from each world's t0.
         """
         validate_scenarios(scn, self.cfg)
         return self._run(scn, state, start_frame, num_frames, stop_time, progress)
@@ -73,7 +74,13 @@ class Simulator:
     def _run(self, scn: Scenario, state: SimState, start_frame, num_frames: int, stop_time,
              progress) -> Rollout:
         b = scn.batch_size
-        start_frame = int(start_frame)
+        start = np.asarray(start_frame)
+        if start.ndim == 0:
+            start = np.full(b, start)
+        if start.shape != (b,) or not np.issubdtype(start.dtype, np.integer) or np.any(start < 0):
+            raise ValueError(f"start_frame: expected a non-negative int or ({b},) ints, got "
+                             f"{np.asarray(start_frame).dtype} of shape {np.asarray(start_frame).shape}")
+        start = start.astype(np.int64)
         if num_frames < 1:
             raise ValueError(f"num_frames must be at least 1, got {num_frames}")
         qpos0, qvel0 = np.asarray(state.qpos), np.asarray(state.qvel)
@@ -97,22 +104,29 @@ class Simulator:
             if idx.size == 0:
                 continue
             sub_state = SimState(qpos0[idx], qvel0[idx])
-            qp, qv = self._runner.run_bucket(family, scn.take(idx), sub_state, start_frame, num_frames,
+            qp, qv = self._runner.run_bucket(family, scn.take(idx), sub_state, start[idx], num_frames,
                                              stop[idx], progress=progress)
             qpos[idx], qvel[idx] = np.asarray(qp), np.asarray(qv)
         self.stats["seconds"] += time.perf_counter() - t0
         self.stats["steps"] += b * (num_frames - 1) * self.cfg.physics.substeps
-        return outputs(self.cfg, scn, qpos, qvel, start_frame)
+        return outputs(self.cfg, scn, qpos, qvel, start)
 
 
-def outputs(cfg: SimConfig, scn: Scenario, qpos: np.ndarray, qvel: np.ndarray, start_frame: int = 0,
+def outputs(cfg: SimConfig, scn: Scenario, qpos: np.ndarray, qvel: np.ndarray, start_frame=0,
             chunk: int = 2048) -> Rollout:
-    """Per-frame outputs, computed in chunks of rollouts; the saved states keep their dtype."""
+    """Per-frame outputs, computed in chunks of rollouts; the saved states keep their dtype.
+    ``start_frame`` is an int or (B,) ints."""
+    start = np.broadcast_to(np.asarray(start_frame, np.int32), qpos.shape[:1])
     parts = []
     for lo in range(0, qpos.shape[0], chunk):
-        sl = slice(lo, lo + chunk)
-        out = _outputs_jit(cfg, scn.take(sl), jnp.asarray(qpos[sl]), jnp.asarray(qvel[sl]), start_frame)
-        parts.append(jax.tree.map(np.asarray, out))
+        n = min(chunk, qpos.shape[0] - lo)
+        # Pad to a power of two (repeating the last world) so that labelling rounds of varying batch
+        # size reuse a handful of compilations.
+        rows = np.minimum(np.arange(lo, lo + max(8, 1 << (n - 1).bit_length())), lo + n - 1)
+        # float32 on the host: JAX would otherwise compile a conversion per shape.
+        out = _outputs_jit(cfg, scn.take(rows), jnp.asarray(qpos[rows].astype(np.float32)),
+                           jnp.asarray(qvel[rows].astype(np.float32)), jnp.asarray(start[rows]))
+        parts.append(jax.tree.map(lambda x: np.asarray(x)[:n], out))
     merged = jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
     return merged.replace(qpos=qpos, qvel=qvel)
 

@@ -23,6 +23,12 @@ from prefail_jax.sim.scene import INITIAL_GAP, SceneInfo, compile_scene
 from prefail_jax.sim.types import Rollout, Scenario, SimState
 
 
+def padded_size(n: int) -> int:
+    """Batch sizes are rounded up so that few distinct shapes get compiled."""
+    step = 8 if n <= 64 else 64 if n <= 1024 else 512
+    return -(-n // step) * step
+
+
 def physics_updates(info: SceneInfo, scn: Scenario, cfg: SimConfig) -> list[tuple[str, tuple, Any]]:
     """The per-world model entries of scenarios of this bucket, as ``(field, index, values)`` with
     ``values`` of shape (B, ...). NumPy in, NumPy out (C MuJoCo); JAX in, JAX out (MJX under jit)."""
@@ -167,25 +173,46 @@ def reset_state(cfg: SimConfig, scn: Scenario) -> SimState:
     return SimState(qpos=qpos, qvel=qvel)
 
 
+def fallen_mask(scn: Scenario, object_com: jax.Array, carrier_pos: jax.Array, carrier_quat: jax.Array):
+    """(B, T) bool: the object has fallen off the carrier at that frame.
+
+    The paper's test is "object COM below carrier COM". On a panel tilted by up to ~22 deg an object
+    resting near the low edge can have its COM below the panel centre while it is still held, so the
+    COM must also be off the panel: outside its footprint or below its plane (panel frame).
+    """
+    local = _rotate(carrier_quat * jnp.array([1.0, -1.0, -1.0, -1.0], carrier_quat.dtype),
+                    object_com - carrier_pos)
+    half = scn.panel_half_size[:, None, :]
+    off_panel = jnp.any(jnp.abs(local[..., :2]) > half, axis=-1) | (local[..., 2] < 0)
+    return (object_com[..., 2] < carrier_pos[..., 2]) & off_panel
+
+
+def first_fail_frame(fallen: jax.Array, valid: jax.Array, start_frame) -> jax.Array:
+    """(B,) int32 first fallen frame (counted from t0 via ``start_frame``), -1 if none or invalid."""
+    first = jnp.where(jnp.any(fallen, axis=1), start_frame + jnp.argmax(fallen, axis=1), -1)
+    return jnp.where(valid, first, -1).astype(jnp.int32)
+
+
 def frame_outputs(cfg: SimConfig, scn: Scenario, qpos: jax.Array, qvel: jax.Array,
-                  start_frame: int = 0) -> Rollout:
-    """Per-frame outputs from the saved states ``qpos`` (B, T, nq) and ``qvel`` (B, T, nv)."""
+                  start_frame=0) -> Rollout:
+    """Per-frame outputs from the saved states ``qpos`` (B, T, nq) and ``qvel`` (B, T, nv), saved from
+    ``start_frame`` on (an int or (B,) ints)."""
     info = compile_scene(cfg, cfg.object.families[0])
     b, t = qpos.shape[:2]
     arm = info.arm_qpos_adr
     o = info.object_qpos_adr
+    start = jnp.broadcast_to(jnp.asarray(start_frame, jnp.int32), (b,))
     carrier_pos, carrier_quat, ee = jax.vmap(jax.vmap(_arm_fk(info)))(qpos[..., arm])
     object_pos, object_quat = qpos[..., o:o + 3], qpos[..., o + 3:o + 7]
     com = object_pos + _rotate(object_quat, jnp.broadcast_to(scn.object_com[:, None], (b, t, 3)))
     lin_speed = jnp.linalg.norm(qvel[..., info.object_dof_adr:info.object_dof_adr + 3], axis=-1)
     finite = jnp.all(jnp.isfinite(qpos), axis=(1, 2)) & jnp.all(jnp.isfinite(qvel), axis=(1, 2))
     valid = finite & jnp.all(lin_speed <= cfg.physics.max_speed, axis=1)
-    frames = start_frame + jnp.arange(t)
-    fallen = com[..., 2] < carrier_pos[..., 2]
-    first = jnp.where(jnp.any(fallen, axis=1), start_frame + jnp.argmax(fallen, axis=1), -1)
+    frames = start[:, None] + jnp.arange(t)
+    fallen = fallen_mask(scn, com, carrier_pos, carrier_quat)
     return Rollout(
-        time=jnp.broadcast_to(frames / cfg.physics.frame_rate_hz, (b, t)).astype(jnp.float32),
+        time=(frames / cfg.physics.frame_rate_hz).astype(jnp.float32),
         joint_pos=qpos[..., arm], joint_vel=qvel[..., info.arm_dof_adr], ee_pos=ee,
         object_pos=object_pos, object_quat=object_quat, carrier_pos=carrier_pos,
         carrier_quat=carrier_quat, object_com_z=com[..., 2], carrier_com_z=carrier_pos[..., 2],
-        qpos=qpos, qvel=qvel, valid=valid, fail_frame=jnp.where(valid, first, -1).astype(jnp.int32))
+        qpos=qpos, qvel=qvel, valid=valid, fail_frame=first_fail_frame(fallen, valid, start))

@@ -1,0 +1,91 @@
+"""Configuration of the labeller and of dataset generation, with the two presets.
+
+``LabelConfig`` is how t_stop is searched and how risks are drawn; ``DatasetConfig`` is what a dataset
+run samples (count, box share, simulator overrides) and how it is written. Both validate on creation
+and raise ``ConfigError`` naming the field, as the simulator's config does.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping
+
+from prefail_jax.sim.config import ConfigError, SimConfig, _check_scalar
+from prefail_jax.labeling.curves import CURVES
+from prefail_jax.labeling.search import STRATEGIES
+
+
+@dataclasses.dataclass(frozen=True)
+class LabelConfig:
+    """How failures are labelled.
+
+    The e-stop model and the settle horizon are the simulator's (``SimConfig.estop``): a replay runs
+    ``latency_s + ramp_s + settle_s`` after the stop frame and fails if the object falls within it.
+    """
+
+    strategy: str = "bisection"
+    """``bisection`` (the paper's), ``kary`` or ``sweep`` (every frame; checks monotonicity)."""
+    k: int = 7
+    """Candidate frames per rollout per round of the K-ary search, 1-64."""
+    curve: str = "hermite"
+    """Risk interpolation: ``hermite``, ``bezier``, ``linear`` or ``step``."""
+    max_replays_per_call: int = 16384
+    """Replays per simulator call, bounding memory (a sweep asks for ~t_fail replays per failure)."""
+
+    def __post_init__(self):
+        if self.strategy not in STRATEGIES:
+            raise ConfigError(f"label.strategy: unknown {self.strategy!r}; choose from {STRATEGIES}")
+        if self.curve not in CURVES:
+            raise ConfigError(f"label.curve: unknown {self.curve!r}; choose from {CURVES}")
+        _check_scalar("label.k", self.k, 1, 64, integer=True)
+        _check_scalar("label.max_replays_per_call", self.max_replays_per_call, 1, 1 << 20, integer=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetConfig:
+    """What a dataset run generates. ``sim`` holds overrides of ``SimConfig`` (``section.field`` keys)."""
+
+    num_trajectories: int = 384
+    box_fraction: float = 0.25
+    """Share of box scenarios; the rest are the diverse convex shapes."""
+    seed: int = 0
+    shard_size: int = 512
+    """Scenarios per shard: each shard is simulated, labelled and written on its own, so an
+    interrupted run resumes at the first unfinished shard."""
+    split: tuple[float, float, float] = (0.8, 0.1, 0.1)
+    sim: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        _check_scalar("dataset.num_trajectories", self.num_trajectories, 1, 10_000_000, integer=True)
+        _check_scalar("dataset.box_fraction", self.box_fraction, 0.0, 1.0)
+        _check_scalar("dataset.seed", self.seed, 0, 2**31 - 1, integer=True)
+        _check_scalar("dataset.shard_size", self.shard_size, 1, 1 << 20, integer=True)
+        if (len(self.split) != 3 or any(not isinstance(s, (int, float)) or s < 0 for s in self.split)
+                or abs(sum(self.split) - 1.0) > 1e-6 or self.split[0] <= 0):
+            raise ConfigError(f"dataset.split: expected three non-negative shares summing to 1 with a "
+                              f"positive train share, got {self.split!r}")
+        self.sim_config()  # validates the overrides
+
+    def sim_config(self) -> SimConfig:
+        return SimConfig().with_overrides({**dict(self.sim), "object.box_fraction": self.box_fraction})
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["sim"] = dict(self.sim)
+        d["split"] = list(self.split)
+        return d
+
+
+PRESETS: dict[str, DatasetConfig] = {
+    # The paper's simulated set: about 540 box and 5,240 diverse-object trajectories (5,780 in all).
+    "paper": DatasetConfig(num_trajectories=5780, box_fraction=540 / 5780, shard_size=2048),
+    # The default `python train.py` on a 2-core CPU: a few hundred trajectories, labelled in a minute.
+    "small": DatasetConfig(num_trajectories=384, box_fraction=0.25, shard_size=192),
+}
+
+
+def preset(name: str, **overrides) -> DatasetConfig:
+    """A named preset (``paper`` or ``small``) with field overrides."""
+    if name not in PRESETS:
+        raise ConfigError(f"dataset preset: unknown {name!r}; choose from {sorted(PRESETS)}")
+    return dataclasses.replace(PRESETS[name], **overrides)

@@ -1,0 +1,124 @@
+"""Labelling simulated rollouts: t_fail, t_stop by batched counterfactual replays, risk curves.
+
+``Labeler(sim, label_cfg).label(scenarios, rollout)`` labels rollouts a user already has;
+``label_scenarios`` simulates them first. Both backends run the replays through the same
+``Simulator.replay``: each search round is one batched call over every unfinished failure.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from prefail_jax.labeling.config import LabelConfig
+from prefail_jax.labeling.curves import class_labels, risk_curves
+from prefail_jax.labeling.search import SearchResult, search_stop_frames
+from prefail_jax.sim.simulator import Simulator
+from prefail_jax.sim.types import Rollout, Scenario, SimState
+
+
+@struct.dataclass
+class Labels:
+    """Labels of B rollouts of T frames."""
+
+    t_fail: np.ndarray
+    """(B,) int32 first frame with the object down; -1 for successes and invalid rollouts."""
+    t_stop: np.ndarray
+    """(B,) int32 latest frame whose e-stop prevents the fall; -1 for successes, invalid rollouts and
+    failures with no safe frame (tell them apart with ``failed``)."""
+    failed: np.ndarray  # (B,) bool, valid rollouts only
+    valid: np.ndarray  # (B,) bool, the simulator's validity flag
+    monotone: np.ndarray
+    """(B,) bool: False where a sweep found the outcome not monotone in the stop frame."""
+    risk: np.ndarray  # (B, T) float32 in [0, 1], 1 from t_fail on
+    label: np.ndarray  # (B, T) int8, 1 strictly after t_stop
+    length: np.ndarray
+    """(B,) int32 frames kept by the hard cut-off: t_fail + 1 for failures, T for successes, 0 for
+    invalid rollouts (which never enter a dataset)."""
+
+
+class Labeler:
+    """Finds t_stop for the failures of a batch by replays on ``sim`` (either backend)."""
+
+    def __init__(self, sim: Simulator, cfg: LabelConfig | None = None):
+        self.sim = sim
+        self.cfg = cfg or LabelConfig()
+        self.stats = {"rounds": 0, "replays": 0, "replay_steps": 0, "invalid_replays": 0}
+
+    @property
+    def replay_frames(self) -> int:
+        """Frames of one replay: the stop frame itself, then latency + ramp + settle."""
+        e, ph = self.sim.cfg.estop, self.sim.cfg.physics
+        return 1 + math.ceil((e.latency_s + e.ramp_s + e.settle_s) * ph.frame_rate_hz - 1e-9)
+
+    def oracle(self, scn: Scenario, rollout: Rollout) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+        """(rollout index, stop frame) pairs -> True where the object still falls after that e-stop.
+
+        A replay that goes invalid (NaN, runaway speed) counts as a fall: the stop is not shown safe."""
+        fps = self.sim.cfg.physics.frame_rate_hz
+        limit = self.cfg.max_replays_per_call
+
+        def fails(rows: np.ndarray, frames: np.ndarray) -> np.ndarray:
+            out = np.empty(rows.size, bool)
+            for lo in range(0, rows.size, limit):
+                r, f = rows[lo:lo + limit], frames[lo:lo + limit]
+                rep = self.sim.replay(scn.take(r), _state_at(rollout, r, f), f, self.replay_frames,
+                                      stop_time=f / fps)
+                valid = np.asarray(rep.valid)
+                out[lo:lo + limit] = (np.asarray(rep.fail_frame) >= 0) | ~valid
+                self.stats["invalid_replays"] += int((~valid).sum())
+                self.stats["replay_steps"] += r.size * (self.replay_frames - 1) * self.sim.cfg.physics.substeps
+            return out
+
+        return fails
+
+    def label(self, scn: Scenario, rollout: Rollout, progress: Callable[[int], None] | None = None
+              ) -> Labels:
+        """Labels ``rollout`` (simulated from ``scn`` with this simulator's config)."""
+        b, t = np.asarray(rollout.fail_frame).shape[0], np.asarray(rollout.time).shape[1]
+        if scn.batch_size != b:
+            raise ValueError(f"scenarios: batch of {scn.batch_size} does not match the rollout's {b}")
+        if np.asarray(rollout.time)[:, 0].max(initial=0) > 0:
+            raise ValueError("rollout: labelling needs rollouts that start at frame 0 (t0)")
+        scn = jax.tree.map(np.asarray, scn)  # host arrays: per-round selection stays off the device
+        valid = np.asarray(rollout.valid, bool)
+        t_fail = np.where(valid, np.asarray(rollout.fail_frame), -1).astype(np.int32)
+        failed = t_fail >= 0
+        idx = np.flatnonzero(failed)
+        t_stop = np.full(b, -1, np.int32)
+        monotone = np.ones(b, bool)
+        if idx.size:
+            fails = self.oracle(scn, rollout)
+            res: SearchResult = search_stop_frames(
+                lambda rows, frames: fails(idx[rows], frames), t_fail[idx], self.cfg.strategy,
+                self.cfg.k, progress)
+            t_stop[idx], monotone[idx] = res.t_stop, res.monotone
+            self.stats["rounds"] += res.rounds
+            self.stats["replays"] += res.replays
+        risk = np.asarray(risk_curves(jnp.asarray(t_stop), jnp.asarray(t_fail), t, self.cfg.curve))
+        label = np.asarray(class_labels(t_stop, t_fail, t))
+        length = np.where(failed, t_fail + 1, np.where(valid, t, 0)).astype(np.int32)
+        return Labels(t_fail=t_fail, t_stop=t_stop, failed=failed, valid=valid, monotone=monotone,
+                      risk=risk, label=label, length=length)
+
+    def label_scenarios(self, scn: Scenario, progress: Callable[[int], None] | None = None
+                        ) -> tuple[Rollout, Labels]:
+        """Simulates ``scn`` from reset, then labels the rollouts."""
+        rollout = self.sim.rollout(scn)
+        return rollout, self.label(scn, rollout, progress)
+
+
+def _state_at(rollout: Rollout, rows: np.ndarray, frames: np.ndarray) -> SimState:
+    return SimState(np.asarray(rollout.qpos)[rows, frames], np.asarray(rollout.qvel)[rows, frames])
+
+
+def label_batch(scn: Scenario, sim_cfg=None, label_cfg: LabelConfig | None = None,
+                backend: str | None = None) -> tuple[Rollout, Labels]:
+    """Simulates and labels a batch of scenarios in one call (a new ``Simulator`` each time: keep a
+    ``Labeler`` for repeated batches so compiled functions and thread pools are reused)."""
+    return Labeler(Simulator(sim_cfg, backend), label_cfg).label_scenarios(scn)

@@ -1,0 +1,129 @@
+"""Generating a labelled dataset end to end: sample, simulate, label, write; sharded and resumable.
+
+``generate_dataset(out, dataset_cfg, label_cfg)`` splits the run into shards of
+``dataset_cfg.shard_size`` scenarios. Shard i samples its scenarios from ``fold_in(key(seed), i)``, so a
+shard's content does not depend on which shards ran before it. Finished shards are written atomically
+under ``<out>.partial/``; a rerun with the same settings skips them. When every shard is there they are
+joined, split 8:1:1 stratified by outcome and family, written atomically to ``out``, and the partial
+directory is removed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from prefail_jax.labeling import dataset as ds
+from prefail_jax.labeling.config import DatasetConfig, LabelConfig
+from prefail_jax.labeling.labeler import Labeler
+from prefail_jax.sim.scenario import sample_scenarios
+from prefail_jax.sim.simulator import Simulator
+
+
+def _plan(dcfg: DatasetConfig, lcfg: LabelConfig, sim: Simulator) -> dict[str, Any]:
+    return {"dataset": dcfg.to_dict(), "label": dataclasses.asdict(lcfg), "sim": sim.cfg.to_dict(),
+            "backend": sim.backend}
+
+
+def shard_scenarios(dcfg: DatasetConfig, index: int):
+    """The scenarios of shard ``index`` (deterministic in the seed and the index)."""
+    lo = index * dcfg.shard_size
+    count = min(dcfg.shard_size, dcfg.num_trajectories - lo)
+    key = jax.random.fold_in(jax.random.key(dcfg.seed), index)
+    return sample_scenarios(key, dcfg.sim_config(), count)
+
+
+def generate_dataset(out, dcfg: DatasetConfig | None = None, lcfg: LabelConfig | None = None, *,
+                     backend: str | None = None, nthread: int | None = None, progress: bool = True,
+                     sim: Simulator | None = None) -> tuple[ds.Dataset, dict[str, Any]]:
+    """Builds the dataset at ``out``; returns it (loaded) and run statistics."""
+    dcfg, lcfg = dcfg or DatasetConfig(), lcfg or LabelConfig()
+    out = Path(out)
+    if out.exists():
+        raise FileExistsError(f"{out} already exists; choose a new output directory")
+    sim = sim or Simulator(dcfg.sim_config(), backend, nthread=nthread)
+    if sim.cfg != dcfg.sim_config():
+        raise ValueError("sim: the simulator's config differs from dataset_cfg.sim_config()")
+    labeler = Labeler(sim, lcfg)
+    plan = _plan(dcfg, lcfg, sim)
+    partial = out.parent / f"{out.name}.partial"
+    partial.mkdir(parents=True, exist_ok=True)
+    plan_file = partial / "plan.json"
+    if plan_file.exists():
+        previous = json.loads(plan_file.read_text())
+        if previous != json.loads(json.dumps(plan)):
+            changed = sorted(k for k in plan if previous.get(k) != json.loads(json.dumps(plan[k])))
+            raise ValueError(f"{partial} holds an interrupted run with different settings ({changed}); "
+                             f"rerun with the same settings to resume, or delete it to start over")
+    else:
+        plan_file.write_text(json.dumps(plan, indent=2))
+
+    num_shards = math.ceil(dcfg.num_trajectories / dcfg.shard_size)
+    families = list(sim.cfg.object.families)
+    stats = {"shards": num_shards, "resumed_shards": 0, "simulate_s": 0.0, "label_s": 0.0,
+             "write_s": 0.0}
+    start = time.perf_counter()
+    bar = tqdm(total=dcfg.num_trajectories, unit="traj", desc=f"labelling ({sim.backend})",
+               disable=not progress)
+    invalid = 0
+    shards = []
+    for i in range(num_shards):
+        shard_dir = partial / f"shard_{i:05d}"
+        if shard_dir.exists():
+            try:
+                shard = ds.load_dataset(shard_dir)
+                shards.append(shard)
+                invalid += shard.manifest["invalid"]
+                stats["resumed_shards"] += 1
+                bar.update(shard.manifest["scenarios"])
+                continue
+            except ds.DatasetError:
+                shutil.rmtree(shard_dir)  # never finished cleanly: redo it
+        scn = shard_scenarios(dcfg, i)
+        t0 = time.perf_counter()
+        rollout = sim.rollout(scn)
+        t1 = time.perf_counter()
+        labels = labeler.label(scn, rollout)
+        t2 = time.perf_counter()
+        offsets, frames, traj, scenario = ds.trajectory_arrays(scn, rollout, labels)
+        n_invalid = int((~np.asarray(labels.valid)).sum())
+        ds.write_arrays(shard_dir, offsets, frames, traj, scenario,
+                        {"shard": i, "scenarios": scn.batch_size, "invalid": n_invalid})
+        stats["simulate_s"] += t1 - t0
+        stats["label_s"] += t2 - t1
+        stats["write_s"] += time.perf_counter() - t2
+        invalid += n_invalid
+        shards.append(ds.load_dataset(shard_dir))
+        bar.update(scn.batch_size)
+        bar.set_postfix(fail=f"{np.mean(traj['failed']):.2f}", replays=labeler.stats["replays"])
+    bar.close()
+
+    offsets, frames, traj, scenario = ds.concatenate(shards)
+    traj["split"] = ds.stratified_split(traj["failed"], traj["family"], dcfg.split, dcfg.seed)
+    summary = ds.summarize_labels(traj, invalid, families)
+    summary["splits"] = {name: int((traj["split"] == k).sum()) for name, k in ds.SPLITS.items()}
+    manifest = {**plan, "families": families, "seed": dcfg.seed, "counts": summary,
+                "failure_rate": summary["failure_rate"], "estop_model": sim.cfg.estop.__dict__ | {
+                    "kind": "per-joint linear velocity ramp after a latency",
+                    "replay_frames": labeler.replay_frames},
+                "t_stop_definition": "latest frame whose e-stop prevents the fall (bisection/kary: a "
+                                     "boundary, safe at t_stop and failing at t_stop + 1; sweep: the "
+                                     "latest safe frame before the first frame from which every later "
+                                     "stop fails)"}
+    t3 = time.perf_counter()
+    ds.write_arrays(out, offsets, frames, traj, scenario, manifest)
+    shutil.rmtree(partial)
+    stats["write_s"] += time.perf_counter() - t3
+    stats.update(labeler.stats, wall_s=time.perf_counter() - start, trajectories=summary["trajectories"],
+                 failure_rate=summary["failure_rate"])
+    stats["trajectories_per_s"] = dcfg.num_trajectories / max(stats["wall_s"], 1e-9)
+    return ds.load_dataset(out), stats

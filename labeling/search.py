@@ -1,0 +1,128 @@
+"""Searching t_stop, the latest frame at which an e-stop still prevents the failure (paper Sec. IV-A).
+
+Every strategy works on all failed rollouts at once: each round collects one or more candidate stop
+frames per unfinished rollout and asks an *oracle* for all of them in one batched call (one vmapped MJX
+replay or one multi-threaded C MuJoCo call). The oracle maps ``(rollout_index, frame)`` pairs, two (P,)
+int arrays, to (P,) bools: True where an e-stop pressed at that frame still ends in a fall.
+
+The search interval is ``(lo, hi)`` with ``lo = -1`` (a virtual "stop before the start", safe) and
+``hi = t_fail`` (an e-stop at t_fail cannot help: the object is already down), so a rollout without any
+safe frame gets ``t_stop = -1``.
+
+- ``bisection``: one candidate per rollout per round, the midpoint; ceil(log2(t_fail + 1)) rounds.
+- ``kary``: K evenly spaced candidates per rollout per round; ceil(log_{K+1}(t_fail + 1)) rounds. The
+  interval shrinks to the gap between the last safe candidate before the first failing one and it.
+- ``sweep``: every frame 0 .. t_fail - 1 in one round. It defines t_stop for rollouts whose outcome is
+  not monotone in the stop frame: **t_stop is the latest safe frame before the first frame from which
+  every later stop fails**, and reports whether the outcome was monotone.
+
+For a monotone outcome all three return the same frame. Bisection and K-ary always end on a boundary
+(an e-stop at t_stop is safe, at t_stop + 1 it fails), which is the paper's definition, but on a
+non-monotone outcome that boundary can be an earlier one than the sweep's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable
+
+import numpy as np
+
+STRATEGIES = ("bisection", "kary", "sweep")
+
+Oracle = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclasses.dataclass
+class SearchResult:
+    t_stop: np.ndarray
+    """(B,) int32 latest safe stop frame; -1 where no frame is safe."""
+    monotone: np.ndarray
+    """(B,) bool: the outcome was checked monotone (sweep only; True where not checked)."""
+    rounds: int
+    """Sequential oracle calls."""
+    replays: int
+    """Replays run (candidate frames evaluated) in total."""
+
+
+def search_stop_frames(oracle: Oracle, t_fail: np.ndarray, strategy: str = "bisection", k: int = 7,
+                       progress: Callable[[int], None] | None = None) -> SearchResult:
+    """t_stop for rollouts failing at ``t_fail`` (B,) (every entry >= 0) with the given strategy.
+
+    ``progress`` is called with the number of replays after each round."""
+    t_fail = np.asarray(t_fail, np.int64)
+    if t_fail.ndim != 1 or np.any(t_fail < 0):
+        raise ValueError(f"t_fail: expected (B,) non-negative frames, got shape {t_fail.shape} "
+                         f"with minimum {t_fail.min() if t_fail.size else None}")
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy: unknown {strategy!r}; choose from {STRATEGIES}")
+    if strategy == "kary" and k < 1:
+        raise ValueError(f"k: K-ary search needs k >= 1 candidates per round, got {k}")
+    if strategy == "sweep":
+        return _sweep(oracle, t_fail, progress)
+    return _narrow(oracle, t_fail, 1 if strategy == "bisection" else k, progress)
+
+
+def _narrow(oracle: Oracle, t_fail: np.ndarray, k: int, progress) -> SearchResult:
+    b = t_fail.size
+    lo = np.full(b, -1, np.int64)
+    hi = t_fail.copy()
+    rounds = replays = 0
+    while True:
+        active = np.flatnonzero(hi - lo > 1)
+        if active.size == 0:
+            break
+        gap = hi[active] - lo[active]
+        # K candidates evenly inside (lo, hi); when the gap has at most K inner frames, all of them.
+        j = np.arange(1, k + 1)
+        cand = lo[active, None] + (j[None] * gap[:, None]) // (k + 1)
+        cand = np.where(gap[:, None] - 1 <= k, lo[active, None] + j[None], cand)
+        ok = (cand > lo[active, None]) & (cand < hi[active, None])
+        # Drop duplicates (small gaps) so no replay is run twice.
+        ok &= np.concatenate([np.ones((active.size, 1), bool), np.diff(cand, axis=1) > 0], axis=1)
+        rows, cols = np.nonzero(ok)
+        fails = np.asarray(oracle(active[rows], cand[rows, cols]), bool)
+        rounds += 1
+        replays += rows.size
+        outcome = np.zeros(cand.shape, np.int8)  # 0: not run, 1: safe, 2: fails
+        outcome[rows, cols] = np.where(fails, 2, 1)
+        failing = outcome == 2
+        first_fail = np.where(failing.any(1), np.argmax(failing, 1), k)
+        new_hi = np.where(first_fail < k, cand[np.arange(active.size), np.minimum(first_fail, k - 1)],
+                          hi[active])
+        safe_before = (outcome == 1) & (j[None] - 1 < first_fail[:, None])
+        last_safe = np.where(safe_before.any(1), k - 1 - np.argmax(safe_before[:, ::-1], 1), -1)
+        new_lo = np.where(last_safe >= 0, cand[np.arange(active.size), np.maximum(last_safe, 0)],
+                          lo[active])
+        lo[active], hi[active] = new_lo, new_hi
+        if progress is not None:
+            progress(rows.size)
+    return SearchResult(lo.astype(np.int32), np.ones(b, bool), rounds, replays)
+
+
+def _sweep(oracle: Oracle, t_fail: np.ndarray, progress) -> SearchResult:
+    b = t_fail.size
+    rows = np.repeat(np.arange(b), t_fail)
+    frames = np.concatenate([np.arange(n) for n in t_fail]) if b else np.zeros(0, np.int64)
+    fails = np.asarray(oracle(rows, frames), bool) if rows.size else np.zeros(0, bool)
+    if progress is not None:
+        progress(rows.size)
+    t_stop = np.empty(b, np.int32)
+    monotone = np.empty(b, bool)
+    offsets = np.concatenate([[0], np.cumsum(t_fail)])
+    for i in range(b):
+        outcome = np.append(fails[offsets[i]:offsets[i + 1]], True)  # the stop at t_fail fails
+        safe = np.flatnonzero(~outcome)
+        # First frame from which every later stop fails = one after the last safe frame.
+        t_stop[i] = safe[-1] if safe.size else -1
+        monotone[i] = safe.size == t_stop[i] + 1  # every frame up to t_stop safe, none after
+    return SearchResult(t_stop, monotone, 1 if rows.size else 0, int(rows.size))
+
+
+def expected_rounds(t_fail: int, strategy: str, k: int = 7) -> int:
+    """Rounds a strategy needs for one rollout failing at ``t_fail`` (search space t_fail + 1 gaps)."""
+    if strategy == "sweep":
+        return 1 if t_fail > 0 else 0
+    base = 2 if strategy == "bisection" else k + 1
+    return math.ceil(math.log(t_fail + 1, base) - 1e-12) if t_fail > 0 else 0
