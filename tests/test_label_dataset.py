@@ -1,0 +1,135 @@
+"""Datasets on disk: stratified splits, validation on load, atomic and resumable sharded runs."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from prefail_jax.labeling import (DatasetConfig, DatasetError, LabelConfig, generate_dataset,
+                                  load_dataset, stratified_split)
+from prefail_jax.labeling import labeler as labeler_module
+from prefail_jax.labeling.cli import main as label_cli
+from prefail_jax.sim import Simulator
+
+TINY = DatasetConfig(num_trajectories=12, box_fraction=0.25, seed=5, shard_size=6)
+
+
+@pytest.fixture(scope="module")
+def tiny_sim():
+    return Simulator(TINY.sim_config(), "native")
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory, tiny_sim):
+    out = tmp_path_factory.mktemp("data") / "tiny"
+    data, stats = generate_dataset(out, TINY, LabelConfig(), sim=tiny_sim, progress=False)
+    return data, stats
+
+
+def test_stratified_split_spreads_every_stratum():
+    rng = np.random.default_rng(0)
+    failed = rng.random(1000) < 0.4
+    family = rng.integers(0, 3, 1000)
+    split = stratified_split(failed, family, (0.8, 0.1, 0.1), seed=1)
+    for f in (False, True):
+        for fam in range(3):
+            stratum = (failed == f) & (family == fam)
+            shares = np.bincount(split[stratum], minlength=3) / stratum.sum()
+            np.testing.assert_allclose(shares, [0.8, 0.1, 0.1], atol=1.0 / stratum.sum() + 1e-9)
+    assert not np.array_equal(split, stratified_split(failed, family, (0.8, 0.1, 0.1), seed=2))
+
+
+def test_dataset_layout_and_manifest(tiny_dataset):
+    data, stats = tiny_dataset
+    m = data.manifest
+    assert len(data) == m["counts"]["trajectories"] == 12 - m["counts"]["invalid_excluded"]
+    assert m["counts"]["failures"] == int(data.trajectories["failed"].sum())
+    assert m["estop_model"]["latency_s"] == TINY.sim_config().estop.latency_s
+    assert m["backend"] == "native" and m["dataset"]["seed"] == 5 and "package_version" in m
+    assert sum(m["counts"]["splits"].values()) == len(data)
+    assert isinstance(data.frames["risk"], np.memmap)
+    # Hard cut-off: a failed trajectory ends at t_fail with risk 1.
+    for i in range(len(data)):
+        tr = data.trajectory(i)
+        assert tr["risk"].shape[0] == tr["length"]
+        if tr["failed"]:
+            assert tr["length"] == tr["t_fail"] + 1 and tr["risk"][-1] == 1.0
+        else:
+            assert np.all(tr["risk"] == 0) and tr["length"] == TINY.sim_config().physics.num_frames
+    assert not (data.path.parent / "tiny.partial").exists()
+
+
+def _copy(data, tmp_path):
+    dst = tmp_path / "copy"
+    shutil.copytree(data.path, dst)
+    return dst
+
+
+def test_truncated_array_is_rejected(tiny_dataset, tmp_path):
+    dst = _copy(tiny_dataset[0], tmp_path)
+    f = dst / "frames" / "joint_pos.npy"
+    f.write_bytes(f.read_bytes()[:-100])
+    with pytest.raises(DatasetError, match="joint_pos"):
+        load_dataset(dst)
+
+
+def test_mismatched_manifest_missing_file_and_nan_are_rejected(tiny_dataset, tmp_path):
+    dst = _copy(tiny_dataset[0], tmp_path)
+    manifest = json.loads((dst / "manifest.json").read_text())
+    manifest["arrays"]["frames/risk"]["shape"][0] += 1
+    (dst / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DatasetError, match="risk"):
+        load_dataset(dst)
+    manifest["arrays"]["frames/risk"]["shape"][0] -= 1
+    manifest["schema_version"] = 99
+    (dst / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DatasetError, match="schema"):
+        load_dataset(dst)
+    manifest["schema_version"] = 1
+    (dst / "manifest.json").write_text(json.dumps(manifest))
+    risk = np.load(dst / "frames" / "risk.npy")
+    risk[3] = np.nan
+    np.save(dst / "frames" / "risk.npy", risk)
+    with pytest.raises(DatasetError, match="non-finite"):
+        load_dataset(dst)
+    (dst / "frames" / "risk.npy").unlink()
+    with pytest.raises(DatasetError, match="missing"):
+        load_dataset(dst)
+    with pytest.raises(DatasetError, match="manifest"):
+        load_dataset(tmp_path / "nowhere")
+
+
+def test_interrupted_run_resumes_without_redoing_shards(tiny_dataset, tiny_sim, tmp_path, monkeypatch):
+    out = tmp_path / "resumed"
+    real_label = labeler_module.Labeler.label
+    calls = {"n": 0}
+
+    def crash_on_second_shard(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt("simulated interruption")
+        return real_label(self, *args, **kwargs)
+
+    monkeypatch.setattr(labeler_module.Labeler, "label", crash_on_second_shard)
+    with pytest.raises(KeyboardInterrupt):
+        generate_dataset(out, TINY, LabelConfig(), sim=tiny_sim, progress=False)
+    assert not out.exists()  # nothing that looks finished
+    assert sorted(p.name for p in (tmp_path / "resumed.partial").iterdir()) == ["plan.json",
+                                                                                 "shard_00000"]
+    with pytest.raises(ValueError, match="different settings"):
+        generate_dataset(out, TINY, LabelConfig(curve="linear"), sim=tiny_sim, progress=False)
+    data, stats = generate_dataset(out, TINY, LabelConfig(), sim=tiny_sim, progress=False)
+    assert stats["resumed_shards"] == 1 and calls["n"] == 3  # only shard 1 was labelled again
+    reference = tiny_dataset[0]
+    for group in ("frames", "trajectories"):
+        for k, v in getattr(reference, group).items():
+            np.testing.assert_array_equal(getattr(data, group)[k], v, err_msg=k)
+
+
+def test_cli_rejects_bad_input(tmp_path, capsys):
+    assert label_cli(["--out", str(tmp_path / "x"), "--n", "0"]) == 2
+    assert "num_trajectories" in capsys.readouterr().err
+    assert label_cli(["--out", str(tmp_path / "x"), "--set", "object.mass=[-1, 2]"]) == 2
+    assert "object.mass" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
