@@ -33,6 +33,7 @@ class MjxRunner:
         self.unroll = unroll
         self._models: dict[str, mjx.Model] = {}
         self._fns = {}
+        self._sizes: dict[tuple[str, int], set[int]] = {}  # batch sizes compiled per function
 
     def _model(self, family: str) -> mjx.Model:
         if family not in self._models:
@@ -50,6 +51,11 @@ class MjxRunner:
                    num_frames: int, stop_time: np.ndarray, progress=None):
         b = scn.batch_size
         n = padded_size(b)
+        # Reuse a compiled batch size up to 4x larger: labelling rounds shrink, and one MJX
+        # compilation of the scene costs more than simulating the padding.
+        sizes = self._sizes.setdefault((family, num_frames), set())
+        n = min([s for s in sizes if n <= s <= 4 * n], default=n)
+        sizes.add(n)
         pad = lambda x: jnp.concatenate([x, jnp.repeat(x[:1], n - b, axis=0)]) if n > b else x
         scn_p = jax.tree.map(lambda x: pad(jnp.asarray(x)), scn)
         qpos0 = pad(jnp.asarray(state.qpos, jnp.float32))

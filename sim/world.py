@@ -24,9 +24,10 @@ from prefail_jax.sim.types import Rollout, Scenario, SimState
 
 
 def padded_size(n: int) -> int:
-    """Batch sizes are rounded up so that few distinct shapes get compiled."""
-    step = 8 if n <= 64 else 64 if n <= 1024 else 512
-    return -(-n // step) * step
+    """Batch sizes are rounded up so that few distinct shapes get compiled: multiples of 8 up to 64
+    (small CPU batches), powers of two above (labelling rounds shrink from round to round, and an
+    MJX compilation costs far more than the padded worlds)."""
+    return -(-n // 8) * 8 if n <= 64 else 1 << (n - 1).bit_length()
 
 
 def physics_updates(info: SceneInfo, scn: Scenario, cfg: SimConfig) -> list[tuple[str, tuple, Any]]:
