@@ -1,0 +1,115 @@
+"""2D ICP throughput: jit + vmap (this package) vs a NumPy + SciPy cKDTree loop on the same inputs.
+
+Inputs are adjacent-frame-like problems: random convex polygons resampled to N contour points, moved by
+a random rigid motion (up to 0.1 rad, 3 px) with 0.2 px noise. Both methods run the same iteration
+budget with the same tolerance; the table gives frame pairs per second, the ratio, and each method's
+median angle error. Every timed call follows an untimed warm-up of the same shape.
+
+    python benchmarks/bench_icp.py                          # CPU
+    python benchmarks/bench_icp.py --batch 1000 100000      # GPU host
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.spatial import cKDTree
+
+from prefail_jax.contour import projected_contours
+from prefail_jax.icp import icp_batch, rotation_matrix
+
+
+def problems(batch: int, n: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    k = rng.integers(3, 7, batch)
+    verts = np.zeros((batch, 8, 2))
+    for i in range(batch):
+        a = np.sort(rng.uniform(0, 2 * np.pi, k[i]))
+        r = rng.uniform(10, 30, k[i])
+        verts[i] = (np.stack([r * np.cos(a), r * np.sin(a)], 1) + 32)[np.arange(8) % k[i]]
+    src = np.asarray(projected_contours(jnp.asarray(verts), n))
+    angle = rng.uniform(-0.1, 0.1, batch)
+    t = rng.uniform(-3, 3, (batch, 2))
+    rot = np.asarray(rotation_matrix(jnp.asarray(angle)))
+    dst = np.einsum("bij,bnj->bni", rot, src) + t[:, None] + rng.normal(0, 0.2, src.shape)
+    return src.astype(np.float32), dst.astype(np.float32), angle
+
+
+def kdtree_icp(src, dst, iterations, tol):
+    """Reference loop: cKDTree nearest neighbours and the SVD rigid fit, one problem at a time."""
+    angles = np.zeros(len(src))
+    for b in range(len(src)):
+        tree = cKDTree(dst[b])
+        rot, t = np.eye(2), dst[b].mean(0) - src[b].mean(0)
+        for _ in range(iterations):
+            moved = src[b] @ rot.T + t
+            _, nn = tree.query(moved)
+            m = dst[b][nn]
+            ca, cb = moved.mean(0), m.mean(0)
+            u, _, vt = np.linalg.svd((moved - ca).T @ (m - cb))
+            d_rot = (u @ vt).T
+            if np.linalg.det(d_rot) < 0:
+                vt[-1] *= -1
+                d_rot = (u @ vt).T
+            d_t = cb - d_rot @ ca
+            rot, t = d_rot @ rot, d_rot @ t + d_t
+            if abs(np.arctan2(d_rot[1, 0], d_rot[0, 0])) < tol and np.linalg.norm(d_t) < tol:
+                break
+        angles[b] = np.arctan2(rot[1, 0], rot[0, 0])
+    return angles
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--points", type=int, nargs="+", default=[64, 128])
+    p.add_argument("--batch", type=int, nargs="+", default=[1000])
+    p.add_argument("--iterations", type=int, default=30)
+    p.add_argument("--tol", type=float, default=1e-6)
+    p.add_argument("--kdtree-max", type=int, default=1000, help="problems timed on the cKDTree loop")
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    rows = []
+    for n in args.points:
+        for batch in args.batch:
+            src, dst, angle = problems(batch, n)
+            for closed in (True, False):
+                fn = jax.jit(lambda s, d: icp_batch(s, d, iterations=args.iterations, tol=args.tol,
+                                                    closed=closed))
+                jax.block_until_ready(fn(src, dst))
+                start = time.perf_counter()
+                res = jax.block_until_ready(fn(src, dst))
+                wall = time.perf_counter() - start
+                err = np.median(np.abs(np.asarray(res.angle) - angle))
+                rows.append({"method": f"jax ({'contour' if closed else 'points'})", "points": n,
+                             "batch": batch, "pairs_per_s": batch / wall, "median_angle_error": err})
+            m = min(batch, args.kdtree_max)
+            kdtree_icp(src[:4], dst[:4], args.iterations, args.tol)
+            start = time.perf_counter()
+            ang = kdtree_icp(src[:m], dst[:m], args.iterations, args.tol)
+            wall = time.perf_counter() - start
+            rows.append({"method": "numpy + cKDTree loop", "points": n, "batch": m, "pairs_per_s": m / wall,
+                         "median_angle_error": float(np.median(np.abs(ang - angle[:m])))})
+            print(rows[-3:], file=sys.stderr, flush=True)
+    device = jax.devices()[0].device_kind if jax.default_backend() != "cpu" else "cpu"
+    print(f"\n2D ICP on {device}, {args.iterations} iterations max, tol {args.tol}\n")
+    print("| method | N | batch | pairs/s | ratio to cKDTree loop | median angle error (rad) |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for r in rows:
+        base = next(b for b in rows if b["method"].startswith("numpy") and b["points"] == r["points"]
+                    and (b["batch"] == min(r["batch"], args.kdtree_max)))
+        print(f"| {r['method']} | {r['points']} | {r['batch']} | {r['pairs_per_s']:,.0f} | "
+              f"{r['pairs_per_s'] / base['pairs_per_s']:.1f} | {r['median_angle_error']:.1e} |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"device": device, "rows": rows}, f, indent=2, default=float)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

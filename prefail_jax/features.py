@@ -1,0 +1,127 @@
+"""Perception features of whole datasets: projected contours and object-vs-carrier relative motion.
+
+``extract_features(dataset_dir)`` adds ``features/`` to a dataset from ``prefail_jax.labeling``::
+
+    features/manifest.json     schema version, contour points N, motion mode, ICP settings, arrays
+    features/motion.npy        (F, 6) float32 relative motion per frame [top: angle, tu, tv,
+                               side: angle, tu, tv] (rad, pixels at the dataset's image size)
+
+Trajectories are processed in chunks (padded to the longest, on the default JAX device) so memory
+stays bounded; the directory is written under a temporary name and renamed at the end.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from prefail_jax.camera import body_vertices, project, scenario_cameras, world_vertices
+from prefail_jax.contour import DEFAULT_POINTS, projected_contours
+from prefail_jax.relative_motion import relative_motion
+from prefail_jax.sim.config import SimConfig
+from prefail_jax.sim.types import Scenario
+
+FEATURES_SCHEMA = 1
+
+
+def scenario_contours(cfg: SimConfig, scn: Scenario, object_pos, object_quat, carrier_pos, carrier_quat,
+                      n_points: int = DEFAULT_POINTS, image_size: int | None = None):
+    """Projected contours of object and carrier, each (B, 2 cameras, T, N, 2), from poses (B, T, ...)."""
+    cams = scenario_cameras(cfg, scn, image_size)
+    obj_local, car_local = body_vertices(cfg, scn)
+    out = []
+    for local, pos, quat in ((obj_local, object_pos, object_quat), (car_local, carrier_pos, carrier_quat)):
+        world = world_vertices(local, jnp.asarray(pos, jnp.float32), jnp.asarray(quat, jnp.float32))
+        per_cam = []
+        for k in range(2):
+            px, _ = project(world, cams.position[:, k][:, None, None, :], cams.rotation[k], cams.focal,
+                            cams.width, cams.height)
+            per_cam.append(projected_contours(px, n_points))  # (B, T, N, 2)
+        out.append(jnp.stack(per_cam, axis=1))
+    return out[0], out[1]
+
+
+def _chunk_motion(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size, mode, iterations, trim):
+    obj, car = scenario_contours(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size)
+    return relative_motion(obj, car, mode=mode, iterations=iterations, trim=trim)
+
+
+_chunk_motion_jit = jax.jit(_chunk_motion, static_argnums=(0, 6, 7, 8, 9, 10))
+
+
+def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POINTS, mode: str = "accumulate",
+                     iterations: int = 20, trim: float = 1.0, chunk: int = 64, progress: bool = True,
+                     overwrite: bool = False) -> Path:
+    """Computes the relative motion of every frame of a dataset and writes ``features/``."""
+    from prefail_jax.labeling.dataset import load_dataset
+
+    data = load_dataset(dataset_dir)
+    out = data.path / "features"
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} exists; pass overwrite=True to recompute")
+    cfg = SimConfig.from_dict(data.manifest["sim"])
+    image_size = cfg.visual.image_size
+    n, t_max = len(data), int(data.trajectories["length"].max())
+    motion = np.zeros((data.num_frames, 6), np.float32)
+    for lo in tqdm(range(0, n, chunk), desc="relative motion", unit="chunk", disable=not progress):
+        idx = np.arange(lo, lo + chunk).clip(max=n - 1)  # fixed chunk shape: one compilation
+        lengths = data.trajectories["length"][idx]
+        # Frame index per (trajectory, t), the last frame repeated past the end (zero motion steps).
+        frames = data.offsets[idx][:, None] + np.minimum(np.arange(t_max)[None], lengths[:, None] - 1)
+        get = lambda name: jnp.asarray(np.asarray(data.frames[name][frames.ravel()]).reshape(
+            frames.shape + data.frames[name].shape[1:]))
+        scn = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[idx]), data.scenario)
+        rel = np.asarray(_chunk_motion_jit(cfg, scn, get("object_pos"), get("object_quat"),
+                                           get("carrier_pos"), get("carrier_quat"), n_points, image_size,
+                                           mode, iterations, trim))
+        for j, i in enumerate(range(lo, min(lo + chunk, n))):
+            motion[data.offsets[i]:data.offsets[i + 1]] = rel[j, :lengths[j]]
+    if not np.all(np.isfinite(motion)):
+        raise FloatingPointError("relative motion has non-finite values; check the dataset's poses")
+    tmp = Path(tempfile.mkdtemp(prefix=".features.tmp-", dir=data.path))
+    try:
+        np.save(tmp / "motion.npy", motion)
+        manifest = {"schema_version": FEATURES_SCHEMA, "n_points": n_points, "mode": mode,
+                    "icp": {"iterations": iterations, "trim": trim}, "image_size": image_size,
+                    "arrays": {"motion": {"shape": list(motion.shape), "dtype": "float32"}}}
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def load_features(dataset_dir: str | os.PathLike) -> dict[str, np.ndarray]:
+    """The ``features/`` arrays of a dataset (memory-mapped), validated against their manifest."""
+    from prefail_jax.labeling.dataset import DatasetError, load_dataset
+
+    data = load_dataset(dataset_dir, check_finite=False)
+    path = data.path / "features"
+    if not (path / "manifest.json").is_file():
+        raise DatasetError(f"{data.path}: no features; run prefail_jax.features.extract_features first")
+    manifest = json.loads((path / "manifest.json").read_text())
+    if manifest.get("schema_version") != FEATURES_SCHEMA:
+        raise DatasetError(f"{path}: features schema {manifest.get('schema_version')!r}, expected "
+                           f"{FEATURES_SCHEMA}")
+    out = {}
+    for name, spec in manifest["arrays"].items():
+        try:
+            arr = np.load(path / f"{name}.npy", mmap_mode="r")
+        except (ValueError, OSError) as err:
+            raise DatasetError(f"{path / name}.npy: unreadable or truncated ({err})") from None
+        if list(arr.shape) != spec["shape"] or arr.shape[0] != data.num_frames:
+            raise DatasetError(f"{path / name}.npy: shape {arr.shape} does not match the manifest "
+                               f"{spec['shape']} or the dataset's {data.num_frames} frames")
+        out[name] = arr
+    return out

@@ -1,0 +1,76 @@
+"""Object-vs-carrier relative motion from contours (paper Eq. 3-4, appendix "Reliability of 2D ICP").
+
+For each body and camera, ICP between the contours of adjacent frames gives the step motion
+(angle, translation) from frame i - 1 to i; composing the steps gives the motion from t0 to t_i
+(``accumulate``), as the appendix describes. ``mode="direct"`` instead aligns t0 to t_i directly,
+starting each frame from the previous frame's estimate. The relative motion is
+``R_oc = R_oo - R_cc`` (angles) and ``T_oc = T_oo - T_cc`` (pixels) per camera, 6 values per frame,
+ordered ``[top: angle, tu, tv, side: angle, tu, tv]``; it is 0 at t0.
+
+Defaults are for adjacent frames of projected contours: matching to the contour's segments
+(``closed=True``; nearest-sample matching is 2-3x faster but its per-step bias accumulates into a
+drift of tens of pixels over 150 frames on trajectories where the object does not move) with a
+20-iteration budget.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from prefail_jax.icp import icp, rotation_matrix
+
+MODES = ("accumulate", "direct")
+
+
+def compose(steps_angle: jax.Array, steps_t: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Cumulative motion from t0 of step motions (T - 1,) and (T - 1, 2): (T,) angles, (T, 2)."""
+
+    def step(carry, x):
+        angle, t = carry
+        a, dt = x
+        angle, t = angle + a, rotation_matrix(a) @ t + dt
+        return (angle, t), (angle, t)
+
+    init = (jnp.zeros((), steps_angle.dtype), jnp.zeros(2, steps_t.dtype))
+    _, (angles, ts) = jax.lax.scan(step, init, (steps_angle, steps_t))
+    return (jnp.concatenate([jnp.zeros(1, angles.dtype), angles]),
+            jnp.concatenate([jnp.zeros((1, 2), ts.dtype), ts]))
+
+
+def body_motion(contours: jax.Array, mode: str = "accumulate", **icp_kwargs) -> tuple[jax.Array, jax.Array]:
+    """Motion from t0 of one body in one camera: contours (T, N, 2) -> angle (T,), translation (T, 2)."""
+    if mode not in MODES:
+        raise ValueError(f"mode: unknown {mode!r}; choose from {MODES}")
+    if mode == "accumulate":
+        steps = jax.vmap(lambda a, b: icp(a, b, **icp_kwargs))(contours[:-1], contours[1:])
+        return compose(steps.angle, steps.translation)
+
+    def step(carry, target):
+        angle, t = carry
+        r = icp(contours[0], target, init_angle=angle, init_translation=t, **icp_kwargs)
+        return (r.angle, r.translation), (r.angle, r.translation)
+
+    zero = (jnp.zeros((), jnp.float32), jnp.zeros(2, jnp.float32))
+    _, (angles, ts) = jax.lax.scan(step, zero, contours[1:])
+    return jnp.concatenate([jnp.zeros(1), angles]), jnp.concatenate([jnp.zeros((1, 2)), ts])
+
+
+@functools.partial(jax.jit, static_argnames=("mode", "iterations", "trim", "closed"))
+def relative_motion(object_contours: jax.Array, carrier_contours: jax.Array, mode: str = "accumulate",
+                    iterations: int = 20, trim: float = 1.0, closed: bool = True) -> jax.Array:
+    """(..., T, 6) relative motion from contours (..., 2 cameras, T, N, 2) of object and carrier."""
+    if object_contours.shape[:-2] != carrier_contours.shape[:-2] or object_contours.shape[-4] != 2:
+        raise ValueError(f"contours: expected (..., 2, T, N, 2) for both bodies, got "
+                         f"{object_contours.shape} and {carrier_contours.shape}")
+    batch = object_contours.shape[:-4]
+    t, n = object_contours.shape[-3:-1]
+    flat = lambda c: c.reshape((-1,) + c.shape[-3:])  # (B * 2, T, N, 2)
+    motion = jax.vmap(lambda c: body_motion(c, mode, iterations=iterations, trim=trim, closed=closed))
+    oa, ot = motion(flat(object_contours))
+    ca, ct = motion(flat(carrier_contours))
+    rel = jnp.concatenate([(oa - ca)[..., None], ot - ct], axis=-1)  # (B * 2, T, 3)
+    rel = rel.reshape(batch + (2, t, 3))
+    return jnp.moveaxis(rel, -3, -2).reshape(batch + (t, 6))
