@@ -120,15 +120,27 @@ def test_rollout_outputs_are_consistent(native_batch, default_cfg):
     np.testing.assert_allclose(r.time[0, 1] - r.time[0, 0], 1 / 30, rtol=1e-5)
     assert r.qpos.dtype == np.float64 and r.qpos.shape == (b, t, 13)
     assert np.all(r.valid)
-    # Objects start on the carrier; failures are frames with the object's COM below the carrier's.
+    # Objects start on the carrier; failures are the first frames with the object's COM below the
+    # carrier's and off the panel (outside its footprint or below its plane, in the panel frame).
     assert np.all(r.object_com_z[:, 0] > r.carrier_com_z[:, 0])
-    for i in np.flatnonzero(r.failed):
-        f = r.fail_frame[i]
-        assert r.object_com_z[i, f] < r.carrier_com_z[i, f]
-        assert np.all(r.object_com_z[i, :f] >= r.carrier_com_z[i, :f])
-    for i in np.flatnonzero(~r.failed):
-        assert np.all(r.object_com_z[i] >= r.carrier_com_z[i])
+    com = r.object_pos + _rotate(r.object_quat, np.broadcast_to(np.asarray(scn.object_com)[:, None], r.object_pos.shape))
+    conj = r.carrier_quat * np.array([1.0, -1.0, -1.0, -1.0])
+    local = _rotate(conj, com - r.carrier_pos)
+    half = np.asarray(scn.panel_half_size)[:, None]
+    off = np.any(np.abs(local[..., :2]) > half, axis=-1) | (local[..., 2] < 0)
+    np.testing.assert_allclose(com[..., 2], r.object_com_z, atol=1e-5)
+    fallen = (r.object_com_z < r.carrier_com_z) & off
+    for i in range(b):
+        expected = int(np.argmax(fallen[i])) if fallen[i].any() else -1
+        assert r.fail_frame[i] == expected
     assert 0.1 <= r.failed.mean() <= 0.8
+
+
+def _rotate(q, v):
+    """Rotates v (..., 3) by unit quaternions q (..., 4), wxyz (NumPy, independent of the package)."""
+    w, u = q[..., :1], q[..., 1:]
+    return v * (w**2 - np.sum(u * u, -1, keepdims=True)) + 2 * u * np.sum(u * v, -1, keepdims=True) \
+        + 2 * w * np.cross(u, v)
 
 
 def test_same_key_gives_the_same_rollout(default_cfg, native_batch):
