@@ -26,14 +26,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
 
 import prefail_jax
+from prefail_jax.atomic import atomic_directory
 from prefail_jax.sim.types import Rollout, Scenario
 
 SCHEMA_VERSION = 1
@@ -121,19 +120,10 @@ def stratified_split(failed: np.ndarray, family: np.ndarray, shares=(0.8, 0.1, 0
     return split
 
 
-def _atomic_dir(path: Path):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
-
-
 def write_arrays(path: str | os.PathLike, offsets: np.ndarray, frames: dict, traj: dict,
                  scenario: dict, manifest: dict) -> Path:
     """Writes one dataset (or shard) directory atomically; refuses to overwrite."""
-    path = Path(path)
-    if path.exists():
-        raise FileExistsError(f"{path} already exists; choose a new output directory")
-    tmp = _atomic_dir(path)
-    try:
+    with atomic_directory(path) as tmp:
         arrays = {"offsets": offsets}
         arrays.update({f"frames/{k}": v for k, v in frames.items()})
         arrays.update({f"trajectories/{k}": v for k, v in traj.items()})
@@ -147,11 +137,7 @@ def write_arrays(path: str | os.PathLike, offsets: np.ndarray, frames: dict, tra
                     "arrays": {k: {"shape": list(v.shape), "dtype": str(v.dtype)} for k, v in arrays.items()}}
         with open(tmp / "manifest.json", "w") as f:
             json.dump(manifest, f, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return path
+    return Path(path)
 
 
 def load_dataset(path: str | os.PathLike, mmap: bool = True, check_finite: bool = True) -> Dataset:

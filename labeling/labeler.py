@@ -87,7 +87,7 @@ class Labeler:
             raise ValueError("rollout: labelling needs rollouts that start at frame 0 (t0)")
         scn = jax.tree.map(np.asarray, scn)  # host arrays: per-round selection stays off the device
         valid = np.asarray(rollout.valid, bool)
-        t_fail = np.where(valid, np.asarray(rollout.fail_frame), -1).astype(np.int32)
+        t_fail = np.asarray(rollout.fail_frame).astype(np.int32)  # already -1 where invalid
         failed = t_fail >= 0
         idx = np.flatnonzero(failed)
         t_stop = np.full(b, -1, np.int32)

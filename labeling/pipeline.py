@@ -102,7 +102,9 @@ def generate_dataset(out, dcfg: DatasetConfig | None = None, lcfg: LabelConfig |
         stats["label_s"] += t2 - t1
         stats["write_s"] += time.perf_counter() - t2
         invalid += n_invalid
-        shards.append(ds.load_dataset(shard_dir))
+        # Reopened memory-mapped so finished shards leave memory; just written, so no finiteness pass
+        # (the joined dataset is checked when it is loaded at the end).
+        shards.append(ds.load_dataset(shard_dir, check_finite=False))
         bar.update(scn.batch_size)
         bar.set_postfix(fail=f"{np.mean(traj['failed']):.2f}", replays=labeler.stats["replays"])
     bar.close()

@@ -24,6 +24,7 @@ from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.scenario import bucket_tables
 from prefail_jax.sim.scene import compile_scene
 from prefail_jax.sim.types import Scenario
+from prefail_jax.sim.world import rotate
 
 CAMERAS = ("top", "side")
 MAX_VERTICES = 32  # object vertices per body, padded by repetition (hulls have at most 32)
@@ -72,13 +73,6 @@ def project(points: jax.Array, position: jax.Array, rotation: jax.Array, focal: 
     return jnp.stack([u, v], axis=-1), depth
 
 
-def quat_rotate(q: jax.Array, v: jax.Array) -> jax.Array:
-    """Rotates vectors v (..., 3) by unit quaternions q (..., 4), wxyz."""
-    w, xyz = q[..., :1], q[..., 1:]
-    t = 2.0 * jnp.cross(xyz, v)
-    return v + w * t + jnp.cross(xyz, t)
-
-
 @functools.lru_cache(maxsize=16)
 def _family_vertices(cfg: SimConfig) -> np.ndarray:
     rows = []
@@ -105,4 +99,4 @@ def body_vertices(cfg: SimConfig, scn: Scenario) -> tuple[jax.Array, jax.Array]:
 
 def world_vertices(local: jax.Array, pos: jax.Array, quat: jax.Array) -> jax.Array:
     """Body-frame vertices (B, V, 3) at poses pos (B, T, 3), quat (B, T, 4) -> (B, T, V, 3)."""
-    return pos[:, :, None, :] + quat_rotate(quat[:, :, None, :], local[:, None, :, :])
+    return pos[:, :, None, :] + rotate(quat[:, :, None, :], local[:, None, :, :])

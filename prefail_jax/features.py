@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import jax
@@ -23,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
+from prefail_jax.atomic import atomic_directory
 from prefail_jax.camera import body_vertices, project, scenario_cameras, world_vertices
 from prefail_jax.contour import DEFAULT_POINTS, projected_contours
 from prefail_jax.relative_motion import relative_motion
@@ -86,19 +85,12 @@ def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POI
             motion[data.offsets[i]:data.offsets[i + 1]] = rel[j, :lengths[j]]
     if not np.all(np.isfinite(motion)):
         raise FloatingPointError("relative motion has non-finite values; check the dataset's poses")
-    tmp = Path(tempfile.mkdtemp(prefix=".features.tmp-", dir=data.path))
-    try:
+    with atomic_directory(out, overwrite=overwrite) as tmp:
         np.save(tmp / "motion.npy", motion)
         manifest = {"schema_version": FEATURES_SCHEMA, "n_points": n_points, "mode": mode,
                     "icp": {"iterations": iterations, "trim": trim}, "image_size": image_size,
                     "arrays": {"motion": {"shape": list(motion.shape), "dtype": "float32"}}}
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 

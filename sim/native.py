@@ -66,7 +66,7 @@ class NativeRunner:
         qvel_out = np.empty((b, num_frames, info.nv))
         scn = jax.tree.map(np.asarray, scn)
         updates = world.physics_updates(info, scn, cfg)
-        # Step times in float64 from integer step counts, as C MuJoCo advances its own clock.
+        # Step times from integer step counts (no accumulated rounding), per world.
         steps = (start_frame[:, None] * s + np.arange((num_frames - 1) * s)) * ph.timestep
         for lo in range(0, b, self.chunk_size):
             hi = min(b, lo + self.chunk_size)

@@ -20,6 +20,7 @@ from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.motion import NEVER
 from prefail_jax.sim.scenario import validate_scenarios
 from prefail_jax.sim.types import Rollout, Scenario, SimState
+from prefail_jax.sim.world import padded_size
 
 BACKENDS = ("mjx", "native")
 
@@ -120,9 +121,9 @@ def outputs(cfg: SimConfig, scn: Scenario, qpos: np.ndarray, qvel: np.ndarray, s
     parts = []
     for lo in range(0, qpos.shape[0], chunk):
         n = min(chunk, qpos.shape[0] - lo)
-        # Pad to a power of two (repeating the last world) so that labelling rounds of varying batch
-        # size reuse a handful of compilations.
-        rows = np.minimum(np.arange(lo, lo + max(8, 1 << (n - 1).bit_length())), lo + n - 1)
+        # Pad (repeating the last world) so that labelling rounds of varying batch size reuse a
+        # handful of compilations.
+        rows = np.minimum(np.arange(lo, lo + padded_size(n)), lo + n - 1)
         # float32 on the host: JAX would otherwise compile a conversion per shape.
         out = _outputs_jit(cfg, scn.take(rows), jnp.asarray(qpos[rows].astype(np.float32)),
                            jnp.asarray(qvel[rows].astype(np.float32)), jnp.asarray(start[rows]))

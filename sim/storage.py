@@ -15,13 +15,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 import prefail_jax
+from prefail_jax.atomic import atomic_directory
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.types import Rollout, Scenario
 
@@ -48,12 +47,7 @@ def summarize(rollout: Rollout, steps_per_second: float | None = None) -> dict:
 def save_batch(path: str | os.PathLike, cfg: SimConfig, scenarios: Scenario, rollout: Rollout,
                meta: dict | None = None) -> Path:
     """Writes the batch to ``path`` atomically; refuses to overwrite an existing directory."""
-    path = Path(path)
-    if path.exists():
-        raise FileExistsError(f"{path} already exists; choose a new output directory")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
-    try:
+    with atomic_directory(path) as tmp:
         for group, obj in (("scenario", scenarios), ("rollout", rollout)):
             (tmp / group).mkdir()
             for f in dataclasses.fields(obj):
@@ -61,11 +55,7 @@ def save_batch(path: str | os.PathLike, cfg: SimConfig, scenarios: Scenario, rol
         info = {"schema_version": SCHEMA_VERSION, "package_version": prefail_jax.__version__,
                 "config": cfg.to_dict(), "summary": summarize(rollout), **(meta or {})}
         (tmp / "batch.json").write_text(json.dumps(info, indent=2))
-        os.replace(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return path
+    return Path(path)
 
 
 def load_batch(path: str | os.PathLike, mmap: bool = True) -> tuple[SimConfig, Scenario, Rollout, dict]:

@@ -124,13 +124,13 @@ def _arm_fk(info: SceneInfo):
         quat = jnp.array([1.0, 0.0, 0.0, 0.0], arm_qpos.dtype)
         flange = pos
         for b, offset, rot in zip(chain, offsets, rotations):
-            pos = pos + _rotate(quat, offset)
+            pos = pos + rotate(quat, offset)
             quat = _quat_mul(quat, rot)
             if b in dof_of_body:
                 half = 0.5 * arm_qpos[dof_of_body[b]]
                 quat = _quat_mul(quat, jnp.concatenate([jnp.cos(half)[None], jnp.sin(half) * axes[b]]))
             if b == info.flange_body:
-                flange = pos + _rotate(quat, ee_offset)
+                flange = pos + rotate(quat, ee_offset)
             # Materialise each level: XLA would otherwise fuse the whole chain and recompute every
             # parent product per use (exponential in the chain depth on CPU).
             pos, quat = jax.lax.optimization_barrier((pos, quat))
@@ -146,7 +146,8 @@ def _quat_mul(a, b):
                       w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], -1)
 
 
-def _rotate(q, v):
+def rotate(q, v):
+    """Rotates vectors v (..., 3) by unit quaternions q (..., 4), wxyz; shapes broadcast."""
     qv = jnp.concatenate([jnp.zeros(v.shape[:-1] + (1,), v.dtype), v], -1)
     conj = q * jnp.array([1.0, -1.0, -1.0, -1.0], q.dtype)
     return _quat_mul(_quat_mul(q, qv), conj)[..., 1:]
@@ -164,7 +165,7 @@ def reset_state(cfg: SimConfig, scn: Scenario) -> SimState:
     bottom = jnp.where(is_box, scn.object_half_size[:, 2], jnp.asarray(tables["bottom"])[scn.bucket])
     height = cfg.panel.thickness / 2 + bottom + INITIAL_GAP
     local = jnp.concatenate([scn.object_xy, height[:, None]], axis=1)
-    object_pos = carrier_pos + _rotate(carrier_quat, local)
+    object_pos = carrier_pos + rotate(carrier_quat, local)
     half_yaw = 0.5 * scn.object_yaw
     yaw_quat = jnp.stack([jnp.cos(half_yaw), jnp.zeros_like(half_yaw), jnp.zeros_like(half_yaw),
                           jnp.sin(half_yaw)], axis=1)
@@ -181,7 +182,7 @@ def fallen_mask(scn: Scenario, object_com: jax.Array, carrier_pos: jax.Array, ca
     resting near the low edge can have its COM below the panel centre while it is still held, so the
     COM must also be off the panel: outside its footprint or below its plane (panel frame).
     """
-    local = _rotate(carrier_quat * jnp.array([1.0, -1.0, -1.0, -1.0], carrier_quat.dtype),
+    local = rotate(carrier_quat * jnp.array([1.0, -1.0, -1.0, -1.0], carrier_quat.dtype),
                     object_com - carrier_pos)
     half = scn.panel_half_size[:, None, :]
     off_panel = jnp.any(jnp.abs(local[..., :2]) > half, axis=-1) | (local[..., 2] < 0)
@@ -205,7 +206,7 @@ def frame_outputs(cfg: SimConfig, scn: Scenario, qpos: jax.Array, qvel: jax.Arra
     start = jnp.broadcast_to(jnp.asarray(start_frame, jnp.int32), (b,))
     carrier_pos, carrier_quat, ee = jax.vmap(jax.vmap(_arm_fk(info)))(qpos[..., arm])
     object_pos, object_quat = qpos[..., o:o + 3], qpos[..., o + 3:o + 7]
-    com = object_pos + _rotate(object_quat, jnp.broadcast_to(scn.object_com[:, None], (b, t, 3)))
+    com = object_pos + rotate(object_quat, jnp.broadcast_to(scn.object_com[:, None], (b, t, 3)))
     lin_speed = jnp.linalg.norm(qvel[..., info.object_dof_adr:info.object_dof_adr + 3], axis=-1)
     finite = jnp.all(jnp.isfinite(qpos), axis=(1, 2)) & jnp.all(jnp.isfinite(qvel), axis=(1, 2))
     valid = finite & jnp.all(lin_speed <= cfg.physics.max_speed, axis=1)
