@@ -57,15 +57,26 @@ def resample_closed(vertices: jax.Array, valid: jax.Array, n: int = DEFAULT_POIN
     return v[which] + frac[:, None] * (nxt[which] - v[which])
 
 
-def hull_contour(points: jax.Array, n: int = DEFAULT_POINTS) -> jax.Array:
-    """(N, 2) contour of the convex hull of 2D points (P, 2), counter-clockwise on screen (v down)."""
+def hull_polygon(points: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Convex hull of 2D points (P, 2) as a closed polygon (P, 2), counter-clockwise on screen (v
+    down), and its vertex count: hull vertices in order, then the non-hull points collapsed onto the
+    last hull vertex, so every extra edge has zero length (fixed shape, jittable)."""
     mask = hull_mask(points)
     centre = jnp.sum(jnp.where(mask[:, None], points, 0.0), 0) / jnp.maximum(jnp.sum(mask), 1)
     rel = points - centre
     # With v pointing down, decreasing atan2(v, u) runs counter-clockwise as seen on the screen.
     angle = jnp.where(mask, -jnp.arctan2(rel[:, 1], rel[:, 0]), jnp.inf)
     order = jnp.argsort(angle)
-    return resample_closed(points[order], mask[order], n)
+    ordered, valid = points[order], mask[order]
+    count = jnp.sum(valid)
+    last = ordered[jnp.maximum(count - 1, 0)]
+    return jnp.where(valid[:, None], ordered, last), count
+
+
+def hull_contour(points: jax.Array, n: int = DEFAULT_POINTS) -> jax.Array:
+    """(N, 2) contour of the convex hull of 2D points (P, 2), counter-clockwise on screen (v down)."""
+    polygon, count = hull_polygon(points)
+    return resample_closed(polygon, jnp.arange(points.shape[0]) < jnp.maximum(count, 1), n)
 
 
 def projected_contours(pixels: jax.Array, n: int = DEFAULT_POINTS) -> jax.Array:

@@ -1,10 +1,13 @@
-"""Perception features of whole datasets: projected contours and object-vs-carrier relative motion.
+"""Perception features of whole datasets: relative motion from projected contours, and images.
 
 ``extract_features(dataset_dir)`` adds ``features/`` to a dataset from ``prefail_jax.labeling``::
 
-    features/manifest.json     schema version, contour points N, motion mode, ICP settings, arrays
+    features/manifest.json     schema version, contour points N, motion mode, ICP settings, image
+                               size, arrays (shape and dtype of each)
     features/motion.npy        (F, 6) float32 relative motion per frame [top: angle, tu, tv,
                                side: angle, tu, tv] (rad, pixels at the dataset's image size)
+    features/images.npy        (F, 2, H, W, 3) uint8 RGB of the top and side camera (``images=True``)
+    features/masks.npy         (F, 2, H, W) int8 0 background, 1 carrier, 2 object (``masks=True``)
 
 Trajectories are processed in chunks (padded to the longest, on the default JAX device) so memory
 stays bounded; the directory is written under a temporary name and renamed at the end.
@@ -12,6 +15,7 @@ stays bounded; the directory is written under a temporary name and renamed at th
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 from pathlib import Path
@@ -25,6 +29,7 @@ from prefail_jax.atomic import atomic_directory
 from prefail_jax.camera import body_vertices, project, scenario_cameras, world_vertices
 from prefail_jax.contour import DEFAULT_POINTS, projected_contours
 from prefail_jax.relative_motion import relative_motion
+from prefail_jax.render import render_rollout, render_scene
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.types import Scenario
 
@@ -56,10 +61,28 @@ def _chunk_motion(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size, 
 _chunk_motion_jit = jax.jit(_chunk_motion, static_argnums=(0, 6, 7, 8, 9, 10))
 
 
+@functools.partial(jax.jit, static_argnums=(0, 6))
+def _chunk_images(cfg, scn, pos_o, quat_o, pos_c, quat_c, image_size):
+    scene, cams = render_scene(cfg, scn), scenario_cameras(cfg, scn, image_size)
+
+    def one(args):  # one trajectory at a time bounds the renderer's (pixels x faces) temporaries
+        sc, cam_pos, po, qo, pc, qc = args
+        cam = cams.replace(position=cam_pos[None])
+        rgb, mask = render_rollout(jax.tree.map(lambda x: x[None], sc), cam, po[None], qo[None], pc[None],
+                                   qc[None])
+        return rgb[0], mask[0]
+
+    return jax.lax.map(one, (scene, cams.position, pos_o, quat_o, pos_c, quat_c))
+
+
 def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POINTS, mode: str = "accumulate",
-                     iterations: int = 20, trim: float = 1.0, chunk: int = 64, progress: bool = True,
+                     iterations: int = 20, trim: float = 1.0, chunk: int = 64, images: bool = True,
+                     masks: bool = False, image_size: int | None = None, progress: bool = True,
                      overwrite: bool = False) -> Path:
-    """Computes the relative motion of every frame of a dataset and writes ``features/``."""
+    """Computes the relative motion (and images, masks) of every frame of a dataset into ``features/``.
+
+    ``image_size`` defaults to the dataset's ``visual.image_size``; motion is in pixels of that size.
+    """
     from prefail_jax.labeling.dataset import load_dataset
 
     data = load_dataset(dataset_dir)
@@ -67,30 +90,45 @@ def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POI
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists; pass overwrite=True to recompute")
     cfg = SimConfig.from_dict(data.manifest["sim"])
-    image_size = cfg.visual.image_size
+    image_size = int(image_size or cfg.visual.image_size)
+    if not 8 <= image_size <= 1024:
+        raise ValueError(f"image_size: expected 8-1024 pixels, got {image_size}")
     n, t_max = len(data), int(data.trajectories["length"].max())
-    motion = np.zeros((data.num_frames, 6), np.float32)
-    for lo in tqdm(range(0, n, chunk), desc="relative motion", unit="chunk", disable=not progress):
-        idx = np.arange(lo, lo + chunk).clip(max=n - 1)  # fixed chunk shape: one compilation
-        lengths = data.trajectories["length"][idx]
-        # Frame index per (trajectory, t), the last frame repeated past the end (zero motion steps).
-        frames = data.offsets[idx][:, None] + np.minimum(np.arange(t_max)[None], lengths[:, None] - 1)
-        get = lambda name: jnp.asarray(np.asarray(data.frames[name][frames.ravel()]).reshape(
-            frames.shape + data.frames[name].shape[1:]))
-        scn = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[idx]), data.scenario)
-        rel = np.asarray(_chunk_motion_jit(cfg, scn, get("object_pos"), get("object_quat"),
-                                           get("carrier_pos"), get("carrier_quat"), n_points, image_size,
-                                           mode, iterations, trim))
-        for j, i in enumerate(range(lo, min(lo + chunk, n))):
-            motion[data.offsets[i]:data.offsets[i + 1]] = rel[j, :lengths[j]]
-    if not np.all(np.isfinite(motion)):
-        raise FloatingPointError("relative motion has non-finite values; check the dataset's poses")
     with atomic_directory(out, overwrite=overwrite) as tmp:
-        np.save(tmp / "motion.npy", motion)
+        arrays = {"motion": np.lib.format.open_memmap(tmp / "motion.npy", "w+", np.float32, (data.num_frames, 6))}
+        if images:
+            arrays["images"] = np.lib.format.open_memmap(tmp / "images.npy", "w+", np.uint8,
+                                                         (data.num_frames, 2, image_size, image_size, 3))
+        if masks:
+            arrays["masks"] = np.lib.format.open_memmap(tmp / "masks.npy", "w+", np.int8,
+                                                        (data.num_frames, 2, image_size, image_size))
+        what = "relative motion" + (" + images" if images or masks else "")
+        for lo in tqdm(range(0, n, chunk), desc=what, unit="chunk", disable=not progress):
+            idx = np.arange(lo, lo + chunk).clip(max=n - 1)  # fixed chunk shape: one compilation
+            lengths = data.trajectories["length"][idx]
+            # Frame index per (trajectory, t), the last frame repeated past the end (zero motion steps).
+            frames = data.offsets[idx][:, None] + np.minimum(np.arange(t_max)[None], lengths[:, None] - 1)
+            get = lambda name: jnp.asarray(np.asarray(data.frames[name][frames.ravel()]).reshape(
+                frames.shape + data.frames[name].shape[1:]))
+            scn = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[idx]), data.scenario)
+            poses = (get("object_pos"), get("object_quat"), get("carrier_pos"), get("carrier_quat"))
+            chunk_out = {"motion": _chunk_motion_jit(cfg, scn, *poses, n_points, image_size, mode, iterations,
+                                                     trim)}
+            if images or masks:
+                chunk_out["images"], chunk_out["masks"] = _chunk_images(cfg, scn, *poses, image_size)
+            chunk_out = {k: np.asarray(v) for k, v in chunk_out.items() if k in arrays}
+            if not np.all(np.isfinite(chunk_out["motion"])):
+                raise FloatingPointError("relative motion has non-finite values; check the dataset's poses")
+            for j, i in enumerate(range(lo, min(lo + chunk, n))):
+                for name, values in chunk_out.items():
+                    arrays[name][data.offsets[i]:data.offsets[i + 1]] = values[j, :lengths[j]]
+        for arr in arrays.values():
+            arr.flush()
         manifest = {"schema_version": FEATURES_SCHEMA, "n_points": n_points, "mode": mode,
                     "icp": {"iterations": iterations, "trim": trim}, "image_size": image_size,
-                    "arrays": {"motion": {"shape": list(motion.shape), "dtype": "float32"}}}
+                    "arrays": {k: {"shape": list(v.shape), "dtype": str(v.dtype)} for k, v in arrays.items()}}
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
+        del arrays
     return out
 
 
@@ -112,6 +150,8 @@ def load_features(dataset_dir: str | os.PathLike) -> dict[str, np.ndarray]:
             arr = np.load(path / f"{name}.npy", mmap_mode="r")
         except (ValueError, OSError) as err:
             raise DatasetError(f"{path / name}.npy: unreadable or truncated ({err})") from None
+        if str(arr.dtype) != spec["dtype"]:
+            raise DatasetError(f"{path / name}.npy: dtype {arr.dtype}, manifest says {spec['dtype']}")
         if list(arr.shape) != spec["shape"] or arr.shape[0] != data.num_frames:
             raise DatasetError(f"{path / name}.npy: shape {arr.shape} does not match the manifest "
                                f"{spec['shape']} or the dataset's {data.num_frames} frames")

@@ -2,9 +2,9 @@
 
 ``icp(source, target)`` finds the rigid map ``target ~ R(angle) @ source + translation``. Each
 iteration matches every source point to its nearest point on the target contour by brute force (N x M
-point-segment distances, what accelerators do best at N = 64-128; or to the nearest target point for
-unordered point sets), optionally keeps only the best ``trim`` fraction of matches
-(outliers, occlusion), and solves the weighted 2D rigid fit in closed form. A fixed iteration budget
+point distances, what accelerators do best at N = 64-128, refined on the two contour segments at the
+nearest sample; or to the nearest target point for unordered point sets), optionally keeps only the
+best ``trim`` fraction of matches (outliers, occlusion), and solves the weighted 2D rigid fit in closed form. A fixed iteration budget
 runs under ``lax.while_loop``; a per-problem convergence mask freezes problems whose update fell below
 ``tol``, so ``vmap`` over any batch shape works. Written here because no maintained JAX library has it.
 """
@@ -51,17 +51,24 @@ def _closest(moved, target, closed):
         nn = jnp.argmin(score, axis=1)
         matched = target[nn]
         return matched, jnp.sum((moved - matched) ** 2, -1)
-    # Closest point on each segment of the closed target contour: matching to the contour itself,
-    # not to its samples, removes the local minima where every match is one sample off.
-    a, b = target, jnp.roll(target, -1, axis=0)
-    ab = b - a
-    len2 = jnp.maximum(jnp.sum(ab * ab, -1), 1e-12)
-    u = jnp.clip(jnp.sum((moved[:, None, :] - a[None]) * ab[None], -1) / len2[None], 0.0, 1.0)
-    foot = a[None] + u[..., None] * ab[None]  # (N, M, 2)
-    d2 = jnp.sum((moved[:, None, :] - foot) ** 2, -1)
-    nn = jnp.argmin(d2, axis=1)
-    rows = jnp.arange(moved.shape[0])
-    return foot[rows, nn], d2[rows, nn]
+    # Closest point on the closed target contour itself, not on its samples (that removes the local
+    # minima where every match is one sample off). The nearest sample comes from the matrix product;
+    # the foot of the perpendicular is then sought only on the two segments that meet there, which is
+    # the exact answer for contours sampled densely relative to their curvature, at a 1/M of the cost
+    # of testing every segment.
+    cross = moved @ target.T
+    nn = jnp.argmin(jnp.sum(target * target, -1)[None, :] - 2.0 * cross, axis=1)
+    m = target.shape[0]
+    vertex = target[nn]
+    best, best_d2 = vertex, jnp.sum((moved - vertex) ** 2, -1)
+    for other in (target[(nn + 1) % m], target[(nn - 1) % m]):
+        ab = other - vertex
+        u = jnp.clip(jnp.sum((moved - vertex) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
+        foot = vertex + u[:, None] * ab
+        d2 = jnp.sum((moved - foot) ** 2, -1)
+        closer = d2 < best_d2
+        best, best_d2 = jnp.where(closer[:, None], foot, best), jnp.minimum(d2, best_d2)
+    return best, best_d2
 
 
 def _match(moved, target, trim, closed):
