@@ -1,12 +1,130 @@
-"""PREFAIL-JAX evaluation (causal metrics, plots, ablations).
+"""Causal evaluation of a trained PREFAIL run with the paper's metrics, plots and ablations.
 
-Not built yet: it arrives with the predictor issue (issue 6). Running it says so and exits with 2,
-so no script mistakes it for a finished evaluation.
+  python evaluate.py --run runs/small_small                 # test split of the run's dataset
+  python evaluate.py --run runs/small_small --split val --out runs/small_small/eval_val
+  python evaluate.py --ablation --dataset data/small --epochs 3 --out runs/ablation
+
+The streaming predictor runs over every trajectory of the split with its own past predicted risks
+(never the ground truth); the alarm is the first frame with risk >= 0.5; every trajectory is a TP,
+TN, FN, FP-1 or FP-2 (``prefail_jax.metrics``). Writes ``metrics.json``, ``report.md``,
+``risk_curves.png`` and ``threshold_sweep.png``.
+
+``--ablation`` trains and evaluates the paper's Table II variants (classification only, regression
+only, without images, relative motion, past risk, end-effector position, joint angles, joint speeds)
+and Table III's label interpolations (Hermite, Bezier, linear, step) with the same seed and budget,
+and writes ``ablation.md`` and ``ablation.json``. Each variant is its own run directory under
+``--out``, so an interrupted ablation resumes where it stopped.
 """
 
+from __future__ import annotations
+
+import argparse
+import json
 import sys
+from pathlib import Path
+
+from prefail_jax.evaluation import evaluate_split, metrics_table
+from prefail_jax.features import load_features
+from prefail_jax.labeling.dataset import DatasetError, load_dataset
+from prefail_jax.model.config import ConfigError, RunConfig
+from prefail_jax.predictor import load_checkpoint, to_json
+from prefail_jax.report import PAPER_ABLATION, PAPER_CURVES, write_report
+
+TABLE_II = {
+    "PREFAIL (full)": [],
+    "classification only (alpha = 1)": ["train.alpha=1.0"],
+    "regression only (alpha = 0)": ["train.alpha=0.0"],
+    "without images": ["model.use_images=false"],
+    "without relative motion": ["model.use_motion=false"],
+    "without past risk": ["model.use_past_risk=false"],
+    "without end-effector position": ["model.use_ee_pos=false"],
+    "without joint angles": ["model.use_joint_pos=false"],
+    "without joint speeds": ["model.use_joint_vel=false"],
+}
+TABLE_III = {f"{c} labels": [f"train.label_curve={c}"] for c in ("hermite", "bezier", "linear", "step")}
+
+
+def _slug(name: str) -> str:
+    return "".join(ch if ch.isalnum() else "_" for ch in name.lower()).strip("_")
+
+
+def run_ablation(dataset: Path, out: Path, base: list[str], epochs: int, progress: bool) -> dict:
+    from prefail_jax.model.training import fit
+
+    data, features = load_dataset(dataset, check_finite=False), load_features(dataset)
+    rows = {}
+    for table, variants in (("II", TABLE_II), ("III", TABLE_III)):
+        for name, overrides in variants.items():
+            cfg = RunConfig().with_overrides(base + [f"train.epochs={epochs}"] + overrides)
+            run_dir = out / _slug(name)
+            print(f"[ablation] {name}: {run_dir}", file=sys.stderr)
+            fit(dataset, run_dir, cfg, progress=progress)
+            ckpt = load_checkpoint(run_dir, "best")
+            result = evaluate_split(ckpt.variables, ckpt.model, data, features, "test", sweep=False)
+            rows[name] = {"table": table, "overrides": overrides, **result["overall"]}
+    return rows
+
+
+def ablation_markdown(rows: dict) -> str:
+    fmt = lambda v: "n/a" if v is None or v != v else f"{v:.3f}"
+    out = []
+    for table, title, paper in (("II", "Table II: loss and inputs", PAPER_ABLATION),
+                                ("III", "Table III: label interpolation", PAPER_CURVES)):
+        out += [f"## {title}", "", "| variant | precision | accuracy | recall | eta | paper (their data) |",
+                "|---|---:|---:|---:|---:|---|"]
+        for name, r in rows.items():
+            if r["table"] != table:
+                continue
+            key = name.replace(" labels", "")
+            out.append(f"| {name} | {fmt(r['precision'])} | {fmt(r['accuracy'])} | {fmt(r['recall'])} | "
+                       f"{fmt(r['eta'])} | {paper.get(key, '')} |")
+        out.append("")
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--run", default=None, help="run directory written by train.py")
+    p.add_argument("--which", choices=("best", "latest"), default="best", help="checkpoint to evaluate")
+    p.add_argument("--dataset", default=None, help="dataset directory (default: the run's own)")
+    p.add_argument("--split", choices=("train", "val", "test"), default="test")
+    p.add_argument("--out", default=None, help="output directory (default: the run directory, or runs/ablation)")
+    p.add_argument("--ablation", action="store_true", help="train and evaluate the Table II and III variants")
+    p.add_argument("--epochs", type=int, default=3, help="epochs per ablation variant")
+    p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="config overrides shared by every ablation variant")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    try:
+        if args.ablation:
+            if not args.dataset:
+                p.error("--ablation needs --dataset")
+            out = Path(args.out or "runs/ablation")
+            rows = run_ablation(Path(args.dataset), out, args.set, args.epochs, not args.no_progress)
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "ablation.json").write_text(to_json(rows))
+            text = ablation_markdown(rows)
+            (out / "ablation.md").write_text(f"# Ablations on {args.dataset} ({args.epochs} epochs each)\n\n{text}")
+            print(text)
+            return 0
+        if not args.run:
+            p.error("give --run (a train.py run directory) or --ablation")
+        ckpt = load_checkpoint(args.run, args.which)
+        dataset = Path(args.dataset or json.loads((Path(args.run) / "config.json").read_text())["dataset"]["path"])
+        data, features = load_dataset(dataset, check_finite=False), load_features(dataset)
+        result = evaluate_split(ckpt.variables, ckpt.model, data, features, args.split,
+                                progress=not args.no_progress)
+    except (ConfigError, DatasetError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    out = Path(args.out or args.run)
+    paths = write_report(out, result, data, {"run": str(args.run), "checkpoint": args.which,
+                                             "step": ckpt.step, "dataset": str(dataset)})
+    print(metrics_table({f"{args.split} (all)": result["overall"],
+                         **{f"{args.split} ({k})": v for k, v in result["per_family"].items()}}))
+    print(json.dumps({k: str(v) for k, v in paths.items()}, indent=2))
+    return 0
+
 
 if __name__ == "__main__":
-    print("evaluate.py: evaluation is not implemented yet (see issue 6); nothing was evaluated.",
-          file=sys.stderr)
-    sys.exit(2)
+    sys.exit(main())

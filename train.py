@@ -1,10 +1,18 @@
-"""PREFAIL-JAX main job.
+"""PREFAIL-JAX main job: dataset -> features -> training -> causal evaluation -> report.
 
-Until the network and training stages land (issue 5), ``python train.py`` runs the pipeline's first
-stages on its default: it builds the labelled dataset if it is absent (``small`` preset with C MuJoCo
-on a CPU, ``paper`` preset with MJX when an accelerator is present; resumable), adds the relative-motion
-features if they are absent, and prints the dataset's counts. Both are kept under ``data/<preset>`` and
-reused by later runs.
+With no arguments, ``python train.py``:
+  1. builds the labelled dataset ``data/<preset>`` if absent (``small`` preset with C MuJoCo on a CPU,
+     ``paper`` preset with MJX when an accelerator is present; resumable after an interruption);
+  2. adds its features if absent (relative motion by 2D ICP, images of both cameras);
+  3. trains the two-branch network (or resumes the run in ``runs/<name>``);
+  4. evaluates the best checkpoint causally on the test split and prints the metrics table;
+  5. writes ``runs/<name>/``: ``checkpoints/``, ``metrics.jsonl``, ``metrics.json``, ``report.md``
+     and the plots.
+
+Examples:
+  python train.py --epochs 2 --run runs/quick
+  python train.py --set model.backbone=resnet18 train.alpha=1.0 --run runs/cls_only
+  python train.py --dataset data/mine --backend native
 """
 
 from __future__ import annotations
@@ -12,43 +20,83 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import jax
 
-from prefail_jax.features import extract_features
+from prefail_jax.evaluation import evaluate_split, metrics_table
+from prefail_jax.features import extract_features, load_features
 from prefail_jax.labeling import LabelConfig, generate_dataset, load_dataset, preset
-from prefail_jax.labeling.config import ConfigError
+from prefail_jax.labeling.config import ConfigError as LabelConfigError
+from prefail_jax.labeling.dataset import DatasetError
+from prefail_jax.model.config import ConfigError, RunConfig
+from prefail_jax.model.training import fit
+from prefail_jax.predictor import load_checkpoint
+from prefail_jax.report import write_report
+from prefail_jax.sim.config import ConfigError as SimConfigError
 from prefail_jax.sim.config import _split_override
+
+# The default run per machine kind: the CPU run fits the 15-minute budget of a 2-core machine.
+DEFAULTS = {"cpu": {"preset": "small", "epochs": 3},
+            "accelerator": {"preset": "paper", "epochs": 30}}
+
+
+def ensure_dataset(path: Path, preset_name: str, backend: str | None, sim_overrides: list[str],
+                   images: bool) -> None:
+    if not (path / "manifest.json").exists():
+        dcfg = preset(preset_name, sim=dict(_split_override(o) for o in sim_overrides))
+        print(f"building dataset {path} ({preset_name} preset, {dcfg.num_trajectories} scenarios)", file=sys.stderr)
+        generate_dataset(path, dcfg, LabelConfig(), backend=backend)
+    data = load_dataset(path)
+    manifest = data.path / "features" / "manifest.json"
+    if manifest.exists() and images and "images" not in json.loads(manifest.read_text())["arrays"]:
+        print(f"{path}: features have no images; extracting them again", file=sys.stderr)
+        extract_features(path, images=True, overwrite=True)
+    elif not manifest.exists():
+        print(f"extracting features of {path} (relative motion{', images' if images else ''})", file=sys.stderr)
+        extract_features(path, images=images)
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     accel = jax.default_backend() != "cpu"
-    p.add_argument("--preset", choices=("small", "paper"), default="paper" if accel else "small",
-                   help="dataset preset (default: paper with an accelerator, small on CPU)")
+    defaults = DEFAULTS["accelerator" if accel else "cpu"]
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", choices=("small", "paper"), default=defaults["preset"],
+                   help=f"dataset preset when building one (default here: {defaults['preset']})")
     p.add_argument("--dataset", default=None, help="dataset directory (default data/<preset>)")
     p.add_argument("--backend", choices=("mjx", "native"), default=None,
-                   help="simulator backend (default: mjx with an accelerator, native otherwise)")
+                   help="simulator backend for a new dataset (default: mjx with an accelerator, else native)")
+    p.add_argument("--sim", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="simulator config overrides for a new dataset, e.g. physics.horizon_s=4")
     p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
-                   help="simulator config overrides for a new dataset")
+                   help="model/train config overrides, e.g. model.backbone=resnet18 train.batch_size=128")
+    p.add_argument("--epochs", type=int, default=None, help=f"training epochs (default here: {defaults['epochs']})")
+    p.add_argument("--run", default=None, help="run directory (default runs/<preset>_<backbone>)")
+    p.add_argument("--fresh", action="store_true", help="refuse to resume: fail if the run directory exists")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = p.parse_args(argv)
-    path = Path(args.dataset or f"data/{args.preset}")
+    t0 = time.time()
     try:
-        if not (path / "manifest.json").exists():
-            dcfg = preset(args.preset, sim=dict(_split_override(o) for o in args.set))
-            print(f"building dataset {path} ({args.preset} preset, {dcfg.num_trajectories} scenarios)",
-                  file=sys.stderr)
-            generate_dataset(path, dcfg, LabelConfig(), backend=args.backend)
-        data = load_dataset(path)
-        if not (data.path / "features" / "manifest.json").exists():
-            extract_features(path)
-    except (ConfigError, FileExistsError, ValueError) as err:
+        cfg = RunConfig().with_overrides([f"train.epochs={args.epochs or defaults['epochs']}"] + args.set)
+        path = Path(args.dataset or f"data/{args.preset}")
+        run_dir = Path(args.run or f"runs/{args.preset if args.dataset is None else path.name}_{cfg.model.backbone}")
+        ensure_dataset(path, args.preset, args.backend, args.sim, cfg.model.use_images)
+        print(f"training {run_dir} on {path} ({jax.default_backend()}, {cfg.train.epochs} epochs)", file=sys.stderr)
+        done = fit(path, run_dir, cfg, progress=not args.no_progress, resume=not args.fresh)
+        ckpt = load_checkpoint(run_dir, "best")
+        data, features = load_dataset(path, check_finite=False), load_features(path)
+        result = evaluate_split(ckpt.variables, ckpt.model, data, features, "test", progress=not args.no_progress)
+    except (ConfigError, LabelConfigError, SimConfigError, DatasetError, FileExistsError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    print(json.dumps({"dataset": str(path), "counts": data.manifest["counts"],
-                      "features": str(path / "features")}, indent=2))
-    print("training arrives with issue 5; the dataset and its features are ready", file=sys.stderr)
+    info = {"run": str(run_dir), "dataset": str(path), "device": jax.default_backend(),
+            "best_step": ckpt.step, "epochs": cfg.train.epochs, "steps": done["steps"],
+            "train_samples_per_s": round(done["samples_per_s"], 1), "wall_s": round(time.time() - t0, 1),
+            "validation_history": done["history"], "config": cfg.to_dict()}
+    paths = write_report(run_dir, result, data, info)
+    print(metrics_table({"test (all)": result["overall"], **{f"test ({k})": v for k, v in result["per_family"].items()}}))
+    print(json.dumps({k: str(v) for k, v in paths.items()}, indent=2))
     return 0
 
 

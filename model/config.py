@@ -1,0 +1,155 @@
+"""Configuration of the risk network and its training: one typed place, validated, JSON round-trip.
+
+``ModelConfig`` is what a checkpoint needs to rebuild the network (the predictor reads it back);
+``TrainConfig`` is how it was trained. ``RunConfig`` bundles both with the dataset's input scaling.
+Overrides use ``section.field=value`` strings, as the simulator's config does.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any
+
+BACKBONES = ("small", "resnet18", "resnet50")
+LABEL_CURVES = ("dataset", "hermite", "bezier", "linear", "step")
+INPUTS = ("images", "motion", "past_risk", "ee_pos", "joint_pos", "joint_vel")
+
+
+class ConfigError(ValueError):
+    """A configuration value is out of its documented range."""
+
+
+def _check(name: str, ok: bool, value: Any, what: str) -> None:
+    if not ok:
+        raise ConfigError(f"{name}: expected {what}, got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """The two-branch network (paper Fig. 2): E1 CNN over the image window of both cameras, E2 MLP over
+    the relative motion, E3 MLP over the robot state and past risks, E4 residual fusion and a sigmoid.
+
+    ``use_*`` switch inputs off for the paper's ablations: a switched-off input is never read.
+    """
+
+    window: int = 5  # m, frames per window (the paper's m = 5)
+    backbone: str = "small"  # E1: "small" CNN, or "resnet18" / "resnet50" (trained from scratch)
+    cnn_width: int = 32  # channels of the small CNN's first stage (doubling per stage)
+    image_features: int = 128  # P1 size
+    motion_features: int = 64  # P2 size
+    state_features: int = 128  # P3 size
+    fusion_width: int = 256  # E4 width
+    fusion_blocks: int = 2  # residual blocks in E4
+    use_images: bool = True
+    use_motion: bool = True
+    use_past_risk: bool = True
+    use_ee_pos: bool = True
+    use_joint_pos: bool = True
+    use_joint_vel: bool = True
+
+    def validate(self) -> None:
+        _check("model.window", isinstance(self.window, int) and 2 <= self.window <= 32, self.window,
+               "an integer in [2, 32]")
+        _check("model.backbone", self.backbone in BACKBONES, self.backbone, f"one of {BACKBONES}")
+        for name in ("cnn_width", "image_features", "motion_features", "state_features", "fusion_width"):
+            v = getattr(self, name)
+            _check(f"model.{name}", isinstance(v, int) and 4 <= v <= 4096, v, "an integer in [4, 4096]")
+        _check("model.fusion_blocks", isinstance(self.fusion_blocks, int) and 0 <= self.fusion_blocks <= 16,
+               self.fusion_blocks, "an integer in [0, 16]")
+        if not any(self.uses(name) for name in INPUTS):
+            raise ConfigError("model: every input is switched off; keep at least one use_* true")
+
+    def uses(self, name: str) -> bool:
+        return bool(getattr(self, f"use_{name}"))
+
+    @property
+    def state_inputs(self) -> tuple[str, ...]:
+        """The robot-state inputs E3 reads, in order."""
+        return tuple(n for n in ("ee_pos", "joint_pos", "joint_vel") if self.uses(n))
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Training: loss alpha * BCE(class) + (1 - alpha) * MSE(risk), balanced batches, noisy past risks,
+    AdamW with warm-up and cosine decay, checkpoints every epoch."""
+
+    seed: int = 0
+    epochs: int = 4
+    batch_size: int = 64
+    steps_per_chunk: int = 16  # train steps per host-to-device transfer
+    learning_rate: float = 1e-3
+    warmup_steps: int = 100
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    alpha: float = 0.5  # 1: classification only; 0: regression only
+    high_risk_fraction: float = 0.5  # share of each batch with risk >= 0.5
+    past_risk_noise: float = 0.1  # std of the Gaussian noise on ground-truth past risks (training only)
+    steps_per_epoch: int = 0  # 0: (training frames) / batch_size
+    val_trajectories: int = 0  # 0: all of the validation split for the per-epoch validation metric
+    label_curve: str = "dataset"  # risk labels: the dataset's, or re-interpolated (paper Table III)
+
+    def validate(self) -> None:
+        for name, low, high in (("epochs", 1, 100000), ("batch_size", 2, 65536), ("steps_per_chunk", 1, 4096),
+                                ("warmup_steps", 0, 10**7), ("steps_per_epoch", 0, 10**8),
+                                ("val_trajectories", 0, 10**8), ("seed", 0, 2**31 - 1)):
+            v = getattr(self, name)
+            _check(f"train.{name}", isinstance(v, int) and low <= v <= high, v, f"an integer in [{low}, {high}]")
+        for name, low, high in (("learning_rate", 1e-7, 1.0), ("weight_decay", 0.0, 1.0), ("grad_clip", 0.0, 1e6),
+                                ("alpha", 0.0, 1.0), ("high_risk_fraction", 0.0, 1.0),
+                                ("past_risk_noise", 0.0, 1.0)):
+            v = getattr(self, name)
+            _check(f"train.{name}", isinstance(v, (int, float)) and math.isfinite(v) and low <= v <= high, v,
+                   f"a number in [{low}, {high}]")
+        _check("train.label_curve", self.label_curve in LABEL_CURVES, self.label_curve, f"one of {LABEL_CURVES}")
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    model: ModelConfig = ModelConfig()
+    train: TrainConfig = TrainConfig()
+
+    def validate(self) -> "RunConfig":
+        self.model.validate()
+        self.train.validate()
+        return self
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "RunConfig":
+        sections = {}
+        for name, kind in (("model", ModelConfig), ("train", TrainConfig)):
+            given = dict(data.get(name, {}))
+            known = {f.name for f in dataclasses.fields(kind)}
+            unknown = set(given) - known
+            if unknown:
+                raise ConfigError(f"{name}: unknown fields {sorted(unknown)}; known: {sorted(known)}")
+            sections[name] = kind(**given)
+        unknown = set(data) - {"model", "train"}
+        if unknown:
+            raise ConfigError(f"unknown config sections {sorted(unknown)}; known: model, train")
+        return cls(**sections).validate()
+
+    def with_overrides(self, overrides: list[str] | tuple[str, ...]) -> "RunConfig":
+        """Applies ``section.field=value`` strings (values parsed as JSON, else kept as text)."""
+        data = self.to_dict()
+        for text in overrides:
+            key, sep, raw = text.partition("=")
+            section, dot, field = key.strip().partition(".")
+            if not sep or not dot:
+                raise ConfigError(f"override {text!r}: expected section.field=value, e.g. train.epochs=2")
+            if section not in data:
+                raise ConfigError(f"override {text!r}: unknown section {section!r}; known: model, train")
+            if field not in data[section]:
+                raise ConfigError(f"override {text!r}: unknown field {field!r}; known: {sorted(data[section])}")
+            try:
+                value = json.loads(raw)
+            except json.JSONDecodeError:
+                value = raw
+            if isinstance(data[section][field], bool) and isinstance(value, str):
+                value = {"true": True, "false": False}.get(value.lower(), value)
+            data[section][field] = value
+        return RunConfig.from_dict(data)

@@ -1,0 +1,258 @@
+"""Training of the risk network: jitted chunks of steps, balanced batches, Orbax checkpoints, resume.
+
+``fit(dataset_dir, run_dir, cfg)`` trains on the dataset's ``train`` split and writes under
+``run_dir``::
+
+    config.json                 the RunConfig and the dataset it trains on (a resume must match)
+    metrics.jsonl               one line per chunk of steps (loss terms, learning rate) and per epoch
+                                (validation metrics); TensorBoard event files too where tensorboardX
+                                is installed
+    checkpoints/latest/<step>/  the latest state (every epoch, and when interrupted)
+    checkpoints/best/<step>/    the best epoch by validation score (causal accuracy + 0.001 * eta)
+
+Each checkpoint holds ``state`` (step, parameters, optimizer state), ``variables`` (what the
+predictor needs: parameters and input normalization) and ``meta`` (config, image size, ICP settings,
+epoch, metrics). Batch ``s`` depends only on (seed, s) and the state carries the step, so a run
+resumed from any checkpoint continues exactly as an uninterrupted one.
+
+Loss (paper Eq. 5-7): ``alpha * BCE(logit, class after t_stop) + (1 - alpha) * MSE(risk)``.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import orbax.checkpoint as ocp
+from flax import struct
+from tqdm import tqdm
+
+from prefail_jax.features import load_features
+from prefail_jax.labeling.dataset import load_dataset
+from prefail_jax.model.config import ConfigError, RunConfig
+from prefail_jax.model.data import BalancedSampler, WindowSource, input_statistics
+from prefail_jax.model.network import RiskNet, init_variables
+
+CONFIG_FILE = "config.json"
+
+
+@struct.dataclass
+class TrainState:
+    step: jax.Array
+    params: Any
+    opt_state: Any
+    norm: Any
+
+
+def make_optimizer(cfg: RunConfig, total_steps: int) -> optax.GradientTransformation:
+    t = cfg.train
+    warmup = min(t.warmup_steps, max(total_steps - 1, 0))
+    schedule = optax.warmup_cosine_decay_schedule(0.0, t.learning_rate, warmup, max(total_steps, warmup + 1),
+                                                  end_value=0.05 * t.learning_rate)
+    parts = [optax.clip_by_global_norm(t.grad_clip)] if t.grad_clip > 0 else []
+    return optax.chain(*parts, optax.adamw(schedule, weight_decay=t.weight_decay))
+
+
+def loss_terms(params, norm, window, risk, label, cfg: RunConfig):
+    logit = RiskNet(cfg.model).apply({"params": params, "norm": norm}, window)
+    bce = jnp.mean(optax.sigmoid_binary_cross_entropy(logit, label))
+    mse = jnp.mean((jax.nn.sigmoid(logit) - risk) ** 2)
+    alpha = cfg.train.alpha
+    return alpha * bce + (1 - alpha) * mse, {"bce": bce, "mse": mse}
+
+
+def make_train_step(cfg: RunConfig, tx: optax.GradientTransformation):
+    """The jitted train step (state, window, risk, label) -> (state, metrics); the state is donated.
+
+    A chunk of steps is moved to the device at once and the steps index into it. They are separate
+    calls rather than one ``lax.scan``: XLA on CPU runs convolutions inside a loop body on one thread,
+    30x slower than the same steps dispatched one by one (measured: 15 vs 460 samples/s)."""
+
+    def one(state: TrainState, window, risk, label):
+        (loss, aux), grads = jax.value_and_grad(loss_terms, has_aux=True)(state.params, state.norm, window, risk,
+                                                                          label, cfg)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics = {"loss": loss, **aux, "grad_norm": optax.tree.norm(grads)}
+        return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+    return jax.jit(one, donate_argnums=(0,))
+
+
+class _Log:
+    """metrics.jsonl plus TensorBoard where a writer is installed."""
+
+    def __init__(self, run_dir: Path):
+        self.file = open(run_dir / "metrics.jsonl", "a")
+        try:
+            from tensorboardX import SummaryWriter  # optional
+            self.tb = SummaryWriter(str(run_dir / "tensorboard"))
+        except ImportError:
+            self.tb = None
+
+    def write(self, record: dict) -> None:
+        self.file.write(json.dumps(record) + "\n")
+        self.file.flush()
+        if self.tb is not None:
+            for k, v in record.items():
+                if isinstance(v, (int, float)) and k != "step" and np.isfinite(v):
+                    self.tb.add_scalar(k, v, record["step"])
+
+    def close(self) -> None:
+        self.file.close()
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _managers(run_dir: Path):
+    opts = dict(enable_async_checkpointing=False, create=True)
+    latest = ocp.CheckpointManager(run_dir / "checkpoints" / "latest",
+                                   options=ocp.CheckpointManagerOptions(max_to_keep=1, **opts))
+    best = ocp.CheckpointManager(run_dir / "checkpoints" / "best", options=ocp.CheckpointManagerOptions(
+        max_to_keep=1, best_fn=lambda m: m["score"], best_mode="max", **opts))
+    return latest, best
+
+
+def _save(mngr, state: TrainState, meta: dict, metrics: dict | None = None) -> None:
+    step = int(state.step)
+    if step in mngr.all_steps():
+        return
+    host = jax.device_get(state)
+    mngr.save(step, args=ocp.args.Composite(
+        state=ocp.args.StandardSave({"step": host.step, "params": host.params, "opt_state": host.opt_state,
+                                     "norm": host.norm}),
+        variables=ocp.args.StandardSave({"params": host.params, "norm": host.norm}),
+        meta=ocp.args.JsonSave(meta)), metrics=metrics)
+    mngr.wait_until_finished()
+
+
+def _dataset_id(data) -> dict:
+    return {"path": str(data.path), "counts": data.manifest["counts"], "num_frames": data.num_frames}
+
+
+def _validation_score(summary: dict) -> float:
+    acc, eta = summary["accuracy"], summary["eta"]
+    return (acc if np.isfinite(acc) else 0.0) + 1e-3 * (eta if np.isfinite(eta) else 0.0)
+
+
+def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: bool = True,
+        stop_after_steps: int | None = None) -> dict:
+    """Trains (or resumes) a run; returns the final record (steps, epochs, best validation metrics).
+    ``stop_after_steps`` ends the run early at that step, as an interruption would (tests)."""
+    from prefail_jax.evaluation import evaluate_split
+
+    cfg = cfg.validate()
+    run_dir = Path(run_dir)
+    data = load_dataset(dataset_dir, check_finite=False)
+    features = load_features(dataset_dir)
+    feat_manifest = json.loads((data.path / "features" / "manifest.json").read_text())
+    image_size = int(feat_manifest["image_size"])
+    train_src = WindowSource.build(data, features, cfg.model, "train", curve=cfg.train.label_curve)
+    t = cfg.train
+    sampler = BalancedSampler(train_src, t.batch_size, t.high_risk_fraction, t.past_risk_noise, t.seed)
+    k = t.steps_per_chunk
+    steps_per_epoch = t.steps_per_epoch or max(1, math.ceil(len(train_src) / t.batch_size))
+    steps_per_epoch = k * math.ceil(steps_per_epoch / k)
+    total = t.epochs * steps_per_epoch
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    record = {"config": cfg.to_dict(), "dataset": _dataset_id(data), "image_size": image_size}
+    cfg_path = run_dir / CONFIG_FILE
+    if cfg_path.exists():
+        old = json.loads(cfg_path.read_text())
+        if not resume:
+            raise FileExistsError(f"{run_dir} already holds a run; choose another run directory")
+        if old != json.loads(json.dumps(record)):
+            diff = [key for key in record if json.loads(json.dumps(record[key])) != old.get(key)]
+            raise ConfigError(f"{run_dir}: the checkpointed run differs from this one in {diff}; resume it "
+                              f"with its own config ({cfg_path}) or pick a new run directory")
+    else:
+        cfg_path.write_text(json.dumps(record, indent=2))
+
+    tx = make_optimizer(cfg, total)
+    variables = init_variables(cfg.model, image_size, jax.random.key(t.seed))
+    norm = {k_: jnp.asarray(v) for k_, v in input_statistics(train_src, seed=t.seed).items()}
+    norm = {**jax.tree.map(jnp.asarray, dict(variables.get("norm", {}))), **norm}
+    state = TrainState(step=jnp.zeros((), jnp.int32), params=variables["params"],
+                       opt_state=tx.init(variables["params"]), norm=norm)
+    latest, best = _managers(run_dir)
+    history = []
+    if latest.latest_step() is not None:
+        abstract = {"step": state.step, "params": state.params, "opt_state": state.opt_state, "norm": state.norm}
+        restored = latest.restore(latest.latest_step(), args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract)),
+            meta=ocp.args.JsonRestore()))
+        s = restored["state"]
+        state = TrainState(step=jnp.asarray(s["step"]), params=s["params"], opt_state=s["opt_state"], norm=s["norm"])
+        history = list(restored["meta"].get("history", []))
+    meta_base = {"config": cfg.to_dict(), "image_size": image_size, "icp": feat_manifest.get("icp", {}),
+                 "features": {k_: feat_manifest[k_] for k_ in ("n_points", "mode") if k_ in feat_manifest},
+                 "dataset": _dataset_id(data)}
+
+    train_step = make_train_step(cfg, tx)
+    log = _Log(run_dir)
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
+
+    def host_chunk(first_step: int):
+        batches = [sampler.batch(s) for s in range(first_step, first_step + k)]
+        window = {name: np.stack([b[0][name] for b in batches]) for name in batches[0][0]}
+        return window, np.stack([b[1] for b in batches]), np.stack([b[2] for b in batches])
+
+    step = int(state.step)
+    bar = tqdm(total=total, initial=step, desc="training", unit="step", disable=not progress)
+    pending = pool.submit(host_chunk, step) if step < total else None
+    t0, samples = time.time(), 0
+    try:
+        while step < total and (stop_after_steps is None or step < stop_after_steps):
+            batch = pending.result()
+            pending = pool.submit(host_chunk, step + k) if step + k < total else None
+            window, risk, label = jax.device_put(batch)
+            per_step = []
+            for j in range(k):
+                state, m = train_step(state, jax.tree.map(lambda x: x[j], window), risk[j], label[j])
+                per_step.append(m)
+            metrics = {name: float(np.mean([m[name] for m in jax.device_get(per_step)])) for name in per_step[0]}
+            step += k
+            samples += k * t.batch_size
+            if not np.isfinite(metrics["loss"]):
+                raise FloatingPointError(f"step {step}: the loss is {metrics['loss']}; lower train.learning_rate")
+            log.write({"step": step, "kind": "train", **metrics,
+                       "samples_per_s": samples / max(time.time() - t0, 1e-9)})
+            bar.update(k)
+            bar.set_postfix(loss=f"{metrics['loss']:.4f}")
+            if step % steps_per_epoch == 0:
+                epoch = step // steps_per_epoch
+                variables = {"params": state.params, "norm": state.norm}
+                val = evaluate_split(variables, cfg.model, data, features, "val", limit=t.val_trajectories,
+                                     sweep=False)["overall"]
+                score = _validation_score(val)
+                entry = {"step": step, "kind": "val", "epoch": epoch, "score": score, **val}
+                history.append(entry)
+                log.write(entry)
+                bar.set_postfix(loss=f"{metrics['loss']:.4f}", val_acc=f"{val['accuracy']:.3f}",
+                                val_eta=f"{val['eta']:.3f}")
+                meta = {**meta_base, "step": step, "epoch": epoch, "validation": val, "history": history}
+                _save(latest, state, meta)
+                _save(best, state, meta, metrics={"score": score})
+    except KeyboardInterrupt:
+        _save(latest, state, {**meta_base, "step": int(state.step), "history": history, "interrupted": True})
+        raise
+    finally:
+        bar.close()
+        log.close()
+        pool.shutdown(wait=False, cancel_futures=True)
+    if stop_after_steps is not None and step < total:
+        _save(latest, state, {**meta_base, "step": int(state.step), "history": history, "interrupted": True})
+    latest.close()
+    best.close()
+    done = {"steps": step, "total_steps": total, "epochs": t.epochs, "steps_per_epoch": steps_per_epoch,
+            "history": history, "samples_per_s": samples / max(time.time() - t0, 1e-9)}
+    return done

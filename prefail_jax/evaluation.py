@@ -1,0 +1,92 @@
+"""Causal evaluation of a trained predictor over a dataset split (paper section IV-C, Fig. 5).
+
+Every trajectory runs through the causal predictor frame by frame (``predictor.causal_risks``, equal
+to the streaming ``predictor.run_stream``), fed its own past predicted risks, never the ground truth; the alarm is the first frame with risk >= 0.5.
+Trajectories are batched (``jax.vmap``) in chunks padded to the longest, so memory stays bounded.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from tqdm import tqdm
+
+from prefail_jax.metrics import CASES, evaluate_risks, threshold_sweep
+from prefail_jax.model.config import ModelConfig
+from prefail_jax.predictor import causal_risks
+
+STREAM_INPUTS = ("images", "motion", "ee_pos", "joint_pos", "joint_vel")
+
+
+def trajectory_frames(data, features, cfg: ModelConfig, traj: np.ndarray, t_max: int) -> dict[str, np.ndarray]:
+    """Per-frame inputs (B, t_max, ...) of trajectories ``traj``, the last frame repeated as padding."""
+    lengths = data.trajectories["length"][traj]
+    frames = data.offsets[traj][:, None] + np.minimum(np.arange(t_max)[None], lengths[:, None] - 1)
+    out = {}
+    for name in STREAM_INPUTS:
+        if not cfg.uses(name):
+            continue
+        src = features[name] if name in ("images", "motion") else data.frames[name]
+        flat = np.asarray(src[frames.ravel()])
+        out[name] = flat.reshape(frames.shape + src.shape[1:])
+    return out
+
+
+def predict_dataset(variables: dict, cfg: ModelConfig, data, features, traj: np.ndarray, chunk: int = 64,
+                    progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Causally predicted risks (B, T_max) of trajectories ``traj`` and their lengths (B,)."""
+    traj = np.asarray(traj)
+    lengths = data.trajectories["length"][traj].astype(np.int64)
+    t_max = int(lengths.max()) if traj.size else 0
+    risks = np.zeros((traj.size, t_max), np.float32)
+    for lo in tqdm(range(0, traj.size, chunk), desc="causal prediction", unit="chunk", disable=not progress):
+        idx = np.arange(lo, lo + chunk).clip(max=traj.size - 1)  # fixed shape: one compilation
+        frames = trajectory_frames(data, features, cfg, traj[idx], t_max)
+        out = causal_risks(variables, frames, cfg)
+        n = min(chunk, traj.size - lo)
+        risks[lo:lo + n] = out[:n]
+    for i, n in enumerate(lengths):
+        risks[i, n:] = 0.0  # past the end: no frames, no alarms
+    return risks, lengths
+
+
+def evaluate_split(variables: dict, cfg: ModelConfig, data, features, split: str = "test",
+                   limit: int = 0, chunk: int = 64, progress: bool = False, sweep: bool = True) -> dict:
+    """Metrics of the causal predictor on a split: overall, per object family, threshold sweep, plus
+    the per-trajectory arrays (``risks``, ``t_pred``, ``cases``) for plots. ``limit`` > 0 evaluates the
+    first ``limit`` trajectories of the split only (validation during training)."""
+    traj = data.split(split)
+    if limit:
+        traj = traj[:limit]
+    excluded = {}
+    short = data.trajectories["length"][traj] < 1
+    if short.any():
+        excluded["empty trajectories"] = int(short.sum())
+        traj = traj[~short]
+    risks, lengths = predict_dataset(variables, cfg, data, features, traj, chunk, progress)
+    failed = data.trajectories["failed"][traj].astype(bool)
+    t_stop = data.trajectories["t_stop"][traj]
+    summary, t_pred, cases = evaluate_risks(risks, lengths, failed, t_stop)
+    families = data.manifest.get("families", [])
+    fam = data.trajectories["family"][traj]
+    groups = {"boxes": fam == families.index("box") if "box" in families else np.zeros_like(failed),
+              "diverse shapes": fam != families.index("box") if "box" in families else np.ones_like(failed)}
+    per_group = {name: evaluate_risks(risks[m], lengths[m], failed[m], t_stop[m])[0]
+                 for name, m in groups.items() if m.any()}
+    result = {"split": split, "evaluated": int(traj.size), "excluded": excluded, "overall": summary,
+              "per_family": per_group, "trajectories": traj, "risks": risks, "lengths": lengths,
+              "t_pred": t_pred, "cases": cases, "failed": failed, "t_stop": t_stop,
+              "t_fail": data.trajectories["t_fail"][traj]}
+    if sweep:
+        result["threshold_sweep"] = threshold_sweep(risks, lengths, failed, t_stop)
+    return result
+
+
+def metrics_table(rows: dict[str, dict]) -> str:
+    """A Markdown table of named metric summaries (precision, accuracy, recall, eta, the five counts)."""
+    fmt = lambda v: "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.3f}"
+    lines = ["| | n | precision | accuracy | recall | eta | " + " | ".join(CASES) + " |",
+             "|---|---:|---:|---:|---:|---:|" + "---:|" * len(CASES)]
+    for name, s in rows.items():
+        lines.append(f"| {name} | {s['n']} | {fmt(s['precision'])} | {fmt(s['accuracy'])} | {fmt(s['recall'])} | "
+                     f"{fmt(s['eta'])} | " + " | ".join(str(s[c]) for c in CASES) + " |")
+    return "\n".join(lines)

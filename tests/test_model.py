@@ -1,0 +1,153 @@
+"""Risk network: shapes, jit, ablation switches; sampler balance and noise; a tiny training run that
+learns and resumes identically; clear errors on bad input."""
+
+import json
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import make_synthetic_dataset
+
+from prefail_jax.features import load_features
+from prefail_jax.labeling.dataset import DatasetError, load_dataset
+from prefail_jax.model.config import ConfigError, ModelConfig, RunConfig
+from prefail_jax.model.data import BalancedSampler, WindowSource
+from prefail_jax.model.network import RiskNet, dummy_window, init_variables, input_shapes
+from prefail_jax.model.training import fit
+
+TINY = ["model.cnn_width=8", "model.image_features=16", "model.motion_features=16", "model.state_features=16",
+        "model.fusion_width=32", "train.batch_size=16", "train.steps_per_chunk=4", "train.warmup_steps=2"]
+
+
+def random_window(cfg, size, batch, key):
+    out = {}
+    for i, (name, (shape, dtype)) in enumerate(input_shapes(cfg, size).items()):
+        k = jax.random.fold_in(key, i)
+        if dtype == jnp.uint8:
+            out[name] = jax.random.randint(k, (batch,) + shape, 0, 256).astype(jnp.uint8)
+        else:
+            out[name] = jax.random.uniform(k, (batch,) + shape)
+    return out
+
+
+@pytest.mark.parametrize("backbone", ["small", "resnet18"])
+def test_network_shapes_and_jit(backbone):
+    cfg = ModelConfig(backbone=backbone, cnn_width=8, image_features=16)
+    variables = init_variables(cfg, 32, jax.random.key(0))
+    window = random_window(cfg, 32, 3, jax.random.key(1))
+    logit = RiskNet(cfg).apply(variables, window)
+    assert logit.shape == (3,) and logit.dtype == jnp.float32
+    jitted = jax.jit(lambda v, w: RiskNet(cfg).apply(v, w))(variables, window)
+    np.testing.assert_allclose(np.asarray(jitted), np.asarray(logit), rtol=1e-4, atol=1e-5)
+    assert set(variables) == {"params", "norm"}
+
+
+INPUT_NAMES = ("images", "motion", "past_risk", "ee_pos", "joint_pos", "joint_vel")
+
+
+@pytest.mark.parametrize("off", INPUT_NAMES)
+def test_ablation_switch_removes_the_input(off):
+    cfg = ModelConfig(cnn_width=8, image_features=16, **{f"use_{off}": False})
+    on = ModelConfig(cnn_width=8, image_features=16)
+    full = random_window(on, 16, 4, jax.random.key(2))
+    changed = dict(full)
+    changed[off] = (255 - full[off]) if off == "images" else full[off] + 3.0
+    # Perturb the other inputs' normalisation away from identity so every branch matters.
+    v_off = init_variables(cfg, 16, jax.random.key(3))
+    out_a = RiskNet(cfg).apply(v_off, {k: full[k] for k in input_shapes(cfg, 16)})
+    out_b = RiskNet(cfg).apply(v_off, {k: changed[k] for k in input_shapes(cfg, 16)})
+    assert off not in input_shapes(cfg, 16)
+    np.testing.assert_array_equal(np.asarray(out_a), np.asarray(out_b))
+    # With the input on, the same perturbation moves the output.
+    v_on = init_variables(on, 16, jax.random.key(3))
+    d = RiskNet(on).apply(v_on, full) - RiskNet(on).apply(v_on, changed)
+    assert float(jnp.max(jnp.abs(d))) > 1e-4
+
+
+def test_config_validation_and_overrides():
+    cfg = RunConfig().with_overrides(["train.epochs=2", "model.backbone=resnet18", "model.use_images=false"])
+    assert cfg.train.epochs == 2 and cfg.model.backbone == "resnet18" and not cfg.model.use_images
+    assert RunConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    with pytest.raises(ConfigError, match="backbone"):
+        RunConfig().with_overrides(["model.backbone=vgg"])
+    with pytest.raises(ConfigError, match="alpha"):
+        RunConfig().with_overrides(["train.alpha=1.5"])
+    with pytest.raises(ConfigError, match="unknown field"):
+        RunConfig().with_overrides(["train.epoch=2"])
+    off = [f"model.use_{n}=false" for n in INPUT_NAMES]
+    with pytest.raises(ConfigError, match="every input"):
+        RunConfig().with_overrides(off)
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    return make_synthetic_dataset(tmp_path_factory.mktemp("data") / "synthetic")
+
+
+def test_sampler_balance_and_training_only_noise(synthetic):
+    data, features = load_dataset(synthetic), load_features(synthetic)
+    cfg = ModelConfig()
+    src = WindowSource.build(data, features, cfg, "train")
+    assert 0.05 < src.high.mean() < 0.4  # the split itself is unbalanced
+    sampler = BalancedSampler(src, 64, 0.5, noise=0.1, seed=0)
+    shares = [np.mean(src.targets(sampler.indices(s))[0] >= 0.5) for s in range(20)]
+    assert np.mean(shares) == pytest.approx(0.5, abs=0.02)
+    window, risk, label = sampler.batch(3)
+    clean = src.window(sampler.indices(3))
+    assert np.abs(window["past_risk"] - clean["past_risk"]).mean() > 0.03  # noise in training batches
+    np.testing.assert_array_equal(window["motion"], clean["motion"])
+    # Ground-truth past risks of a window are the labels of the previous m - 1 frames.
+    last = sampler.indices(3)
+    np.testing.assert_allclose(clean["past_risk"][:, -1], np.asarray(data.frames["risk"])[last - 1])
+    np.testing.assert_array_equal(label, np.asarray(data.frames["label"])[last])
+    # Same step, same batch (resumable); other step, other batch.
+    np.testing.assert_array_equal(sampler.batch(3)[0]["past_risk"], window["past_risk"])
+    assert not np.array_equal(sampler.indices(4), sampler.indices(3))
+
+
+def test_training_learns_and_resumes_identically(synthetic, tmp_path):
+    cfg = RunConfig().with_overrides(TINY + ["train.epochs=4"])
+    full = fit(synthetic, tmp_path / "full", cfg, progress=False)
+    losses = [json.loads(line)["loss"] for line in open(tmp_path / "full" / "metrics.jsonl")
+              if '"train"' in line]
+    assert np.mean(losses[-4:]) < 0.5 * np.mean(losses[:2])
+    # Interrupted after 1.5 epochs, then resumed: the same final parameters and validation history.
+    steps = full["steps_per_epoch"]
+    fit(synthetic, tmp_path / "resumed", cfg, progress=False, stop_after_steps=steps + steps // 2)
+    resumed = fit(synthetic, tmp_path / "resumed", cfg, progress=False)
+    assert resumed["steps"] == full["steps"]
+    assert [h["accuracy"] for h in resumed["history"]] == [h["accuracy"] for h in full["history"]]
+    from prefail_jax.predictor import load_checkpoint
+
+    a = load_checkpoint(tmp_path / "full", "latest").variables
+    b = load_checkpoint(tmp_path / "resumed", "latest").variables
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+    # A different config cannot resume this run.
+    with pytest.raises(ConfigError, match="differs"):
+        fit(synthetic, tmp_path / "full", cfg.with_overrides(["train.alpha=0.9"]), progress=False)
+
+
+def test_bad_inputs_raise_clear_errors(synthetic, tmp_path):
+    bare = tmp_path / "bare"
+    shutil.copytree(synthetic, bare)
+    shutil.rmtree(bare / "features")
+    with pytest.raises(DatasetError, match="no features"):
+        fit(bare, tmp_path / "run", RunConfig().with_overrides(TINY), progress=False)
+    # Features without images for a model that reads images.
+    shutil.copytree(synthetic / "features", bare / "features")
+    manifest = json.loads((bare / "features" / "manifest.json").read_text())
+    del manifest["arrays"]["images"]
+    (bare / "features" / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DatasetError, match="lack"):
+        fit(bare, tmp_path / "run2", RunConfig().with_overrides(TINY), progress=False)
+    # NaN in an input the network reads.
+    nan = tmp_path / "nan"
+    shutil.copytree(synthetic, nan)
+    motion = np.load(nan / "features" / "motion.npy")
+    motion[5, 2] = np.nan
+    np.save(nan / "features" / "motion.npy", motion)
+    with pytest.raises(DatasetError, match="non-finite"):
+        fit(nan, tmp_path / "run3", RunConfig().with_overrides(TINY), progress=False)
