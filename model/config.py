@@ -85,10 +85,12 @@ class TrainConfig:
     grad_clip: float = 1.0
     alpha: float = 0.5  # 1: classification only; 0: regression only
     high_risk_fraction: float = 0.5  # share of each batch with risk >= 0.5
-    past_risk_noise: float = 0.1  # std of the Gaussian noise on ground-truth past risks (training only)
+    past_risk_noise: float = 0.2  # noise on ground-truth past risks (training only): per-window std ~ U(0, this)
+    past_risk_dropout: float = 0.3  # share of training windows whose past risks are replaced by zeros
     steps_per_epoch: int = 0  # 0: (training frames) / batch_size
     val_trajectories: int = 0  # 0: all of the validation split for the per-epoch validation metric
     label_curve: str = "dataset"  # risk labels: the dataset's, or re-interpolated (paper Table III)
+    time_limit_s: float = 0.0  # > 0: stop (checkpointed, resumable) once training has run this long
 
     def validate(self) -> None:
         for name, low, high in (("epochs", 1, 100000), ("batch_size", 2, 65536), ("steps_per_chunk", 1, 4096),
@@ -98,7 +100,8 @@ class TrainConfig:
             _check(f"train.{name}", isinstance(v, int) and low <= v <= high, v, f"an integer in [{low}, {high}]")
         for name, low, high in (("learning_rate", 1e-7, 1.0), ("weight_decay", 0.0, 1.0), ("grad_clip", 0.0, 1e6),
                                 ("alpha", 0.0, 1.0), ("high_risk_fraction", 0.0, 1.0),
-                                ("past_risk_noise", 0.0, 1.0)):
+                                ("past_risk_noise", 0.0, 1.0), ("past_risk_dropout", 0.0, 1.0),
+                                ("time_limit_s", 0.0, 1e7)):
             v = getattr(self, name)
             _check(f"train.{name}", isinstance(v, (int, float)) and math.isfinite(v) and low <= v <= high, v,
                    f"a number in [{low}, {high}]")

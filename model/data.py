@@ -7,6 +7,13 @@ class label of frame i. Nothing is materialised up front: a batch gathers its m 
 from the memory-mapped ``frames/`` and ``features/`` arrays, so the paper-scale dataset with images
 trains within a few GB of host RAM.
 
+Past-risk augmentation (training only, paper appendix "Past Risk Data Augmentation"): at inference the
+past risks are the model's own predictions, which start at 0 and err. So every training window gets
+Gaussian noise of a per-window scale drawn from U(0, ``past_risk_noise``), as one offset for the
+whole window plus a per-frame jitter of the same scale, and a ``past_risk_dropout`` share of windows
+sees all-zero past risks (what the predictor feeds back before it has raised any risk), which keeps
+the network from copying its last risk instead of reading the observation.
+
 Batches are balanced: ``high_risk_fraction`` of every batch is drawn from samples with risk >= 0.5,
 the rest from the others. Batch ``s`` depends only on (seed, s), so a resumed run sees exactly the
 batches an uninterrupted one would.
@@ -131,10 +138,12 @@ def input_statistics(source: WindowSource, max_frames: int = 200_000, seed: int 
 class BalancedSampler:
     """Batch ``step`` of a run: a fixed share of high-risk samples, drawn with replacement."""
 
-    def __init__(self, source: WindowSource, batch_size: int, high_fraction: float, noise: float, seed: int):
+    def __init__(self, source: WindowSource, batch_size: int, high_fraction: float, noise: float, seed: int,
+                 dropout: float = 0.0):
         if len(source) == 0:
             raise DatasetError("the training split has no samples (trajectories shorter than the window?)")
         self.source, self.batch_size, self.noise, self.seed = source, batch_size, noise, seed
+        self.dropout = dropout
         self.high_idx, self.low_idx = np.flatnonzero(source.high), np.flatnonzero(~source.high)
         n_high = int(round(batch_size * high_fraction))
         if self.high_idx.size == 0 and n_high > 0:
@@ -155,9 +164,12 @@ class BalancedSampler:
         """(window, risk, label) of training batch ``step``; past risks carry the training noise."""
         last = self.indices(step)
         window = self.source.window(last)
-        if "past_risk" in window and self.noise > 0:
+        if "past_risk" in window and (self.noise > 0 or self.dropout > 0):
             rng = np.random.default_rng([self.seed, step, 1])
-            noisy = window["past_risk"] + rng.normal(0.0, self.noise, window["past_risk"].shape)
+            past = window["past_risk"]
+            scale = rng.uniform(0.0, self.noise, (past.shape[0], 1))
+            noisy = past + scale * (rng.normal(size=(past.shape[0], 1)) + rng.normal(size=past.shape))
+            noisy = np.where(rng.random((past.shape[0], 1)) < self.dropout, 0.0, noisy)
             window["past_risk"] = np.clip(noisy, 0.0, 1.0).astype(np.float32)
         risk, label = self.source.targets(last)
         return window, risk, label

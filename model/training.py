@@ -20,6 +20,7 @@ Loss (paper Eq. 5-7): ``alpha * BCE(logit, class after t_stop) + (1 - alpha) * M
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import json
 import math
@@ -157,7 +158,8 @@ def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: boo
     image_size = int(feat_manifest["image_size"])
     train_src = WindowSource.build(data, features, cfg.model, "train", curve=cfg.train.label_curve)
     t = cfg.train
-    sampler = BalancedSampler(train_src, t.batch_size, t.high_risk_fraction, t.past_risk_noise, t.seed)
+    sampler = BalancedSampler(train_src, t.batch_size, t.high_risk_fraction, t.past_risk_noise, t.seed,
+                              t.past_risk_dropout)
     k = t.steps_per_chunk
     steps_per_epoch = t.steps_per_epoch or max(1, math.ceil(len(train_src) / t.batch_size))
     steps_per_epoch = k * math.ceil(steps_per_epoch / k)
@@ -199,21 +201,40 @@ def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: boo
 
     train_step = make_train_step(cfg, tx)
     log = _Log(run_dir)
-    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
+    # Batches are assembled on host threads (memory-mapped gathers release the GIL) ahead of the device.
+    workers = 4
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers)
 
     def host_chunk(first_step: int):
         batches = [sampler.batch(s) for s in range(first_step, first_step + k)]
         window = {name: np.stack([b[0][name] for b in batches]) for name in batches[0][0]}
         return window, np.stack([b[1] for b in batches]), np.stack([b[2] for b in batches])
 
+    def validate_and_save(step: int, epoch: float) -> None:
+        variables = {"params": state.params, "norm": state.norm}
+        val = evaluate_split(variables, cfg.model, data, features, "val", limit=t.val_trajectories,
+                             sweep=False)["overall"]
+        score = _validation_score(val)
+        entry = {"step": step, "kind": "val", "epoch": epoch, "score": score, **val}
+        history.append(entry)
+        log.write(entry)
+        bar.set_postfix(val_acc=f"{val['accuracy']:.3f}", val_eta=f"{val['eta']:.3f}")
+        meta = {**meta_base, "step": step, "epoch": epoch, "validation": val, "history": history}
+        _save(latest, state, meta)
+        _save(best, state, meta, metrics={"score": score})
+
     step = int(state.step)
     bar = tqdm(total=total, initial=step, desc="training", unit="step", disable=not progress)
-    pending = pool.submit(host_chunk, step) if step < total else None
+    pending = collections.deque(pool.submit(host_chunk, s) for s in range(step, min(step + workers * k, total), k))
     t0, samples = time.time(), 0
     try:
         while step < total and (stop_after_steps is None or step < stop_after_steps):
-            batch = pending.result()
-            pending = pool.submit(host_chunk, step + k) if step + k < total else None
+            if t.time_limit_s and time.time() - t0 > t.time_limit_s:
+                stop_after_steps = step  # out of time: checkpoint below, resumable
+                break
+            batch = pending.popleft().result()
+            if step + workers * k < total:
+                pending.append(pool.submit(host_chunk, step + workers * k))
             window, risk, label = jax.device_put(batch)
             per_step = []
             for j in range(k):
@@ -229,19 +250,9 @@ def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: boo
             bar.update(k)
             bar.set_postfix(loss=f"{metrics['loss']:.4f}")
             if step % steps_per_epoch == 0:
-                epoch = step // steps_per_epoch
-                variables = {"params": state.params, "norm": state.norm}
-                val = evaluate_split(variables, cfg.model, data, features, "val", limit=t.val_trajectories,
-                                     sweep=False)["overall"]
-                score = _validation_score(val)
-                entry = {"step": step, "kind": "val", "epoch": epoch, "score": score, **val}
-                history.append(entry)
-                log.write(entry)
-                bar.set_postfix(loss=f"{metrics['loss']:.4f}", val_acc=f"{val['accuracy']:.3f}",
-                                val_eta=f"{val['eta']:.3f}")
-                meta = {**meta_base, "step": step, "epoch": epoch, "validation": val, "history": history}
-                _save(latest, state, meta)
-                _save(best, state, meta, metrics={"score": score})
+                validate_and_save(step, epoch=step // steps_per_epoch)
+        if t.time_limit_s and step < total and step % steps_per_epoch and best.latest_step() != step:
+            validate_and_save(step, epoch=step / steps_per_epoch)  # out of time mid-epoch: keep its result
     except KeyboardInterrupt:
         _save(latest, state, {**meta_base, "step": int(state.step), "history": history, "interrupted": True})
         raise

@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# Paper-scale run on a GPU machine: build the paper preset (C MuJoCo on all host threads), extract
+# features on the GPU, train with a wall-time budget, evaluate on the test split, then the perception
+# benchmarks. Results (report, metrics, plots, logs) are copied to $OUT (default: runs/paper_out).
+#   bash benchmarks/paper_run.sh [TRAIN_SECONDS] [EPOCHS]
+set -o pipefail
+OUT=${OUT:-runs/paper_out}
+mkdir -p "$OUT"
+TRAIN_S=${1:-240}
+EPOCHS=${2:-8}
+start=$(date +%s)
+stamp() { echo "[paper_run] $(( $(date +%s) - start )) s: $*" | tee -a "$OUT/timeline.txt"; }
+stamp "start on $(python -c 'import jax; print(jax.devices()[0].device_kind)')"
+if [ ! -f data/paper/manifest.json ]; then
+  python -m prefail_jax.labeling --preset paper --backend native --out data/paper 2>&1 \
+    | tr '\r' '\n' | grep -v '^ *$' | tail -n 3 > "$OUT/dataset.log"
+fi
+stamp "dataset ready: $(python -c 'import json; print(json.load(open("data/paper/manifest.json"))["counts"])')"
+if [ ! -f data/paper/features/manifest.json ]; then
+  python -c 'from prefail_jax.features import extract_features; extract_features("data/paper", progress=False)' \
+    > "$OUT/features.log" 2>&1
+fi
+stamp "features ready"
+python train.py --dataset data/paper --run runs/paper --epochs "$EPOCHS" --no-progress \
+  --set train.batch_size=256 train.steps_per_epoch=500 train.val_trajectories=192 \
+        "train.time_limit_s=$TRAIN_S" > "$OUT/train.log" 2>&1
+stamp "trained and evaluated (rc $?)"
+cp runs/paper/report.md runs/paper/metrics.json runs/paper/risk_curves.png runs/paper/threshold_sweep.png \
+   runs/paper/metrics.jsonl "$OUT/" 2>/dev/null
+timeout 60 python benchmarks/bench_icp.py --points 64 128 --batch 1000 100000 --kdtree-max 1000 \
+  > "$OUT/bench_icp.md" 2>/dev/null
+timeout 40 python benchmarks/bench_render.py --batch 16 128 > "$OUT/bench_render.md" 2>/dev/null
+stamp "done"
