@@ -13,12 +13,12 @@ stamp() { echo "[paper_run] $(( $(date +%s) - start )) s: $*" | tee -a "$OUT/tim
 stamp "start on $(python -c 'import jax; print(jax.devices()[0].device_kind)')"
 if [ ! -f data/paper/manifest.json ]; then
   python -m prefail_jax.labeling --preset paper --backend native --out data/paper 2>&1 \
-    | tr '\r' '\n' | grep -v '^ *$' | tail -n 3 > "$OUT/dataset.log"
+    | tr "\r" "\n" | grep -v "^ *$" | tail -n 3 >> "$OUT/timeline.txt"
 fi
 stamp "dataset ready: $(python -c 'import json; print(json.load(open("data/paper/manifest.json"))["counts"])')"
 if [ ! -f data/paper/features/manifest.json ]; then
   python -c 'from prefail_jax.features import extract_features; extract_features("data/paper", progress=False)' \
-    > "$OUT/features.log" 2>&1
+    >> "$OUT/timeline.txt" 2>&1
 fi
 stamp "features ready"
 python train.py --dataset data/paper --run runs/paper --epochs "$EPOCHS" --no-progress \
@@ -26,7 +26,7 @@ python train.py --dataset data/paper --run runs/paper --epochs "$EPOCHS" --no-pr
         "train.time_limit_s=$TRAIN_S" > "$OUT/train.log" 2>&1
 stamp "trained and evaluated (rc $?)"
 cp runs/paper/report.md runs/paper/metrics.json runs/paper/risk_curves.png runs/paper/threshold_sweep.png \
-   runs/paper/metrics.jsonl "$OUT/" 2>/dev/null
+   "$OUT/" 2>/dev/null
 timeout 60 python benchmarks/bench_icp.py --points 64 128 --batch 1000 100000 --kdtree-max 1000 \
   > "$OUT/bench_icp.md" 2>/dev/null
 timeout 40 python benchmarks/bench_render.py --batch 16 128 > "$OUT/bench_render.md" 2>/dev/null
