@@ -2,11 +2,13 @@
 # Paper-scale run on a GPU machine: build the paper preset (C MuJoCo on all host threads), extract
 # features on the GPU, train with a wall-time budget, evaluate on the test split, then the perception
 # benchmarks. Results (report, metrics, plots, logs) are copied to $OUT (default: runs/paper_out).
-#   bash benchmarks/paper_run.sh [TRAIN_SECONDS] [EPOCHS]
+#   bash benchmarks/paper_run.sh [SCRIPT_SECONDS_BEFORE_EVALUATION] [EPOCHS]
+# Training gets whatever is left of SCRIPT_SECONDS_BEFORE_EVALUATION (default 360) after the dataset
+# and features, at least 60 s.
 set -o pipefail
 OUT=${OUT:-runs/paper_out}
 mkdir -p "$OUT"
-TRAIN_S=${1:-240}
+BUDGET_S=${1:-360}
 EPOCHS=${2:-8}
 start=$(date +%s)
 stamp() { echo "[paper_run] $(( $(date +%s) - start )) s: $*" | tee -a "$OUT/timeline.txt"; }
@@ -21,13 +23,16 @@ if [ ! -f data/paper/features/manifest.json ]; then
     >> "$OUT/timeline.txt" 2>&1
 fi
 stamp "features ready"
+TRAIN_S=$(( BUDGET_S - ($(date +%s) - start) ))
+[ "$TRAIN_S" -lt 60 ] && TRAIN_S=60
 python train.py --dataset data/paper --run runs/paper --epochs "$EPOCHS" --no-progress \
   --set train.batch_size=256 train.steps_per_epoch=500 train.val_trajectories=192 \
         "train.time_limit_s=$TRAIN_S" > "$OUT/train.log" 2>&1
 stamp "trained and evaluated (rc $?)"
 cp runs/paper/report.md runs/paper/metrics.json runs/paper/risk_curves.png runs/paper/threshold_sweep.png \
    "$OUT/" 2>/dev/null
-timeout 60 python benchmarks/bench_icp.py --points 64 128 --batch 1000 100000 --kdtree-max 1000 \
-  > "$OUT/bench_icp.md" 2>/dev/null
-timeout 40 python benchmarks/bench_render.py --batch 16 128 > "$OUT/bench_render.md" 2>/dev/null
+timeout 45 python benchmarks/bench_icp.py --points 64 128 --batch 1000 100000 --kdtree-max 1000 \
+  > "$OUT/bench.md" 2>/dev/null
+timeout 25 python benchmarks/bench_render.py --batch 16 128 >> "$OUT/bench.md" 2>/dev/null
+timeout 45 python benchmarks/bench_train.py --batch 256 --dataset data/paper >> "$OUT/bench.md" 2>/dev/null
 stamp "done"

@@ -61,13 +61,17 @@ def _closest(moved, target, closed):
     m = target.shape[0]
     vertex = target[nn]
     best, best_d2 = vertex, jnp.sum((moved - vertex) ** 2, -1)
-    for other in (target[(nn + 1) % m], target[(nn - 1) % m]):
+    # A segment far longer than the contour's typical spacing bridges a gap (an occluded or missing
+    # stretch), not the boundary: matching to it would pull the fit into the gap.
+    seg_len = jnp.linalg.norm(jnp.roll(target, -1, axis=0) - target, axis=-1)
+    boundary = seg_len <= 3.0 * jnp.median(seg_len)
+    for other, seg in ((target[(nn + 1) % m], nn), (target[(nn - 1) % m], (nn - 1) % m)):
         ab = other - vertex
         u = jnp.clip(jnp.sum((moved - vertex) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
         foot = vertex + u[:, None] * ab
         d2 = jnp.sum((moved - foot) ** 2, -1)
-        closer = d2 < best_d2
-        best, best_d2 = jnp.where(closer[:, None], foot, best), jnp.minimum(d2, best_d2)
+        closer = (d2 < best_d2) & boundary[seg]
+        best, best_d2 = jnp.where(closer[:, None], foot, best), jnp.where(closer, d2, best_d2)
     return best, best_d2
 
 

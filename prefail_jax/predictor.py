@@ -255,8 +255,9 @@ def load_checkpoint(path: str | Path, which: str = "best") -> Checkpoint:
     root = path / "checkpoints" / which if (path / "checkpoints").is_dir() else path
     if not root.is_dir():
         raise FileNotFoundError(f"{path}: no checkpoint directory (expected {root})")
-    with ocp.CheckpointManager(root, options=ocp.CheckpointManagerOptions(read_only=True)) as mngr:
-        step_ = mngr.latest_step() if which == "latest" else (mngr.best_step() or mngr.latest_step())
+    # Both directories keep one checkpoint (training saves the best one alone under best/).
+    with ocp.CheckpointManager(root, options=ocp.CheckpointManagerOptions(create=False)) as mngr:
+        step_ = mngr.latest_step()
         if step_ is None:
             raise FileNotFoundError(f"{root}: no checkpoint saved yet")
         restored = mngr.restore(step_, args=ocp.args.Composite(variables=ocp.args.StandardRestore(),

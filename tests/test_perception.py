@@ -100,8 +100,9 @@ def test_icp_recovers_noise_free_rigid_transforms(polygon_problems):
 
 
 def test_icp_with_noise_and_occlusion(polygon_problems):
-    # 0.5 px noise and a contiguous 10% of the target contour missing. Measured: about 64% of cases
-    # within 0.01 rad and 0.5 px (the issue asks 95%); asserted here is the median accuracy.
+    # 0.5 px noise and a contiguous 10% of the target contour missing. Measured: about 75% of cases
+    # within 0.01 rad and 0.5 px (the issue asks 95%; small polygons of radius < 18 px fail most);
+    # asserted here are the median accuracy and the measured share.
     rng, src, dst, angle, t = polygon_problems
     start = rng.integers(0, 64, len(src))
     keep = np.stack([np.roll(np.arange(64), -s)[:58] for s in start])
@@ -110,7 +111,7 @@ def test_icp_with_noise_and_occlusion(polygon_problems):
     err_a = np.abs(np.asarray(res.angle) - angle)
     err_t = np.linalg.norm(np.asarray(res.translation) - t, axis=1)
     assert np.median(err_a) < 0.01 and np.median(err_t) < 0.5
-    assert np.mean((err_a < 0.01) & (err_t < 0.5)) > 0.5
+    assert np.mean((err_a < 0.01) & (err_t < 0.5)) > 0.7
 
 
 def test_accumulated_motion_of_a_moving_body_matches_ground_truth():
