@@ -25,6 +25,7 @@ from pathlib import Path
 
 import jax
 
+from prefail_jax.distributed import initialize_from_env
 from prefail_jax.evaluation import evaluate_split, metrics_table
 from prefail_jax.features import extract_features, load_features
 from prefail_jax.labeling import LabelConfig, generate_dataset, load_dataset, preset
@@ -42,12 +43,20 @@ DEFAULTS = {"cpu": {"preset": "small", "epochs": 3},
             "accelerator": {"preset": "paper", "epochs": 30}}
 
 
+def _wait_for_dataset(path: Path) -> None:
+    """Other hosts wait until process 0 has joined the shards (a shared filesystem)."""
+    while not (path / "manifest.json").exists():
+        time.sleep(5.0)
+
+
 def ensure_dataset(path: Path, preset_name: str, backend: str | None, sim_overrides: list[str],
                    images: bool) -> None:
     if not (path / "manifest.json").exists():
         dcfg = preset(preset_name, sim=dict(_split_override(o) for o in sim_overrides))
         print(f"building dataset {path} ({preset_name} preset, {dcfg.num_trajectories} scenarios)", file=sys.stderr)
         generate_dataset(path, dcfg, LabelConfig(), backend=backend)
+    if jax.process_count() > 1:
+        _wait_for_dataset(path)
     data = load_dataset(path)
     manifest = data.path / "features" / "manifest.json"
     if manifest.exists() and images and "images" not in json.loads(manifest.read_text())["arrays"]:
@@ -59,6 +68,7 @@ def ensure_dataset(path: Path, preset_name: str, backend: str | None, sim_overri
 
 
 def main(argv: list[str] | None = None) -> int:
+    initialize_from_env()  # a multi-host launch (JAX_COORDINATOR_ADDRESS, ...): join it first
     accel = jax.default_backend() != "cpu"
     defaults = DEFAULTS["accelerator" if accel else "cpu"]
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

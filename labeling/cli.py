@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 
+from prefail_jax.distributed import initialize_from_env
 from prefail_jax.labeling.config import PRESETS, ConfigError, LabelConfig, preset
 from prefail_jax.labeling.curves import CURVES
 from prefail_jax.labeling.pipeline import generate_dataset
@@ -36,6 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    initialize_from_env()  # a multi-host launch: every process labels its own shards
     try:
         fields = {"num_trajectories": args.n, "box_fraction": args.box_fraction, "seed": args.seed,
                   "shard_size": args.shard_size}
@@ -48,5 +50,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, FileExistsError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    if data is None:  # another host joins the shards
+        print(json.dumps({"out": args.out, "process": "worker", **stats}, indent=2))
+        return 0
     print(json.dumps({"out": str(data.path), "counts": data.manifest["counts"], **stats}, indent=2))
     return 0

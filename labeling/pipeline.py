@@ -42,10 +42,24 @@ def shard_scenarios(dcfg: DatasetConfig, index: int):
     return sample_scenarios(key, dcfg.sim_config(), count)
 
 
+def _wait_for_shard(path: Path, timeout_s: float = 24 * 3600.0) -> ds.Dataset:
+    """A shard written by another host, once it loads (atomic writes: it appears complete)."""
+    deadline = time.perf_counter() + timeout_s
+    while True:
+        try:
+            return ds.load_dataset(path, check_finite=False)
+        except ds.DatasetError:
+            if time.perf_counter() > deadline:
+                raise
+            time.sleep(5.0)
+
+
 def generate_dataset(out, dcfg: DatasetConfig | None = None, lcfg: LabelConfig | None = None, *,
                      backend: str | None = None, nthread: int | None = None, progress: bool = True,
                      sim: Simulator | None = None) -> tuple[ds.Dataset, dict[str, Any]]:
-    """Builds the dataset at ``out``; returns it (loaded) and run statistics."""
+    """Builds the dataset at ``out``; returns it (loaded) and run statistics. In a multi-host run every
+    process calls this with the same arguments; each labels its own shards, process 0 joins them and
+    the others return ``(None, stats)``."""
     dcfg, lcfg = dcfg or DatasetConfig(), lcfg or LabelConfig()
     out = Path(out)
     if out.exists():
@@ -76,8 +90,13 @@ def generate_dataset(out, dcfg: DatasetConfig | None = None, lcfg: LabelConfig |
                disable=not progress)
     invalid = 0
     shards = []
+    # Across hosts (jax.distributed), process p labels shards p, p + P, ...; process 0 then waits for
+    # the others' shards (a shared filesystem) and writes the dataset.
+    rank, ranks = jax.process_index(), jax.process_count()
     for i in range(num_shards):
         shard_dir = partial / f"shard_{i:05d}"
+        if i % ranks != rank:
+            continue
         if shard_dir.exists():
             try:
                 shard = ds.load_dataset(shard_dir)
@@ -108,6 +127,11 @@ def generate_dataset(out, dcfg: DatasetConfig | None = None, lcfg: LabelConfig |
         bar.update(scn.batch_size)
         bar.set_postfix(fail=f"{np.mean(traj['failed']):.2f}", replays=labeler.stats["replays"])
     bar.close()
+    if ranks > 1:
+        if rank != 0:
+            return None, stats
+        shards = [_wait_for_shard(partial / f"shard_{i:05d}") for i in range(num_shards)]
+        invalid = sum(int(sh.manifest["invalid"]) for sh in shards)
 
     offsets, frames, traj, scenario = ds.concatenate(shards)
     traj["split"] = ds.stratified_split(traj["failed"], traj["family"], dcfg.split, dcfg.seed)

@@ -36,6 +36,7 @@ import orbax.checkpoint as ocp
 from flax import struct
 from tqdm import tqdm
 
+from prefail_jax.distributed import data_mesh, replicate, shard
 from prefail_jax.features import load_features
 from prefail_jax.labeling.dataset import load_dataset
 from prefail_jax.model.config import ConfigError, RunConfig
@@ -145,13 +146,20 @@ def _validation_score(summary: dict) -> float:
 
 
 def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: bool = True,
-        stop_after_steps: int | None = None) -> dict:
+        stop_after_steps: int | None = None, devices=None) -> dict:
     """Trains (or resumes) a run; returns the final record (steps, epochs, best validation metrics).
-    ``stop_after_steps`` ends the run early at that step, as an interruption would (tests)."""
+    ``stop_after_steps`` ends the run early at that step, as an interruption would (tests).
+
+    Data-parallel over ``devices`` (default: all): every batch is split along its batch axis over a
+    ``data`` mesh and the state replicated, so XLA all-reduces the gradients; for the same global
+    batch the loss curve is that of one device (up to float reduction order)."""
     from prefail_jax.evaluation import evaluate_split
 
     cfg = cfg.validate()
-    run_dir = Path(run_dir)
+    run_dir = Path(run_dir).resolve()  # Orbax wants absolute paths
+    mesh = data_mesh(devices)
+    if cfg.train.batch_size % mesh.size:
+        raise ConfigError(f"train.batch_size={cfg.train.batch_size} must divide over the {mesh.size} devices")
     data = load_dataset(dataset_dir, check_finite=False)
     features = load_features(dataset_dir)
     feat_manifest = json.loads((data.path / "features" / "manifest.json").read_text())
@@ -199,6 +207,7 @@ def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: boo
                  "features": {k_: feat_manifest[k_] for k_ in ("n_points", "mode") if k_ in feat_manifest},
                  "dataset": _dataset_id(data)}
 
+    state = replicate(state, mesh)
     train_step = make_train_step(cfg, tx)
     log = _Log(run_dir)
     # Batches are assembled on host threads (memory-mapped gathers release the GIL) ahead of the device.
@@ -235,7 +244,7 @@ def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: boo
             batch = pending.popleft().result()
             if step + workers * k < total:
                 pending.append(pool.submit(host_chunk, step + workers * k))
-            window, risk, label = jax.device_put(batch)
+            window, risk, label = shard(batch, mesh, axis=1)  # (chunk, batch, ...): split the batch
             per_step = []
             for j in range(k):
                 state, m = train_step(state, jax.tree.map(lambda x: x[j], window), risk[j], label[j])

@@ -32,8 +32,12 @@ def hull_mask(points: jax.Array, eps: float = 1e-6) -> jax.Array:
     on_line = jnp.abs(cross) <= eps * scale
     dot = jnp.sum(d[:, :, None, :] * rel, axis=-1)
     len2 = jnp.sum(d * d, axis=-1)[:, :, None]
-    between = on_line & (dot >= -eps) & (dot <= len2 + eps)
-    others = first[None, None, :] & ~jnp.eye(n, dtype=bool)[:, None, :]
+    # Relative tolerance: dot and len2 are computed along different paths (XLA fuses them differently
+    # for different batch shapes), so an absolute one flips decisions at the segment's far end.
+    tol = 1e-5 * jnp.maximum(len2, 1.0)
+    between = on_line & (dot >= -tol) & (dot <= len2 + tol)
+    eye = jnp.eye(n, dtype=bool)
+    others = first[None, None, :] & ~eye[:, None, :] & ~eye[None, :, :]  # k is neither end i nor j
     ok = jnp.all(left | between | ~others, axis=2)
     edge = ok & first[None, :] & first[:, None] & ~jnp.eye(n, dtype=bool) & (len2[..., 0] > eps**2)
     return jnp.any(edge, axis=1) & first

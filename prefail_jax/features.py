@@ -9,7 +9,7 @@
     features/images.npy        (F, 2, H, W, 3) uint8 RGB of the top and side camera (``images=True``)
     features/masks.npy         (F, 2, H, W) int8 0 background, 1 carrier, 2 object (``masks=True``)
 
-Trajectories are processed in chunks (padded to the longest, on the default JAX device) so memory
+Trajectories are processed in chunks (padded to the longest, split over all devices) so memory
 stays bounded; the directory is written under a temporary name and renamed at the end.
 """
 
@@ -28,6 +28,7 @@ from tqdm import tqdm
 from prefail_jax.atomic import atomic_directory
 from prefail_jax.camera import body_vertices, project, scenario_cameras, world_vertices
 from prefail_jax.contour import DEFAULT_POINTS, projected_contours
+from prefail_jax.distributed import per_device, round_up, shard
 from prefail_jax.relative_motion import relative_motion
 from prefail_jax.render import render_rollout, render_scene
 from prefail_jax.sim.config import SimConfig
@@ -53,16 +54,20 @@ def scenario_contours(cfg: SimConfig, scn: Scenario, object_pos, object_quat, ca
     return out[0], out[1]
 
 
+@functools.partial(jax.jit, static_argnums=(0, 6, 7, 8, 9, 10))
 def _chunk_motion(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size, mode, iterations, trim):
-    obj, car = scenario_contours(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size)
-    return relative_motion(obj, car, mode=mode, iterations=iterations, trim=trim)
-
-
-_chunk_motion_jit = jax.jit(_chunk_motion, static_argnums=(0, 6, 7, 8, 9, 10))
+    def local(scn, pos_o, quat_o, pos_c, quat_c):
+        obj, car = scenario_contours(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size)
+        return relative_motion(obj, car, mode=mode, iterations=iterations, trim=trim)
+    return per_device(local)(scn, pos_o, quat_o, pos_c, quat_c)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 6))
 def _chunk_images(cfg, scn, pos_o, quat_o, pos_c, quat_c, image_size):
+    return per_device(lambda *a: _local_images(cfg, *a, image_size))(scn, pos_o, quat_o, pos_c, quat_c)
+
+
+def _local_images(cfg, scn, pos_o, quat_o, pos_c, quat_c, image_size):
     scene, cams = render_scene(cfg, scn), scenario_cameras(cfg, scn, image_size)
 
     def one(args):  # one trajectory at a time bounds the renderer's (pixels x faces) temporaries
@@ -94,6 +99,7 @@ def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POI
     if not 8 <= image_size <= 1024:
         raise ValueError(f"image_size: expected 8-1024 pixels, got {image_size}")
     n, t_max = len(data), int(data.trajectories["length"].max())
+    chunk = round_up(chunk)  # whole trajectories per device; chunks are split over all devices
     with atomic_directory(out, overwrite=overwrite) as tmp:
         arrays = {"motion": np.lib.format.open_memmap(tmp / "motion.npy", "w+", np.float32, (data.num_frames, 6))}
         if images:
@@ -108,12 +114,11 @@ def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POI
             lengths = data.trajectories["length"][idx]
             # Frame index per (trajectory, t), the last frame repeated past the end (zero motion steps).
             frames = data.offsets[idx][:, None] + np.minimum(np.arange(t_max)[None], lengths[:, None] - 1)
-            get = lambda name: jnp.asarray(np.asarray(data.frames[name][frames.ravel()]).reshape(
+            get = lambda name: (np.asarray(data.frames[name][frames.ravel()]).reshape(
                 frames.shape + data.frames[name].shape[1:]))
-            scn = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[idx]), data.scenario)
-            poses = (get("object_pos"), get("object_quat"), get("carrier_pos"), get("carrier_quat"))
-            chunk_out = {"motion": _chunk_motion_jit(cfg, scn, *poses, n_points, image_size, mode, iterations,
-                                                     trim)}
+            scn = shard(jax.tree.map(lambda x: np.asarray(x)[idx], data.scenario))
+            poses = shard((get("object_pos"), get("object_quat"), get("carrier_pos"), get("carrier_quat")))
+            chunk_out = {"motion": _chunk_motion(cfg, scn, *poses, n_points, image_size, mode, iterations, trim)}
             if images or masks:
                 chunk_out["images"], chunk_out["masks"] = _chunk_images(cfg, scn, *poses, image_size)
             chunk_out = {k: np.asarray(v) for k, v in chunk_out.items() if k in arrays}

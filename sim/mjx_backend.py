@@ -18,6 +18,7 @@ import numpy as np
 with contextlib.redirect_stdout(io.StringIO()):  # MJX prints a notice when the optional Warp is absent
     from mujoco import mjx
 
+from prefail_jax.distributed import per_device, round_up, shard
 from prefail_jax.sim import motion, world
 from prefail_jax.sim.world import padded_size
 from prefail_jax.sim.config import SimConfig
@@ -26,7 +27,7 @@ from prefail_jax.sim.types import Scenario, SimState
 
 
 class MjxRunner:
-    """Runs batches of worlds of one shape bucket on MJX (the default JAX device)."""
+    """Runs batches of worlds of one shape bucket on MJX, the batch split over all devices."""
 
     def __init__(self, cfg: SimConfig, unroll: int = 1):
         self.cfg = cfg
@@ -43,8 +44,9 @@ class MjxRunner:
     def _fn(self, family: str, num_frames: int):
         key = (family, num_frames)
         if key not in self._fns:
-            self._fns[key] = jax.jit(functools.partial(
-                _simulate, self.cfg, family, self._model(family), num_frames, self.unroll))
+            # Worlds are independent: each device simulates its own slice of the batch.
+            self._fns[key] = jax.jit(per_device(functools.partial(
+                _simulate, self.cfg, family, self._model(family), num_frames, self.unroll)))
         return self._fns[key]
 
     def run_bucket(self, family: str, scn: Scenario, state: SimState, start_frame: np.ndarray,
@@ -54,14 +56,13 @@ class MjxRunner:
         # Reuse a compiled batch size up to 4x larger: labelling rounds shrink, and one MJX
         # compilation of the scene costs more than simulating the padding.
         sizes = self._sizes.setdefault((family, num_frames), set())
-        n = min([s for s in sizes if n <= s <= 4 * n], default=n)
+        n = round_up(min([s for s in sizes if n <= s <= 4 * n], default=n))
         sizes.add(n)
         pad = lambda x: jnp.concatenate([x, jnp.repeat(x[:1], n - b, axis=0)]) if n > b else x
-        scn_p = jax.tree.map(lambda x: pad(jnp.asarray(x)), scn)
-        qpos0 = pad(jnp.asarray(state.qpos, jnp.float32))
-        qvel0 = pad(jnp.asarray(state.qvel, jnp.float32))
-        stop = pad(jnp.asarray(stop_time, jnp.float32))
-        start = pad(jnp.asarray(start_frame, jnp.int32))
+        scn_p, qpos0, qvel0, stop, start = shard((
+            jax.tree.map(lambda x: pad(jnp.asarray(x)), scn), pad(jnp.asarray(state.qpos, jnp.float32)),
+            pad(jnp.asarray(state.qvel, jnp.float32)), pad(jnp.asarray(stop_time, jnp.float32)),
+            pad(jnp.asarray(start_frame, jnp.int32))))
         qpos, qvel = self._fn(family, num_frames)(scn_p, qpos0, qvel0, start, stop)
         if progress is not None:
             jax.block_until_ready(qpos)

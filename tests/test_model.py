@@ -151,3 +151,12 @@ def test_bad_inputs_raise_clear_errors(synthetic, tmp_path):
     np.save(nan / "features" / "motion.npy", motion)
     with pytest.raises(DatasetError, match="non-finite"):
         fit(nan, tmp_path / "run3", RunConfig().with_overrides(TINY), progress=False)
+
+
+def test_relative_run_directory_checkpoints(synthetic, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cfg = RunConfig().with_overrides(TINY + ["train.epochs=1", "train.steps_per_epoch=4"])
+    fit(synthetic, "runs/relative", cfg, progress=False)
+    from prefail_jax.predictor import load_checkpoint
+
+    assert load_checkpoint("runs/relative").step == 4
