@@ -175,6 +175,7 @@ def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: boo
 
     run_dir.mkdir(parents=True, exist_ok=True)
     record = {"config": cfg.to_dict(), "dataset": _dataset_id(data), "image_size": image_size}
+    record["config"]["train"].pop("time_limit_s")  # how long a session may train changes no result
     cfg_path = run_dir / CONFIG_FILE
     if cfg_path.exists():
         old = json.loads(cfg_path.read_text())

@@ -182,3 +182,22 @@ def test_causal_risks_equal_streaming(model):
     for i in range(2):
         stream = np.asarray(run_stream(model, jax.tree.map(lambda x: jnp.asarray(x[i]), frames), CFG))
         np.testing.assert_allclose(fast[i], stream, rtol=1e-4, atol=1e-5)
+
+
+def test_report_files(tmp_path, model):
+    import json
+
+    from prefail_jax.report import write_report
+
+    path = make_synthetic_dataset(tmp_path / "d", n=20)
+    data, features = load_dataset(path), load_features(path)
+    result = evaluate_split(model, CFG, data, features, "test")
+    paths = write_report(tmp_path / "out", result, data, {"note": "test"})
+    metrics = json.loads(paths["metrics"].read_text())  # valid JSON: NaN written as null
+    assert metrics["evaluated"] == result["evaluated"] and len(metrics["threshold_sweep"]) == 19
+    assert metrics["overall"]["TP"] + metrics["overall"]["FN"] + metrics["overall"]["FP-2"] == int(
+        result["failed"].sum())
+    text = paths["report"].read_text()
+    assert "| all |" in text and "paper, PREFAIL" in text
+    for key in ("examples", "sweep"):
+        assert paths[key].stat().st_size > 1000
