@@ -1,9 +1,12 @@
 """2D ICP throughput: jit + vmap (this package) vs a NumPy + SciPy cKDTree loop on the same inputs.
 
 Inputs are adjacent-frame-like problems: random convex polygons resampled to N contour points, moved by
-a random rigid motion (up to 0.1 rad, 3 px) with 0.2 px noise. Both methods run the same iteration
+a random rigid motion (up to 0.1 rad, 3 px) with 0.2 px noise. Every method runs the same iteration
 budget with the same tolerance; the table gives frame pairs per second, the ratio, and each method's
-median angle error. Every timed call follows an untimed warm-up of the same shape.
+median angle error. "point-to-point" is the same algorithm as the cKDTree loop (nearest target point)
+through ``icp_batch``'s work queue; "one vmapped loop" is it without the queue; "closed contour"
+matches to the nearest point on the target's segments (the feature default). Every timed call follows
+an untimed warm-up of the same shape.
 
     python benchmarks/bench_icp.py                          # CPU
     python benchmarks/bench_icp.py --batch 1000 100000      # GPU host
@@ -43,11 +46,12 @@ def problems(batch: int, n: int, seed: int = 0):
 
 def kdtree_icp(src, dst, iterations, tol):
     """Reference loop: cKDTree nearest neighbours and the SVD rigid fit, one problem at a time."""
-    angles = np.zeros(len(src))
+    angles, used = np.zeros(len(src)), np.zeros(len(src))
     for b in range(len(src)):
         tree = cKDTree(dst[b])
         rot, t = np.eye(2), dst[b].mean(0) - src[b].mean(0)
-        for _ in range(iterations):
+        for i in range(iterations):
+            used[b] = i + 1
             moved = src[b] @ rot.T + t
             _, nn = tree.query(moved)
             m = dst[b][nn]
@@ -62,7 +66,7 @@ def kdtree_icp(src, dst, iterations, tol):
             if abs(np.arctan2(d_rot[1, 0], d_rot[0, 0])) < tol and np.linalg.norm(d_t) < tol:
                 break
         angles[b] = np.arctan2(rot[1, 0], rot[0, 0])
-    return angles
+    return angles, used.mean()
 
 
 def main(argv=None) -> int:
@@ -75,36 +79,39 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     rows = []
+    variants = (("point-to-point", False, "auto"), ("point-to-point, one vmapped loop", False, None),
+                ("closed contour", True, "auto"))
     for n in args.points:
+        src, dst, angle = problems(max(args.batch), n)
+        m = min(max(args.batch), args.kdtree_max)
+        kdtree_icp(src[:4], dst[:4], args.iterations, args.tol)
+        start = time.perf_counter()
+        ang, used = kdtree_icp(src[:m], dst[:m], args.iterations, args.tol)
+        base = {"method": "numpy + cKDTree loop", "points": n, "batch": m, "pairs_per_s": m / (time.perf_counter() - start),
+                "median_angle_error": float(np.median(np.abs(ang - angle[:m])))}
+        rows.append(base)
         for batch in args.batch:
-            src, dst, angle = problems(batch, n)
-            for closed in (True, False):
+            for name, closed, slots in variants:
                 fn = jax.jit(lambda s, d: icp_batch(s, d, iterations=args.iterations, tol=args.tol,
-                                                    closed=closed))
-                jax.block_until_ready(fn(src, dst))
+                                                    closed=closed, slots=slots))
+                jax.block_until_ready(fn(src[:batch], dst[:batch]))
                 start = time.perf_counter()
-                res = jax.block_until_ready(fn(src, dst))
+                res = jax.block_until_ready(fn(src[:batch], dst[:batch]))
                 wall = time.perf_counter() - start
-                err = np.median(np.abs(np.asarray(res.angle) - angle))
-                rows.append({"method": f"jax ({'contour' if closed else 'points'})", "points": n,
-                             "batch": batch, "pairs_per_s": batch / wall, "median_angle_error": err})
-            m = min(batch, args.kdtree_max)
-            kdtree_icp(src[:4], dst[:4], args.iterations, args.tol)
-            start = time.perf_counter()
-            ang = kdtree_icp(src[:m], dst[:m], args.iterations, args.tol)
-            wall = time.perf_counter() - start
-            rows.append({"method": "numpy + cKDTree loop", "points": n, "batch": m, "pairs_per_s": m / wall,
-                         "median_angle_error": float(np.median(np.abs(ang - angle[:m])))})
-            print(rows[-3:], file=sys.stderr, flush=True)
+                err = np.median(np.abs(np.asarray(res.angle) - angle[:batch]))
+                rows.append({"method": f"jax {name}", "points": n, "batch": batch, "pairs_per_s": batch / wall,
+                             "ratio": batch / wall / base["pairs_per_s"], "median_angle_error": err,
+                             "mean_iterations": float(np.mean(np.asarray(res.iterations)))})
+                print(rows[-1], file=sys.stderr, flush=True)
+        base["ratio"], base["mean_iterations"] = 1.0, used
     device = jax.devices()[0].device_kind if jax.default_backend() != "cpu" else "cpu"
-    print(f"\n2D ICP on {device}, {args.iterations} iterations max, tol {args.tol}\n")
-    print("| method | N | batch | pairs/s | ratio to cKDTree loop | median angle error (rad) |")
-    print("|---|---:|---:|---:|---:|---:|")
+    print(f"\n2D ICP on {device}, {args.iterations} iterations max, tol {args.tol}; ratios to the cKDTree "
+          f"loop at the same N, measured in this run\n")
+    print("| method | N | batch | pairs/s | ratio to cKDTree loop | mean iterations | median angle error (rad) |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        base = next(b for b in rows if b["method"].startswith("numpy") and b["points"] == r["points"]
-                    and (b["batch"] == min(r["batch"], args.kdtree_max)))
-        print(f"| {r['method']} | {r['points']} | {r['batch']} | {r['pairs_per_s']:,.0f} | "
-              f"{r['pairs_per_s'] / base['pairs_per_s']:.1f} | {r['median_angle_error']:.1e} |")
+        print(f"| {r['method']} | {r['points']} | {r['batch']} | {r['pairs_per_s']:,.0f} | {r['ratio']:.1f} | "
+              f"{r['mean_iterations']:.1f} | {r['median_angle_error']:.1e} |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"device": device, "rows": rows}, f, indent=2, default=float)

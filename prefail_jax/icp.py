@@ -42,29 +42,71 @@ def rigid_fit(a: jax.Array, b: jax.Array, weights: jax.Array) -> tuple[jax.Array
     return angle, cb - rotation_matrix(angle) @ ca
 
 
-def _closest(moved, target, closed):
-    """Nearest target point of every moved point: (N, 2) points and (N,) squared distances."""
-    if not closed:
-        # |a|^2 - 2 a.b + |b|^2 as a matrix product: far faster than broadcasting the differences.
-        cross = moved @ target.T  # (N, M)
-        score = jnp.sum(target * target, -1)[None, :] - 2.0 * cross  # |a|^2 does not change the argmin
-        nn = jnp.argmin(score, axis=1)
-        matched = target[nn]
-        return matched, jnp.sum((moved - matched) ** 2, -1)
-    # Closest point on the closed target contour itself, not on its samples (that removes the local
-    # minima where every match is one sample off). The nearest sample comes from the matrix product;
-    # the foot of the perpendicular is then sought only on the two segments that meet there, which is
-    # the exact answer for contours sampled densely relative to their curvature, at a 1/M of the cost
-    # of testing every segment.
-    cross = moved @ target.T
-    nn = jnp.argmin(jnp.sum(target * target, -1)[None, :] - 2.0 * cross, axis=1)
-    m = target.shape[0]
+def _squared_distances(a, b):
+    """(N, M) squared distances between point sets (N, 2) and (M, 2). With two coordinates the
+    differences are cheaper than the |a|^2 - 2 a.b + |b|^2 matrix product and never negative."""
+    du = a[:, None, 0] - b[None, :, 0]
+    dv = a[:, None, 1] - b[None, :, 1]
+    return du * du + dv * dv
+
+
+def _argmin_last(d2):
+    """``argmin`` over the last axis of non-negative ``d2`` as one integer ``min`` reduction.
+
+    Non-negative IEEE floats order like their bit patterns, so the low ceil(log2 M) mantissa bits can
+    carry the column index: one reduction then yields the index of the smallest value (ties closer
+    than a relative 2^(log2 M - 23), about 1e-5 at M = 128, go to the lower index). XLA's variadic
+    argmin reduction is about 3x slower on CPU, and this is the inner loop of every ICP iteration.
+    """
+    m = d2.shape[-1]
+    low = (1 << max(1, (m - 1).bit_length())) - 1
+    key = jax.lax.bitcast_convert_type(jnp.maximum(d2, 0.0), jnp.int32)
+    return jnp.min((key & ~low) | jnp.arange(m, dtype=jnp.int32), axis=-1) & low
+
+
+# Gaps (chords over missing stretches of a closed target) tested against every point: the longest few.
+MAX_GAPS = 4
+
+
+def _boundary_segments(target):
+    """(M,) bool: segment i -> i+1 of a closed contour is boundary. A segment far longer than the
+    contour's typical spacing bridges a gap (an occluded or missing stretch), not the boundary:
+    matching to it would pull the fit into the gap."""
+    seg_len = jnp.linalg.norm(jnp.roll(target, -1, axis=0) - target, axis=-1)
+    return seg_len <= 3.0 * jnp.median(seg_len)
+
+
+def _gap_chords(target, boundary):
+    """Start and end points (G, 2) of the ``MAX_GAPS`` longest gap segments, and (G,) bool: is a gap."""
+    seg_len = jnp.linalg.norm(jnp.roll(target, -1, axis=0) - target, axis=-1)
+    g = min(MAX_GAPS, target.shape[0])
+    _, idx = jax.lax.top_k(jnp.where(boundary, -1.0, seg_len), g)
+    return target[idx], target[(idx + 1) % target.shape[0]], ~boundary[idx]
+
+
+def _segment_d2(p, a, b):
+    """Squared distance of points p (..., 2) to segments a -> b (..., 2), broadcast."""
+    ab = b - a
+    u = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
+    return jnp.sum((p - (a + u[..., None] * ab)) ** 2, -1)
+
+
+def _closest(moved, target, boundary):
+    """Nearest target point of every moved point: (N, 2) points, (N,) squared distances and (N,)
+    bool ``matched`` (False where the point is nearer a gap of the target than its boundary: it lies
+    where the target is missing, e.g. occluded, and has no counterpart). ``boundary`` is
+    ``(_boundary_segments, _gap_chords)`` for a closed contour, None for a point set."""
+    nn = _argmin_last(_squared_distances(moved, target))
     vertex = target[nn]
     best, best_d2 = vertex, jnp.sum((moved - vertex) ** 2, -1)
-    # A segment far longer than the contour's typical spacing bridges a gap (an occluded or missing
-    # stretch), not the boundary: matching to it would pull the fit into the gap.
-    seg_len = jnp.linalg.norm(jnp.roll(target, -1, axis=0) - target, axis=-1)
-    boundary = seg_len <= 3.0 * jnp.median(seg_len)
+    if boundary is None:
+        return best, best_d2, jnp.ones(best_d2.shape, bool)
+    boundary, (gap_start, gap_end, is_gap) = boundary
+    # Closest point on the closed target contour itself, not on its samples (that removes the local
+    # minima where every match is one sample off). The foot of the perpendicular is sought only on
+    # the two segments that meet at the nearest sample, which is the exact answer for contours
+    # sampled densely relative to their curvature, at 1/M of the cost of testing every segment.
+    m = target.shape[0]
     for other, seg in ((target[(nn + 1) % m], nn), (target[(nn - 1) % m], (nn - 1) % m)):
         ab = other - vertex
         u = jnp.clip(jnp.sum((moved - vertex) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
@@ -72,12 +114,17 @@ def _closest(moved, target, closed):
         d2 = jnp.sum((moved - foot) ** 2, -1)
         closer = (d2 < best_d2) & boundary[seg]
         best, best_d2 = jnp.where(closer[:, None], foot, best), jnp.where(closer, d2, best_d2)
-    return best, best_d2
+    # A gap's chord is long, so its ends need not be a point's nearest samples: every point is tested
+    # against every gap chord. Matching a point that faces a gap to the gap's end would pull the fit
+    # into the gap, so such points take no part in the fit.
+    gap_d2 = jnp.where(is_gap[None], _segment_d2(moved[:, None], gap_start[None], gap_end[None]), jnp.inf)
+    return best, best_d2, ~(jnp.min(gap_d2, -1) < best_d2)
 
 
-def _match(moved, target, trim, closed):
-    matched, dist2 = _closest(moved, target, closed)
-    return matched, dist2, _trim_weights(dist2, trim)
+def _match(moved, target, trim, boundary):
+    matched, dist2, has_match = _closest(moved, target, boundary)
+    keep = _trim_weights(jnp.where(has_match, dist2, jnp.inf), trim) * has_match
+    return matched, dist2, keep
 
 
 def _trim_weights(dist2, trim):
@@ -88,6 +135,54 @@ def _trim_weights(dist2, trim):
     return (dist2 <= threshold).astype(dist2.dtype)
 
 
+def _prepare(source, target, closed, init_angle, init_translation):
+    """What the iterations of one problem need: (source, target, boundary, scale) and the initial
+    (angle, translation)."""
+    if init_angle is None:
+        if source.shape[0] < target.shape[0]:
+            raise ValueError("init_angle=None (cyclic-shift initialisation) needs a target of at most "
+                             "as many points as the source")
+        angle, translation = cyclic_init(source, target)
+    else:
+        angle = jnp.asarray(init_angle, jnp.float32)
+        translation = (jnp.mean(target, 0) - rotation_matrix(angle) @ jnp.mean(source, 0)
+                       if init_translation is None else jnp.asarray(init_translation, jnp.float32))
+    scale = jnp.maximum(jnp.max(jnp.abs(source - jnp.mean(source, 0))), 1.0)
+    if closed:  # the target is fixed: its segments are classified once per problem
+        segments = _boundary_segments(target)
+        boundary = (segments, _gap_chords(target, segments))
+    else:
+        boundary = None
+    return (source, target, boundary, scale), (angle, translation)
+
+
+def _update(problem, angle, translation, trim, tol):
+    """One ICP iteration: the new (angle, translation) and whether the update was below ``tol``."""
+    source, target, boundary, scale = problem
+    moved = source @ rotation_matrix(angle).T + translation
+    matched, _, keep = _match(moved, target, trim, boundary)
+    d_angle, d_t = rigid_fit(moved, matched, keep)
+    small = (jnp.abs(d_angle) < tol) & (jnp.linalg.norm(d_t) < tol * scale)
+    return angle + d_angle, rotation_matrix(d_angle) @ translation + d_t, small
+
+
+def _result(problem, angle, translation, trim, converged, iterations) -> ICPResult:
+    source, target, boundary, _ = problem
+    moved = source @ rotation_matrix(angle).T + translation
+    _, dist2, keep = _match(moved, target, trim, boundary)
+    residual = jnp.sqrt(jnp.sum(keep * dist2) / jnp.maximum(jnp.sum(keep), 1.0))
+    angle = jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
+    return ICPResult(angle=angle, rotation=rotation_matrix(angle), translation=translation,
+                     residual=residual, converged=converged, iterations=iterations)
+
+
+def _check(iterations, trim):
+    if not 0.0 < trim <= 1.0:
+        raise ValueError(f"trim: expected a share in (0, 1], got {trim}")
+    if not isinstance(iterations, int) or iterations < 1:
+        raise ValueError(f"iterations: expected a positive int, got {iterations!r}")
+
+
 def icp(source: jax.Array, target: jax.Array, *, iterations: int = 60, tol: float = 1e-6,
         trim: float = 1.0, closed: bool = True, init_angle=0.0, init_translation=None) -> ICPResult:
     """Aligns ``source`` (N, 2) to ``target`` (M, 2). ``init_translation`` defaults to the centroid
@@ -95,30 +190,16 @@ def icp(source: jax.Array, target: jax.Array, *, iterations: int = 60, tol: floa
     target is a closed contour (ordered points) and matches go to the nearest point on it; else to the
     nearest target point (unordered point sets). Jittable (keyword arguments are static Python
     numbers) and vmappable. ``init_angle=None`` starts from ``cyclic_init`` (large or unknown
-    rotations); the default starts from zero rotation and the centroid offset (adjacent frames)."""
-    if not 0.0 < trim <= 1.0:
-        raise ValueError(f"trim: expected a share in (0, 1], got {trim}")
+    rotations); the default starts from zero rotation and the centroid offset (adjacent frames).
+    For many problems prefer ``icp_batch``: it keeps finished problems from waiting for slow ones."""
+    _check(iterations, trim)
     source = jnp.asarray(source, jnp.float32)
     target = jnp.asarray(target, jnp.float32)
-    if init_angle is None:
-        if not closed or source.shape[0] != target.shape[0]:
-            raise ValueError("init_angle=None (cyclic-shift initialisation) needs closed contours of "
-                             "equal length")
-        angle, translation = cyclic_init(source, target)
-    else:
-        angle = jnp.asarray(init_angle, jnp.float32)
-        translation = (jnp.mean(target, 0) - rotation_matrix(angle) @ jnp.mean(source, 0)
-                       if init_translation is None else jnp.asarray(init_translation, jnp.float32))
-    scale = jnp.maximum(jnp.max(jnp.abs(source - jnp.mean(source, 0))), 1.0)
+    problem, (angle, translation) = _prepare(source, target, closed, init_angle, init_translation)
 
     def step(carry):
         angle, translation, done, count = carry
-        moved = source @ rotation_matrix(angle).T + translation
-        matched, _, keep = _match(moved, target, trim, closed)
-        d_angle, d_t = rigid_fit(moved, matched, keep)
-        new_angle = angle + d_angle
-        new_t = rotation_matrix(d_angle) @ translation + d_t
-        small = (jnp.abs(d_angle) < tol) & (jnp.linalg.norm(d_t) < tol * scale)
+        new_angle, new_t, small = _update(problem, angle, translation, trim, tol)
         angle = jnp.where(done, angle, new_angle)
         translation = jnp.where(done, translation, new_t)
         count = count + (~done).astype(jnp.int32)
@@ -129,32 +210,106 @@ def icp(source: jax.Array, target: jax.Array, *, iterations: int = 60, tol: floa
     init = (angle, translation, jnp.asarray(False), jnp.asarray(0, jnp.int32))
     angle, translation, done, count = jax.lax.while_loop(
         lambda c: ~c[2] & (c[3] < iterations), step, init)
-    moved = source @ rotation_matrix(angle).T + translation
-    _, dist2, keep = _match(moved, target, trim, closed)
-    residual = jnp.sqrt(jnp.sum(keep * dist2) / jnp.maximum(jnp.sum(keep), 1.0))
-    angle = jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
-    return ICPResult(angle=angle, rotation=rotation_matrix(angle), translation=translation,
-                     residual=residual, converged=done, iterations=count)
+    return _result(problem, angle, translation, trim, done, count)
 
 
 def cyclic_init(source: jax.Array, target: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Global initial guess for two contours resampled evenly by arc length: the rigid fit of every
-    cyclic correspondence i <-> i + k, keeping the best. Robust to large rotations, O(N^2)."""
-    n = source.shape[0]
-    shifted = jax.vmap(lambda k: jnp.roll(target, -k, axis=0))(jnp.arange(n))  # (N, N, 2)
-    w = jnp.ones(n, source.dtype)
-    angles, ts = jax.vmap(lambda t: rigid_fit(source, t, w))(shifted)
-    moved = jnp.einsum("kij,nj->kni", rotation_matrix(angles), source) + ts[:, None, :]
-    err = jnp.sum((moved - shifted) ** 2, axis=(1, 2))
+    """Global initial guess for contours resampled evenly by arc length, target (M, 2) a contiguous
+    stretch of at most as many points as source (N, 2) (all of it, or what occlusion left): the rigid
+    fit of every cyclic correspondence target[j] <-> source[(j + k) mod N], keeping the best.
+    Robust to large rotations, O(N M)."""
+    n, m = source.shape[0], target.shape[0]
+    if m > n:
+        raise ValueError(f"cyclic_init: target has more points ({m}) than source ({n})")
+    shifted = jax.vmap(lambda k: jnp.roll(source, -k, axis=0)[:m])(jnp.arange(n))  # (N, M, 2)
+    w = jnp.ones(m, source.dtype)
+    angles, ts = jax.vmap(lambda s: rigid_fit(s, target, w))(shifted)
+    moved = jnp.einsum("kij,knj->kni", rotation_matrix(angles), shifted) + ts[:, None, :]
+    err = jnp.sum((moved - target[None]) ** 2, axis=(1, 2))
     best = jnp.argmin(err)
     return angles[best], ts[best]
 
 
-def icp_batch(source: jax.Array, target: jax.Array, **kwargs) -> ICPResult:
-    """``icp`` over any leading batch shape: source (..., N, 2), target (..., M, 2)."""
+# Problems iterated side by side on CPU by ``icp_batch``'s work queue for point sets. Each while-loop
+# iteration costs a fixed overhead per operation plus the work of its slots: 32 slots amortise the
+# first while a finished problem hands its slot to the next one at once (about 3x more pairs/s than
+# one vmapped while loop over a batch of 1,000 on 2 CPU cores: benchmarks/bench_icp.py). Closed
+# contours converge linearly (the fit slides along the contour), so most of their problems spend the
+# whole budget and a queue only adds its overhead; an accelerator takes the whole batch.
+CPU_SLOTS = 32
+
+
+def icp_batch(source: jax.Array, target: jax.Array, *, slots: int | str | None = "auto",
+              iterations: int = 60, tol: float = 1e-6, trim: float = 1.0, closed: bool = True,
+              init_angle=0.0, init_translation=None) -> ICPResult:
+    """``icp`` over any leading batch shape: source (..., N, 2), target (..., M, 2).
+
+    Problems run through a work queue of ``slots`` problems iterated together (vmapped); a problem
+    that has converged or spent its budget hands its slot to the next unstarted one, so the batch
+    costs about the sum of its problems' iterations rather than the slowest one's times the batch.
+    ``slots=None`` iterates the whole batch together (one vmapped while loop); ``"auto"`` is
+    ``CPU_SLOTS`` for point sets (``closed=False``) on the CPU backend and None otherwise. Results do
+    not depend on it beyond floating-point rounding. The other
+    keyword arguments are ``icp``'s (``init_angle`` and ``init_translation`` shared by all problems)."""
+    _check(iterations, trim)
     batch = source.shape[:-2]
     if target.shape[:-2] != batch:
         raise ValueError(f"icp_batch: batch shapes differ, {source.shape} vs {target.shape}")
-    flat = jax.vmap(lambda s, t: icp(s, t, **kwargs))(source.reshape((-1,) + source.shape[-2:]),
-                                                       target.reshape((-1,) + target.shape[-2:]))
+    if slots == "auto":
+        slots = CPU_SLOTS if jax.default_backend() == "cpu" and not closed else None
+    elif slots is not None and (not isinstance(slots, int) or slots < 1):
+        raise ValueError(f"slots: expected a positive int, None or 'auto', got {slots!r}")
+    source = jnp.asarray(source, jnp.float32).reshape((-1,) + source.shape[-2:])
+    target = jnp.asarray(target, jnp.float32).reshape((-1,) + target.shape[-2:])
+    kwargs = dict(iterations=iterations, tol=tol, trim=trim, closed=closed, init_angle=init_angle,
+                  init_translation=init_translation)
+    if slots is None or slots >= source.shape[0]:
+        flat = jax.vmap(lambda s, t: icp(s, t, **kwargs))(source, target)
+    else:
+        flat = _queued(source, target, slots, **kwargs)
     return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), flat)
+
+
+def _queued(source, target, slots, iterations, tol, trim, closed, init_angle, init_translation):
+    """``icp`` of every problem of a flat batch through a work queue of ``slots`` problems."""
+    n = source.shape[0]
+    problems, (angle0, translation0) = jax.vmap(
+        lambda s, t: _prepare(s, t, closed, init_angle, init_translation))(source, target)
+    take = lambda tree, idx: jax.tree.map(lambda x: x[idx], tree)
+
+    def refill(args):
+        finished, slot, upcoming, current, angle, translation, count = args
+        # Finished slots take the next unstarted problems, in order.
+        fresh = upcoming + jnp.cumsum(finished) - 1
+        slot = jnp.where(finished, jnp.minimum(fresh, n), slot)
+        load = jnp.minimum(slot, n - 1)
+        pick = lambda new, old: jnp.where(finished.reshape((-1,) + (1,) * (old.ndim - 1)), new, old)
+        current = jax.tree.map(pick, take(problems, load), current)
+        return (slot, current, pick(angle0[load], angle), pick(translation0[load], translation),
+                jnp.where(finished, 0, count))
+
+    def body(c):
+        slot, current, angle, translation, count, upcoming, out = c
+        angle, translation, small = jax.vmap(lambda p, a, t: _update(p, a, t, trim, tol))(
+            current, angle, translation)
+        count = count + 1
+        finished = (slot < n) & (small | (count >= iterations))  # slot n: nothing was left to load
+        rows = jnp.where(finished, slot, n)  # out of range: dropped
+        out = jax.tree.map(lambda o, v: o.at[rows].set(v, mode="drop"),
+                           out, (angle, translation, small, count))
+        # Most iterations finish no problem (always so while every problem needs its whole budget):
+        # then the slots keep their problems and no gather runs.
+        slot, current, angle, translation, count = jax.lax.cond(
+            jnp.any(finished), refill, lambda a: (a[1], a[3], a[4], a[5], a[6]),
+            (finished, slot, upcoming, current, angle, translation, count))
+        return slot, current, angle, translation, count, upcoming + jnp.sum(finished), out
+
+    out = (jnp.zeros(n, jnp.float32), jnp.zeros((n, 2), jnp.float32), jnp.zeros(n, bool),
+           jnp.zeros(n, jnp.int32))
+    first = jnp.arange(slots)
+    init = (first, take(problems, first), angle0[first], translation0[first], jnp.zeros(slots, jnp.int32),
+            jnp.asarray(slots), out)
+    *_, (angle, translation, converged, count) = jax.lax.while_loop(
+        lambda c: jnp.any(c[0] < n), body, init)
+    return jax.vmap(lambda p, a, t, d, k: _result(p, a, t, trim, d, k))(
+        problems, angle, translation, converged, count)

@@ -20,7 +20,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from prefail_jax.icp import icp, rotation_matrix
+from prefail_jax.icp import icp, icp_batch, rotation_matrix
 
 MODES = ("accumulate", "direct")
 
@@ -45,7 +45,7 @@ def body_motion(contours: jax.Array, mode: str = "accumulate", **icp_kwargs) -> 
     if mode not in MODES:
         raise ValueError(f"mode: unknown {mode!r}; choose from {MODES}")
     if mode == "accumulate":
-        steps = jax.vmap(lambda a, b: icp(a, b, **icp_kwargs))(contours[:-1], contours[1:])
+        steps = icp_batch(contours[:-1], contours[1:], **icp_kwargs)
         return compose(steps.angle, steps.translation)
 
     def step(carry, target):
@@ -68,9 +68,18 @@ def relative_motion(object_contours: jax.Array, carrier_contours: jax.Array, mod
     batch = object_contours.shape[:-4]
     t, n = object_contours.shape[-3:-1]
     flat = lambda c: c.reshape((-1,) + c.shape[-3:])  # (B * 2, T, N, 2)
-    motion = jax.vmap(lambda c: body_motion(c, mode, iterations=iterations, trim=trim, closed=closed))
-    oa, ot = motion(flat(object_contours))
-    ca, ct = motion(flat(carrier_contours))
+    icp_kwargs = dict(iterations=iterations, trim=trim, closed=closed)
+    if mode == "accumulate":
+        # Every adjacent-frame step of every body, camera and rollout is one independent problem:
+        # solved as one batch, then composed per sequence.
+        bodies = jnp.stack([flat(object_contours), flat(carrier_contours)])  # (2, B * 2, T, N, 2)
+        steps = icp_batch(bodies[:, :, :-1], bodies[:, :, 1:], **icp_kwargs)
+        angles, ts = jax.vmap(jax.vmap(compose))(steps.angle, steps.translation)
+        (oa, ca), (ot, ct) = angles, ts
+    else:
+        motion = jax.vmap(lambda c: body_motion(c, mode, **icp_kwargs))
+        oa, ot = motion(flat(object_contours))
+        ca, ct = motion(flat(carrier_contours))
     rel = jnp.concatenate([(oa - ca)[..., None], ot - ct], axis=-1)  # (B * 2, T, 3)
     rel = rel.reshape(batch + (2, t, 3))
     return jnp.moveaxis(rel, -3, -2).reshape(batch + (t, 6))
