@@ -1,12 +1,14 @@
 """Point-to-point 2D ICP, jitted and vectorised (paper Sec. IV-B, Eq. 3-4).
 
 ``icp(source, target)`` finds the rigid map ``target ~ R(angle) @ source + translation``. Each
-iteration matches every source point to its nearest point on the target contour by brute force (N x M
-point distances, what accelerators do best at N = 64-128, refined on the two contour segments at the
-nearest sample; or to the nearest target point for unordered point sets), optionally keeps only the
-best ``trim`` fraction of matches (outliers, occlusion), and solves the weighted 2D rigid fit in closed form. A fixed iteration budget
-runs under ``lax.while_loop``; a per-problem convergence mask freezes problems whose update fell below
-``tol``, so ``vmap`` over any batch shape works. Written here because no maintained JAX library has it.
+iteration matches every source point to its nearest target point by brute force (N x M distances,
+what accelerators do best at N = 64-128); for a closed contour the match is then refined onto the two
+contour segments at that sample, and points facing a gap of the target (an occluded stretch) are left
+out. It optionally keeps only the best ``trim`` share of matches (outliers, occlusion) and solves the
+weighted 2D rigid fit in closed form. A fixed iteration budget runs under ``lax.while_loop`` with a
+per-problem convergence mask, so ``vmap`` over any batch shape works; ``icp_batch`` runs many problems
+through a work queue so that finished ones do not wait for slow ones. Written here because no
+maintained JAX library has it.
 """
 
 from __future__ import annotations
