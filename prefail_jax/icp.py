@@ -232,13 +232,16 @@ def cyclic_init(source: jax.Array, target: jax.Array) -> tuple[jax.Array, jax.Ar
     return angles[best], ts[best]
 
 
-# Problems iterated side by side on CPU by ``icp_batch``'s work queue for point sets. Each while-loop
-# iteration costs a fixed overhead per operation plus the work of its slots: 32 slots amortise the
-# first while a finished problem hands its slot to the next one at once (about 3x more pairs/s than
-# one vmapped while loop over a batch of 1,000 on 2 CPU cores: benchmarks/bench_icp.py). Closed
-# contours converge linearly (the fit slides along the contour), so most of their problems spend the
-# whole budget and a queue only adds its overhead; an accelerator takes the whole batch.
-CPU_SLOTS = 32
+# ``icp_batch``'s work queue on CPU. Each while-loop iteration costs a fixed overhead (about 0.1 ms of
+# small XLA operations on 2 cores) plus the work of its slots; a slot refilled about 32 times keeps the
+# overhead to a few dozen rounds of the budget per call while problems that finish early hand their
+# slots on at once. Measured (benchmarks/bench_icp.py, 2 cores, N = 64): point-to-point at batch 1,000
+# 2.5x the one vmapped loop; the relative motion of 64 small-preset trajectories (38 k problems, 25%
+# converged within 2 iterations, 57% at the budget of 20) 1.7x. Problems that all spend their whole
+# budget lose up to a quarter at batch 1,000 (the overhead, no early finishers). Accelerators take the
+# whole batch at once.
+CPU_MIN_SLOTS = 32
+CPU_REFILLS = 32
 
 
 def icp_batch(source: jax.Array, target: jax.Array, *, slots: int | str | None = "auto",
@@ -250,15 +253,18 @@ def icp_batch(source: jax.Array, target: jax.Array, *, slots: int | str | None =
     that has converged or spent its budget hands its slot to the next unstarted one, so the batch
     costs about the sum of its problems' iterations rather than the slowest one's times the batch.
     ``slots=None`` iterates the whole batch together (one vmapped while loop); ``"auto"`` is
-    ``CPU_SLOTS`` for point sets (``closed=False``) on the CPU backend and None otherwise. Results do
+    ``max(CPU_MIN_SLOTS, batch // CPU_REFILLS)`` on the CPU backend and None elsewhere. Results do
     not depend on it beyond floating-point rounding. The other
     keyword arguments are ``icp``'s (``init_angle`` and ``init_translation`` shared by all problems)."""
     _check(iterations, trim)
     batch = source.shape[:-2]
     if target.shape[:-2] != batch:
         raise ValueError(f"icp_batch: batch shapes differ, {source.shape} vs {target.shape}")
+    count = 1
+    for size in batch:
+        count *= size
     if slots == "auto":
-        slots = CPU_SLOTS if jax.default_backend() == "cpu" and not closed else None
+        slots = max(CPU_MIN_SLOTS, count // CPU_REFILLS) if jax.default_backend() == "cpu" else None
     elif slots is not None and (not isinstance(slots, int) or slots < 1):
         raise ValueError(f"slots: expected a positive int, None or 'auto', got {slots!r}")
     source = jnp.asarray(source, jnp.float32).reshape((-1,) + source.shape[-2:])
