@@ -8,9 +8,9 @@ starting each frame from the previous frame's estimate. The relative motion is
 ordered ``[top: angle, tu, tv, side: angle, tu, tv]``; it is 0 at t0.
 
 Defaults are for adjacent frames of projected contours: matching to the contour's segments
-(``closed=True``; nearest-sample matching is 2-3x faster but its per-step bias accumulates into a
-drift of tens of pixels over 150 frames on trajectories where the object does not move) with a
-20-iteration budget.
+(``closed=True``; nearest-sample matching converges in far fewer iterations, but its per-step bias
+accumulates into a drift of tens of pixels over 150 frames on trajectories where the object does not
+move) with a 20-iteration budget. All adjacent-frame steps of a batch go through one ``icp_batch``.
 """
 
 from __future__ import annotations
