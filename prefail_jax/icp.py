@@ -86,11 +86,11 @@ def _gap_chords(target, boundary):
     return target[idx], target[(idx + 1) % target.shape[0]], ~boundary[idx]
 
 
-def _segment_d2(p, a, b):
-    """Squared distance of points p (..., 2) to segments a -> b (..., 2), broadcast."""
+def _foot(p, a, b):
+    """Nearest point to points p (..., 2) on segments a -> b (..., 2), broadcast."""
     ab = b - a
     u = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
-    return jnp.sum((p - (a + u[..., None] * ab)) ** 2, -1)
+    return a + u[..., None] * ab
 
 
 def _closest(moved, target, boundary):
@@ -110,16 +110,15 @@ def _closest(moved, target, boundary):
     # sampled densely relative to their curvature, at 1/M of the cost of testing every segment.
     m = target.shape[0]
     for other, seg in ((target[(nn + 1) % m], nn), (target[(nn - 1) % m], (nn - 1) % m)):
-        ab = other - vertex
-        u = jnp.clip(jnp.sum((moved - vertex) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
-        foot = vertex + u[:, None] * ab
+        foot = _foot(moved, vertex, other)
         d2 = jnp.sum((moved - foot) ** 2, -1)
         closer = (d2 < best_d2) & boundary[seg]
         best, best_d2 = jnp.where(closer[:, None], foot, best), jnp.where(closer, d2, best_d2)
     # A gap's chord is long, so its ends need not be a point's nearest samples: every point is tested
     # against every gap chord. Matching a point that faces a gap to the gap's end would pull the fit
     # into the gap, so such points take no part in the fit.
-    gap_d2 = jnp.where(is_gap[None], _segment_d2(moved[:, None], gap_start[None], gap_end[None]), jnp.inf)
+    gap_foot = _foot(moved[:, None], gap_start[None], gap_end[None])  # (N, G, 2)
+    gap_d2 = jnp.where(is_gap[None], jnp.sum((moved[:, None] - gap_foot) ** 2, -1), jnp.inf)
     return best, best_d2, ~(jnp.min(gap_d2, -1) < best_d2)
 
 
