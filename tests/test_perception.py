@@ -99,13 +99,18 @@ def test_icp_recovers_noise_free_rigid_transforms(polygon_problems):
     assert np.asarray(res.residual).max() < 1e-3
 
 
-def _noisy_occluded(polygon_problems):
-    """0.5 px noise and a contiguous 10% of the target contour missing (58 of 64 points kept)."""
-    rng, src, dst, angle, t = polygon_problems
-    start = np.random.default_rng(5).integers(0, 64, len(src))
+def _occluded(dst):
+    """The targets with a contiguous 10% of each contour missing (58 of 64 points kept)."""
+    start = np.random.default_rng(5).integers(0, 64, len(dst))
     keep = np.stack([np.roll(np.arange(64), -s)[:58] for s in start])
+    return np.take_along_axis(dst, keep[..., None], 1)
+
+
+def _noisy_occluded(polygon_problems):
+    """0.5 px noise and a contiguous 10% of the target contour missing."""
+    rng, src, dst, angle, t = polygon_problems
     noise = np.random.default_rng(6).normal(0, 0.5, (len(src), 58, 2))
-    return src, (np.take_along_axis(dst, keep[..., None], 1) + noise).astype(np.float32), angle, t
+    return src, (_occluded(dst) + noise).astype(np.float32), angle, t
 
 
 def _within(res, angle, t):
@@ -139,9 +144,7 @@ def test_closed_contour_icp_ignores_an_occluded_stretch(polygon_problems):
     # Noise-free, 10% of the target missing: points facing the gap take no part in the fit. Without
     # that rule 16% of these cases end more than 0.01 rad off; with it about 4%.
     rng, src, dst, angle, t = polygon_problems
-    start = np.random.default_rng(5).integers(0, 64, len(src))
-    keep = np.stack([np.roll(np.arange(64), -s)[:58] for s in start])
-    occluded = np.take_along_axis(dst, keep[..., None], 1).astype(np.float32)
+    occluded = _occluded(dst).astype(np.float32)
     res = jax.jit(lambda s, d: icp_batch(s, d, iterations=200))(src, occluded)
     _, err_a, _ = _within(res, angle, t)
     assert np.median(err_a) < 1e-4 and np.mean(err_a < 0.01) > 0.92
