@@ -23,7 +23,7 @@ import json
 import sys
 from pathlib import Path
 
-from prefail_jax.evaluation import evaluate_split, metrics_table
+from prefail_jax.evaluation import evaluate_split, format_metric, result_table
 from prefail_jax.features import load_features
 from prefail_jax.labeling.dataset import DatasetError, load_dataset
 from prefail_jax.model.config import ConfigError, RunConfig
@@ -51,7 +51,8 @@ def _slug(name: str) -> str:
 def run_ablation(dataset: Path, out: Path, base: list[str], epochs: int, progress: bool) -> dict:
     from prefail_jax.model.training import fit
 
-    data, features = load_dataset(dataset, check_finite=False), load_features(dataset)
+    data = load_dataset(dataset, check_finite=False)
+    features = load_features(data)
     rows = {}
     for table, variants in (("II", TABLE_II), ("III", TABLE_III)):
         for name, overrides in variants.items():
@@ -66,7 +67,7 @@ def run_ablation(dataset: Path, out: Path, base: list[str], epochs: int, progres
 
 
 def ablation_markdown(rows: dict) -> str:
-    fmt = lambda v: "n/a" if v is None or v != v else f"{v:.3f}"
+    fmt = format_metric
     out = []
     for table, title, paper in (("II", "Table II: loss and inputs", PAPER_ABLATION),
                                 ("III", "Table III: label interpolation", PAPER_CURVES)):
@@ -111,7 +112,8 @@ def main(argv: list[str] | None = None) -> int:
             p.error("give --run (a train.py run directory) or --ablation")
         ckpt = load_checkpoint(args.run, args.which)
         dataset = Path(args.dataset or json.loads((Path(args.run) / "config.json").read_text())["dataset"]["path"])
-        data, features = load_dataset(dataset, check_finite=False), load_features(dataset)
+        data = load_dataset(dataset, check_finite=False)
+        features = load_features(data)
         result = evaluate_split(ckpt.variables, ckpt.model, data, features, args.split,
                                 progress=not args.no_progress)
     except (ConfigError, DatasetError, FileNotFoundError) as err:
@@ -120,8 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out or args.run)
     paths = write_report(out, result, data, {"run": str(args.run), "checkpoint": args.which,
                                              "step": ckpt.step, "dataset": str(dataset)})
-    print(metrics_table({f"{args.split} (all)": result["overall"],
-                         **{f"{args.split} ({k})": v for k, v in result["per_family"].items()}}))
+    print(result_table(result, args.split))
     print(json.dumps({k: str(v) for k, v in paths.items()}, indent=2))
     return 0
 

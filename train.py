@@ -26,7 +26,7 @@ from pathlib import Path
 import jax
 
 from prefail_jax.distributed import initialize_from_env
-from prefail_jax.evaluation import evaluate_split, metrics_table
+from prefail_jax.evaluation import evaluate_split, result_table
 from prefail_jax.features import extract_features, load_features
 from prefail_jax.labeling import LabelConfig, generate_dataset, load_dataset, preset
 from prefail_jax.labeling.config import ConfigError as LabelConfigError
@@ -95,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"training {run_dir} on {path} ({jax.default_backend()}, {cfg.train.epochs} epochs)", file=sys.stderr)
         done = fit(path, run_dir, cfg, progress=not args.no_progress, resume=not args.fresh)
         ckpt = load_checkpoint(run_dir, "best")
-        data, features = load_dataset(path, check_finite=False), load_features(path)
+        data = load_dataset(path, check_finite=False)
+        features = load_features(data)
         result = evaluate_split(ckpt.variables, ckpt.model, data, features, "test", progress=not args.no_progress)
     except (ConfigError, LabelConfigError, SimConfigError, DatasetError, FileExistsError) as err:
         print(f"error: {err}", file=sys.stderr)
@@ -105,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
             "train_samples_per_s": round(done["samples_per_s"], 1), "wall_s": round(time.time() - t0, 1),
             "validation_history": done["history"], "config": cfg.to_dict()}
     paths = write_report(run_dir, result, data, info)
-    print(metrics_table({"test (all)": result["overall"], **{f"test ({k})": v for k, v in result["per_family"].items()}}))
+    print(result_table(result, "test"))
     print(json.dumps({k: str(v) for k, v in paths.items()}, indent=2))
     return 0
 

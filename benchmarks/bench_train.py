@@ -47,7 +47,7 @@ def gather_rate(dataset: str, cfg: RunConfig, batch: int, batches: int) -> float
     from prefail_jax.model.data import BalancedSampler, WindowSource
 
     data = load_dataset(dataset, check_finite=False)
-    src = WindowSource.build(data, load_features(dataset), cfg.model, "train")
+    src = WindowSource.build(data, load_features(data), cfg.model, "train")
     sampler = BalancedSampler(src, batch, 0.5, 0.2, 0, 0.3)
     sampler.batch(0)
     start = time.perf_counter()

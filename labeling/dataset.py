@@ -69,12 +69,24 @@ class Dataset:
             raise ValueError(f"split: unknown {name!r}; choose from {sorted(SPLITS)}")
         return np.flatnonzero(self.trajectories["split"] == SPLITS[name])
 
+    def padded_frames(self, traj: np.ndarray, t_max: int) -> np.ndarray:
+        """(B, t_max) global frame index of every frame of trajectories ``traj``, each trajectory's last
+        frame repeated past its end (fixed-shape batches of trajectories)."""
+        lengths = self.trajectories["length"][traj]
+        return self.offsets[traj][:, None] + np.minimum(np.arange(t_max)[None], lengths[:, None] - 1)
+
     def trajectory(self, i: int) -> dict[str, np.ndarray]:
         """Per-frame arrays of trajectory ``i`` (views) plus its per-trajectory values."""
         lo, hi = int(self.offsets[i]), int(self.offsets[i + 1])
         out = {k: v[lo:hi] for k, v in self.frames.items()}
         out.update({k: v[i] for k, v in self.trajectories.items()})
         return out
+
+
+def gather_frames(array: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """Rows ``frames`` (any shape of global frame indices) of a per-frame array, shaped
+    ``frames.shape + array.shape[1:]``."""
+    return np.asarray(array[frames.ravel()]).reshape(frames.shape + array.shape[1:])
 
 
 def trajectory_arrays(scn: Scenario, rollout: Rollout, labels, family_index: np.ndarray | None = None

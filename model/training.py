@@ -161,7 +161,7 @@ def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: boo
     if cfg.train.batch_size % mesh.size:
         raise ConfigError(f"train.batch_size={cfg.train.batch_size} must divide over the {mesh.size} devices")
     data = load_dataset(dataset_dir, check_finite=False)
-    features = load_features(dataset_dir)
+    features = load_features(data)
     feat_manifest = json.loads((data.path / "features" / "manifest.json").read_text())
     image_size = int(feat_manifest["image_size"])
     train_src = WindowSource.build(data, features, cfg.model, "train", curve=cfg.train.label_curve)
@@ -176,13 +176,14 @@ def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: boo
     run_dir.mkdir(parents=True, exist_ok=True)
     record = {"config": cfg.to_dict(), "dataset": _dataset_id(data), "image_size": image_size}
     record["config"]["train"].pop("time_limit_s")  # how long a session may train changes no result
+    record = json.loads(json.dumps(record))  # as it reads back from config.json (tuples as lists)
     cfg_path = run_dir / CONFIG_FILE
     if cfg_path.exists():
         old = json.loads(cfg_path.read_text())
         if not resume:
             raise FileExistsError(f"{run_dir} already holds a run; choose another run directory")
-        if old != json.loads(json.dumps(record)):
-            diff = [key for key in record if json.loads(json.dumps(record[key])) != old.get(key)]
+        if old != record:
+            diff = [key for key in record if record[key] != old.get(key)]
             raise ConfigError(f"{run_dir}: the checkpointed run differs from this one in {diff}; resume it "
                               f"with its own config ({cfg_path}) or pick a new run directory")
     else:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 from tqdm import tqdm
 
+from prefail_jax.labeling.dataset import gather_frames
 from prefail_jax.metrics import CASES, evaluate_risks, threshold_sweep
 from prefail_jax.model.config import ModelConfig
 from prefail_jax.predictor import causal_risks
@@ -19,16 +20,9 @@ STREAM_INPUTS = ("images", "motion", "ee_pos", "joint_pos", "joint_vel")
 
 def trajectory_frames(data, features, cfg: ModelConfig, traj: np.ndarray, t_max: int) -> dict[str, np.ndarray]:
     """Per-frame inputs (B, t_max, ...) of trajectories ``traj``, the last frame repeated as padding."""
-    lengths = data.trajectories["length"][traj]
-    frames = data.offsets[traj][:, None] + np.minimum(np.arange(t_max)[None], lengths[:, None] - 1)
-    out = {}
-    for name in STREAM_INPUTS:
-        if not cfg.uses(name):
-            continue
-        src = features[name] if name in ("images", "motion") else data.frames[name]
-        flat = np.asarray(src[frames.ravel()])
-        out[name] = flat.reshape(frames.shape + src.shape[1:])
-    return out
+    frames = data.padded_frames(traj, t_max)
+    source = lambda name: features[name] if name in ("images", "motion") else data.frames[name]
+    return {name: gather_frames(source(name), frames) for name in STREAM_INPUTS if cfg.uses(name)}
 
 
 def predict_dataset(variables: dict, cfg: ModelConfig, data, features, traj: np.ndarray, chunk: int = 64,
@@ -68,8 +62,8 @@ def evaluate_split(variables: dict, cfg: ModelConfig, data, features, split: str
     summary, t_pred, cases = evaluate_risks(risks, lengths, failed, t_stop)
     families = data.manifest.get("families", [])
     fam = data.trajectories["family"][traj]
-    groups = {"boxes": fam == families.index("box") if "box" in families else np.zeros_like(failed),
-              "diverse shapes": fam != families.index("box") if "box" in families else np.ones_like(failed)}
+    box = fam == families.index("box") if "box" in families else np.zeros_like(failed)
+    groups = {"boxes": box, "diverse shapes": ~box}
     per_group = {name: evaluate_risks(risks[m], lengths[m], failed[m], t_stop[m])[0]
                  for name, m in groups.items() if m.any()}
     result = {"split": split, "evaluated": int(traj.size), "excluded": excluded, "overall": summary,
@@ -81,12 +75,25 @@ def evaluate_split(variables: dict, cfg: ModelConfig, data, features, split: str
     return result
 
 
+def format_metric(value) -> str:
+    """A ratio to 3 decimals; "n/a" where it is undefined (NaN, or None as read back from JSON)."""
+    return "n/a" if value is None or (isinstance(value, float) and not np.isfinite(value)) else f"{value:.3f}"
+
+
 def metrics_table(rows: dict[str, dict]) -> str:
     """A Markdown table of named metric summaries (precision, accuracy, recall, eta, the five counts)."""
-    fmt = lambda v: "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.3f}"
+    fmt = format_metric
     lines = ["| | n | precision | accuracy | recall | eta | " + " | ".join(CASES) + " |",
              "|---|---:|---:|---:|---:|---:|" + "---:|" * len(CASES)]
     for name, s in rows.items():
         lines.append(f"| {name} | {s['n']} | {fmt(s['precision'])} | {fmt(s['accuracy'])} | {fmt(s['recall'])} | "
                      f"{fmt(s['eta'])} | " + " | ".join(str(s[c]) for c in CASES) + " |")
     return "\n".join(lines)
+
+
+def result_table(result: dict, label: str | None = None) -> str:
+    """``metrics_table`` of an ``evaluate_split`` result: all trajectories, then each object family;
+    rows named "all", "boxes", ... or, with ``label``, "<label> (all)", "<label> (boxes)", ..."""
+    name = (lambda part: part) if label is None else (lambda part: f"{label} ({part})")
+    return metrics_table({name("all"): result["overall"],
+                          **{name(k): v for k, v in result["per_family"].items()}})

@@ -88,7 +88,7 @@ def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POI
 
     ``image_size`` defaults to the dataset's ``visual.image_size``; motion is in pixels of that size.
     """
-    from prefail_jax.labeling.dataset import load_dataset
+    from prefail_jax.labeling.dataset import gather_frames, load_dataset
 
     data = load_dataset(dataset_dir)
     out = data.path / "features"
@@ -112,12 +112,10 @@ def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POI
         for lo in tqdm(range(0, n, chunk), desc=what, unit="chunk", disable=not progress):
             idx = np.arange(lo, lo + chunk).clip(max=n - 1)  # fixed chunk shape: one compilation
             lengths = data.trajectories["length"][idx]
-            # Frame index per (trajectory, t), the last frame repeated past the end (zero motion steps).
-            frames = data.offsets[idx][:, None] + np.minimum(np.arange(t_max)[None], lengths[:, None] - 1)
-            get = lambda name: (np.asarray(data.frames[name][frames.ravel()]).reshape(
-                frames.shape + data.frames[name].shape[1:]))
+            frames = data.padded_frames(idx, t_max)  # the last frame repeated: zero motion steps
             scn = shard(jax.tree.map(lambda x: np.asarray(x)[idx], data.scenario))
-            poses = shard((get("object_pos"), get("object_quat"), get("carrier_pos"), get("carrier_quat")))
+            poses = shard(tuple(gather_frames(data.frames[name], frames)
+                                for name in ("object_pos", "object_quat", "carrier_pos", "carrier_quat")))
             chunk_out = {"motion": _chunk_motion(cfg, scn, *poses, n_points, image_size, mode, iterations, trim)}
             if images or masks:
                 chunk_out["images"], chunk_out["masks"] = _chunk_images(cfg, scn, *poses, image_size)
@@ -137,11 +135,12 @@ def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POI
     return out
 
 
-def load_features(dataset_dir: str | os.PathLike) -> dict[str, np.ndarray]:
-    """The ``features/`` arrays of a dataset (memory-mapped), validated against their manifest."""
-    from prefail_jax.labeling.dataset import DatasetError, load_dataset
+def load_features(dataset) -> dict[str, np.ndarray]:
+    """The ``features/`` arrays of a dataset (memory-mapped), validated against their manifest.
+    ``dataset``: its directory, or the ``Dataset`` already loaded from it."""
+    from prefail_jax.labeling.dataset import Dataset, DatasetError, load_dataset
 
-    data = load_dataset(dataset_dir, check_finite=False)
+    data = dataset if isinstance(dataset, Dataset) else load_dataset(dataset, check_finite=False)
     path = data.path / "features"
     if not (path / "manifest.json").is_file():
         raise DatasetError(f"{data.path}: no features; run prefail_jax.features.extract_features first")

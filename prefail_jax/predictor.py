@@ -35,9 +35,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from prefail_jax.icp import icp, rotation_matrix
+from prefail_jax.icp import icp
 from prefail_jax.model.config import ModelConfig, RunConfig
 from prefail_jax.model.network import RiskNet, input_shapes
+from prefail_jax.relative_motion import compose_step
 
 FRAME_NUMERIC = {"ee_pos": 3, "joint_pos": 6, "joint_vel": 6}
 
@@ -157,8 +158,7 @@ def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, ite
     first = state.count == 0
     d_angle = jnp.where(first, 0.0, steps.angle)
     d_t = jnp.where(first, 0.0, steps.translation)
-    angle = state.angle + d_angle
-    translation = jnp.einsum("bcij,bcj->bci", rotation_matrix(d_angle), state.translation) + d_t
+    angle, translation = compose_step(state.angle, state.translation, d_angle, d_t)
     rel = jnp.concatenate([(angle[0] - angle[1])[:, None], translation[0] - translation[1]], -1)  # (2, 3)
     features = {k: v for k, v in frame.items() if k not in ("object_contour", "carrier_contour")}
     features["motion"] = rel.reshape(6)
@@ -171,7 +171,6 @@ def run_stream(variables: dict, frames: dict, cfg: ModelConfig, raw: bool = Fals
                trim: float = 1.0) -> jax.Array:
     """Risks (T,) of one trajectory: the streaming predictor under ``lax.scan`` over ``frames`` (each
     array with a leading axis T). ``raw``: frames carry contours, else precomputed motion."""
-    first = jax.tree.leaves(frames)[0]
     image_size = frames["images"].shape[-2] if "images" in frames else 8
     n_points = frames["object_contour"].shape[-2] if raw else 64
     state = init_stream(cfg, image_size, n_points)
@@ -179,7 +178,6 @@ def run_stream(variables: dict, frames: dict, cfg: ModelConfig, raw: bool = Fals
     def body(s, f):
         return step(variables, s, f, cfg, iterations, trim) if raw else step_features(variables, s, f, cfg)
 
-    del first
     _, risks = jax.lax.scan(body, state, frames)
     return risks
 

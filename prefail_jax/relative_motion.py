@@ -25,13 +25,18 @@ from prefail_jax.icp import icp, icp_batch, rotation_matrix
 MODES = ("accumulate", "direct")
 
 
+def compose_step(angle: jax.Array, t: jax.Array, d_angle: jax.Array,
+                 d_t: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Motion from t0 to frame i from that to frame i - 1 (angle (...), t (..., 2)) and the step
+    from i - 1 to i: (angle + d_angle, R(d_angle) t + d_t). Broadcasts over leading axes."""
+    return angle + d_angle, jnp.einsum("...ij,...j->...i", rotation_matrix(d_angle), t) + d_t
+
+
 def compose(steps_angle: jax.Array, steps_t: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Cumulative motion from t0 of step motions (T - 1,) and (T - 1, 2): (T,) angles, (T, 2)."""
 
     def step(carry, x):
-        angle, t = carry
-        a, dt = x
-        angle, t = angle + a, rotation_matrix(a) @ t + dt
+        angle, t = compose_step(*carry, *x)
         return (angle, t), (angle, t)
 
     init = (jnp.zeros((), steps_angle.dtype), jnp.zeros(2, steps_t.dtype))

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from prefail_jax.evaluation import metrics_table
+from prefail_jax.evaluation import format_metric, result_table
 from prefail_jax.metrics import CASES
 from prefail_jax.predictor import to_json
 
@@ -89,13 +89,13 @@ def write_report(out_dir: Path, result: dict, data, info: dict) -> dict[str, Pat
                "threshold_sweep": result.get("threshold_sweep", []), **info}
     paths["metrics"] = out_dir / "metrics.json"
     paths["metrics"].write_text(to_json(metrics))
-    fmt = lambda v: "n/a" if v is None or not np.isfinite(v) else f"{v:.3f}"
+    fmt = format_metric
     o = result["overall"]
     lines = [f"# PREFAIL evaluation: {result['split']} split", "",
              f"{result['evaluated']} trajectories evaluated causally (the predictor's own past risks), "
              f"alarm at the first frame with risk >= 0.5. Excluded: "
              f"{', '.join(f'{v} {k}' for k, v in result['excluded'].items()) or 'none'}.", "",
-             metrics_table({"all": o, **result["per_family"]}), "",
+             result_table(result), "",
              "## Beside the paper (simulated data; theirs, not ours)", "",
              "| | precision | accuracy | recall | eta |", "|---|---:|---:|---:|---:|",
              f"| this run | {fmt(o['precision'])} | {fmt(o['accuracy'])} | {fmt(o['recall'])} | {fmt(o['eta'])} |",
