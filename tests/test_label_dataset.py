@@ -133,3 +133,34 @@ def test_cli_rejects_bad_input(tmp_path, capsys):
     assert label_cli(["--out", str(tmp_path / "x"), "--set", "object.mass=[-1, 2]"]) == 2
     assert "object.mass" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_extracted_features_match_the_per_trajectory_computation(tiny_dataset, tmp_path):
+    import jax.numpy as jnp
+
+    from prefail_jax.features import extract_features, load_features, scenario_contours
+    from prefail_jax.relative_motion import relative_motion
+    from prefail_jax.sim import SimConfig
+
+    data, _ = tiny_dataset
+    path = tmp_path / "tiny"
+    shutil.copytree(data.path, path)
+    extract_features(path, chunk=8, progress=False)  # 12 trajectories: a full chunk and a padded one
+    data = load_dataset(path)
+    features = load_features(data)
+    assert {k: v.shape for k, v in load_features(path).items()} == {k: v.shape for k, v in features.items()}
+    assert features["motion"].shape == (data.num_frames, 6)
+    assert features["images"].shape == (data.num_frames, 2, 64, 64, 3) and features["images"].dtype == np.uint8
+    cfg = SimConfig.from_dict(data.manifest["sim"])
+    for i in (0, 5, 11):  # each trajectory alone, unpadded, equals its rows of the batched extraction
+        tr = data.trajectory(i)
+        scn = data.scenario.take(np.array([i]))
+        poses = [jnp.asarray(np.asarray(tr[k])[None]) for k in
+                 ("object_pos", "object_quat", "carrier_pos", "carrier_quat")]
+        obj, car = scenario_contours(cfg, scn, *poses, 64, 64)
+        own = np.asarray(relative_motion(obj, car))[0]
+        rows = np.asarray(features["motion"][data.offsets[i]:data.offsets[i + 1]])
+        np.testing.assert_allclose(rows, own, atol=0.01)  # measured <= 0.0024 px of up to 96 px
+        assert np.all(rows[0] == 0.0)
+    with pytest.raises(FileExistsError):
+        extract_features(path, progress=False)
