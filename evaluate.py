@@ -27,19 +27,25 @@ from prefail_jax.evaluation import evaluate_split, format_metric, result_table
 from prefail_jax.features import load_features
 from prefail_jax.labeling.dataset import DatasetError, load_dataset
 from prefail_jax.model.config import ConfigError, RunConfig
+from prefail_jax.model.inputs import PAPER_INPUTS
 from prefail_jax.predictor import load_checkpoint, to_json
 from prefail_jax.report import PAPER_ABLATION, PAPER_CURVES, write_report
+
+def without(name: str) -> list[str]:
+    """The override that drops one of the paper's inputs."""
+    return ["model.inputs=" + json.dumps([n for n in PAPER_INPUTS if n != name])]
+
 
 TABLE_II = {
     "PREFAIL (full)": [],
     "classification only (alpha = 1)": ["train.alpha=1.0"],
     "regression only (alpha = 0)": ["train.alpha=0.0"],
-    "without images": ["model.use_images=false"],
-    "without relative motion": ["model.use_motion=false"],
-    "without past risk": ["model.use_past_risk=false"],
-    "without end-effector position": ["model.use_ee_pos=false"],
-    "without joint angles": ["model.use_joint_pos=false"],
-    "without joint speeds": ["model.use_joint_vel=false"],
+    "without images": without("images"),
+    "without relative motion": without("motion"),
+    "without past risk": without("past_risk"),
+    "without end-effector position": without("ee_pos"),
+    "without joint angles": without("joint_pos"),
+    "without joint speeds": without("joint_vel"),
 }
 TABLE_III = {f"{c} labels": [f"train.label_curve={c}"] for c in ("hermite", "bezier", "linear", "step")}
 

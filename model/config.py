@@ -12,9 +12,10 @@ import json
 import math
 from typing import Any
 
+from prefail_jax.model.inputs import PAPER_INPUTS, SCHEMA, in_branch
+
 BACKBONES = ("small", "resnet18", "resnet50")
 LABEL_CURVES = ("dataset", "hermite", "bezier", "linear", "step")
-INPUTS = ("images", "motion", "past_risk", "ee_pos", "joint_pos", "joint_vel")
 
 
 class ConfigError(ValueError):
@@ -31,7 +32,8 @@ class ModelConfig:
     """The two-branch network (paper Fig. 2): E1 CNN over the image window of both cameras, E2 MLP over
     the relative motion, E3 MLP over the robot state and past risks, E4 residual fusion and a sigmoid.
 
-    ``use_*`` switch inputs off for the paper's ablations: a switched-off input is never read.
+    ``inputs`` names what the network reads (rows of ``prefail_jax.model.inputs.SCHEMA``; the paper's
+    six by default): an input left out is never read (the paper's ablations drop one each).
     """
 
     window: int = 5  # m, frames per window (the paper's m = 5)
@@ -42,12 +44,7 @@ class ModelConfig:
     state_features: int = 128  # P3 size
     fusion_width: int = 256  # E4 width
     fusion_blocks: int = 2  # residual blocks in E4
-    use_images: bool = True
-    use_motion: bool = True
-    use_past_risk: bool = True
-    use_ee_pos: bool = True
-    use_joint_pos: bool = True
-    use_joint_vel: bool = True
+    inputs: tuple[str, ...] = PAPER_INPUTS
 
     def validate(self) -> None:
         _check("model.window", isinstance(self.window, int) and 2 <= self.window <= 32, self.window,
@@ -58,16 +55,38 @@ class ModelConfig:
             _check(f"model.{name}", isinstance(v, int) and 4 <= v <= 4096, v, "an integer in [4, 4096]")
         _check("model.fusion_blocks", isinstance(self.fusion_blocks, int) and 0 <= self.fusion_blocks <= 16,
                self.fusion_blocks, "an integer in [0, 16]")
-        if not any(self.uses(name) for name in INPUTS):
-            raise ConfigError("model: every input is switched off; keep at least one use_* true")
+        _check("model.inputs", isinstance(self.inputs, tuple) and all(isinstance(n, str) for n in self.inputs),
+               self.inputs, "a list of input names")
+        unknown = [n for n in self.inputs if n not in SCHEMA]
+        _check("model.inputs", not unknown, self.inputs, f"names from {sorted(SCHEMA)} (unknown: {unknown})")
+        _check("model.inputs", len(set(self.inputs)) == len(self.inputs), self.inputs, "no repeated names")
+        if not self.inputs:
+            raise ConfigError("model.inputs: empty; name at least one input")
 
     def uses(self, name: str) -> bool:
-        return bool(getattr(self, f"use_{name}"))
+        return name in self.inputs
+
+    def without(self, name: str) -> "ModelConfig":
+        """The same model without input ``name`` (an ablation)."""
+        return dataclasses.replace(self, inputs=tuple(n for n in self.inputs if n != name))
+
+    @property
+    def use_images(self) -> bool:
+        return self.uses("images")
+
+    @property
+    def use_past_risk(self) -> bool:
+        return self.uses("past_risk")
+
+    @property
+    def observation_inputs(self) -> tuple[str, ...]:
+        """The inputs E2 reads (camera-derived numbers), in schema order."""
+        return in_branch(self.inputs, "observation")
 
     @property
     def state_inputs(self) -> tuple[str, ...]:
-        """The robot-state inputs E3 reads, in order."""
-        return tuple(n for n in ("ee_pos", "joint_pos", "joint_vel") if self.uses(n))
+        """The per-frame inputs E3 reads (robot state, plan, privileged state), in schema order."""
+        return in_branch(self.inputs, "state")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,11 +110,15 @@ class TrainConfig:
     val_trajectories: int = 0  # 0: all of the validation split for the per-epoch validation metric
     label_curve: str = "dataset"  # risk labels: the dataset's, or re-interpolated (paper Table III)
     time_limit_s: float = 0.0  # > 0: stop (checkpointed, resumable) once training has run this long
+    anticipation: int = 0
+    """Frames by which the training target leads t_stop: class 1 from t_stop - anticipation + 1 on and the
+    risk curve through 0.5 at t_stop - anticipation, so that an alarm at 0.5 comes in time (metrics
+    always use the true t_stop)."""
 
     def validate(self) -> None:
         for name, low, high in (("epochs", 1, 100000), ("batch_size", 2, 65536), ("steps_per_chunk", 1, 4096),
                                 ("warmup_steps", 0, 10**7), ("steps_per_epoch", 0, 10**8),
-                                ("val_trajectories", 0, 10**8), ("seed", 0, 2**31 - 1)):
+                                ("val_trajectories", 0, 10**8), ("seed", 0, 2**31 - 1), ("anticipation", 0, 60)):
             v = getattr(self, name)
             _check(f"train.{name}", isinstance(v, int) and low <= v <= high, v, f"an integer in [{low}, {high}]")
         for name, low, high in (("learning_rate", 1e-7, 1.0), ("weight_decay", 0.0, 1.0), ("grad_clip", 0.0, 1e6),
@@ -130,6 +153,8 @@ class RunConfig:
             unknown = set(given) - known
             if unknown:
                 raise ConfigError(f"{name}: unknown fields {sorted(unknown)}; known: {sorted(known)}")
+            if name == "model" and isinstance(given.get("inputs"), list):
+                given["inputs"] = tuple(given["inputs"])  # as read back from JSON
             sections[name] = kind(**given)
         unknown = set(data) - {"model", "train"}
         if unknown:

@@ -27,9 +27,12 @@ import numpy as np
 
 from prefail_jax.labeling.dataset import Dataset, DatasetError
 from prefail_jax.model.config import ModelConfig
-from prefail_jax.model.network import NUMERIC_INPUTS
+from prefail_jax.model.inputs import NUMERIC, SCHEMA, per_frame
 
-FRAME_SOURCES = {"ee_pos": "ee_pos", "joint_pos": "joint_pos", "joint_vel": "joint_vel"}
+
+def input_array(data: Dataset, features: dict[str, np.ndarray], name: str) -> np.ndarray:
+    """The (F, ...) per-frame array of input ``name``, from where the schema says it lives."""
+    return features[name] if SCHEMA[name].source == "features" else data.frames[name]
 
 
 @dataclasses.dataclass
@@ -43,21 +46,26 @@ class WindowSource:
     frames: np.ndarray  # (S,) int64 global frame index of each sample
     high: np.ndarray  # (S,) bool: risk >= 0.5
     risk: np.ndarray  # (F,) the risk label of every frame (the dataset's, or re-interpolated)
+    label: np.ndarray  # (F,) int8 class of every frame: 1 strictly after the target's t_stop
 
     @classmethod
     def build(cls, data: Dataset, features: dict[str, np.ndarray], cfg: ModelConfig, split: str,
-              curve: str = "dataset") -> "WindowSource":
+              curve: str = "dataset", anticipation: int = 0) -> "WindowSource":
         """Windows of ``split``; ``curve`` re-interpolates the risk labels from t_stop and t_fail with
         another curve (``hermite``, ``bezier``, ``linear``, ``step``: paper Table III) instead of the
-        dataset's own."""
+        dataset's own; ``anticipation`` > 0 moves the target's t_stop that many frames earlier."""
         check_inputs(data, features, cfg)
         traj = data.split(split)
         m = cfg.window
         starts, ends = data.offsets[traj] + m - 1, data.offsets[traj + 1]
         frames = np.concatenate([np.arange(a, b) for a, b in zip(starts, ends)] or [np.zeros(0, np.int64)])
         frames = frames.astype(np.int64)
-        risk = np.asarray(data.frames["risk"]) if curve == "dataset" else relabel(data, curve)
-        return cls(data, features, cfg, traj, frames, risk[frames] >= 0.5, risk)
+        if curve == "dataset" and not anticipation:
+            risk, label = np.asarray(data.frames["risk"]), np.asarray(data.frames["label"])
+        else:
+            risk, label = relabel(data, data.manifest.get("label", {}).get("curve", "hermite") if curve == "dataset" else curve,
+                                  anticipation)
+        return cls(data, features, cfg, traj, frames, risk[frames] >= 0.5, risk, label)
 
     def __len__(self) -> int:
         return int(self.frames.size)
@@ -69,43 +77,44 @@ class WindowSource:
         flat = np.sort(np.unique(idx))  # memmap reads in order, once per frame
         pos = np.searchsorted(flat, idx)
         out = {}
-        if self.cfg.use_images:
-            out["images"] = np.asarray(self.features["images"][flat])[pos]
-        if self.cfg.use_motion:
-            out["motion"] = np.asarray(self.features["motion"][flat], np.float32)[pos]
-        for name in self.cfg.state_inputs:
-            out[name] = np.asarray(self.data.frames[FRAME_SOURCES[name]][flat], np.float32)[pos]
+        for name in per_frame(self.cfg.inputs):
+            arr = input_array(self.data, self.features, name)
+            out[name] = np.asarray(arr[flat], SCHEMA[name].dtype)[pos]
         if self.cfg.use_past_risk:
             out["past_risk"] = self.risk[flat].astype(np.float32)[pos[:, :-1]]
         return out
 
     def targets(self, last: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return (self.risk[last].astype(np.float32),
-                np.asarray(self.data.frames["label"][last], np.float32))
+        """(risk, class) of the frames ``last`` (the target's: re-drawn or moved earlier if configured)."""
+        return self.risk[last].astype(np.float32), self.label[last].astype(np.float32)
 
 
-def relabel(data: Dataset, curve: str) -> np.ndarray:
-    """(F,) risk of every frame re-interpolated with ``curve`` from the trajectories' t_stop, t_fail."""
-    from prefail_jax.labeling.curves import risk_curves
+def relabel(data: Dataset, curve: str, anticipation: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(F,) risk and (F,) int8 class of every frame, re-drawn with ``curve`` from the trajectories'
+    t_stop and t_fail, with t_stop ``anticipation`` frames earlier (never before frame 0)."""
+    from prefail_jax.labeling.curves import class_labels, risk_curves
 
     lengths = data.trajectories["length"]
-    curves = np.asarray(risk_curves(data.trajectories["t_stop"], data.trajectories["t_fail"],
-                                    int(lengths.max()), curve))
-    return np.concatenate([curves[i, :n] for i, n in enumerate(lengths)]).astype(np.float32)
+    t_stop = np.asarray(data.trajectories["t_stop"]).astype(np.int64)
+    t_stop = np.where(t_stop >= 0, np.maximum(t_stop - anticipation, 0), t_stop)
+    t_fail, t_max = data.trajectories["t_fail"], int(lengths.max())
+    curves = np.asarray(risk_curves(t_stop, t_fail, t_max, curve))
+    classes = np.asarray(class_labels(t_stop, t_fail, t_max))
+    join = lambda a: np.concatenate([a[i, :n] for i, n in enumerate(lengths)])
+    return join(curves).astype(np.float32), join(classes).astype(np.int8)
 
 
 def check_inputs(data: Dataset, features: dict[str, np.ndarray], cfg: ModelConfig) -> None:
     """Raises ``DatasetError`` when the dataset lacks something the network reads."""
-    need = (["images"] if cfg.use_images else []) + (["motion"] if cfg.use_motion else [])
-    missing = [n for n in need if n not in features]
+    names = per_frame(cfg.inputs)
+    missing = [n for n in names if SCHEMA[n].source == "features" and n not in features]
     if missing:
         raise DatasetError(f"{data.path}: features lack {missing}; run prefail_jax.features.extract_features "
-                           f"(images=True) on it, or switch those inputs off")
-    for name in cfg.state_inputs:
-        if FRAME_SOURCES[name] not in data.frames:
-            raise DatasetError(f"{data.path}: frames lack {FRAME_SOURCES[name]!r}")
-    numeric = {n: features["motion"] if n == "motion" else data.frames[FRAME_SOURCES[n]]
-               for n in NUMERIC_INPUTS if cfg.uses(n)}
+                           f"(images=True for images) on it, or leave those inputs out of model.inputs")
+    for name in names:
+        if SCHEMA[name].source == "frames" and name not in data.frames:
+            raise DatasetError(f"{data.path}: frames lack {name!r}")
+    numeric = {n: input_array(data, features, n) for n in NUMERIC if cfg.uses(n)}
     numeric["risk"] = data.frames["risk"]
     for name, arr in numeric.items():
         for lo in range(0, arr.shape[0], 1 << 18):
@@ -123,10 +132,10 @@ def input_statistics(source: WindowSource, max_frames: int = 200_000, seed: int 
     if frames.size > max_frames:
         frames = np.sort(rng.choice(frames, max_frames, replace=False))
     stats = {}
-    for name in NUMERIC_INPUTS:
+    for name in NUMERIC:
         if not source.cfg.uses(name):
             continue
-        arr = source.features["motion"] if name == "motion" else source.data.frames[FRAME_SOURCES[name]]
+        arr = input_array(source.data, source.features, name)
         values = np.asarray(arr[frames], np.float64)
         if not np.all(np.isfinite(values)):
             raise DatasetError(f"{source.data.path}: {name} has non-finite values")

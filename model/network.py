@@ -1,16 +1,14 @@
 """The two-branch risk network (paper section IV-B, Fig. 2, Eq. 5-7) in Flax.
 
-Inputs are one window of m frames, as a dict of arrays with a leading batch axis B::
+Inputs are one window of m frames, as a dict of arrays with a leading batch axis B: every input of
+``ModelConfig.inputs``, each (B, m, *shape) with the per-frame shape of its row in
+``prefail_jax.model.inputs.SCHEMA`` (the paper's: ``images`` (B, m, 2, H, W, 3) uint8, ``motion``
+(B, m, 6), ``ee_pos`` (B, m, 3), ``joint_pos`` and ``joint_vel`` (B, m, 6)), and ``past_risk``
+(B, m - 1), the risks of the previous m - 1 frames.
 
-    images     (B, m, 2, H, W, 3) uint8   top and side camera
-    motion     (B, m, 6) float32          relative motion [top: angle, tu, tv, side: angle, tu, tv]
-    ee_pos     (B, m, 3) float32          end-effector (flange) position
-    joint_pos  (B, m, 6) float32
-    joint_vel  (B, m, 6) float32
-    past_risk  (B, m - 1) float32         risks of the previous m - 1 frames
-
-E1 (CNN) sees the window's frames and both cameras stacked as channels; E2 and E3 are MLPs; E4 is a
-stack of pre-norm residual blocks over [P1, P2, P3] ending in one logit (risk = sigmoid(logit)).
+E1 (CNN) sees the window's frames and both cameras stacked as channels; E2 is an MLP over the
+``observation`` inputs, E3 one over the ``state`` inputs and past risks; E4 is a stack of pre-norm
+residual blocks over [P1, P2, P3] ending in one logit (risk = sigmoid(logit)).
 Normalization is LayerNorm / GroupNorm, never BatchNorm: the network is a pure function of
 (variables, window), with no batch statistics to carry. Numeric inputs are standardized with the
 training set's mean and standard deviation, kept in the ``norm`` variable collection (not trained).
@@ -25,8 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from prefail_jax.model.config import ModelConfig
-
-NUMERIC_INPUTS = {"motion": 6, "ee_pos": 3, "joint_pos": 6, "joint_vel": 6}
+from prefail_jax.model.inputs import NUMERIC, SCHEMA
 
 
 class SmallCNN(nn.Module):
@@ -137,12 +134,12 @@ class RiskNet(nn.Module):
 
     def setup(self):
         cfg = self.cfg
-        self.norm = {name: (self.variable("norm", f"{name}_mean", jnp.zeros, (size,)),
-                            self.variable("norm", f"{name}_std", jnp.ones, (size,)))
-                     for name, size in NUMERIC_INPUTS.items() if cfg.uses(name)}
+        self.norm = {name: (self.variable("norm", f"{name}_mean", jnp.zeros, (SCHEMA[name].size,)),
+                            self.variable("norm", f"{name}_std", jnp.ones, (SCHEMA[name].size,)))
+                     for name in NUMERIC if cfg.uses(name)}
         if cfg.use_images:
             self.E1 = image_encoder(cfg)
-        if cfg.use_motion:
+        if cfg.observation_inputs:
             self.E2 = MLP((cfg.motion_features, cfg.motion_features))
         if cfg.state_inputs or cfg.use_past_risk:
             self.E3 = MLP((cfg.state_features, cfg.state_features))
@@ -156,7 +153,7 @@ class RiskNet(nn.Module):
         return (x - mean.value) / std.value
 
     def encode(self, window: dict[str, jax.Array]) -> jax.Array:
-        """[P1, P2] (B, D) from the images and the relative motion; (B, 0) when both are off."""
+        """[P1, P2] (B, D) from the images and the observation inputs; (B, 0) when there are none."""
         cfg = self.cfg
         parts = []
         if cfg.use_images:
@@ -164,9 +161,9 @@ class RiskNet(nn.Module):
             b, m, c, h, w, ch = img.shape
             img = jnp.moveaxis(img, (1, 2), (3, 4)).reshape(b, h, w, m * c * ch)
             parts.append(self.E1(img))
-        if cfg.use_motion:
-            motion = self._standardize("motion", window["motion"])
-            parts.append(self.E2(motion.reshape(motion.shape[0], -1)))
+        if cfg.observation_inputs:
+            obs = [self._standardize(n, window[n]).reshape(window[n].shape[0], -1) for n in cfg.observation_inputs]
+            parts.append(self.E2(jnp.concatenate(obs, -1)))
         if not parts:
             batch = jax.tree.leaves(window)[0].shape[0]
             return jnp.zeros((batch, 0), jnp.float32)
@@ -193,12 +190,8 @@ class RiskNet(nn.Module):
 def input_shapes(cfg: ModelConfig, image_size: int) -> dict[str, tuple[tuple[int, ...], jnp.dtype]]:
     """Per-sample shape and dtype of every input the network reads (switched-off inputs left out)."""
     m = cfg.window
-    shapes = {}
-    if cfg.use_images:
-        shapes["images"] = ((m, 2, image_size, image_size, 3), jnp.uint8)
-    for name, size in NUMERIC_INPUTS.items():
-        if cfg.uses(name):
-            shapes[name] = ((m, size), jnp.float32)
+    shapes = {name: ((m,) + SCHEMA[name].frame_shape(image_size), jnp.dtype(SCHEMA[name].dtype))
+              for name in SCHEMA if cfg.uses(name) and name != "past_risk"}
     if cfg.use_past_risk:
         shapes["past_risk"] = ((m - 1,), jnp.float32)
     return shapes

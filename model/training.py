@@ -38,7 +38,7 @@ from tqdm import tqdm
 
 from prefail_jax.distributed import data_mesh, replicate, shard
 from prefail_jax.features import load_features
-from prefail_jax.labeling.dataset import load_dataset
+from prefail_jax.labeling.dataset import Dataset, load_dataset
 from prefail_jax.model.config import ConfigError, RunConfig
 from prefail_jax.model.data import BalancedSampler, WindowSource, input_statistics
 from prefail_jax.model.network import RiskNet, init_variables
@@ -147,7 +147,8 @@ def _validation_score(summary: dict) -> float:
 
 def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: bool = True,
         stop_after_steps: int | None = None, devices=None) -> dict:
-    """Trains (or resumes) a run; returns the final record (steps, epochs, best validation metrics).
+    """Trains (or resumes) a run on ``dataset_dir`` (a dataset directory, or the ``Dataset`` loaded from
+    it); returns the final record (steps, epochs, best validation metrics).
     ``stop_after_steps`` ends the run early at that step, as an interruption would (tests).
 
     Data-parallel over ``devices`` (default: all): every batch is split along its batch axis over a
@@ -160,11 +161,12 @@ def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: boo
     mesh = data_mesh(devices)
     if cfg.train.batch_size % mesh.size:
         raise ConfigError(f"train.batch_size={cfg.train.batch_size} must divide over the {mesh.size} devices")
-    data = load_dataset(dataset_dir, check_finite=False)
+    data = dataset_dir if isinstance(dataset_dir, Dataset) else load_dataset(dataset_dir, check_finite=False)
     features = load_features(data)
     feat_manifest = json.loads((data.path / "features" / "manifest.json").read_text())
     image_size = int(feat_manifest["image_size"])
-    train_src = WindowSource.build(data, features, cfg.model, "train", curve=cfg.train.label_curve)
+    train_src = WindowSource.build(data, features, cfg.model, "train", curve=cfg.train.label_curve,
+                                   anticipation=cfg.train.anticipation)
     t = cfg.train
     sampler = BalancedSampler(train_src, t.batch_size, t.high_risk_fraction, t.past_risk_noise, t.seed,
                               t.past_risk_dropout)

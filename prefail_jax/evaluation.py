@@ -11,18 +11,17 @@ import numpy as np
 from tqdm import tqdm
 
 from prefail_jax.labeling.dataset import gather_frames
-from prefail_jax.metrics import CASES, evaluate_risks, threshold_sweep
+from prefail_jax.metrics import CASES, evaluate_risks, preventable, threshold_sweep
 from prefail_jax.model.config import ModelConfig
+from prefail_jax.model.data import input_array
+from prefail_jax.model.inputs import per_frame
 from prefail_jax.predictor import causal_risks
-
-STREAM_INPUTS = ("images", "motion", "ee_pos", "joint_pos", "joint_vel")
 
 
 def trajectory_frames(data, features, cfg: ModelConfig, traj: np.ndarray, t_max: int) -> dict[str, np.ndarray]:
     """Per-frame inputs (B, t_max, ...) of trajectories ``traj``, the last frame repeated as padding."""
     frames = data.padded_frames(traj, t_max)
-    source = lambda name: features[name] if name in ("images", "motion") else data.frames[name]
-    return {name: gather_frames(source(name), frames) for name in STREAM_INPUTS if cfg.uses(name)}
+    return {name: gather_frames(input_array(data, features, name), frames) for name in per_frame(cfg.inputs)}
 
 
 def predict_dataset(variables: dict, cfg: ModelConfig, data, features, traj: np.ndarray, chunk: int = 64,
@@ -60,12 +59,16 @@ def evaluate_split(variables: dict, cfg: ModelConfig, data, features, split: str
     failed = data.trajectories["failed"][traj].astype(bool)
     t_stop = data.trajectories["t_stop"][traj]
     summary, t_pred, cases = evaluate_risks(risks, lengths, failed, t_stop)
+    keep = preventable(failed, t_stop)
+    summary["unpreventable"] = int((~keep).sum())
     families = data.manifest.get("families", [])
     fam = data.trajectories["family"][traj]
     box = fam == families.index("box") if "box" in families else np.zeros_like(failed)
     groups = {"boxes": box, "diverse shapes": ~box}
     per_group = {name: evaluate_risks(risks[m], lengths[m], failed[m], t_stop[m])[0]
                  for name, m in groups.items() if m.any()}
+    if not keep.all():
+        per_group["preventable only"] = evaluate_risks(risks[keep], lengths[keep], failed[keep], t_stop[keep])[0]
     result = {"split": split, "evaluated": int(traj.size), "excluded": excluded, "overall": summary,
               "per_family": per_group, "trajectories": traj, "risks": risks, "lengths": lengths,
               "t_pred": t_pred, "cases": cases, "failed": failed, "t_stop": t_stop,

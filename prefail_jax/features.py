@@ -6,6 +6,11 @@
                                size, arrays (shape and dtype of each)
     features/motion.npy        (F, 6) float32 relative motion per frame [top: angle, tu, tv,
                                side: angle, tu, tv] (rad, pixels at the dataset's image size)
+    features/rel_pose.npy      (F, 10) float32 relative pose of object and carrier from the contours, per
+                               camera (``prefail_jax.relative_motion.relative_pose``)
+    features/plan.npy          (F, 36) float32 the reference joint velocities at t + h, h in
+                               ``prefail_jax.model.inputs.PLAN_HORIZONS_S`` (the robot program's plan)
+    features/object_state.npy  (F, 14) float32 PRIVILEGED object state in the carrier frame (ceilings)
     features/images.npy        (F, 2, H, W, 3) uint8 RGB of the top and side camera (``images=True``)
     features/masks.npy         (F, 2, H, W) int8 0 background, 1 carrier, 2 object (``masks=True``)
 
@@ -29,10 +34,13 @@ from prefail_jax.atomic import atomic_directory
 from prefail_jax.camera import body_vertices, project, scenario_cameras, world_vertices
 from prefail_jax.contour import DEFAULT_POINTS, projected_contours
 from prefail_jax.distributed import per_device, round_up, shard
-from prefail_jax.relative_motion import relative_motion
+from prefail_jax.model.inputs import PLAN_HORIZONS_S, SCHEMA
+from prefail_jax.relative_motion import relative_motion, relative_pose
 from prefail_jax.render import render_rollout, render_scene
 from prefail_jax.sim.config import SimConfig
+from prefail_jax.sim.motion import nominal_reference
 from prefail_jax.sim.types import Scenario
+from prefail_jax.sim.world import rotate
 
 FEATURES_SCHEMA = 1
 
@@ -58,8 +66,28 @@ def scenario_contours(cfg: SimConfig, scn: Scenario, object_pos, object_quat, ca
 def _chunk_motion(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size, mode, iterations, trim):
     def local(scn, pos_o, quat_o, pos_c, quat_c):
         obj, car = scenario_contours(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size)
-        return relative_motion(obj, car, mode=mode, iterations=iterations, trim=trim)
+        pose = jnp.moveaxis(relative_pose(obj, car), 1, 2)  # (B, 2, T, 5) -> (B, T, 2, 5)
+        return (relative_motion(obj, car, mode=mode, iterations=iterations, trim=trim),
+                pose.reshape(pose.shape[:2] + (10,)))
     return per_device(local)(scn, pos_o, quat_o, pos_c, quat_c)
+
+
+@functools.partial(jax.jit, static_argnums=(7,))
+def state_features(scn, time, pos_o, quat_o, pos_c, quat_c, first, fps):
+    """``plan`` (B, T, 36) and ``object_state`` (B, T, 14) of a chunk of padded trajectories (B, T);
+    ``first`` (B, T) marks frame 0 (no velocity before it)."""
+    horizons = jnp.asarray(PLAN_HORIZONS_S, jnp.float32)
+    _, qd = jax.vmap(nominal_reference)(scn, time[..., None] + horizons)  # (B, T, H, 6)
+    plan = qd.reshape(qd.shape[:2] + (-1,))
+    inv = quat_c * jnp.array([1.0, -1.0, -1.0, -1.0], quat_c.dtype)
+    local = rotate(inv, pos_o - pos_c)  # (B, T, 3) object in the carrier frame
+    vel = jnp.concatenate([jnp.zeros_like(local[:, :1]), jnp.diff(local, axis=1)], 1) * fps
+    vel = jnp.where(first[..., None], 0.0, vel)
+    half = scn.panel_half_size[:, None, :]
+    margin = (half - jnp.abs(local[..., :2])) / half
+    gravity = rotate(inv, jnp.broadcast_to(jnp.array([0.0, 0.0, -1.0]), local.shape))
+    up = rotate(inv, rotate(quat_o, jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), local.shape)))
+    return plan, jnp.concatenate([local, vel, margin, gravity, up], -1)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 6))
@@ -101,7 +129,9 @@ def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POI
     n, t_max = len(data), int(data.trajectories["length"].max())
     chunk = round_up(chunk)  # whole trajectories per device; chunks are split over all devices
     with atomic_directory(out, overwrite=overwrite) as tmp:
-        arrays = {"motion": np.lib.format.open_memmap(tmp / "motion.npy", "w+", np.float32, (data.num_frames, 6))}
+        arrays = {name: np.lib.format.open_memmap(tmp / f"{name}.npy", "w+", np.float32,
+                                                  (data.num_frames,) + SCHEMA[name].shape)
+                  for name in ("motion", "rel_pose", "plan", "object_state")}
         if images:
             arrays["images"] = np.lib.format.open_memmap(tmp / "images.npy", "w+", np.uint8,
                                                          (data.num_frames, 2, image_size, image_size, 3))
@@ -116,12 +146,18 @@ def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POI
             scn = shard(jax.tree.map(lambda x: np.asarray(x)[idx], data.scenario))
             poses = shard(tuple(gather_frames(data.frames[name], frames)
                                 for name in ("object_pos", "object_quat", "carrier_pos", "carrier_quat")))
-            chunk_out = {"motion": _chunk_motion(cfg, scn, *poses, n_points, image_size, mode, iterations, trim)}
+            chunk_out = dict(zip(("motion", "rel_pose"), _chunk_motion(cfg, scn, *poses, n_points, image_size, mode,
+                                                                       iterations, trim)))
+            time = gather_frames(data.frames["time"], frames)
+            first = np.arange(t_max)[None] == 0
+            chunk_out["plan"], chunk_out["object_state"] = state_features(
+                scn, shard(time), *poses, shard(np.broadcast_to(first, time.shape)), float(cfg.physics.frame_rate_hz))
             if images or masks:
                 chunk_out["images"], chunk_out["masks"] = _chunk_images(cfg, scn, *poses, image_size)
             chunk_out = {k: np.asarray(v) for k, v in chunk_out.items() if k in arrays}
-            if not np.all(np.isfinite(chunk_out["motion"])):
-                raise FloatingPointError("relative motion has non-finite values; check the dataset's poses")
+            for name in ("motion", "rel_pose", "object_state"):
+                if not np.all(np.isfinite(chunk_out[name])):
+                    raise FloatingPointError(f"{name} has non-finite values; check the dataset's poses")
             for j, i in enumerate(range(lo, min(lo + chunk, n))):
                 for name, values in chunk_out.items():
                     arrays[name][data.offsets[i]:data.offsets[i + 1]] = values[j, :lengths[j]]

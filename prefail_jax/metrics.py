@@ -9,6 +9,11 @@ With the alarm time t_pred = the first frame whose predicted risk >= threshold (
 precision = TP / (TP + FP-1 + FP-2), recall = TP / (TP + FN), accuracy = (TP + TN) / N and
 eta = mean over TP of t_pred / t_stop (frames from t0; an alarm at t_stop = 0 counts as 1). A ratio
 with a zero denominator is NaN (written as null in JSON), never a made-up number.
+
+Unpreventable failures (the labeller's t_stop = -1: no e-stop at any frame keeps the object) can never
+be a TP, since no alarm can be in time: with an alarm they count as FP-2, without one as FN. Reports
+give the figures with them and, for comparison with the paper (whose t_stop always exists), without
+them (``preventable_only``).
 """
 
 from __future__ import annotations
@@ -36,11 +41,15 @@ def alarm_frames(risk: np.ndarray, lengths: np.ndarray | None = None, threshold:
 def classify(t_pred: np.ndarray, failed: np.ndarray, t_stop: np.ndarray) -> np.ndarray:
     """(B,) case index into ``CASES`` of every trajectory."""
     t_pred, failed, t_stop = np.asarray(t_pred), np.asarray(failed, bool), np.asarray(t_stop)
-    if np.any(failed & (t_stop < 0)):
-        raise ValueError("a failed trajectory has no t_stop (t_stop < 0)")
     alarm = t_pred >= 0
+    # t_stop < 0 (unpreventable): t_pred <= t_stop never holds, so an alarm is FP-2 and none is FN.
     return np.select([failed & alarm & (t_pred <= t_stop), failed & alarm, failed, alarm],
                      [TP, FP2, FN, FP1], TN)
+
+
+def preventable(failed: np.ndarray, t_stop: np.ndarray) -> np.ndarray:
+    """(B,) bool: successes and failures that some e-stop prevents (t_stop >= 0)."""
+    return ~np.asarray(failed, bool) | (np.asarray(t_stop) >= 0)
 
 
 def _ratio(num: float, den: float) -> float:

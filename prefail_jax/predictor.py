@@ -38,9 +38,9 @@ from flax import struct
 from prefail_jax.icp import icp
 from prefail_jax.model.config import ModelConfig, RunConfig
 from prefail_jax.model.network import RiskNet, input_shapes
-from prefail_jax.relative_motion import compose_step
+from prefail_jax.relative_motion import compose_step, relative_pose
 
-FRAME_NUMERIC = {"ee_pos": 3, "joint_pos": 6, "joint_vel": 6}
+CONTOUR_INPUTS = ("motion", "rel_pose")  # what ``step`` computes from the raw contours
 
 
 class InputError(ValueError):
@@ -112,7 +112,7 @@ def init_stream(cfg: ModelConfig, image_size: int, n_points: int = 64) -> Stream
 
 def _check_frame(frame: dict, state: StreamState, needs_contours: bool) -> None:
     for name, x in state.buffers.items():
-        if name == "motion" and needs_contours:
+        if name in CONTOUR_INPUTS and needs_contours:
             continue
         if name not in frame:
             raise InputError(f"frame: missing {name!r}; has {sorted(frame)}")
@@ -147,8 +147,8 @@ def step_features(variables: dict, state: StreamState, frame: dict, cfg: ModelCo
 
 def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, iterations: int = 20,
          trim: float = 1.0):
-    """One frame from raw inputs (images, contours, robot state): runs the ICP accumulation, then
-    ``step_features``. ``iterations`` and ``trim`` must be those the training features used
+    """One frame from raw inputs (images, contours, robot state, and the plan if the model reads it):
+    runs the ICP accumulation (and the contours' relative pose), then ``step_features``. ``iterations`` and ``trim`` must be those the training features used
     (``Checkpoint.icp``)."""
     _check_frame(frame, state, needs_contours=True)
     contours = jnp.stack([jnp.asarray(frame["object_contour"], jnp.float32),
@@ -162,6 +162,8 @@ def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, ite
     rel = jnp.concatenate([(angle[0] - angle[1])[:, None], translation[0] - translation[1]], -1)  # (2, 3)
     features = {k: v for k, v in frame.items() if k not in ("object_contour", "carrier_contour")}
     features["motion"] = rel.reshape(6)
+    if "rel_pose" in state.buffers:
+        features["rel_pose"] = relative_pose(contours[0], contours[1]).reshape(10)
     state = state.replace(prev_contours=contours, angle=angle, translation=translation)
     return step_features(variables, state, {k: features[k] for k in state.buffers}, cfg)
 
@@ -194,7 +196,7 @@ def causal_risks(variables: dict, frames: dict, cfg: ModelConfig, encode_batch: 
     # Window of frame i: frames i - m + 1 .. i, clipped at 0 (warm-up frames are never scored).
     idx = np.clip(np.arange(t)[:, None] - (m - 1) + np.arange(m)[None], 0, None)  # (T, m)
     enc = jax.jit(lambda v, w: net.apply(v, w, method=RiskNet.encode))
-    obs = [k for k in names if k in ("images", "motion")]
+    obs = [k for k in names if k == "images" or k in cfg.observation_inputs]
     rows = np.stack(np.meshgrid(np.arange(b), np.arange(t), indexing="ij"), -1).reshape(-1, 2)
     encoded = []
     for lo in range(0, rows.shape[0], encode_batch):

@@ -88,3 +88,35 @@ def relative_motion(object_contours: jax.Array, carrier_contours: jax.Array, mod
     rel = jnp.concatenate([(oa - ca)[..., None], ot - ct], axis=-1)  # (B * 2, T, 3)
     rel = rel.reshape(batch + (2, t, 3))
     return jnp.moveaxis(rel, -3, -2).reshape(batch + (t, 6))
+
+
+def _principal_axes(contour: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Centroid (..., 2), principal-axis angle (...), anisotropy in [0, 1] (...) and the centred
+    points (..., N, 2) of contours (..., N, 2) (arc-length samples: their mean is the outline's centroid)."""
+    centre = jnp.mean(contour, axis=-2)
+    d = contour - centre[..., None, :]
+    cxx, cyy = jnp.mean(d[..., 0] ** 2, -1), jnp.mean(d[..., 1] ** 2, -1)
+    cxy = jnp.mean(d[..., 0] * d[..., 1], -1)
+    angle = 0.5 * jnp.arctan2(2 * cxy, cxx - cyy)
+    spread = jnp.sqrt((cxx - cyy) ** 2 + 4 * cxy**2)
+    return centre, angle, spread / jnp.maximum(cxx + cyy, 1e-9), d
+
+
+@jax.jit
+def relative_pose(object_contour: jax.Array, carrier_contour: jax.Array) -> jax.Array:
+    """(..., 5) pose of the object on the carrier in one image, from contours (..., N, 2) (pixels).
+
+    [u, v, margin, a cos 2d, a sin 2d]: the object's centroid offset from the carrier's in the
+    carrier's principal axes, each divided by the carrier's half extent along that axis (+-1 at its
+    outline); the margin 1 - max(|u|, |v|) to the nearest edge (negative off the panel); d the angle
+    of the object's principal axis against the carrier's, weighted by the object's anisotropy a (0 for
+    a round outline, whose axis is undefined). Invariant to a rigid motion of the whole image."""
+    co, ao, eo, _ = _principal_axes(object_contour)
+    cc, ac, _, d = _principal_axes(carrier_contour)
+    axes = jnp.stack([jnp.stack([jnp.cos(ac), jnp.sin(ac)], -1), jnp.stack([-jnp.sin(ac), jnp.cos(ac)], -1)], -2)
+    half = jnp.max(jnp.abs(jnp.einsum("...ij,...nj->...ni", axes, d)), axis=-2)  # (..., 2)
+    uv = jnp.einsum("...ij,...j->...i", axes, co - cc) / jnp.maximum(half, 1e-6)
+    margin = 1.0 - jnp.max(jnp.abs(uv), -1)
+    delta = 2.0 * (ao - ac)
+    return jnp.concatenate([uv, margin[..., None], (eo * jnp.cos(delta))[..., None],
+                            (eo * jnp.sin(delta))[..., None]], -1)

@@ -94,7 +94,9 @@ def write_report(out_dir: Path, result: dict, data, info: dict) -> dict[str, Pat
     lines = [f"# PREFAIL evaluation: {result['split']} split", "",
              f"{result['evaluated']} trajectories evaluated causally (the predictor's own past risks), "
              f"alarm at the first frame with risk >= 0.5. Excluded: "
-             f"{', '.join(f'{v} {k}' for k, v in result['excluded'].items()) or 'none'}.", "",
+             f"{', '.join(f'{v} {k}' for k, v in result['excluded'].items()) or 'none'}. "
+             f"Unpreventable failures (no safe e-stop frame; never a TP): {o.get('unpreventable', 0)}"
+             + (" (the row 'preventable only' leaves them out)." if o.get("unpreventable") else "."), "",
              result_table(result), "",
              "## Beside the paper (simulated data; theirs, not ours)", "",
              "| | precision | accuracy | recall | eta |", "|---|---:|---:|---:|---:|",

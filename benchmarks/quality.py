@@ -1,0 +1,219 @@
+"""The quality yardstick: what the dataset's physics allow, and how far each set of inputs gets.
+
+One table per section, printed as Markdown and written to ``OUT/quality.md`` and ``OUT/quality.json``:
+
+1. **Dataset physics** (from the saved poses and labels): failure rate, unpreventable failures
+   (t_stop = -1), slip of the object on the carrier (largest in-plane displacement in the carrier
+   frame from frame 0; successes over the whole run, failures up to t_stop), the lead time
+   t_fail - t_stop, and t_stop itself.
+2. **Monotonicity** (``--sweep-sample N`` > 0): N failures re-simulated on C MuJoCo and searched with
+   the exhaustive sweep: the share whose outcome is not monotone in the stop frame and the share where
+   the dataset's t_stop (bisection by default) differs from the sweep's latest safe frame.
+3. **Ceilings**: each input set trained with the project's own ``fit`` and evaluated causally on the
+   test split with the paper's rule (alarm at the first risk >= 0.5), and with the threshold chosen on
+   the validation split; the constant predictor (never an alarm) is the floor. ``object_state`` is
+   privileged simulator state (not observable on a robot): its rows bound what perception could give.
+
+    python benchmarks/quality.py --dataset data/medium --out runs/quality --epochs 4
+    python benchmarks/quality.py --dataset data/paper --out runs/quality_paper --sweep-sample 256 \\
+        --set train.batch_size=256 train.steps_per_epoch=400 --anticipation 0 3
+
+Each ceiling is its own run directory under ``OUT`` (an interrupted yardstick resumes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from prefail_jax.evaluation import evaluate_split, format_metric
+from prefail_jax.features import load_features
+from prefail_jax.labeling.dataset import load_dataset
+from prefail_jax.metrics import evaluate_risks
+from prefail_jax.model.config import RunConfig
+from prefail_jax.model.training import fit
+from prefail_jax.predictor import load_checkpoint, to_json
+from prefail_jax.sim.world import rotate
+
+ROBOT = ["ee_pos", "joint_pos", "joint_vel", "past_risk"]
+CEILINGS = {
+    "robot state only": ROBOT,
+    "ICP motion + robot (paper, no images)": ["motion"] + ROBOT,
+    "ICP motion + relative pose + robot": ["motion", "rel_pose"] + ROBOT,
+    "ICP motion + relative pose + robot + plan": ["motion", "rel_pose", "plan"] + ROBOT,
+    "privileged object state + robot": ["object_state"] + ROBOT,
+    "privileged object state + robot + plan": ["object_state", "plan"] + ROBOT,
+    "paper inputs (images)": ["images", "motion"] + ROBOT,
+    "observable inputs (images + motion + relative pose + robot + plan)": ["images", "motion", "rel_pose", "plan"] + ROBOT,
+}
+THRESHOLDS = np.round(np.arange(0.05, 0.96, 0.05), 2)
+
+
+def _percentiles(x: np.ndarray) -> str:
+    if x.size == 0:
+        return "n/a"
+    p10, p50, p90 = np.percentile(x, [10, 50, 90])
+    return f"{p50:.3g} ({p10:.3g} - {p90:.3g})"
+
+
+def slip(data) -> np.ndarray:
+    """(N,) largest in-plane displacement (m) of the object in the carrier frame from frame 0:
+    successes over the whole run, failures up to t_stop (or t_fail without a safe frame)."""
+    inv = np.asarray(data.frames["carrier_quat"]) * np.array([1.0, -1.0, -1.0, -1.0])
+    local = np.asarray(rotate(inv, np.asarray(data.frames["object_pos"]) - np.asarray(data.frames["carrier_pos"])))
+    out = np.zeros(len(data))
+    t_stop = data.trajectories["t_stop"]
+    for i in range(len(data)):
+        lo, hi = int(data.offsets[i]), int(data.offsets[i + 1])
+        end = hi if not data.trajectories["failed"][i] or t_stop[i] < 0 else lo + int(t_stop[i]) + 1
+        xy = local[lo:end, :2] - local[lo, :2]
+        out[i] = np.sqrt((xy**2).sum(-1)).max(initial=0.0)
+    return out
+
+
+def physics_table(data) -> tuple[str, dict]:
+    failed = data.trajectories["failed"].astype(bool)
+    t_stop, t_fail = data.trajectories["t_stop"], data.trajectories["t_fail"]
+    ok = failed & (t_stop >= 0)
+    s = slip(data) * 1000.0
+    rows = {"trajectories": str(len(data)), "failure rate": f"{failed.mean():.3f}",
+            "unpreventable failures (t_stop = -1)": str(int((failed & (t_stop < 0)).sum())),
+            "slip of successes, mm: median (p10 - p90)": _percentiles(s[~failed]),
+            "slip of failures up to t_stop, mm": _percentiles(s[failed]),
+            "lead time t_fail - t_stop, frames": _percentiles((t_fail - t_stop)[ok].astype(float)),
+            "t_stop, frames": _percentiles(t_stop[ok].astype(float)),
+            "t_fail, frames": _percentiles(t_fail[failed].astype(float))}
+    lines = ["## Dataset physics", "", "| quantity | value |", "|---|---|"]
+    lines += [f"| {k} | {v} |" for k, v in rows.items()]
+    return "\n".join(lines), rows
+
+
+def monotonicity_table(data, sample: int, seed: int = 0) -> tuple[str, dict]:
+    """Sweep-searched t_stop of ``sample`` failures, re-simulated from their saved scenarios."""
+    import jax
+
+    from prefail_jax.labeling import LabelConfig, Labeler
+    from prefail_jax.sim.config import SimConfig
+    from prefail_jax.sim.simulator import Simulator
+
+    failed = np.flatnonzero(data.trajectories["failed"].astype(bool))
+    pick = np.sort(np.random.default_rng(seed).choice(failed, min(sample, failed.size), replace=False))
+    scn = jax.tree.map(lambda x: np.asarray(x)[pick], data.scenario)
+    sim = Simulator(SimConfig.from_dict(data.manifest["sim"]), backend="native")
+    rollout, labels = Labeler(sim, LabelConfig(strategy="sweep")).label_scenarios(scn)
+    same_fail = np.asarray(labels.t_fail) == data.trajectories["t_fail"][pick]
+    sweep_stop, stored = np.asarray(labels.t_stop), data.trajectories["t_stop"][pick]
+    rows = {"failures re-simulated": int(pick.size), "same t_fail on re-simulation": float(same_fail.mean()),
+            "not monotone in the stop frame": float((~np.asarray(labels.monotone))[same_fail].mean()),
+            "dataset t_stop != sweep t_stop": float((sweep_stop != stored)[same_fail].mean()),
+            "median (sweep - dataset) t_stop where they differ, frames":
+                float(np.median((sweep_stop - stored)[same_fail & (sweep_stop != stored)]))
+                if np.any(same_fail & (sweep_stop != stored)) else 0.0}
+    lines = ["## Monotonicity of the e-stop outcome (sweep)", "", "| quantity | value |", "|---|---|"]
+    lines += [f"| {k} | {v:.3f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in rows.items()]
+    return "\n".join(lines), rows
+
+
+def best_threshold(val: dict) -> float:
+    """The threshold with the best validation accuracy (ties: the higher precision, then 0.5's side)."""
+    scores = []
+    for th in THRESHOLDS:
+        s = evaluate_risks(val["risks"], val["lengths"], val["failed"], val["t_stop"], float(th))[0]
+        prec = s["precision"] if np.isfinite(s["precision"]) else 0.0
+        scores.append((s["accuracy"], prec, -abs(th - 0.5), float(th)))
+    return max(scores)[3]
+
+
+def train_ceiling(name: str, inputs: list[str], args, data, features) -> dict | None:
+    missing = [n for n in inputs if n != "past_risk" and n not in features and n not in data.frames]
+    if missing:
+        print(f"[quality] {name}: skipped, the dataset lacks {missing}", file=sys.stderr)
+        return None
+    rows = {}
+    for lead in args.anticipation:
+        overrides = [f"model.inputs={json.dumps(inputs)}", f"train.epochs={args.epochs}",
+                     f"train.anticipation={lead}"] + args.set
+        run_dir = args.out / "".join(c if c.isalnum() else "_" for c in f"{name}_a{lead}").lower()
+        t0 = time.time()
+        fit(data, run_dir, RunConfig().with_overrides(overrides), progress=not args.no_progress)
+        ckpt = load_checkpoint(run_dir, "best")
+        val = evaluate_split(ckpt.variables, ckpt.model, data, features, "val", sweep=False)
+        test = evaluate_split(ckpt.variables, ckpt.model, data, features, "test", sweep=False)
+        th = best_threshold(val)
+        tuned = evaluate_risks(test["risks"], test["lengths"], test["failed"], test["t_stop"], th)[0]
+        rows[f"{name}, anticipation {lead}"] = {"inputs": inputs, "anticipation": lead, "paper_rule": test["overall"],
+                                                "val_threshold": th, "tuned": tuned,
+                                                "train_s": round(time.time() - t0, 1)}
+        print(ceiling_table(rows).splitlines()[-1], file=sys.stderr, flush=True)
+    return rows
+
+
+def constant_row(data) -> dict:
+    traj = data.split("test")
+    failed = data.trajectories["failed"][traj].astype(bool)
+    lengths = data.trajectories["length"][traj]
+    zero = np.zeros((traj.size, int(lengths.max())))
+    s = evaluate_risks(zero, lengths, failed, data.trajectories["t_stop"][traj])[0]
+    return {"constant 0 (never an alarm)": {"inputs": [], "anticipation": 0, "paper_rule": s, "val_threshold": 0.5,
+                                            "tuned": s, "train_s": 0.0}}
+
+
+def ceiling_table(rows: dict) -> str:
+    f = format_metric
+    lines = ["## Ceilings (test split; paper rule: threshold 0.5; tuned: threshold chosen on validation)", "",
+             "| inputs | precision | accuracy | recall | eta | TP/TN/FN/FP-1/FP-2 | tuned th | tuned P / A / R / eta |",
+             "|---|---:|---:|---:|---:|---|---:|---|"]
+    for name, r in rows.items():
+        p, t = r["paper_rule"], r["tuned"]
+        counts = "/".join(str(p[c]) for c in ("TP", "TN", "FN", "FP-1", "FP-2"))
+        lines.append(f"| {name} | {f(p['precision'])} | {f(p['accuracy'])} | {f(p['recall'])} | {f(p['eta'])} | "
+                     f"{counts} | {r['val_threshold']:.2f} | {f(t['precision'])} / {f(t['accuracy'])} / "
+                     f"{f(t['recall'])} / {f(t['eta'])} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--dataset", required=True, type=Path)
+    p.add_argument("--out", default=Path("runs/quality"), type=Path, help="run directories of the ceilings")
+    p.add_argument("--tables", default=None, type=Path, help="where quality.md/.json go (default: --out)")
+    p.add_argument("--epochs", type=int, default=4)
+    p.add_argument("--ceilings", nargs="*", default=list(CEILINGS), help=f"subset of {list(CEILINGS)}")
+    p.add_argument("--anticipation", nargs="*", type=int, default=[0, 3], help="target lead(s), frames")
+    p.add_argument("--sweep-sample", type=int, default=0, help="failures to re-simulate with the sweep")
+    p.add_argument("--set", nargs="*", default=[], help="train/model overrides shared by every ceiling")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    unknown = [c for c in args.ceilings if c not in CEILINGS]
+    if unknown:
+        p.error(f"unknown ceilings {unknown}; choose from {list(CEILINGS)}")
+    data = load_dataset(args.dataset, check_finite=False)
+    features = load_features(data)
+    args.out.mkdir(parents=True, exist_ok=True)
+    tables = args.tables or args.out
+    tables.mkdir(parents=True, exist_ok=True)
+    sections, record = [], {"dataset": str(args.dataset)}
+    text, record["physics"] = physics_table(data)
+    sections.append(text)
+    print(text, flush=True)
+    if args.sweep_sample:
+        text, record["monotonicity"] = monotonicity_table(data, args.sweep_sample)
+        sections.append(text)
+        print(text, flush=True)
+    rows = constant_row(data)
+    for name in args.ceilings:
+        rows.update(train_ceiling(name, CEILINGS[name], args, data, features) or {})
+        record["ceilings"] = rows
+        (tables / "quality.json").write_text(to_json(record))
+        (tables / "quality.md").write_text("\n\n".join(sections + [ceiling_table(rows)]) + "\n")
+    print(ceiling_table(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,91 @@
+"""Every input the risk network can read, in one table.
+
+The network (which branch reads it), the training windows (where its frames come from), the predictor
+(the shapes it checks), the evaluation and the checkpoints (``ModelConfig.inputs`` names the ones a
+run used) all read ``SCHEMA``; adding an input means adding one row here and writing its array.
+
+Sources:
+
+- ``features``: ``features/<name>.npy`` of the dataset, (F, *shape) (``prefail_jax.features``);
+- ``frames``: ``frames/<name>.npy`` of the dataset, (F, *shape) (``prefail_jax.labeling``);
+- ``predictions``: the predictor's own risks of the previous m - 1 frames (ground truth, perturbed,
+  in training).
+
+Branches (paper Fig. 2, extended): ``image`` is E1 (the CNN), ``observation`` is E2 (MLP over what the
+cameras tell), ``state`` is E3 (MLP over the robot, the plan, privileged state and past risks).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+PLAN_HORIZONS_S = (0.1, 0.2, 0.3, 0.5, 0.7, 1.0)
+"""Look-ahead times (s) of the ``plan`` input: the reference joint velocities at t + h."""
+
+
+@dataclasses.dataclass(frozen=True)
+class InputSpec:
+    name: str
+    source: str  # "features", "frames" or "predictions"
+    shape: tuple[int, ...]  # per frame; images: (2, size, size, 3) with size = 0 as a placeholder
+    dtype: str  # "uint8" or "float32"
+    branch: str  # "image" (E1), "observation" (E2) or "state" (E3)
+    doc: str
+
+    @property
+    def size(self) -> int:
+        """Values per frame (numeric inputs)."""
+        n = 1
+        for s in self.shape:
+            n *= s
+        return n
+
+    def frame_shape(self, image_size: int) -> tuple[int, ...]:
+        return (2, image_size, image_size, 3) if self.name == "images" else self.shape
+
+
+SCHEMA: dict[str, InputSpec] = {s.name: s for s in (
+    InputSpec("images", "features", (2, 0, 0, 3), "uint8", "image",
+              "RGB of the top and side camera"),
+    InputSpec("motion", "features", (6,), "float32", "observation",
+              "relative motion of the object against the carrier since t0 by 2D ICP, per camera "
+              "[angle (rad), tu, tv (px)]"),
+    InputSpec("rel_pose", "features", (10,), "float32", "observation",
+              "relative pose from the contours, per camera: object centroid offset in the carrier's "
+              "principal axes normalised by its half extents (u, v; +-1 at the edges), the margin to the "
+              "nearest edge (1 - max |u|, |v|), sin and cos of twice the relative principal-axis angle"),
+    InputSpec("plan", "features", (6 * len(PLAN_HORIZONS_S),), "float32", "state",
+              "the robot program's reference joint velocities (rad/s) at t + h for h in PLAN_HORIZONS_S "
+              "(beyond the paper; policy-agnostic: from the planned motion the controller executes)"),
+    InputSpec("object_state", "features", (14,), "float32", "state",
+              "PRIVILEGED simulator state (ceilings only): object position (m) and velocity (m/s) in the "
+              "carrier frame, margins to the panel edges (fraction of the half size), gravity direction "
+              "in the carrier frame, the object's up axis in the carrier frame"),
+    InputSpec("ee_pos", "frames", (3,), "float32", "state", "end-effector (flange) position (m)"),
+    InputSpec("joint_pos", "frames", (6,), "float32", "state", "joint angles (rad)"),
+    InputSpec("joint_vel", "frames", (6,), "float32", "state", "joint speeds (rad/s)"),
+    InputSpec("past_risk", "predictions", (), "float32", "state", "own risks of the previous m - 1 frames"),
+)}
+
+PAPER_INPUTS = ("images", "motion", "past_risk", "ee_pos", "joint_pos", "joint_vel")
+"""The paper's inputs (Fig. 2), the default."""
+
+NUMERIC = tuple(n for n, s in SCHEMA.items() if s.source in ("features", "frames") and s.dtype == "float32")
+"""Numeric per-frame inputs, standardised with the training split's statistics."""
+
+
+def check_names(names) -> None:
+    """Raises ``ValueError`` naming an input that is not in the schema."""
+    unknown = [n for n in names if n not in SCHEMA]
+    if unknown:
+        raise ValueError(f"unknown inputs {unknown}; known: {sorted(SCHEMA)}")
+
+
+def in_branch(names, branch: str) -> tuple[str, ...]:
+    """The inputs of ``names`` that ``branch`` reads, in schema order (past risks excluded)."""
+    return tuple(n for n in SCHEMA if n in names and SCHEMA[n].branch == branch and n != "past_risk")
+
+
+def per_frame(names) -> tuple[str, ...]:
+    """The inputs of ``names`` read per frame from the dataset (everything but past risks), in schema order."""
+    return tuple(n for n in SCHEMA if n in names and SCHEMA[n].source != "predictions")
