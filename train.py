@@ -32,15 +32,21 @@ from prefail_jax.labeling import LabelConfig, generate_dataset, load_dataset, pr
 from prefail_jax.labeling.config import ConfigError as LabelConfigError
 from prefail_jax.labeling.dataset import DatasetError
 from prefail_jax.model.config import ConfigError, RunConfig
+from prefail_jax.model.inputs import SCHEMA
 from prefail_jax.model.training import fit
 from prefail_jax.predictor import load_checkpoint
 from prefail_jax.report import write_report
 from prefail_jax.sim.config import ConfigError as SimConfigError
 from prefail_jax.sim.config import _split_override
 
-# The default run per machine kind: the CPU run fits the 15-minute budget of a 2-core machine.
-DEFAULTS = {"cpu": {"preset": "small", "epochs": 3},
-            "accelerator": {"preset": "paper", "epochs": 30}}
+# The default run per machine kind: the CPU run fits the 15-minute budget of a 2-core machine (the
+# paper's inputs and target); with an accelerator, the best configuration of the paper-scale yardstick
+# (benchmarks/results/quality_paper_h200.md): the observable inputs plus the robot's plan, a target
+# that leads t_stop by 6 frames.
+DEFAULTS = {"cpu": {"preset": "small", "epochs": 3, "set": []},
+            "accelerator": {"preset": "paper", "epochs": 30, "set": [
+                'model.inputs=["images", "motion", "rel_pose", "plan", "ee_pos", "joint_pos", "joint_vel", '
+                '"past_risk"]', "train.anticipation=6", "train.batch_size=256"]}}
 
 
 def _wait_for_dataset(path: Path) -> None:
@@ -50,7 +56,13 @@ def _wait_for_dataset(path: Path) -> None:
 
 
 def ensure_dataset(path: Path, preset_name: str, backend: str | None, sim_overrides: list[str],
-                   images: bool) -> None:
+                   needs: tuple[str, ...]) -> None:
+    """Builds the dataset at ``path`` if absent and its features if absent or lacking one of ``needs``
+    (the model's inputs that live in ``features/``)."""
+    images = "images" in needs
+    if path.exists() and not (path / "manifest.json").exists() and jax.process_index() == 0:
+        raise DatasetError(f"{path} is not a dataset (no manifest.json: a broken or half-copied one?). Point "
+                           f"--dataset at a finished dataset, or move {path} away to build a new one there")
     if not (path / "manifest.json").exists():
         dcfg = preset(preset_name, sim=dict(_split_override(o) for o in sim_overrides))
         print(f"building dataset {path} ({preset_name} preset, {dcfg.num_trajectories} scenarios)", file=sys.stderr)
@@ -59,9 +71,10 @@ def ensure_dataset(path: Path, preset_name: str, backend: str | None, sim_overri
         _wait_for_dataset(path)
     data = load_dataset(path)
     manifest = data.path / "features" / "manifest.json"
-    if manifest.exists() and images and "images" not in json.loads(manifest.read_text())["arrays"]:
-        print(f"{path}: features have no images; extracting them again", file=sys.stderr)
-        extract_features(path, images=True, overwrite=True)
+    lacking = [n for n in needs if manifest.exists() and n not in json.loads(manifest.read_text())["arrays"]]
+    if lacking:
+        print(f"{path}: features lack {lacking}; extracting them again", file=sys.stderr)
+        extract_features(path, images=images, overwrite=True)
     elif not manifest.exists():
         print(f"extracting features of {path} (relative motion{', images' if images else ''})", file=sys.stderr)
         extract_features(path, images=images)
@@ -88,10 +101,12 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     t0 = time.time()
     try:
-        cfg = RunConfig().with_overrides([f"train.epochs={args.epochs or defaults['epochs']}"] + args.set)
+        cfg = RunConfig().with_overrides([f"train.epochs={args.epochs or defaults['epochs']}"] + defaults["set"]
+                                         + args.set)
         path = Path(args.dataset or f"data/{args.preset}")
         run_dir = Path(args.run or f"runs/{args.preset if args.dataset is None else path.name}_{cfg.model.backbone}")
-        ensure_dataset(path, args.preset, args.backend, args.sim, cfg.model.use_images)
+        needs = tuple(n for n in cfg.model.inputs if SCHEMA[n].source == "features")
+        ensure_dataset(path, args.preset, args.backend, args.sim, needs)
         print(f"training {run_dir} on {path} ({jax.default_backend()}, {cfg.train.epochs} epochs)", file=sys.stderr)
         done = fit(path, run_dir, cfg, progress=not args.no_progress, resume=not args.fresh)
         ckpt = load_checkpoint(run_dir, "best")

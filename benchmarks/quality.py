@@ -119,6 +119,45 @@ def monotonicity_table(data, sample: int, seed: int = 0) -> tuple[str, dict]:
     return "\n".join(lines), rows
 
 
+def variant_physics(variants: list[str], n: int, seed: int = 0) -> tuple[str, dict]:
+    """Fail rate, monotonicity and lead time of ``n`` fresh scenarios per task variant (simulator
+    overrides ``section.field=value``, "" for the default), labelled by the sweep on C MuJoCo."""
+    import jax
+
+    from prefail_jax.labeling import LabelConfig, Labeler
+    from prefail_jax.sim.config import SimConfig
+    from prefail_jax.sim.scenario import sample_scenarios
+    from prefail_jax.sim.simulator import Simulator
+
+    rows = {}
+    for variant in variants:
+        overrides = dict(_parse(o) for o in variant.split() if o)
+        cfg = SimConfig().with_overrides(overrides)
+        scn = sample_scenarios(jax.random.key(seed), cfg, n)
+        _, lab = Labeler(Simulator(cfg, backend="native"), LabelConfig(strategy="sweep")).label_scenarios(scn)
+        failed, t_stop = np.asarray(lab.failed), np.asarray(lab.t_stop)
+        ok = failed & (t_stop >= 0)
+        rows[variant or "default"] = {
+            "fail rate": float(failed.mean()), "unpreventable": int((failed & (t_stop < 0)).sum()),
+            "not monotone (of failures)": float((~np.asarray(lab.monotone))[failed].mean()) if failed.any() else 0.0,
+            "lead time t_fail - t_stop, frames": _percentiles((np.asarray(lab.t_fail) - t_stop)[ok].astype(float))}
+    keys = list(next(iter(rows.values())))
+    lines = [f"## Task variants ({n} scenarios each, sweep-labelled)", "", "| variant | " + " | ".join(keys) + " |",
+             "|---|" + "---:|" * len(keys)]
+    for name, r in rows.items():
+        vals = [f"{r[k]:.3f}" if isinstance(r[k], float) else str(r[k]) for k in keys]
+        lines.append(f"| {name} | " + " | ".join(vals) + " |")
+    return "\n".join(lines), rows
+
+
+def _parse(text: str) -> tuple[str, object]:
+    key, _, raw = text.partition("=")
+    try:
+        return key, json.loads(raw)
+    except json.JSONDecodeError:
+        return key, raw
+
+
 def best_threshold(val: dict) -> float:
     """The threshold with the best validation accuracy (ties: the higher precision, then 0.5's side)."""
     scores = []
@@ -187,6 +226,9 @@ def main(argv=None) -> int:
     p.add_argument("--anticipation", nargs="*", type=int, default=[0, 3], help="target lead(s), frames")
     p.add_argument("--sweep-sample", type=int, default=0, help="failures to re-simulate with the sweep")
     p.add_argument("--set", nargs="*", default=[], help="train/model overrides shared by every ceiling")
+    p.add_argument("--variants", nargs="*", default=[], metavar="'SECTION.FIELD=VALUE ...'",
+                   help="task variants to compare by physics ('' for the default), e.g. 'estop.ramp_s=0.5'")
+    p.add_argument("--variant-n", type=int, default=256, help="scenarios per task variant")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     unknown = [c for c in args.ceilings if c not in CEILINGS]
@@ -203,6 +245,10 @@ def main(argv=None) -> int:
     print(text, flush=True)
     if args.sweep_sample:
         text, record["monotonicity"] = monotonicity_table(data, args.sweep_sample)
+        sections.append(text)
+        print(text, flush=True)
+    if args.variants:
+        text, record["variants"] = variant_physics(args.variants, args.variant_n)
         sections.append(text)
         print(text, flush=True)
     rows = constant_row(data)

@@ -1,6 +1,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -62,3 +63,16 @@ def test_load_batch_rejects_incomplete_directories(tmp_path, capsys):
         load_batch(out)
     with pytest.raises(FileNotFoundError, match="no batch.json"):
         load_batch(tmp_path)
+
+
+def test_train_refuses_a_directory_that_is_not_a_dataset(tmp_path):
+    """A half-copied dataset (no manifest.json) is named as such, and left untouched."""
+    broken = tmp_path / "broken"
+    (broken / "frames").mkdir(parents=True)
+    (broken / "frames" / "time.npy").write_bytes(b"partial")
+    out = subprocess.run([sys.executable, "train.py", "--dataset", str(broken), "--run", str(tmp_path / "run")],
+                         capture_output=True, text=True, cwd=str(Path(__file__).resolve().parents[1]))
+    assert out.returncode == 2
+    assert "is not a dataset (no manifest.json" in out.stderr and "building dataset" not in out.stderr
+    assert sorted(p.name for p in broken.rglob("*")) == ["frames", "time.npy"]
+    assert not (tmp_path / "run").exists()

@@ -49,7 +49,7 @@ INPUT_NAMES = ("images", "motion", "past_risk", "ee_pos", "joint_pos", "joint_ve
 
 @pytest.mark.parametrize("off", INPUT_NAMES)
 def test_ablation_switch_removes_the_input(off):
-    cfg = ModelConfig(cnn_width=8, image_features=16, **{f"use_{off}": False})
+    cfg = ModelConfig(cnn_width=8, image_features=16).without(off)
     on = ModelConfig(cnn_width=8, image_features=16)
     full = random_window(on, 16, 4, jax.random.key(2))
     changed = dict(full)
@@ -67,7 +67,8 @@ def test_ablation_switch_removes_the_input(off):
 
 
 def test_config_validation_and_overrides():
-    cfg = RunConfig().with_overrides(["train.epochs=2", "model.backbone=resnet18", "model.use_images=false"])
+    cfg = RunConfig().with_overrides(["train.epochs=2", "model.backbone=resnet18",
+                                      'model.inputs=["motion", "past_risk", "joint_vel"]'])
     assert cfg.train.epochs == 2 and cfg.model.backbone == "resnet18" and not cfg.model.use_images
     assert RunConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
     with pytest.raises(ConfigError, match="backbone"):
@@ -76,9 +77,8 @@ def test_config_validation_and_overrides():
         RunConfig().with_overrides(["train.alpha=1.5"])
     with pytest.raises(ConfigError, match="unknown field"):
         RunConfig().with_overrides(["train.epoch=2"])
-    off = [f"model.use_{n}=false" for n in INPUT_NAMES]
-    with pytest.raises(ConfigError, match="every input"):
-        RunConfig().with_overrides(off)
+    with pytest.raises(ConfigError, match="empty"):
+        RunConfig().with_overrides(["model.inputs=[]"])
 
 
 @pytest.fixture(scope="module")

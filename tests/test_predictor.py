@@ -1,6 +1,7 @@
 """Metrics on hand-built cases; the predictor is pure (jit, vmap, scan agree); evaluation feeds its own
 predicted past risks; raw-input streaming equals the features variant; input validation."""
 
+import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -51,8 +52,8 @@ def test_metrics_edge_cases():
     # t_stop = 0 with an alarm at frame 0 is a TP with timeliness 1.
     s = summarize(classify(np.array([0]), np.array([True]), np.array([0])), np.array([0]), np.array([0]))
     assert s["TP"] == 1 and s["eta"] == 1.0
-    with pytest.raises(ValueError, match="t_stop"):
-        classify(np.array([1]), np.array([True]), np.array([-1]))
+    # A failure without a safe frame (t_stop = -1) can never be in time: an alarm is FP-2, none FN.
+    assert list(classify(np.array([1, -1]), np.array([True, True]), np.array([-1, -1]))) == [FP2, FN]
     with pytest.raises(ValueError, match="NaN"):
         alarm_frames(np.array([[0.1, np.nan]]))
     assert CASES == ("TP", "TN", "FN", "FP-1", "FP-2")
@@ -124,6 +125,14 @@ def test_raw_stream_equals_features_stream(model):
     raw["carrier_contour"] = jnp.moveaxis(contours[1], 1, 0)
     from_raw = np.asarray(run_stream(model, raw, CFG, raw=True))
     np.testing.assert_allclose(from_raw, with_features, rtol=1e-4, atol=1e-5)
+    # A model that reads the contours' relative pose gets it computed inside the step as well.
+    from prefail_jax.relative_motion import relative_pose
+
+    cfg = dataclasses.replace(CFG, inputs=CFG.inputs + ("rel_pose",))
+    variables = init_variables(cfg, 16, jax.random.key(6))
+    pose = jnp.moveaxis(relative_pose(contours[0], contours[1]), 0, 1).reshape(t, 10)
+    with_pose = np.asarray(run_stream(variables, {**frames, "rel_pose": pose}, cfg))
+    np.testing.assert_allclose(np.asarray(run_stream(variables, raw, cfg, raw=True)), with_pose, rtol=1e-4, atol=1e-5)
 
 
 def test_input_validation(model):
