@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from prefail_jax.evaluation import evaluate_split, format_metric
-from prefail_jax.features import load_features
+from prefail_jax.features import load_features, physics_params
 from prefail_jax.labeling.dataset import load_dataset
 from prefail_jax.metrics import evaluate_risks
 from prefail_jax.model.config import RunConfig
@@ -48,10 +48,12 @@ CEILINGS = {
     "ICP motion + relative pose + robot + plan": ["motion", "rel_pose", "plan"] + ROBOT,
     "privileged object state + robot": ["object_state"] + ROBOT,
     "privileged object state + robot + plan": ["object_state", "plan"] + ROBOT,
+    "privileged object state + physics parameters + robot + plan": ["object_state", "physics_params", "plan"] + ROBOT,
     "paper inputs (images)": ["images", "motion"] + ROBOT,
     "observable inputs (images + motion + relative pose + robot + plan)": ["images", "motion", "rel_pose", "plan"] + ROBOT,
 }
 THRESHOLDS = np.round(np.arange(0.05, 0.96, 0.05), 2)
+CONSECUTIVE = (1, 2, 3)  # debounced alarm rules tried on validation (frames over the threshold in a row)
 
 
 def _percentiles(x: np.ndarray) -> str:
@@ -150,6 +152,66 @@ def variant_physics(variants: list[str], n: int, seed: int = 0) -> tuple[str, di
     return "\n".join(lines), rows
 
 
+def sensitivity_table(data, n: int, seed: int = 0) -> tuple[str, dict]:
+    """How often a tiny change of a scenario flips its outcome: ``n`` test-split scenarios re-simulated
+    on C MuJoCo as saved, with the object moved 1 mm on the panel, and with 1% more friction. Outcomes
+    that flip under changes no sensor resolves bound what any predictor can foresee."""
+    import jax
+
+    from prefail_jax.sim.config import SimConfig
+    from prefail_jax.sim.simulator import Simulator
+
+    test = data.split("test")
+    pick = np.sort(np.random.default_rng(seed).choice(test, min(n, test.size), replace=False))
+    scn = jax.tree.map(lambda x: np.asarray(x)[pick], data.scenario)
+    sim = Simulator(SimConfig.from_dict(data.manifest["sim"]), backend="native")
+    base = sim.rollout(scn)
+    angle = np.random.default_rng(seed + 1).uniform(0, 2 * np.pi, pick.size)
+    changes = {"object moved 1 mm": scn.replace(object_xy=scn.object_xy + 1e-3 * np.stack([np.cos(angle),
+                                                                                            np.sin(angle)], -1)),
+               "friction +1%": scn.replace(object_friction=scn.object_friction * 1.01,
+                                           panel_friction=scn.panel_friction * 1.01)}
+    rows = {"scenarios": int(pick.size), "fail rate": float(np.asarray(base.failed).mean())}
+    for name, changed in changes.items():
+        other = sim.rollout(changed)
+        flip = np.asarray(base.failed) != np.asarray(other.failed)
+        rows[f"outcome flips, {name}"] = float(flip.mean())
+        both = np.asarray(base.failed) & np.asarray(other.failed)
+        rows[f"median abs t_fail change where both fail, {name}, frames"] = float(
+            np.median(np.abs(np.asarray(base.fail_frame) - np.asarray(other.fail_frame))[both])) if both.any() else 0.0
+    lines = ["## Sensitivity of the outcome to changes no camera resolves", "", "| quantity | value |", "|---|---|"]
+    lines += [f"| {k} | {v:.3f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in rows.items()]
+    return "\n".join(lines), rows
+
+
+def estop_hazard_table(data, n: int, every: int = 3, seed: int = 0) -> tuple[str, dict]:
+    """Successes whose e-stop would throw the object: ``n`` successful test scenarios re-simulated on
+    C MuJoCo, an e-stop replayed at every ``every``-th frame. Their states look like "too late to stop"
+    while their label says 0: a predictor of "the object will fall" cannot be a predictor of "an e-stop
+    now fails" on them."""
+    import jax
+
+    from prefail_jax.labeling import LabelConfig, Labeler
+    from prefail_jax.sim.config import SimConfig
+    from prefail_jax.sim.simulator import Simulator
+
+    ok = np.flatnonzero(~data.trajectories["failed"].astype(bool) & (data.trajectories["split"] == 2))
+    pick = np.sort(np.random.default_rng(seed).choice(ok, min(n, ok.size), replace=False))
+    scn = jax.tree.map(lambda x: np.asarray(x)[pick], data.scenario)
+    labeler = Labeler(Simulator(SimConfig.from_dict(data.manifest["sim"]), backend="native"), LabelConfig())
+    rollout = labeler.sim.rollout(scn)
+    frames = np.arange(0, np.asarray(rollout.time).shape[1] - 1, every)
+    rows_, cols = np.repeat(np.arange(pick.size), frames.size), np.tile(frames, pick.size)
+    fails = labeler.oracle(scn, rollout)(rows_, cols).reshape(pick.size, frames.size)
+    still = ~np.asarray(rollout.failed)
+    rows = {"successes replayed": int(still.sum()),
+            "with at least one frame whose e-stop loses the object": float(fails[still].any(1).mean()),
+            "share of their frames whose e-stop loses the object": float(fails[still].mean())}
+    lines = ["## Successes that an e-stop would spoil", "", "| quantity | value |", "|---|---|"]
+    lines += [f"| {k} | {v:.3f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in rows.items()]
+    return "\n".join(lines), rows
+
+
 def _parse(text: str) -> tuple[str, object]:
     key, _, raw = text.partition("=")
     try:
@@ -158,14 +220,16 @@ def _parse(text: str) -> tuple[str, object]:
         return key, raw
 
 
-def best_threshold(val: dict) -> float:
-    """The threshold with the best validation accuracy (ties: the higher precision, then 0.5's side)."""
+def best_rule(val: dict) -> tuple[float, int]:
+    """(threshold, consecutive frames) with the best validation accuracy (ties: the higher precision,
+    then the threshold nearer 0.5, then fewer frames)."""
     scores = []
     for th in THRESHOLDS:
-        s = evaluate_risks(val["risks"], val["lengths"], val["failed"], val["t_stop"], float(th))[0]
-        prec = s["precision"] if np.isfinite(s["precision"]) else 0.0
-        scores.append((s["accuracy"], prec, -abs(th - 0.5), float(th)))
-    return max(scores)[3]
+        for k in CONSECUTIVE:
+            s = evaluate_risks(val["risks"], val["lengths"], val["failed"], val["t_stop"], float(th), k)[0]
+            prec = s["precision"] if np.isfinite(s["precision"]) else 0.0
+            scores.append((s["accuracy"], prec, -abs(th - 0.5), -k, float(th), k))
+    return max(scores)[-2:]
 
 
 def train_ceiling(name: str, inputs: list[str], args, data, features) -> dict | None:
@@ -179,14 +243,14 @@ def train_ceiling(name: str, inputs: list[str], args, data, features) -> dict | 
                      f"train.anticipation={lead}"] + args.set
         run_dir = args.out / "".join(c if c.isalnum() else "_" for c in f"{name}_a{lead}").lower()
         t0 = time.time()
-        fit(data, run_dir, RunConfig().with_overrides(overrides), progress=not args.no_progress)
+        fit(data, run_dir, RunConfig().with_overrides(overrides), progress=not args.no_progress, features=features)
         ckpt = load_checkpoint(run_dir, "best")
         val = evaluate_split(ckpt.variables, ckpt.model, data, features, "val", sweep=False)
         test = evaluate_split(ckpt.variables, ckpt.model, data, features, "test", sweep=False)
-        th = best_threshold(val)
-        tuned = evaluate_risks(test["risks"], test["lengths"], test["failed"], test["t_stop"], th)[0]
+        th, k = best_rule(val)
+        tuned = evaluate_risks(test["risks"], test["lengths"], test["failed"], test["t_stop"], th, k)[0]
         rows[f"{name}, anticipation {lead}"] = {"inputs": inputs, "anticipation": lead, "paper_rule": test["overall"],
-                                                "val_threshold": th, "tuned": tuned,
+                                                "val_threshold": th, "val_consecutive": k, "tuned": tuned,
                                                 "train_s": round(time.time() - t0, 1)}
         print(ceiling_table(rows).splitlines()[-1], file=sys.stderr, flush=True)
     return rows
@@ -199,19 +263,20 @@ def constant_row(data) -> dict:
     zero = np.zeros((traj.size, int(lengths.max())))
     s = evaluate_risks(zero, lengths, failed, data.trajectories["t_stop"][traj])[0]
     return {"constant 0 (never an alarm)": {"inputs": [], "anticipation": 0, "paper_rule": s, "val_threshold": 0.5,
-                                            "tuned": s, "train_s": 0.0}}
+                                            "val_consecutive": 1, "tuned": s, "train_s": 0.0}}
 
 
 def ceiling_table(rows: dict) -> str:
     f = format_metric
-    lines = ["## Ceilings (test split; paper rule: threshold 0.5; tuned: threshold chosen on validation)", "",
-             "| inputs | precision | accuracy | recall | eta | TP/TN/FN/FP-1/FP-2 | tuned th | tuned P / A / R / eta |",
+    lines = ["## Ceilings (test split; paper rule: threshold 0.5; tuned: threshold th and k frames in a row "
+             "chosen on validation)", "",
+             "| inputs | precision | accuracy | recall | eta | TP/TN/FN/FP-1/FP-2 | tuned th, k | tuned P / A / R / eta |",
              "|---|---:|---:|---:|---:|---|---:|---|"]
     for name, r in rows.items():
         p, t = r["paper_rule"], r["tuned"]
         counts = "/".join(str(p[c]) for c in ("TP", "TN", "FN", "FP-1", "FP-2"))
         lines.append(f"| {name} | {f(p['precision'])} | {f(p['accuracy'])} | {f(p['recall'])} | {f(p['eta'])} | "
-                     f"{counts} | {r['val_threshold']:.2f} | {f(t['precision'])} / {f(t['accuracy'])} / "
+                     f"{counts} | {r['val_threshold']:.2f}, {r.get('val_consecutive', 1)} | {f(t['precision'])} / {f(t['accuracy'])} / "
                      f"{f(t['recall'])} / {f(t['eta'])} |")
     return "\n".join(lines)
 
@@ -229,6 +294,8 @@ def main(argv=None) -> int:
     p.add_argument("--variants", nargs="*", default=[], metavar="'SECTION.FIELD=VALUE ...'",
                    help="task variants to compare by physics ('' for the default), e.g. 'estop.ramp_s=0.5'")
     p.add_argument("--variant-n", type=int, default=256, help="scenarios per task variant")
+    p.add_argument("--sensitivity", type=int, default=0, help="test scenarios to re-simulate slightly changed")
+    p.add_argument("--estop-hazard", type=int, default=0, help="successful test scenarios to e-stop at every 3rd frame")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     unknown = [c for c in args.ceilings if c not in CEILINGS]
@@ -236,6 +303,8 @@ def main(argv=None) -> int:
         p.error(f"unknown ceilings {unknown}; choose from {list(CEILINGS)}")
     data = load_dataset(args.dataset, check_finite=False)
     features = load_features(data)
+    if "physics_params" not in features:  # features extracted before that input existed: cheap, in memory
+        features["physics_params"] = physics_params(data)
     args.out.mkdir(parents=True, exist_ok=True)
     tables = args.tables or args.out
     tables.mkdir(parents=True, exist_ok=True)
@@ -245,6 +314,14 @@ def main(argv=None) -> int:
     print(text, flush=True)
     if args.sweep_sample:
         text, record["monotonicity"] = monotonicity_table(data, args.sweep_sample)
+        sections.append(text)
+        print(text, flush=True)
+    if args.sensitivity:
+        text, record["sensitivity"] = sensitivity_table(data, args.sensitivity)
+        sections.append(text)
+        print(text, flush=True)
+    if args.estop_hazard:
+        text, record["estop_hazard"] = estop_hazard_table(data, args.estop_hazard)
         sections.append(text)
         print(text, flush=True)
     if args.variants:

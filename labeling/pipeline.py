@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import math
 import shutil
 import time
@@ -54,6 +55,20 @@ def _wait_for_shard(path: Path, timeout_s: float = 24 * 3600.0) -> ds.Dataset:
             time.sleep(5.0)
 
 
+def _finish_interrupted(out: Path, partial: Path, plan: dict) -> tuple[ds.Dataset, dict[str, Any]]:
+    """``out`` and ``out.partial`` both exist: a run killed after its final rename, before removing the
+    partial directory. If ``out`` is that run's finished dataset, finish the clean-up; else refuse."""
+    try:
+        done = ds.load_dataset(out, check_finite=False)
+    except ds.DatasetError as err:
+        raise FileExistsError(f"{out} already exists and is not a finished dataset ({err}); choose a new "
+                              f"output directory") from None
+    if any(done.manifest.get(k) != v for k, v in json.loads(json.dumps(plan)).items()):
+        raise FileExistsError(f"{out} already exists with other settings; choose a new output directory")
+    shutil.rmtree(partial)
+    return done, {"shards": 0, "resumed_shards": 0, "finished_earlier": True}
+
+
 def generate_dataset(out, dcfg: DatasetConfig | None = None, lcfg: LabelConfig | None = None, *,
                      backend: str | None = None, nthread: int | None = None, progress: bool = True,
                      sim: Simulator | None = None) -> tuple[ds.Dataset, dict[str, Any]]:
@@ -62,14 +77,16 @@ def generate_dataset(out, dcfg: DatasetConfig | None = None, lcfg: LabelConfig |
     the others return ``(None, stats)``."""
     dcfg, lcfg = dcfg or DatasetConfig(), lcfg or LabelConfig()
     out = Path(out)
-    if out.exists():
+    partial = out.parent / f"{out.name}.partial"
+    if out.exists() and not partial.exists():
         raise FileExistsError(f"{out} already exists; choose a new output directory")
     sim = sim or Simulator(dcfg.sim_config(), backend, nthread=nthread)
     if sim.cfg != dcfg.sim_config():
         raise ValueError("sim: the simulator's config differs from dataset_cfg.sim_config()")
     labeler = Labeler(sim, lcfg)
     plan = _plan(dcfg, lcfg, sim)
-    partial = out.parent / f"{out.name}.partial"
+    if out.exists():
+        return _finish_interrupted(out, partial, plan)
     partial.mkdir(parents=True, exist_ok=True)
     plan_file = partial / "plan.json"
     if plan_file.exists():
@@ -79,7 +96,9 @@ def generate_dataset(out, dcfg: DatasetConfig | None = None, lcfg: LabelConfig |
             raise ValueError(f"{partial} holds an interrupted run with different settings ({changed}); "
                              f"rerun with the same settings to resume, or delete it to start over")
     else:
-        plan_file.write_text(json.dumps(plan, indent=2))
+        tmp = plan_file.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(plan, indent=2))
+        os.replace(tmp, plan_file)  # atomic: a kill mid-write leaves no half-written plan
 
     num_shards = math.ceil(dcfg.num_trajectories / dcfg.shard_size)
     families = list(sim.cfg.object.families)

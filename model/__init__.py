@@ -1,4 +1,4 @@
-"""The two-branch PREFAIL risk network.
-
-Not built yet: it arrives with the training issue. Only the package exists so the layout installs.
+"""The two-branch PREFAIL risk network and its training: ``inputs`` (the input schema), ``config``,
+``network`` (Flax), ``data`` and ``device_data`` (training windows on the host or the device),
+``training`` (``fit``, Orbax checkpoints).
 """

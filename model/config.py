@@ -110,6 +110,9 @@ class TrainConfig:
     val_trajectories: int = 0  # 0: all of the validation split for the per-epoch validation metric
     label_curve: str = "dataset"  # risk labels: the dataset's, or re-interpolated (paper Table III)
     time_limit_s: float = 0.0  # > 0: stop (checkpointed, resumable) once training has run this long
+    device_data: str = "auto"
+    """Training batches gathered on the device ("on"), on host threads ("off"), or "auto": on the device
+    with one accelerator whose memory holds the inputs (``prefail_jax.model.device_data``)."""
     anticipation: int = 0
     """Frames by which the training target leads t_stop: class 1 from t_stop - anticipation + 1 on and the
     risk curve through 0.5 at t_stop - anticipation, so that an alarm at 0.5 comes in time (metrics
@@ -128,6 +131,8 @@ class TrainConfig:
             v = getattr(self, name)
             _check(f"train.{name}", isinstance(v, (int, float)) and math.isfinite(v) and low <= v <= high, v,
                    f"a number in [{low}, {high}]")
+        _check("train.device_data", self.device_data in ("auto", "on", "off"), self.device_data,
+               "one of auto, on, off")
         _check("train.label_curve", self.label_curve in LABEL_CURVES, self.label_curve, f"one of {LABEL_CURVES}")
 
 

@@ -61,6 +61,9 @@ SCHEMA: dict[str, InputSpec] = {s.name: s for s in (
               "PRIVILEGED simulator state (ceilings only): object position (m) and velocity (m/s) in the "
               "carrier frame, margins to the panel edges (fraction of the half size), gravity direction "
               "in the carrier frame, the object's up axis in the carrier frame"),
+    InputSpec("physics_params", "features", (9,), "float32", "state",
+              "PRIVILEGED scenario constants (ceilings only): object-panel friction, object mass (kg), COM "
+              "offset (m, 3), object half size (m, 3), panel half size along x over y"),
     InputSpec("ee_pos", "frames", (3,), "float32", "state", "end-effector (flange) position (m)"),
     InputSpec("joint_pos", "frames", (6,), "float32", "state", "joint angles (rad)"),
     InputSpec("joint_vel", "frames", (6,), "float32", "state", "joint speeds (rad/s)"),

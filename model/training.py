@@ -41,6 +41,8 @@ from prefail_jax.features import load_features
 from prefail_jax.labeling.dataset import Dataset, load_dataset
 from prefail_jax.model.config import ConfigError, RunConfig
 from prefail_jax.model.data import BalancedSampler, WindowSource, input_statistics
+from prefail_jax.model.device_data import DeviceSource, device_batch, to_device
+from prefail_jax.model.device_data import fits as device_fits
 from prefail_jax.model.network import RiskNet, init_variables
 
 CONFIG_FILE = "config.json"
@@ -71,12 +73,8 @@ def loss_terms(params, norm, window, risk, label, cfg: RunConfig):
     return alpha * bce + (1 - alpha) * mse, {"bce": bce, "mse": mse}
 
 
-def make_train_step(cfg: RunConfig, tx: optax.GradientTransformation):
-    """The jitted train step (state, window, risk, label) -> (state, metrics); the state is donated.
-
-    A chunk of steps is moved to the device at once and the steps index into it. They are separate
-    calls rather than one ``lax.scan``: XLA on CPU runs convolutions inside a loop body on one thread,
-    30x slower than the same steps dispatched one by one (measured: 15 vs 460 samples/s)."""
+def _update(cfg: RunConfig, tx: optax.GradientTransformation):
+    """One optimisation step (state, window, risk, label) -> (state, metrics), not jitted."""
 
     def one(state: TrainState, window, risk, label):
         (loss, aux), grads = jax.value_and_grad(loss_terms, has_aux=True)(state.params, state.norm, window, risk,
@@ -86,7 +84,40 @@ def make_train_step(cfg: RunConfig, tx: optax.GradientTransformation):
         metrics = {"loss": loss, **aux, "grad_norm": optax.tree.norm(grads)}
         return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
-    return jax.jit(one, donate_argnums=(0,))
+    return one
+
+
+def make_train_step(cfg: RunConfig, tx: optax.GradientTransformation):
+    """The jitted train step (state, window, risk, label) -> (state, metrics); the state is donated.
+
+    A chunk of steps is moved to the device at once and the steps index into it. They are separate
+    calls rather than one ``lax.scan``: XLA on CPU runs convolutions inside a loop body on one thread,
+    30x slower than the same steps dispatched one by one (measured: 15 vs 460 samples/s)."""
+    return jax.jit(_update(cfg, tx), donate_argnums=(0,))
+
+
+def make_device_train_step(cfg: RunConfig, tx: optax.GradientTransformation):
+    """The jitted train step (state, device source) -> (state, metrics) that draws its own batch on the
+    device (``prefail_jax.model.device_data``) with the key ``fold_in(key(seed), step)``."""
+    one = _update(cfg, tx)
+
+    def step(state: TrainState, source: DeviceSource):
+        key = jax.random.fold_in(jax.random.key(cfg.train.seed), state.step)
+        return one(state, *device_batch(source, key, cfg.model, cfg.train))
+
+    return jax.jit(step, donate_argnums=(0,))
+
+
+def use_device_data(cfg: RunConfig, source: WindowSource, mesh) -> bool:
+    """``train.device_data``: "on", "off", or "auto" (one accelerator whose memory holds the inputs)."""
+    mode = cfg.train.device_data
+    if mode != "off" and mesh.size > 1:
+        if mode == "on":
+            raise ConfigError("train.device_data=on needs one device; use auto or off with several")
+        return False
+    if mode == "auto":
+        return jax.default_backend() != "cpu" and device_fits(source)
+    return mode == "on"
 
 
 class _Log:
@@ -136,6 +167,47 @@ def _save(mngr, state: TrainState, meta: dict, metrics: dict | None = None) -> N
     mngr.wait_until_finished()
 
 
+def _chunk_runner(cfg: RunConfig, tx, sampler: BalancedSampler, source: WindowSource, mesh, first: int, total: int):
+    """``(run_chunk, close)``: ``run_chunk(state, step)`` runs the ``steps_per_chunk`` steps from ``step`` on,
+    returning (state, per-step metrics). Batches come from the device (``use_device_data``) or are
+    assembled on 4 host threads (memory-mapped gathers release the GIL) ahead of the device."""
+    k = cfg.train.steps_per_chunk
+    if use_device_data(cfg, source, mesh):
+        device_source, device_step = to_device(source), make_device_train_step(cfg, tx)
+
+        def run_device(state, step):
+            per_step = []
+            for _ in range(k):
+                state, m = device_step(state, device_source)
+                per_step.append(m)
+            return state, per_step
+
+        return run_device, lambda: None
+
+    train_step, workers = make_train_step(cfg, tx), 4
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers)
+
+    def host_chunk(first_step: int):
+        batches = [sampler.batch(s) for s in range(first_step, first_step + k)]
+        window = {name: np.stack([b[0][name] for b in batches]) for name in batches[0][0]}
+        return window, np.stack([b[1] for b in batches]), np.stack([b[2] for b in batches])
+
+    pending = collections.deque(pool.submit(host_chunk, s) for s in range(first, min(first + workers * k, total), k))
+
+    def run_host(state, step):
+        batch = pending.popleft().result()
+        if step + workers * k < total:
+            pending.append(pool.submit(host_chunk, step + workers * k))
+        window, risk, label = shard(batch, mesh, axis=1)  # (chunk, batch, ...): split the batch
+        per_step = []
+        for j in range(k):
+            state, m = train_step(state, jax.tree.map(lambda x: x[j], window), risk[j], label[j])
+            per_step.append(m)
+        return state, per_step
+
+    return run_host, lambda: pool.shutdown(wait=False, cancel_futures=True)
+
+
 def _dataset_id(data) -> dict:
     return {"path": str(data.path), "counts": data.manifest["counts"], "num_frames": data.num_frames}
 
@@ -146,9 +218,10 @@ def _validation_score(summary: dict) -> float:
 
 
 def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: bool = True,
-        stop_after_steps: int | None = None, devices=None) -> dict:
+        stop_after_steps: int | None = None, devices=None, features: dict | None = None) -> dict:
     """Trains (or resumes) a run on ``dataset_dir`` (a dataset directory, or the ``Dataset`` loaded from
-    it); returns the final record (steps, epochs, best validation metrics).
+    it; ``features``: its feature arrays if already loaded); returns the final record (steps, epochs,
+    best validation metrics).
     ``stop_after_steps`` ends the run early at that step, as an interruption would (tests).
 
     Data-parallel over ``devices`` (default: all): every batch is split along its batch axis over a
@@ -162,7 +235,7 @@ def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: boo
     if cfg.train.batch_size % mesh.size:
         raise ConfigError(f"train.batch_size={cfg.train.batch_size} must divide over the {mesh.size} devices")
     data = dataset_dir if isinstance(dataset_dir, Dataset) else load_dataset(dataset_dir, check_finite=False)
-    features = load_features(data)
+    features = load_features(data) if features is None else features
     feat_manifest = json.loads((data.path / "features" / "manifest.json").read_text())
     image_size = int(feat_manifest["image_size"])
     train_src = WindowSource.build(data, features, cfg.model, "train", curve=cfg.train.label_curve,
@@ -212,16 +285,8 @@ def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: boo
                  "dataset": _dataset_id(data)}
 
     state = replicate(state, mesh)
-    train_step = make_train_step(cfg, tx)
     log = _Log(run_dir)
-    # Batches are assembled on host threads (memory-mapped gathers release the GIL) ahead of the device.
-    workers = 4
-    pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers)
-
-    def host_chunk(first_step: int):
-        batches = [sampler.batch(s) for s in range(first_step, first_step + k)]
-        window = {name: np.stack([b[0][name] for b in batches]) for name in batches[0][0]}
-        return window, np.stack([b[1] for b in batches]), np.stack([b[2] for b in batches])
+    run_chunk, close_chunks = _chunk_runner(cfg, tx, sampler, train_src, mesh, int(state.step), total)
 
     def validate_and_save(step: int, epoch: float) -> None:
         variables = {"params": state.params, "norm": state.norm}
@@ -233,26 +298,20 @@ def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: boo
         log.write(entry)
         bar.set_postfix(val_acc=f"{val['accuracy']:.3f}", val_eta=f"{val['eta']:.3f}")
         meta = {**meta_base, "step": step, "epoch": epoch, "validation": val, "history": history}
-        _save(latest, state, meta)
+        # best before latest: a run killed between the two resumes from the previous latest, redoes the
+        # epoch bit for bit and finds its best already saved; the other order would lose this best.
         _save(best, state, meta, metrics={"score": score})
+        _save(latest, state, meta)
 
     step = int(state.step)
     bar = tqdm(total=total, initial=step, desc="training", unit="step", disable=not progress)
-    pending = collections.deque(pool.submit(host_chunk, s) for s in range(step, min(step + workers * k, total), k))
     t0, samples = time.time(), 0
     try:
         while step < total and (stop_after_steps is None or step < stop_after_steps):
             if t.time_limit_s and time.time() - t0 > t.time_limit_s:
                 stop_after_steps = step  # out of time: checkpoint below, resumable
                 break
-            batch = pending.popleft().result()
-            if step + workers * k < total:
-                pending.append(pool.submit(host_chunk, step + workers * k))
-            window, risk, label = shard(batch, mesh, axis=1)  # (chunk, batch, ...): split the batch
-            per_step = []
-            for j in range(k):
-                state, m = train_step(state, jax.tree.map(lambda x: x[j], window), risk[j], label[j])
-                per_step.append(m)
+            state, per_step = run_chunk(state, step)
             metrics = {name: float(np.mean([m[name] for m in jax.device_get(per_step)])) for name in per_step[0]}
             step += k
             samples += k * t.batch_size
@@ -272,7 +331,7 @@ def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: boo
     finally:
         bar.close()
         log.close()
-        pool.shutdown(wait=False, cancel_futures=True)
+        close_chunks()
     if stop_after_steps is not None and step < total:
         _save(latest, state, {**meta_base, "step": int(state.step), "history": history, "interrupted": True})
     latest.close()

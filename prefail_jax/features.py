@@ -11,6 +11,7 @@
     features/plan.npy          (F, 36) float32 the reference joint velocities at t + h, h in
                                ``prefail_jax.model.inputs.PLAN_HORIZONS_S`` (the robot program's plan)
     features/object_state.npy  (F, 14) float32 PRIVILEGED object state in the carrier frame (ceilings)
+    features/physics_params.npy (F, 9) float32 PRIVILEGED scenario constants (friction, mass, ...; ceilings)
     features/images.npy        (F, 2, H, W, 3) uint8 RGB of the top and side camera (``images=True``)
     features/masks.npy         (F, 2, H, W) int8 0 background, 1 carrier, 2 object (``masks=True``)
 
@@ -108,6 +109,17 @@ def _local_images(cfg, scn, pos_o, quat_o, pos_c, quat_c, image_size):
     return jax.lax.map(one, (scene, cams.position, pos_o, quat_o, pos_c, quat_c))
 
 
+def physics_params(data) -> np.ndarray:
+    """(F, 9) float32 PRIVILEGED per-frame copy of each trajectory's scenario constants: object-panel
+    friction, object mass, COM offset (3), object half size (3), panel aspect (half x / half y)."""
+    scn = data.scenario
+    per_traj = np.concatenate([np.asarray(scn.contact_friction)[:, None], np.asarray(scn.object_mass)[:, None],
+                               np.asarray(scn.object_com), np.asarray(scn.object_half_size),
+                               (np.asarray(scn.panel_half_size)[:, 0] / np.asarray(scn.panel_half_size)[:, 1])[:, None]],
+                              axis=1).astype(np.float32)
+    return np.repeat(per_traj, np.diff(data.offsets), axis=0)
+
+
 def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POINTS, mode: str = "accumulate",
                      iterations: int = 20, trim: float = 1.0, chunk: int = 64, images: bool = True,
                      masks: bool = False, image_size: int | None = None, progress: bool = True,
@@ -161,8 +173,10 @@ def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POI
             for j, i in enumerate(range(lo, min(lo + chunk, n))):
                 for name, values in chunk_out.items():
                     arrays[name][data.offsets[i]:data.offsets[i + 1]] = values[j, :lengths[j]]
+        np.save(tmp / "physics_params.npy", physics_params(data))
         for arr in arrays.values():
             arr.flush()
+        arrays["physics_params"] = np.load(tmp / "physics_params.npy", mmap_mode="r")
         manifest = {"schema_version": FEATURES_SCHEMA, "n_points": n_points, "mode": mode,
                     "icp": {"iterations": iterations, "trim": trim}, "image_size": image_size,
                     "arrays": {k: {"shape": list(v.shape), "dtype": str(v.dtype)} for k, v in arrays.items()}}

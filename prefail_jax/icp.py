@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 
@@ -184,6 +185,20 @@ def _check(iterations, trim):
         raise ValueError(f"iterations: expected a positive int, got {iterations!r}")
 
 
+def _points(name: str, x, batched: bool) -> jax.Array:
+    """``x`` as float32 points, checked: (N, 2) for ``icp``, (..., N, 2) for ``icp_batch``, N >= 3."""
+    if not hasattr(x, "shape"):
+        x = np.asarray(x)
+    dtype = getattr(x, "dtype", None)
+    if dtype is None or not (jnp.issubdtype(dtype, jnp.floating) or jnp.issubdtype(dtype, jnp.integer)):
+        raise ValueError(f"{name}: expected real-valued points, got dtype {dtype}")
+    want = "(..., N, 2)" if batched else "(N, 2)"
+    if (x.ndim < 2 if batched else x.ndim != 2) or x.shape[-1] != 2 or x.shape[-2] < 3:
+        hint = " (transposed? points go along the first axis)" if x.ndim >= 2 and x.shape[-2] == 2 else ""
+        raise ValueError(f"{name}: expected {want} pixel coordinates with N >= 3, got shape {tuple(x.shape)}{hint}")
+    return jnp.asarray(x, jnp.float32)
+
+
 def icp(source: jax.Array, target: jax.Array, *, iterations: int = 60, tol: float = 1e-6,
         trim: float = 1.0, closed: bool = True, init_angle=0.0, init_translation=None) -> ICPResult:
     """Aligns ``source`` (N, 2) to ``target`` (M, 2). ``init_translation`` defaults to the centroid
@@ -194,8 +209,8 @@ def icp(source: jax.Array, target: jax.Array, *, iterations: int = 60, tol: floa
     rotations); the default starts from zero rotation and the centroid offset (adjacent frames).
     For many problems prefer ``icp_batch``: it keeps finished problems from waiting for slow ones."""
     _check(iterations, trim)
-    source = jnp.asarray(source, jnp.float32)
-    target = jnp.asarray(target, jnp.float32)
+    source = _points("source", source, batched=False)
+    target = _points("target", target, batched=False)
     problem, (angle, translation) = _prepare(source, target, closed, init_angle, init_translation)
 
     def step(carry):
@@ -256,6 +271,7 @@ def icp_batch(source: jax.Array, target: jax.Array, *, slots: int | str | None =
     not depend on it beyond floating-point rounding. The other
     keyword arguments are ``icp``'s (``init_angle`` and ``init_translation`` shared by all problems)."""
     _check(iterations, trim)
+    source, target = _points("source", source, batched=True), _points("target", target, batched=True)
     batch = source.shape[:-2]
     if target.shape[:-2] != batch:
         raise ValueError(f"icp_batch: batch shapes differ, {source.shape} vs {target.shape}")

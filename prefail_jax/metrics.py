@@ -1,4 +1,4 @@
-"""The paper's trajectory-level metrics (section IV-C; ``FACTS.md`` section 5).
+"""The paper's trajectory-level metrics (paper section IV-C).
 
 With the alarm time t_pred = the first frame whose predicted risk >= threshold (default 0.5):
 
@@ -24,9 +24,12 @@ CASES = ("TP", "TN", "FN", "FP-1", "FP-2")
 TP, TN, FN, FP1, FP2 = range(5)
 
 
-def alarm_frames(risk: np.ndarray, lengths: np.ndarray | None = None, threshold: float = 0.5) -> np.ndarray:
+def alarm_frames(risk: np.ndarray, lengths: np.ndarray | None = None, threshold: float = 0.5,
+                 consecutive: int = 1) -> np.ndarray:
     """(B,) first frame with risk >= threshold within each trajectory's length, -1 if none.
-    ``risk`` is (B, T); frames at or past ``lengths`` (padding) are ignored."""
+    ``risk`` is (B, T); frames at or past ``lengths`` (padding) are ignored. ``consecutive`` > 1: the
+    alarm is the last frame of the first run of that many frames over the threshold (a debounced rule,
+    beyond the paper's, which is ``consecutive=1``)."""
     risk = np.asarray(risk, np.float64)
     if risk.ndim != 2:
         raise ValueError(f"risk: expected (B, T), got shape {risk.shape}")
@@ -35,6 +38,11 @@ def alarm_frames(risk: np.ndarray, lengths: np.ndarray | None = None, threshold:
     t = risk.shape[1]
     lengths = np.full(risk.shape[0], t) if lengths is None else np.asarray(lengths)
     alarm = (risk >= threshold) & (np.arange(t)[None] < lengths[:, None])
+    if consecutive > 1:
+        run = np.zeros_like(alarm, dtype=np.int64)
+        for i in range(t):  # length of the run of alarmed frames ending at i
+            run[:, i] = np.where(alarm[:, i], (run[:, i - 1] if i else 0) + 1, 0)
+        alarm = run >= consecutive
     return np.where(alarm.any(1), alarm.argmax(1), -1)
 
 
@@ -71,9 +79,9 @@ def summarize(cases: np.ndarray, t_pred: np.ndarray, t_stop: np.ndarray) -> dict
 
 
 def evaluate_risks(risk: np.ndarray, lengths: np.ndarray, failed: np.ndarray, t_stop: np.ndarray,
-                   threshold: float = 0.5) -> tuple[dict, np.ndarray, np.ndarray]:
+                   threshold: float = 0.5, consecutive: int = 1) -> tuple[dict, np.ndarray, np.ndarray]:
     """Metrics of predicted risk curves (B, T): (summary, t_pred (B,), cases (B,))."""
-    t_pred = alarm_frames(risk, lengths, threshold)
+    t_pred = alarm_frames(risk, lengths, threshold, consecutive)
     cases = classify(t_pred, failed, t_stop)
     return summarize(cases, t_pred, t_stop), t_pred, cases
 

@@ -12,7 +12,7 @@ from prefail_jax.evaluation import format_metric, result_table
 from prefail_jax.metrics import CASES
 from prefail_jax.predictor import to_json
 
-# The paper's simulated-data figures for PREFAIL (their data, ResNet-18/50/152; FACTS.md section 6).
+# The paper's simulated-data figures for PREFAIL (their data, ResNet-18/50/152; paper Table I-III).
 PAPER_SIM = {"precision": "0.991-0.995", "accuracy": "0.995-0.997", "recall": "0.995", "eta": "0.923-0.964"}
 PAPER_ABLATION = {"without relative motion": "precision 0.812, eta 0.596", "without past risk": "precision 0.314",
                   "without joint speeds": "precision 0.384", "without images": "precision 0.973, eta 0.904"}

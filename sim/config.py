@@ -13,8 +13,8 @@ import json
 import math
 from typing import Any, Mapping, Sequence
 
-JOINT_SPEED_LIMIT = math.pi  # UR5: 180 deg/s on all six joints (FACTS section 1).
-MIN_FRICTION = 0.05  # MJX float32 box-box contacts misbehave below this (FACTS section 3).
+JOINT_SPEED_LIMIT = math.pi  # UR5: 180 deg/s on all six joints (UR5 CB3 user manual, technical specifications).
+MIN_FRICTION = 0.05  # MJX float32 box-box contacts misbehave below this (MJX float32 box-box contacts, MuJoCo issue tracker).
 
 
 class ConfigError(ValueError):
@@ -59,7 +59,7 @@ class PhysicsConfig:
     solver_iterations: int = 4
     ls_iterations: int = 6
     impratio: float = 10.0
-    """With the elliptic cone, impratio ~10 keeps friction creep near 0.1 mm/s (FACTS section 3)."""
+    """With the elliptic cone, impratio ~10 keeps friction creep near 0.1 mm/s (MuJoCo docs, friction cones)."""
     contact_timeconst: float = 0.01
     """solref[0] of the object's contacts; must be at least twice the step."""
     max_speed: float = 10.0
@@ -221,7 +221,7 @@ class TrajectoryConfig:
 
 @dataclasses.dataclass(frozen=True)
 class EStopConfig:
-    """The emergency-stop model (FACTS section 2): after ``latency_s`` every joint's velocity ramps
+    """The emergency-stop model (UR CB3 manual: braking within 24 ms, speed under a ramp to zero): after ``latency_s`` every joint's velocity ramps
     linearly to zero over ``ramp_s`` (all joints together, so the arm stops on its path), then holds.
     ``settle_s`` is how long a replay keeps simulating after the arm has stopped."""
 

@@ -78,7 +78,7 @@ def tilt_duration(scn: Scenario):
 def reference(scn: Scenario, t, stop_time=NEVER, estop: EStopConfig = EStopConfig()):
     """Joint targets at ``t`` with an e-stop pressed at ``stop_time`` (``NEVER`` for the nominal run).
 
-    E-stop model (FACTS section 2): the nominal motion continues for ``estop.latency_s``; then every
+    E-stop model (UR CB3 manual: a Category 1 stop starts braking within 24 ms): the nominal motion continues for ``estop.latency_s``; then every
     joint's velocity ramps linearly from its value at that instant to zero over ``estop.ramp_s``
     (all joints together, so the flange stops on its path) and the arm holds still.
     """

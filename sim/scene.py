@@ -1,6 +1,6 @@
 """The PREFAIL scene, generated as MJCF in code: a UR5 (CB3) carrying a flat panel with a free object.
 
-Kinematics, masses and limits follow FACTS section 1 (ROS description offsets, solid-cylinder inertias,
+Kinematics, masses and limits follow the UR5 ROS description and the UR5 CB3 manual (ROS description offsets, solid-cylinder inertias,
 affine PD actuators as in MuJoCo Menagerie with 150 / 28 N m torque limits). Gravity compensation is
 routed through the actuators (``actuatorgravcomp``), so it counts against the torque limits as a real
 UR controller's model-based feed-forward would.

@@ -126,3 +126,13 @@ def test_unpreventable_failures_are_never_a_true_positive():
     summary, _, cases = evaluate_risks(risk, np.full(4, 10), failed, t_stop)
     assert [CASES[c] for c in cases] == ["FP-2", "FN", "TP", "TN"]
     assert summary["TP"] == 1 and summary["FP-2"] == 1 and summary["FN"] == 1
+
+
+def test_debounced_alarm_rule_known_answer():
+    from prefail_jax.metrics import alarm_frames
+
+    risk = np.array([[0, .6, 0, .6, .6, .6, 0], [.6, .6, 0, 0, 0, 0, 0], [0, 0, 0, 0, .7, .7, .7]])
+    np.testing.assert_array_equal(alarm_frames(risk), [1, 0, 4])
+    np.testing.assert_array_equal(alarm_frames(risk, consecutive=2), [4, 1, 5])
+    np.testing.assert_array_equal(alarm_frames(risk, consecutive=3), [5, -1, 6])
+    np.testing.assert_array_equal(alarm_frames(risk, np.array([7, 7, 6]), consecutive=3), [5, -1, -1])

@@ -164,3 +164,32 @@ def test_extracted_features_match_the_per_trajectory_computation(tiny_dataset, t
         assert np.all(rows[0] == 0.0)
     with pytest.raises(FileExistsError):
         extract_features(path, progress=False)
+
+
+def test_run_killed_after_its_final_rename_is_finished_by_the_same_command(tiny_dataset, tiny_sim, tmp_path,
+                                                                          monkeypatch):
+    """A kill between the final rename and removing ``.partial``: the same command finishes the
+    clean-up and returns the dataset; other settings are refused; the plan is written atomically."""
+    from prefail_jax.labeling import pipeline
+
+    out = tmp_path / "done"
+    real_rmtree = shutil.rmtree
+
+    def killed_before_cleanup(path, *args, **kwargs):
+        if str(path).endswith(".partial"):
+            raise KeyboardInterrupt("killed after the rename")
+        return real_rmtree(path, *args, **kwargs)
+
+    monkeypatch.setattr(pipeline.shutil, "rmtree", killed_before_cleanup)
+    with pytest.raises(KeyboardInterrupt):
+        generate_dataset(out, TINY, LabelConfig(), sim=tiny_sim, progress=False)
+    monkeypatch.setattr(pipeline.shutil, "rmtree", real_rmtree)
+    assert (out / "manifest.json").exists() and (tmp_path / "done.partial").exists()
+    assert not list((tmp_path / "done.partial").glob("*.tmp"))  # no half-written plan
+    with pytest.raises(FileExistsError, match="other settings"):
+        generate_dataset(out, TINY, LabelConfig(curve="linear"), sim=tiny_sim, progress=False)
+    data, stats = generate_dataset(out, TINY, LabelConfig(), sim=tiny_sim, progress=False)
+    assert stats["finished_earlier"] and not (tmp_path / "done.partial").exists()
+    np.testing.assert_array_equal(data.trajectories["t_stop"], tiny_dataset[0].trajectories["t_stop"])
+    with pytest.raises(FileExistsError, match="already exists"):
+        generate_dataset(out, TINY, LabelConfig(), sim=tiny_sim, progress=False)

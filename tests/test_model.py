@@ -160,3 +160,72 @@ def test_relative_run_directory_checkpoints(synthetic, tmp_path, monkeypatch):
     from prefail_jax.predictor import load_checkpoint
 
     assert load_checkpoint("runs/relative").step == 4
+
+
+def test_device_batches_are_balanced_and_training_resumes_identically(synthetic, tmp_path):
+    """The on-device sampler: a ``high_risk_fraction`` share of high-risk windows, past risks noisy but in
+    [0, 1], the same batch for the same key; a run on it learns and resumes exactly as the host path does."""
+    from prefail_jax.model.device_data import device_batch, to_device
+
+    cfg = RunConfig().with_overrides(TINY + ["train.epochs=4", "train.device_data=on", "train.batch_size=64"])
+    data = load_dataset(synthetic, check_finite=False)
+    source = WindowSource.build(data, load_features(data), cfg.model, "train")
+    dev = to_device(source)
+    window, risk, label = device_batch(dev, jax.random.key(1), cfg.model, cfg.train)
+    assert window["images"].shape == (64, 5, 2, 16, 16, 3) and window["images"].dtype == jnp.uint8
+    assert np.asarray(risk[:32] >= 0.5).all() and np.asarray(risk[32:] < 0.5).all()
+    np.testing.assert_array_equal(np.asarray(label), np.asarray(risk > 0.5).astype(np.float32))
+    past = np.asarray(window["past_risk"])
+    assert past.shape == (64, 4) and past.min() >= 0.0 and past.max() <= 1.0
+    again = device_batch(dev, jax.random.key(1), cfg.model, cfg.train)
+    np.testing.assert_array_equal(np.asarray(again[1]), np.asarray(risk))
+
+    full = fit(synthetic, tmp_path / "full", cfg, progress=False)
+    losses = [json.loads(line)["loss"] for line in open(tmp_path / "full" / "metrics.jsonl") if '"train"' in line]
+    assert np.mean(losses[-4:]) < 0.5 * np.mean(losses[:2])
+    steps = full["steps_per_epoch"]
+    fit(synthetic, tmp_path / "resumed", cfg, progress=False, stop_after_steps=steps + steps // 2)
+    resumed = fit(synthetic, tmp_path / "resumed", cfg, progress=False)
+    assert [h["accuracy"] for h in resumed["history"]] == [h["accuracy"] for h in full["history"]]
+    from prefail_jax.predictor import load_checkpoint
+
+    a = load_checkpoint(tmp_path / "full", "latest").variables
+    b = load_checkpoint(tmp_path / "resumed", "latest").variables
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+
+
+class _Killed(BaseException):
+    """An abrupt stop (like SIGKILL: no handler runs) injected inside the epoch-end saves."""
+
+
+@pytest.mark.parametrize("second", [False, True])
+def test_run_killed_inside_the_epoch_end_saves_ends_as_an_uninterrupted_one(synthetic, tmp_path, monkeypatch,
+                                                                            second):
+    """Killed before the first or the second of the two saves that end the best epoch."""
+    from prefail_jax.model import training
+    from prefail_jax.predictor import load_checkpoint
+
+    cfg = RunConfig().with_overrides(TINY + ["train.epochs=3", "train.alpha=0.9"])
+    full = fit(synthetic, tmp_path / "full", cfg, progress=False)
+    scores = [h["score"] for h in full["history"]]
+    best_epoch = int(np.argmax(scores)) + 1  # the manager keeps the first maximum
+    kill_at = 2 * best_epoch - 1 + int(second)  # two saves per epoch
+    real_save, calls = training._save, {"n": 0}
+
+    def save_or_die(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == kill_at:
+            raise _Killed()
+        return real_save(*args, **kwargs)
+
+    monkeypatch.setattr(training, "_save", save_or_die)
+    with pytest.raises(_Killed):
+        fit(synthetic, tmp_path / "killed", cfg, progress=False)
+    monkeypatch.setattr(training, "_save", real_save)
+    resumed = fit(synthetic, tmp_path / "killed", cfg, progress=False)
+    assert [h["score"] for h in resumed["history"]] == [h["score"] for h in full["history"]]
+    a, b = load_checkpoint(tmp_path / "full", "best"), load_checkpoint(tmp_path / "killed", "best")
+    assert a.step == b.step
+    for x, y in zip(jax.tree.leaves(a.variables), jax.tree.leaves(b.variables)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)

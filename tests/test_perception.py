@@ -246,3 +246,22 @@ def test_projected_scene_contours_lie_in_the_image():
             assert np.all(np.asarray(depth) > 0)
             assert np.all((np.asarray(px) > 0) & (np.asarray(px) < 64))
     assert info.nq == 13
+
+
+@pytest.mark.parametrize("bad, message", [
+    (np.zeros((64, 3), np.float32), r"expected \(N, 2\).*got shape \(64, 3\)"),
+    (np.zeros((2, 64), np.float32), r"transposed"),
+    (np.zeros(64, np.float32), r"got shape \(64,\)"),
+    (np.zeros((64, 2), bool), r"real-valued"),
+])
+def test_icp_names_the_bad_argument(bad, message):
+    from prefail_jax.icp import icp, icp_batch
+
+    good = np.random.default_rng(0).normal(size=(64, 2)).astype(np.float32)
+    with pytest.raises(ValueError, match="source: .*" + message):
+        icp(bad, good)
+    with pytest.raises(ValueError, match="target: .*" + message):
+        icp(good, bad)
+    if bad.ndim >= 1 and bad.dtype != bool:
+        with pytest.raises(ValueError, match="source: "):
+            icp_batch(bad[None] if bad.ndim == 2 else bad, good[None])

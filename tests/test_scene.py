@@ -28,7 +28,7 @@ def test_every_bucket_compiles_with_the_mjx_friendly_settings(family):
 
 
 def _dh_flange(q):
-    """UR5 forward kinematics from the published DH table (FACTS section 1)."""
+    """UR5 forward kinematics from the published DH table (UR5 CB3 DH parameters, Universal Robots)."""
     d = [0.089159, 0.0, 0.0, 0.10915, 0.09465, 0.0823]
     a = [0.0, -0.425, -0.39225, 0.0, 0.0, 0.0]
     alpha = [np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0]
