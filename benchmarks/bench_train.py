@@ -1,6 +1,7 @@
 """Training throughput: samples per second of the jitted train step (forward, backward, AdamW) for the
 small CNN and ResNet-18 (and ResNet-50 on request), on synthetic windows already on the device, and
-end to end with windows gathered from a dataset's memory-mapped arrays when ``--dataset`` is given.
+end to end with windows gathered from a dataset's memory-mapped arrays and with windows drawn on the
+device (``train.device_data=on``) when ``--dataset`` is given.
 Every timed loop follows a warm-up of the same shapes; ratios are to the small CNN in the same run.
 
     python benchmarks/bench_train.py                                   # CPU: small, resnet18
@@ -56,6 +57,31 @@ def gather_rate(dataset: str, cfg: RunConfig, batch: int, batches: int) -> float
     return batch * batches / (time.perf_counter() - start)
 
 
+def device_rate(dataset: str, cfg: RunConfig, steps: int) -> float:
+    """End-to-end training steps whose batches are drawn on the device (``train.device_data=on``)."""
+    from prefail_jax.features import load_features
+    from prefail_jax.labeling.dataset import load_dataset
+    from prefail_jax.model.data import WindowSource
+    from prefail_jax.model.device_data import to_device
+    from prefail_jax.model.training import make_device_train_step
+
+    data = load_dataset(dataset, check_finite=False)
+    source = to_device(WindowSource.build(data, load_features(data), cfg.model, "train"))
+    size = int(load_features(data)["images"].shape[-2]) if cfg.model.use_images else 8
+    tx = make_optimizer(cfg, 1000)
+    v = init_variables(cfg.model, size, jax.random.key(0))
+    state = TrainState(step=jnp.zeros((), jnp.int32), params=v["params"], opt_state=tx.init(v["params"]),
+                       norm=v["norm"])
+    step = make_device_train_step(cfg, tx)
+    state, m = step(state, source)
+    jax.block_until_ready(m)
+    start = time.perf_counter()
+    for _ in range(steps):
+        state, m = step(state, source)
+    jax.block_until_ready(m)
+    return cfg.train.batch_size * steps / (time.perf_counter() - start)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--backbones", nargs="+", default=["small", "resnet18"])
@@ -78,8 +104,14 @@ def main(argv=None) -> int:
     for name, rate in rows:
         print(f"| {name} | {rate:,.0f} | {rate / base:.2f} |")
     if args.dataset:
-        rate = gather_rate(args.dataset, RunConfig(), args.batch, 20)
-        print(f"\nhost window assembly (one thread, {args.dataset}): {rate:,.0f} samples/s")
+        cfg = RunConfig().with_overrides([f"train.batch_size={args.batch}"])
+        host = gather_rate(args.dataset, cfg, args.batch, 20)
+        dev = device_rate(args.dataset, cfg, max(args.steps, 20))
+        print(f"\nend to end on {args.dataset} (small CNN, paper inputs, batch {args.batch}):\n")
+        print("| batches from | samples/s | ratio to host assembly |")
+        print("|---|---:|---:|")
+        print(f"| host window assembly (one thread, no training step) | {host:,.0f} | 1.00 |")
+        print(f"| device windows (train.device_data=on), with the training step | {dev:,.0f} | {dev / host:.2f} |")
     return 0
 
 

@@ -50,7 +50,8 @@ CEILINGS = {
     "privileged object state + robot + plan": ["object_state", "plan"] + ROBOT,
     "privileged object state + physics parameters + robot + plan": ["object_state", "physics_params", "plan"] + ROBOT,
     "paper inputs (images)": ["images", "motion"] + ROBOT,
-    "observable inputs (images + motion + relative pose + robot + plan)": ["images", "motion", "rel_pose", "plan"] + ROBOT,
+    "observable inputs (images + motion + relative pose + robot + plan)":
+        ["images", "motion", "rel_pose", "plan"] + ROBOT,
 }
 THRESHOLDS = np.round(np.arange(0.05, 0.96, 0.05), 2)
 CONSECUTIVE = (1, 2, 3)  # debounced alarm rules tried on validation (frames over the threshold in a row)
@@ -270,15 +271,27 @@ def ceiling_table(rows: dict) -> str:
     f = format_metric
     lines = ["## Ceilings (test split; paper rule: threshold 0.5; tuned: threshold th and k frames in a row "
              "chosen on validation)", "",
-             "| inputs | precision | accuracy | recall | eta | TP/TN/FN/FP-1/FP-2 | tuned th, k | tuned P / A / R / eta |",
+             "| inputs | precision | accuracy | recall | eta | TP/TN/FN/FP-1/FP-2 | tuned th, k "
+             "| tuned P / A / R / eta |",
              "|---|---:|---:|---:|---:|---|---:|---|"]
     for name, r in rows.items():
         p, t = r["paper_rule"], r["tuned"]
         counts = "/".join(str(p[c]) for c in ("TP", "TN", "FN", "FP-1", "FP-2"))
         lines.append(f"| {name} | {f(p['precision'])} | {f(p['accuracy'])} | {f(p['recall'])} | {f(p['eta'])} | "
-                     f"{counts} | {r['val_threshold']:.2f}, {r.get('val_consecutive', 1)} | {f(t['precision'])} / {f(t['accuracy'])} / "
+                     f"{counts} | {r['val_threshold']:.2f}, {r.get('val_consecutive', 1)} | "
+                     f"{f(t['precision'])} / {f(t['accuracy'])} / "
                      f"{f(t['recall'])} / {f(t['eta'])} |")
     return "\n".join(lines)
+
+
+def measurements(args, data) -> list[tuple[str, object]]:
+    """The physics sections the command line asked for, as (record key, table maker)."""
+    wanted = [("physics", True, lambda: physics_table(data)),
+              ("monotonicity", args.sweep_sample, lambda: monotonicity_table(data, args.sweep_sample)),
+              ("sensitivity", args.sensitivity, lambda: sensitivity_table(data, args.sensitivity)),
+              ("estop_hazard", args.estop_hazard, lambda: estop_hazard_table(data, args.estop_hazard)),
+              ("variants", args.variants, lambda: variant_physics(args.variants, args.variant_n))]
+    return [(key, make) for key, on, make in wanted if on]
 
 
 def main(argv=None) -> int:
@@ -309,23 +322,8 @@ def main(argv=None) -> int:
     tables = args.tables or args.out
     tables.mkdir(parents=True, exist_ok=True)
     sections, record = [], {"dataset": str(args.dataset)}
-    text, record["physics"] = physics_table(data)
-    sections.append(text)
-    print(text, flush=True)
-    if args.sweep_sample:
-        text, record["monotonicity"] = monotonicity_table(data, args.sweep_sample)
-        sections.append(text)
-        print(text, flush=True)
-    if args.sensitivity:
-        text, record["sensitivity"] = sensitivity_table(data, args.sensitivity)
-        sections.append(text)
-        print(text, flush=True)
-    if args.estop_hazard:
-        text, record["estop_hazard"] = estop_hazard_table(data, args.estop_hazard)
-        sections.append(text)
-        print(text, flush=True)
-    if args.variants:
-        text, record["variants"] = variant_physics(args.variants, args.variant_n)
+    for key, make in measurements(args, data):
+        text, record[key] = make()
         sections.append(text)
         print(text, flush=True)
     rows = constant_row(data)

@@ -63,8 +63,8 @@ class WindowSource:
         if curve == "dataset" and not anticipation:
             risk, label = np.asarray(data.frames["risk"]), np.asarray(data.frames["label"])
         else:
-            risk, label = relabel(data, data.manifest.get("label", {}).get("curve", "hermite") if curve == "dataset" else curve,
-                                  anticipation)
+            own = data.manifest.get("label", {}).get("curve", "hermite")
+            risk, label = relabel(data, own if curve == "dataset" else curve, anticipation)
         return cls(data, features, cfg, traj, frames, risk[frames] >= 0.5, risk, label)
 
     def __len__(self) -> int:

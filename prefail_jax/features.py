@@ -113,10 +113,10 @@ def physics_params(data) -> np.ndarray:
     """(F, 9) float32 PRIVILEGED per-frame copy of each trajectory's scenario constants: object-panel
     friction, object mass, COM offset (3), object half size (3), panel aspect (half x / half y)."""
     scn = data.scenario
+    panel = np.asarray(scn.panel_half_size)
     per_traj = np.concatenate([np.asarray(scn.contact_friction)[:, None], np.asarray(scn.object_mass)[:, None],
                                np.asarray(scn.object_com), np.asarray(scn.object_half_size),
-                               (np.asarray(scn.panel_half_size)[:, 0] / np.asarray(scn.panel_half_size)[:, 1])[:, None]],
-                              axis=1).astype(np.float32)
+                               (panel[:, 0] / panel[:, 1])[:, None]], axis=1).astype(np.float32)
     return np.repeat(per_traj, np.diff(data.offsets), axis=0)
 
 

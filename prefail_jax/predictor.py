@@ -148,7 +148,8 @@ def step_features(variables: dict, state: StreamState, frame: dict, cfg: ModelCo
 def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, iterations: int = 20,
          trim: float = 1.0):
     """One frame from raw inputs (images, contours, robot state, and the plan if the model reads it):
-    runs the ICP accumulation (and the contours' relative pose), then ``step_features``. ``iterations`` and ``trim`` must be those the training features used
+    runs the ICP accumulation (and the contours' relative pose), then ``step_features``. ``iterations``
+    and ``trim`` must be those the training features used
     (``Checkpoint.icp``)."""
     _check_frame(frame, state, needs_contours=True)
     contours = jnp.stack([jnp.asarray(frame["object_contour"], jnp.float32),

@@ -21,6 +21,7 @@ import jax
 import numpy as np
 
 from prefail_jax.features import FEATURES_SCHEMA
+from prefail_jax.model.inputs import SCHEMA
 from prefail_jax.labeling.curves import risk_curve
 from prefail_jax.labeling.dataset import stratified_split, write_arrays
 from prefail_jax.sim import SimConfig, sample_scenarios
@@ -31,7 +32,8 @@ ONSET_FRAMES = 4  # the signal starts this many frames before t_stop
 def write_synthetic_dataset(path: str | os.PathLike, n: int = 40, length: int = 24, image_size: int = 16,
                             seed: int = 0, chunk_frames: int = 16384) -> Path:
     """Writes a dataset of ``n`` trajectories (every other one fails) of up to ``length`` frames with
-    motion features and (F, 2, image_size, image_size, 3) uint8 images; returns its path."""
+    motion features (and the schema's other numeric inputs) and (F, 2, image_size, image_size, 3) uint8
+    images; returns its path."""
     if n < 10 or length < 12 or image_size < 4:
         raise ValueError(f"synthetic dataset: need n >= 10 (8:1:1 split), length >= 12 and image_size >= 4, "
                          f"got n={n}, length={length}, image_size={image_size}")
@@ -76,9 +78,17 @@ def write_synthetic_dataset(path: str | os.PathLike, n: int = 40, length: int = 
                 "counts": {"trajectories": n, "failures": int(failed.sum())}, "synthetic": True}
     write_arrays(path, offsets, frames, traj, dict(vars(scn)), manifest)
 
+    # The other numeric inputs of the schema: noise, except the privileged object state, whose carrier-frame
+    # x position and velocity follow the same signal (the object heads for the edge).
+    numeric = {"motion": motion}
+    for name in ("rel_pose", "plan", "object_state", "physics_params"):
+        numeric[name] = rng.normal(0, 0.05, (total,) + SCHEMA[name].shape).astype(np.float32)
+    numeric["object_state"][:, 0] += 0.2 * ramp
+    numeric["object_state"][:, 3] += 0.2 * signal
     feat = path / "features"
     feat.mkdir()
-    np.save(feat / "motion.npy", motion)
+    for name, arr in numeric.items():
+        np.save(feat / f"{name}.npy", arr)
     shape = (total, 2, image_size, image_size, 3)
     images = np.lib.format.open_memmap(feat / "images.npy", mode="w+", dtype=np.uint8, shape=shape)
     for lo in range(0, total, chunk_frames):
@@ -91,6 +101,6 @@ def write_synthetic_dataset(path: str | os.PathLike, n: int = 40, length: int = 
     (feat / "manifest.json").write_text(json.dumps({
         "schema_version": FEATURES_SCHEMA, "n_points": 64, "mode": "accumulate",
         "icp": {"iterations": 20, "trim": 1.0}, "image_size": image_size, "synthetic": True,
-        "arrays": {"motion": {"shape": list(motion.shape), "dtype": "float32"},
+        "arrays": {**{k: {"shape": list(v.shape), "dtype": "float32"} for k, v in numeric.items()},
                    "images": {"shape": list(shape), "dtype": "uint8"}}}))
     return path

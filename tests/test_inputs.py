@@ -136,3 +136,32 @@ def test_debounced_alarm_rule_known_answer():
     np.testing.assert_array_equal(alarm_frames(risk, consecutive=2), [4, 1, 5])
     np.testing.assert_array_equal(alarm_frames(risk, consecutive=3), [5, -1, 6])
     np.testing.assert_array_equal(alarm_frames(risk, np.array([7, 7, 6]), consecutive=3), [5, -1, -1])
+
+
+def test_quality_yardstick_on_a_small_dataset_beats_the_constant_predictor(tmp_path):
+    """benchmarks/quality.py end to end on a synthetic dataset whose privileged state announces the
+    failures: the physics table, and a privileged ceiling above the never-alarm floor."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from conftest import make_synthetic_dataset
+
+    data = make_synthetic_dataset(tmp_path / "syn", n=60, length=24)
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "benchmarks/quality.py", "--dataset", str(data), "--out", str(tmp_path / "q"),
+                          "--epochs", "3", "--anticipation", "0", "--no-progress", "--ceilings",
+                          "privileged object state + robot",
+                          "--set", "model.fusion_width=32", "model.state_features=32", "train.batch_size=32",
+                          "train.warmup_steps=4", "train.steps_per_epoch=32"],
+                         capture_output=True, text=True, cwd=str(root), timeout=900)
+    assert out.returncode == 0, out.stderr[-2000:]
+    record = json.loads((tmp_path / "q" / "quality.json").read_text())
+    assert record["physics"]["trajectories"] == "60"
+    rows = record["ceilings"]
+    floor = rows["constant 0 (never an alarm)"]["paper_rule"]
+    ceiling = rows["privileged object state + robot, anticipation 0"]["paper_rule"]
+    assert floor["recall"] == 0.0 and ceiling["TP"] > 0
+    assert ceiling["accuracy"] > floor["accuracy"], (ceiling, floor)
+    assert "## Ceilings" in (tmp_path / "q" / "quality.md").read_text()

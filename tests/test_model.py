@@ -162,6 +162,9 @@ def test_relative_run_directory_checkpoints(synthetic, tmp_path, monkeypatch):
     assert load_checkpoint("runs/relative").step == 4
 
 
+NO_IMAGES = 'model.inputs=["motion", "ee_pos", "joint_pos", "joint_vel", "past_risk"]'
+
+
 def test_device_batches_are_balanced_and_training_resumes_identically(synthetic, tmp_path):
     """The on-device sampler: a ``high_risk_fraction`` share of high-risk windows, past risks noisy but in
     [0, 1], the same batch for the same key; a run on it learns and resumes exactly as the host path does."""
@@ -180,6 +183,7 @@ def test_device_batches_are_balanced_and_training_resumes_identically(synthetic,
     again = device_batch(dev, jax.random.key(1), cfg.model, cfg.train)
     np.testing.assert_array_equal(np.asarray(again[1]), np.asarray(risk))
 
+    cfg = cfg.with_overrides([NO_IMAGES])  # training itself: an image-free model keeps the test fast
     full = fit(synthetic, tmp_path / "full", cfg, progress=False)
     losses = [json.loads(line)["loss"] for line in open(tmp_path / "full" / "metrics.jsonl") if '"train"' in line]
     assert np.mean(losses[-4:]) < 0.5 * np.mean(losses[:2])
@@ -199,15 +203,24 @@ class _Killed(BaseException):
     """An abrupt stop (like SIGKILL: no handler runs) injected inside the epoch-end saves."""
 
 
+KILL_CFG = TINY + ["train.epochs=3", "train.alpha=0.9", NO_IMAGES]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(synthetic, tmp_path_factory):
+    run = tmp_path_factory.mktemp("uninterrupted") / "full"
+    return run, fit(synthetic, run, RunConfig().with_overrides(KILL_CFG), progress=False)
+
+
 @pytest.mark.parametrize("second", [False, True])
-def test_run_killed_inside_the_epoch_end_saves_ends_as_an_uninterrupted_one(synthetic, tmp_path, monkeypatch,
-                                                                            second):
+def test_run_killed_inside_the_epoch_end_saves_ends_as_an_uninterrupted_one(synthetic, uninterrupted, tmp_path,
+                                                                            monkeypatch, second):
     """Killed before the first or the second of the two saves that end the best epoch."""
     from prefail_jax.model import training
     from prefail_jax.predictor import load_checkpoint
 
-    cfg = RunConfig().with_overrides(TINY + ["train.epochs=3", "train.alpha=0.9"])
-    full = fit(synthetic, tmp_path / "full", cfg, progress=False)
+    cfg = RunConfig().with_overrides(KILL_CFG)
+    full_dir, full = uninterrupted
     scores = [h["score"] for h in full["history"]]
     best_epoch = int(np.argmax(scores)) + 1  # the manager keeps the first maximum
     kill_at = 2 * best_epoch - 1 + int(second)  # two saves per epoch
@@ -225,7 +238,7 @@ def test_run_killed_inside_the_epoch_end_saves_ends_as_an_uninterrupted_one(synt
     monkeypatch.setattr(training, "_save", real_save)
     resumed = fit(synthetic, tmp_path / "killed", cfg, progress=False)
     assert [h["score"] for h in resumed["history"]] == [h["score"] for h in full["history"]]
-    a, b = load_checkpoint(tmp_path / "full", "best"), load_checkpoint(tmp_path / "killed", "best")
+    a, b = load_checkpoint(full_dir, "best"), load_checkpoint(tmp_path / "killed", "best")
     assert a.step == b.step
     for x, y in zip(jax.tree.leaves(a.variables), jax.tree.leaves(b.variables)):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
