@@ -38,7 +38,7 @@ from prefail_jax.metrics import evaluate_risks
 from prefail_jax.model.config import RunConfig
 from prefail_jax.model.training import fit
 from prefail_jax.predictor import load_checkpoint, to_json
-from prefail_jax.sim.world import rotate
+from prefail_jax.sim.world import in_frame
 
 ROBOT = ["ee_pos", "joint_pos", "joint_vel", "past_risk"]
 CEILINGS = {
@@ -67,8 +67,8 @@ def _percentiles(x: np.ndarray) -> str:
 def slip(data) -> np.ndarray:
     """(N,) largest in-plane displacement (m) of the object in the carrier frame from frame 0:
     successes over the whole run, failures up to t_stop (or t_fail without a safe frame)."""
-    inv = np.asarray(data.frames["carrier_quat"]) * np.array([1.0, -1.0, -1.0, -1.0])
-    local = np.asarray(rotate(inv, np.asarray(data.frames["object_pos"]) - np.asarray(data.frames["carrier_pos"])))
+    local = np.asarray(in_frame(np.asarray(data.frames["carrier_quat"]), np.asarray(data.frames["carrier_pos"]),
+                                np.asarray(data.frames["object_pos"])))
     out = np.zeros(len(data))
     t_stop = data.trajectories["t_stop"]
     for i in range(len(data)):

@@ -41,7 +41,7 @@ from prefail_jax.render import render_rollout, render_scene
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.motion import nominal_reference
 from prefail_jax.sim.types import Scenario
-from prefail_jax.sim.world import rotate
+from prefail_jax.sim.world import in_frame, rotate
 
 FEATURES_SCHEMA = 1
 
@@ -80,14 +80,14 @@ def state_features(scn, time, pos_o, quat_o, pos_c, quat_c, first, fps):
     horizons = jnp.asarray(PLAN_HORIZONS_S, jnp.float32)
     _, qd = jax.vmap(nominal_reference)(scn, time[..., None] + horizons)  # (B, T, H, 6)
     plan = qd.reshape(qd.shape[:2] + (-1,))
-    inv = quat_c * jnp.array([1.0, -1.0, -1.0, -1.0], quat_c.dtype)
-    local = rotate(inv, pos_o - pos_c)  # (B, T, 3) object in the carrier frame
+    local = in_frame(quat_c, pos_c, pos_o)  # (B, T, 3) object in the carrier frame
     vel = jnp.concatenate([jnp.zeros_like(local[:, :1]), jnp.diff(local, axis=1)], 1) * fps
     vel = jnp.where(first[..., None], 0.0, vel)
     half = scn.panel_half_size[:, None, :]
     margin = (half - jnp.abs(local[..., :2])) / half
-    gravity = rotate(inv, jnp.broadcast_to(jnp.array([0.0, 0.0, -1.0]), local.shape))
-    up = rotate(inv, rotate(quat_o, jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), local.shape)))
+    zero = jnp.zeros_like(local)
+    gravity = in_frame(quat_c, zero, jnp.broadcast_to(jnp.array([0.0, 0.0, -1.0]), local.shape))
+    up = in_frame(quat_c, zero, rotate(quat_o, jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), local.shape)))
     return plan, jnp.concatenate([local, vel, margin, gravity, up], -1)
 
 

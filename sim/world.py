@@ -153,6 +153,12 @@ def rotate(q, v):
     return _quat_mul(_quat_mul(q, qv), conj)[..., 1:]
 
 
+def in_frame(q, origin, p):
+    """Points p (..., 3) in the frame at ``origin`` (..., 3) rotated by unit quaternions q (..., 4), wxyz:
+    the inverse rotation of ``p - origin``; shapes broadcast."""
+    return rotate(q * jnp.array([1.0, -1.0, -1.0, -1.0], q.dtype), p - origin)
+
+
 @functools.partial(jax.jit, static_argnames=("cfg",))
 def reset_state(cfg: SimConfig, scn: Scenario) -> SimState:
     """The initial state: the arm at rest on its first reference pose, the object resting on the
@@ -182,8 +188,7 @@ def fallen_mask(scn: Scenario, object_com: jax.Array, carrier_pos: jax.Array, ca
     resting near the low edge can have its COM below the panel centre while it is still held, so the
     COM must also be off the panel: outside its footprint or below its plane (panel frame).
     """
-    local = rotate(carrier_quat * jnp.array([1.0, -1.0, -1.0, -1.0], carrier_quat.dtype),
-                    object_com - carrier_pos)
+    local = in_frame(carrier_quat, carrier_pos, object_com)
     half = scn.panel_half_size[:, None, :]
     off_panel = jnp.any(jnp.abs(local[..., :2]) > half, axis=-1) | (local[..., 2] < 0)
     return (object_com[..., 2] < carrier_pos[..., 2]) & off_panel
