@@ -71,7 +71,8 @@ def ensure_dataset(path: Path, preset_name: str, backend: str | None, sim_overri
         _wait_for_dataset(path)
     data = load_dataset(path)
     manifest = data.path / "features" / "manifest.json"
-    lacking = [n for n in needs if manifest.exists() and n not in json.loads(manifest.read_text())["arrays"]]
+    have = json.loads(manifest.read_text())["arrays"] if manifest.exists() else None
+    lacking = [n for n in needs if have is not None and n not in have]
     if lacking:
         print(f"{path}: features lack {lacking}; extracting them again", file=sys.stderr)
         extract_features(path, images=images, overwrite=True)

@@ -13,7 +13,7 @@ with a zero denominator is NaN (written as null in JSON), never a made-up number
 Unpreventable failures (the labeller's t_stop = -1: no e-stop at any frame keeps the object) can never
 be a TP, since no alarm can be in time: with an alarm they count as FP-2, without one as FN. Reports
 give the figures with them and, for comparison with the paper (whose t_stop always exists), without
-them (``preventable_only``).
+them (the "preventable only" row of ``evaluation.evaluate_split``; ``preventable`` selects them).
 """
 
 from __future__ import annotations
