@@ -8,6 +8,12 @@ through ``icp_batch``'s work queue; "one vmapped loop" is it without the queue; 
 matches to the nearest point on the target's segments (the feature default). Every timed call follows
 an untimed warm-up of the same shape.
 
+A second table compares ICP's starts (``init_angle``: 0.0 zero rotation and the centroid offset, None
+the cyclic correspondence, "auto" the default) on two problem sets: the adjacent-frame problems above,
+and large moves of random star-shaped polygons (rotation up to 0.25 rad, translation up to 6 px,
+noise-free, the closed-contour matching): the share recovered within 0.01 rad and 0.5 px, iterations
+and pairs/s.
+
     python benchmarks/bench_icp.py                          # CPU
     python benchmarks/bench_icp.py --batch 1000 100000      # GPU host
 """
@@ -42,6 +48,41 @@ def problems(batch: int, n: int, seed: int = 0):
     rot = np.asarray(rotation_matrix(jnp.asarray(angle)))
     dst = np.einsum("bij,bnj->bni", rot, src) + t[:, None] + rng.normal(0, 0.2, src.shape)
     return src.astype(np.float32), dst.astype(np.float32), angle
+
+
+def star_problems(batch: int, n: int, seed: int = 1):
+    """Random star-shaped polygons (a radius per vertex, n vertices) moved by up to 0.25 rad and 6 px."""
+    rng = np.random.default_rng(seed)
+    a = np.sort(rng.uniform(0, 2 * np.pi, (batch, n)), axis=1)
+    r = rng.uniform(20, 40, (batch, n))
+    src = np.stack([r * np.cos(a), r * np.sin(a)], -1)
+    angle = rng.uniform(-0.25, 0.25, batch)
+    t = rng.uniform(-6, 6, (batch, 2))
+    rot = np.asarray(rotation_matrix(jnp.asarray(angle)))
+    dst = np.einsum("bij,bnj->bni", rot, src) + t[:, None]
+    return src.astype(np.float32), dst.astype(np.float32), angle, t
+
+
+def start_rows(n: int, batch: int, iterations: int, tol: float) -> list[dict]:
+    """Recovery share, iterations and pairs/s of the three starts on both problem sets."""
+    rows = []
+    src, dst, angle = problems(batch, n)
+    sets = {"adjacent frames": (src, dst, angle, None), "star, large move": star_problems(batch, n)}
+    for name, (s, d, ang, t) in sets.items():
+        for init in (0.0, None, "auto"):
+            fn = jax.jit(lambda a, b: icp_batch(a, b, iterations=iterations, tol=tol, init_angle=init))
+            jax.block_until_ready(fn(s, d))
+            start = time.perf_counter()
+            res = jax.block_until_ready(fn(s, d))
+            wall = time.perf_counter() - start
+            ok = np.abs(np.asarray(res.angle) - ang) < 0.01
+            if t is not None:
+                ok &= np.linalg.norm(np.asarray(res.translation) - t, axis=-1) < 0.5
+            rows.append({"problems": name, "start": repr(init), "points": n, "batch": batch,
+                         "recovered": float(ok.mean()), "mean_iterations": float(np.mean(res.iterations)),
+                         "pairs_per_s": batch / wall})
+            print(rows[-1], file=sys.stderr, flush=True)
+    return rows
 
 
 def kdtree_icp(src, dst, iterations, tol):
@@ -112,9 +153,17 @@ def main(argv=None) -> int:
     for r in rows:
         print(f"| {r['method']} | {r['points']} | {r['batch']} | {r['pairs_per_s']:,.0f} | {r['ratio']:.1f} | "
               f"{r['mean_iterations']:.1f} | {r['median_angle_error']:.1e} |")
+    starts = [r for n in args.points for r in start_rows(n, min(args.batch), args.iterations, args.tol)]
+    print(f"\nICP starts on {device} (closed contour; recovered: within 0.01 rad, and 0.5 px where the "
+          f"translation is known)\n")
+    print("| problems | start | N | batch | recovered | mean iterations | pairs/s |")
+    print("|---|---|---:|---:|---:|---:|---:|")
+    for r in starts:
+        print(f"| {r['problems']} | {r['start']} | {r['points']} | {r['batch']} | {r['recovered']:.3f} | "
+              f"{r['mean_iterations']:.1f} | {r['pairs_per_s']:,.0f} |")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"device": device, "rows": rows}, f, indent=2, default=float)
+            json.dump({"device": device, "rows": rows, "starts": starts}, f, indent=2, default=float)
     return 0
 
 

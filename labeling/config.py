@@ -31,6 +31,13 @@ class LabelConfig:
     """Risk interpolation: ``hermite``, ``bezier``, ``linear`` or ``step``."""
     max_replays_per_call: int = 16384
     """Replays per simulator call, bounding memory (a sweep asks for ~t_fail replays per failure)."""
+    device: str = "auto"
+    """Where the search runs on the ``mjx`` backend: ``auto``/``on``, the jitted device labeller
+    (``labeling.device``: rollouts and every round in one compiled loop; bisection and kary), or
+    ``off``, the host-driven search through ``Simulator.replay``. The native backend always searches
+    from the host. ``on`` refuses the sweep."""
+    lanes: int = 4096
+    """Worlds the device labeller steps together (at most the scenarios per call)."""
 
     def __post_init__(self):
         if self.strategy not in STRATEGIES:
@@ -39,6 +46,11 @@ class LabelConfig:
             raise ConfigError(f"label.curve: unknown {self.curve!r}; choose from {CURVES}")
         _check_scalar("label.k", self.k, 1, 64, integer=True)
         _check_scalar("label.max_replays_per_call", self.max_replays_per_call, 1, 1 << 20, integer=True)
+        if self.device not in ("auto", "on", "off"):
+            raise ConfigError(f"label.device: expected 'auto', 'on' or 'off', got {self.device!r}")
+        if self.device == "on" and self.strategy == "sweep":
+            raise ConfigError("label.device: the device labeller runs bisection and kary, not the sweep")
+        _check_scalar("label.lanes", self.lanes, 1, 1 << 20, integer=True)
 
 
 @dataclasses.dataclass(frozen=True)

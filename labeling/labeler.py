@@ -18,7 +18,10 @@ from flax import struct
 from prefail_jax.labeling.config import LabelConfig
 from prefail_jax.labeling.curves import class_labels, risk_curves
 from prefail_jax.labeling.search import SearchResult, search_stop_frames
-from prefail_jax.sim.simulator import Simulator
+from prefail_jax.sim.scenario import validate_scenarios
+from prefail_jax.sim.scene import compile_scene
+from prefail_jax.sim.simulator import Simulator, outputs
+from prefail_jax.sim.world import padded_size
 from prefail_jax.sim.types import Rollout, Scenario, SimState
 
 
@@ -49,6 +52,13 @@ class Labeler:
         self.sim = sim
         self.cfg = cfg or LabelConfig()
         self.stats = {"rounds": 0, "replays": 0, "replay_steps": 0, "invalid_replays": 0}
+        self._device = None  # the DeviceLabeler, built on the first batch (its size fixes the shapes)
+
+    @property
+    def on_device(self) -> bool:
+        """``label_scenarios`` runs the jitted device labeller (mjx backend, ``label.device``)."""
+        return (self.sim.backend == "mjx" and self.cfg.device != "off"
+                and self.cfg.strategy in ("bisection", "kary"))
 
     @property
     def replay_frames(self) -> int:
@@ -79,17 +89,16 @@ class Labeler:
 
     def label(self, scn: Scenario, rollout: Rollout, progress: Callable[[int], None] | None = None
               ) -> Labels:
-        """Labels ``rollout`` (simulated from ``scn`` with this simulator's config)."""
+        """Labels ``rollout`` (simulated from ``scn`` with this simulator's config) by host-driven
+        replays."""
         b, t = np.asarray(rollout.fail_frame).shape[0], np.asarray(rollout.time).shape[1]
         if scn.batch_size != b:
             raise ValueError(f"scenarios: batch of {scn.batch_size} does not match the rollout's {b}")
         if np.asarray(rollout.time)[:, 0].max(initial=0) > 0:
             raise ValueError("rollout: labelling needs rollouts that start at frame 0 (t0)")
         scn = jax.tree.map(np.asarray, scn)  # host arrays: per-round selection stays off the device
-        valid = np.asarray(rollout.valid, bool)
         t_fail = np.asarray(rollout.fail_frame).astype(np.int32)  # already -1 where invalid
-        failed = t_fail >= 0
-        idx = np.flatnonzero(failed)
+        idx = np.flatnonzero(t_fail >= 0)
         t_stop = np.full(b, -1, np.int32)
         monotone = np.ones(b, bool)
         if idx.size:
@@ -100,6 +109,10 @@ class Labeler:
             t_stop[idx], monotone[idx] = res.t_stop, res.monotone
             self.stats["rounds"] += res.rounds
             self.stats["replays"] += res.replays
+        return self._labels(t_fail, t_stop, np.asarray(rollout.valid, bool), monotone, t)
+
+    def _labels(self, t_fail, t_stop, valid, monotone, t: int) -> Labels:
+        failed = t_fail >= 0
         risk = np.asarray(risk_curves(jnp.asarray(t_stop), jnp.asarray(t_fail), t, self.cfg.curve))
         label = np.asarray(class_labels(t_stop, t_fail, t))
         length = np.where(failed, t_fail + 1, np.where(valid, t, 0)).astype(np.int32)
@@ -108,9 +121,49 @@ class Labeler:
 
     def label_scenarios(self, scn: Scenario, progress: Callable[[int], None] | None = None
                         ) -> tuple[Rollout, Labels]:
-        """Simulates ``scn`` from reset, then labels the rollouts."""
-        rollout = self.sim.rollout(scn)
-        return rollout, self.label(scn, rollout, progress)
+        """Simulates ``scn`` from reset, then labels the rollouts: on the device in one jitted loop per
+        shape bucket where ``on_device``, else a rollout and host-driven replays."""
+        if not self.on_device:
+            rollout = self.sim.rollout(scn)
+            return rollout, self.label(scn, rollout, progress)
+        from prefail_jax.labeling.device import DeviceLabeler  # imports MJX
+
+        validate_scenarios(scn, self.sim.cfg)
+        if self._device is None:
+            worlds = padded_size(scn.batch_size)
+            self._device = DeviceLabeler(self.sim.cfg, self.cfg, worlds=worlds,
+                                         lanes=min(worlds, self.cfg.lanes))
+        scn = jax.tree.map(np.asarray, scn)
+        b, t = scn.batch_size, self.sim.num_frames
+        info = compile_scene(self.sim.cfg, self.sim.cfg.object.families[0])
+        qpos, qvel = np.empty((b, t, info.nq), np.float32), np.empty((b, t, info.nv), np.float32)
+        t_fail, t_stop, valid = np.full(b, -1, np.int32), np.full(b, -1, np.int32), np.zeros(b, bool)
+        families = self.sim.cfg.object.families
+        self._device.compile([f for k, f in enumerate(families) if np.any(scn.bucket == k)], scn)
+        ticks = used = rounds = 0
+        for k, family in enumerate(families):
+            idx = np.flatnonzero(scn.bucket == k)
+            if idx.size:
+                out = self._device.label_bucket(family, scn.take(idx))
+                qpos[idx], qvel[idx], t_fail[idx], t_stop[idx], valid[idx] = (
+                    out.qpos, out.qvel, out.t_fail, out.t_stop, out.valid)
+                self.stats["rounds"] += out.stats["rounds"]
+                self.stats["replays"] += out.stats["replays"]
+                rounds = max(rounds, out.stats["rounds"])
+                ticks += out.stats["ticks"]
+                used += out.stats["lane_use"] * out.stats["ticks"]
+                self.stats["replay_steps"] += out.stats["replays"] * (self.replay_frames - 1) * self.sim.cfg.physics.substeps
+                if progress is not None:
+                    progress(idx.size)
+        # This call's figures: the most rounds any scenario needed, the share of lane-frames that ran.
+        self.stats.update(last_rounds=rounds, lane_use=used / max(ticks, 1))
+        rollout = outputs(self.sim.cfg, scn, qpos, qvel)
+        # The rollout's own tests of the same saved states; a disagreement would be a rounding
+        # difference between two compiled programs, counted so that it shows.
+        self.stats["fail_frame_mismatch"] = self.stats.get("fail_frame_mismatch", 0) + int(
+            np.sum(np.asarray(rollout.fail_frame) != t_fail))
+        self.sim.stats["steps"] += b * (t - 1) * self.sim.cfg.physics.substeps
+        return rollout, self._labels(t_fail, t_stop, valid, np.ones(b, bool), t)
 
 
 def _state_at(rollout: Rollout, rows: np.ndarray, frames: np.ndarray) -> SimState:

@@ -128,9 +128,13 @@ def generate_dataset(out, dcfg: DatasetConfig | None = None, lcfg: LabelConfig |
                 shutil.rmtree(shard_dir)  # never finished cleanly: redo it
         scn = shard_scenarios(dcfg, i)
         t0 = time.perf_counter()
-        rollout = sim.rollout(scn)
-        t1 = time.perf_counter()
-        labels = labeler.label(scn, rollout)
+        if labeler.on_device:  # rollouts and search in one jitted loop: no separate simulate time
+            rollout, labels = labeler.label_scenarios(scn)
+            t1 = t0
+        else:
+            rollout = sim.rollout(scn)
+            t1 = time.perf_counter()
+            labels = labeler.label(scn, rollout)
         t2 = time.perf_counter()
         offsets, frames, traj, scenario = ds.trajectory_arrays(scn, rollout, labels)
         n_invalid = int((~np.asarray(labels.valid)).sum())

@@ -27,6 +27,7 @@ import dataclasses
 import math
 from typing import Callable
 
+import jax.numpy as jnp
 import numpy as np
 
 STRATEGIES = ("bisection", "kary", "sweep")
@@ -64,6 +65,35 @@ def search_stop_frames(oracle: Oracle, t_fail: np.ndarray, strategy: str = "bise
     return _narrow(oracle, t_fail, 1 if strategy == "bisection" else k, progress)
 
 
+def candidates(lo, hi, k: int):
+    """The K candidate frames of one round inside each interval (lo, hi) (B,) and which are run (B, K).
+
+    Evenly spaced; when the gap has at most K inner frames, all of them; duplicates (small gaps) are
+    not run twice. NumPy in, NumPy out; JAX in, JAX out (the device labeller runs the same rule)."""
+    xp = np if isinstance(lo, np.ndarray) else jnp
+    j = xp.arange(1, k + 1)
+    gap = (hi - lo)[:, None]
+    cand = xp.where(gap - 1 <= k, lo[:, None] + j[None], lo[:, None] + (j[None] * gap) // (k + 1))
+    ok = (cand > lo[:, None]) & (cand < hi[:, None])
+    ok &= xp.concatenate([xp.ones((lo.shape[0], 1), bool), cand[:, 1:] > cand[:, :-1]], axis=1)
+    return cand, ok
+
+
+def narrow(lo, hi, cand, outcome):
+    """The intervals after a round: ``outcome`` (B, K) is 0 not run, 1 safe, 2 fails. The new hi is
+    the first failing candidate, the new lo the last safe candidate before it (NumPy or JAX)."""
+    xp = np if isinstance(lo, np.ndarray) else jnp
+    k = cand.shape[1]
+    rows = xp.arange(cand.shape[0])
+    failing = outcome == 2
+    first_fail = xp.where(failing.any(1), xp.argmax(failing, 1), k)
+    new_hi = xp.where(first_fail < k, cand[rows, xp.minimum(first_fail, k - 1)], hi)
+    safe_before = (outcome == 1) & (xp.arange(k)[None] < first_fail[:, None])
+    last_safe = xp.where(safe_before.any(1), k - 1 - xp.argmax(safe_before[:, ::-1], 1), -1)
+    new_lo = xp.where(last_safe >= 0, cand[rows, xp.maximum(last_safe, 0)], lo)
+    return new_lo, new_hi
+
+
 def _narrow(oracle: Oracle, t_fail: np.ndarray, k: int, progress) -> SearchResult:
     b = t_fail.size
     lo = np.full(b, -1, np.int64)
@@ -73,29 +103,14 @@ def _narrow(oracle: Oracle, t_fail: np.ndarray, k: int, progress) -> SearchResul
         active = np.flatnonzero(hi - lo > 1)
         if active.size == 0:
             break
-        gap = hi[active] - lo[active]
-        # K candidates evenly inside (lo, hi); when the gap has at most K inner frames, all of them.
-        j = np.arange(1, k + 1)
-        cand = lo[active, None] + (j[None] * gap[:, None]) // (k + 1)
-        cand = np.where(gap[:, None] - 1 <= k, lo[active, None] + j[None], cand)
-        ok = (cand > lo[active, None]) & (cand < hi[active, None])
-        # Drop duplicates (small gaps) so no replay is run twice.
-        ok &= np.concatenate([np.ones((active.size, 1), bool), np.diff(cand, axis=1) > 0], axis=1)
+        cand, ok = candidates(lo[active], hi[active], k)
         rows, cols = np.nonzero(ok)
         fails = np.asarray(oracle(active[rows], cand[rows, cols]), bool)
         rounds += 1
         replays += rows.size
         outcome = np.zeros(cand.shape, np.int8)  # 0: not run, 1: safe, 2: fails
         outcome[rows, cols] = np.where(fails, 2, 1)
-        failing = outcome == 2
-        first_fail = np.where(failing.any(1), np.argmax(failing, 1), k)
-        new_hi = np.where(first_fail < k, cand[np.arange(active.size), np.minimum(first_fail, k - 1)],
-                          hi[active])
-        safe_before = (outcome == 1) & (j[None] - 1 < first_fail[:, None])
-        last_safe = np.where(safe_before.any(1), k - 1 - np.argmax(safe_before[:, ::-1], 1), -1)
-        new_lo = np.where(last_safe >= 0, cand[np.arange(active.size), np.maximum(last_safe, 0)],
-                          lo[active])
-        lo[active], hi[active] = new_lo, new_hi
+        lo[active], hi[active] = narrow(lo[active], hi[active], cand, outcome)
         if progress is not None:
             progress(rows.size)
     return SearchResult(lo.astype(np.int32), np.ones(b, bool), rounds, replays)

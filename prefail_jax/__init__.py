@@ -5,3 +5,8 @@ Subpackages: ``prefail_jax.sim`` (randomized UR5 lift-and-place rollouts on MJX 
 """
 
 __version__ = "0.1.0"
+
+from prefail_jax import cache as _cache
+
+COMPILATION_CACHE = _cache.enable()
+"""The persistent compilation cache's directory (None: off; see ``prefail_jax.cache``)."""

@@ -34,6 +34,16 @@ def rotation_matrix(angle: jax.Array) -> jax.Array:
     return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
 
 
+def rotate(angle: jax.Array, points: jax.Array) -> jax.Array:
+    """Points (..., 2) rotated by ``angle`` (broadcast against ``points.shape[:-1]``), written out rather
+    than as a matrix product: accelerators run float32 products at reduced precision by default
+    (TF32 on NVIDIA GPUs, about 1e-3 relative), which kept ICP's updates from ever dropping below its
+    tolerance there."""
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    u, v = points[..., 0], points[..., 1]
+    return jnp.stack([c * u - s * v, s * u + c * v], -1)
+
+
 def rigid_fit(a: jax.Array, b: jax.Array, weights: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Closed-form weighted least-squares 2D rigid map b ~ R a + t: (angle, t)."""
     w = weights / jnp.maximum(jnp.sum(weights), 1e-12)
@@ -42,7 +52,7 @@ def rigid_fit(a: jax.Array, b: jax.Array, weights: jax.Array) -> tuple[jax.Array
     cross = jnp.sum(w * (pa[:, 0] * pb[:, 1] - pa[:, 1] * pb[:, 0]))
     dot = jnp.sum(w * jnp.sum(pa * pb, -1))
     angle = jnp.arctan2(cross, dot)
-    return angle, cb - rotation_matrix(angle) @ ca
+    return angle, cb - rotate(angle, ca)
 
 
 def _squared_distances(a, b):
@@ -137,40 +147,66 @@ def _trim_weights(dist2, trim):
     return (dist2 <= threshold).astype(dist2.dtype)
 
 
+# ``init_angle="auto"`` takes the cyclic start only where the zero start is visibly off (RMS distance
+# above AUTO_MIN_RMS_PX) and the cyclic start's RMS distance is below AUTO_CYCLIC_SHARE of it: adjacent
+# frames (sub-pixel rotation effects) keep the zero start and its small rotation.
+AUTO_MIN_RMS_PX = 1.0
+AUTO_CYCLIC_SHARE = 0.5
+
+
+def _start_residual(problem, angle, translation):
+    """Mean squared point-to-contour distance of the source moved by (angle, translation)."""
+    source, target, boundary, _ = problem
+    moved = rotate(angle, source) + translation
+    _, dist2, keep = _match(moved, target, 1.0, boundary)
+    return jnp.sum(keep * dist2) / jnp.maximum(jnp.sum(keep), 1.0)
+
+
 def _prepare(source, target, closed, init_angle, init_translation):
     """What the iterations of one problem need: (source, target, boundary, scale) and the initial
     (angle, translation)."""
-    if init_angle is None:
-        if source.shape[0] < target.shape[0]:
-            raise ValueError("init_angle=None (cyclic-shift initialisation) needs a target of at most "
-                             "as many points as the source")
-        angle, translation = cyclic_init(source, target)
-    else:
-        angle = jnp.asarray(init_angle, jnp.float32)
-        translation = (jnp.mean(target, 0) - rotation_matrix(angle) @ jnp.mean(source, 0)
-                       if init_translation is None else jnp.asarray(init_translation, jnp.float32))
     scale = jnp.maximum(jnp.max(jnp.abs(source - jnp.mean(source, 0))), 1.0)
     if closed:  # the target is fixed: its segments are classified once per problem
         segments = _boundary_segments(target)
         boundary = (segments, _gap_chords(target, segments))
     else:
         boundary = None
-    return (source, target, boundary, scale), (angle, translation)
+    problem = (source, target, boundary, scale)
+    auto = isinstance(init_angle, str)
+    if auto and init_angle != "auto":
+        raise ValueError(f"init_angle: expected a number, None (cyclic) or 'auto', got {init_angle!r}")
+    if auto and (not closed or source.shape[0] < target.shape[0]):
+        init_angle = 0.0  # the cyclic start needs an ordered contour of at most the source's points
+    if init_angle is None:
+        if source.shape[0] < target.shape[0]:
+            raise ValueError("init_angle=None (cyclic-shift initialisation) needs a target of at most "
+                             "as many points as the source")
+        return problem, cyclic_init(source, target)
+    zero = jnp.asarray(0.0 if auto else init_angle, jnp.float32)
+    translation = (jnp.mean(target, 0) - rotate(zero, jnp.mean(source, 0))
+                   if init_translation is None else jnp.asarray(init_translation, jnp.float32))
+    if not auto:
+        return problem, (zero, translation)
+    c_angle, c_translation = cyclic_init(source, target, prefer_small=True)
+    zero_ms = _start_residual(problem, zero, translation)
+    better = ((zero_ms > AUTO_MIN_RMS_PX**2)
+              & (_start_residual(problem, c_angle, c_translation) < AUTO_CYCLIC_SHARE**2 * zero_ms))
+    return problem, (jnp.where(better, c_angle, zero), jnp.where(better, c_translation, translation))
 
 
 def _update(problem, angle, translation, trim, tol):
     """One ICP iteration: the new (angle, translation) and whether the update was below ``tol``."""
     source, target, boundary, scale = problem
-    moved = source @ rotation_matrix(angle).T + translation
+    moved = rotate(angle, source) + translation
     matched, _, keep = _match(moved, target, trim, boundary)
     d_angle, d_t = rigid_fit(moved, matched, keep)
     small = (jnp.abs(d_angle) < tol) & (jnp.linalg.norm(d_t) < tol * scale)
-    return angle + d_angle, rotation_matrix(d_angle) @ translation + d_t, small
+    return angle + d_angle, rotate(d_angle, translation) + d_t, small
 
 
 def _result(problem, angle, translation, trim, converged, iterations) -> ICPResult:
     source, target, boundary, _ = problem
-    moved = source @ rotation_matrix(angle).T + translation
+    moved = rotate(angle, source) + translation
     _, dist2, keep = _match(moved, target, trim, boundary)
     residual = jnp.sqrt(jnp.sum(keep * dist2) / jnp.maximum(jnp.sum(keep), 1.0))
     angle = jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
@@ -200,13 +236,18 @@ def _points(name: str, x, batched: bool) -> jax.Array:
 
 
 def icp(source: jax.Array, target: jax.Array, *, iterations: int = 60, tol: float = 1e-6,
-        trim: float = 1.0, closed: bool = True, init_angle=0.0, init_translation=None) -> ICPResult:
+        trim: float = 1.0, closed: bool = True, init_angle="auto", init_translation=None) -> ICPResult:
     """Aligns ``source`` (N, 2) to ``target`` (M, 2). ``init_translation`` defaults to the centroid
     offset. ``trim`` in (0, 1] is the share of closest matches kept each iteration. ``closed``: the
     target is a closed contour (ordered points) and matches go to the nearest point on it; else to the
     nearest target point (unordered point sets). Jittable (keyword arguments are static Python
-    numbers) and vmappable. ``init_angle=None`` starts from ``cyclic_init`` (large or unknown
-    rotations); the default starts from zero rotation and the centroid offset (adjacent frames).
+    numbers) and vmappable. ``init_angle`` is the start: a number (that rotation and the centroid
+    offset, or ``init_translation``), ``None`` (``cyclic_init``: large or unknown rotations) or
+    ``"auto"`` (default): for a closed target of at most the source's points, whichever of the zero and
+    the cyclic start fits the target better (cyclic, preferring the smallest of about equally good
+    rotations, only where the zero start is more than ``AUTO_MIN_RMS_PX`` off and the cyclic start's
+    RMS distance is below ``AUTO_CYCLIC_SHARE`` of it: symmetric contours keep the small rotation),
+    else zero. ``residual`` tells a wrong local minimum (pixels, not ~0) from a fit.
     For many problems prefer ``icp_batch``: it keeps finished problems from waiting for slow ones."""
     _check(iterations, trim)
     source = _points("source", source, batched=False)
@@ -229,10 +270,13 @@ def icp(source: jax.Array, target: jax.Array, *, iterations: int = 60, tol: floa
     return _result(problem, angle, translation, trim, done, count)
 
 
-def cyclic_init(source: jax.Array, target: jax.Array) -> tuple[jax.Array, jax.Array]:
+def cyclic_init(source: jax.Array, target: jax.Array, prefer_small: bool = False
+                ) -> tuple[jax.Array, jax.Array]:
     """Global initial guess for contours resampled evenly by arc length, target (M, 2) a contiguous
     stretch of at most as many points as source (N, 2) (all of it, or what occlusion left): the rigid
-    fit of every cyclic correspondence target[j] <-> source[(j + k) mod N], keeping the best.
+    fit of every cyclic correspondence target[j] <-> source[(j + k) mod N], keeping the best; with
+    ``prefer_small``, the smallest rotation of the fits within ``CYCLIC_TIE_PX`` RMS (or 20%) of the
+    best, since a symmetric contour (ellipse, rectangle, circle) fits several shifts about equally well.
     Robust to large rotations, O(N M)."""
     n, m = source.shape[0], target.shape[0]
     if m > n:
@@ -240,10 +284,17 @@ def cyclic_init(source: jax.Array, target: jax.Array) -> tuple[jax.Array, jax.Ar
     shifted = jax.vmap(lambda k: jnp.roll(source, -k, axis=0)[:m])(jnp.arange(n))  # (N, M, 2)
     w = jnp.ones(m, source.dtype)
     angles, ts = jax.vmap(lambda s: rigid_fit(s, target, w))(shifted)
-    moved = jnp.einsum("kij,knj->kni", rotation_matrix(angles), shifted) + ts[:, None, :]
+    moved = rotate(angles[:, None], shifted) + ts[:, None, :]
     err = jnp.sum((moved - target[None]) ** 2, axis=(1, 2))
-    best = jnp.argmin(err)
+    if prefer_small:
+        tied = err <= 1.2 * jnp.min(err) + m * CYCLIC_TIE_PX**2
+        best = jnp.argmin(jnp.where(tied, jnp.abs(angles), jnp.inf))
+    else:
+        best = jnp.argmin(err)
     return angles[best], ts[best]
+
+
+CYCLIC_TIE_PX = 0.5
 
 
 # ``icp_batch``'s work queue on CPU. Each while-loop iteration costs a fixed overhead (about 0.1 ms of
@@ -260,7 +311,7 @@ CPU_REFILLS = 32
 
 def icp_batch(source: jax.Array, target: jax.Array, *, slots: int | str | None = "auto",
               iterations: int = 60, tol: float = 1e-6, trim: float = 1.0, closed: bool = True,
-              init_angle=0.0, init_translation=None) -> ICPResult:
+              init_angle="auto", init_translation=None) -> ICPResult:
     """``icp`` over any leading batch shape: source (..., N, 2), target (..., M, 2).
 
     Problems run through a work queue of ``slots`` problems iterated together (vmapped); a problem

@@ -20,7 +20,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from prefail_jax.icp import icp, icp_batch, rotation_matrix
+from prefail_jax.icp import icp, icp_batch, rotate
 
 MODES = ("accumulate", "direct")
 
@@ -29,7 +29,7 @@ def compose_step(angle: jax.Array, t: jax.Array, d_angle: jax.Array,
                  d_t: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Motion from t0 to frame i from that to frame i - 1 (angle (...), t (..., 2)) and the step
     from i - 1 to i: (angle + d_angle, R(d_angle) t + d_t). Broadcasts over leading axes."""
-    return angle + d_angle, jnp.einsum("...ij,...j->...i", rotation_matrix(d_angle), t) + d_t
+    return angle + d_angle, rotate(d_angle, t) + d_t
 
 
 def compose(steps_angle: jax.Array, steps_t: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -113,9 +113,9 @@ def relative_pose(object_contour: jax.Array, carrier_contour: jax.Array) -> jax.
     a round outline, whose axis is undefined). Invariant to a rigid motion of the whole image."""
     co, ao, eo, _ = _principal_axes(object_contour)
     cc, ac, _, d = _principal_axes(carrier_contour)
-    axes = jnp.stack([jnp.stack([jnp.cos(ac), jnp.sin(ac)], -1), jnp.stack([-jnp.sin(ac), jnp.cos(ac)], -1)], -2)
-    half = jnp.max(jnp.abs(jnp.einsum("...ij,...nj->...ni", axes, d)), axis=-2)  # (..., 2)
-    uv = jnp.einsum("...ij,...j->...i", axes, co - cc) / jnp.maximum(half, 1e-6)
+    # Into the carrier's principal axes: a rotation by -ac (written out: no reduced-precision product).
+    half = jnp.max(jnp.abs(rotate(-ac[..., None], d)), axis=-2)  # (..., 2)
+    uv = rotate(-ac, co - cc) / jnp.maximum(half, 1e-6)
     margin = 1.0 - jnp.max(jnp.abs(uv), -1)
     delta = 2.0 * (ao - ac)
     return jnp.concatenate([uv, margin[..., None], (eo * jnp.cos(delta))[..., None],

@@ -200,26 +200,43 @@ def first_fail_frame(fallen: jax.Array, valid: jax.Array, start_frame) -> jax.Ar
     return jnp.where(valid, first, -1).astype(jnp.int32)
 
 
+def _checks(cfg: SimConfig, info: SceneInfo, scn: Scenario, qpos: jax.Array, qvel: jax.Array):
+    """Per-frame kinematics and the two per-frame tests of states (B, T, nq) and (B, T, nv): carrier
+    pose, flange and object COM, ``fallen`` (B, T) and ``sane`` (B, T): finite, object speed within
+    ``physics.max_speed``."""
+    b, t = qpos.shape[:2]
+    o = info.object_qpos_adr
+    carrier_pos, carrier_quat, ee = jax.vmap(jax.vmap(_arm_fk(info)))(qpos[..., info.arm_qpos_adr])
+    object_quat = qpos[..., o + 3:o + 7]
+    com = qpos[..., o:o + 3] + rotate(object_quat, jnp.broadcast_to(scn.object_com[:, None], (b, t, 3)))
+    lin_speed = jnp.linalg.norm(qvel[..., info.object_dof_adr:info.object_dof_adr + 3], axis=-1)
+    sane = (jnp.all(jnp.isfinite(qpos), axis=-1) & jnp.all(jnp.isfinite(qvel), axis=-1)
+            & (lin_speed <= cfg.physics.max_speed))
+    return carrier_pos, carrier_quat, ee, com, fallen_mask(scn, com, carrier_pos, carrier_quat), sane
+
+
+def frame_flags(cfg: SimConfig, scn: Scenario, qpos: jax.Array, qvel: jax.Array):
+    """(fallen, sane), each (B,) bool, of B states of one frame, qpos (B, nq) and qvel (B, nv): the
+    tests that ``frame_outputs`` applies to every frame (jittable)."""
+    info = compile_scene(cfg, cfg.object.families[0])
+    *_, fallen, sane = _checks(cfg, info, scn, qpos[:, None], qvel[:, None])
+    return fallen[:, 0], sane[:, 0]
+
+
 def frame_outputs(cfg: SimConfig, scn: Scenario, qpos: jax.Array, qvel: jax.Array,
                   start_frame=0) -> Rollout:
     """Per-frame outputs from the saved states ``qpos`` (B, T, nq) and ``qvel`` (B, T, nv), saved from
     ``start_frame`` on (an int or (B,) ints)."""
     info = compile_scene(cfg, cfg.object.families[0])
     b, t = qpos.shape[:2]
-    arm = info.arm_qpos_adr
     o = info.object_qpos_adr
     start = jnp.broadcast_to(jnp.asarray(start_frame, jnp.int32), (b,))
-    carrier_pos, carrier_quat, ee = jax.vmap(jax.vmap(_arm_fk(info)))(qpos[..., arm])
-    object_pos, object_quat = qpos[..., o:o + 3], qpos[..., o + 3:o + 7]
-    com = object_pos + rotate(object_quat, jnp.broadcast_to(scn.object_com[:, None], (b, t, 3)))
-    lin_speed = jnp.linalg.norm(qvel[..., info.object_dof_adr:info.object_dof_adr + 3], axis=-1)
-    finite = jnp.all(jnp.isfinite(qpos), axis=(1, 2)) & jnp.all(jnp.isfinite(qvel), axis=(1, 2))
-    valid = finite & jnp.all(lin_speed <= cfg.physics.max_speed, axis=1)
+    carrier_pos, carrier_quat, ee, com, fallen, sane = _checks(cfg, info, scn, qpos, qvel)
+    valid = jnp.all(sane, axis=1)
     frames = start[:, None] + jnp.arange(t)
-    fallen = fallen_mask(scn, com, carrier_pos, carrier_quat)
     return Rollout(
         time=(frames / cfg.physics.frame_rate_hz).astype(jnp.float32),
-        joint_pos=qpos[..., arm], joint_vel=qvel[..., info.arm_dof_adr], ee_pos=ee,
-        object_pos=object_pos, object_quat=object_quat, carrier_pos=carrier_pos,
+        joint_pos=qpos[..., info.arm_qpos_adr], joint_vel=qvel[..., info.arm_dof_adr], ee_pos=ee,
+        object_pos=qpos[..., o:o + 3], object_quat=qpos[..., o + 3:o + 7], carrier_pos=carrier_pos,
         carrier_quat=carrier_quat, object_com_z=com[..., 2], carrier_com_z=carrier_pos[..., 2],
         qpos=qpos, qvel=qvel, valid=valid, fail_frame=first_fail_frame(fallen, valid, start))

@@ -1,0 +1,327 @@
+"""The labeller as one jitted function on MJX: nominal rollouts, t_fail and the t_stop search on device.
+
+A fixed pool of L *lanes* (simulated worlds) advances one frame per iteration of one
+``lax.while_loop``. Each lane runs a job: the nominal rollout of one scenario (all T frames, its states
+kept on the device) or one e-stop replay (R frames from a kept state, ended early once the object is
+down). A lane whose job ends takes the next one, pending replays first, then the next scenario's
+rollout. So rollouts and every search round share one compiled MJX step per shape bucket, frame counts,
+start frames and stop times are data, and no lane waits for a round to end elsewhere. Each scenario
+carries its own search interval; its rounds follow ``search.candidates`` and ``search.narrow``, the
+host search's own rules, so bisection and K-ary give the host-driven search's t_stop for the same
+replay outcomes. A replay counts as a fall when the object falls or the state goes invalid, as on the
+host.
+
+    labeler = DeviceLabeler(sim_cfg, LabelConfig(), worlds=4096, lanes=4096)
+    out = labeler.label_bucket("box", scenarios_of_that_bucket)   # BucketLabels, NumPy
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import io
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+with contextlib.redirect_stdout(io.StringIO()):  # MJX prints a notice when the optional Warp is absent
+    from mujoco import mjx
+
+from prefail_jax.labeling.config import LabelConfig
+from prefail_jax.labeling.search import candidates, narrow
+from prefail_jax.sim import motion, world
+from prefail_jax.sim.config import SimConfig
+from prefail_jax.sim.motion import NEVER
+from prefail_jax.sim.scene import compile_scene
+from prefail_jax.sim.types import Scenario
+
+DEVICE_STRATEGIES = ("bisection", "kary")
+# World phases and replay-slot states.
+WAITING, ROLLING, SEARCHING, DONE = 0, 1, 2, 3
+UNUSED, SAFE, FAILS, PENDING, RUNNING = 0, 1, 2, 3, 4
+IDLE, NOMINAL, REPLAY = 0, 1, 2
+
+
+@struct.dataclass
+class _Worlds:
+    """Per-scenario state of one call: W scenarios, T frames, K replay slots."""
+
+    qpos: jax.Array  # (W, T, nq) nominal states
+    qvel: jax.Array  # (W, T, nv)
+    t_fall: jax.Array  # (W,) int32 first fallen frame of the nominal rollout, -1 none
+    sane: jax.Array  # (W,) bool: every nominal frame finite and below the speed limit
+    phase: jax.Array  # (W,) int32 WAITING .. DONE
+    lo: jax.Array  # (W,) int32 latest frame shown safe (-1: before the start)
+    hi: jax.Array  # (W,) int32 earliest frame shown failing (t_fail at first)
+    cand: jax.Array  # (W, K) int32 this round's candidate stop frames
+    outcome: jax.Array  # (W, K) int32 UNUSED .. RUNNING
+    rounds: jax.Array  # (W,) int32 search rounds done
+
+
+@struct.dataclass
+class _Lanes:
+    """The L simulated worlds and their jobs."""
+
+    world: jax.Array  # (L,) int32 scenario index (W: none)
+    slot: jax.Array  # (L,) int32 replay slot
+    kind: jax.Array  # (L,) int32 IDLE, NOMINAL, REPLAY
+    frame: jax.Array  # (L,) int32 frame of the lane's current state
+    end: jax.Array  # (L,) int32 last frame of the job
+    stop: jax.Array  # (L,) float32 e-stop time (s); NEVER for rollouts
+    fell: jax.Array  # (L,) bool replay: object down or state invalid so far
+    data: mjx.Data  # (L, ...)
+
+
+@struct.dataclass
+class BucketLabels:
+    """What ``DeviceLabeler.label_bucket`` returns for N scenarios (NumPy)."""
+
+    qpos: np.ndarray  # (N, T, nq) float32 nominal states
+    qvel: np.ndarray  # (N, T, nv)
+    t_fail: np.ndarray  # (N,) int32 -1 for successes and invalid rollouts
+    t_stop: np.ndarray  # (N,) int32 -1 for successes, invalid rollouts and failures with no safe frame
+    valid: np.ndarray  # (N,) bool
+    stats: dict
+    """rounds (the most any scenario needed), replays, ticks (loop iterations), lane_use (share of
+    lane-frames that ran a job), seconds (run time, compilation excluded)."""
+
+
+def _gather(tree, idx):
+    return jax.tree.map(lambda x: x[idx], tree)
+
+
+def _where(mask, new, old):
+    """Per-lane choice between two batched pytrees (mask (L,))."""
+    return jax.tree.map(lambda a, b: jnp.where(mask.reshape((-1,) + (1,) * (b.ndim - 1)), a, b), new, old)
+
+
+class DeviceLabeler:
+    """Labels scenarios of one shape bucket at a time on MJX, ``worlds`` per call on ``lanes`` lanes.
+
+    Args:
+      cfg: the simulator config (the scenarios' own).
+      label_cfg: ``strategy`` must be ``bisection`` or ``kary`` (``k`` slots per round).
+      worlds: scenarios per call W; more are labelled in calls of W, fewer padded (one compilation per
+        bucket for the whole run).
+      lanes: simulated worlds L stepped together (at most ``worlds``).
+    """
+
+    def __init__(self, cfg: SimConfig, label_cfg: LabelConfig | None = None, *, worlds: int = 4096,
+                 lanes: int | None = None):
+        self.cfg, self.label_cfg = cfg, label_cfg or LabelConfig()
+        if self.label_cfg.strategy not in DEVICE_STRATEGIES:
+            raise ValueError(f"label.strategy: the device labeller runs {DEVICE_STRATEGIES}, not "
+                             f"{self.label_cfg.strategy!r} (use the host search for it)")
+        lanes = worlds if lanes is None else lanes
+        if not (isinstance(worlds, int) and isinstance(lanes, int) and 1 <= lanes <= worlds):
+            raise ValueError(f"worlds, lanes: expected ints with 1 <= lanes <= worlds, got {worlds}, {lanes}")
+        self.worlds, self.lanes = worlds, lanes
+        self.k = 1 if self.label_cfg.strategy == "bisection" else self.label_cfg.k
+        e, ph = cfg.estop, cfg.physics
+        self.replay_frames = 1 + int(np.ceil((e.latency_s + e.ramp_s + e.settle_s) * ph.frame_rate_hz - 1e-9))
+        self._fns = {}
+        self.compile_s: dict[str, float] = {}  # seconds each bucket's labeller took to compile
+
+    def _padded(self, scn: Scenario, lo: int = 0) -> tuple[Scenario, int]:
+        """Scenarios lo .. lo + W of ``scn`` as one call's input (the last repeated), and the real count."""
+        count = min(self.worlds, scn.batch_size - lo)
+        rows = np.minimum(np.arange(lo, lo + self.worlds), lo + count - 1)
+        return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[rows]), scn), count
+
+    def compile(self, families, example: Scenario) -> dict[str, float]:
+        """Compiles the labellers of ``families`` ahead of time, in parallel threads (XLA compiles
+        outside the GIL); returns the seconds each took. ``example``: any scenarios of this config."""
+        todo = [f for f in families if f not in self._fns]
+        padded, _ = self._padded(example)
+
+        def build(family):
+            t0 = time.perf_counter()
+            model = mjx.put_model(compile_scene(self.cfg, family).model)
+            fn = jax.jit(functools.partial(_label, self.cfg, family, model, self.lanes, self.k,
+                                           self.replay_frames))
+            k = self.cfg.object.families.index(family)
+            args = (padded.replace(bucket=jnp.full_like(padded.bucket, k)), jnp.int32(1))
+            return fn.lower(*args).compile(), time.perf_counter() - t0
+
+        with ThreadPoolExecutor(max(1, min(len(todo), os.cpu_count() or 1))) as pool:
+            for family, (fn, seconds) in zip(todo, pool.map(build, todo)):
+                self._fns[family] = fn
+                self.compile_s[family] = seconds
+        return {f: self.compile_s[f] for f in families}
+
+    def label_bucket(self, family: str, scn: Scenario) -> BucketLabels:
+        """Nominal rollouts and labels of scenarios ``scn`` (N,), all of bucket ``family``."""
+        k = self.cfg.object.families.index(family)
+        bucket = np.asarray(scn.bucket)
+        if np.any(bucket != k):
+            raise ValueError(f"scn: every scenario must be of bucket {family!r} ({k}); got buckets "
+                             f"{sorted(set(bucket.tolist()))}")
+        self.compile([family], scn)
+        parts, stats = [], {"rounds": 0, "replays": 0, "ticks": 0, "lane_frames": 0, "busy": 0, "seconds": 0.0}
+        for lo in range(0, scn.batch_size, self.worlds):
+            padded, count = self._padded(scn, lo)
+            t0 = time.perf_counter()
+            out = jax.device_get(self._fns[family](padded, jnp.int32(count)))
+            stats["seconds"] += time.perf_counter() - t0
+            if not out[9]:
+                raise RuntimeError(f"device labeller: {family!r} did not finish within its tick bound "
+                                   f"({int(out[7])} ticks); this is a bug, please report it")
+            parts.append(jax.tree.map(lambda x: x[:count], out[:5]))
+            rounds, replays, ticks, busy = (int(x) for x in out[5:9])
+            stats["rounds"] = max(stats["rounds"], rounds)
+            stats["replays"] += replays
+            stats["ticks"] += ticks
+            stats["busy"] += busy
+            stats["lane_frames"] += ticks * self.lanes
+        qpos, qvel, t_fail, t_stop, valid = (np.concatenate(x) for x in zip(*parts))
+        stats["lane_use"] = stats.pop("busy") / max(stats.pop("lane_frames"), 1)
+        return BucketLabels(qpos=qpos, qvel=qvel, t_fail=t_fail, t_stop=t_stop, valid=valid, stats=stats)
+
+
+def _label(cfg: SimConfig, family: str, model: mjx.Model, lanes: int, k: int, replay_frames: int,
+           scn: Scenario, count: jax.Array):
+    """The whole labelling of W scenarios of one bucket (the first ``count`` real) on ``lanes`` lanes."""
+    info = compile_scene(cfg, family)
+    w, t = scn.batch_size, cfg.physics.num_frames
+    reset = world.reset_state(cfg, scn)
+    worlds = _Worlds(
+        qpos=jnp.zeros((w, t, info.nq), jnp.float32), qvel=jnp.zeros((w, t, info.nv), jnp.float32),
+        t_fall=jnp.full(w, -1, jnp.int32), sane=jnp.ones(w, bool),
+        phase=jnp.where(jnp.arange(w) < count, WAITING, DONE).astype(jnp.int32),
+        lo=jnp.full(w, -1, jnp.int32), hi=jnp.full(w, -1, jnp.int32), cand=jnp.zeros((w, k), jnp.int32),
+        outcome=jnp.zeros((w, k), jnp.int32), rounds=jnp.zeros(w, jnp.int32))
+    d0 = mjx.make_data(model)
+    fresh = jax.tree.map(lambda x: jnp.broadcast_to(x, (lanes,) + x.shape), d0)
+    idle = _Lanes(world=jnp.full(lanes, w, jnp.int32), slot=jnp.zeros(lanes, jnp.int32),
+                  kind=jnp.zeros(lanes, jnp.int32), frame=jnp.zeros(lanes, jnp.int32),
+                  end=jnp.zeros(lanes, jnp.int32), stop=jnp.full(lanes, NEVER, jnp.float32),
+                  fell=jnp.zeros(lanes, bool), data=fresh)
+    ctx = (cfg, info, model, fresh, reset, replay_frames, count)
+    worlds, lanes_, next_world, replays = _assign(ctx, worlds, idle, jnp.ones(lanes, bool), jnp.int32(0),
+                                                  jnp.int32(0))
+
+    def body(c):
+        worlds, lanes_, next_world, replays, ticks, busy = c
+        busy = busy + jnp.sum(lanes_.kind != IDLE)
+        lanes_ = _advance(ctx, scn, lanes_)
+        worlds, lanes_ = _observe(ctx, scn, worlds, lanes_)
+        ended = (lanes_.kind != IDLE) & ((lanes_.frame >= lanes_.end) | ((lanes_.kind == REPLAY) & lanes_.fell))
+        worlds, lanes_, next_world, replays = jax.lax.cond(
+            jnp.any(ended), lambda a: _turnover(ctx, *a), lambda a: a[:4],
+            (worlds, lanes_, next_world, replays, ended))
+        return worlds, lanes_, next_world, replays, ticks + 1, busy
+
+    # A bound no correct run reaches: every job run one after another on one lane.
+    rounds_max = int(np.ceil(np.log2(t + 1))) + 1
+    max_ticks = w * (t + k * rounds_max * replay_frames) + t
+    worlds, _, _, replays, ticks, busy = jax.lax.while_loop(
+        lambda c: jnp.any(c[0].phase != DONE) & (c[4] < max_ticks), body,
+        (worlds, lanes_, next_world, replays, jnp.int32(0), jnp.int32(0)))
+    valid = worlds.sane
+    t_fail = jnp.where(valid, worlds.t_fall, -1)
+    t_stop = jnp.where(t_fail >= 0, worlds.lo, -1)
+    return (worlds.qpos, worlds.qvel, t_fail, t_stop, valid, jnp.max(worlds.rounds), replays, ticks, busy,
+            jnp.all(worlds.phase == DONE))
+
+
+def _advance(ctx, scn: Scenario, lanes: _Lanes) -> _Lanes:
+    """Every lane one frame on: the substeps of its scenario's controls (e-stop at its stop time)."""
+    cfg, info, model, *_ = ctx
+    ph = cfg.physics
+    s = _gather(scn, jnp.minimum(lanes.world, scn.batch_size - 1))
+    fields = world.batched_fields(info, s, cfg)
+    batched = model.tree_replace(fields)
+    in_axes = jax.tree.map(lambda _: None, model).tree_replace({name: 0 for name in fields})
+    step = jax.vmap(mjx.step, in_axes=(in_axes, 0))
+    times = (lanes.frame[:, None] * ph.substeps + jnp.arange(ph.substeps)) * ph.timestep  # (L, substeps)
+    ctrl = jax.vmap(lambda a, b, c: motion.controls(a, b, c, cfg.estop))(s, times, lanes.stop)
+
+    def substep(d, u):
+        return step(batched, d.replace(ctrl=u)), None
+
+    data, _ = jax.lax.scan(substep, lanes.data, jnp.swapaxes(ctrl, 0, 1))
+    return lanes.replace(data=data, frame=lanes.frame + 1)
+
+
+def _observe(ctx, scn: Scenario, worlds: _Worlds, lanes: _Lanes) -> tuple[_Worlds, _Lanes]:
+    """Records the new frame: rollout lanes save their state and first fall, replays note a fall."""
+    cfg = ctx[0]
+    w = scn.batch_size
+    s = _gather(scn, jnp.minimum(lanes.world, w - 1))
+    fallen, sane = world.frame_flags(cfg, s, lanes.data.qpos, lanes.data.qvel)
+    nominal = lanes.kind == NOMINAL
+    rows = jnp.where(nominal, lanes.world, w)  # out of range: dropped
+    first = nominal & fallen & (worlds.t_fall[jnp.minimum(lanes.world, w - 1)] < 0)
+    worlds = worlds.replace(
+        qpos=worlds.qpos.at[rows, lanes.frame].set(lanes.data.qpos, mode="drop"),
+        qvel=worlds.qvel.at[rows, lanes.frame].set(lanes.data.qvel, mode="drop"),
+        t_fall=worlds.t_fall.at[jnp.where(first, lanes.world, w)].set(lanes.frame, mode="drop"),
+        sane=worlds.sane.at[jnp.where(nominal & ~sane, lanes.world, w)].set(False, mode="drop"))
+    return worlds, lanes.replace(fell=lanes.fell | ((lanes.kind == REPLAY) & (fallen | ~sane)))
+
+
+def _turnover(ctx, worlds: _Worlds, lanes: _Lanes, next_world, replays, ended):
+    """Ended jobs report, finished rounds narrow their intervals, and free lanes take new jobs."""
+    w, k = worlds.cand.shape
+    rolled = jnp.zeros(w, bool).at[jnp.where(ended & (lanes.kind == NOMINAL), lanes.world, w)].set(
+        True, mode="drop")
+    failed = worlds.sane & (worlds.t_fall >= 0)
+    rep = ended & (lanes.kind == REPLAY)
+    outcome = worlds.outcome.at[jnp.where(rep, lanes.world, w), lanes.slot].set(
+        jnp.where(lanes.fell, FAILS, SAFE), mode="drop")
+    phase = jnp.where(rolled, jnp.where(failed, SEARCHING, DONE), worlds.phase)
+    lo = jnp.where(rolled, -1, worlds.lo)
+    hi = jnp.where(rolled, worlds.t_fall, worlds.hi)
+    idle_search = (phase == SEARCHING) & ~jnp.any(outcome >= PENDING, axis=1)
+    settle = idle_search & jnp.any((outcome == SAFE) | (outcome == FAILS), axis=1)
+    new_lo, new_hi = narrow(lo, hi, worlds.cand, outcome)
+    lo, hi = jnp.where(settle, new_lo, lo), jnp.where(settle, new_hi, hi)
+    again = idle_search & (hi - lo > 1)
+    cand, ok = candidates(lo, hi, k)
+    worlds = worlds.replace(
+        phase=jnp.where(idle_search & ~again, DONE, phase), lo=lo, hi=hi,
+        cand=jnp.where(again[:, None], cand, worlds.cand),
+        outcome=jnp.where(again[:, None], jnp.where(ok, PENDING, UNUSED), jnp.where(idle_search[:, None], UNUSED, outcome)),
+        rounds=worlds.rounds + settle)
+    return _assign(ctx, worlds, lanes, ended | (lanes.kind == IDLE), next_world, replays)
+
+
+def _assign(ctx, worlds: _Worlds, lanes: _Lanes, free, next_world, replays):
+    """Free lanes take pending replays (in scenario order), then the next scenarios' rollouts."""
+    cfg, _, _, fresh, reset, replay_frames, count = ctx
+    w, k = worlds.cand.shape
+    n_lanes = lanes.kind.shape[0]
+    rank = jnp.cumsum(free) - 1
+    pending = (worlds.outcome == PENDING).reshape(-1)
+    n_pending = jnp.sum(pending)
+    pair = jnp.nonzero(pending, size=n_lanes, fill_value=0)[0][jnp.clip(rank, 0, n_lanes - 1)]
+    take_rep = free & (rank < n_pending)
+    new_world = next_world + rank - n_pending
+    take_nom = free & ~take_rep & (new_world < count)
+    rw, rs = pair // k, pair % k
+    start = worlds.cand[rw, rs]
+    job_world = jnp.where(take_rep, rw, jnp.where(take_nom, new_world, w))
+    nom_rows = jnp.where(take_nom, new_world, w)
+    q0 = jnp.where(take_rep[:, None], worlds.qpos[rw, start], reset.qpos[jnp.minimum(new_world, w - 1)])
+    v0 = jnp.where(take_rep[:, None], worlds.qvel[rw, start], reset.qvel[jnp.minimum(new_world, w - 1)])
+    assigned = take_rep | take_nom
+    lanes = _Lanes(
+        world=jnp.where(free, job_world, lanes.world), slot=jnp.where(take_rep, rs, lanes.slot),
+        kind=jnp.where(free, jnp.where(take_rep, REPLAY, jnp.where(take_nom, NOMINAL, IDLE)), lanes.kind),
+        frame=jnp.where(assigned, jnp.where(take_rep, start, 0), lanes.frame),
+        end=jnp.where(assigned, jnp.where(take_rep, start + replay_frames - 1, cfg.physics.num_frames - 1),
+                      lanes.end),
+        stop=jnp.where(assigned, jnp.where(take_rep, start / cfg.physics.frame_rate_hz, NEVER), lanes.stop),
+        fell=jnp.where(assigned, False, lanes.fell),
+        data=_where(assigned, fresh.replace(qpos=q0, qvel=v0), lanes.data))
+    worlds = worlds.replace(
+        outcome=worlds.outcome.at[jnp.where(take_rep, rw, w), rs].set(RUNNING, mode="drop"),
+        phase=worlds.phase.at[nom_rows].set(ROLLING, mode="drop"),
+        qpos=worlds.qpos.at[nom_rows, 0].set(reset.qpos[jnp.minimum(new_world, w - 1)], mode="drop"),
+        qvel=worlds.qvel.at[nom_rows, 0].set(reset.qvel[jnp.minimum(new_world, w - 1)], mode="drop"))
+    return worlds, lanes, next_world + jnp.sum(take_nom), replays + jnp.sum(take_rep)
