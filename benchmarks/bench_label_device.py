@@ -51,13 +51,13 @@ def main(argv=None) -> int:
 
     def report():
         lines[:] = [f"Labelling on {device} ({os.cpu_count()} host cores), bisection; device labeller "
-                    f"{lab.cfg.lanes} lanes, {lab._device.worlds if lab._device else '-'} worlds per call\n",
+                    f"{lab.cfg.lanes} lanes, {lab.device_labeler.worlds if lab.device_labeler else '-'} worlds per call\n",
                     "| n | backend | labelled traj/s | ratio to native | fail rate | rounds | lane use | "
                     "outcome agrees | t_stop equal where t_fail equal |", "|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
         lines.extend(r["line"] for r in rows)
-        if lab._device is not None:
+        if lab.device_labeler is not None:
             lines.append("\ncompile s per bucket (cold unless the cache held them): " + ", ".join(
-                f"{f} {s:.0f}" for f, s in lab._device.compile_s.items()))
+                f"{f} {s:.0f}" for f, s in lab.device_labeler.compile_s.items()))
         text = "\n".join(lines)
         if args.out:
             with open(args.out, "w") as f:
@@ -66,7 +66,7 @@ def main(argv=None) -> int:
 
     for n in args.n:
         _, scn = scenarios(n, 1, overrides)
-        if lab._device is None:  # compile every bucket first (timed apart, in parallel)
+        if lab.device_labeler is None:  # compile every bucket first (timed apart, in parallel)
             t0 = time.perf_counter()
             lab.label_scenarios(jax.tree.map(lambda x: x[: min(n, 64)], scn))
             print(f"compile + first call {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
@@ -99,7 +99,7 @@ def main(argv=None) -> int:
     if args.out:
         with open(os.path.splitext(args.out)[0] + ".json", "w") as f:
             json.dump({"device": device, "rows": [{k: v for k, v in r.items() if k != "line"} for r in rows],
-                       "compile_s": lab._device.compile_s}, f, indent=2)
+                       "compile_s": lab.device_labeler.compile_s}, f, indent=2)
     return 0
 
 

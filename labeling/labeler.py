@@ -55,6 +55,12 @@ class Labeler:
         self._device = None  # the DeviceLabeler, built on the first batch (its size fixes the shapes)
 
     @property
+    def device_labeler(self):
+        """The ``DeviceLabeler`` in use (its ``compile_s``, ``worlds``, ``lanes``), None before the
+        first device batch or off the device."""
+        return self._device
+
+    @property
     def on_device(self) -> bool:
         """``label_scenarios`` runs the jitted device labeller (mjx backend, ``label.device``)."""
         return (self.sim.backend == "mjx" and self.cfg.device != "off"

@@ -1,8 +1,11 @@
 """The ``mjx`` backend: MuJoCo XLA, jit + vmap over worlds + ``lax.scan`` over frames and substeps.
 
 Per-world physics lives in batched model fields (``world.physics_updates``); ``vmap`` maps over them with
-the rest of the model shared. One compiled function per shape bucket, batch size and frame count;
-batches are padded to a few fixed sizes so that repeated calls (labelling rounds) reuse compilations.
+the rest of the model shared. One compiled function per shape bucket and batch size advances a chunk
+of frames from a carried MJX state, as many as an e-stop replay needs after its stop frame (40 by
+default: latency + ramp + settle); any frame count runs as a host loop over chunks, so
+150-frame rollouts and 41-frame replays share it. Batches are padded to a few fixed sizes so that
+repeated calls (labelling rounds) reuse compilations.
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import io
+import math
 
 import jax
 import jax.numpy as jnp
@@ -34,20 +38,25 @@ class MjxRunner:
         self.unroll = unroll
         self._models: dict[str, mjx.Model] = {}
         self._fns = {}
-        self._sizes: dict[tuple[str, int], set[int]] = {}  # batch sizes compiled per function
+        self._sizes: dict[str, set[int]] = {}  # batch sizes compiled per bucket
+        e = cfg.estop
+        # One replay is one chunk; a rollout a few (frames past its end are simulated and dropped).
+        self.chunk = max(1, math.ceil((e.latency_s + e.ramp_s + e.settle_s) * cfg.physics.frame_rate_hz - 1e-9))
 
     def _model(self, family: str) -> mjx.Model:
         if family not in self._models:
             self._models[family] = mjx.put_model(compile_scene(self.cfg, family).model)
         return self._models[family]
 
-    def _fn(self, family: str, num_frames: int):
-        key = (family, num_frames)
-        if key not in self._fns:
+    def _fn(self, family: str):
+        if family not in self._fns:
             # Worlds are independent: each device simulates its own slice of the batch.
-            self._fns[key] = jax.jit(per_device(functools.partial(
-                _simulate, self.cfg, family, self._model(family), num_frames, self.unroll)))
-        return self._fns[key]
+            model = self._model(family)
+            self._fns[family] = (
+                jax.jit(per_device(lambda q, v: _start(model, q, v))),
+                jax.jit(per_device(functools.partial(_advance, self.cfg, family, model, self.unroll,
+                                                     self.chunk))))
+        return self._fns[family]
 
     def run_bucket(self, family: str, scn: Scenario, state: SimState, start_frame: np.ndarray,
                    num_frames: int, stop_time: np.ndarray, progress=None):
@@ -55,7 +64,7 @@ class MjxRunner:
         n = padded_size(b)
         # Reuse a compiled batch size up to 4x larger: labelling rounds shrink, and one MJX
         # compilation of the scene costs more than simulating the padding.
-        sizes = self._sizes.setdefault((family, num_frames), set())
+        sizes = self._sizes.setdefault(family, set())
         n = round_up(min([s for s in sizes if n <= s <= 4 * n], default=n))
         sizes.add(n)
         pad = lambda x: jnp.concatenate([x, jnp.repeat(x[:1], n - b, axis=0)]) if n > b else x
@@ -63,25 +72,36 @@ class MjxRunner:
             jax.tree.map(lambda x: pad(jnp.asarray(x)), scn), pad(jnp.asarray(state.qpos, jnp.float32)),
             pad(jnp.asarray(state.qvel, jnp.float32)), pad(jnp.asarray(stop_time, jnp.float32)),
             pad(jnp.asarray(start_frame, jnp.int32))))
-        qpos, qvel = self._fn(family, num_frames)(scn_p, qpos0, qvel0, start, stop)
+        start_fn, advance = self._fn(family)
+        data = start_fn(qpos0, qvel0)
+        qpos, qvel = [qpos0[:, None]], [qvel0[:, None]]
+        for done in range(0, num_frames - 1, self.chunk):
+            data, qp, qv = advance(scn_p, data, start + done, stop)
+            qpos.append(qp)
+            qvel.append(qv)
+        qpos = jnp.concatenate(qpos, axis=1)[:, :num_frames]
+        qvel = jnp.concatenate(qvel, axis=1)[:, :num_frames]
         if progress is not None:
             jax.block_until_ready(qpos)
             progress(b)
         return qpos[:b], qvel[:b]
 
 
-def _simulate(cfg: SimConfig, family: str, model: mjx.Model, num_frames: int, unroll: int,
-              scn: Scenario, qpos0, qvel0, start_frame, stop_time):
-    """Rolls B worlds forward from their own ``start_frame`` (B,), returning the state at each of
-    ``num_frames`` frames."""
+def _start(model: mjx.Model, qpos0, qvel0):
+    """Fresh MJX data of B worlds at the given states."""
+    return jax.vmap(lambda q, v: mjx.make_data(model).replace(qpos=q, qvel=v))(qpos0, qvel0)
+
+
+def _advance(cfg: SimConfig, family: str, model: mjx.Model, unroll: int, chunk: int, scn: Scenario,
+             data, start_frame, stop_time):
+    """Advances B worlds, each at its own frame ``start_frame`` (B,), by ``chunk`` frames: the final
+    data and the states (B, chunk, nq / nv) at the frames after the start."""
     info = compile_scene(cfg, family)
     ph = cfg.physics
     fields = world.batched_fields(info, scn, cfg)
     batched = model.tree_replace(fields)
     in_axes = jax.tree.map(lambda _: None, model).tree_replace({k: 0 for k in fields})
     step = jax.vmap(mjx.step, in_axes=(in_axes, 0))
-
-    data = jax.vmap(lambda q, v: mjx.make_data(model).replace(qpos=q, qvel=v))(qpos0, qvel0)
     sub = jnp.arange(ph.substeps)
     ctrl_fn = jax.vmap(lambda s, t, st: motion.controls(s, t, st, cfg.estop))
 
@@ -95,7 +115,5 @@ def _simulate(cfg: SimConfig, family: str, model: mjx.Model, num_frames: int, un
         d, _ = jax.lax.scan(substep, d, jnp.swapaxes(ctrl, 0, 1), unroll=unroll)
         return d, (d.qpos, d.qvel)
 
-    _, (qpos, qvel) = jax.lax.scan(frame, data, jnp.arange(num_frames - 1))
-    qpos = jnp.concatenate([qpos0[None], qpos], axis=0)
-    qvel = jnp.concatenate([qvel0[None], qvel], axis=0)
-    return jnp.swapaxes(qpos, 0, 1), jnp.swapaxes(qvel, 0, 1)
+    data, (qpos, qvel) = jax.lax.scan(frame, data, jnp.arange(chunk))
+    return data, jnp.swapaxes(qpos, 0, 1), jnp.swapaxes(qvel, 0, 1)
