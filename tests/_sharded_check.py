@@ -45,17 +45,18 @@ def main(tmp: Path) -> dict:
     plain = relative_motion(obj, car)
     out["motion_max_diff"] = float(jnp.max(jnp.abs(jnp.asarray(sharded) - plain)))
     # 3. MJX rollouts split over the devices vs the same worlds on one device.
-    mjx_cfg = box_config(**{"physics.horizon_s": 0.2})
+    mjx_cfg = box_config(**{"physics.horizon_s": 0.2, "estop.settle_s": 0.0})  # chunks of 10 frames
     mscn = sample_scenarios(jax.random.key(5), mjx_cfg, 2)
     sim = Simulator(mjx_cfg, "mjx")
     two = sim.rollout(mscn)
     from prefail_jax.sim import compile_scene, mjx_backend, world
     model = mjx_backend.mjx.put_model(compile_scene(mjx_cfg, "box").model)
-    one_fn = jax.jit(lambda *a: mjx_backend._simulate(mjx_cfg, "box", model, two.qpos.shape[1], 1, *a))
+    chunk = mjx_backend.MjxRunner(mjx_cfg).chunk
+    advance = jax.jit(lambda *a: mjx_backend._advance(mjx_cfg, "box", model, 1, chunk, *a))
     state = world.reset_state(mjx_cfg, mscn)
-    stop = jnp.full((2,), jnp.inf)
-    qpos_one, _ = one_fn(mscn, jnp.asarray(state.qpos, jnp.float32), jnp.asarray(state.qvel, jnp.float32),
-                         jnp.zeros(2, jnp.int32), stop)
+    data = mjx_backend._start(model, jnp.asarray(state.qpos, jnp.float32), jnp.asarray(state.qvel, jnp.float32))
+    data, qpos_one, _ = advance(mscn, data, jnp.zeros(2, jnp.int32), jnp.full((2,), 1e6))
+    qpos_one = jnp.concatenate([jnp.asarray(state.qpos, jnp.float32)[:, None], qpos_one], 1)[:, :two.qpos.shape[1]]
     out["mjx_max_diff"] = float(jnp.max(jnp.abs(jnp.asarray(two.qpos) - qpos_one)))
     out["mesh"] = str(data_mesh())
     return out

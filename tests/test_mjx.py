@@ -40,8 +40,10 @@ def test_outputs_have_the_same_layout(both):
     for name in ("time", "joint_pos", "object_quat", "qpos", "qvel", "fail_frame"):
         assert getattr(mjx_r, name).shape == getattr(native_r, name).shape, name
     np.testing.assert_allclose(mjx_r.time, native_r.time)
-    # Before anything can differ much (the first second), the arm follows the same path.
-    np.testing.assert_allclose(mjx_r.joint_pos[:, :30], native_r.joint_pos[:, :30], atol=2e-3)
+    # Before anything can differ much (the first second), the arm follows the same path. float32
+    # against float64 physics: measured at most 2.8 mrad (one world whose object's contact pushes back
+    # on the arm early; the chunked MJX program rounds differently from the earlier one-scan program).
+    np.testing.assert_allclose(mjx_r.joint_pos[:, :30], native_r.joint_pos[:, :30], atol=3.5e-3)
 
 
 def test_replay_reproduces_t_fail(both, cfg):
