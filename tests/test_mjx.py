@@ -13,8 +13,9 @@ N_WORLDS = 32
 
 @pytest.fixture(scope="module")
 def cfg():
-    # 3 s rollouts: most failures happen in the first two seconds, and MJX on CPU is slow.
-    return box_config(**{"physics.horizon_s": 3.0})
+    # 3 s rollouts: most failures happen in the first two seconds, and MJX on CPU is slow. A settle
+    # time that makes the runner's chunk 30 frames: 89 steps run as 3 chunks with 1 frame to spare.
+    return box_config(**{"physics.horizon_s": 3.0, "estop.settle_s": 0.676})
 
 
 @pytest.fixture(scope="module")
