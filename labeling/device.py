@@ -122,8 +122,7 @@ class DeviceLabeler:
             raise ValueError(f"worlds, lanes: expected ints with 1 <= lanes <= worlds, got {worlds}, {lanes}")
         self.worlds, self.lanes = worlds, lanes
         self.k = 1 if self.label_cfg.strategy == "bisection" else self.label_cfg.k
-        e, ph = cfg.estop, cfg.physics
-        self.replay_frames = 1 + int(np.ceil((e.latency_s + e.ramp_s + e.settle_s) * ph.frame_rate_hz - 1e-9))
+        self.replay_frames = cfg.replay_frames
         self._fns = {}
         self.compile_s: dict[str, float] = {}  # seconds each bucket's labeller took to compile
 

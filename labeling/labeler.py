@@ -7,7 +7,6 @@
 
 from __future__ import annotations
 
-import math
 from typing import Callable
 
 import jax
@@ -69,8 +68,7 @@ class Labeler:
     @property
     def replay_frames(self) -> int:
         """Frames of one replay: the stop frame itself, then latency + ramp + settle."""
-        e, ph = self.sim.cfg.estop, self.sim.cfg.physics
-        return 1 + math.ceil((e.latency_s + e.ramp_s + e.settle_s) * ph.frame_rate_hz - 1e-9)
+        return self.sim.cfg.replay_frames
 
     def oracle(self, scn: Scenario, rollout: Rollout) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
         """(rollout index, stop frame) pairs -> True where the object still falls after that e-stop.

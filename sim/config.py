@@ -279,6 +279,12 @@ class SimConfig:
         for f in dataclasses.fields(self):
             getattr(self, f.name).validate()
 
+    @property
+    def replay_frames(self) -> int:
+        """Frames of one e-stop replay: the stop frame itself, then latency + ramp + settle."""
+        e = self.estop
+        return 1 + math.ceil((e.latency_s + e.ramp_s + e.settle_s) * self.physics.frame_rate_hz - 1e-9)
+
     # --- (de)serialisation -------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self)))

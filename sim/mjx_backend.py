@@ -13,7 +13,6 @@ from __future__ import annotations
 import contextlib
 import functools
 import io
-import math
 
 import jax
 import jax.numpy as jnp
@@ -39,9 +38,8 @@ class MjxRunner:
         self._models: dict[str, mjx.Model] = {}
         self._fns = {}
         self._sizes: dict[str, set[int]] = {}  # batch sizes compiled per bucket
-        e = cfg.estop
         # One replay is one chunk; a rollout a few (frames past its end are simulated and dropped).
-        self.chunk = max(1, math.ceil((e.latency_s + e.ramp_s + e.settle_s) * cfg.physics.frame_rate_hz - 1e-9))
+        self.chunk = cfg.replay_frames - 1
 
     def _model(self, family: str) -> mjx.Model:
         if family not in self._models:
