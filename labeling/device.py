@@ -34,8 +34,9 @@ with contextlib.redirect_stdout(io.StringIO()):  # MJX prints a notice when the 
 
 from prefail_jax.labeling.config import LabelConfig
 from prefail_jax.labeling.search import candidates, narrow
-from prefail_jax.sim import motion, world
+from prefail_jax.sim import world
 from prefail_jax.sim.config import SimConfig
+from prefail_jax.sim.mjx_backend import frame_stepper
 from prefail_jax.sim.motion import NEVER
 from prefail_jax.sim.scene import compile_scene
 from prefail_jax.sim.types import Scenario
@@ -207,8 +208,9 @@ def _label(cfg: SimConfig, family: str, model: mjx.Model, lanes: int, k: int, re
     def body(c):
         worlds, lanes_, next_world, replays, ticks, busy = c
         busy = busy + jnp.sum(lanes_.kind != IDLE)
-        lanes_ = _advance(ctx, scn, lanes_)
-        worlds, lanes_ = _observe(ctx, scn, worlds, lanes_)
+        s = _gather(scn, jnp.minimum(lanes_.world, w - 1))  # each lane's scenario, once per tick
+        lanes_ = _advance(ctx, s, lanes_)
+        worlds, lanes_ = _observe(ctx, s, worlds, lanes_)
         ended = (lanes_.kind != IDLE) & ((lanes_.frame >= lanes_.end) | ((lanes_.kind == REPLAY) & lanes_.fell))
         worlds, lanes_, next_world, replays = jax.lax.cond(
             jnp.any(ended), lambda a: _turnover(ctx, *a), lambda a: a[:4],
@@ -228,30 +230,19 @@ def _label(cfg: SimConfig, family: str, model: mjx.Model, lanes: int, k: int, re
             jnp.all(worlds.phase == DONE))
 
 
-def _advance(ctx, scn: Scenario, lanes: _Lanes) -> _Lanes:
-    """Every lane one frame on: the substeps of its scenario's controls (e-stop at its stop time)."""
+def _advance(ctx, s: Scenario, lanes: _Lanes) -> _Lanes:
+    """Every lane one frame on: the substeps of its scenario's (``s``, one per lane) controls, e-stop
+    at its stop time."""
     cfg, info, model, *_ = ctx
-    ph = cfg.physics
-    s = _gather(scn, jnp.minimum(lanes.world, scn.batch_size - 1))
-    fields = world.batched_fields(info, s, cfg)
-    batched = model.tree_replace(fields)
-    in_axes = jax.tree.map(lambda _: None, model).tree_replace({name: 0 for name in fields})
-    step = jax.vmap(mjx.step, in_axes=(in_axes, 0))
-    times = (lanes.frame[:, None] * ph.substeps + jnp.arange(ph.substeps)) * ph.timestep  # (L, substeps)
-    ctrl = jax.vmap(lambda a, b, c: motion.controls(a, b, c, cfg.estop))(s, times, lanes.stop)
-
-    def substep(d, u):
-        return step(batched, d.replace(ctrl=u)), None
-
-    data, _ = jax.lax.scan(substep, lanes.data, jnp.swapaxes(ctrl, 0, 1))
+    data = frame_stepper(cfg, info.family, model, s)(lanes.data, lanes.frame, lanes.stop)
     return lanes.replace(data=data, frame=lanes.frame + 1)
 
 
-def _observe(ctx, scn: Scenario, worlds: _Worlds, lanes: _Lanes) -> tuple[_Worlds, _Lanes]:
-    """Records the new frame: rollout lanes save their state and first fall, replays note a fall."""
+def _observe(ctx, s: Scenario, worlds: _Worlds, lanes: _Lanes) -> tuple[_Worlds, _Lanes]:
+    """Records the new frame: rollout lanes save their state and first fall, replays note a fall.
+    ``s``: each lane's scenario."""
     cfg = ctx[0]
-    w = scn.batch_size
-    s = _gather(scn, jnp.minimum(lanes.world, w - 1))
+    w = worlds.t_fall.shape[0]
     fallen, sane = world.frame_flags(cfg, s, lanes.data.qpos, lanes.data.qvel)
     nominal = lanes.kind == NOMINAL
     rows = jnp.where(nominal, lanes.world, w)  # out of range: dropped
@@ -306,8 +297,9 @@ def _assign(ctx, worlds: _Worlds, lanes: _Lanes, free, next_world, replays):
     start = worlds.cand[rw, rs]
     job_world = jnp.where(take_rep, rw, jnp.where(take_nom, new_world, w))
     nom_rows = jnp.where(take_nom, new_world, w)
-    q0 = jnp.where(take_rep[:, None], worlds.qpos[rw, start], reset.qpos[jnp.minimum(new_world, w - 1)])
-    v0 = jnp.where(take_rep[:, None], worlds.qvel[rw, start], reset.qvel[jnp.minimum(new_world, w - 1)])
+    reset_q, reset_v = reset.qpos[jnp.minimum(new_world, w - 1)], reset.qvel[jnp.minimum(new_world, w - 1)]
+    q0 = jnp.where(take_rep[:, None], worlds.qpos[rw, start], reset_q)
+    v0 = jnp.where(take_rep[:, None], worlds.qvel[rw, start], reset_v)
     assigned = take_rep | take_nom
     lanes = _Lanes(
         world=jnp.where(free, job_world, lanes.world), slot=jnp.where(take_rep, rs, lanes.slot),
@@ -321,6 +313,6 @@ def _assign(ctx, worlds: _Worlds, lanes: _Lanes, free, next_world, replays):
     worlds = worlds.replace(
         outcome=worlds.outcome.at[jnp.where(take_rep, rw, w), rs].set(RUNNING, mode="drop"),
         phase=worlds.phase.at[nom_rows].set(ROLLING, mode="drop"),
-        qpos=worlds.qpos.at[nom_rows, 0].set(reset.qpos[jnp.minimum(new_world, w - 1)], mode="drop"),
-        qvel=worlds.qvel.at[nom_rows, 0].set(reset.qvel[jnp.minimum(new_world, w - 1)], mode="drop"))
+        qpos=worlds.qpos.at[nom_rows, 0].set(reset_q, mode="drop"),
+        qvel=worlds.qvel.at[nom_rows, 0].set(reset_v, mode="drop"))
     return worlds, lanes, next_world + jnp.sum(take_nom), replays + jnp.sum(take_rep)

@@ -94,6 +94,20 @@ def _advance(cfg: SimConfig, family: str, model: mjx.Model, unroll: int, chunk: 
              data, start_frame, stop_time):
     """Advances B worlds, each at its own frame ``start_frame`` (B,), by ``chunk`` frames: the final
     data and the states (B, chunk, nq / nv) at the frames after the start."""
+    step_frame = frame_stepper(cfg, family, model, scn, unroll)
+
+    def frame(d, k):
+        d = step_frame(d, start_frame + k, stop_time)
+        return d, (d.qpos, d.qvel)
+
+    data, (qpos, qvel) = jax.lax.scan(frame, data, jnp.arange(chunk))
+    return data, jnp.swapaxes(qpos, 0, 1), jnp.swapaxes(qvel, 0, 1)
+
+
+def frame_stepper(cfg: SimConfig, family: str, model: mjx.Model, scn: Scenario, unroll: int = 1):
+    """``step_frame(data, frame, stop_time)``: B worlds of scenarios ``scn`` (B,), each at its own
+    ``frame`` (B,) int, one frame on (the substeps of its controls, e-stop at ``stop_time`` (B,) s).
+    Shared by the runner's chunks and the device labeller's lanes (jittable)."""
     info = compile_scene(cfg, family)
     ph = cfg.physics
     fields = world.batched_fields(info, scn, cfg)
@@ -103,15 +117,14 @@ def _advance(cfg: SimConfig, family: str, model: mjx.Model, unroll: int, chunk: 
     sub = jnp.arange(ph.substeps)
     ctrl_fn = jax.vmap(lambda s, t, st: motion.controls(s, t, st, cfg.estop))
 
-    def frame(d, k):
-        times = ((start_frame[:, None] + k) * ph.substeps + sub) * ph.timestep  # (B, substeps)
+    def step_frame(data, frame, stop_time):
+        times = (frame[:, None] * ph.substeps + sub) * ph.timestep  # (B, substeps)
         ctrl = ctrl_fn(scn, times, stop_time)  # (B, substeps, 6)
 
         def substep(d, u):
             return step(batched, d.replace(ctrl=u)), None
 
-        d, _ = jax.lax.scan(substep, d, jnp.swapaxes(ctrl, 0, 1), unroll=unroll)
-        return d, (d.qpos, d.qvel)
+        data, _ = jax.lax.scan(substep, data, jnp.swapaxes(ctrl, 0, 1), unroll=unroll)
+        return data
 
-    data, (qpos, qvel) = jax.lax.scan(frame, data, jnp.arange(chunk))
-    return data, jnp.swapaxes(qpos, 0, 1), jnp.swapaxes(qvel, 0, 1)
+    return step_frame
