@@ -109,6 +109,13 @@ def _local_images(cfg, scn, pos_o, quat_o, pos_c, quat_c, image_size):
     return jax.lax.map(one, (scene, cams.position, pos_o, quat_o, pos_c, quat_c))
 
 
+def frame_images(cfg: SimConfig, scn: Scenario, poses: tuple, image_size: int) -> jax.Array:
+    """(B, 2, size, size, 3) uint8 images of both cameras at one frame (closed loops); ``poses`` are
+    object position, object quaternion, carrier position, carrier quaternion, each (B, 1, ...)."""
+    rgb, _ = _chunk_images(cfg, scn, *poses, image_size)
+    return rgb[:, 0]
+
+
 def physics_params(data) -> np.ndarray:
     """(F, 9) float32 PRIVILEGED per-frame copy of each trajectory's scenario constants: object-panel
     friction, object mass, COM offset (3), object half size (3), panel aspect (half x / half y)."""

@@ -91,3 +91,28 @@ def threshold_sweep(risk, lengths, failed, t_stop, thresholds=None) -> list[dict
     thresholds = np.round(np.linspace(0.05, 0.95, 19), 3) if thresholds is None else thresholds
     return [{"threshold": float(th), **evaluate_risks(risk, lengths, failed, t_stop, float(th))[0]}
             for th in thresholds]
+
+
+def conformal_threshold(scores: np.ndarray, alpha: float) -> dict:
+    """Split-conformal alarm threshold for a target false-alarm rate on successful trajectories.
+
+    ``scores`` (n,) are the maximum risks of n calibration successes (not used in training). With
+    k = ceil((n + 1)(1 - alpha)), the alarm rule "risk >= threshold" with the threshold just above the
+    k-th smallest score raises an alarm on a new, exchangeable success with probability at most
+    1 - k / (n + 1) <= alpha, and (without ties) more than 1 - (k + 1) / (n + 1) >= alpha - 1 / (n + 1).
+    If k > n no threshold within the scores keeps the guarantee: the threshold is +inf (never alarm).
+
+    Returns ``threshold``, ``alpha``, ``n``, ``k`` and ``bound`` (the guaranteed false-alarm rate,
+    1 - k / (n + 1)).
+    """
+    scores = np.sort(np.asarray(scores, np.float64).ravel())
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"alpha: expected (0, 1), got {alpha}")
+    if scores.size == 0 or not np.all(np.isfinite(scores)):
+        raise ValueError("scores: expected finite calibration scores, got none or non-finite ones")
+    n = scores.size
+    k = int(np.ceil((n + 1) * (1.0 - alpha)))
+    if k > n:
+        return {"threshold": float("inf"), "alpha": alpha, "n": n, "k": k, "bound": 0.0}
+    return {"threshold": float(np.nextafter(scores[k - 1], np.inf)), "alpha": alpha, "n": n, "k": k,
+            "bound": 1.0 - k / (n + 1)}

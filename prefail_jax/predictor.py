@@ -241,6 +241,7 @@ class Checkpoint:
     icp: dict
     step: int
     path: Path
+    n_points: int = 64  # contour points per body of the features it was trained on
 
     @property
     def model(self) -> ModelConfig:
@@ -267,7 +268,8 @@ def load_checkpoint(path: str | Path, which: str = "best") -> Checkpoint:
     cfg = RunConfig.from_dict(meta["config"])
     variables = jax.tree.map(jnp.asarray, dict(restored["variables"]))
     return Checkpoint(variables=variables, config=cfg, image_size=int(meta["image_size"]),
-                      icp=dict(meta.get("icp", {})), step=int(step_), path=root)
+                      icp=dict(meta.get("icp", {})), step=int(step_), path=root,
+                      n_points=int(meta.get("features", {}).get("n_points", 64)))
 
 
 def to_json(obj) -> str:

@@ -75,14 +75,20 @@ def tilt_duration(scn: Scenario):
     return _trapezoid(0.0, jnp.abs(scn.tilt_angle), scn.tilt_speed, scn.accel)[2]
 
 
-def reference(scn: Scenario, t, stop_time=NEVER, estop: EStopConfig = EStopConfig()):
+def reference(scn: Scenario, t, stop_time=NEVER, estop: EStopConfig = EStopConfig(), rate=1.0):
     """Joint targets at ``t`` with an e-stop pressed at ``stop_time`` (``NEVER`` for the nominal run).
+
+    ``rate`` is a speed override (the pendant's speed slider; broadcasts against ``t``): the nominal
+    path traversed at ``rate`` path seconds per second, ``t`` then being the path time (the phase)
+    and the reference velocity scaled by the rate. Closed loops vary it between frames and press no
+    e-stop; at rate 1 the targets are the nominal ones exactly.
 
     E-stop model (UR CB3 manual: a Category 1 stop starts braking within 24 ms): the nominal motion continues for ``estop.latency_s``; then every
     joint's velocity ramps linearly from its value at that instant to zero over ``estop.ramp_s``
     (all joints together, so the flange stops on its path) and the arm holds still.
     """
     q_nom, qd_nom = nominal_reference(scn, t)
+    qd_nom = qd_nom * jnp.asarray(rate, qd_nom.dtype)[..., None]
     brake = jnp.minimum(stop_time + estop.latency_s, NEVER)
     q_b, qd_b = nominal_reference(scn, brake)
     tau = jnp.clip(jnp.asarray(t) - brake, 0.0, estop.ramp_s)[..., None]
@@ -92,10 +98,11 @@ def reference(scn: Scenario, t, stop_time=NEVER, estop: EStopConfig = EStopConfi
     return jnp.where(braking, q_stop, q_nom), jnp.where(braking, qd_stop, qd_nom)
 
 
-def controls(scn: Scenario, t, stop_time=NEVER, estop: EStopConfig = EStopConfig()):
+def controls(scn: Scenario, t, stop_time=NEVER, estop: EStopConfig = EStopConfig(), rate=1.0):
     """Actuator set-points at ``t``: the affine PD actuators give tau = kp (u - q) - kd qdot, so the
-    set-point ``u = q_ref + (kd / kp) qdot_ref`` turns the damping into velocity tracking."""
-    q, qd = reference(scn, t, stop_time, estop)
+    set-point ``u = q_ref + (kd / kp) qdot_ref`` turns the damping into velocity tracking. ``rate``:
+    the speed override of ``reference``."""
+    q, qd = reference(scn, t, stop_time, estop, rate)
     return q + jnp.asarray(KD / KP, q.dtype) * qd
 
 

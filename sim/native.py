@@ -22,9 +22,11 @@ def default_threads() -> int:
 
 
 @functools.partial(jax.jit, static_argnames=("estop",))
-def _controls(scn: Scenario, times: jax.Array, stop_time: jax.Array, estop):
-    """Set-points (B, steps, 6) at per-world step times ``times`` (B, steps)."""
-    return jax.vmap(lambda s, t, st: motion.controls(s, t, st, estop))(scn, times, stop_time)
+def step_controls(scn: Scenario, times: jax.Array, stop_time: jax.Array, rate: jax.Array, estop):
+    """Set-points (B, steps, 6) at per-world step times ``times`` (B, steps), e-stop at ``stop_time`` (B,),
+    speed override ``rate`` (B, steps). Open loops pass rate 1 through the same compiled graph as a
+    closed loop, so both compute bit-identical set-points at rate 1."""
+    return jax.vmap(lambda s, t, st, r: motion.controls(s, t, st, estop, r))(scn, times, stop_time, rate)
 
 
 class NativeRunner:
@@ -73,9 +75,9 @@ class NativeRunner:
             models = [world.world_model(info, scn, cfg, i, updates) for i in range(lo, hi)]
             # Pad every chunk to chunk_size so the control function compiles once per horizon.
             rows = np.minimum(np.arange(lo, lo + self.chunk_size), hi - 1)
-            ctrl = np.asarray(_controls(scn.take(rows), jnp.asarray(steps[rows].astype(np.float32)),
-                                        jnp.asarray(stop_time[rows].astype(np.float32)), cfg.estop),
-                              np.float64)[: hi - lo]
+            times = jnp.asarray(steps[rows].astype(np.float32))
+            ctrl = np.asarray(step_controls(scn.take(rows), times, jnp.asarray(stop_time[rows].astype(np.float32)),
+                                            jnp.ones_like(times), cfg.estop), np.float64)[: hi - lo]
             init = np.concatenate([
                 (start_frame[lo:hi, None] * s * ph.timestep).astype(np.float64),
                 np.asarray(state.qpos[lo:hi], np.float64), np.asarray(state.qvel[lo:hi], np.float64)], 1)
@@ -90,3 +92,47 @@ class NativeRunner:
             if progress is not None:
                 progress(hi - lo)
         return qpos_out, qvel_out
+
+
+class FrameStepper:
+    """C MuJoCo worlds of scenarios ``scn`` advanced one frame at a time, the set-points chosen between
+    frames (closed loops). Keeps one model per world; shares the runner's thread pool.
+
+    The state is MuJoCo's full physics state, (B, 1 + nq + nv) float64: time, qpos, qvel. With warm
+    start disabled it is all a step needs, so frame-by-frame stepping reproduces ``run_bucket``'s single
+    call bit for bit under the same set-points.
+    """
+
+    def __init__(self, runner: NativeRunner, scn: Scenario):
+        self.runner, self.cfg = runner, runner.cfg
+        scn = jax.tree.map(np.asarray, scn)
+        self.batch_size = scn.batch_size
+        self._groups = []
+        for k, family in enumerate(self.cfg.object.families):
+            idx = np.flatnonzero(scn.bucket == k)
+            if idx.size == 0:
+                continue
+            info = compile_scene(self.cfg, family)
+            sub = scn.take(idx)
+            updates = world.physics_updates(info, sub, self.cfg)
+            models = [world.world_model(info, sub, self.cfg, i, updates) for i in range(idx.size)]
+            if family not in runner._datas:
+                runner._datas[family] = [mujoco.MjData(info.model) for _ in range(runner.nthread)]
+            self._groups.append((idx, models, runner._datas[family]))
+
+    def full_state(self, state: SimState, frame: int) -> np.ndarray:
+        """(B, 1 + nq + nv) float64 of ``state`` at ``frame``."""
+        b = self.batch_size
+        t = np.full((b, 1), frame * self.cfg.physics.substeps * self.cfg.physics.timestep)
+        return np.concatenate([t, np.asarray(state.qpos, np.float64), np.asarray(state.qvel, np.float64)], 1)
+
+    def step(self, full: np.ndarray, ctrl: np.ndarray) -> np.ndarray:
+        """Full states (B, 1 + nq + nv) one frame on under set-points ``ctrl`` (B, substeps, 6)."""
+        s = self.cfg.physics.substeps
+        if ctrl.shape != (self.batch_size, s, 6):
+            raise ValueError(f"ctrl: expected ({self.batch_size}, {s}, 6), got {ctrl.shape}")
+        out = np.empty_like(full)
+        for idx, models, datas in self._groups:
+            states, _ = self.runner._pool.rollout(models, datas, full[idx], np.asarray(ctrl[idx], np.float64))
+            out[idx] = states[:, -1]
+        return out

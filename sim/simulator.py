@@ -58,7 +58,7 @@ class Simulator:
     def rollout(self, scn: Scenario, progress: Callable[[int], None] | None = None) -> Rollout:
         """Simulates every scenario from its reset state for ``cfg.physics.horizon_s``."""
         validate_scenarios(scn, self.cfg)
-        state = world.reset_state(self.cfg, scn)
+        state = world.reset_states(self.cfg, scn)
         return self._run(scn, state, 0, self.num_frames, None, progress)
 
     def replay(self, scn: Scenario, state: SimState, start_frame, num_frames: int,
@@ -71,6 +71,18 @@ class Simulator:
         """
         validate_scenarios(scn, self.cfg)
         return self._run(scn, state, start_frame, num_frames, stop_time, progress)
+
+    def frame_stepper(self, scn: Scenario):
+        """A ``sim.native.FrameStepper`` over ``scn``: worlds advanced one frame at a time under set-points
+        chosen between frames (closed loops). Native backend only for now: an MJX closed loop would
+        carry the solver's warm start between frames inside one jitted scan."""
+        if self.backend != "native":
+            raise NotImplementedError("frame_stepper: closed loops run on the native backend "
+                                      "(Simulator(cfg, 'native')); the MJX loop is not written yet")
+        from prefail_jax.sim.native import FrameStepper
+
+        validate_scenarios(scn, self.cfg)
+        return FrameStepper(self._runner, scn)
 
     def _run(self, scn: Scenario, state: SimState, start_frame, num_frames: int, stop_time,
              progress) -> Rollout:

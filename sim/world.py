@@ -159,6 +159,23 @@ def in_frame(q, origin, p):
     return rotate(q * jnp.array([1.0, -1.0, -1.0, -1.0], q.dtype), p - origin)
 
 
+RESET_BLOCK = 64
+"""Worlds per call of the compiled reset in ``reset_states``."""
+
+
+def reset_states(cfg: SimConfig, scn: Scenario) -> SimState:
+    """``reset_state`` of any number of worlds, computed in fixed blocks of ``RESET_BLOCK`` (host loop),
+    so that a world's reset state does not depend on the batch it comes in: XLA compiles a different
+    program per batch size, and their results can differ in the last bit, which a chaotic rollout
+    amplifies into a different outcome. With it, re-simulating a dataset's scenario alone reproduces
+    its saved rollout (native)."""
+    b = scn.batch_size
+    rows = np.minimum(np.arange(-(-b // RESET_BLOCK) * RESET_BLOCK), b - 1)
+    parts = [reset_state(cfg, scn.take(rows[lo:lo + RESET_BLOCK])) for lo in range(0, rows.size, RESET_BLOCK)]
+    return SimState(qpos=np.concatenate([np.asarray(p.qpos) for p in parts])[:b],
+                    qvel=np.concatenate([np.asarray(p.qvel) for p in parts])[:b])
+
+
 @functools.partial(jax.jit, static_argnames=("cfg",))
 def reset_state(cfg: SimConfig, scn: Scenario) -> SimState:
     """The initial state: the arm at rest on its first reference pose, the object resting on the

@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# The GPU figures of issues 13 (ICP iterations) and 14 (labelling on the accelerator), most important
+# first, each written to $RES as soon as it is measured. Run from the project root on the GPU host:
+#   RES=/tmp/w/res bash benchmarks/gpu_labelling.sh
+RES=${RES:-/tmp/w/res}; mkdir -p "$RES"
+stamp() { echo "$(date +%T) $*" >> "$RES/steps.log"; }
+export PREFAIL_JAX_CACHE=/tmp/w/xla_cold   # an empty persistent cache: the first process compiles cold
+stamp icp
+python3 benchmarks/bench_icp.py --points 64 --batch 1000 100000 --json "$RES/icp_gpu.json" \
+  > "$RES/icp_gpu.md" 2> "$RES/icp_gpu.log"
+stamp label_device
+python3 benchmarks/bench_label_device.py --n 4096 16384 --out "$RES/label_device.md" > "$RES/label_device.log" 2>&1
+stamp label_device_cached
+python3 benchmarks/bench_label_device.py --n 4096 --skip-native --out "$RES/label_device_cached.md" \
+  > "$RES/label_device_cached.log" 2>&1
+stamp paper_build
+export PREFAIL_JAX_CACHE=/tmp/w/xla_paper  # cold again: the default train.py's dataset step
+python3 - > "$RES/paper_build.log" 2>&1 <<'PY'
+import time
+t0 = time.perf_counter()
+from prefail_jax.labeling import LabelConfig, generate_dataset, preset
+generate_dataset("/tmp/w/paper", preset("paper"), LabelConfig(), backend="mjx")
+print(f"paper preset built through MJX from a cold cache in {time.perf_counter() - t0:.1f} s (process start included)")
+PY
+stamp done

@@ -1,0 +1,366 @@
+"""Closed loop in simulation: the predictor watches every frame, a policy acts on its risk (issue 15).
+
+Two policies:
+
+- ``estop``: the e-stop (the labeller's model: ``EStopConfig``) is pressed at the first frame whose
+  risk reaches ``LoopConfig.threshold``. Up to that frame the world moves as in the nominal rollout and a
+  causal predictor gives the open-loop risks, so the closed loop is exact as "the nominal rollout, then a
+  replay from the alarm frame with the e-stop pressed" (``estop_loop``; either backend). The object is
+  saved only if that replay ends with it on the carrier, which is what the paper's rule (alarm at or
+  before t_stop) assumes but does not check where the e-stop outcome is not monotone in the stop frame.
+- ``speed``: a speed override set every frame from the risk (paper Sec. VI): full speed at risk 0, the
+  minimum speed at ``risk_at_min`` and above, linear in between. The override is a time scaling of the
+  planned path, like the pendant's speed slider (``sim.motion.reference``'s ``rate``), so the path stays
+  the same and only its timing changes. The states then differ from the nominal ones, so the predictor
+  runs in the loop on them (``speed_loop``: native backend, frame by frame).
+
+A *watcher* gives the risks: ``init(batch) -> state`` and ``step(state, obs) -> (state, risk (B,))``,
+where ``obs`` is a ``FrameObs``. ``PredictorWatcher`` runs a trained checkpoint (contours of both
+cameras, images, robot state and the plan computed from the simulated state, then
+``predictor.step``); ``CurveWatcher`` replays given risk curves by frame (oracles, tests).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from prefail_jax.features import frame_images, scenario_contours, state_features
+from prefail_jax.model.inputs import PLAN_HORIZONS_S
+from prefail_jax.predictor import Checkpoint, init_stream, step
+from prefail_jax.sim import Simulator, world
+from prefail_jax.sim.simulator import outputs
+from prefail_jax.sim.motion import NEVER, motion_end_time, nominal_reference
+from prefail_jax.sim.native import step_controls
+from prefail_jax.sim.types import Rollout, Scenario, SimState
+
+POLICIES = ("estop", "speed")
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    threshold: float = 0.5
+    """e-stop policy: press at the first frame with risk >= threshold (the paper's 0.5)."""
+    min_speed: float = 0.25
+    """speed policy: the speed factor at ``risk_at_min`` and above (1 = full speed)."""
+    risk_at_min: float = 0.5
+    """speed policy: the risk at which the speed reaches ``min_speed`` (the paper's 0.5)."""
+
+    def __post_init__(self):
+        if not 0.0 < self.threshold <= 1.0:
+            raise ValueError(f"loop.threshold: expected (0, 1], got {self.threshold}")
+        if not 0.0 < self.min_speed <= 1.0:
+            raise ValueError(f"loop.min_speed: expected (0, 1], got {self.min_speed}")
+        if not 0.0 < self.risk_at_min <= 1.0:
+            raise ValueError(f"loop.risk_at_min: expected (0, 1], got {self.risk_at_min}")
+
+
+def speed_factor(risk, cfg: LoopConfig):
+    """Speed override (path seconds per second) for a risk: 1 at 0, ``min_speed`` from ``risk_at_min``."""
+    share = np.clip(np.asarray(risk, np.float64) / cfg.risk_at_min, 0.0, 1.0)
+    return 1.0 - (1.0 - cfg.min_speed) * share
+
+
+# --- e-stop policy ------------------------------------------------------------------------------------
+
+@struct.dataclass
+class EStopOutcome:
+    fell: np.ndarray  # (B,) bool: the object fell (within the labeller's replay window after a stop)
+    pressed: np.ndarray  # (B,) bool: the e-stop was pressed before the object fell
+    stop_frame: np.ndarray  # (B,) int: alarm frame, -1 without an alarm
+
+
+def estop_loop(sim: Simulator, scn: Scenario, alarm: np.ndarray, nominal: Rollout | None = None) -> EStopOutcome:
+    """Outcomes with the e-stop pressed at each world's ``alarm`` frame (B,) ints, -1 for never.
+
+    ``nominal``: the rollout of ``scn`` on ``sim`` if already simulated. An alarm at or after the nominal
+    fall changes nothing; a replay that goes invalid counts as a fall (as in the labeller)."""
+    alarm = np.asarray(alarm, np.int64)
+    if alarm.shape != (scn.batch_size,):
+        raise ValueError(f"alarm: expected ({scn.batch_size},) frames, got shape {alarm.shape}")
+    nominal = sim.rollout(scn) if nominal is None else nominal
+    t_fail = np.asarray(nominal.fail_frame)
+    fell = (t_fail >= 0) | ~np.asarray(nominal.valid, bool)
+    if np.any(alarm >= nominal.qpos.shape[1]):
+        raise ValueError(f"alarm: frames must lie before the rollout's end ({nominal.qpos.shape[1]})")
+    pressed = (alarm >= 0) & ((t_fail < 0) | (alarm < t_fail))
+    idx = np.flatnonzero(pressed)
+    if idx.size:
+        frames = alarm[idx]
+        state = SimState(np.asarray(nominal.qpos)[idx, frames], np.asarray(nominal.qvel)[idx, frames])
+        rep = sim.replay(jax.tree.map(lambda x: np.asarray(x)[idx], scn), state, frames, sim.cfg.replay_frames,
+                         stop_time=frames / sim.cfg.physics.frame_rate_hz)
+        fell[idx] = (np.asarray(rep.fail_frame) >= 0) | ~np.asarray(rep.valid, bool)
+    return EStopOutcome(fell=fell, pressed=pressed, stop_frame=np.where(pressed, alarm, -1))
+
+
+# --- speed policy -------------------------------------------------------------------------------------
+
+@struct.dataclass
+class FrameObs:
+    """What a watcher sees of B worlds at one frame of a closed loop."""
+
+    frame: int = struct.field(pytree_node=False)
+    rollout: Rollout  # outputs of this frame (T = 1)
+    phase: np.ndarray  # (B,) path time (s) reached
+    rate: np.ndarray  # (B,) speed override of the frame that led here
+
+
+@struct.dataclass
+class SpeedOutcome:
+    fell: np.ndarray  # (B,) bool: fell before the path (and its settle) was done
+    fail_frame: np.ndarray  # (B,) int, -1 if none
+    cycle_time: np.ndarray  # (B,) s: when the motion was done (NaN if it fell first or never got there)
+    risk: np.ndarray  # (B, T) risks per frame
+    rate: np.ndarray  # (B, T) speed override applied after each frame
+    frames: np.ndarray  # (B,) frames simulated until the path (and settle) was done
+    qpos: np.ndarray  # (B, T, nq) simulator positions at every frame (float64)
+
+
+def speed_loop(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None, rate: float | None = None,
+               progress=None) -> SpeedOutcome:
+    """Closed loop under the speed policy (``watcher`` gives the risks) or, with ``rate``, a uniform
+    speed override and no watcher. Runs until every world's path time reaches the nominal horizon
+    (motion + settle), at most horizon / ``min_speed`` (or / ``rate``)."""
+    if (watcher is None) == (rate is None):
+        raise ValueError("speed_loop: pass a watcher (the speed policy) or a uniform rate, not both")
+    scn = jax.tree.map(np.asarray, scn)  # host arrays: per-frame outputs index them
+    b, ph = scn.batch_size, sim.cfg.physics
+    stepper = sim.frame_stepper(scn)
+    nq = world.compile_scene(sim.cfg, sim.cfg.object.families[0]).nq
+    full = stepper.full_state(world.reset_states(sim.cfg, scn), 0)
+    nominal_steps = (sim.num_frames - 1) * ph.substeps
+    slowest = rate if rate is not None else cfg.min_speed
+    max_frames = math.ceil((sim.num_frames - 1) / slowest) + 1
+    phase = np.zeros(b)  # path time in physics steps (integers at rate 1: the open loop bit for bit)
+    applied = np.ones(b)
+    end = np.asarray(jax.vmap(motion_end_time)(scn), np.float64)
+    state = None if watcher is None else watcher.init(b)
+    risks, rates, qpos, cycle, fail_frame = [], [], [], np.full(b, np.nan), np.full(b, -1)
+    done_frame = np.full(b, -1)
+    for f in range(max_frames):
+        out = sim_frame(sim, scn, full, f, nq)
+        qpos.append(out.qpos[:, 0])
+        fallen = (np.asarray(out.fail_frame) >= 0) | ~np.asarray(out.valid, bool)
+        fail_frame = np.where((fail_frame < 0) & fallen & (done_frame < 0), f, fail_frame)
+        done_frame = np.where((done_frame < 0) & (phase >= nominal_steps), f, done_frame)
+        if np.all((done_frame >= 0) | (fail_frame >= 0)):
+            break
+        if watcher is None:
+            risk, r = np.zeros(b), np.full(b, float(rate))
+        else:
+            state, risk = watcher.step(state, FrameObs(f, out, phase * ph.timestep, applied))
+            r = speed_factor(np.asarray(risk), cfg)
+        risks.append(np.asarray(risk, np.float32))
+        rates.append(r)
+        path_t = (phase[:, None] + r[:, None] * np.arange(ph.substeps)) * ph.timestep  # (B, substeps)
+        ctrl = step_controls(scn, jnp.asarray(path_t.astype(np.float32)), jnp.full(b, NEVER, jnp.float32),
+                             jnp.asarray(np.broadcast_to(r[:, None], path_t.shape).astype(np.float32)),
+                             sim.cfg.estop)
+        full = stepper.step(full, np.asarray(ctrl, np.float64))
+        # When the path time crosses the end of the motion within this frame: the cycle time.
+        t0, t1 = phase * ph.timestep, (phase + r * ph.substeps) * ph.timestep
+        crossing = np.isnan(cycle) & (t0 < end) & (t1 >= end) & (fail_frame < 0)
+        cycle = np.where(crossing, f / ph.frame_rate_hz + (end - t0) / r, cycle)
+        phase, applied = phase + r * ph.substeps, r
+        if progress is not None:
+            progress(1)
+    frames = np.where(done_frame >= 0, done_frame, f)
+    return SpeedOutcome(fell=fail_frame >= 0, fail_frame=fail_frame, cycle_time=np.where(fail_frame >= 0, np.nan, cycle),
+                        risk=_stack(risks, b), rate=_stack(rates, b), frames=frames, qpos=np.stack(qpos, 1))
+
+
+def _stack(rows, b):
+    return np.stack(rows, 1) if rows else np.zeros((b, 0))
+
+
+def sim_frame(sim: Simulator, scn: Scenario, full: np.ndarray, frame: int, nq: int) -> Rollout:
+    """Outputs (T = 1) of full physics states (B, 1 + nq + nv) at ``frame``; ``fail_frame`` is ``frame``
+    where the object is down at this frame, -1 otherwise."""
+    return outputs(sim.cfg, scn, full[:, None, 1:1 + nq], full[:, None, 1 + nq:], frame)
+
+
+def uniform_speed_for(sim: Simulator, scn: Scenario, cfg: LoopConfig, fail_rate: float, rounds: int = 6,
+                      progress=None) -> tuple[float, list[tuple[float, float]]]:
+    """The fastest uniform speed factor whose failure rate on ``scn`` is at most ``fail_rate``, by
+    bisection on [min_speed, 1] (assumes fewer failures when slower). Returns it and the
+    (factor, failure rate) pairs tried."""
+    lo, hi, tried = cfg.min_speed, 1.0, []
+    rate_at = lambda k: float(np.mean(speed_loop(sim, scn, cfg, rate=k).fell))
+    full = rate_at(hi)
+    if full <= fail_rate:
+        return hi, [(hi, full)]
+    tried.append((hi, full))
+    for _ in range(rounds):
+        mid = 0.5 * (lo + hi)
+        fr = rate_at(mid)
+        tried.append((mid, fr))
+        lo, hi = (mid, hi) if fr <= fail_rate else (lo, mid)
+        if progress is not None:
+            progress(1)
+    return lo, tried
+
+
+# --- watchers -----------------------------------------------------------------------------------------
+
+class CurveWatcher:
+    """Risks read from given curves (B, T) by frame (an oracle; frames past the end repeat the last)."""
+
+    def __init__(self, risk: np.ndarray):
+        self.risk = np.asarray(risk, np.float32)
+
+    def init(self, batch: int):
+        if batch != self.risk.shape[0]:
+            raise ValueError(f"CurveWatcher: {self.risk.shape[0]} curves for {batch} worlds")
+        return None
+
+    def step(self, state, obs: FrameObs):
+        return state, self.risk[:, min(obs.frame, self.risk.shape[1] - 1)]
+
+
+class PredictorWatcher:
+    """A trained checkpoint in the loop: every frame, the contours of object and carrier in both
+    cameras, the images (if the model reads them), the robot state, the plan at the current speed
+    override and the privileged inputs (if read) are computed from the simulated state and fed to the
+    streaming ``predictor.step`` (one vmapped, jitted call per frame for all worlds)."""
+
+    def __init__(self, ckpt: Checkpoint, sim: Simulator, scn: Scenario, n_points: int | None = None):
+        self.ckpt, self.sim_cfg, self.n_points = ckpt, sim.cfg, n_points or ckpt.n_points
+        self.scn = jax.tree.map(jnp.asarray, scn)
+        self.cfg = ckpt.model
+        unknown = [n for n in self.cfg.inputs if n == "physics_params"]
+        if unknown:
+            raise ValueError("PredictorWatcher: physics_params is not computed in the loop")
+        iters, trim = int(ckpt.icp.get("iterations", 20)), float(ckpt.icp.get("trim", 1.0))
+        self._step = jax.jit(jax.vmap(functools.partial(step, cfg=self.cfg, iterations=iters, trim=trim),
+                                      in_axes=(None, 0, 0)))
+
+    def init(self, batch: int):
+        one = init_stream(self.cfg, self.ckpt.image_size, self.n_points)
+        return {"stream": jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), one), "prev": None}
+
+    def step(self, state, obs: FrameObs):
+        frame, prev = self._frame(obs, state["prev"])
+        stream, risk = self._step(self.ckpt.variables, state["stream"], frame)
+        return {"stream": stream, "prev": prev}, np.asarray(risk)
+
+    def _frame(self, obs: FrameObs, prev):
+        r = obs.rollout
+        poses = tuple(jnp.asarray(getattr(r, k)[:, 0], jnp.float32)
+                      for k in ("object_pos", "object_quat", "carrier_pos", "carrier_quat"))  # (B, ...)
+        first = prev is None
+        names = tuple(n for n in ("plan", "object_state") if n in self.cfg.inputs)
+        frame = _observe(self.sim_cfg, self.n_points, self.ckpt.image_size, names, self.scn, poses,
+                         poses if first else prev, first, jnp.asarray(obs.phase, jnp.float32),
+                         jnp.asarray(obs.rate, jnp.float32))
+        frame.update(ee_pos=jnp.asarray(r.ee_pos[:, 0]), joint_pos=jnp.asarray(r.joint_pos[:, 0]),
+                     joint_vel=jnp.asarray(r.joint_vel[:, 0]))
+        if "images" in self.cfg.inputs:
+            frame["images"] = frame_images(self.sim_cfg, self.scn, tuple(p[:, None] for p in poses),
+                                           self.ckpt.image_size)
+        return frame, poses
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 7))
+def _observe(sim_cfg, n_points: int, image_size: int, names: tuple, scn: Scenario, poses, prev, first: bool,
+             phase, rate) -> dict:
+    """Contours of both bodies in both cameras (B, 2, N, 2), and the ``plan`` and ``object_state``
+    inputs where ``names`` asks for them, of one frame of poses (B, ...); ``prev``: the previous frame's."""
+    obj, car = scenario_contours(sim_cfg, scn, *(p[:, None] for p in poses), n_points, image_size)
+    frame = {"object_contour": obj[:, :, 0], "carrier_contour": car[:, :, 0]}
+    if "plan" in names:
+        frame["plan"] = plan_at(scn, phase, rate)
+    if "object_state" in names:
+        both = tuple(jnp.stack([q, p], 1) for q, p in zip(prev, poses))  # (B, 2, ...)
+        flag = jnp.broadcast_to(jnp.array([True, first]), both[0].shape[:2])
+        _, state = state_features(scn, jnp.zeros(both[0].shape[:2]), *both, flag,
+                                  float(sim_cfg.physics.frame_rate_hz))
+        frame["object_state"] = state[:, -1]
+    return frame
+
+
+def plan_at(scn: Scenario, phase: jax.Array, rate: jax.Array) -> jax.Array:
+    """(B, 36) the ``plan`` input under a speed override: the reference joint velocities the robot will
+    have after each look-ahead h at the current rate (path time phase + rate h, velocity times rate)."""
+    horizons = jnp.asarray(PLAN_HORIZONS_S, jnp.float32)
+    _, qd = jax.vmap(nominal_reference)(scn, phase[:, None] + rate[:, None] * horizons)  # (B, H, 6)
+    return (qd * rate[:, None, None]).reshape(qd.shape[0], -1)
+
+
+# --- evaluation over a dataset split ------------------------------------------------------------------
+
+def _estop_row(failed, t_stop, alarm, out: EStopOutcome) -> dict:
+    in_time = failed & (alarm >= 0) & (alarm <= t_stop)
+    return {"policy": "estop", "n": int(failed.size), "unattended_failures": int(failed.sum()),
+            "prevented": int((failed & ~out.fell).sum()), "false_interventions": int((~failed & out.pressed).sum()),
+            "caused_failures": int((~failed & out.fell).sum()),
+            "in_time_not_prevented": int((in_time & out.fell).sum()), "fail_rate": float(out.fell.mean()),
+            "mean_cycle_time_s": float("nan")}
+
+
+def _speed_row(failed, t_stop, out: SpeedOutcome, cfg: LoopConfig) -> dict:
+    slowed = np.any(out.risk >= cfg.risk_at_min, axis=1)  # reached the minimum speed at least once
+    first = np.where(slowed, np.argmax(out.risk >= cfg.risk_at_min, axis=1), -1)
+    in_time = failed & (first >= 0) & (first <= t_stop)
+    return {"policy": "speed", "n": int(failed.size), "unattended_failures": int(failed.sum()),
+            "prevented": int((failed & ~out.fell).sum()), "false_interventions": int((~failed & slowed).sum()),
+            "caused_failures": int((~failed & out.fell).sum()),
+            "in_time_not_prevented": int((in_time & out.fell).sum()), "fail_rate": float(out.fell.mean()),
+            "mean_cycle_time_s": float(np.nanmean(out.cycle_time)) if np.isfinite(out.cycle_time).any() else float("nan")}
+
+
+def evaluate_closed_loop(ckpt: Checkpoint, data, features, split: str = "test", cfg: LoopConfig = LoopConfig(),
+                         limit: int = 0, alpha: float = 0.05, uniform_rounds: int = 6,
+                         progress: bool = False) -> dict:
+    """The closed-loop table of a trained run on a split's scenarios, re-simulated (native) from their
+    saved parameters: per policy (e-stop, speed) the failures prevented, false interventions on
+    scenarios that succeed unattended, failures the paper's rule calls in time that still fell,
+    failure rate and mean cycle time; the baselines full speed and the fastest uniform speed with the
+    speed policy's failure rate; and a split-conformal threshold (validation successes, ``alpha``)
+    with its realised false-stop rate on this split, open and closed loop (e-stop)."""
+    from prefail_jax.evaluation import predict_dataset
+    from prefail_jax.metrics import alarm_frames, conformal_threshold
+    from prefail_jax.sim import SimConfig
+
+    sim = Simulator(SimConfig.from_dict(data.manifest["sim"]), "native")
+    traj = data.split(split)[:limit or None]
+    scn = jax.tree.map(lambda x: np.asarray(x)[traj], data.scenario)
+    failed = data.trajectories["failed"][traj].astype(bool)
+    t_stop = data.trajectories["t_stop"][traj]
+    risks, lengths = predict_dataset(ckpt.variables, ckpt.model, data, features, traj)
+    nominal = sim.rollout(scn)
+    resim = np.asarray(nominal.fail_frame)
+    rows = {"estop": _estop_row(failed, t_stop, alarm := alarm_frames(risks, lengths, cfg.threshold),
+                                estop_loop(sim, scn, alarm, nominal))}
+    watcher = PredictorWatcher(ckpt, sim, scn, ckpt.n_points)
+    speed = speed_loop(sim, scn, cfg, watcher)
+    rows["speed"] = _speed_row(failed, t_stop, speed, cfg)
+    end = np.asarray(jax.vmap(motion_end_time)(jax.tree.map(jnp.asarray, scn)), np.float64)
+    rows["full speed, no monitor"] = {"policy": "uniform 1.00", "n": int(traj.size), "unattended_failures": int(failed.sum()),
+                                      "fail_rate": float(failed.mean()), "mean_cycle_time_s": float(end[~failed].mean())}
+    k, tried = uniform_speed_for(sim, scn, cfg, rows["speed"]["fail_rate"], uniform_rounds)
+    rows[f"uniform speed {k:.2f}"] = {"policy": f"uniform {k:.2f}", "n": int(traj.size), "fail_rate": dict(tried).get(k, float("nan")),
+                                      "mean_cycle_time_s": float(end.mean() / k)}
+    val = data.split("val")
+    val_ok = val[~data.trajectories["failed"][val].astype(bool)]
+    val_risk, val_len = predict_dataset(ckpt.variables, ckpt.model, data, features, val_ok)
+    conf = conformal_threshold(_max_risk(val_risk, val_len), alpha)
+    test_alarm = alarm_frames(risks, lengths, min(conf["threshold"], 2.0))
+    conf_loop = estop_loop(sim, scn, test_alarm, nominal)
+    conf.update(open_loop_false_alarm_rate=float((test_alarm[~failed] >= 0).mean()),
+                closed_loop_false_stop_rate=float(conf_loop.pressed[~failed].mean()),
+                closed_loop=_estop_row(failed, t_stop, test_alarm, conf_loop))
+    return {"split": split, "n": int(traj.size), "config": dataclasses.asdict(cfg), "rows": rows,
+            "uniform_tried": tried, "conformal": conf, "resimulated_fail_frame_mismatch":
+            int((resim != data.trajectories["t_fail"][traj]).sum()), "speed": speed, "cycle_nominal_s": end}
+
+
+def _max_risk(risks: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    mask = np.arange(risks.shape[1])[None] < lengths[:, None]
+    return np.where(mask, risks, -np.inf).max(1)

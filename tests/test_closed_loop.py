@@ -1,0 +1,135 @@
+"""Closed loops in simulation (issue 15): the e-stop and speed policies, the predictor in the loop, and
+the conformal alarm threshold."""
+
+import shutil
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from prefail_jax import closed_loop as cl
+from prefail_jax.evaluation import predict_dataset
+from prefail_jax.features import extract_features, load_features
+from prefail_jax.labeling import DatasetConfig, LabelConfig, Labeler, generate_dataset, load_dataset
+from prefail_jax.metrics import conformal_threshold
+from prefail_jax.model.config import ModelConfig, RunConfig
+from prefail_jax.model.network import init_variables
+from prefail_jax.predictor import Checkpoint
+from prefail_jax.sim import Simulator
+from prefail_jax.sim.motion import motion_end_time
+
+TINY = DatasetConfig(num_trajectories=12, box_fraction=0.25, seed=5, shard_size=12)
+STATE_INPUTS = ("motion", "rel_pose", "plan", "object_state", "ee_pos", "joint_pos", "joint_vel", "past_risk")
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return Simulator(TINY.sim_config(), "native")
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory, sim):
+    out = tmp_path_factory.mktemp("loop") / "tiny"
+    data, _ = generate_dataset(out, TINY, LabelConfig(), sim=sim, progress=False)
+    extract_features(out, images=False, progress=False)
+    return load_dataset(out)
+
+
+def _scenarios(data, idx):
+    return jax.tree.map(lambda x: np.asarray(x)[idx], data.scenario)
+
+
+def test_speed_override_full_speed_is_the_open_loop_and_half_speed_takes_twice_as_long(sim, dataset):
+    idx = np.arange(4)
+    scn = _scenarios(dataset, idx)
+    nominal = sim.rollout(scn)
+    full = cl.speed_loop(sim, scn, cl.LoopConfig(), rate=1.0)
+    assert full.qpos.shape == nominal.qpos.shape
+    np.testing.assert_array_equal(full.qpos, nominal.qpos)  # bit for bit
+    np.testing.assert_array_equal(full.fail_frame, np.asarray(nominal.fail_frame))
+    end = np.asarray(jax.vmap(motion_end_time)(jax.tree.map(jnp.asarray, scn)), np.float64)
+    ok = ~full.fell
+    np.testing.assert_allclose(full.cycle_time[ok], end[ok], atol=1e-6)
+    half = cl.speed_loop(sim, scn, cl.LoopConfig(), rate=0.5)
+    ok = ~half.fell & ~full.fell
+    assert ok.any()
+    np.testing.assert_allclose(half.cycle_time[ok], 2 * end[ok], atol=1e-5)
+    # Same path: the arm at frame 2f of the slow run is where it was at frame f (tracking lag apart).
+    f = np.arange(nominal.qpos.shape[1])
+    lag = np.abs(half.qpos[ok][:, 2 * f, :6] - nominal.qpos[ok][:, f, :6]).max()
+    assert lag < 0.03, lag
+    assert np.abs(half.qpos[ok][:, f, :6] - nominal.qpos[ok][:, f, :6]).max() > 10 * lag  # and it is slower
+
+
+def test_estop_oracle_prevents_confirmed_failures_and_stops_no_success(sim, dataset):
+    t_stop = dataset.trajectories["t_stop"]
+    failed = dataset.trajectories["failed"].astype(bool)
+    idx = np.arange(len(dataset))
+    assert (failed & (t_stop >= 3)).sum() >= 2, "the tiny set needs a few preventable failures"
+    scn = _scenarios(dataset, idx)
+    nominal = sim.rollout(scn)
+    # Oracle risk 1 from t_stop - 3 on for failures, 0 for successes.
+    alarm = np.where(failed & (t_stop >= 3), t_stop - 3, -1)
+    out = cl.estop_loop(sim, scn, alarm, nominal)
+    assert not out.pressed[~failed].any() and not out.fell[~failed].any()
+    # Each pressed world ends as the labeller's own replay at that frame says.
+    fails = Labeler(sim, LabelConfig()).oracle(scn, nominal)
+    rows = np.flatnonzero(alarm >= 0)
+    np.testing.assert_array_equal(out.fell[rows], fails(rows, alarm[rows]))
+    # At t_stop (confirmed safe by the search) every preventable failure is saved; one frame later none.
+    pre = failed & (t_stop >= 0)
+    at = cl.estop_loop(sim, scn, np.where(pre, t_stop, -1), nominal)
+    assert not at.fell[pre].any() and at.fell[failed & ~pre].all()
+    late = cl.estop_loop(sim, scn, np.where(pre, t_stop + 1, -1), nominal)
+    assert late.fell[pre].all()
+
+
+def test_predictor_in_the_loop_sees_what_the_dataset_features_see(sim, dataset):
+    cfg = ModelConfig(inputs=STATE_INPUTS, motion_features=16, state_features=16, fusion_width=32)
+    ckpt = Checkpoint(variables=init_variables(cfg, 16, jax.random.key(2)), config=RunConfig(model=cfg),
+                      image_size=int(dataset.manifest["sim"]["visual"]["image_size"]), icp={}, step=0,
+                      path=Path("."), n_points=64)
+    features = load_features(dataset)
+    idx = np.arange(6)
+    offline, lengths = predict_dataset(ckpt.variables, cfg, dataset, features, idx)
+    scn = _scenarios(dataset, idx)
+    loop = cl.speed_loop(sim, scn, cl.LoopConfig(min_speed=1.0), cl.PredictorWatcher(ckpt, sim, scn))
+    for i, n in enumerate(lengths):
+        n = min(n, loop.risk.shape[1])
+        np.testing.assert_allclose(loop.risk[i, :n], offline[i, :n], atol=2e-3)
+    assert np.ptp(offline) > 0.05  # the comparison is not between two constants
+
+
+def test_speed_policy_with_an_oracle_slows_down_and_saves(sim, dataset):
+    failed = dataset.trajectories["failed"].astype(bool)
+    idx = np.flatnonzero(failed)[:4]
+    scn = _scenarios(dataset, idx)
+    # Risk 1 from the start: the whole motion at the minimum speed, slow enough to hold every object.
+    slow = cl.speed_loop(sim, scn, cl.LoopConfig(min_speed=0.25), cl.CurveWatcher(np.ones((idx.size, 1))))
+    assert np.all(slow.rate[:, 1:] == 0.25) and slow.fell.sum() < idx.size
+    never = cl.speed_loop(sim, scn, cl.LoopConfig(), cl.CurveWatcher(np.zeros((idx.size, 1))))
+    np.testing.assert_array_equal(never.fail_frame, dataset.trajectories["t_fail"][idx])
+    with pytest.raises(ValueError, match="not both"):
+        cl.speed_loop(sim, scn, cl.LoopConfig(), cl.CurveWatcher(np.zeros((idx.size, 1))), rate=0.5)
+    with pytest.raises(ValueError, match="min_speed"):
+        cl.LoopConfig(min_speed=0.0)
+
+
+def test_conformal_threshold_keeps_its_false_alarm_rate():
+    rng = np.random.default_rng(0)
+    alpha, n = 0.1, 199
+    realised = []
+    for _ in range(200):  # the guarantee is over the draw of the calibration set
+        cal = rng.beta(2, 5, n)
+        th = conformal_threshold(cal, alpha)
+        assert th["bound"] <= alpha
+        realised.append(np.mean(rng.beta(2, 5, 2000) >= th["threshold"]))
+    assert np.mean(realised) <= alpha + 0.005
+    assert np.mean(realised) >= alpha - 1 / (n + 1) - 0.005
+    assert conformal_threshold(np.array([0.2, 0.3]), 0.1)["threshold"] == np.inf  # too few to guarantee
+    tied = conformal_threshold(np.full(50, 0.4), 0.2)
+    assert tied["threshold"] > 0.4  # the alarm needs a risk above every calibration score it covers
+    with pytest.raises(ValueError, match="alpha"):
+        conformal_threshold(np.ones(5), 1.5)
