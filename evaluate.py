@@ -9,6 +9,11 @@ The streaming predictor runs over every trajectory of the split with its own pas
 TN, FN, FP-1 or FP-2 (``prefail_jax.metrics``). Writes ``metrics.json``, ``report.md``,
 ``risk_curves.png`` and ``threshold_sweep.png``.
 
+``--closed-loop`` re-simulates the split's scenarios with the predictor in the loop (``prefail_jax.closed_loop``):
+the e-stop policy (press at the first alarm), the risk-aware speed policy (the paper's Sec. VI), the
+full-speed and the matching uniform-speed baselines, and a split-conformal threshold; writes
+``closed_loop.md``, ``closed_loop.json`` and ``closed_loop.png``.
+
 ``--ablation`` trains and evaluates the paper's Table II variants (classification only, regression
 only, without images, relative motion, past risk, end-effector position, joint angles, joint speeds)
 and Table III's label interpolations (Hermite, Bezier, linear, step) with the same seed and budget,
@@ -89,6 +94,21 @@ def ablation_markdown(rows: dict) -> str:
     return "\n".join(out)
 
 
+def closed_loop(ckpt, data, features, args) -> int:
+    from prefail_jax.closed_loop import LoopConfig, closed_loop_markdown, evaluate_closed_loop, plot_closed_loop
+
+    result = evaluate_closed_loop(ckpt, data, features, args.split, LoopConfig(min_speed=args.min_speed),
+                                  limit=args.limit, alpha=args.alpha, progress=not args.no_progress)
+    out = Path(args.out or args.run)
+    out.mkdir(parents=True, exist_ok=True)
+    text = closed_loop_markdown(result)
+    (out / "closed_loop.md").write_text(f"# Closed loop: {args.run}\n\n{text}\n")
+    (out / "closed_loop.json").write_text(to_json({k: v for k, v in result.items() if k not in ("speed", "cycle_nominal_s")}))
+    plot_closed_loop(result, out / "closed_loop.png")
+    print(text)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", default=None, help="run directory written by train.py")
@@ -100,6 +120,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--epochs", type=int, default=3, help="epochs per ablation variant")
     p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
                    help="config overrides shared by every ablation variant")
+    p.add_argument("--closed-loop", action="store_true", help="policies acting on the risk, re-simulated")
+    p.add_argument("--min-speed", type=float, default=0.25, help="closed loop: speed factor at risk 0.5")
+    p.add_argument("--alpha", type=float, default=0.05, help="closed loop: target false-stop rate (conformal)")
+    p.add_argument("--limit", type=int, default=0, help="closed loop: the first N scenarios of the split only")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     try:
@@ -120,9 +144,11 @@ def main(argv: list[str] | None = None) -> int:
         dataset = Path(args.dataset or json.loads((Path(args.run) / "config.json").read_text())["dataset"]["path"])
         data = load_dataset(dataset, check_finite=False)
         features = load_features(data)
+        if args.closed_loop:
+            return closed_loop(ckpt, data, features, args)
         result = evaluate_split(ckpt.variables, ckpt.model, data, features, args.split,
                                 progress=not args.no_progress)
-    except (ConfigError, DatasetError, FileNotFoundError) as err:
+    except (ConfigError, DatasetError, FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     out = Path(args.out or args.run)

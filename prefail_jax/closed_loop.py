@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from tqdm import tqdm
 
 from prefail_jax.features import frame_images, scenario_contours, state_features
 from prefail_jax.model.inputs import PLAN_HORIZONS_S
@@ -51,6 +52,9 @@ class LoopConfig:
     """speed policy: the speed factor at ``risk_at_min`` and above (1 = full speed)."""
     risk_at_min: float = 0.5
     """speed policy: the risk at which the speed reaches ``min_speed`` (the paper's 0.5)."""
+    rate_slew: float = 2.0
+    """speed policy: the most the override changes per second. A jump from 1 to 0.25 within one frame
+    would itself jerk the carrier (about 70 rad/s^2 at 3 rad/s); 2 per second takes 0.375 s for it."""
 
     def __post_init__(self):
         if not 0.0 < self.threshold <= 1.0:
@@ -59,6 +63,8 @@ class LoopConfig:
             raise ValueError(f"loop.min_speed: expected (0, 1], got {self.min_speed}")
         if not 0.0 < self.risk_at_min <= 1.0:
             raise ValueError(f"loop.risk_at_min: expected (0, 1], got {self.risk_at_min}")
+        if not self.rate_slew > 0.0:
+            raise ValueError(f"loop.rate_slew: expected > 0 per second, got {self.rate_slew}")
 
 
 def speed_factor(risk, cfg: LoopConfig):
@@ -156,7 +162,8 @@ def speed_loop(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None, rat
             risk, r = np.zeros(b), np.full(b, float(rate))
         else:
             state, risk = watcher.step(state, FrameObs(f, out, phase * ph.timestep, applied))
-            r = speed_factor(np.asarray(risk), cfg)
+            step_ = cfg.rate_slew / ph.frame_rate_hz
+            r = np.clip(speed_factor(np.asarray(risk), cfg), applied - step_, applied + step_)
         risks.append(np.asarray(risk, np.float32))
         rates.append(r)
         path_t = (phase[:, None] + r[:, None] * np.arange(ph.substeps)) * ph.timestep  # (B, substeps)
@@ -187,24 +194,28 @@ def sim_frame(sim: Simulator, scn: Scenario, full: np.ndarray, frame: int, nq: i
 
 
 def uniform_speed_for(sim: Simulator, scn: Scenario, cfg: LoopConfig, fail_rate: float, rounds: int = 6,
-                      progress=None) -> tuple[float, list[tuple[float, float]]]:
+                      progress=None) -> tuple[float, SpeedOutcome, list[tuple[float, float]]]:
     """The fastest uniform speed factor whose failure rate on ``scn`` is at most ``fail_rate``, by
-    bisection on [min_speed, 1] (assumes fewer failures when slower). Returns it and the
+    bisection on [min_speed, 1] (assumes fewer failures when slower). Returns it, its outcome and the
     (factor, failure rate) pairs tried."""
-    lo, hi, tried = cfg.min_speed, 1.0, []
-    rate_at = lambda k: float(np.mean(speed_loop(sim, scn, cfg, rate=k).fell))
-    full = rate_at(hi)
-    if full <= fail_rate:
-        return hi, [(hi, full)]
-    tried.append((hi, full))
-    for _ in range(rounds):
-        mid = 0.5 * (lo + hi)
-        fr = rate_at(mid)
-        tried.append((mid, fr))
-        lo, hi = (mid, hi) if fr <= fail_rate else (lo, mid)
+    runs = {}
+
+    def rate_at(k):
+        runs[k] = speed_loop(sim, scn, cfg, rate=k)
         if progress is not None:
             progress(1)
-    return lo, tried
+        return float(np.mean(runs[k].fell))
+
+    lo, hi = cfg.min_speed, 1.0
+    tried = [(hi, rate_at(hi))]
+    if tried[0][1] <= fail_rate:
+        return hi, runs[hi], tried
+    tried.append((lo, rate_at(lo)))
+    for _ in range(rounds):
+        mid = 0.5 * (lo + hi)
+        tried.append((mid, rate_at(mid)))
+        lo, hi = (mid, hi) if tried[-1][1] <= fail_rate else (lo, mid)
+    return lo, runs[lo], tried
 
 
 # --- watchers -----------------------------------------------------------------------------------------
@@ -304,6 +315,11 @@ def _estop_row(failed, t_stop, alarm, out: EStopOutcome) -> dict:
             "mean_cycle_time_s": float("nan")}
 
 
+def _uniform_row(k: float, fell: np.ndarray, cycle: np.ndarray) -> dict:
+    return {"policy": f"uniform {k:.3f}", "n": int(fell.size), "fail_rate": float(fell.mean()),
+            "mean_cycle_time_s": float(np.nanmean(cycle)) if np.isfinite(cycle).any() else float("nan")}
+
+
 def _speed_row(failed, t_stop, out: SpeedOutcome, cfg: LoopConfig) -> dict:
     slowed = np.any(out.risk >= cfg.risk_at_min, axis=1)  # reached the minimum speed at least once
     first = np.where(slowed, np.argmax(out.risk >= cfg.risk_at_min, axis=1), -1)
@@ -339,14 +355,16 @@ def evaluate_closed_loop(ckpt: Checkpoint, data, features, split: str = "test", 
     rows = {"estop": _estop_row(failed, t_stop, alarm := alarm_frames(risks, lengths, cfg.threshold),
                                 estop_loop(sim, scn, alarm, nominal))}
     watcher = PredictorWatcher(ckpt, sim, scn, ckpt.n_points)
-    speed = speed_loop(sim, scn, cfg, watcher)
+    with tqdm(desc="closed loop, speed policy", unit="frame", disable=not progress) as bar:
+        speed = speed_loop(sim, scn, cfg, watcher, progress=bar.update)
     rows["speed"] = _speed_row(failed, t_stop, speed, cfg)
     end = np.asarray(jax.vmap(motion_end_time)(jax.tree.map(jnp.asarray, scn)), np.float64)
-    rows["full speed, no monitor"] = {"policy": "uniform 1.00", "n": int(traj.size), "unattended_failures": int(failed.sum()),
-                                      "fail_rate": float(failed.mean()), "mean_cycle_time_s": float(end[~failed].mean())}
-    k, tried = uniform_speed_for(sim, scn, cfg, rows["speed"]["fail_rate"], uniform_rounds)
-    rows[f"uniform speed {k:.2f}"] = {"policy": f"uniform {k:.2f}", "n": int(traj.size), "fail_rate": dict(tried).get(k, float("nan")),
-                                      "mean_cycle_time_s": float(end.mean() / k)}
+    unattended = resim >= 0
+    rows["full speed, no monitor"] = _uniform_row(1.0, unattended, np.where(unattended, np.nan, end))
+    with tqdm(desc="uniform speed, bisection", unit="run", disable=not progress) as bar:
+        k, uni, tried = uniform_speed_for(sim, scn, cfg, rows["speed"]["fail_rate"], uniform_rounds,
+                                          progress=bar.update)
+    rows[f"uniform speed {k:.3f}"] = _uniform_row(k, uni.fell, uni.cycle_time)
     val = data.split("val")
     val_ok = val[~data.trajectories["failed"][val].astype(bool)]
     val_risk, val_len = predict_dataset(ckpt.variables, ckpt.model, data, features, val_ok)
@@ -364,3 +382,49 @@ def evaluate_closed_loop(ckpt: Checkpoint, data, features, split: str = "test", 
 def _max_risk(risks: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     mask = np.arange(risks.shape[1])[None] < lengths[:, None]
     return np.where(mask, risks, -np.inf).max(1)
+
+
+def closed_loop_markdown(result: dict) -> str:
+    """The closed-loop table (policies and baselines) and the conformal threshold of ``evaluate_closed_loop``."""
+    fmt = lambda v, d=3: "" if v is None else ("n/a" if isinstance(v, float) and not np.isfinite(v) else
+                                                (f"{v:.{d}f}" if isinstance(v, float) else str(v)))
+    cfg = result["config"]
+    lines = [f"Closed loop on the {result['split']} split ({result['n']} scenarios re-simulated natively; "
+             f"{result['resimulated_fail_frame_mismatch']} differ from the dataset's outcome). e-stop at risk >= "
+             f"{cfg['threshold']}; speed policy: full speed at risk 0, {cfg['min_speed']} from risk {cfg['risk_at_min']}.", "",
+             "| policy | failures unattended | prevented | false interventions | failures caused | "
+             "in time (paper rule) but fell | failure rate | mean cycle time (s) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, r in result["rows"].items():
+        lines.append(f"| {name} | {fmt(r.get('unattended_failures'))} | {fmt(r.get('prevented'))} | "
+                     f"{fmt(r.get('false_interventions'))} | {fmt(r.get('caused_failures'))} | "
+                     f"{fmt(r.get('in_time_not_prevented'))} | {fmt(r['fail_rate'])} | {fmt(r['mean_cycle_time_s'], 2)} |")
+    c = result["conformal"]
+    lines += ["", f"Conformal threshold (validation successes, n = {c['n']}, alpha = {c['alpha']}): "
+              f"{fmt(c['threshold'], 4)}, guaranteed false-stop rate <= {fmt(c['bound'])}; realised on this split: "
+              f"{fmt(c['open_loop_false_alarm_rate'])} open loop, {fmt(c['closed_loop_false_stop_rate'])} closed "
+              f"loop (e-stop); with it the e-stop prevents {c['closed_loop']['prevented']} of "
+              f"{c['closed_loop']['unattended_failures']} failures."]
+    return "\n".join(lines)
+
+
+def plot_closed_loop(result: dict, path) -> None:
+    """Cycle time against failure rate: full speed, the speed policy, and the uniform speeds tried."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    end = float(np.mean(result["cycle_nominal_s"]))
+    fig, ax = plt.subplots(figsize=(4.5, 3.2))
+    tried = sorted(result["uniform_tried"])
+    ax.plot([end / k for k, _ in tried], [fr for _, fr in tried], "o-", color="0.5", label="uniform speed (nominal cycle / factor)")
+    sp = result["rows"]["speed"]
+    ax.plot([sp["mean_cycle_time_s"]], [sp["fail_rate"]], "*", ms=12, color="tab:blue", label="risk-aware speed")
+    es = result["rows"]["estop"]
+    ax.axhline(es["fail_rate"], color="tab:red", ls="--", lw=1, label="e-stop policy (failure rate)")
+    ax.set_xlabel("mean cycle time (s)")
+    ax.set_ylabel("failure rate")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

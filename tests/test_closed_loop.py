@@ -107,8 +107,13 @@ def test_speed_policy_with_an_oracle_slows_down_and_saves(sim, dataset):
     idx = np.flatnonzero(failed)[:4]
     scn = _scenarios(dataset, idx)
     # Risk 1 from the start: the whole motion at the minimum speed, slow enough to hold every object.
-    slow = cl.speed_loop(sim, scn, cl.LoopConfig(min_speed=0.25), cl.CurveWatcher(np.ones((idx.size, 1))))
-    assert np.all(slow.rate[:, 1:] == 0.25) and slow.fell.sum() < idx.size
+    cfg = cl.LoopConfig(min_speed=0.25, rate_slew=2.0)
+    slow = cl.speed_loop(sim, scn, cfg, cl.CurveWatcher(np.ones((idx.size, 1))))
+    # The override slews down at 2 per second (1 -> 0.25 in 12 frames at 30 Hz), then stays at the minimum.
+    steps = np.diff(np.concatenate([np.ones((idx.size, 1)), slow.rate], 1), axis=1)
+    assert np.all(steps <= 1e-12) and np.all(steps >= -2.0 / 30 - 1e-9)
+    assert np.all(slow.rate[:, 12:] == 0.25) and np.all(slow.rate[:, 10] > 0.25)
+    assert slow.fell.sum() < idx.size
     never = cl.speed_loop(sim, scn, cl.LoopConfig(), cl.CurveWatcher(np.zeros((idx.size, 1))))
     np.testing.assert_array_equal(never.fail_frame, dataset.trajectories["t_fail"][idx])
     with pytest.raises(ValueError, match="not both"):
