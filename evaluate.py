@@ -105,6 +105,10 @@ def closed_loop(ckpt, data, features, args) -> int:
     (out / "closed_loop.md").write_text(f"# Closed loop: {args.run}\n\n{text}\n")
     (out / "closed_loop.json").write_text(to_json({k: v for k, v in result.items() if k not in ("speed", "cycle_nominal_s")}))
     plot_closed_loop(result, out / "closed_loop.png")
+    report = out / "report.md"
+    if report.exists():  # the run's report gains (or renews) its closed-loop section
+        head = report.read_text().split("\n## Closed loop\n")[0].rstrip("\n")
+        report.write_text(f"{head}\n\n## Closed loop\n\n{text}\n\n![closed loop](closed_loop.png)\n")
     print(text)
     return 0
 

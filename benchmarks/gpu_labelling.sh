@@ -5,11 +5,11 @@
 RES=${RES:-/tmp/w/res}; mkdir -p "$RES"
 stamp() { echo "$(date +%T) $*" >> "$RES/steps.log"; }
 export PREFAIL_JAX_CACHE=/tmp/w/xla_cold   # an empty persistent cache: the first process compiles cold
+stamp label_device
+python3 benchmarks/bench_label_device.py --n 4096 16384 --out "$RES/label_device.md" > "$RES/label_device.log" 2>&1
 stamp icp
 python3 benchmarks/bench_icp.py --points 64 --batch 1000 100000 --json "$RES/icp_gpu.json" \
   > "$RES/icp_gpu.md" 2> "$RES/icp_gpu.log"
-stamp label_device
-python3 benchmarks/bench_label_device.py --n 4096 16384 --out "$RES/label_device.md" > "$RES/label_device.log" 2>&1
 stamp label_device_cached
 python3 benchmarks/bench_label_device.py --n 4096 --skip-native --out "$RES/label_device_cached.md" \
   > "$RES/label_device_cached.log" 2>&1

@@ -151,6 +151,18 @@ def test_same_key_gives_the_same_rollout(default_cfg, native_batch):
     np.testing.assert_array_equal(first.fail_frame, again.fail_frame)
 
 
+def test_a_world_rolls_out_the_same_alone_and_in_its_batch(native_batch, native_sim):
+    """Re-simulating one scenario of a dataset must reproduce it: nothing may depend on the batch (the
+    reset states once differed in the last bit between batch sizes, and chaotic rollouts then parted)."""
+    scn, batch = native_batch
+    for rows in (np.array([5]), np.array([2, 17, 9])):
+        alone = native_sim.rollout(scn.take(rows))
+        np.testing.assert_array_equal(alone.qpos, batch.qpos[rows])
+        np.testing.assert_array_equal(alone.fail_frame, batch.fail_frame[rows])
+    reset = world.reset_states(native_sim.cfg, scn)
+    np.testing.assert_array_equal(world.reset_states(native_sim.cfg, scn.take(np.array([7]))).qpos, reset.qpos[7:8])
+
+
 @pytest.mark.parametrize("frame", [1, 40, 97])
 def test_replay_from_a_saved_frame_is_bit_exact(native_batch, native_sim, frame):
     scn, r = native_batch
