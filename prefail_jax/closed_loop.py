@@ -166,11 +166,7 @@ def speed_loop(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None, rat
             r = np.clip(speed_factor(np.asarray(risk), cfg), applied - step_, applied + step_)
         risks.append(np.asarray(risk, np.float32))
         rates.append(r)
-        path_t = (phase[:, None] + r[:, None] * np.arange(ph.substeps)) * ph.timestep  # (B, substeps)
-        ctrl = step_controls(scn, jnp.asarray(path_t.astype(np.float32)), jnp.full(b, NEVER, jnp.float32),
-                             jnp.asarray(np.broadcast_to(r[:, None], path_t.shape).astype(np.float32)),
-                             sim.cfg.estop)
-        full = stepper.step(full, np.asarray(ctrl, np.float64))
+        full = _advance(sim, stepper, scn, full, phase, r)
         # When the path time crosses the end of the motion within this frame: the cycle time.
         t0, t1 = phase * ph.timestep, (phase + r * ph.substeps) * ph.timestep
         crossing = np.isnan(cycle) & (t0 < end) & (t1 >= end) & (fail_frame < 0)
@@ -181,6 +177,15 @@ def speed_loop(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None, rat
     frames = np.where(done_frame >= 0, done_frame, f)
     return SpeedOutcome(fell=fail_frame >= 0, fail_frame=fail_frame, cycle_time=np.where(fail_frame >= 0, np.nan, cycle),
                         risk=_stack(risks, b), rate=_stack(rates, b), frames=frames, qpos=np.stack(qpos, 1))
+
+
+def _advance(sim: Simulator, stepper, scn: Scenario, full: np.ndarray, phase: np.ndarray, rate: np.ndarray):
+    """Full states one frame on, the path at ``phase`` (B,) physics steps traversed at ``rate`` (B,)."""
+    ph = sim.cfg.physics
+    path_t = (phase[:, None] + rate[:, None] * np.arange(ph.substeps)) * ph.timestep  # (B, substeps)
+    ctrl = step_controls(scn, jnp.asarray(path_t.astype(np.float32)), jnp.full(scn.batch_size, NEVER, jnp.float32),
+                         jnp.asarray(np.broadcast_to(rate[:, None], path_t.shape).astype(np.float32)), sim.cfg.estop)
+    return stepper.step(full, np.asarray(ctrl, np.float64))
 
 
 def _stack(rows, b):
