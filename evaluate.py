@@ -98,7 +98,8 @@ def closed_loop(ckpt, data, features, args) -> int:
     from prefail_jax.closed_loop import LoopConfig, closed_loop_markdown, evaluate_closed_loop, plot_closed_loop
 
     result = evaluate_closed_loop(ckpt, data, features, args.split, LoopConfig(min_speed=args.min_speed),
-                                  limit=args.limit, alpha=args.alpha, progress=not args.no_progress)
+                                  limit=args.limit, alpha=args.alpha, progress=not args.no_progress,
+                                  backend=args.loop_backend)
     out = Path(args.out or args.run)
     out.mkdir(parents=True, exist_ok=True)
     text = closed_loop_markdown(result)
@@ -128,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-speed", type=float, default=0.25, help="closed loop: speed factor at risk 0.5")
     p.add_argument("--alpha", type=float, default=0.05, help="closed loop: target false-stop rate (conformal)")
     p.add_argument("--limit", type=int, default=0, help="closed loop: the first N scenarios of the split only")
+    p.add_argument("--loop-backend", choices=("native", "mjx"), default="native",
+                   help="closed loop: simulator (mjx: the speed loops run as one jitted loop per bucket)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     try:

@@ -36,7 +36,7 @@ from prefail_jax.labeling.config import LabelConfig
 from prefail_jax.labeling.search import candidates, narrow
 from prefail_jax.sim import world
 from prefail_jax.sim.config import SimConfig
-from prefail_jax.sim.mjx_backend import frame_stepper
+from prefail_jax.sim.mjx_backend import frame_stepper, put_model
 from prefail_jax.sim.motion import NEVER
 from prefail_jax.sim.scene import compile_scene
 from prefail_jax.sim.types import Scenario
@@ -141,7 +141,7 @@ class DeviceLabeler:
 
         def build(family):
             t0 = time.perf_counter()
-            model = mjx.put_model(compile_scene(self.cfg, family).model)
+            model = put_model(self.cfg, family)
             fn = jax.jit(functools.partial(_label, self.cfg, family, model, self.lanes, self.k,
                                            self.replay_frames))
             k = self.cfg.object.families.index(family)

@@ -68,9 +68,20 @@ class LoopConfig:
 
 
 def speed_factor(risk, cfg: LoopConfig):
-    """Speed override (path seconds per second) for a risk: 1 at 0, ``min_speed`` from ``risk_at_min``."""
-    share = np.clip(np.asarray(risk, np.float64) / cfg.risk_at_min, 0.0, 1.0)
+    """Speed override (path seconds per second) for a risk: 1 at 0, ``min_speed`` from ``risk_at_min``
+    (NumPy or JAX arrays; float64 on the host)."""
+    xp = jnp if isinstance(risk, jax.Array) else np
+    risk = risk if xp is jnp else np.asarray(risk, np.float64)
+    share = xp.clip(risk / cfg.risk_at_min, 0.0, 1.0)
     return 1.0 - (1.0 - cfg.min_speed) * share
+
+
+def policy_rate(cfg: LoopConfig, frame_rate_hz: float, risk, applied):
+    """The speed policy's override for the next frame: ``speed_factor`` of the risk, changed by at most
+    ``rate_slew / frame_rate_hz`` from the override ``applied`` (B,) so far."""
+    step = cfg.rate_slew / frame_rate_hz
+    xp = jnp if isinstance(applied, jax.Array) else np
+    return xp.clip(speed_factor(risk, cfg), applied - step, applied + step)
 
 
 # --- e-stop policy ------------------------------------------------------------------------------------
@@ -112,7 +123,8 @@ def estop_loop(sim: Simulator, scn: Scenario, alarm: np.ndarray, nominal: Rollou
 class FrameObs:
     """What a watcher sees of B worlds at one frame of a closed loop."""
 
-    frame: int = struct.field(pytree_node=False)
+    frame: int  # frame index (a traced scalar inside the MJX loop's scan)
+    scenario: Scenario  # (B,) the worlds' scenarios
     rollout: Rollout  # outputs of this frame (T = 1)
     phase: np.ndarray  # (B,) path time (s) reached
     rate: np.ndarray  # (B,) speed override of the frame that led here
@@ -136,6 +148,10 @@ def speed_loop(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None, rat
     (motion + settle), at most horizon / ``min_speed`` (or / ``rate``)."""
     if (watcher is None) == (rate is None):
         raise ValueError("speed_loop: pass a watcher (the speed policy) or a uniform rate, not both")
+    if sim.backend == "mjx":
+        from prefail_jax.closed_loop_mjx import speed_loop_mjx
+
+        return speed_loop_mjx(sim, scn, cfg, watcher, rate)
     scn = jax.tree.map(np.asarray, scn)  # host arrays: per-frame outputs index them
     b, ph = scn.batch_size, sim.cfg.physics
     stepper = sim.frame_stepper(scn)
@@ -161,9 +177,8 @@ def speed_loop(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None, rat
         if watcher is None:
             risk, r = np.zeros(b), np.full(b, float(rate))
         else:
-            state, risk = watcher.step(state, FrameObs(f, out, phase * ph.timestep, applied))
-            step_ = cfg.rate_slew / ph.frame_rate_hz
-            r = np.clip(speed_factor(np.asarray(risk), cfg), applied - step_, applied + step_)
+            state, risk = watcher.step(state, FrameObs(f, scn, out, phase * ph.timestep, applied))
+            r = np.asarray(policy_rate(cfg, ph.frame_rate_hz, risk, applied), np.float64)
         risks.append(np.asarray(risk, np.float32))
         rates.append(r)
         full = _advance(sim, stepper, scn, full, phase, r)
@@ -226,75 +241,98 @@ def uniform_speed_for(sim: Simulator, scn: Scenario, cfg: LoopConfig, fail_rate:
 # --- watchers -----------------------------------------------------------------------------------------
 
 class CurveWatcher:
-    """Risks read from given curves (B, T) by frame (an oracle; frames past the end repeat the last)."""
+    """Risks read from given curves (B, T) by frame (an oracle; frames past the end repeat the last).
+
+    Like every watcher that the MJX loop can trace, it has ``params_for(rows)`` (its parameters for a
+    subset of the worlds) and a pure ``pure_step(params, state, obs)``; ``step`` is the host call."""
 
     def __init__(self, risk: np.ndarray):
         self.risk = np.asarray(risk, np.float32)
+        if self.risk.ndim != 2 or self.risk.shape[1] < 1:
+            raise ValueError(f"CurveWatcher: expected risk curves (B, T >= 1), got shape {self.risk.shape}")
 
     def init(self, batch: int):
-        if batch != self.risk.shape[0]:
-            raise ValueError(f"CurveWatcher: {self.risk.shape[0]} curves for {batch} worlds")
         return None
 
+    def params_for(self, rows: np.ndarray):
+        return jnp.asarray(self.risk[rows])
+
+    def pure_step(self, params, state, obs: FrameObs):
+        if params.shape[0] != obs.rollout.qpos.shape[0]:
+            raise ValueError(f"CurveWatcher: {params.shape[0]} curves for {obs.rollout.qpos.shape[0]} worlds")
+        return state, params[:, jnp.minimum(obs.frame, params.shape[1] - 1)]
+
     def step(self, state, obs: FrameObs):
-        return state, self.risk[:, min(obs.frame, self.risk.shape[1] - 1)]
+        if self.risk.shape[0] != obs.rollout.qpos.shape[0]:
+            raise ValueError(f"CurveWatcher: {self.risk.shape[0]} curves for {obs.rollout.qpos.shape[0]} worlds")
+        return state, self.risk[:, min(int(obs.frame), self.risk.shape[1] - 1)]
 
 
 class PredictorWatcher:
     """A trained checkpoint in the loop: every frame, the contours of object and carrier in both
     cameras, the images (if the model reads them), the robot state, the plan at the current speed
     override and the privileged inputs (if read) are computed from the simulated state and fed to the
-    streaming ``predictor.step`` (one vmapped, jitted call per frame for all worlds)."""
+    streaming ``predictor.step`` (vmapped over worlds; one jitted call per frame on the host, or traced
+    into the MJX loop's scan through ``pure_step``)."""
 
-    def __init__(self, ckpt: Checkpoint, sim: Simulator, scn: Scenario, n_points: int | None = None):
+    def __init__(self, ckpt: Checkpoint, sim: Simulator, n_points: int | None = None):
         self.ckpt, self.sim_cfg, self.n_points = ckpt, sim.cfg, n_points or ckpt.n_points
-        self.scn = jax.tree.map(jnp.asarray, scn)
         self.cfg = ckpt.model
-        unknown = [n for n in self.cfg.inputs if n == "physics_params"]
-        if unknown:
+        if "physics_params" in self.cfg.inputs:
             raise ValueError("PredictorWatcher: physics_params is not computed in the loop")
         iters, trim = int(ckpt.icp.get("iterations", 20)), float(ckpt.icp.get("trim", 1.0))
-        self._step = jax.jit(jax.vmap(functools.partial(step, cfg=self.cfg, iterations=iters, trim=trim),
-                                      in_axes=(None, 0, 0)))
+        self._predict = jax.vmap(functools.partial(step, cfg=self.cfg, iterations=iters, trim=trim),
+                                 in_axes=(None, 0, 0))
+        self._host_step = jax.jit(self.pure_step)
 
     def init(self, batch: int):
         one = init_stream(self.cfg, self.ckpt.image_size, self.n_points)
-        return {"stream": jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), one), "prev": None}
+        poses = (jnp.zeros((batch, 3)), jnp.zeros((batch, 4)), jnp.zeros((batch, 3)), jnp.zeros((batch, 4)))
+        return {"stream": jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), one), "prev": poses}
+
+    def params_for(self, rows: np.ndarray):
+        return self.ckpt.variables
+
+    def pure_step(self, params, state, obs: FrameObs):
+        frame, poses = self._frame(obs, state["prev"])
+        stream, risk = self._predict(params, state["stream"], frame)
+        return {"stream": stream, "prev": poses}, risk
 
     def step(self, state, obs: FrameObs):
-        frame, prev = self._frame(obs, state["prev"])
-        stream, risk = self._step(self.ckpt.variables, state["stream"], frame)
-        return {"stream": stream, "prev": prev}, np.asarray(risk)
+        obs = jax.tree.map(jnp.asarray, obs)
+        state, risk = self._host_step(self.ckpt.variables, state, obs)
+        return state, np.asarray(risk)
 
     def _frame(self, obs: FrameObs, prev):
-        r = obs.rollout
+        r, scn = obs.rollout, obs.scenario
         poses = tuple(jnp.asarray(getattr(r, k)[:, 0], jnp.float32)
                       for k in ("object_pos", "object_quat", "carrier_pos", "carrier_quat"))  # (B, ...)
-        first = prev is None
         names = tuple(n for n in ("plan", "object_state") if n in self.cfg.inputs)
-        frame = _observe(self.sim_cfg, self.n_points, self.ckpt.image_size, names, self.scn, poses,
-                         poses if first else prev, first, jnp.asarray(obs.phase, jnp.float32),
+        frame = _observe(self.sim_cfg, self.n_points, self.ckpt.image_size, names, scn, poses, prev,
+                         jnp.asarray(obs.frame) == 0, jnp.asarray(obs.phase, jnp.float32),
                          jnp.asarray(obs.rate, jnp.float32))
-        frame.update(ee_pos=jnp.asarray(r.ee_pos[:, 0]), joint_pos=jnp.asarray(r.joint_pos[:, 0]),
-                     joint_vel=jnp.asarray(r.joint_vel[:, 0]))
+        frame.update(ee_pos=jnp.asarray(r.ee_pos[:, 0], jnp.float32),
+                     joint_pos=jnp.asarray(r.joint_pos[:, 0], jnp.float32),
+                     joint_vel=jnp.asarray(r.joint_vel[:, 0], jnp.float32))
         if "images" in self.cfg.inputs:
-            frame["images"] = frame_images(self.sim_cfg, self.scn, tuple(p[:, None] for p in poses),
-                                           self.ckpt.image_size)
+            frame["images"] = frame_images(self.sim_cfg, scn, tuple(p[:, None] for p in poses), self.ckpt.image_size)
         return frame, poses
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 7))
-def _observe(sim_cfg, n_points: int, image_size: int, names: tuple, scn: Scenario, poses, prev, first: bool,
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _observe(sim_cfg, n_points: int, image_size: int, names: tuple, scn: Scenario, poses, prev, first,
              phase, rate) -> dict:
     """Contours of both bodies in both cameras (B, 2, N, 2), and the ``plan`` and ``object_state``
-    inputs where ``names`` asks for them, of one frame of poses (B, ...); ``prev``: the previous frame's."""
+    inputs where ``names`` asks for them, of one frame of poses (B, ...); ``prev``: the previous frame's
+    (ignored where ``first``, a bool scalar: frame 0 has no velocity)."""
     obj, car = scenario_contours(sim_cfg, scn, *(p[:, None] for p in poses), n_points, image_size)
     frame = {"object_contour": obj[:, :, 0], "carrier_contour": car[:, :, 0]}
     if "plan" in names:
         frame["plan"] = plan_at(scn, phase, rate)
     if "object_state" in names:
+        prev = tuple(jnp.where(first, p, q) for q, p in zip(prev, poses))
         both = tuple(jnp.stack([q, p], 1) for q, p in zip(prev, poses))  # (B, 2, ...)
-        flag = jnp.broadcast_to(jnp.array([True, first]), both[0].shape[:2])
+        flag = jnp.broadcast_to(jnp.stack([jnp.bool_(True), first]), both[0].shape[:2])
         _, state = state_features(scn, jnp.zeros(both[0].shape[:2]), *both, flag,
                                   float(sim_cfg.physics.frame_rate_hz))
         frame["object_state"] = state[:, -1]
@@ -338,18 +376,21 @@ def _speed_row(failed, t_stop, out: SpeedOutcome, cfg: LoopConfig) -> dict:
 
 def evaluate_closed_loop(ckpt: Checkpoint, data, features, split: str = "test", cfg: LoopConfig = LoopConfig(),
                          limit: int = 0, alpha: float = 0.05, uniform_rounds: int = 6,
-                         progress: bool = False) -> dict:
+                         progress: bool = False, backend: str = "native") -> dict:
     """The closed-loop table of a trained run on a split's scenarios, re-simulated (native) from their
     saved parameters: per policy (e-stop, speed) the failures prevented, false interventions on
     scenarios that succeed unattended, failures the paper's rule calls in time that still fell,
     failure rate and mean cycle time; the baselines full speed and the fastest uniform speed with the
     speed policy's failure rate; and a split-conformal threshold (validation successes, ``alpha``)
-    with its realised false-stop rate on this split, open and closed loop (e-stop)."""
+    with its realised false-stop rate on this split, open and closed loop (e-stop). ``backend``: the
+    simulator of the re-simulation (``"mjx"``: the speed loops as one jitted loop per shape bucket; its
+    float32 physics may part from the dataset's native outcomes, counted in
+    ``resimulated_fail_frame_mismatch``)."""
     from prefail_jax.evaluation import predict_dataset
     from prefail_jax.metrics import alarm_frames, conformal_threshold
     from prefail_jax.sim import SimConfig
 
-    sim = Simulator(SimConfig.from_dict(data.manifest["sim"]), "native")
+    sim = Simulator(SimConfig.from_dict(data.manifest["sim"]), backend)
     traj = data.split(split)[:limit or None]
     scn = jax.tree.map(lambda x: np.asarray(x)[traj], data.scenario)
     failed = data.trajectories["failed"][traj].astype(bool)
@@ -359,7 +400,7 @@ def evaluate_closed_loop(ckpt: Checkpoint, data, features, split: str = "test", 
     resim = np.asarray(nominal.fail_frame)
     rows = {"estop": _estop_row(failed, t_stop, alarm := alarm_frames(risks, lengths, cfg.threshold),
                                 estop_loop(sim, scn, alarm, nominal))}
-    watcher = PredictorWatcher(ckpt, sim, scn, ckpt.n_points)
+    watcher = PredictorWatcher(ckpt, sim, ckpt.n_points)
     with tqdm(desc="closed loop, speed policy", unit="frame", disable=not progress) as bar:
         speed = speed_loop(sim, scn, cfg, watcher, progress=bar.update)
     rows["speed"] = _speed_row(failed, t_stop, speed, cfg)
@@ -379,7 +420,7 @@ def evaluate_closed_loop(ckpt: Checkpoint, data, features, split: str = "test", 
     conf.update(open_loop_false_alarm_rate=float((test_alarm[~failed] >= 0).mean()),
                 closed_loop_false_stop_rate=float(conf_loop.pressed[~failed].mean()),
                 closed_loop=_estop_row(failed, t_stop, test_alarm, conf_loop))
-    return {"split": split, "n": int(traj.size), "config": dataclasses.asdict(cfg), "rows": rows,
+    return {"split": split, "backend": backend, "n": int(traj.size), "config": dataclasses.asdict(cfg), "rows": rows,
             "uniform_tried": tried, "conformal": conf, "resimulated_fail_frame_mismatch":
             int((resim != data.trajectories["t_fail"][traj]).sum()), "speed": speed, "cycle_nominal_s": end}
 
@@ -394,7 +435,8 @@ def closed_loop_markdown(result: dict) -> str:
     fmt = lambda v, d=3: "" if v is None else ("n/a" if isinstance(v, float) and not np.isfinite(v) else
                                                 (f"{v:.{d}f}" if isinstance(v, float) else str(v)))
     cfg = result["config"]
-    lines = [f"Closed loop on the {result['split']} split ({result['n']} scenarios re-simulated natively; "
+    lines = [f"Closed loop on the {result['split']} split ({result['n']} scenarios re-simulated on "
+             f"{result.get('backend', 'native')}; "
              f"{result['resimulated_fail_frame_mismatch']} differ from the dataset's outcome). e-stop at risk >= "
              f"{cfg['threshold']}; speed policy: full speed at risk 0, {cfg['min_speed']} from risk {cfg['risk_at_min']}.", "",
              "| policy | failures unattended | prevented | false interventions | failures caused | "

@@ -35,23 +35,20 @@ class MjxRunner:
     def __init__(self, cfg: SimConfig, unroll: int = 1):
         self.cfg = cfg
         self.unroll = unroll
-        self._models: dict[str, mjx.Model] = {}
         self._fns = {}
         self._sizes: dict[str, set[int]] = {}  # batch sizes compiled per bucket
         # One replay is one chunk; a rollout a few (frames past its end are simulated and dropped).
         self.chunk = cfg.replay_frames - 1
 
     def _model(self, family: str) -> mjx.Model:
-        if family not in self._models:
-            self._models[family] = mjx.put_model(compile_scene(self.cfg, family).model)
-        return self._models[family]
+        return put_model(self.cfg, family)
 
     def _fn(self, family: str):
         if family not in self._fns:
             # Worlds are independent: each device simulates its own slice of the batch.
             model = self._model(family)
             self._fns[family] = (
-                jax.jit(per_device(lambda q, v: _start(model, q, v))),
+                jax.jit(per_device(lambda q, v: start_data(model, q, v))),
                 jax.jit(per_device(functools.partial(_advance, self.cfg, family, model, self.unroll,
                                                      self.chunk))))
         return self._fns[family]
@@ -85,8 +82,14 @@ class MjxRunner:
         return qpos[:b], qvel[:b]
 
 
-def _start(model: mjx.Model, qpos0, qvel0):
-    """Fresh MJX data of B worlds at the given states."""
+@functools.lru_cache(maxsize=None)
+def put_model(cfg: SimConfig, family: str) -> mjx.Model:
+    """The MJX model of one shape bucket (on the default device), built once per config and bucket."""
+    return mjx.put_model(compile_scene(cfg, family).model)
+
+
+def start_data(model: mjx.Model, qpos0, qvel0):
+    """Fresh MJX data of B worlds at the given states (B, nq) / (B, nv) (jittable)."""
     return jax.vmap(lambda q, v: mjx.make_data(model).replace(qpos=q, qvel=v))(qpos0, qvel0)
 
 
@@ -104,27 +107,37 @@ def _advance(cfg: SimConfig, family: str, model: mjx.Model, unroll: int, chunk: 
     return data, jnp.swapaxes(qpos, 0, 1), jnp.swapaxes(qvel, 0, 1)
 
 
-def frame_stepper(cfg: SimConfig, family: str, model: mjx.Model, scn: Scenario, unroll: int = 1):
-    """``step_frame(data, frame, stop_time)``: B worlds of scenarios ``scn`` (B,), each at its own
-    ``frame`` (B,) int, one frame on (the substeps of its controls, e-stop at ``stop_time`` (B,) s).
-    Shared by the runner's chunks and the device labeller's lanes (jittable)."""
+def physics_stepper(cfg: SimConfig, family: str, model: mjx.Model, scn: Scenario, unroll: int = 1):
+    """``advance(data, ctrl)``: B worlds of scenarios ``scn`` (B,) through the substeps of one frame
+    under set-points ``ctrl`` (B, substeps, 6) (jittable). The per-world physics of ``scn`` is
+    batched into the model once here."""
     info = compile_scene(cfg, family)
-    ph = cfg.physics
     fields = world.batched_fields(info, scn, cfg)
     batched = model.tree_replace(fields)
     in_axes = jax.tree.map(lambda _: None, model).tree_replace({k: 0 for k in fields})
     step = jax.vmap(mjx.step, in_axes=(in_axes, 0))
-    sub = jnp.arange(ph.substeps)
-    ctrl_fn = jax.vmap(lambda s, t, st: motion.controls(s, t, st, cfg.estop))
 
-    def step_frame(data, frame, stop_time):
-        times = (frame[:, None] * ph.substeps + sub) * ph.timestep  # (B, substeps)
-        ctrl = ctrl_fn(scn, times, stop_time)  # (B, substeps, 6)
-
+    def advance(data, ctrl):
         def substep(d, u):
             return step(batched, d.replace(ctrl=u)), None
 
         data, _ = jax.lax.scan(substep, data, jnp.swapaxes(ctrl, 0, 1), unroll=unroll)
         return data
+
+    return advance
+
+
+def frame_stepper(cfg: SimConfig, family: str, model: mjx.Model, scn: Scenario, unroll: int = 1):
+    """``step_frame(data, frame, stop_time)``: B worlds of scenarios ``scn`` (B,), each at its own
+    ``frame`` (B,) int, one frame on (the substeps of its controls, e-stop at ``stop_time`` (B,) s).
+    Shared by the runner's chunks and the device labeller's lanes (jittable)."""
+    ph = cfg.physics
+    advance = physics_stepper(cfg, family, model, scn, unroll)
+    sub = jnp.arange(ph.substeps)
+    ctrl_fn = jax.vmap(lambda s, t, st: motion.controls(s, t, st, cfg.estop))
+
+    def step_frame(data, frame, stop_time):
+        times = (frame[:, None] * ph.substeps + sub) * ph.timestep  # (B, substeps)
+        return advance(data, ctrl_fn(scn, times, stop_time))  # ctrl (B, substeps, 6)
 
     return step_frame

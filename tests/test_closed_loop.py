@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import box_config
 from prefail_jax import closed_loop as cl
 from prefail_jax.evaluation import predict_dataset
 from prefail_jax.features import extract_features, load_features
@@ -17,7 +18,7 @@ from prefail_jax.metrics import conformal_threshold
 from prefail_jax.model.config import ModelConfig, RunConfig
 from prefail_jax.model.network import init_variables
 from prefail_jax.predictor import Checkpoint
-from prefail_jax.sim import Simulator
+from prefail_jax.sim import Simulator, sample_scenarios
 from prefail_jax.sim.motion import motion_end_time
 
 TINY = DatasetConfig(num_trajectories=12, box_fraction=0.25, seed=5, shard_size=12)
@@ -95,7 +96,7 @@ def test_predictor_in_the_loop_sees_what_the_dataset_features_see(sim, dataset):
     idx = np.arange(6)
     offline, lengths = predict_dataset(ckpt.variables, cfg, dataset, features, idx)
     scn = _scenarios(dataset, idx)
-    loop = cl.speed_loop(sim, scn, cl.LoopConfig(min_speed=1.0), cl.PredictorWatcher(ckpt, sim, scn))
+    loop = cl.speed_loop(sim, scn, cl.LoopConfig(min_speed=1.0), cl.PredictorWatcher(ckpt, sim))
     for i, n in enumerate(lengths):
         n = min(n, loop.risk.shape[1])
         np.testing.assert_allclose(loop.risk[i, :n], offline[i, :n], atol=2e-3)
@@ -138,3 +139,28 @@ def test_conformal_threshold_keeps_its_false_alarm_rate():
     assert tied["threshold"] > 0.4  # the alarm needs a risk above every calibration score it covers
     with pytest.raises(ValueError, match="alpha"):
         conformal_threshold(np.ones(5), 1.5)
+
+
+def test_mjx_loop_gives_the_native_numbers():
+    """The speed policy with the predictor in the loop as one jitted MJX loop against the native frame-by-
+    frame loop: 4 box worlds over 0.5 s (MJX on CPU runs about 5 batched steps per second)."""
+    sim_cfg = box_config(**{"physics.horizon_s": 0.5})
+    scn = sample_scenarios(jax.random.key(3), sim_cfg, 4)
+    cfg = ModelConfig(inputs=STATE_INPUTS, motion_features=16, state_features=16, fusion_width=32)
+    ckpt = Checkpoint(variables=init_variables(cfg, 16, jax.random.key(2)), config=RunConfig(model=cfg),
+                      image_size=64, icp={}, step=0, path=Path("."), n_points=64)
+    loop_cfg = cl.LoopConfig(min_speed=0.5)
+    outs = {}
+    for backend in ("native", "mjx"):
+        sim = Simulator(sim_cfg, backend)
+        outs[backend] = cl.speed_loop(sim, scn, loop_cfg, cl.PredictorWatcher(ckpt, sim))
+    nat, mjx = outs["native"], outs["mjx"]
+    assert mjx.risk.shape == nat.risk.shape and mjx.qpos.shape == nat.qpos.shape
+    # The untrained model's risk (about 0.5-0.7) slows every world: the override is in play.
+    assert nat.rate.min() < 0.6 and np.ptp(nat.risk[:, 1:]) > 0.02
+    # Measured: risk 7e-4, override 3e-8 and arm angles 1e-5 rad apart (float32 against float64 physics).
+    np.testing.assert_allclose(mjx.risk, nat.risk, atol=5e-3)
+    np.testing.assert_allclose(mjx.rate, nat.rate, atol=5e-3)
+    np.testing.assert_allclose(mjx.qpos[..., :6], nat.qpos[..., :6], atol=1e-3)
+    np.testing.assert_array_equal(mjx.frames, nat.frames)
+    np.testing.assert_array_equal(mjx.fail_frame, nat.fail_frame)
