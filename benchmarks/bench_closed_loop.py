@@ -64,7 +64,7 @@ def frame_parts(sim_cfg: SimConfig, ckpt: Checkpoint, scn, reps: int) -> dict:
     iters = int(ckpt.icp.get("iterations", 20))
     icp_fn = jax.jit(jax.vmap(lambda a, b: icp(a, b, iterations=iters).angle))
     stream = jax.vmap(lambda _: init_stream(ckpt.model, size, ckpt.n_points))(jnp.arange(scn.batch_size))
-    feats = {k: jnp.zeros((scn.batch_size,) + b.shape[1:], b.dtype) for k, b in stream.buffers.items()}
+    feats = {k: jnp.zeros((scn.batch_size,) + b.shape[2:], b.dtype) for k, b in stream.buffers.items()}  # one frame
     net = jax.jit(jax.vmap(lambda s, f: step_features(ckpt.variables, s, f, ckpt.model)))
     return {"physics": timed(physics, data, ctrl, reps=reps),
             "rendering": timed(jax.jit(lambda *p: frame_images(sim_cfg, scn, p, size)), *poses, reps=reps),
@@ -108,7 +108,7 @@ def main(argv=None) -> int:
         total = sum(parts.values())
         frames = out.risk.shape[1] + 1
         shares = " | ".join(f"{parts[k] / total:.0%}" for k in ("physics", "rendering", "contours", "ICP", "network"))
-        lines.append(f"| {n} | {loop_s:.2f} | {n / loop_s:.0f} | {frames} | {loop_s / frames * 1e3:.2f} | {shares} |")
+        lines.append(f"| {n} | {loop_s:.2f} | {n / loop_s:.3g} | {frames} | {loop_s / frames * 1e3:.2f} | {shares} |")
         print(f"n={n}: first call {compile_s:.1f} s (compilation), parts ms/frame: "
               + ", ".join(f"{k} {v * 1e3:.2f}" for k, v in parts.items()), file=sys.stderr)
         if args.out:
