@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The GPU figures of issues 13 (ICP iterations) and 14 (labelling on the accelerator), most important
-# first, each written to $RES as soon as it is measured. Run from the project root on the GPU host:
+# The GPU figures of issues 13 (ICP iterations), 14 (labelling on the accelerator) and 15 (closed loop on
+# MJX), most important first, each written to $RES as soon as it is measured. Run from the project root on the GPU host:
 #   RES=/tmp/w/res bash benchmarks/gpu_labelling.sh
 RES=${RES:-/tmp/w/res}; mkdir -p "$RES"
 stamp() { echo "$(date +%T) $*" >> "$RES/steps.log"; }
@@ -10,6 +10,8 @@ python3 benchmarks/bench_label_device.py --n 4096 16384 --out "$RES/label_device
 stamp icp
 python3 benchmarks/bench_icp.py --points 64 --batch 1000 100000 --json "$RES/icp_gpu.json" \
   > "$RES/icp_gpu.md" 2> "$RES/icp_gpu.log"
+stamp closed_loop
+python3 benchmarks/bench_closed_loop.py --n 1024 4096 --out "$RES/closed_loop_gpu.md" > "$RES/closed_loop_gpu.log" 2>&1
 stamp label_device_cached
 python3 benchmarks/bench_label_device.py --n 4096 --skip-native --out "$RES/label_device_cached.md" \
   > "$RES/label_device_cached.log" 2>&1
