@@ -49,12 +49,12 @@ def main(tmp: Path) -> dict:
     mscn = sample_scenarios(jax.random.key(5), mjx_cfg, 2)
     sim = Simulator(mjx_cfg, "mjx")
     two = sim.rollout(mscn)
-    from prefail_jax.sim import compile_scene, mjx_backend, world
-    model = mjx_backend.mjx.put_model(compile_scene(mjx_cfg, "box").model)
+    from prefail_jax.sim import mjx_backend, world
+    model = mjx_backend.put_model(mjx_cfg, "box")
     chunk = mjx_backend.MjxRunner(mjx_cfg).chunk
     advance = jax.jit(lambda *a: mjx_backend._advance(mjx_cfg, "box", model, 1, chunk, *a))
     state = world.reset_state(mjx_cfg, mscn)
-    data = mjx_backend._start(model, jnp.asarray(state.qpos, jnp.float32), jnp.asarray(state.qvel, jnp.float32))
+    data = mjx_backend.start_data(model, jnp.asarray(state.qpos, jnp.float32), jnp.asarray(state.qvel, jnp.float32))
     data, qpos_one, _ = advance(mscn, data, jnp.zeros(2, jnp.int32), jnp.full((2,), 1e6))
     qpos_one = jnp.concatenate([jnp.asarray(state.qpos, jnp.float32)[:, None], qpos_one], 1)[:, :two.qpos.shape[1]]
     out["mjx_max_diff"] = float(jnp.max(jnp.abs(jnp.asarray(two.qpos) - qpos_one)))
