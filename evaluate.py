@@ -14,6 +14,12 @@ the e-stop policy (press at the first alarm), the risk-aware speed policy (the p
 full-speed and the matching uniform-speed baselines, and a split-conformal threshold; writes
 ``closed_loop.md``, ``closed_loop.json`` and ``closed_loop.png``.
 
+``--baselines`` trains the Fail-Detect baseline's behaviour-cloning policy (flow-matching and diffusion
+heads) on the training successes, scores its embeddings (logpZO, RND, PCA-kmeans), calibrates the
+time-varying conformal band on the validation successes, adds FIPER's rule, and evaluates all of them
+with PREFAIL's metrics (``prefail_jax.baselines``); writes ``baselines.md``, ``baselines.json`` and
+``baselines.png``.
+
 ``--ablation`` trains and evaluates the paper's Table II variants (classification only, regression
 only, without images, relative motion, past risk, end-effector position, joint angles, joint speeds)
 and Table III's label interpolations (Hermite, Bezier, linear, step) with the same seed and budget,
@@ -28,7 +34,7 @@ import json
 import sys
 from pathlib import Path
 
-from prefail_jax.evaluation import evaluate_split, format_metric, result_table
+from prefail_jax.evaluation import evaluate_split, format_metric, metrics_table, result_table
 from prefail_jax.features import load_features
 from prefail_jax.labeling.dataset import DatasetError, load_dataset
 from prefail_jax.model.config import ConfigError, RunConfig
@@ -114,6 +120,36 @@ def closed_loop(ckpt, data, features, args) -> int:
     return 0
 
 
+def baselines(data, features, args, ckpt=None) -> int:
+    """Fail-Detect and FIPER (``prefail_jax.baselines``) on the split, PREFAIL's row beside them."""
+    import jax
+
+    from prefail_jax.baselines import BaselineConfig, plot_bands, run_baselines
+    from prefail_jax.bc_policy import PolicyConfig
+
+    cfg = BaselineConfig(policy=PolicyConfig(backbone=args.policy_backbone, steps=args.policy_steps),
+                         alpha=args.alpha, score_steps=args.score_steps)
+    result = run_baselines(data, features, cfg, jax.random.key(args.seed), args.split, progress=not args.no_progress)
+    rows = dict(result["rows"])
+    if ckpt is not None:
+        rows = {f"PREFAIL ({args.run})": evaluate_split(ckpt.variables, ckpt.model, data, features, args.split,
+                                                        sweep=False)["overall"], **rows}
+    out = Path(args.out or args.run or "runs/baselines")
+    out.mkdir(parents=True, exist_ok=True)
+    text = (f"Baselines on the {args.split} split of {data.path} (policy {cfg.policy.backbone}, "
+            f"{cfg.policy.steps} steps; band alpha {cfg.alpha}; rolling p95 is the non-causal rule)\n\n"
+            + metrics_table(rows) + f"\n\nPaper (their data): {PAPER_FAILDETECT}\n")
+    (out / "baselines.md").write_text(f"# Baselines\n\n{text}\n![bands](baselines.png)\n")
+    (out / "baselines.json").write_text(to_json({"rows": rows, "config": result["config"]}))
+    plot_bands(result, data, out / "baselines.png")
+    print(text)
+    return 0
+
+
+PAPER_FAILDETECT = ("Fail-Detect precision 0.369-0.389, recall 1.000, eta 0.082-0.267; "
+                    "PREFAIL precision 0.991-0.995, eta 0.923-0.964")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", default=None, help="run directory written by train.py")
@@ -131,6 +167,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--limit", type=int, default=0, help="closed loop: the first N scenarios of the split only")
     p.add_argument("--loop-backend", choices=("native", "mjx"), default="native",
                    help="closed loop: simulator (mjx: the speed loops run as one jitted loop per bucket)")
+    p.add_argument("--baselines", action="store_true",
+                   help="Fail-Detect and FIPER on the split (with --dataset, or a run's dataset and its PREFAIL row)")
+    p.add_argument("--policy-backbone", choices=("resnet18", "small"), default="resnet18",
+                   help="baselines: the BC policy's image encoder")
+    p.add_argument("--policy-steps", type=int, default=2000, help="baselines: BC training steps per head")
+    p.add_argument("--score-steps", type=int, default=2000, help="baselines: logpZO / RND training steps")
+    p.add_argument("--seed", type=int, default=0, help="baselines: PRNG seed")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     try:
@@ -145,14 +188,21 @@ def main(argv: list[str] | None = None) -> int:
             (out / "ablation.md").write_text(f"# Ablations on {args.dataset} ({args.epochs} epochs each)\n\n{text}")
             print(text)
             return 0
+        if args.baselines and not args.run:
+            if not args.dataset:
+                p.error("--baselines needs --dataset or --run")
+            data = load_dataset(Path(args.dataset), check_finite=False)
+            return baselines(data, load_features(data), args)
         if not args.run:
-            p.error("give --run (a train.py run directory) or --ablation")
+            p.error("give --run (a train.py run directory), --ablation or --baselines")
         ckpt = load_checkpoint(args.run, args.which)
         dataset = Path(args.dataset or json.loads((Path(args.run) / "config.json").read_text())["dataset"]["path"])
         data = load_dataset(dataset, check_finite=False)
         features = load_features(data)
         if args.closed_loop:
             return closed_loop(ckpt, data, features, args)
+        if args.baselines:
+            return baselines(data, features, args, ckpt)
         result = evaluate_split(ckpt.variables, ckpt.model, data, features, args.split,
                                 progress=not args.no_progress)
     except (ConfigError, DatasetError, FileNotFoundError, ValueError) as err:

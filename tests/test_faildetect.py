@@ -89,3 +89,52 @@ def test_each_score_is_higher_on_shifted_inputs(name):
     assert np.mean(s_out > np.percentile(s_in, 90)) > 0.9, (name, np.median(s_in), np.median(s_out))
     with pytest.raises(ValueError, match="embeddings"):
         model.score(np.zeros(16))
+
+
+def test_baselines_end_to_end_on_a_synthetic_dataset(tmp_path):
+    """BC policy (both heads), scores, band and FIPER through the PREFAIL metrics: the synthetic
+    failures light a patch in the top camera a few frames before t_stop, which the embedding shows."""
+    from conftest import make_synthetic_dataset
+    from prefail_jax.baselines import BaselineConfig, plot_bands, run_baselines
+    from prefail_jax.bc_policy import PolicyConfig
+    from prefail_jax.features import load_features
+    from prefail_jax.labeling import load_dataset
+
+    data = load_dataset(make_synthetic_dataset(tmp_path / "syn", n=200, length=24, image_size=16))
+    policy = PolicyConfig(backbone="small", steps=60, batch=32, width=64, image_features=32, state_features=16)
+    cfg = BaselineConfig(policy=policy, score_steps=150, score_frames=2000, alpha=0.2)
+    res = run_baselines(data, load_features(data), cfg, jax.random.key(0))
+    assert len(res["rows"]) == 2 * (2 * 3 + 1)  # per head: 3 scores x (band, rolling) + FIPER
+    n = res["test"].size
+    for name, row in res["rows"].items():
+        assert row["TP"] + row["TN"] + row["FN"] + row["FP-1"] + row["FP-2"] == n, name
+    band = res["rows"]["Fail-Detect (logpZO, FM), band"]
+    assert np.isfinite(res["curves"][("logpZO", "fm")]["band"].h)
+    assert band["recall"] >= 0.5, band  # the band catches the lit patch in time
+    rolling = res["rows"]["Fail-Detect (RND, FM), rolling p95 [non-causal]"]
+    assert rolling["FP-1"] >= 0.5 * (rolling["TN"] + rolling["FP-1"])  # the non-causal rule flags successes
+    plot_bands(res, data, tmp_path / "bands.png")
+    assert (tmp_path / "bands.png").stat().st_size > 10_000
+    with pytest.raises(ValueError, match="unknown heads"):
+        BaselineConfig(heads=("gp",))
+
+
+@pytest.mark.parametrize("head", ["fm", "dp"])
+def test_bc_policy_learns_chunks_that_follow_the_state(head):
+    from prefail_jax.bc_policy import PolicyConfig, embed, sample_chunks, train_policy
+
+    rng = np.random.default_rng(6)
+    n = 2000
+    state = rng.standard_normal((n, 12)).astype(np.float32)
+    w = rng.standard_normal((12, 4 * 6)).astype(np.float32) / 3
+    frames = {"images": rng.integers(0, 255, (n, 2, 8, 8, 3), dtype=np.uint8), "state": state,
+              "actions": (state @ w).reshape(n, 4, 6)}
+    cfg = PolicyConfig(head=head, backbone="small", chunk=4, steps=400, batch=64, width=128, image_features=16,
+                       state_features=32, lr=1e-3)
+    policy = train_policy(frames, cfg, jax.random.key(1))
+    test = {k: v[:200] for k, v in frames.items()}
+    chunks = sample_chunks(policy, embed(policy, test), jax.random.key(2), samples=4)
+    assert chunks.shape == (200, 4, 4, 6)
+    err = np.mean((chunks.mean(1) - test["actions"]) ** 2)
+    base = np.mean((test["actions"] - test["actions"].mean(0)) ** 2)
+    assert err < 0.3 * base, (err, base)  # the chunks follow the observation, not the average action
