@@ -3,6 +3,7 @@
 # features on the GPU, train with a wall-time budget, evaluate on the test split, then the perception
 # benchmarks. Results (report, metrics, plots, logs) are copied to $OUT (default: runs/paper_out).
 #   bash benchmarks/paper_run.sh [SCRIPT_SECONDS_BEFORE_EVALUATION] [EPOCHS]
+#   BASELINES=1 bash benchmarks/paper_run.sh 360 8      # and the Fail-Detect / FIPER table after it
 # Training gets whatever is left of SCRIPT_SECONDS_BEFORE_EVALUATION (default 360) after the dataset
 # and features, at least 60 s.
 set -o pipefail
@@ -31,6 +32,10 @@ python train.py --dataset data/paper --run runs/paper --epochs "$EPOCHS" --no-pr
 stamp "trained and evaluated (rc $?)"
 cp runs/paper/report.md runs/paper/metrics.json runs/paper/risk_curves.png runs/paper/threshold_sweep.png \
    "$OUT/" 2>/dev/null
+if [ "${BASELINES:-0}" = 1 ]; then  # issue 16: Fail-Detect and FIPER beside this run (ResNet-18 policy)
+  python evaluate.py --run runs/paper --baselines --out "$OUT/baselines" --no-progress > "$OUT/baselines.log" 2>&1
+  stamp "baselines (rc $?)"
+fi
 timeout 45 python benchmarks/bench_icp.py --points 64 128 --batch 1000 100000 --kdtree-max 1000 \
   > "$OUT/bench.md" 2>/dev/null
 timeout 25 python benchmarks/bench_render.py --batch 16 128 >> "$OUT/bench.md" 2>/dev/null

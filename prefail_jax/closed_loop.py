@@ -258,14 +258,17 @@ class CurveWatcher:
         return jnp.asarray(self.risk[rows])
 
     def pure_step(self, params, state, obs: FrameObs):
-        if params.shape[0] != obs.rollout.qpos.shape[0]:
-            raise ValueError(f"CurveWatcher: {params.shape[0]} curves for {obs.rollout.qpos.shape[0]} worlds")
+        _check_worlds(params, obs)
         return state, params[:, jnp.minimum(obs.frame, params.shape[1] - 1)]
 
     def step(self, state, obs: FrameObs):
-        if self.risk.shape[0] != obs.rollout.qpos.shape[0]:
-            raise ValueError(f"CurveWatcher: {self.risk.shape[0]} curves for {obs.rollout.qpos.shape[0]} worlds")
+        _check_worlds(self.risk, obs)
         return state, self.risk[:, min(int(obs.frame), self.risk.shape[1] - 1)]
+
+
+def _check_worlds(curves, obs: FrameObs) -> None:
+    if curves.shape[0] != obs.rollout.qpos.shape[0]:
+        raise ValueError(f"CurveWatcher: {curves.shape[0]} curves for {obs.rollout.qpos.shape[0]} worlds")
 
 
 class PredictorWatcher:

@@ -102,9 +102,10 @@ def test_baselines_end_to_end_on_a_synthetic_dataset(tmp_path):
 
     data = load_dataset(make_synthetic_dataset(tmp_path / "syn", n=200, length=24, image_size=16))
     policy = PolicyConfig(backbone="small", steps=60, batch=32, width=64, image_features=32, state_features=16)
-    cfg = BaselineConfig(policy=policy, score_steps=150, score_frames=2000, alpha=0.2)
+    # One head here (both are trained in test_bc_policy_learns_chunks_that_follow_the_state).
+    cfg = BaselineConfig(policy=policy, heads=("fm",), score_steps=150, score_frames=2000, alpha=0.2)
     res = run_baselines(data, load_features(data), cfg, jax.random.key(0))
-    assert len(res["rows"]) == 2 * (2 * 3 + 1)  # per head: 3 scores x (band, rolling) + FIPER
+    assert len(res["rows"]) == 2 * 3 + 1  # 3 scores x (band, rolling) + FIPER
     n = res["test"].size
     for name, row in res["rows"].items():
         assert row["TP"] + row["TN"] + row["FN"] + row["FP-1"] + row["FP-2"] == n, name
