@@ -13,9 +13,10 @@ N_WORLDS = 32
 
 @pytest.fixture(scope="module")
 def cfg():
-    # 3 s rollouts: most failures happen in the first two seconds, and MJX on CPU is slow. A settle
-    # time that makes the runner's chunk 30 frames: 89 steps run as 3 chunks with 1 frame to spare.
-    return box_config(**{"physics.horizon_s": 3.0, "estop.settle_s": 0.676})
+    # 2 s rollouts: MJX on CPU runs about 5 batched steps per second, and 8 of these 32 worlds fail
+    # within 2 s (native). A settle time that makes the runner's chunk 30 frames: the 59 steps of a
+    # rollout run as 2 chunks, the 29 of the replay from frame 30 as one.
+    return box_config(**{"physics.horizon_s": 2.0, "estop.settle_s": 0.676})
 
 
 @pytest.fixture(scope="module")
@@ -48,11 +49,11 @@ def test_outputs_have_the_same_layout(both):
 
 
 def test_replay_reproduces_t_fail(both, cfg):
-    """From the saved state of frame 25 the nominal rollout continues as before. The replay keeps the
+    """From the saved state of frame 30 the nominal rollout continues as before. The replay keeps the
     original batch: a different batch size compiles differently, and float32 rounding differences grow
     chaotically near the slipping threshold."""
     scn, mjx_sim, mjx_r, _ = both
-    frame = 25
+    frame = 30
     rep = mjx_sim.replay(scn, mjx_r.state_at(frame), frame, cfg.physics.num_frames - frame)
     later = (mjx_r.fail_frame < 0) | (mjx_r.fail_frame > frame)
     assert (mjx_r.failed & later).sum() >= 3
