@@ -83,6 +83,17 @@ def run_ablation(dataset: Path, out: Path, base: list[str], epochs: int, progres
     return rows
 
 
+def ablation(args) -> int:
+    out = Path(args.out or "runs/ablation")
+    rows = run_ablation(Path(args.dataset), out, args.set, args.epochs, not args.no_progress)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "ablation.json").write_text(to_json(rows))
+    text = ablation_markdown(rows)
+    (out / "ablation.md").write_text(f"# Ablations on {args.dataset} ({args.epochs} epochs each)\n\n{text}")
+    print(text)
+    return 0
+
+
 def ablation_markdown(rows: dict) -> str:
     fmt = format_metric
     out = []
@@ -150,7 +161,7 @@ PAPER_FAILDETECT = ("Fail-Detect precision 0.369-0.389, recall 1.000, eta 0.082-
                     "PREFAIL precision 0.991-0.995, eta 0.923-0.964")
 
 
-def main(argv: list[str] | None = None) -> int:
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", default=None, help="run directory written by train.py")
     p.add_argument("--which", choices=("best", "latest"), default="best", help="checkpoint to evaluate")
@@ -175,19 +186,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--score-steps", type=int, default=2000, help="baselines: logpZO / RND training steps")
     p.add_argument("--seed", type=int, default=0, help="baselines: PRNG seed")
     p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = parser()
     args = p.parse_args(argv)
     try:
         if args.ablation:
             if not args.dataset:
                 p.error("--ablation needs --dataset")
-            out = Path(args.out or "runs/ablation")
-            rows = run_ablation(Path(args.dataset), out, args.set, args.epochs, not args.no_progress)
-            out.mkdir(parents=True, exist_ok=True)
-            (out / "ablation.json").write_text(to_json(rows))
-            text = ablation_markdown(rows)
-            (out / "ablation.md").write_text(f"# Ablations on {args.dataset} ({args.epochs} epochs each)\n\n{text}")
-            print(text)
-            return 0
+            return ablation(args)
         if args.baselines and not args.run:
             if not args.dataset:
                 p.error("--baselines needs --dataset or --run")
