@@ -52,3 +52,17 @@ def test_device_labeller_rejects_what_it_cannot_run(labelled):
         DeviceLabeler(cfg, LabelConfig(), worlds=4, lanes=8)
     with pytest.raises(ValueError, match="bucket"):
         DeviceLabeler(cfg, LabelConfig(), worlds=8).label_bucket("box", scn.replace(bucket=scn.bucket + 1))
+
+
+def test_device_labels_equal_the_native_labeller_where_the_backends_agree(labelled):
+    """Issue 14: the same definitions and the same answers as the host-driven native search. MJX
+    (float32) and C MuJoCo (float64) rollouts part near the slipping threshold: measured here, the
+    outcomes agree on all 6 worlds, t_fail differs by 1-2 frames on both failures (25 / 23, 22 / 23),
+    and t_stop is the same (15, 15): the e-stop decision is less sensitive than the fall's frame."""
+    cfg, scn, _, _, _, labels = labelled
+    _, native = Labeler(Simulator(cfg, "native"), LabelConfig()).label_scenarios(scn)
+    np.testing.assert_array_equal(native.failed, labels.failed)
+    both = native.failed & labels.failed
+    assert both.sum() >= 2
+    assert np.all(np.abs(native.t_fail[both] - labels.t_fail[both]) <= 3)  # as tests/test_mjx.py allows
+    np.testing.assert_array_equal(labels.t_stop[both], native.t_stop[both])
