@@ -2,8 +2,8 @@
 
 ``run_baselines`` trains the behaviour-cloning policy (``bc_policy``) once per head on the training
 split's successful trajectories, fits every score (``faildetect.SCORES``) on their embeddings, calibrates
-the time-varying conformal band on the validation split's successes (first half: the band's mean
-path and modulation; second half: its quantile), and evaluates on the test split with
+the time-varying conformal band on successes neither model saw (a held-out fifth of the training
+successes: the band's mean path and modulation; the validation successes: its quantile), and evaluates on the test split with
 ``metrics.classify`` / ``summarize``, the code PREFAIL's figures come from. Per (score, head): the
 band's causal alarms, and the PREFAIL authors' non-causal rolling rule, labelled as such. Per head:
 FIPER (RND on O_t and the entropy of 8 sampled action chunks, both over their conformal thresholds).
@@ -48,16 +48,21 @@ class BaselineConfig:
                 raise ValueError(f"baselines.{name}: too small ({getattr(self, name)})")
 
 
-def _split_groups(data, split: str) -> dict[str, np.ndarray]:
+def _split_groups(data, split: str, held_out: float = 0.2) -> dict[str, np.ndarray]:
+    """Trajectories per role: ``fit`` (training successes: the policy and the scores), ``band_train``
+    (a held-out share of the training successes: the band's mean path and modulation), ``band_cal``
+    (every validation success: the band's quantile, FIPER's thresholds) and ``test``. None of the
+    band's series was seen by the models that score it."""
     failed = data.trajectories["failed"].astype(bool)
     train, val = data.split("train"), data.split("val")
+    ok = train[~failed[train]]
+    ok = ok[np.random.default_rng(0).permutation(ok.size)]
+    cut = max(2, int(round(held_out * ok.size)))
     val_ok = val[~failed[val]]
-    if train[~failed[train]].size < 2 or val_ok.size < 4:
-        raise ValueError(f"baselines: need at least 2 training and 4 validation successes, got "
-                         f"{train[~failed[train]].size} and {val_ok.size}")
-    half = val_ok.size // 2
-    return {"fit": train[~failed[train]], "band_train": val_ok[:half], "band_cal": val_ok[half:],
-            "test": data.split(split)}
+    if ok.size - cut < 2 or val_ok.size < 2:
+        raise ValueError(f"baselines: need at least {cut + 2} training and 2 validation successes, got "
+                         f"{ok.size} and {val_ok.size}")
+    return {"fit": np.sort(ok[cut:]), "band_train": np.sort(ok[:cut]), "band_cal": val_ok, "test": data.split(split)}
 
 
 def _per_trajectory(values: np.ndarray, owner: np.ndarray, traj: np.ndarray) -> list:
