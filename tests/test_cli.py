@@ -76,3 +76,15 @@ def test_train_refuses_a_directory_that_is_not_a_dataset(tmp_path):
     assert "is not a dataset (no manifest.json" in out.stderr and "building dataset" not in out.stderr
     assert sorted(p.name for p in broken.rglob("*")) == ["frames", "time.npy"]
     assert not (tmp_path / "run").exists()
+
+
+def test_evaluate_baselines_needs_a_dataset_and_refuses_a_broken_one(tmp_path):
+    root = str(Path(__file__).resolve().parents[1])
+    out = subprocess.run([sys.executable, "evaluate.py", "--baselines"], capture_output=True, text=True, cwd=root)
+    assert out.returncode == 2 and "--baselines needs --dataset or --run" in out.stderr
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    out = subprocess.run([sys.executable, "evaluate.py", "--baselines", "--dataset", str(broken), "--out",
+                          str(tmp_path / "out")], capture_output=True, text=True, cwd=root)
+    assert out.returncode == 2 and "not a dataset" in out.stderr, out.stderr[-500:]
+    assert not (tmp_path / "out").exists()
