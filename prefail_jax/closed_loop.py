@@ -169,9 +169,7 @@ def speed_loop(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None, rat
     for f in range(max_frames):
         out = sim_frame(sim, scn, full, f, nq)
         qpos.append(out.qpos[:, 0])
-        fallen = (np.asarray(out.fail_frame) >= 0) | ~np.asarray(out.valid, bool)
-        fail_frame = np.where((fail_frame < 0) & fallen & (done_frame < 0), f, fail_frame)
-        done_frame = np.where((done_frame < 0) & (phase >= nominal_steps), f, done_frame)
+        fail_frame, done_frame = frame_flags(np, f, out, fail_frame, done_frame, phase >= nominal_steps)
         if np.all((done_frame >= 0) | (fail_frame >= 0)):
             break
         if watcher is None:
@@ -182,16 +180,30 @@ def speed_loop(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None, rat
         risks.append(np.asarray(risk, np.float32))
         rates.append(r)
         full = _advance(sim, stepper, scn, full, phase, r)
-        # When the path time crosses the end of the motion within this frame: the cycle time.
-        t0, t1 = phase * ph.timestep, (phase + r * ph.substeps) * ph.timestep
-        crossing = np.isnan(cycle) & (t0 < end) & (t1 >= end) & (fail_frame < 0)
-        cycle = np.where(crossing, f / ph.frame_rate_hz + (end - t0) / r, cycle)
+        cycle = cycle_time(np, ph, f, phase, r, end, cycle, fail_frame)
         phase, applied = phase + r * ph.substeps, r
         if progress is not None:
             progress(1)
     frames = np.where(done_frame >= 0, done_frame, f)
     return SpeedOutcome(fell=fail_frame >= 0, fail_frame=fail_frame, cycle_time=np.where(fail_frame >= 0, np.nan, cycle),
                         risk=_stack(risks, b), rate=_stack(rates, b), frames=frames, qpos=np.stack(qpos, 1))
+
+
+def frame_flags(xp, f, out: Rollout, fail_frame, done_frame, path_done):
+    """(fail_frame, done_frame) after frame ``f`` (B,) ints, -1 until set: the object down (or the state
+    invalid) before the path was done, and the path (with its settle) done (``path_done`` (B,) bool).
+    ``xp``: ``np`` (native loop) or ``jnp`` (MJX loop)."""
+    fallen = (xp.asarray(out.fail_frame) >= 0) | ~xp.asarray(out.valid, bool)
+    fail_frame = xp.where((fail_frame < 0) & fallen & (done_frame < 0), f, fail_frame)
+    return fail_frame, xp.where((done_frame < 0) & path_done, f, done_frame)
+
+
+def cycle_time(xp, ph, f, phase, rate, end, cycle, fail_frame):
+    """The cycle time (B,) s, set in the frame ``f`` where the path time (``phase`` physics steps, then
+    ``rate`` per second) crosses the motion's ``end`` (B,) s; NaN until then and after a fall."""
+    t0, t1 = phase * ph.timestep, (phase + rate * ph.substeps) * ph.timestep
+    crossing = xp.isnan(cycle) & (t0 < end) & (t1 >= end) & (fail_frame < 0)
+    return xp.where(crossing, f / ph.frame_rate_hz + (end - t0) / rate, cycle)
 
 
 def _advance(sim: Simulator, stepper, scn: Scenario, full: np.ndarray, phase: np.ndarray, rate: np.ndarray):

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from prefail_jax.closed_loop import FrameObs, LoopConfig, SpeedOutcome, policy_rate
+from prefail_jax.closed_loop import FrameObs, LoopConfig, SpeedOutcome, cycle_time, frame_flags, policy_rate
 from prefail_jax.distributed import round_up, shard
 from prefail_jax.sim import Simulator, motion, world
 from prefail_jax.sim.config import SimConfig
@@ -36,9 +36,8 @@ def speed_loop_mjx(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None,
     """``closed_loop.speed_loop`` on MJX (``sim.backend == "mjx"``): per shape bucket, one jitted loop
     over frames that stops where every world is done (as the native loop), at most
     ``horizon / min_speed`` frames (``/ rate`` for a slower uniform rate). Uniform rates from
-    ``min_speed`` to 1 share one compilation (the rate is traced)."""
-    if (watcher is None) == (rate is None):
-        raise ValueError("speed_loop: pass a watcher (the speed policy) or a uniform rate, not both")
+    ``min_speed`` to 1 share one compilation (the rate is traced). Called by ``speed_loop``, which
+    checks that exactly one of ``watcher`` and ``rate`` is given."""
     if watcher is not None and not hasattr(watcher, "pure_step"):
         raise TypeError(f"speed_loop on MJX: the watcher {type(watcher).__name__} has no pure_step(params, "
                         "state, obs), so it cannot run inside the jitted loop; use the native backend")
@@ -94,9 +93,7 @@ def _frame_fn(model, params, scn: Scenario, rate, sim_cfg: SimConfig, family: st
     def frame(c):
         f = c["f"]
         out = world.frame_outputs(sim_cfg, scn, c["data"].qpos[:, None], c["data"].qvel[:, None], f)
-        fallen = (out.fail_frame >= 0) | ~out.valid
-        fail = jnp.where((c["fail"] < 0) & fallen & (c["done"] < 0), f, c["fail"])
-        done = jnp.where((c["done"] < 0) & (c["phase"] >= nominal_steps), f, c["done"])
+        fail, done = frame_flags(jnp, f, out, c["fail"], c["done"], c["phase"] >= nominal_steps)
         if watcher is None:
             watch, risk, r = None, jnp.zeros(fail.shape), jnp.full(fail.shape, rate)
         else:
@@ -105,11 +102,9 @@ def _frame_fn(model, params, scn: Scenario, rate, sim_cfg: SimConfig, family: st
             r = policy_rate(cfg, ph.frame_rate_hz, risk.astype(jnp.float32), c["applied"])
         path_t = (c["phase"][:, None] + r[:, None] * jnp.arange(ph.substeps)) * ph.timestep  # (B, substeps)
         data = advance(c["data"], controls(scn, path_t, jnp.broadcast_to(r[:, None], path_t.shape)))
-        t0, t1 = c["phase"] * ph.timestep, (c["phase"] + r * ph.substeps) * ph.timestep
-        crossing = jnp.isnan(c["cycle"]) & (t0 < end) & (t1 >= end) & (fail < 0)
         return dict(f=f + 1, over=jnp.all((done >= 0) | (fail >= 0)), data=data, phase=c["phase"] + r * ph.substeps,
                     applied=r, fail=fail, done=done, watch=watch,
-                    cycle=jnp.where(crossing, f / ph.frame_rate_hz + (end - t0) / r, c["cycle"]),
+                    cycle=cycle_time(jnp, ph, f, c["phase"], r, end, c["cycle"], fail),
                     qpos=c["qpos"].at[:, f].set(c["data"].qpos), risk=c["risk"].at[:, f].set(risk),
                     rate=c["rate"].at[:, f].set(r))
 

@@ -40,13 +40,10 @@ class MjxRunner:
         # One replay is one chunk; a rollout a few (frames past its end are simulated and dropped).
         self.chunk = cfg.replay_frames - 1
 
-    def _model(self, family: str) -> mjx.Model:
-        return put_model(self.cfg, family)
-
     def _fn(self, family: str):
         if family not in self._fns:
             # Worlds are independent: each device simulates its own slice of the batch.
-            model = self._model(family)
+            model = put_model(self.cfg, family)
             self._fns[family] = (
                 jax.jit(per_device(lambda q, v: start_data(model, q, v))),
                 jax.jit(per_device(functools.partial(_advance, self.cfg, family, model, self.unroll,
