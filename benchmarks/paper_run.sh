@@ -4,6 +4,7 @@
 # benchmarks. Results (report, metrics, plots, logs) are copied to $OUT (default: runs/paper_out).
 #   bash benchmarks/paper_run.sh [SCRIPT_SECONDS_BEFORE_EVALUATION] [EPOCHS]
 #   BASELINES=1 bash benchmarks/paper_run.sh 360 8      # and the Fail-Detect / FIPER table after it
+#   BENCH=0 ...                                          # without the perception benchmarks at the end
 # Training gets whatever is left of SCRIPT_SECONDS_BEFORE_EVALUATION (default 360) after the dataset
 # and features, at least 60 s.
 set -o pipefail
@@ -36,8 +37,10 @@ if [ "${BASELINES:-0}" = 1 ]; then  # issue 16: Fail-Detect and FIPER beside thi
   python evaluate.py --run runs/paper --baselines --out "$OUT/baselines" --no-progress > "$OUT/baselines.log" 2>&1
   stamp "baselines (rc $?)"
 fi
+if [ "${BENCH:-1}" = 1 ]; then  # BENCH=0: no perception benchmarks after the run
 timeout 45 python benchmarks/bench_icp.py --points 64 128 --batch 1000 100000 --kdtree-max 1000 \
   > "$OUT/bench.md" 2>/dev/null
 timeout 25 python benchmarks/bench_render.py --batch 16 128 >> "$OUT/bench.md" 2>/dev/null
 timeout 45 python benchmarks/bench_train.py --batch 256 --dataset data/paper >> "$OUT/bench.md" 2>/dev/null
+fi
 stamp "done"
