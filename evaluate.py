@@ -20,6 +20,11 @@ time-varying conformal band on the validation successes, adds FIPER's rule, and 
 with PREFAIL's metrics (``prefail_jax.baselines``); writes ``baselines.md``, ``baselines.json`` and
 ``baselines.png``.
 
+``--folds K`` (with ``--dataset``) is the paper's cross-validation of its real-robot set (appendix): K
+runs, fold k the test split and fold k + 1 the validation split, the rest training, folds stratified by
+outcome; writes ``folds.md`` (per-fold table, mean and standard deviation) and ``folds.json``; each
+fold is its own run directory under ``--out``, so an interrupted cross-validation resumes.
+
 ``--ablation`` trains and evaluates the paper's Table II variants (classification only, regression
 only, without images, relative motion, past risk, end-effector position, joint angles, joint speeds)
 and Table III's label interpolations (Hermite, Bezier, linear, step) with the same seed and budget,
@@ -65,9 +70,25 @@ def _slug(name: str) -> str:
     return "".join(ch if ch.isalnum() else "_" for ch in name.lower()).strip("_")
 
 
-def run_ablation(dataset: Path, out: Path, base: list[str], epochs: int, progress: bool) -> dict:
+def train_and_score(data, features, run_dir: Path, cfg: RunConfig, progress: bool) -> dict:
+    """Trains (or resumes) one run on ``data`` and returns its best checkpoint's test metrics."""
     from prefail_jax.model.training import fit
 
+    fit(data, run_dir, cfg, progress=progress, features=features)
+    ckpt = load_checkpoint(run_dir, "best")
+    return evaluate_split(ckpt.variables, ckpt.model, data, features, "test", sweep=False)["overall"]
+
+
+def write_tables(out: Path, name: str, rows: dict, title: str, text: str) -> int:
+    """``out/<name>.json`` and ``out/<name>.md`` (under ``title``); prints the Markdown."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{name}.json").write_text(to_json(rows))
+    (out / f"{name}.md").write_text(f"# {title}\n\n{text}")
+    print(text)
+    return 0
+
+
+def run_ablation(dataset: Path, out: Path, base: list[str], epochs: int, progress: bool) -> dict:
     data = load_dataset(dataset, check_finite=False)
     features = load_features(data)
     rows = {}
@@ -76,22 +97,16 @@ def run_ablation(dataset: Path, out: Path, base: list[str], epochs: int, progres
             cfg = RunConfig().with_overrides(base + [f"train.epochs={epochs}"] + overrides)
             run_dir = out / _slug(name)
             print(f"[ablation] {name}: {run_dir}", file=sys.stderr)
-            fit(dataset, run_dir, cfg, progress=progress)
-            ckpt = load_checkpoint(run_dir, "best")
-            result = evaluate_split(ckpt.variables, ckpt.model, data, features, "test", sweep=False)
-            rows[name] = {"table": table, "overrides": overrides, **result["overall"]}
+            rows[name] = {"table": table, "overrides": overrides,
+                          **train_and_score(data, features, run_dir, cfg, progress)}
     return rows
 
 
 def ablation(args) -> int:
     out = Path(args.out or "runs/ablation")
     rows = run_ablation(Path(args.dataset), out, args.set, args.epochs, not args.no_progress)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "ablation.json").write_text(to_json(rows))
-    text = ablation_markdown(rows)
-    (out / "ablation.md").write_text(f"# Ablations on {args.dataset} ({args.epochs} epochs each)\n\n{text}")
-    print(text)
-    return 0
+    return write_tables(out, "ablation", rows, f"Ablations on {args.dataset} ({args.epochs} epochs each)",
+                        ablation_markdown(rows))
 
 
 def ablation_markdown(rows: dict) -> str:
@@ -157,6 +172,43 @@ def baselines(data, features, args, ckpt=None) -> int:
     return 0
 
 
+def cross_validate(args) -> int:
+    """``--folds K``: K trainings on one dataset, each evaluated on its own held-out fold."""
+    import numpy as np
+
+    from prefail_jax.labeling.dataset import stratified_folds
+
+    data = load_dataset(Path(args.dataset), check_finite=False)
+    features = load_features(data)
+    k, out = args.folds, Path(args.out or "runs/folds")
+    if k < 3:
+        raise ValueError(f"--folds {k}: need at least 3 (a test fold, a validation fold, the rest to train on)")
+    folds = stratified_folds(data.trajectories["failed"], data.trajectories["family"], k, args.seed)
+    cfg = RunConfig().with_overrides(args.set + [f"train.epochs={args.epochs}"])
+    rows = {}
+    for f in range(k):
+        fold = data.with_splits(np.where(folds == f, 2, np.where(folds == (f + 1) % k, 1, 0)))
+        run_dir = out / f"fold_{f}"
+        print(f"[folds] {f + 1}/{k}: {run_dir}", file=sys.stderr)
+        rows[f"fold {f}"] = train_and_score(fold, features, run_dir, cfg, not args.no_progress)
+    return write_tables(out, "folds", rows, f"{k}-fold cross-validation on {args.dataset} ({args.epochs} epochs "
+                        f"each)", folds_markdown(rows))
+
+
+def folds_markdown(rows: dict) -> str:
+    """Per-fold metrics, then their mean and standard deviation (metrics a fold leaves undefined skipped)."""
+    import numpy as np
+
+    keys = ("precision", "accuracy", "recall", "eta")
+    lines = ["| fold | precision | accuracy | recall | eta |", "|---|---:|---:|---:|---:|"]
+    lines += [f"| {name} | " + " | ".join(format_metric(r[k]) for k in keys) + " |" for name, r in rows.items()]
+    stats = []
+    for k in keys:
+        v = np.array([r[k] for r in rows.values() if r[k] is not None and np.isfinite(r[k])], float)
+        stats.append(f"{v.mean():.3f} +- {v.std():.3f}" if v.size else "n/a")
+    return "\n".join(lines + ["| mean +- std | " + " | ".join(stats) + " |", ""])
+
+
 PAPER_FAILDETECT = ("Fail-Detect precision 0.369-0.389, recall 1.000, eta 0.082-0.267; "
                     "PREFAIL precision 0.991-0.995, eta 0.923-0.964")
 
@@ -169,7 +221,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--split", choices=("train", "val", "test"), default="test")
     p.add_argument("--out", default=None, help="output directory (default: the run directory, or runs/ablation)")
     p.add_argument("--ablation", action="store_true", help="train and evaluate the Table II and III variants")
-    p.add_argument("--epochs", type=int, default=3, help="epochs per ablation variant")
+    p.add_argument("--epochs", type=int, default=3, help="epochs per ablation variant or fold")
+    p.add_argument("--folds", type=int, default=0, help="K-fold cross-validation on --dataset (the paper's 10)")
     p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
                    help="config overrides shared by every ablation variant")
     p.add_argument("--closed-loop", action="store_true", help="policies acting on the risk, re-simulated")
@@ -184,7 +237,7 @@ def parser() -> argparse.ArgumentParser:
                    help="baselines: the BC policy's image encoder")
     p.add_argument("--policy-steps", type=int, default=2000, help="baselines: BC training steps per head")
     p.add_argument("--score-steps", type=int, default=2000, help="baselines: logpZO / RND training steps")
-    p.add_argument("--seed", type=int, default=0, help="baselines: PRNG seed")
+    p.add_argument("--seed", type=int, default=0, help="baselines: PRNG seed; folds: the deal of the folds")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -197,6 +250,10 @@ def main(argv: list[str] | None = None) -> int:
             if not args.dataset:
                 p.error("--ablation needs --dataset")
             return ablation(args)
+        if args.folds:
+            if not args.dataset:
+                p.error("--folds needs --dataset")
+            return cross_validate(args)
         if args.baselines and not args.run:
             if not args.dataset:
                 p.error("--baselines needs --dataset or --run")

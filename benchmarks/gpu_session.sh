@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # One GPU hold, most important first, every result written to $RES as soon as it is measured:
-# ICP iterations (issues 13, 14), the device labeller against native (14), the paper preset built through
-# MJX from a cold cache (14; it is then the dataset of the paper run), the paper run with the Fail-Detect /
-# FIPER baselines (16) after its closed loop on MJX (15), the closed-loop benchmark (15), the cached labeller (14).
+# ICP iterations (issues 13, 14), the device labeller against native (14), the closed-loop benchmark (15),
+# the paper preset built through MJX from a cold cache (14; it is then the dataset of the paper run), the
+# cached labeller (14), the paper run, its closed loop on MJX (15) and the Fail-Detect / FIPER baselines (16).
 #   RES=/tmp/w/res bash benchmarks/gpu_session.sh [TRAIN_BUDGET_S]
 RES=${RES:-/tmp/w/res}; mkdir -p "$RES"
 stamp() { echo "$(date +%T) $*" >> "$RES/steps.log"; }
@@ -12,6 +12,8 @@ timeout 90 python3 benchmarks/bench_icp.py --points 64 --batch 1000 100000 --jso
   > "$RES/icp_gpu.md" 2> "$RES/icp_gpu.log"; stamp "icp rc $?"
 timeout 360 python3 benchmarks/bench_label_device.py --n 4096 16384 --out "$RES/label_device.md" \
   > "$RES/label_device.log" 2>&1; stamp "label_device rc $?"
+timeout 150 python3 benchmarks/bench_closed_loop.py --n 1024 4096 --out "$RES/closed_loop_gpu.md" \
+  > "$RES/closed_loop_gpu.log" 2>&1; stamp "closed_loop_bench rc $?"
 export PREFAIL_JAX_CACHE=/tmp/w/xla_paper  # cold again: the default train.py's dataset step
 timeout 240 python3 - > "$RES/paper_build.log" 2>&1 <<'PY'
 import time
@@ -22,14 +24,12 @@ print(f"paper preset built through MJX from a cold cache in {time.perf_counter()
 PY
 stamp "paper_build rc $?"
 [ -f data/paper/manifest.json ] || rm -rf data/paper data/paper.partial   # paper_run builds it natively then
+PREFAIL_JAX_CACHE=/tmp/w/xla_cold \
+timeout 120 python3 benchmarks/bench_label_device.py --n 4096 --skip-native --out "$RES/label_device_cached.md" \
+  > "$RES/label_device_cached.log" 2>&1; stamp "label_device_cached rc $?"
 OUT="$RES/paper" BASELINES=0 BENCH=0 bash benchmarks/paper_run.sh "${1:-300}" 8; stamp "paper_run rc $?"
 timeout 240 python3 evaluate.py --run runs/paper --closed-loop --loop-backend mjx --out "$RES/closed_loop_paper" \
   --no-progress > "$RES/closed_loop_paper.log" 2>&1; stamp "closed_loop_paper rc $?"
 timeout 300 python3 evaluate.py --run runs/paper --baselines --out "$RES/baselines" --no-progress \
   > "$RES/baselines.log" 2>&1; stamp "baselines rc $?"
-timeout 150 python3 benchmarks/bench_closed_loop.py --n 1024 4096 --out "$RES/closed_loop_gpu.md" \
-  > "$RES/closed_loop_gpu.log" 2>&1; stamp "closed_loop_bench rc $?"
-export PREFAIL_JAX_CACHE=/tmp/w/xla_cold
-timeout 120 python3 benchmarks/bench_label_device.py --n 4096 --skip-native --out "$RES/label_device_cached.md" \
-  > "$RES/label_device_cached.log" 2>&1; stamp "label_device_cached rc $?"
 stamp done

@@ -38,6 +38,10 @@ from prefail_jax.sim.types import Rollout, Scenario
 SCHEMA_VERSION = 1
 FRAME_FIELDS = ("time", "joint_pos", "joint_vel", "ee_pos", "object_pos", "object_quat", "carrier_pos",
                 "carrier_quat", "object_com_z", "carrier_com_z")
+RECORDED_FIELDS = ("time", "joint_pos", "joint_vel", "ee_pos")
+"""The per-frame arrays of a dataset ingested from a real robot's recordings (``manifest["source"] ==
+"recording"``, ``prefail_jax.ingest``): no object poses and no scenario arrays, which only a simulator
+knows."""
 SPLITS = {"train": 0, "val": 1, "test": 2}
 
 
@@ -54,7 +58,26 @@ class Dataset:
     offsets: np.ndarray
     frames: dict[str, np.ndarray]
     trajectories: dict[str, np.ndarray]
-    scenario: Scenario
+    scenario: Scenario | None  # None for recordings of a real robot
+
+    @property
+    def simulated(self) -> bool:
+        """True for a simulated dataset; False for one ingested from recordings (no scenario, no poses)."""
+        return self.scenario is not None
+
+    def require_scenario(self, what: str) -> Scenario:
+        """The scenario arrays, or a ``DatasetError`` saying that ``what`` needs a simulated dataset."""
+        if self.scenario is None:
+            raise DatasetError(f"{self.path}: {what} re-simulates or projects the scenarios, and this dataset "
+                               f"was ingested from recordings (it has none)")
+        return self.scenario
+
+    def with_splits(self, split: np.ndarray) -> "Dataset":
+        """The same dataset with other split ids ((N,) int8, 0 train, 1 val, 2 test; cross-validation)."""
+        split = np.asarray(split, np.int8)
+        if split.shape != (len(self),) or not np.isin(split, list(SPLITS.values())).all():
+            raise ValueError(f"split: expected ({len(self)},) ids in {sorted(SPLITS.values())}, got {split.shape}")
+        return dataclasses.replace(self, trajectories={**self.trajectories, "split": split})
 
     def __len__(self) -> int:
         return self.offsets.size - 1
@@ -132,23 +155,45 @@ def stratified_split(failed: np.ndarray, family: np.ndarray, shares=(0.8, 0.1, 0
     return split
 
 
+def save_arrays(directory: Path, offsets: np.ndarray, frames: dict, traj: dict, scenario: dict,
+                manifest: dict) -> None:
+    """Writes the arrays and manifest of one dataset into an existing empty ``directory`` (the caller
+    makes it atomic: ``write_arrays``, or a writer that adds ``features/`` in the same step)."""
+    arrays = {"offsets": offsets}
+    arrays.update({f"frames/{k}": v for k, v in frames.items()})
+    arrays.update({f"trajectories/{k}": v for k, v in traj.items()})
+    arrays.update({f"scenario/{k}": v for k, v in scenario.items()})
+    for group in ("frames", "trajectories", "scenario"):
+        (directory / group).mkdir()
+    for name, value in arrays.items():
+        np.save(directory / f"{name}.npy", np.ascontiguousarray(value))
+    manifest = {**manifest, "schema_version": SCHEMA_VERSION, "package_version": prefail_jax.__version__,
+                "arrays": {k: {"shape": list(v.shape), "dtype": str(v.dtype)} for k, v in arrays.items()}}
+    with open(directory / "manifest.json", "w") as f:
+        json.dump(manifest, f, indent=2)
+
+
+def stratified_folds(failed: np.ndarray, family: np.ndarray, k: int, seed: int = 0) -> np.ndarray:
+    """(N,) int fold ids 0..k-1 for k-fold cross-validation: within every (failed, family) stratum the
+    trajectories are shuffled and dealt round-robin, so every fold holds its share of failures."""
+    if not 2 <= k <= failed.size:
+        raise ValueError(f"folds: expected 2 to {failed.size} (the trajectories), got {k}")
+    rng = np.random.default_rng(seed)
+    folds = np.zeros(failed.size, np.int64)
+    start = 0
+    for f in np.unique(failed):
+        for fam in np.unique(family):
+            idx = rng.permutation(np.flatnonzero((failed == f) & (family == fam)))
+            folds[idx] = (start + np.arange(idx.size)) % k
+            start += idx.size  # the next stratum continues the deal: folds stay even in size
+    return folds
+
+
 def write_arrays(path: str | os.PathLike, offsets: np.ndarray, frames: dict, traj: dict,
                  scenario: dict, manifest: dict) -> Path:
     """Writes one dataset (or shard) directory atomically; refuses to overwrite."""
     with atomic_directory(path) as tmp:
-        arrays = {"offsets": offsets}
-        arrays.update({f"frames/{k}": v for k, v in frames.items()})
-        arrays.update({f"trajectories/{k}": v for k, v in traj.items()})
-        arrays.update({f"scenario/{k}": v for k, v in scenario.items()})
-        for group in ("frames", "trajectories", "scenario"):
-            (tmp / group).mkdir()
-        for name, value in arrays.items():
-            np.save(tmp / f"{name}.npy", np.ascontiguousarray(value))
-        manifest = {**manifest, "schema_version": SCHEMA_VERSION,
-                    "package_version": prefail_jax.__version__,
-                    "arrays": {k: {"shape": list(v.shape), "dtype": str(v.dtype)} for k, v in arrays.items()}}
-        with open(tmp / "manifest.json", "w") as f:
-            json.dump(manifest, f, indent=2)
+        save_arrays(tmp, offsets, frames, traj, scenario, manifest)
     return Path(path)
 
 
@@ -178,7 +223,9 @@ def load_dataset(path: str | os.PathLike, mmap: bool = True, check_finite: bool 
             raise DatasetError(f"{file}: {arr.dtype}{list(arr.shape)} does not match the manifest's "
                                f"{spec['dtype']}{spec['shape']}")
         arrays[name] = arr
-    required = (["offsets"] + [f"frames/{k}" for k in FRAME_FIELDS + ("risk", "label")]
+    recorded = manifest.get("source", "simulation") == "recording"
+    fields = RECORDED_FIELDS if recorded else FRAME_FIELDS
+    required = (["offsets"] + [f"frames/{k}" for k in fields + ("risk", "label")]
                 + [f"trajectories/{k}" for k in ("t_fail", "t_stop", "failed", "length", "family")])
     missing = [r for r in required if r not in arrays]
     if missing:
@@ -201,10 +248,10 @@ def load_dataset(path: str | os.PathLike, mmap: bool = True, check_finite: bool 
     group = lambda g: {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith(g + "/")}
     scn_fields = group("scenario")
     missing = [f.name for f in dataclasses.fields(Scenario) if f.name not in scn_fields]
-    if missing:
+    if missing and not recorded:
         raise DatasetError(f"{path}: scenario arrays missing: {missing}")
     return Dataset(path=path, manifest=manifest, offsets=offsets, frames=group("frames"),
-                   trajectories=group("trajectories"), scenario=Scenario(**scn_fields))
+                   trajectories=group("trajectories"), scenario=None if recorded else Scenario(**scn_fields))
 
 
 def concatenate(parts: Iterable[Dataset]) -> tuple[np.ndarray, dict, dict, dict]:

@@ -121,7 +121,7 @@ def policy_frames(data, features, traj: np.ndarray, chunk: int = 16) -> dict[str
     owner = np.repeat(np.asarray(traj), lengths)
     fps = float(data.manifest["sim"]["physics"]["frame_rate_hz"])
     times = np.asarray(data.frames["time"])[frame][:, None] + np.arange(1, chunk + 1) / fps  # (F, chunk)
-    scn = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[owner]), data.scenario)
+    scn = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[owner]), data.require_scenario("the policy's actions"))
     _, qd = jax.jit(jax.vmap(nominal_reference))(scn, jnp.asarray(times, jnp.float32))
     state = np.concatenate([data.frames["joint_pos"][frame], data.frames["joint_vel"][frame]], 1).astype(np.float32)
     return {"images": np.asarray(features["images"][frame]), "state": state, "actions": np.asarray(qd, np.float32),

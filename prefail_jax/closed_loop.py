@@ -405,9 +405,10 @@ def evaluate_closed_loop(ckpt: Checkpoint, data, features, split: str = "test", 
     from prefail_jax.metrics import alarm_frames, conformal_threshold
     from prefail_jax.sim import SimConfig
 
+    scenario = data.require_scenario("the closed loop")
     sim = Simulator(SimConfig.from_dict(data.manifest["sim"]), backend)
     traj = data.split(split)[:limit or None]
-    scn = jax.tree.map(lambda x: np.asarray(x)[traj], data.scenario)
+    scn = jax.tree.map(lambda x: np.asarray(x)[traj], scenario)
     failed = data.trajectories["failed"][traj].astype(bool)
     t_stop = data.trajectories["t_stop"][traj]
     risks, lengths = predict_dataset(ckpt.variables, ckpt.model, data, features, traj)

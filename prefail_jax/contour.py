@@ -7,6 +7,8 @@ coordinates in the same conventions (``prefail_jax.camera``), so everything down
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import jax
 import jax.numpy as jnp
@@ -90,18 +92,24 @@ def projected_contours(pixels: jax.Array, n: int = DEFAULT_POINTS) -> jax.Array:
     return out.reshape(pixels.shape[:-2] + (n, 2))
 
 
-def contour_from_mask(mask: np.ndarray, n: int = DEFAULT_POINTS) -> np.ndarray:
-    """(N, 2) float32 contour of the largest blob of a binary mask (H, W) (OpenCV, host side).
-
-    OpenCV traces pixel centres at integer coordinates; they are shifted by half a pixel to this
-    package's convention (pixel centres at half-integers). Raises ``ValueError`` on an empty mask."""
+def _largest_blob(mask: np.ndarray) -> np.ndarray:
+    """(P, 2) float32 boundary pixels of the largest blob of a binary mask (H, W), traced by OpenCV at
+    integer pixel centres and shifted by half a pixel to this package's convention."""
     mask = np.asarray(mask)
     if mask.ndim != 2:
         raise ValueError(f"mask: expected (H, W), got shape {mask.shape}")
     found, _ = cv2.findContours((mask > 0).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not found:
         raise ValueError("mask: no foreground pixels, so no contour")
-    c = max(found, key=cv2.contourArea)[:, 0, :].astype(np.float32) + 0.5
+    return max(found, key=cv2.contourArea)[:, 0, :].astype(np.float32) + 0.5
+
+
+def contour_from_mask(mask: np.ndarray, n: int = DEFAULT_POINTS) -> np.ndarray:
+    """(N, 2) float32 contour of the largest blob of a binary mask (H, W) (OpenCV, host side).
+
+    OpenCV traces pixel centres at integer coordinates; they are shifted by half a pixel to this
+    package's convention (pixel centres at half-integers). Raises ``ValueError`` on an empty mask."""
+    c = _largest_blob(mask)
     if c.shape[0] < 3:
         c = np.concatenate([c, c + [[0.5, 0.0]], c + [[0.0, 0.5]]])[:3]
     # OpenCV's external contours run clockwise on screen; reverse to match ``hull_contour``.
@@ -115,3 +123,26 @@ def contours_from_masks(masks: np.ndarray, n: int = DEFAULT_POINTS) -> np.ndarra
     flat = masks.reshape((-1,) + masks.shape[-2:])
     out = np.stack([contour_from_mask(m, n) for m in flat]) if flat.shape[0] else np.zeros((0, n, 2))
     return out.reshape(masks.shape[:-2] + (n, 2)).astype(np.float32)
+
+
+def mask_hull_contour(mask: np.ndarray, n: int = DEFAULT_POINTS, max_vertices: int = 256) -> np.ndarray:
+    """(N, 2) float32 contour of the convex hull of the largest blob of a binary mask (H, W): the mask
+    twin of ``hull_contour`` (same orientation, pixel centres at half-integers), so that a body partly
+    hidden by another (the carrier under the object) keeps the outline that its projection has.
+    Raises ``ValueError`` on an empty mask."""
+    hull = cv2.convexHull(_largest_blob(mask))[:, 0, :]
+    if hull.shape[0] < 3:  # a line or a point: widen it by half a pixel so that the hull has an area
+        hull = np.concatenate([hull, hull[:1] + [[0.5, 0.0]], hull[:1] + [[0.0, 0.5]]])[:3]
+    area = np.sum(hull[:, 0] * np.roll(hull[:, 1], -1) - np.roll(hull[:, 0], -1) * hull[:, 1])
+    if area > 0:  # hull_contour's orientation: counter-clockwise on screen, negative shoelace area
+        hull = hull[::-1]
+    hull = hull[:max_vertices]
+    padded = np.zeros((max_vertices, 2), np.float32)
+    padded[:hull.shape[0]] = hull
+    valid = np.arange(max_vertices) < hull.shape[0]
+    return np.asarray(_resample_padded(jnp.asarray(padded), jnp.asarray(valid), n))
+
+
+@functools.partial(jax.jit, static_argnums=(2,))
+def _resample_padded(vertices, valid, n):
+    return resample_closed(vertices, valid, n)

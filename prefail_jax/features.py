@@ -138,6 +138,7 @@ def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POI
     from prefail_jax.labeling.dataset import gather_frames, load_dataset
 
     data = load_dataset(dataset_dir)
+    data.require_scenario("extract_features")
     out = data.path / "features"
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists; pass overwrite=True to recompute")
@@ -184,12 +185,18 @@ def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POI
         for arr in arrays.values():
             arr.flush()
         arrays["physics_params"] = np.load(tmp / "physics_params.npy", mmap_mode="r")
-        manifest = {"schema_version": FEATURES_SCHEMA, "n_points": n_points, "mode": mode,
-                    "icp": {"iterations": iterations, "trim": trim}, "image_size": image_size,
-                    "arrays": {k: {"shape": list(v.shape), "dtype": str(v.dtype)} for k, v in arrays.items()}}
-        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
+        write_features_manifest(tmp, arrays, n_points, mode, {"iterations": iterations, "trim": trim}, image_size)
         del arrays
     return out
+
+
+def write_features_manifest(directory: Path, arrays: dict[str, np.ndarray], n_points: int, mode: str, icp: dict,
+                            image_size: int, **extra) -> None:
+    """``directory/manifest.json`` of a features directory whose arrays are ``arrays`` (already saved)."""
+    manifest = {"schema_version": FEATURES_SCHEMA, "n_points": n_points, "mode": mode, "icp": icp,
+                "image_size": image_size, **extra,
+                "arrays": {k: {"shape": list(v.shape), "dtype": str(v.dtype)} for k, v in arrays.items()}}
+    (Path(directory) / "manifest.json").write_text(json.dumps(manifest, indent=2))
 
 
 def load_features(dataset) -> dict[str, np.ndarray]:

@@ -139,6 +139,14 @@ def _arm_fk(info: SceneInfo):
     return fk
 
 
+def flange_positions(cfg: SimConfig, joint_pos) -> np.ndarray:
+    """(..., 3) flange (tool0) position (m, the scene's world frame) of arm joint angles (..., 6): the
+    ``ee_pos`` of a simulated frame, for recordings that log no TCP pose."""
+    fk = jax.jit(jax.vmap(_arm_fk(compile_scene(cfg, cfg.object.families[0]))))
+    q = jnp.asarray(joint_pos, jnp.float32)
+    return np.asarray(fk(q.reshape(-1, 6))[2]).reshape(q.shape[:-1] + (3,))
+
+
 def _quat_mul(a, b):
     w1, x1, y1, z1 = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     w2, x2, y2, z2 = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
