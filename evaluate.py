@@ -42,7 +42,8 @@ from pathlib import Path
 from prefail_jax.evaluation import evaluate_split, format_metric, metrics_table, result_table
 from prefail_jax.features import load_features
 from prefail_jax.labeling.dataset import DatasetError, load_dataset
-from prefail_jax.model.config import ConfigError, RunConfig
+from prefail_jax.configkit import ConfigError
+from prefail_jax.model.config import RunConfig
 from prefail_jax.model.inputs import PAPER_INPUTS
 from prefail_jax.predictor import load_checkpoint, to_json
 from prefail_jax.report import PAPER_ABLATION, PAPER_CURVES, write_report

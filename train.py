@@ -25,19 +25,17 @@ from pathlib import Path
 
 import jax
 
+from prefail_jax.configkit import ConfigError, split_override
 from prefail_jax.distributed import initialize_from_env
 from prefail_jax.evaluation import evaluate_split, result_table
 from prefail_jax.features import extract_features, load_features
 from prefail_jax.labeling import LabelConfig, generate_dataset, load_dataset, preset
-from prefail_jax.labeling.config import ConfigError as LabelConfigError
 from prefail_jax.labeling.dataset import DatasetError
-from prefail_jax.model.config import ConfigError, RunConfig
+from prefail_jax.model.config import RunConfig
 from prefail_jax.model.inputs import SCHEMA
 from prefail_jax.model.training import fit
 from prefail_jax.predictor import load_checkpoint
 from prefail_jax.report import write_report
-from prefail_jax.sim.config import ConfigError as SimConfigError
-from prefail_jax.sim.config import _split_override
 
 # The default run per machine kind: the CPU run fits the 15-minute budget of a 2-core machine (the
 # paper's inputs and target); with an accelerator, the best configuration of the paper-scale yardstick
@@ -64,7 +62,7 @@ def ensure_dataset(path: Path, preset_name: str, backend: str | None, sim_overri
         raise DatasetError(f"{path} is not a dataset (no manifest.json: a broken or half-copied one?). Point "
                            f"--dataset at a finished dataset, or move {path} away to build a new one there")
     if not (path / "manifest.json").exists():
-        dcfg = preset(preset_name, sim=dict(_split_override(o) for o in sim_overrides))
+        dcfg = preset(preset_name, sim=dict(split_override(o) for o in sim_overrides))
         print(f"building dataset {path} ({preset_name} preset, {dcfg.num_trajectories} scenarios)", file=sys.stderr)
         generate_dataset(path, dcfg, LabelConfig(), backend=backend)
     if jax.process_count() > 1:
@@ -114,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         data = load_dataset(path, check_finite=False)
         features = load_features(data)
         result = evaluate_split(ckpt.variables, ckpt.model, data, features, "test", progress=not args.no_progress)
-    except (ConfigError, LabelConfigError, SimConfigError, DatasetError, FileExistsError) as err:
+    except (ConfigError, DatasetError, FileExistsError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     info = {"run": str(run_dir), "dataset": str(path), "device": jax.default_backend(),

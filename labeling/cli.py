@@ -6,12 +6,12 @@ import argparse
 import json
 import sys
 
+from prefail_jax.configkit import ConfigError, split_override
 from prefail_jax.distributed import initialize_from_env
-from prefail_jax.labeling.config import PRESETS, ConfigError, LabelConfig, preset
+from prefail_jax.labeling.config import PRESETS, LabelConfig, preset
 from prefail_jax.labeling.curves import CURVES
 from prefail_jax.labeling.pipeline import generate_dataset
 from prefail_jax.labeling.search import STRATEGIES
-from prefail_jax.sim.config import _split_override
 from prefail_jax.sim.simulator import BACKENDS
 
 
@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
                   "shard_size": args.shard_size}
         fields = {k: v for k, v in fields.items() if v is not None}
         base = PRESETS[args.preset]
-        sim = {**dict(base.sim), **dict(_split_override(o) for o in args.set)}
+        sim = {**dict(base.sim), **dict(split_override(o) for o in args.set)}
         dcfg = preset(args.preset, **fields, sim=sim)
         lcfg = LabelConfig(strategy=args.strategy, k=args.k, curve=args.curve)
         data, stats = generate_dataset(args.out, dcfg, lcfg, backend=args.backend, nthread=args.threads)

@@ -10,7 +10,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping
 
-from prefail_jax.sim.config import ConfigError, SimConfig, _check_scalar
+from prefail_jax.configkit import ConfigError, check_choice, check_scalar
+from prefail_jax.sim.config import SimConfig
 from prefail_jax.labeling.curves import CURVES
 from prefail_jax.labeling.search import STRATEGIES
 
@@ -40,17 +41,14 @@ class LabelConfig:
     """Worlds the device labeller steps together (at most the scenarios per call)."""
 
     def __post_init__(self):
-        if self.strategy not in STRATEGIES:
-            raise ConfigError(f"label.strategy: unknown {self.strategy!r}; choose from {STRATEGIES}")
-        if self.curve not in CURVES:
-            raise ConfigError(f"label.curve: unknown {self.curve!r}; choose from {CURVES}")
-        _check_scalar("label.k", self.k, 1, 64, integer=True)
-        _check_scalar("label.max_replays_per_call", self.max_replays_per_call, 1, 1 << 20, integer=True)
-        if self.device not in ("auto", "on", "off"):
-            raise ConfigError(f"label.device: expected 'auto', 'on' or 'off', got {self.device!r}")
+        check_choice("label.strategy", self.strategy, STRATEGIES)
+        check_choice("label.curve", self.curve, CURVES)
+        check_scalar("label.k", self.k, 1, 64, integer=True)
+        check_scalar("label.max_replays_per_call", self.max_replays_per_call, 1, 1 << 20, integer=True)
+        check_choice("label.device", self.device, ("auto", "on", "off"))
         if self.device == "on" and self.strategy == "sweep":
             raise ConfigError("label.device: the device labeller runs bisection and kary, not the sweep")
-        _check_scalar("label.lanes", self.lanes, 1, 1 << 20, integer=True)
+        check_scalar("label.lanes", self.lanes, 1, 1 << 20, integer=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,10 +66,10 @@ class DatasetConfig:
     sim: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
-        _check_scalar("dataset.num_trajectories", self.num_trajectories, 1, 10_000_000, integer=True)
-        _check_scalar("dataset.box_fraction", self.box_fraction, 0.0, 1.0)
-        _check_scalar("dataset.seed", self.seed, 0, 2**31 - 1, integer=True)
-        _check_scalar("dataset.shard_size", self.shard_size, 1, 1 << 20, integer=True)
+        check_scalar("dataset.num_trajectories", self.num_trajectories, 1, 10_000_000, integer=True)
+        check_scalar("dataset.box_fraction", self.box_fraction, 0.0, 1.0)
+        check_scalar("dataset.seed", self.seed, 0, 2**31 - 1, integer=True)
+        check_scalar("dataset.shard_size", self.shard_size, 1, 1 << 20, integer=True)
         if (len(self.split) != 3 or any(not isinstance(s, (int, float)) or s < 0 for s in self.split)
                 or abs(sum(self.split) - 1.0) > 1e-6 or self.split[0] <= 0):
             raise ConfigError(f"dataset.split: expected three non-negative shares summing to 1 with a "

@@ -8,18 +8,14 @@ Overrides use ``section.field=value`` strings, as the simulator's config does.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from typing import Any
 
+from prefail_jax.configkit import ConfigError, apply_overrides, nested_from_dict
 from prefail_jax.model.inputs import PAPER_INPUTS, SCHEMA, in_branch
 
 BACKBONES = ("small", "resnet18", "resnet50")
 LABEL_CURVES = ("dataset", "hermite", "bezier", "linear", "step")
-
-
-class ConfigError(ValueError):
-    """A configuration value is out of its documented range."""
 
 
 def _check(name: str, ok: bool, value: Any, what: str) -> None:
@@ -45,6 +41,9 @@ class ModelConfig:
     fusion_width: int = 256  # E4 width
     fusion_blocks: int = 2  # residual blocks in E4
     inputs: tuple[str, ...] = PAPER_INPUTS
+
+    def __post_init__(self):
+        self.validate()
 
     def validate(self) -> None:
         _check("model.window", isinstance(self.window, int) and 2 <= self.window <= 32, self.window,
@@ -118,6 +117,9 @@ class TrainConfig:
     risk curve through 0.5 at t_stop - anticipation, so that an alarm at 0.5 comes in time (metrics
     always use the true t_stop)."""
 
+    def __post_init__(self):
+        self.validate()
+
     def validate(self) -> None:
         for name, low, high in (("epochs", 1, 100000), ("batch_size", 2, 65536), ("steps_per_chunk", 1, 4096),
                                 ("warmup_steps", 0, 10**7), ("steps_per_epoch", 0, 10**8),
@@ -151,38 +153,9 @@ class RunConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> "RunConfig":
-        sections = {}
-        for name, kind in (("model", ModelConfig), ("train", TrainConfig)):
-            given = dict(data.get(name, {}))
-            known = {f.name for f in dataclasses.fields(kind)}
-            unknown = set(given) - known
-            if unknown:
-                raise ConfigError(f"{name}: unknown fields {sorted(unknown)}; known: {sorted(known)}")
-            if name == "model" and isinstance(given.get("inputs"), list):
-                given["inputs"] = tuple(given["inputs"])  # as read back from JSON
-            sections[name] = kind(**given)
-        unknown = set(data) - {"model", "train"}
-        if unknown:
-            raise ConfigError(f"unknown config sections {sorted(unknown)}; known: model, train")
-        return cls(**sections).validate()
+        """From ``{"model": {...}, "train": {...}}`` (a run's ``config.json``), validated."""
+        return nested_from_dict(cls, data)
 
     def with_overrides(self, overrides: list[str] | tuple[str, ...]) -> "RunConfig":
         """Applies ``section.field=value`` strings (values parsed as JSON, else kept as text)."""
-        data = self.to_dict()
-        for text in overrides:
-            key, sep, raw = text.partition("=")
-            section, dot, field = key.strip().partition(".")
-            if not sep or not dot:
-                raise ConfigError(f"override {text!r}: expected section.field=value, e.g. train.epochs=2")
-            if section not in data:
-                raise ConfigError(f"override {text!r}: unknown section {section!r}; known: model, train")
-            if field not in data[section]:
-                raise ConfigError(f"override {text!r}: unknown field {field!r}; known: {sorted(data[section])}")
-            try:
-                value = json.loads(raw)
-            except json.JSONDecodeError:
-                value = raw
-            if isinstance(data[section][field], bool) and isinstance(value, str):
-                value = {"true": True, "false": False}.get(value.lower(), value)
-            data[section][field] = value
-        return RunConfig.from_dict(data)
+        return RunConfig.from_dict(apply_overrides(self.to_dict(), overrides))

@@ -39,7 +39,8 @@ from tqdm import tqdm
 from prefail_jax.distributed import data_mesh, replicate, shard
 from prefail_jax.features import load_features
 from prefail_jax.labeling.dataset import Dataset, load_dataset
-from prefail_jax.model.config import ConfigError, RunConfig
+from prefail_jax.configkit import ConfigError
+from prefail_jax.model.config import RunConfig
 from prefail_jax.model.data import BalancedSampler, WindowSource, input_statistics
 from prefail_jax.model.device_data import DeviceSource, device_batch, to_device
 from prefail_jax.model.device_data import fits as device_fits

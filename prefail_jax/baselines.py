@@ -17,6 +17,7 @@ import jax
 import numpy as np
 
 from prefail_jax import faildetect as fd
+from prefail_jax.configkit import check_scalar
 from prefail_jax.bc_policy import PolicyConfig, embed, policy_frames, sample_chunks, train_policy
 from prefail_jax.metrics import classify, summarize
 
@@ -41,11 +42,10 @@ class BaselineConfig:
         unknown = [h for h in self.heads if h not in ("fm", "dp")] + [s for s in self.scores if s not in fd.SCORES]
         if unknown:
             raise ValueError(f"baselines: unknown heads or scores {unknown}; heads fm, dp; scores {sorted(fd.SCORES)}")
-        if not 0 < self.alpha < 1:
-            raise ValueError(f"baselines.alpha: expected (0, 1), got {self.alpha}")
+        check_scalar("baselines.alpha", self.alpha, 1e-6, 1 - 1e-6)
         for name in ("score_steps", "score_frames", "samples", "fiper_window", "rolling_window"):
-            if getattr(self, name) < (2 if name in ("samples", "rolling_window") else 1):
-                raise ValueError(f"baselines.{name}: too small ({getattr(self, name)})")
+            check_scalar(f"baselines.{name}", getattr(self, name), 2 if name in ("samples", "rolling_window") else 1,
+                         integer=True)
 
 
 def _split_groups(data, split: str, held_out: float = 0.2) -> dict[str, np.ndarray]:

@@ -23,6 +23,7 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
+from prefail_jax.configkit import check_choice, check_scalar
 from prefail_jax.model.config import ModelConfig
 from prefail_jax.model.network import MLP, image_encoder
 from prefail_jax.sim.motion import nominal_reference
@@ -48,15 +49,11 @@ class PolicyConfig:
     """FM: Euler steps of sampling; DP: diffusion steps (linear beta schedule 1e-4 .. 0.2)."""
 
     def __post_init__(self):
-        if self.head not in HEADS:
-            raise ValueError(f"policy.head: expected one of {HEADS}, got {self.head!r}")
-        if self.backbone not in ("resnet18", "small"):
-            raise ValueError(f"policy.backbone: expected resnet18 or small, got {self.backbone!r}")
+        check_choice("policy.head", self.head, HEADS)
+        check_choice("policy.backbone", self.backbone, ("resnet18", "small"))
         for name in ("image_features", "state_features", "chunk", "width", "steps", "batch", "denoise_steps"):
-            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
-                raise ValueError(f"policy.{name}: expected a positive int, got {getattr(self, name)!r}")
-        if not self.lr > 0:
-            raise ValueError(f"policy.lr: expected > 0, got {self.lr}")
+            check_scalar(f"policy.{name}", getattr(self, name), 1, integer=True)
+        check_scalar("policy.lr", self.lr, 1e-9)
 
 
 class Encoder(nn.Module):

@@ -32,6 +32,7 @@ import numpy as np
 from flax import struct
 from tqdm import tqdm
 
+from prefail_jax.configkit import check_scalar
 from prefail_jax.features import frame_images, scenario_contours, state_features
 from prefail_jax.model.inputs import PLAN_HORIZONS_S
 from prefail_jax.predictor import Checkpoint, init_stream, step
@@ -57,14 +58,9 @@ class LoopConfig:
     would itself jerk the carrier (about 70 rad/s^2 at 3 rad/s); 2 per second takes 0.375 s for it."""
 
     def __post_init__(self):
-        if not 0.0 < self.threshold <= 1.0:
-            raise ValueError(f"loop.threshold: expected (0, 1], got {self.threshold}")
-        if not 0.0 < self.min_speed <= 1.0:
-            raise ValueError(f"loop.min_speed: expected (0, 1], got {self.min_speed}")
-        if not 0.0 < self.risk_at_min <= 1.0:
-            raise ValueError(f"loop.risk_at_min: expected (0, 1], got {self.risk_at_min}")
-        if not self.rate_slew > 0.0:
-            raise ValueError(f"loop.rate_slew: expected > 0 per second, got {self.rate_slew}")
+        for name in ("threshold", "min_speed", "risk_at_min"):  # each in (0, 1]
+            check_scalar(f"loop.{name}", getattr(self, name), 1e-6, 1.0)
+        check_scalar("loop.rate_slew", self.rate_slew, 1e-6)  # per second
 
 
 def speed_factor(risk, cfg: LoopConfig):

@@ -64,7 +64,7 @@ def evaluate_split(variables: dict, cfg: ModelConfig, data, features, split: str
     families = data.manifest.get("families", [])
     fam = data.trajectories["family"][traj]
     box = fam == families.index("box") if "box" in families else np.zeros_like(failed)
-    groups = {"boxes": box, "diverse shapes": ~box}
+    groups = {"boxes": box, "diverse shapes": ~box} if data.simulated else {}  # recordings: one family
     per_group = {name: evaluate_risks(risks[m], lengths[m], failed[m], t_stop[m])[0]
                  for name, m in groups.items() if m.any()}
     if not keep.all():

@@ -13,36 +13,14 @@ import json
 import math
 from typing import Any, Mapping, Sequence
 
+from prefail_jax.configkit import (ConfigError, apply_overrides, check_range, check_scalar,  # noqa: F401
+                                   nested_from_dict)
+
 JOINT_SPEED_LIMIT = math.pi  # UR5: 180 deg/s on all six joints (UR5 CB3 user manual, technical specifications).
 MIN_FRICTION = 0.05  # MJX float32 box-box contacts misbehave below this (MJX float32 box-box contacts, MuJoCo issue tracker).
 
 
-class ConfigError(ValueError):
-    """A configuration value is unknown, malformed or out of range."""
-
-
 Range = tuple[float, float]
-
-
-def _check_range(name: str, value: Any, low: float = -math.inf, high: float = math.inf) -> None:
-    if not (isinstance(value, (tuple, list)) and len(value) == 2):
-        raise ConfigError(f"{name}: expected a (low, high) pair, got {value!r}")
-    lo, hi = value
-    if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (lo, hi)):
-        raise ConfigError(f"{name}: bounds must be finite numbers, got {value!r}")
-    if lo > hi:
-        raise ConfigError(f"{name}: low {lo} is above high {hi}")
-    if lo < low or hi > high:
-        raise ConfigError(f"{name}: {value!r} must lie within [{low}, {high}]")
-
-
-def _check_scalar(name: str, value: Any, low: float = -math.inf, high: float = math.inf,
-                  integer: bool = False) -> None:
-    kinds = (int,) if integer else (int, float)
-    if isinstance(value, bool) or not isinstance(value, kinds) or not math.isfinite(value):
-        raise ConfigError(f"{name}: expected a finite {'integer' if integer else 'number'}, got {value!r}")
-    if value < low or value > high:
-        raise ConfigError(f"{name}: {value} must lie within [{low}, {high}]")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,17 +52,17 @@ class PhysicsConfig:
         return int(round(self.horizon_s * self.frame_rate_hz))
 
     def validate(self) -> None:
-        _check_scalar("physics.frame_rate_hz", self.frame_rate_hz, 1.0, 240.0)
-        _check_scalar("physics.substeps", self.substeps, 1, 200, integer=True)
-        _check_scalar("physics.horizon_s", self.horizon_s, 0.2, 60.0)
-        _check_scalar("physics.solver_iterations", self.solver_iterations, 1, 100, integer=True)
-        _check_scalar("physics.ls_iterations", self.ls_iterations, 1, 100, integer=True)
-        _check_scalar("physics.impratio", self.impratio, 1.0, 100.0)
-        _check_scalar("physics.max_speed", self.max_speed, 0.1, 1000.0)
+        check_scalar("physics.frame_rate_hz", self.frame_rate_hz, 1.0, 240.0)
+        check_scalar("physics.substeps", self.substeps, 1, 200, integer=True)
+        check_scalar("physics.horizon_s", self.horizon_s, 0.2, 60.0)
+        check_scalar("physics.solver_iterations", self.solver_iterations, 1, 100, integer=True)
+        check_scalar("physics.ls_iterations", self.ls_iterations, 1, 100, integer=True)
+        check_scalar("physics.impratio", self.impratio, 1.0, 100.0)
+        check_scalar("physics.max_speed", self.max_speed, 0.1, 1000.0)
         if not 0.001 - 1e-9 <= self.timestep <= 0.002 + 1e-9:
             raise ConfigError(
                 f"physics.substeps: step {self.timestep * 1e3:.3f} ms must lie within [1, 2] ms")
-        _check_scalar("physics.contact_timeconst", self.contact_timeconst, 2 * self.timestep, 1.0)
+        check_scalar("physics.contact_timeconst", self.contact_timeconst, 2 * self.timestep, 1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,14 +82,14 @@ class PanelConfig:
     """Probability that the panel tilts back after reaching the target instead of holding it."""
 
     def validate(self) -> None:
-        _check_range("panel.half_size_x", self.half_size_x, 0.04, 0.4)
-        _check_range("panel.half_size_y", self.half_size_y, 0.04, 0.4)
-        _check_scalar("panel.thickness", self.thickness, 0.002, 0.05)
-        _check_scalar("panel.mass", self.mass, 0.01, 10.0)
-        _check_range("panel.friction", self.friction, MIN_FRICTION, 3.0)
-        _check_range("panel.tilt_deg", self.tilt_deg, 0.0, 60.0)
-        _check_range("panel.tilt_speed_dps", self.tilt_speed_dps, 1.0, math.degrees(JOINT_SPEED_LIMIT))
-        _check_scalar("panel.tilt_reverse_prob", self.tilt_reverse_prob, 0.0, 1.0)
+        check_range("panel.half_size_x", self.half_size_x, 0.04, 0.4)
+        check_range("panel.half_size_y", self.half_size_y, 0.04, 0.4)
+        check_scalar("panel.thickness", self.thickness, 0.002, 0.05)
+        check_scalar("panel.mass", self.mass, 0.01, 10.0)
+        check_range("panel.friction", self.friction, MIN_FRICTION, 3.0)
+        check_range("panel.tilt_deg", self.tilt_deg, 0.0, 60.0)
+        check_range("panel.tilt_speed_dps", self.tilt_speed_dps, 1.0, math.degrees(JOINT_SPEED_LIMIT))
+        check_scalar("panel.tilt_reverse_prob", self.tilt_reverse_prob, 0.0, 1.0)
 
 
 SHAPE_FAMILIES = ("box", "cylinder", "hex_prism", "wedge", "ellipsoid", "random_hull")
@@ -150,21 +128,21 @@ class ObjectConfig:
             raise ConfigError(f"object.families: unknown {unknown}; choose from {list(SHAPE_FAMILIES)}")
         if len(set(self.families)) != len(self.families):
             raise ConfigError("object.families: duplicates")
-        _check_scalar("object.box_fraction", self.box_fraction, 0.0, 1.0)
+        check_scalar("object.box_fraction", self.box_fraction, 0.0, 1.0)
         if "box" not in self.families and self.box_fraction > 0:
             raise ConfigError("object.box_fraction: must be 0 when 'box' is not in object.families")
         if self.families == ("box",) and self.box_fraction != 1.0:
             raise ConfigError("object.box_fraction: must be 1 when 'box' is the only family")
-        _check_range("object.box_half_size", self.box_half_size, 0.005, 0.2)
-        _check_range("object.mass", self.mass, 1e-3, 20.0)
+        check_range("object.box_half_size", self.box_half_size, 0.005, 0.2)
+        check_range("object.mass", self.mass, 1e-3, 20.0)
         if self.mass[0] <= 0:
             raise ConfigError("object.mass: must be positive")
-        _check_range("object.inertia_scale", self.inertia_scale, 0.1, 10.0)
-        _check_range("object.com_offset_frac", self.com_offset_frac, -0.9, 0.9)
-        _check_range("object.friction", self.friction, MIN_FRICTION, 3.0)
-        _check_range("object.position_frac", self.position_frac, -1.0, 1.0)
-        _check_range("object.yaw_deg", self.yaw_deg, -180.0, 180.0)
-        _check_scalar("object.hull_seed", self.hull_seed, 0, 2**31 - 1, integer=True)
+        check_range("object.inertia_scale", self.inertia_scale, 0.1, 10.0)
+        check_range("object.com_offset_frac", self.com_offset_frac, -0.9, 0.9)
+        check_range("object.friction", self.friction, MIN_FRICTION, 3.0)
+        check_range("object.position_frac", self.position_frac, -1.0, 1.0)
+        check_range("object.yaw_deg", self.yaw_deg, -180.0, 180.0)
+        check_scalar("object.hull_seed", self.hull_seed, 0, 2**31 - 1, integer=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -207,16 +185,16 @@ class TrajectoryConfig:
         for i, wp in enumerate(self.waypoint_pool):
             if len(wp) != 4 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in wp):
                 raise ConfigError(f"trajectory.waypoint_pool[{i}]: expected 4 finite angles, got {wp!r}")
-        _check_scalar("trajectory.num_waypoints", self.num_waypoints, 2, len(self.waypoint_pool),
+        check_scalar("trajectory.num_waypoints", self.num_waypoints, 2, len(self.waypoint_pool),
                       integer=True)
-        _check_range("trajectory.joint_perturbation", self.joint_perturbation, -0.5, 0.5)
-        _check_range("trajectory.level_perturbation", self.level_perturbation, -0.2, 0.2)
-        _check_range("trajectory.speed_frac", self.speed_frac, 0.01, 1.0)
+        check_range("trajectory.joint_perturbation", self.joint_perturbation, -0.5, 0.5)
+        check_range("trajectory.level_perturbation", self.level_perturbation, -0.2, 0.2)
+        check_range("trajectory.speed_frac", self.speed_frac, 0.01, 1.0)
         if self.speed_frac[0] <= 0:
             raise ConfigError("trajectory.speed_frac: must be positive")
-        _check_range("trajectory.accel", self.accel, 0.1, 100.0)
-        _check_range("trajectory.pause_s", self.pause_s, 0.0, 5.0)
-        _check_scalar("trajectory.initial_hold_s", self.initial_hold_s, 0.0, 5.0)
+        check_range("trajectory.accel", self.accel, 0.1, 100.0)
+        check_range("trajectory.pause_s", self.pause_s, 0.0, 5.0)
+        check_scalar("trajectory.initial_hold_s", self.initial_hold_s, 0.0, 5.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -230,9 +208,9 @@ class EStopConfig:
     settle_s: float = 1.0
 
     def validate(self) -> None:
-        _check_scalar("estop.latency_s", self.latency_s, 0.0, 0.5)
-        _check_scalar("estop.ramp_s", self.ramp_s, 0.15, 0.5)
-        _check_scalar("estop.settle_s", self.settle_s, 0.0, 10.0)
+        check_scalar("estop.latency_s", self.latency_s, 0.0, 0.5)
+        check_scalar("estop.ramp_s", self.ramp_s, 0.15, 0.5)
+        check_scalar("estop.settle_s", self.settle_s, 0.0, 10.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -251,17 +229,17 @@ class SceneVisualConfig:
     image_size: int = 64
 
     def validate(self) -> None:
-        _check_scalar("visual.num_floor_textures", self.num_floor_textures, 1, 16, integer=True)
-        _check_range("visual.floor_texrepeat", self.floor_texrepeat, 0.1, 100.0)
-        _check_range("visual.floor_reflectance", self.floor_reflectance, 0.0, 1.0)
-        _check_range("visual.floor_rgb_noise", self.floor_rgb_noise, -0.5, 0.5)
-        _check_range("visual.camera_perturbation", self.camera_perturbation, -0.5, 0.5)
+        check_scalar("visual.num_floor_textures", self.num_floor_textures, 1, 16, integer=True)
+        check_range("visual.floor_texrepeat", self.floor_texrepeat, 0.1, 100.0)
+        check_range("visual.floor_reflectance", self.floor_reflectance, 0.0, 1.0)
+        check_range("visual.floor_rgb_noise", self.floor_rgb_noise, -0.5, 0.5)
+        check_range("visual.camera_perturbation", self.camera_perturbation, -0.5, 0.5)
         for name in ("top_camera_pos", "side_camera_pos"):
             v = getattr(self, name)
             if len(v) != 3 or not all(isinstance(x, (int, float)) and math.isfinite(x) for x in v):
                 raise ConfigError(f"visual.{name}: expected three finite numbers, got {v!r}")
-        _check_scalar("visual.camera_fovy_deg", self.camera_fovy_deg, 5.0, 150.0)
-        _check_scalar("visual.image_size", self.image_size, 8, 1024, integer=True)
+        check_scalar("visual.camera_fovy_deg", self.camera_fovy_deg, 5.0, 150.0)
+        check_scalar("visual.image_size", self.image_size, 8, 1024, integer=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -291,17 +269,7 @@ class SimConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "SimConfig":
-        if not isinstance(data, Mapping):
-            raise ConfigError(f"config: expected a mapping, got {type(data).__name__}")
-        sections = {f.name: f.type for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - set(sections))
-        if unknown:
-            raise ConfigError(f"config: unknown section(s) {unknown}; known: {sorted(sections)}")
-        kwargs = {}
-        for f in dataclasses.fields(cls):
-            if f.name in data:
-                kwargs[f.name] = _build_section(f.name, type(f.default), data[f.name])
-        return cls(**kwargs)
+        return nested_from_dict(cls, data)
 
     def with_families(self, families: Sequence[str]) -> "SimConfig":
         """Returns a copy that samples only ``families``, with a box share that fits them: all boxes
@@ -313,46 +281,4 @@ class SimConfig:
 
     def with_overrides(self, overrides: Sequence[str] | Mapping[str, Any]) -> "SimConfig":
         """Returns a copy with ``section.field=value`` overrides applied (values parsed as JSON)."""
-        items = overrides.items() if isinstance(overrides, Mapping) else [_split_override(o) for o in overrides]
-        data = self.to_dict()
-        for key, value in items:
-            parts = key.split(".")
-            if len(parts) != 2:
-                raise ConfigError(f"override {key!r}: expected section.field")
-            section, name = parts
-            if section not in data:
-                raise ConfigError(f"override {key!r}: unknown section {section!r}; known: {sorted(data)}")
-            if name not in data[section]:
-                raise ConfigError(f"override {key!r}: unknown field {name!r} in {section}; "
-                                  f"known: {sorted(data[section])}")
-            data[section][name] = value
-        return SimConfig.from_dict(data)
-
-
-def _split_override(text: str) -> tuple[str, Any]:
-    if "=" not in text:
-        raise ConfigError(f"override {text!r}: expected section.field=value")
-    key, raw = text.split("=", 1)
-    try:
-        value = json.loads(raw)
-    except json.JSONDecodeError:
-        value = raw
-    return key.strip(), value
-
-
-def _build_section(name: str, section_type: type, data: Any):
-    if not isinstance(data, Mapping):
-        raise ConfigError(f"{name}: expected a mapping, got {type(data).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(section_type)}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        raise ConfigError(f"{name}: unknown field(s) {unknown}; known: {sorted(fields)}")
-    kwargs = {}
-    for key, value in data.items():
-        default = fields[key].default
-        if isinstance(default, tuple):
-            if not isinstance(value, (list, tuple)):
-                raise ConfigError(f"{name}.{key}: expected a sequence, got {value!r}")
-            value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
-        kwargs[key] = value
-    return section_type(**kwargs)
+        return SimConfig.from_dict(apply_overrides(self.to_dict(), overrides))

@@ -93,3 +93,27 @@ def test_with_families_keeps_the_box_share_consistent():
     mixed = cfg.with_families(["box", "wedge"])
     assert mixed.object.families == ("box", "wedge")
     assert mixed.object.box_fraction == cfg.object.box_fraction
+
+
+def test_one_config_kit_serves_every_config():
+    """One error class everywhere (train.py catches one), overrides parsed the same way, every config
+    validated when built."""
+    from prefail_jax import configkit
+    from prefail_jax.closed_loop import LoopConfig
+    from prefail_jax.ingest import IngestConfig
+    from prefail_jax.labeling.config import LabelConfig
+    from prefail_jax.model.config import ModelConfig, RunConfig, TrainConfig
+
+    assert configkit.split_override("train.epochs=3") == ("train.epochs", 3)
+    assert configkit.split_override('model.inputs=["motion"]') == ("model.inputs", ["motion"])
+    assert configkit.split_override("x.y=True") == ("x.y", True) and configkit.split_override("x.y=abc") == ("x.y", "abc")
+    for build, field in ((lambda: ModelConfig(window=1), "model.window"), (lambda: TrainConfig(alpha=2.0), "train.alpha"),
+                         (lambda: LabelConfig(k=0), "label.k"), (lambda: LoopConfig(min_speed=2.0), "loop.min_speed"),
+                         (lambda: IngestConfig(image_size=4), "ingest.image_size"),
+                         (lambda: SimConfig().with_overrides(["physics.horizon_s=0"]), "physics.horizon_s")):
+        with pytest.raises(configkit.ConfigError, match=field.replace(".", r"\.")):
+            build()
+    cfg = RunConfig().with_overrides(["train.epochs=2", 'model.inputs=["motion", "past_risk"]'])
+    assert cfg.model.inputs == ("motion", "past_risk") and RunConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(configkit.ConfigError, match="unknown section"):
+        RunConfig.from_dict({"modle": {}})

@@ -211,3 +211,14 @@ def test_folds_cross_validate_an_ingested_dataset(ingested, tmp_path, capsys):
     data = load_dataset(path)
     assert sorted(rows) == ["fold 0", "fold 1", "fold 2"] and sum(r["n"] for r in rows.values()) == len(data)
     assert "mean +- std" in (tmp_path / "cv" / "folds.md").read_text()
+
+
+def test_ingest_cli_exits_2_with_the_reason_and_writes_nothing(recording, tmp_path, capsys):
+    from prefail_jax.ingest.__main__ import detect, main
+
+    assert [detect(recording / f) for f in ("folder", "bags", "lerobot")] == ["folder", "rosbag", "lerobot"]
+    (tmp_path / "empty").mkdir()
+    assert main([str(tmp_path / "empty"), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
+    assert "no episode folders" in capsys.readouterr().err and not (tmp_path / "out").exists()
+    assert main([str(recording / "bags"), "--out", str(tmp_path / "out"), "--top-topic", "/x", "--no-progress"]) == 2
+    assert "no topic ['/x']" in capsys.readouterr().err and not (tmp_path / "out").exists()

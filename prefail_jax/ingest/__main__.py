@@ -9,7 +9,6 @@ writing nothing.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -95,8 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     summary = {k: v for k, v in summary.items() if k != "per_episode"}
-    print(json.dumps({"out": args.out, "format": fmt, **summary, "config": dataclasses.asdict(cfg)}, indent=2,
-                     default=str))
+    print(json.dumps({"out": args.out, "format": fmt, **summary}, indent=2))  # the config is in the manifest
     return 0
 
 

@@ -23,6 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from prefail_jax.atomic import atomic_directory
+from prefail_jax.configkit import ConfigError, check_choice, check_scalar
 from prefail_jax.contour import DEFAULT_POINTS, mask_hull_contour
 from prefail_jax.features import write_features_manifest
 from prefail_jax.ingest.align import align, annotated_frames
@@ -51,16 +52,16 @@ class IngestConfig:
     seed: int = 0
 
     def __post_init__(self):
-        if not 8 <= self.image_size <= 1024:
-            raise ValueError(f"image_size: expected 8-1024 pixels, got {self.image_size}")
-        if not 3 <= self.n_points <= 1024:
-            raise ValueError(f"n_points: expected 3-1024, got {self.n_points}")
-        if self.mode not in MODES:
-            raise ValueError(f"mode: unknown {self.mode!r}; choose from {MODES}")
-        if self.curve not in CURVES:
-            raise ValueError(f"curve: unknown {self.curve!r}; choose from {CURVES}")
+        check_scalar("ingest.image_size", self.image_size, 8, 1024, integer=True)
+        check_scalar("ingest.n_points", self.n_points, 3, 1024, integer=True)
+        check_scalar("ingest.iterations", self.iterations, 1, 1000, integer=True)
+        check_scalar("ingest.trim", self.trim, 0.1, 1.0)
+        check_choice("ingest.mode", self.mode, MODES)
+        check_choice("ingest.curve", self.curve, CURVES)
+        if self.max_gap_s is not None:
+            check_scalar("ingest.max_gap_s", self.max_gap_s, 1e-6, 10.0)
         if len(self.split) != 3 or abs(sum(self.split) - 1) > 1e-6 or min(self.split) < 0:
-            raise ValueError(f"split: expected three shares summing to 1, got {self.split}")
+            raise ConfigError(f"ingest.split: expected three shares summing to 1, got {self.split}")
 
 
 def episode_contours(name: str, cam: str, labels: np.ndarray, n: int, size: int

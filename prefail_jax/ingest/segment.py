@@ -15,6 +15,8 @@ import dataclasses
 import cv2
 import numpy as np
 
+from prefail_jax.configkit import ConfigError, check_scalar
+
 HSV = tuple[tuple[int, int, int], tuple[int, int, int]]
 
 
@@ -28,12 +30,11 @@ class SegmentConfig:
         for name in ("object_hsv", "carrier_hsv"):
             ranges = getattr(self, name)
             if not ranges or any(len(r) != 2 or len(r[0]) != 3 or len(r[1]) != 3 for r in ranges):
-                raise ValueError(f"{name}: expected ((h, s, v), (h, s, v)) ranges, got {ranges!r}")
+                raise ConfigError(f"{name}: expected ((h, s, v), (h, s, v)) ranges, got {ranges!r}")
             for lo, hi in ranges:
                 if not (0 <= lo[0] <= hi[0] <= 179 and all(0 <= lo[k] <= hi[k] <= 255 for k in (1, 2))):
-                    raise ValueError(f"{name}: range {lo}..{hi} outside hue 0-179, saturation and value 0-255")
-        if not 0 <= self.open_px <= 10:
-            raise ValueError(f"open_px: expected 0-10, got {self.open_px}")
+                    raise ConfigError(f"{name}: range {lo}..{hi} outside hue 0-179, saturation and value 0-255")
+        check_scalar("segment.open_px", self.open_px, 0, 10, integer=True)
 
 
 def _in_ranges(hsv: np.ndarray, ranges) -> np.ndarray:
