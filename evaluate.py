@@ -45,7 +45,8 @@ from prefail_jax.labeling.dataset import DatasetError, load_dataset
 from prefail_jax.configkit import ConfigError
 from prefail_jax.model.config import RunConfig
 from prefail_jax.model.inputs import PAPER_INPUTS
-from prefail_jax.predictor import load_checkpoint, to_json
+from prefail_jax.model.checkpoint import load_checkpoint, read_run_record
+from prefail_jax.predictor import to_json
 from prefail_jax.report import PAPER_ABLATION, PAPER_CURVES, write_report
 
 def without(name: str) -> list[str]:
@@ -263,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.run:
             p.error("give --run (a train.py run directory), --ablation or --baselines")
         ckpt = load_checkpoint(args.run, args.which)
-        dataset = Path(args.dataset or json.loads((Path(args.run) / "config.json").read_text())["dataset"]["path"])
+        dataset = Path(args.dataset or read_run_record(args.run)["dataset"]["path"])
         data = load_dataset(dataset, check_finite=False)
         features = load_features(data)
         if args.closed_loop:

@@ -3,7 +3,7 @@
 ``fit(dataset_dir, run_dir, cfg)`` trains on the dataset's ``train`` split and writes under
 ``run_dir``::
 
-    config.json                 the RunConfig and the dataset it trains on (a resume must match)
+    config.json                 the run record: RunConfig and dataset (a resume must match; model.checkpoint)
     metrics.jsonl               one line per chunk of steps (loss terms, learning rate) and per epoch
                                 (validation metrics); TensorBoard event files too where tensorboardX
                                 is installed
@@ -32,7 +32,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import orbax.checkpoint as ocp
 from flax import struct
 from tqdm import tqdm
 
@@ -40,14 +39,12 @@ from prefail_jax.distributed import data_mesh, replicate, shard
 from prefail_jax.features import load_features
 from prefail_jax.labeling.dataset import Dataset, load_dataset
 from prefail_jax.configkit import ConfigError
+from prefail_jax.model import checkpoint
 from prefail_jax.model.config import RunConfig
 from prefail_jax.model.data import BalancedSampler, WindowSource, input_statistics
 from prefail_jax.model.device_data import DeviceSource, device_batch, to_device
 from prefail_jax.model.device_data import fits as device_fits
 from prefail_jax.model.network import RiskNet, init_variables
-
-CONFIG_FILE = "config.json"
-
 
 @struct.dataclass
 class TrainState:
@@ -146,28 +143,6 @@ class _Log:
             self.tb.close()
 
 
-def _managers(run_dir: Path):
-    opts = dict(enable_async_checkpointing=False, create=True)
-    latest = ocp.CheckpointManager(run_dir / "checkpoints" / "latest",
-                                   options=ocp.CheckpointManagerOptions(max_to_keep=1, **opts))
-    best = ocp.CheckpointManager(run_dir / "checkpoints" / "best", options=ocp.CheckpointManagerOptions(
-        max_to_keep=1, best_fn=lambda m: m["score"], best_mode="max", **opts))
-    return latest, best
-
-
-def _save(mngr, state: TrainState, meta: dict, metrics: dict | None = None) -> None:
-    step = int(state.step)
-    if step in mngr.all_steps():
-        return
-    host = jax.device_get(state)
-    mngr.save(step, args=ocp.args.Composite(
-        state=ocp.args.StandardSave({"step": host.step, "params": host.params, "opt_state": host.opt_state,
-                                     "norm": host.norm}),
-        variables=ocp.args.StandardSave({"params": host.params, "norm": host.norm}),
-        meta=ocp.args.JsonSave(meta)), metrics=metrics)
-    mngr.wait_until_finished()
-
-
 def _chunk_runner(cfg: RunConfig, tx, sampler: BalancedSampler, source: WindowSource, mesh, first: int, total: int):
     """``(run_chunk, close)``: ``run_chunk(state, step)`` runs the ``steps_per_chunk`` steps from ``step`` on,
     returning (state, per-step metrics). Batches come from the device (``use_device_data``) or are
@@ -252,18 +227,7 @@ def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: boo
     run_dir.mkdir(parents=True, exist_ok=True)
     record = {"config": cfg.to_dict(), "dataset": _dataset_id(data), "image_size": image_size}
     record["config"]["train"].pop("time_limit_s")  # how long a session may train changes no result
-    record = json.loads(json.dumps(record))  # as it reads back from config.json (tuples as lists)
-    cfg_path = run_dir / CONFIG_FILE
-    if cfg_path.exists():
-        old = json.loads(cfg_path.read_text())
-        if not resume:
-            raise FileExistsError(f"{run_dir} already holds a run; choose another run directory")
-        if old != record:
-            diff = [key for key in record if record[key] != old.get(key)]
-            raise ConfigError(f"{run_dir}: the checkpointed run differs from this one in {diff}; resume it "
-                              f"with its own config ({cfg_path}) or pick a new run directory")
-    else:
-        cfg_path.write_text(json.dumps(record, indent=2))
+    checkpoint.write_run_record(run_dir, record, resume)
 
     tx = make_optimizer(cfg, total)
     variables = init_variables(cfg.model, image_size, jax.random.key(t.seed))
@@ -271,16 +235,14 @@ def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: boo
     norm = {**jax.tree.map(jnp.asarray, dict(variables.get("norm", {}))), **norm}
     state = TrainState(step=jnp.zeros((), jnp.int32), params=variables["params"],
                        opt_state=tx.init(variables["params"]), norm=norm)
-    latest, best = _managers(run_dir)
+    latest, best = checkpoint.managers(run_dir)
     history = []
-    if latest.latest_step() is not None:
-        abstract = {"step": state.step, "params": state.params, "opt_state": state.opt_state, "norm": state.norm}
-        restored = latest.restore(latest.latest_step(), args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract)),
-            meta=ocp.args.JsonRestore()))
-        s = restored["state"]
+    abstract = {"step": state.step, "params": state.params, "opt_state": state.opt_state, "norm": state.norm}
+    restored = checkpoint.restore_state(latest, abstract)
+    if restored is not None:
+        s, meta = restored
         state = TrainState(step=jnp.asarray(s["step"]), params=s["params"], opt_state=s["opt_state"], norm=s["norm"])
-        history = list(restored["meta"].get("history", []))
+        history = list(meta.get("history", []))
     meta_base = {"config": cfg.to_dict(), "image_size": image_size, "icp": feat_manifest.get("icp", {}),
                  "features": {k_: feat_manifest[k_] for k_ in ("n_points", "mode") if k_ in feat_manifest},
                  "dataset": _dataset_id(data)}
@@ -301,8 +263,8 @@ def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: boo
         meta = {**meta_base, "step": step, "epoch": epoch, "validation": val, "history": history}
         # best before latest: a run killed between the two resumes from the previous latest, redoes the
         # epoch bit for bit and finds its best already saved; the other order would lose this best.
-        _save(best, state, meta, metrics={"score": score})
-        _save(latest, state, meta)
+        checkpoint.save(best, state, meta, metrics={"score": score})
+        checkpoint.save(latest, state, meta)
 
     step = int(state.step)
     bar = tqdm(total=total, initial=step, desc="training", unit="step", disable=not progress)
@@ -327,14 +289,14 @@ def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: boo
         if t.time_limit_s and step < total and step % steps_per_epoch and best.latest_step() != step:
             validate_and_save(step, epoch=step / steps_per_epoch)  # out of time mid-epoch: keep its result
     except KeyboardInterrupt:
-        _save(latest, state, {**meta_base, "step": int(state.step), "history": history, "interrupted": True})
+        checkpoint.save(latest, state, {**meta_base, "step": int(state.step), "history": history, "interrupted": True})
         raise
     finally:
         bar.close()
         log.close()
         close_chunks()
     if stop_after_steps is not None and step < total:
-        _save(latest, state, {**meta_base, "step": int(state.step), "history": history, "interrupted": True})
+        checkpoint.save(latest, state, {**meta_base, "step": int(state.step), "history": history, "interrupted": True})
     latest.close()
     best.close()
     done = {"steps": step, "total_steps": total, "epochs": t.epochs, "steps_per_epoch": steps_per_epoch,

@@ -25,10 +25,8 @@ the arrays are concrete (called outside ``jit``); under ``jit`` a NaN input yiel
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -36,7 +34,8 @@ import numpy as np
 from flax import struct
 
 from prefail_jax.icp import icp
-from prefail_jax.model.config import ModelConfig, RunConfig
+from prefail_jax.model.checkpoint import Checkpoint, load_checkpoint  # noqa: F401  (the predictor's loader)
+from prefail_jax.model.config import ModelConfig
 from prefail_jax.model.network import RiskNet, input_shapes
 from prefail_jax.relative_motion import compose_step, relative_pose
 
@@ -231,45 +230,6 @@ def _scan_head(variables, encoded, state_windows, cfg):
     xs = (jnp.arange(t), jnp.moveaxis(encoded, 1, 0), {k: jnp.moveaxis(v, 1, 0) for k, v in state_windows.items()})
     _, risks = jax.lax.scan(body, jnp.zeros((b, m - 1), jnp.float32), xs)
     return jnp.moveaxis(risks, 0, 1)
-
-
-@dataclasses.dataclass(frozen=True)
-class Checkpoint:
-    variables: dict
-    config: RunConfig
-    image_size: int
-    icp: dict
-    step: int
-    path: Path
-    n_points: int = 64  # contour points per body of the features it was trained on
-
-    @property
-    def model(self) -> ModelConfig:
-        return self.config.model
-
-
-def load_checkpoint(path: str | Path, which: str = "best") -> Checkpoint:
-    """Loads a run directory (``runs/<name>``) or its ``checkpoints/<which>`` directory; ``which`` is
-    ``best`` (by validation metric) or ``latest``."""
-    import orbax.checkpoint as ocp
-
-    path = Path(path).resolve()
-    root = path / "checkpoints" / which if (path / "checkpoints").is_dir() else path
-    if not root.is_dir():
-        raise FileNotFoundError(f"{path}: no checkpoint directory (expected {root})")
-    # Both directories keep one checkpoint (training saves the best one alone under best/).
-    with ocp.CheckpointManager(root, options=ocp.CheckpointManagerOptions(create=False)) as mngr:
-        step_ = mngr.latest_step()
-        if step_ is None:
-            raise FileNotFoundError(f"{root}: no checkpoint saved yet")
-        restored = mngr.restore(step_, args=ocp.args.Composite(variables=ocp.args.StandardRestore(),
-                                                                 meta=ocp.args.JsonRestore()))
-    meta = restored["meta"]
-    cfg = RunConfig.from_dict(meta["config"])
-    variables = jax.tree.map(jnp.asarray, dict(restored["variables"]))
-    return Checkpoint(variables=variables, config=cfg, image_size=int(meta["image_size"]),
-                      icp=dict(meta.get("icp", {})), step=int(step_), path=root,
-                      n_points=int(meta.get("features", {}).get("n_points", 64)))
 
 
 def to_json(obj) -> str:

@@ -216,7 +216,7 @@ def uninterrupted(synthetic, tmp_path_factory):
 def test_run_killed_inside_the_epoch_end_saves_ends_as_an_uninterrupted_one(synthetic, uninterrupted, tmp_path,
                                                                             monkeypatch, second):
     """Killed before the first or the second of the two saves that end the best epoch."""
-    from prefail_jax.model import training
+    from prefail_jax.model import checkpoint
     from prefail_jax.predictor import load_checkpoint
 
     cfg = RunConfig().with_overrides(KILL_CFG)
@@ -224,7 +224,7 @@ def test_run_killed_inside_the_epoch_end_saves_ends_as_an_uninterrupted_one(synt
     scores = [h["score"] for h in full["history"]]
     best_epoch = int(np.argmax(scores)) + 1  # the manager keeps the first maximum
     kill_at = 2 * best_epoch - 1 + int(second)  # two saves per epoch
-    real_save, calls = training._save, {"n": 0}
+    real_save, calls = checkpoint.save, {"n": 0}
 
     def save_or_die(*args, **kwargs):
         calls["n"] += 1
@@ -232,10 +232,10 @@ def test_run_killed_inside_the_epoch_end_saves_ends_as_an_uninterrupted_one(synt
             raise _Killed()
         return real_save(*args, **kwargs)
 
-    monkeypatch.setattr(training, "_save", save_or_die)
+    monkeypatch.setattr(checkpoint, "save", save_or_die)
     with pytest.raises(_Killed):
         fit(synthetic, tmp_path / "killed", cfg, progress=False)
-    monkeypatch.setattr(training, "_save", real_save)
+    monkeypatch.setattr(checkpoint, "save", real_save)
     resumed = fit(synthetic, tmp_path / "killed", cfg, progress=False)
     assert [h["score"] for h in resumed["history"]] == [h["score"] for h in full["history"]]
     a, b = load_checkpoint(full_dir, "best"), load_checkpoint(tmp_path / "killed", "best")
