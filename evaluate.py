@@ -6,10 +6,10 @@
 
 The streaming predictor runs over every trajectory of the split with its own past predicted risks
 (never the ground truth); the alarm is the first frame with risk >= 0.5; every trajectory is a TP,
-TN, FN, FP-1 or FP-2 (``prefail_jax.metrics``). Writes ``metrics.json``, ``report.md``,
+TN, FN, FP-1 or FP-2 (``prefail_jax.evaluation.metrics``). Writes ``metrics.json``, ``report.md``,
 ``risk_curves.png`` and ``threshold_sweep.png``.
 
-``--closed-loop`` re-simulates the split's scenarios with the predictor in the loop (``prefail_jax.closed_loop``):
+``--closed-loop`` re-simulates the split's scenarios with the predictor in the loop (``prefail_jax.evaluation.closed_loop``):
 the e-stop policy (press at the first alarm), the risk-aware speed policy (the paper's Sec. VI), the
 full-speed and the matching uniform-speed baselines, and a split-conformal threshold; writes
 ``closed_loop.md``, ``closed_loop.json`` and ``closed_loop.png``.
@@ -17,7 +17,7 @@ full-speed and the matching uniform-speed baselines, and a split-conformal thres
 ``--baselines`` trains the Fail-Detect baseline's behaviour-cloning policy (flow-matching and diffusion
 heads) on the training successes, scores its embeddings (logpZO, RND, PCA-kmeans), calibrates the
 time-varying conformal band on the validation successes, adds FIPER's rule, and evaluates all of them
-with PREFAIL's metrics (``prefail_jax.baselines``); writes ``baselines.md``, ``baselines.json`` and
+with PREFAIL's metrics (``prefail_jax.evaluation.baselines``); writes ``baselines.md``, ``baselines.json`` and
 ``baselines.png``.
 
 ``--folds K`` (with ``--dataset``) is the paper's cross-validation of its real-robot set (appendix): K
@@ -40,14 +40,14 @@ import sys
 from pathlib import Path
 
 from prefail_jax.evaluation import evaluate_split, format_metric, metrics_table, result_table
-from prefail_jax.features import load_features
+from prefail_jax.perception.features import load_features
 from prefail_jax.labeling.dataset import DatasetError, load_dataset
 from prefail_jax.configkit import ConfigError
 from prefail_jax.model.config import RunConfig
 from prefail_jax.model.inputs import PAPER_INPUTS
 from prefail_jax.model.checkpoint import load_checkpoint, read_run_record
 from prefail_jax.predictor import to_json
-from prefail_jax.report import PAPER_ABLATION, PAPER_CURVES, write_report
+from prefail_jax.evaluation.report import PAPER_ABLATION, PAPER_CURVES, write_report
 
 def without(name: str) -> list[str]:
     """The override that drops one of the paper's inputs."""
@@ -129,7 +129,7 @@ def ablation_markdown(rows: dict) -> str:
 
 
 def closed_loop(ckpt, data, features, args) -> int:
-    from prefail_jax.closed_loop import LoopConfig, closed_loop_markdown, evaluate_closed_loop, plot_closed_loop
+    from prefail_jax.evaluation.closed_loop import LoopConfig, closed_loop_markdown, evaluate_closed_loop, plot_closed_loop
 
     result = evaluate_closed_loop(ckpt, data, features, args.split, LoopConfig(min_speed=args.min_speed),
                                   limit=args.limit, alpha=args.alpha, progress=not args.no_progress,
@@ -149,11 +149,11 @@ def closed_loop(ckpt, data, features, args) -> int:
 
 
 def baselines(data, features, args, ckpt=None) -> int:
-    """Fail-Detect and FIPER (``prefail_jax.baselines``) on the split, PREFAIL's row beside them."""
+    """Fail-Detect and FIPER (``prefail_jax.evaluation.baselines``) on the split, PREFAIL's row beside them."""
     import jax
 
-    from prefail_jax.baselines import BaselineConfig, plot_bands, run_baselines
-    from prefail_jax.bc_policy import PolicyConfig
+    from prefail_jax.evaluation.baselines import BaselineConfig, plot_bands, run_baselines
+    from prefail_jax.evaluation.bc_policy import PolicyConfig
 
     cfg = BaselineConfig(policy=PolicyConfig(backbone=args.policy_backbone, steps=args.policy_steps),
                          alpha=args.alpha, score_steps=args.score_steps)

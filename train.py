@@ -28,14 +28,14 @@ import jax
 from prefail_jax.configkit import ConfigError, split_override
 from prefail_jax.distributed import initialize_from_env
 from prefail_jax.evaluation import evaluate_split, result_table
-from prefail_jax.features import extract_features, load_features
+from prefail_jax.perception.features import extract_features, load_features
 from prefail_jax.labeling import LabelConfig, generate_dataset, load_dataset, preset
 from prefail_jax.labeling.dataset import DatasetError
 from prefail_jax.model.config import RunConfig
 from prefail_jax.model.inputs import SCHEMA
 from prefail_jax.model.training import fit
 from prefail_jax.predictor import load_checkpoint
-from prefail_jax.report import write_report
+from prefail_jax.evaluation.report import write_report
 
 # The default run per machine kind: the CPU run fits the 15-minute budget of a 2-core machine (the
 # paper's inputs and target); with an accelerator, the best configuration of the paper-scale yardstick

@@ -24,9 +24,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from prefail_jax import closed_loop as cl
-from prefail_jax.features import frame_images, scenario_contours
-from prefail_jax.icp import icp
+from prefail_jax.evaluation import closed_loop as cl
+from prefail_jax.perception.features import frame_images, scenario_contours
+from prefail_jax.perception.icp import icp
 from prefail_jax.model.config import ModelConfig, RunConfig
 from prefail_jax.model.network import init_variables
 from prefail_jax.predictor import Checkpoint, init_stream, step_features

@@ -30,8 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import cKDTree
 
-from prefail_jax.contour import projected_contours
-from prefail_jax.icp import icp_batch, rotation_matrix
+from prefail_jax.perception.contour import projected_contours
+from prefail_jax.perception.icp import icp_batch, rotation_matrix
 
 
 def problems(batch: int, n: int, seed: int = 0):

@@ -17,8 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from prefail_jax.camera import scenario_cameras
-from prefail_jax.render import render_rollout, render_scene
+from prefail_jax.perception.camera import scenario_cameras
+from prefail_jax.perception.render import render_rollout, render_scene
 from prefail_jax.sim import SimConfig, Simulator, sample_scenarios
 
 

@@ -43,7 +43,7 @@ def step_rate(cfg: RunConfig, image_size: int, batch: int, steps: int) -> float:
 
 def gather_rate(dataset: str, cfg: RunConfig, batch: int, batches: int) -> float:
     """Host-side batch assembly alone (one thread): windows gathered from the memory-mapped arrays."""
-    from prefail_jax.features import load_features
+    from prefail_jax.perception.features import load_features
     from prefail_jax.labeling.dataset import load_dataset
     from prefail_jax.model.data import BalancedSampler, WindowSource
 
@@ -59,7 +59,7 @@ def gather_rate(dataset: str, cfg: RunConfig, batch: int, batches: int) -> float
 
 def device_rate(dataset: str, cfg: RunConfig, steps: int) -> float:
     """End-to-end training steps whose batches are drawn on the device (``train.device_data=on``)."""
-    from prefail_jax.features import load_features
+    from prefail_jax.perception.features import load_features
     from prefail_jax.labeling.dataset import load_dataset
     from prefail_jax.model.data import WindowSource
     from prefail_jax.model.device_data import to_device

@@ -16,7 +16,7 @@ if [ ! -f $W/paper/manifest.json ]; then
 fi
 stamp "dataset ready"
 if [ ! -f $W/paper/features/manifest.json ]; then
-  python3 -c "from prefail_jax.features import extract_features; extract_features('$W/paper', progress=False)" \
+  python3 -c "from prefail_jax.perception.features import extract_features; extract_features('$W/paper', progress=False)" \
     >> "$R/timeline.txt" 2>&1
 fi
 stamp "features ready"

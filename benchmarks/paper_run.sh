@@ -21,7 +21,7 @@ if [ ! -f data/paper/manifest.json ]; then
 fi
 stamp "dataset ready: $(python -c 'import json; print(json.load(open("data/paper/manifest.json"))["counts"])')"
 if [ ! -f data/paper/features/manifest.json ]; then
-  python -c 'from prefail_jax.features import extract_features; extract_features("data/paper", progress=False)' \
+  python -c 'from prefail_jax.perception.features import extract_features; extract_features("data/paper", progress=False)' \
     >> "$OUT/timeline.txt" 2>&1
 fi
 stamp "features ready"

@@ -32,9 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from prefail_jax.evaluation import evaluate_split, format_metric
-from prefail_jax.features import load_features, physics_params
+from prefail_jax.perception.features import load_features, physics_params
 from prefail_jax.labeling.dataset import load_dataset
-from prefail_jax.metrics import evaluate_risks
+from prefail_jax.evaluation.metrics import evaluate_risks
 from prefail_jax.model.config import RunConfig
 from prefail_jax.model.training import fit
 from prefail_jax.predictor import load_checkpoint, to_json

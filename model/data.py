@@ -109,7 +109,7 @@ def check_inputs(data: Dataset, features: dict[str, np.ndarray], cfg: ModelConfi
     names = per_frame(cfg.inputs)
     missing = [n for n in names if SCHEMA[n].source == "features" and n not in features]
     if missing:
-        raise DatasetError(f"{data.path}: features lack {missing}; run prefail_jax.features.extract_features "
+        raise DatasetError(f"{data.path}: features lack {missing}; run prefail_jax.perception.features.extract_features "
                            f"(images=True for images) on it, or leave those inputs out of model.inputs")
     for name in names:
         if SCHEMA[name].source == "frames" and name not in data.frames:

@@ -6,7 +6,7 @@ run used) all read ``SCHEMA``; adding an input means adding one row here and wri
 
 Sources:
 
-- ``features``: ``features/<name>.npy`` of the dataset, (F, *shape) (``prefail_jax.features``);
+- ``features``: ``features/<name>.npy`` of the dataset, (F, *shape) (``prefail_jax.perception.features``);
 - ``frames``: ``frames/<name>.npy`` of the dataset, (F, *shape) (``prefail_jax.labeling``);
 - ``predictions``: the predictor's own risks of the previous m - 1 frames (ground truth, perturbed,
   in training).

@@ -36,7 +36,7 @@ from flax import struct
 from tqdm import tqdm
 
 from prefail_jax.distributed import data_mesh, replicate, shard
-from prefail_jax.features import load_features
+from prefail_jax.perception.features import load_features
 from prefail_jax.labeling.dataset import Dataset, load_dataset
 from prefail_jax.configkit import ConfigError
 from prefail_jax.model import checkpoint

@@ -10,9 +10,9 @@ Data Augmentation").
   m - 1 frames are the warm-up: the risk is 0 there (and that 0 is what later windows see as past
   risk). ``frame`` holds what a live system has at one frame: ``images`` (2, H, W, 3) uint8,
   ``object_contour`` and ``carrier_contour`` (2 cameras, N, 2) pixels (projected, or from masks with
-  ``prefail_jax.contour.contours_from_masks``), ``ee_pos`` (3,), ``joint_pos`` (6,), ``joint_vel``
+  ``prefail_jax.perception.contour.contours_from_masks``), ``ee_pos`` (3,), ``joint_pos`` (6,), ``joint_vel``
   (6,); the state accumulates the ICP motion of both bodies from the first frame, exactly as
-  ``prefail_jax.features`` does for datasets. ``step_features`` takes precomputed ``motion`` (6,)
+  ``prefail_jax.perception.features`` does for datasets. ``step_features`` takes precomputed ``motion`` (6,)
   instead of the contours (evaluation); the two agree.
 - ``run_stream(variables, frames, cfg)``: the streaming form under ``lax.scan`` over a trajectory's
   frames (leading axis T), vmapped over trajectories by the caller or by ``jax.vmap``;
@@ -33,11 +33,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from prefail_jax.icp import icp
+from prefail_jax.perception.icp import icp
 from prefail_jax.model.checkpoint import Checkpoint, load_checkpoint  # noqa: F401  (the predictor's loader)
 from prefail_jax.model.config import ModelConfig
 from prefail_jax.model.network import RiskNet, input_shapes
-from prefail_jax.relative_motion import compose_step, relative_pose
+from prefail_jax.perception.relative_motion import compose_step, relative_pose
 
 CONTOUR_INPUTS = ("motion", "rel_pose")  # what ``step`` computes from the raw contours
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from prefail_jax.features import FEATURES_SCHEMA
+from prefail_jax.perception.features import FEATURES_SCHEMA
 from prefail_jax.model.inputs import SCHEMA
 from prefail_jax.labeling.curves import risk_curve
 from prefail_jax.labeling.dataset import stratified_split, write_arrays

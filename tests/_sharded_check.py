@@ -13,10 +13,10 @@ sys.path.insert(0, str(Path(__file__).parent))
 from conftest import box_config, make_synthetic_dataset  # noqa: E402
 
 from prefail_jax.distributed import data_mesh, shard  # noqa: E402
-from prefail_jax.features import _chunk_motion, scenario_contours  # noqa: E402
+from prefail_jax.perception.features import _chunk_motion, scenario_contours  # noqa: E402
 from prefail_jax.model.config import RunConfig  # noqa: E402
 from prefail_jax.model.training import fit  # noqa: E402
-from prefail_jax.relative_motion import relative_motion  # noqa: E402
+from prefail_jax.perception.relative_motion import relative_motion  # noqa: E402
 from prefail_jax.sim import SimConfig, Simulator, sample_scenarios  # noqa: E402
 
 

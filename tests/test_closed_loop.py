@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from conftest import box_config
-from prefail_jax import closed_loop as cl
+from prefail_jax.evaluation import closed_loop as cl
 from prefail_jax.evaluation import predict_dataset
-from prefail_jax.features import extract_features, load_features
+from prefail_jax.perception.features import extract_features, load_features
 from prefail_jax.labeling import DatasetConfig, LabelConfig, Labeler, generate_dataset, load_dataset
-from prefail_jax.metrics import conformal_threshold
+from prefail_jax.evaluation.metrics import conformal_threshold
 from prefail_jax.model.config import ModelConfig, RunConfig
 from prefail_jax.model.network import init_variables
 from prefail_jax.predictor import Checkpoint

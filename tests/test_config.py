@@ -99,7 +99,7 @@ def test_one_config_kit_serves_every_config():
     """One error class everywhere (train.py catches one), overrides parsed the same way, every config
     validated when built."""
     from prefail_jax import configkit
-    from prefail_jax.closed_loop import LoopConfig
+    from prefail_jax.evaluation.closed_loop import LoopConfig
     from prefail_jax.ingest import IngestConfig
     from prefail_jax.labeling.config import LabelConfig
     from prefail_jax.model.config import ModelConfig, RunConfig, TrainConfig

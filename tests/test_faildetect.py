@@ -4,7 +4,7 @@ import jax
 import numpy as np
 import pytest
 
-from prefail_jax import faildetect as fd
+from prefail_jax.evaluation import faildetect as fd
 
 
 def _successes(rng, n, length=60):
@@ -95,9 +95,9 @@ def test_baselines_end_to_end_on_a_synthetic_dataset(tmp_path):
     """BC policy (both heads), scores, band and FIPER through the PREFAIL metrics: the synthetic
     failures light a patch in the top camera a few frames before t_stop, which the embedding shows."""
     from conftest import make_synthetic_dataset
-    from prefail_jax.baselines import BaselineConfig, plot_bands, run_baselines
-    from prefail_jax.bc_policy import PolicyConfig
-    from prefail_jax.features import load_features
+    from prefail_jax.evaluation.baselines import BaselineConfig, plot_bands, run_baselines
+    from prefail_jax.evaluation.bc_policy import PolicyConfig
+    from prefail_jax.perception.features import load_features
     from prefail_jax.labeling import load_dataset
 
     data = load_dataset(make_synthetic_dataset(tmp_path / "syn", n=200, length=24, image_size=16))
@@ -122,7 +122,7 @@ def test_baselines_end_to_end_on_a_synthetic_dataset(tmp_path):
 
 @pytest.mark.parametrize("head", ["fm", "dp"])
 def test_bc_policy_learns_chunks_that_follow_the_state(head):
-    from prefail_jax.bc_policy import PolicyConfig, embed, sample_chunks, train_policy
+    from prefail_jax.evaluation.bc_policy import PolicyConfig, embed, sample_chunks, train_policy
 
     rng = np.random.default_rng(6)
     n = 2000

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from prefail_jax.features import load_features
+from prefail_jax.perception.features import load_features
 from prefail_jax.ingest import (Annotation, CameraStream, Episode, IngestConfig, JointStream, RecordingError,
                                 SegmentConfig, ingest, parse_annotation, read_folder, read_lerobot, read_rosbag,
                                 segment)
@@ -25,7 +25,7 @@ SPLIT = IngestConfig(split=(0.6, 0.2, 0.2))
 
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory):
-    from prefail_jax.features import extract_features
+    from prefail_jax.perception.features import extract_features
 
     out = tmp_path_factory.mktemp("ingest") / "sim"
     generate_dataset(out, TINY, LabelConfig(), backend="native", progress=False)
@@ -189,7 +189,7 @@ def test_alignment_pairs_unsynchronised_cameras_and_drops_lonely_frames():
 
 
 def test_a_recording_dataset_refuses_what_needs_a_simulator(ingested):
-    from prefail_jax.features import extract_features
+    from prefail_jax.perception.features import extract_features
 
     path, _ = ingested["folder"]
     data = load_dataset(path)

@@ -7,13 +7,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from prefail_jax.features import state_features
-from prefail_jax.icp import rotation_matrix
-from prefail_jax.metrics import CASES, evaluate_risks
+from prefail_jax.perception.features import state_features
+from prefail_jax.perception.icp import rotation_matrix
+from prefail_jax.evaluation.metrics import CASES, evaluate_risks
 from prefail_jax.model.config import ConfigError, ModelConfig, RunConfig
 from prefail_jax.model.inputs import PLAN_HORIZONS_S, SCHEMA
 from prefail_jax.model.network import RiskNet, init_variables, input_shapes
-from prefail_jax.relative_motion import relative_pose
+from prefail_jax.perception.relative_motion import relative_pose
 from prefail_jax.sim import SimConfig, sample_scenarios
 from prefail_jax.sim.motion import nominal_reference
 
@@ -98,7 +98,7 @@ def test_schema_drives_the_network_inputs():
 def test_anticipated_target_moves_t_stop_earlier(tmp_path):
     from conftest import make_synthetic_dataset
 
-    from prefail_jax.features import load_features
+    from prefail_jax.perception.features import load_features
     from prefail_jax.labeling.dataset import load_dataset
     from prefail_jax.model.data import WindowSource
 
@@ -129,7 +129,7 @@ def test_unpreventable_failures_are_never_a_true_positive():
 
 
 def test_debounced_alarm_rule_known_answer():
-    from prefail_jax.metrics import alarm_frames
+    from prefail_jax.evaluation.metrics import alarm_frames
 
     risk = np.array([[0, .6, 0, .6, .6, .6, 0], [.6, .6, 0, 0, 0, 0, 0], [0, 0, 0, 0, .7, .7, .7]])
     np.testing.assert_array_equal(alarm_frames(risk), [1, 0, 4])

@@ -138,8 +138,8 @@ def test_cli_rejects_bad_input(tmp_path, capsys):
 def test_extracted_features_match_the_per_trajectory_computation(tiny_dataset, tmp_path):
     import jax.numpy as jnp
 
-    from prefail_jax.features import extract_features, load_features, scenario_contours
-    from prefail_jax.relative_motion import relative_motion
+    from prefail_jax.perception.features import extract_features, load_features, scenario_contours
+    from prefail_jax.perception.relative_motion import relative_motion
     from prefail_jax.sim import SimConfig
 
     data, _ = tiny_dataset

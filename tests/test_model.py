@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import make_synthetic_dataset
 
-from prefail_jax.features import load_features
+from prefail_jax.perception.features import load_features
 from prefail_jax.labeling.dataset import DatasetError, load_dataset
 from prefail_jax.model.config import ConfigError, ModelConfig, RunConfig
 from prefail_jax.model.data import BalancedSampler, WindowSource

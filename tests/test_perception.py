@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from scipy.spatial import ConvexHull
 
-from prefail_jax.camera import body_vertices, project, scenario_cameras, world_vertices
-from prefail_jax.contour import contour_from_mask, hull_contour, hull_mask, projected_contours
-from prefail_jax.icp import icp_batch, rotation_matrix
-from prefail_jax.relative_motion import compose, relative_motion
+from prefail_jax.perception.camera import body_vertices, project, scenario_cameras, world_vertices
+from prefail_jax.perception.contour import contour_from_mask, hull_contour, hull_mask, projected_contours
+from prefail_jax.perception.icp import icp_batch, rotation_matrix
+from prefail_jax.perception.relative_motion import compose, relative_motion
 from prefail_jax.sim import SimConfig, compile_scene, sample_scenarios, world
 
 
@@ -215,7 +215,7 @@ def test_icp_work_queue_matches_one_vmapped_loop(polygon_problems, closed):
 
 
 def test_packed_argmin_is_argmin():
-    from prefail_jax.icp import _argmin_last
+    from prefail_jax.perception.icp import _argmin_last
 
     d2 = np.random.default_rng(8).uniform(0, 100, (50, 64, 128)).astype(np.float32)
     np.testing.assert_array_equal(np.asarray(_argmin_last(jnp.asarray(d2))), d2.argmin(-1))
@@ -282,7 +282,7 @@ def test_projected_scene_contours_lie_in_the_image():
     (np.zeros((64, 2), bool), r"real-valued"),
 ])
 def test_icp_names_the_bad_argument(bad, message):
-    from prefail_jax.icp import icp, icp_batch
+    from prefail_jax.perception.icp import icp, icp_batch
 
     good = np.random.default_rng(0).normal(size=(64, 2)).astype(np.float32)
     with pytest.raises(ValueError, match="source: .*" + message):

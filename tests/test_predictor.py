@@ -9,9 +9,9 @@ import pytest
 from conftest import make_synthetic_dataset
 
 from prefail_jax.evaluation import evaluate_split, predict_dataset
-from prefail_jax.features import load_features
+from prefail_jax.perception.features import load_features
 from prefail_jax.labeling.dataset import load_dataset
-from prefail_jax.metrics import CASES, FN, FP1, FP2, TN, TP, alarm_frames, classify, evaluate_risks, summarize
+from prefail_jax.evaluation.metrics import CASES, FN, FP1, FP2, TN, TP, alarm_frames, classify, evaluate_risks, summarize
 from prefail_jax.model.config import ModelConfig
 from prefail_jax.model.network import init_variables
 from prefail_jax.predictor import (InputError, init_stream, predict, run_stream, step, step_features)
@@ -107,7 +107,7 @@ def test_stream_in_scan_equals_predict_on_windows(model):
 
 def test_raw_stream_equals_features_stream(model):
     """Contours in, ICP inside the step: the same risks as precomputed motion from the same contours."""
-    from prefail_jax.relative_motion import relative_motion
+    from prefail_jax.perception.relative_motion import relative_motion
 
     rng = np.random.default_rng(0)
     t, n = 10, 64
@@ -126,7 +126,7 @@ def test_raw_stream_equals_features_stream(model):
     from_raw = np.asarray(run_stream(model, raw, CFG, raw=True))
     np.testing.assert_allclose(from_raw, with_features, rtol=1e-4, atol=1e-5)
     # A model that reads the contours' relative pose gets it computed inside the step as well.
-    from prefail_jax.relative_motion import relative_pose
+    from prefail_jax.perception.relative_motion import relative_pose
 
     cfg = dataclasses.replace(CFG, inputs=CFG.inputs + ("rel_pose",))
     variables = init_variables(cfg, 16, jax.random.key(6))
@@ -196,7 +196,7 @@ def test_causal_risks_equal_streaming(model):
 def test_report_files(tmp_path, model):
     import json
 
-    from prefail_jax.report import write_report
+    from prefail_jax.evaluation.report import write_report
 
     path = make_synthetic_dataset(tmp_path / "d", n=20)
     data, features = load_dataset(path), load_features(path)

@@ -57,8 +57,8 @@ if __name__ == "__main__":
     sys.exit(0)
 
 
-from prefail_jax.camera import scenario_cameras  # noqa: E402
-from prefail_jax.render import MASK_CARRIER, MASK_OBJECT, render_image, render_rollout, render_scene  # noqa: E402
+from prefail_jax.perception.camera import scenario_cameras  # noqa: E402
+from prefail_jax.perception.render import MASK_CARRIER, MASK_OBJECT, render_image, render_rollout, render_scene  # noqa: E402
 
 
 def _poses(scn_batch, rollout, frames):

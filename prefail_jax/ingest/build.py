@@ -24,14 +24,14 @@ from tqdm import tqdm
 
 from prefail_jax.atomic import atomic_directory
 from prefail_jax.configkit import ConfigError, check_choice, check_scalar
-from prefail_jax.contour import DEFAULT_POINTS, mask_hull_contour
-from prefail_jax.features import write_features_manifest
+from prefail_jax.perception.contour import DEFAULT_POINTS, mask_hull_contour
+from prefail_jax.perception.features import write_features_manifest
 from prefail_jax.ingest.align import align, annotated_frames
 from prefail_jax.ingest.episode import Episode, RecordingError, check_episode
 from prefail_jax.ingest.segment import SegmentConfig, segment
 from prefail_jax.labeling.curves import CURVES, risk_curve
 from prefail_jax.labeling.dataset import save_arrays, stratified_split, summarize_labels
-from prefail_jax.relative_motion import MODES, relative_motion, relative_pose
+from prefail_jax.perception.relative_motion import MODES, relative_motion, relative_pose
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.world import flange_positions
 
@@ -42,7 +42,7 @@ PAD = 32  # episodes are padded to a multiple of this many steps: few ICP compil
 class IngestConfig:
     image_size: int = 64  # pixels of the model's square images; motion is in pixels of this size
     n_points: int = DEFAULT_POINTS  # contour points
-    mode: str = "accumulate"  # relative-motion mode (``prefail_jax.relative_motion.MODES``)
+    mode: str = "accumulate"  # relative-motion mode (``prefail_jax.perception.relative_motion.MODES``)
     iterations: int = 20  # ICP iterations per frame pair
     trim: float = 1.0  # ICP trimming share
     curve: str = "hermite"  # risk curve between the annotated knots (``labeling.curves.CURVES``)

@@ -29,9 +29,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from prefail_jax.camera import scenario_cameras
+from prefail_jax.perception.camera import scenario_cameras
 from prefail_jax.ingest.readers import BagTopics, LeRobotKeys, encode_masks
-from prefail_jax.render import render_rollout, render_scene
+from prefail_jax.perception.render import render_rollout, render_scene
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.motion import nominal_reference
 

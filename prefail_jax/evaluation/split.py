@@ -11,7 +11,7 @@ import numpy as np
 from tqdm import tqdm
 
 from prefail_jax.labeling.dataset import gather_frames
-from prefail_jax.metrics import CASES, evaluate_risks, preventable, threshold_sweep
+from prefail_jax.evaluation.metrics import CASES, evaluate_risks, preventable, threshold_sweep
 from prefail_jax.model.config import ModelConfig
 from prefail_jax.model.data import input_array
 from prefail_jax.model.inputs import per_frame

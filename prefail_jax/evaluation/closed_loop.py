@@ -33,7 +33,7 @@ from flax import struct
 from tqdm import tqdm
 
 from prefail_jax.configkit import check_scalar
-from prefail_jax.features import frame_images, scenario_contours, state_features
+from prefail_jax.perception.features import frame_images, scenario_contours, state_features
 from prefail_jax.model.inputs import PLAN_HORIZONS_S
 from prefail_jax.predictor import Checkpoint, init_stream, step
 from prefail_jax.sim import Simulator, world
@@ -145,7 +145,7 @@ def speed_loop(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None, rat
     if (watcher is None) == (rate is None):
         raise ValueError("speed_loop: pass a watcher (the speed policy) or a uniform rate, not both")
     if sim.backend == "mjx":
-        from prefail_jax.closed_loop_mjx import speed_loop_mjx
+        from prefail_jax.evaluation.closed_loop_mjx import speed_loop_mjx
 
         return speed_loop_mjx(sim, scn, cfg, watcher, rate)
     scn = jax.tree.map(np.asarray, scn)  # host arrays: per-frame outputs index them
@@ -397,8 +397,8 @@ def evaluate_closed_loop(ckpt: Checkpoint, data, features, split: str = "test", 
     simulator of the re-simulation (``"mjx"``: the speed loops as one jitted loop per shape bucket; its
     float32 physics may part from the dataset's native outcomes, counted in
     ``resimulated_fail_frame_mismatch``)."""
-    from prefail_jax.evaluation import predict_dataset
-    from prefail_jax.metrics import alarm_frames, conformal_threshold
+    from prefail_jax.evaluation.split import predict_dataset
+    from prefail_jax.evaluation.metrics import alarm_frames, conformal_threshold
     from prefail_jax.sim import SimConfig
 
     scenario = data.require_scenario("the closed loop")

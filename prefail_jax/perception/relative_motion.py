@@ -20,7 +20,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from prefail_jax.icp import icp, icp_batch, rotate
+from prefail_jax.perception.icp import icp, icp_batch, rotate
 
 MODES = ("accumulate", "direct")
 

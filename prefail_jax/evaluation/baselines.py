@@ -16,10 +16,10 @@ import dataclasses
 import jax
 import numpy as np
 
-from prefail_jax import faildetect as fd
+from prefail_jax.evaluation import faildetect as fd
 from prefail_jax.configkit import check_scalar
-from prefail_jax.bc_policy import PolicyConfig, embed, policy_frames, sample_chunks, train_policy
-from prefail_jax.metrics import classify, summarize
+from prefail_jax.evaluation.bc_policy import PolicyConfig, embed, policy_frames, sample_chunks, train_policy
+from prefail_jax.evaluation.metrics import classify, summarize
 
 
 @dataclasses.dataclass(frozen=True)

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from prefail_jax.closed_loop import FrameObs, LoopConfig, SpeedOutcome, cycle_time, frame_flags, policy_rate
+from prefail_jax.evaluation.closed_loop import FrameObs, LoopConfig, SpeedOutcome, cycle_time, frame_flags, policy_rate
 from prefail_jax.distributed import round_up, shard
 from prefail_jax.sim import Simulator, motion, world
 from prefail_jax.sim.config import SimConfig

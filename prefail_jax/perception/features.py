@@ -7,7 +7,7 @@
     features/motion.npy        (F, 6) float32 relative motion per frame [top: angle, tu, tv,
                                side: angle, tu, tv] (rad, pixels at the dataset's image size)
     features/rel_pose.npy      (F, 10) float32 relative pose of object and carrier from the contours, per
-                               camera (``prefail_jax.relative_motion.relative_pose``)
+                               camera (``prefail_jax.perception.relative_motion.relative_pose``)
     features/plan.npy          (F, 36) float32 the reference joint velocities at t + h, h in
                                ``prefail_jax.model.inputs.PLAN_HORIZONS_S`` (the robot program's plan)
     features/object_state.npy  (F, 14) float32 PRIVILEGED object state in the carrier frame (ceilings)
@@ -32,12 +32,12 @@ import numpy as np
 from tqdm import tqdm
 
 from prefail_jax.atomic import atomic_directory
-from prefail_jax.camera import body_vertices, project, scenario_cameras, world_vertices
-from prefail_jax.contour import DEFAULT_POINTS, projected_contours
+from prefail_jax.perception.camera import body_vertices, project, scenario_cameras, world_vertices
+from prefail_jax.perception.contour import DEFAULT_POINTS, projected_contours
 from prefail_jax.distributed import per_device, round_up, shard
 from prefail_jax.model.inputs import PLAN_HORIZONS_S, SCHEMA
-from prefail_jax.relative_motion import relative_motion, relative_pose
-from prefail_jax.render import render_rollout, render_scene
+from prefail_jax.perception.relative_motion import relative_motion, relative_pose
+from prefail_jax.perception.render import render_rollout, render_scene
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.motion import nominal_reference
 from prefail_jax.sim.types import Scenario
@@ -207,7 +207,7 @@ def load_features(dataset) -> dict[str, np.ndarray]:
     data = dataset if isinstance(dataset, Dataset) else load_dataset(dataset, check_finite=False)
     path = data.path / "features"
     if not (path / "manifest.json").is_file():
-        raise DatasetError(f"{data.path}: no features; run prefail_jax.features.extract_features first")
+        raise DatasetError(f"{data.path}: no features; run prefail_jax.perception.features.extract_features first")
     manifest = json.loads((path / "manifest.json").read_text())
     if manifest.get("schema_version") != FEATURES_SCHEMA:
         raise DatasetError(f"{path}: features schema {manifest.get('schema_version')!r}, expected "

@@ -2,7 +2,7 @@
 
 Projected contours (simulation) are the convex hull of a body's projected vertices; mask contours (real
 data, e.g. SAM2 masks) come from ``cv2.findContours``. Both return (..., N, 2) float32 pixel
-coordinates in the same conventions (``prefail_jax.camera``), so everything downstream takes either.
+coordinates in the same conventions (``prefail_jax.perception.camera``), so everything downstream takes either.
 """
 
 from __future__ import annotations

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from prefail_jax.evaluation import format_metric, result_table
-from prefail_jax.metrics import CASES
+from prefail_jax.evaluation.split import format_metric, result_table
+from prefail_jax.evaluation.metrics import CASES
 from prefail_jax.predictor import to_json
 
 # The paper's simulated-data figures for PREFAIL (their data, ResNet-18/50/152; paper Table I-III).

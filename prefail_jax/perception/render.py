@@ -26,8 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from prefail_jax.camera import Cameras, body_vertices, project
-from prefail_jax.contour import hull_polygon
+from prefail_jax.perception.camera import Cameras, body_vertices, project
+from prefail_jax.perception.contour import hull_polygon
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.scene import _FLOOR_TEXTURES
 from prefail_jax.sim.types import Scenario
