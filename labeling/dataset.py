@@ -73,10 +73,11 @@ class Dataset:
         return self.scenario
 
     def with_splits(self, split: np.ndarray) -> "Dataset":
-        """The same dataset with other split ids ((N,) int8, 0 train, 1 val, 2 test; cross-validation)."""
+        """The same dataset with other split ids ((N,) int8: 0 train, 1 val, 2 test, -1 in none;
+        cross-validation, or training on a subset)."""
         split = np.asarray(split, np.int8)
-        if split.shape != (len(self),) or not np.isin(split, list(SPLITS.values())).all():
-            raise ValueError(f"split: expected ({len(self)},) ids in {sorted(SPLITS.values())}, got {split.shape}")
+        if split.shape != (len(self),) or not np.isin(split, [-1, *SPLITS.values()]).all():
+            raise ValueError(f"split: expected ({len(self)},) ids in -1, {sorted(SPLITS.values())}, got {split.shape}")
         return dataclasses.replace(self, trajectories={**self.trajectories, "split": split})
 
     def __len__(self) -> int:

@@ -99,7 +99,8 @@ def test_train_and_evaluate_run_on_an_ingested_dataset(ingested, tmp_path):
     path, _ = ingested["folder"]
     out = subprocess.run([sys.executable, "train.py", "--dataset", str(path), "--run", str(tmp_path / "run"),
                           "--epochs", "1", "--no-progress", "--set", "train.steps_per_epoch=4",
-                          "train.batch_size=16", "train.val_trajectories=4"],
+                          "train.batch_size=16", "train.val_trajectories=4",
+                          'model.inputs=["motion", "rel_pose", "plan", "joint_vel", "past_risk"]'],
                          capture_output=True, text=True, cwd=root, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
