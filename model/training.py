@@ -193,86 +193,70 @@ def _validation_score(summary: dict) -> float:
     return (acc if np.isfinite(acc) else 0.0) + 1e-3 * (eta if np.isfinite(eta) else 0.0)
 
 
-def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: bool = True,
-        stop_after_steps: int | None = None, devices=None, features: dict | None = None) -> dict:
-    """Trains (or resumes) a run on ``dataset_dir`` (a dataset directory, or the ``Dataset`` loaded from
-    it; ``features``: its feature arrays if already loaded); returns the final record (steps, epochs,
-    best validation metrics).
-    ``stop_after_steps`` ends the run early at that step, as an interruption would (tests).
-
-    Data-parallel over ``devices`` (default: all): every batch is split along its batch axis over a
-    ``data`` mesh and the state replicated, so XLA all-reduces the gradients; for the same global
-    batch the loss curve is that of one device (up to float reduction order)."""
-    from prefail_jax.evaluation import evaluate_split
-
-    cfg = cfg.validate()
-    run_dir = Path(run_dir).resolve()  # Orbax wants absolute paths
-    mesh = data_mesh(devices)
-    if cfg.train.batch_size % mesh.size:
-        raise ConfigError(f"train.batch_size={cfg.train.batch_size} must divide over the {mesh.size} devices")
-    data = dataset_dir if isinstance(dataset_dir, Dataset) else load_dataset(dataset_dir, check_finite=False)
-    features = load_features(data) if features is None else features
-    feat_manifest = json.loads((data.path / "features" / "manifest.json").read_text())
-    image_size = int(feat_manifest["image_size"])
-    train_src = WindowSource.build(data, features, cfg.model, "train", curve=cfg.train.label_curve,
-                                   anticipation=cfg.train.anticipation)
-    t = cfg.train
-    sampler = BalancedSampler(train_src, t.batch_size, t.high_risk_fraction, t.past_risk_noise, t.seed,
-                              t.past_risk_dropout)
+def _schedule(t, train_src: WindowSource) -> tuple[int, int]:
+    """(steps per epoch, total steps): an epoch is ``steps_per_epoch`` (or one pass over the training
+    samples), rounded up to whole chunks."""
     k = t.steps_per_chunk
     steps_per_epoch = t.steps_per_epoch or max(1, math.ceil(len(train_src) / t.batch_size))
     steps_per_epoch = k * math.ceil(steps_per_epoch / k)
-    total = t.epochs * steps_per_epoch
+    return steps_per_epoch, t.epochs * steps_per_epoch
 
-    run_dir.mkdir(parents=True, exist_ok=True)
-    record = {"config": cfg.to_dict(), "dataset": _dataset_id(data), "image_size": image_size}
-    record["config"]["train"].pop("time_limit_s")  # how long a session may train changes no result
-    checkpoint.write_run_record(run_dir, record, resume)
 
-    tx = make_optimizer(cfg, total)
+def _initial_state(cfg: RunConfig, tx, train_src: WindowSource, image_size: int, latest) -> tuple[TrainState, list]:
+    """A fresh state (initialised parameters, the training split's input statistics), or the latest
+    checkpoint's with its validation history."""
+    t = cfg.train
     variables = init_variables(cfg.model, image_size, jax.random.key(t.seed))
     norm = {k_: jnp.asarray(v) for k_, v in input_statistics(train_src, seed=t.seed).items()}
     norm = {**jax.tree.map(jnp.asarray, dict(variables.get("norm", {}))), **norm}
     state = TrainState(step=jnp.zeros((), jnp.int32), params=variables["params"],
                        opt_state=tx.init(variables["params"]), norm=norm)
-    latest, best = checkpoint.managers(run_dir)
-    history = []
     abstract = {"step": state.step, "params": state.params, "opt_state": state.opt_state, "norm": state.norm}
     restored = checkpoint.restore_state(latest, abstract)
-    if restored is not None:
-        s, meta = restored
-        state = TrainState(step=jnp.asarray(s["step"]), params=s["params"], opt_state=s["opt_state"], norm=s["norm"])
-        history = list(meta.get("history", []))
-    meta_base = {"config": cfg.to_dict(), "image_size": image_size, "icp": feat_manifest.get("icp", {}),
-                 "features": {k_: feat_manifest[k_] for k_ in ("n_points", "mode") if k_ in feat_manifest},
-                 "dataset": _dataset_id(data)}
+    if restored is None:
+        return state, []
+    s, meta = restored
+    state = TrainState(step=jnp.asarray(s["step"]), params=s["params"], opt_state=s["opt_state"], norm=s["norm"])
+    return state, list(meta.get("history", []))
 
-    state = replicate(state, mesh)
-    log = _Log(run_dir)
-    run_chunk, close_chunks = _chunk_runner(cfg, tx, sampler, train_src, mesh, int(state.step), total)
 
-    def validate_and_save(step: int, epoch: float) -> None:
-        variables = {"params": state.params, "norm": state.norm}
-        val = evaluate_split(variables, cfg.model, data, features, "val", limit=t.val_trajectories,
-                             sweep=False)["overall"]
+class _EpochEnd:
+    """Validates a state, logs it, and saves it as best (if it is) and as latest."""
+
+    def __init__(self, validate, meta_base: dict, history: list, log: "_Log", best, latest):
+        self.validate, self.meta_base, self.history = validate, meta_base, history
+        self.log, self.best, self.latest = log, best, latest
+
+    def __call__(self, state: TrainState, step: int, epoch: float, bar) -> None:
+        val = self.validate({"params": state.params, "norm": state.norm})
         score = _validation_score(val)
         entry = {"step": step, "kind": "val", "epoch": epoch, "score": score, **val}
-        history.append(entry)
-        log.write(entry)
+        self.history.append(entry)
+        self.log.write(entry)
         bar.set_postfix(val_acc=f"{val['accuracy']:.3f}", val_eta=f"{val['eta']:.3f}")
-        meta = {**meta_base, "step": step, "epoch": epoch, "validation": val, "history": history}
+        meta = {**self.meta_base, "step": step, "epoch": epoch, "validation": val, "history": self.history}
         # best before latest: a run killed between the two resumes from the previous latest, redoes the
         # epoch bit for bit and finds its best already saved; the other order would lose this best.
-        checkpoint.save(best, state, meta, metrics={"score": score})
-        checkpoint.save(latest, state, meta)
+        checkpoint.save(self.best, state, meta, metrics={"score": score})
+        checkpoint.save(self.latest, state, meta)
 
-    step = int(state.step)
+    def interrupted(self, state: TrainState) -> None:
+        checkpoint.save(self.latest, state, {**self.meta_base, "step": int(state.step), "history": self.history,
+                                             "interrupted": True})
+
+
+def _run_steps(state, t, run_chunk, epoch_end: _EpochEnd, log: "_Log", steps_per_epoch: int, total: int,
+               stop_after_steps: int | None, progress: bool):
+    """The training loop from the state's step: chunks of steps, a log line per chunk, an epoch end
+    every ``steps_per_epoch``; stops at ``total``, at ``stop_after_steps`` or when out of time.
+    Returns (state, step, samples, seconds, stopped early)."""
+    k, step = t.steps_per_chunk, int(state.step)
     bar = tqdm(total=total, initial=step, desc="training", unit="step", disable=not progress)
     t0, samples = time.time(), 0
     try:
         while step < total and (stop_after_steps is None or step < stop_after_steps):
             if t.time_limit_s and time.time() - t0 > t.time_limit_s:
-                stop_after_steps = step  # out of time: checkpoint below, resumable
+                stop_after_steps = step  # out of time: checkpointed by the caller, resumable
                 break
             state, per_step = run_chunk(state, step)
             metrics = {name: float(np.mean([m[name] for m in jax.device_get(per_step)])) for name in per_step[0]}
@@ -285,20 +269,83 @@ def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: boo
             bar.update(k)
             bar.set_postfix(loss=f"{metrics['loss']:.4f}")
             if step % steps_per_epoch == 0:
-                validate_and_save(step, epoch=step // steps_per_epoch)
-        if t.time_limit_s and step < total and step % steps_per_epoch and best.latest_step() != step:
-            validate_and_save(step, epoch=step / steps_per_epoch)  # out of time mid-epoch: keep its result
+                epoch_end(state, step, step // steps_per_epoch, bar)
+        if t.time_limit_s and step < total and step % steps_per_epoch and epoch_end.best.latest_step() != step:
+            epoch_end(state, step, step / steps_per_epoch, bar)  # out of time mid-epoch: keep its result
     except KeyboardInterrupt:
-        checkpoint.save(latest, state, {**meta_base, "step": int(state.step), "history": history, "interrupted": True})
+        epoch_end.interrupted(state)
         raise
     finally:
         bar.close()
+    return state, step, samples, time.time() - t0, stop_after_steps is not None and step < total
+
+
+def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: bool = True,
+        stop_after_steps: int | None = None, devices=None, features: dict | None = None,
+        validate=None) -> dict:
+    """Trains (or resumes) a run on ``dataset_dir`` (a dataset directory, or the ``Dataset`` loaded from
+    it; ``features``: its feature arrays if already loaded); returns the final record (steps, epochs,
+    best validation metrics).
+    ``stop_after_steps`` ends the run early at that step, as an interruption would (tests).
+    ``validate(variables) -> metrics`` scores a state at every epoch end (its ``accuracy`` and ``eta``
+    pick the best checkpoint); default: ``evaluation.evaluate_split`` on the validation split, the
+    first ``train.val_trajectories`` of it.
+
+    Data-parallel over ``devices`` (default: all): every batch is split along its batch axis over a
+    ``data`` mesh and the state replicated, so XLA all-reduces the gradients; for the same global
+    batch the loss curve is that of one device (up to float reduction order)."""
+    cfg = cfg.validate()
+    t = cfg.train
+    run_dir = Path(run_dir).resolve()  # Orbax wants absolute paths
+    mesh = data_mesh(devices)
+    if t.batch_size % mesh.size:
+        raise ConfigError(f"train.batch_size={t.batch_size} must divide over the {mesh.size} devices")
+    data = dataset_dir if isinstance(dataset_dir, Dataset) else load_dataset(dataset_dir, check_finite=False)
+    features = load_features(data) if features is None else features
+    if validate is None:
+        validate = _split_validator(cfg, data, features)
+    feat_manifest = json.loads((data.path / "features" / "manifest.json").read_text())
+    image_size = int(feat_manifest["image_size"])
+    train_src = WindowSource.build(data, features, cfg.model, "train", curve=t.label_curve,
+                                   anticipation=t.anticipation)
+    sampler = BalancedSampler(train_src, t.batch_size, t.high_risk_fraction, t.past_risk_noise, t.seed,
+                              t.past_risk_dropout)
+    steps_per_epoch, total = _schedule(t, train_src)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    record = {"config": cfg.to_dict(), "dataset": _dataset_id(data), "image_size": image_size}
+    record["config"]["train"].pop("time_limit_s")  # how long a session may train changes no result
+    checkpoint.write_run_record(run_dir, record, resume)
+    tx = make_optimizer(cfg, total)
+    latest, best = checkpoint.managers(run_dir)
+    state, history = _initial_state(cfg, tx, train_src, image_size, latest)
+    meta_base = {"config": cfg.to_dict(), "image_size": image_size, "icp": feat_manifest.get("icp", {}),
+                 "features": {k_: feat_manifest[k_] for k_ in ("n_points", "mode") if k_ in feat_manifest},
+                 "dataset": _dataset_id(data)}
+    state = replicate(state, mesh)
+    log = _Log(run_dir)
+    run_chunk, close_chunks = _chunk_runner(cfg, tx, sampler, train_src, mesh, int(state.step), total)
+    epoch_end = _EpochEnd(validate, meta_base, history, log, best, latest)
+    try:
+        state, step, samples, seconds, early = _run_steps(state, t, run_chunk, epoch_end, log, steps_per_epoch,
+                                                          total, stop_after_steps, progress)
+    finally:
         log.close()
         close_chunks()
-    if stop_after_steps is not None and step < total:
-        checkpoint.save(latest, state, {**meta_base, "step": int(state.step), "history": history, "interrupted": True})
+    if early:
+        epoch_end.interrupted(state)
     latest.close()
     best.close()
-    done = {"steps": step, "total_steps": total, "epochs": t.epochs, "steps_per_epoch": steps_per_epoch,
-            "history": history, "samples_per_s": samples / max(time.time() - t0, 1e-9)}
-    return done
+    return {"steps": step, "total_steps": total, "epochs": t.epochs, "steps_per_epoch": steps_per_epoch,
+            "history": history, "samples_per_s": samples / max(seconds, 1e-9)}
+
+
+def _split_validator(cfg: RunConfig, data, features):
+    """The default ``validate``: the causal metrics of the validation split (its first
+    ``train.val_trajectories``)."""
+    from prefail_jax.evaluation import evaluate_split  # the evaluation sits above the model
+
+    def validate(variables: dict) -> dict:
+        return evaluate_split(variables, cfg.model, data, features, "val", limit=cfg.train.val_trajectories,
+                              sweep=False)["overall"]
+
+    return validate
