@@ -69,6 +69,73 @@ def _finish_interrupted(out: Path, partial: Path, plan: dict) -> tuple[ds.Datase
     return done, {"shards": 0, "resumed_shards": 0, "finished_earlier": True}
 
 
+def _open_partial(partial: Path, plan: dict) -> None:
+    """Creates the partial directory with its ``plan.json``, or checks that an interrupted run there
+    had the same settings."""
+    partial.mkdir(parents=True, exist_ok=True)
+    plan_file = partial / "plan.json"
+    if plan_file.exists():
+        previous = json.loads(plan_file.read_text())
+        if previous != json.loads(json.dumps(plan)):
+            changed = sorted(k for k in plan if previous.get(k) != json.loads(json.dumps(plan[k])))
+            raise ValueError(f"{partial} holds an interrupted run with different settings ({changed}); "
+                             f"rerun with the same settings to resume, or delete it to start over")
+    else:
+        tmp = plan_file.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(plan, indent=2))
+        os.replace(tmp, plan_file)  # atomic: a kill mid-write leaves no half-written plan
+
+
+def _shard(i: int, shard_dir: Path, dcfg: DatasetConfig, sim: Simulator, labeler: Labeler,
+           stats: dict) -> tuple[ds.Dataset, bool]:
+    """Shard ``i``: the finished one on disk (resumed: True), or simulated, labelled and written."""
+    if shard_dir.exists():
+        try:
+            return ds.load_dataset(shard_dir), True
+        except ds.DatasetError:
+            shutil.rmtree(shard_dir)  # never finished cleanly: redo it
+    scn = shard_scenarios(dcfg, i)
+    t0 = time.perf_counter()
+    if labeler.on_device:  # rollouts and search in one jitted loop: no separate simulate time
+        rollout, labels = labeler.label_scenarios(scn)
+        t1 = t0
+    else:
+        rollout = sim.rollout(scn)
+        t1 = time.perf_counter()
+        labels = labeler.label(scn, rollout)
+    t2 = time.perf_counter()
+    offsets, frames, traj, scenario = ds.trajectory_arrays(scn, rollout, labels)
+    ds.write_arrays(shard_dir, offsets, frames, traj, scenario,
+                    {"shard": i, "scenarios": scn.batch_size, "invalid": int((~np.asarray(labels.valid)).sum())})
+    stats["simulate_s"] += t1 - t0
+    stats["label_s"] += t2 - t1
+    stats["write_s"] += time.perf_counter() - t2
+    # Reopened memory-mapped so finished shards leave memory; just written, so no finiteness pass
+    # (the joined dataset is checked when it is loaded at the end).
+    return ds.load_dataset(shard_dir, check_finite=False), False
+
+
+def _join(out: Path, shards: list, dcfg: DatasetConfig, plan: dict, sim: Simulator, labeler: Labeler) -> dict:
+    """Writes the dataset from its shards (splits drawn, counts and the e-stop model in the manifest);
+    returns the counts."""
+    invalid = sum(int(sh.manifest["invalid"]) for sh in shards)
+    families = list(sim.cfg.object.families)
+    offsets, frames, traj, scenario = ds.concatenate(shards)
+    traj["split"] = ds.stratified_split(traj["failed"], traj["family"], dcfg.split, dcfg.seed)
+    summary = ds.summarize_labels(traj, invalid, families)
+    summary["splits"] = {name: int((traj["split"] == k).sum()) for name, k in ds.SPLITS.items()}
+    manifest = {**plan, "families": families, "seed": dcfg.seed, "counts": summary,
+                "failure_rate": summary["failure_rate"], "estop_model": sim.cfg.estop.__dict__ | {
+                    "kind": "per-joint linear velocity ramp after a latency",
+                    "replay_frames": labeler.replay_frames},
+                "t_stop_definition": "latest frame whose e-stop prevents the fall (bisection/kary: a "
+                                     "boundary, safe at t_stop and failing at t_stop + 1; sweep: the "
+                                     "latest safe frame before the first frame from which every later "
+                                     "stop fails)"}
+    ds.write_arrays(out, offsets, frames, traj, scenario, manifest)
+    return summary
+
+
 def generate_dataset(out, dcfg: DatasetConfig | None = None, lcfg: LabelConfig | None = None, *,
                      backend: str | None = None, nthread: int | None = None, progress: bool = True,
                      sim: Simulator | None = None) -> tuple[ds.Dataset, dict[str, Any]]:
@@ -87,89 +154,28 @@ def generate_dataset(out, dcfg: DatasetConfig | None = None, lcfg: LabelConfig |
     plan = _plan(dcfg, lcfg, sim)
     if out.exists():
         return _finish_interrupted(out, partial, plan)
-    partial.mkdir(parents=True, exist_ok=True)
-    plan_file = partial / "plan.json"
-    if plan_file.exists():
-        previous = json.loads(plan_file.read_text())
-        if previous != json.loads(json.dumps(plan)):
-            changed = sorted(k for k in plan if previous.get(k) != json.loads(json.dumps(plan[k])))
-            raise ValueError(f"{partial} holds an interrupted run with different settings ({changed}); "
-                             f"rerun with the same settings to resume, or delete it to start over")
-    else:
-        tmp = plan_file.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(plan, indent=2))
-        os.replace(tmp, plan_file)  # atomic: a kill mid-write leaves no half-written plan
-
+    _open_partial(partial, plan)
     num_shards = math.ceil(dcfg.num_trajectories / dcfg.shard_size)
-    families = list(sim.cfg.object.families)
-    stats = {"shards": num_shards, "resumed_shards": 0, "simulate_s": 0.0, "label_s": 0.0,
-             "write_s": 0.0}
+    stats = {"shards": num_shards, "resumed_shards": 0, "simulate_s": 0.0, "label_s": 0.0, "write_s": 0.0}
     start = time.perf_counter()
-    bar = tqdm(total=dcfg.num_trajectories, unit="traj", desc=f"labelling ({sim.backend})",
-               disable=not progress)
-    invalid = 0
-    shards = []
+    bar = tqdm(total=dcfg.num_trajectories, unit="traj", desc=f"labelling ({sim.backend})", disable=not progress)
     # Across hosts (jax.distributed), process p labels shards p, p + P, ...; process 0 then waits for
     # the others' shards (a shared filesystem) and writes the dataset.
     rank, ranks = jax.process_index(), jax.process_count()
-    for i in range(num_shards):
-        shard_dir = partial / f"shard_{i:05d}"
-        if i % ranks != rank:
-            continue
-        if shard_dir.exists():
-            try:
-                shard = ds.load_dataset(shard_dir)
-                shards.append(shard)
-                invalid += shard.manifest["invalid"]
-                stats["resumed_shards"] += 1
-                bar.update(shard.manifest["scenarios"])
-                continue
-            except ds.DatasetError:
-                shutil.rmtree(shard_dir)  # never finished cleanly: redo it
-        scn = shard_scenarios(dcfg, i)
-        t0 = time.perf_counter()
-        if labeler.on_device:  # rollouts and search in one jitted loop: no separate simulate time
-            rollout, labels = labeler.label_scenarios(scn)
-            t1 = t0
-        else:
-            rollout = sim.rollout(scn)
-            t1 = time.perf_counter()
-            labels = labeler.label(scn, rollout)
-        t2 = time.perf_counter()
-        offsets, frames, traj, scenario = ds.trajectory_arrays(scn, rollout, labels)
-        n_invalid = int((~np.asarray(labels.valid)).sum())
-        ds.write_arrays(shard_dir, offsets, frames, traj, scenario,
-                        {"shard": i, "scenarios": scn.batch_size, "invalid": n_invalid})
-        stats["simulate_s"] += t1 - t0
-        stats["label_s"] += t2 - t1
-        stats["write_s"] += time.perf_counter() - t2
-        invalid += n_invalid
-        # Reopened memory-mapped so finished shards leave memory; just written, so no finiteness pass
-        # (the joined dataset is checked when it is loaded at the end).
-        shards.append(ds.load_dataset(shard_dir, check_finite=False))
-        bar.update(scn.batch_size)
-        bar.set_postfix(fail=f"{np.mean(traj['failed']):.2f}", replays=labeler.stats["replays"])
+    shards = []
+    for i in range(rank, num_shards, ranks):
+        shard, resumed = _shard(i, partial / f"shard_{i:05d}", dcfg, sim, labeler, stats)
+        shards.append(shard)
+        stats["resumed_shards"] += int(resumed)
+        bar.update(shard.manifest["scenarios"])
+        bar.set_postfix(fail=f"{np.mean(shard.trajectories['failed']):.2f}", replays=labeler.stats["replays"])
     bar.close()
     if ranks > 1:
         if rank != 0:
             return None, stats
         shards = [_wait_for_shard(partial / f"shard_{i:05d}") for i in range(num_shards)]
-        invalid = sum(int(sh.manifest["invalid"]) for sh in shards)
-
-    offsets, frames, traj, scenario = ds.concatenate(shards)
-    traj["split"] = ds.stratified_split(traj["failed"], traj["family"], dcfg.split, dcfg.seed)
-    summary = ds.summarize_labels(traj, invalid, families)
-    summary["splits"] = {name: int((traj["split"] == k).sum()) for name, k in ds.SPLITS.items()}
-    manifest = {**plan, "families": families, "seed": dcfg.seed, "counts": summary,
-                "failure_rate": summary["failure_rate"], "estop_model": sim.cfg.estop.__dict__ | {
-                    "kind": "per-joint linear velocity ramp after a latency",
-                    "replay_frames": labeler.replay_frames},
-                "t_stop_definition": "latest frame whose e-stop prevents the fall (bisection/kary: a "
-                                     "boundary, safe at t_stop and failing at t_stop + 1; sweep: the "
-                                     "latest safe frame before the first frame from which every later "
-                                     "stop fails)"}
     t3 = time.perf_counter()
-    ds.write_arrays(out, offsets, frames, traj, scenario, manifest)
+    summary = _join(out, shards, dcfg, plan, sim, labeler)
     shutil.rmtree(partial)
     stats["write_s"] += time.perf_counter() - t3
     stats.update(labeler.stats, wall_s=time.perf_counter() - start, trajectories=summary["trajectories"],
