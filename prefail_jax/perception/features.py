@@ -127,6 +127,31 @@ def physics_params(data) -> np.ndarray:
     return np.repeat(per_traj, np.diff(data.offsets), axis=0)
 
 
+def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings: tuple, render: bool) -> dict:
+    """Every feature of trajectories ``idx``, padded to ``t_max`` frames (the last frame repeated):
+    ``settings`` = (contour points, image size, motion mode, ICP iterations, trim)."""
+    from prefail_jax.labeling.dataset import gather_frames
+
+    n_points, image_size, mode, iterations, trim = settings
+    frames = data.padded_frames(idx, t_max)
+    scn = shard(jax.tree.map(lambda x: np.asarray(x)[idx], data.scenario))
+    poses = shard(tuple(gather_frames(data.frames[name], frames)
+                        for name in ("object_pos", "object_quat", "carrier_pos", "carrier_quat")))
+    out = dict(zip(("motion", "rel_pose"), _chunk_motion(cfg, scn, *poses, n_points, image_size, mode, iterations,
+                                                         trim)))
+    time = gather_frames(data.frames["time"], frames)
+    first = np.arange(t_max)[None] == 0
+    out["plan"], out["object_state"] = state_features(scn, shard(time), *poses, shard(np.broadcast_to(first, time.shape)),
+                                                      float(cfg.physics.frame_rate_hz))
+    if render:
+        out["images"], out["masks"] = _chunk_images(cfg, scn, *poses, image_size)
+    out = {k: np.asarray(v) for k, v in out.items()}
+    for name in ("motion", "rel_pose", "object_state"):
+        if not np.all(np.isfinite(out[name])):
+            raise FloatingPointError(f"{name} has non-finite values; check the dataset's poses")
+    return out
+
+
 def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POINTS, mode: str = "accumulate",
                      iterations: int = 20, trim: float = 1.0, chunk: int = 64, images: bool = True,
                      masks: bool = False, image_size: int | None = None, progress: bool = True,
@@ -135,7 +160,7 @@ def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POI
 
     ``image_size`` defaults to the dataset's ``visual.image_size``; motion is in pixels of that size.
     """
-    from prefail_jax.labeling.dataset import gather_frames, load_dataset
+    from prefail_jax.labeling.dataset import load_dataset
 
     data = load_dataset(dataset_dir)
     data.require_scenario("extract_features")
@@ -162,25 +187,12 @@ def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POI
         for lo in tqdm(range(0, n, chunk), desc=what, unit="chunk", disable=not progress):
             idx = np.arange(lo, lo + chunk).clip(max=n - 1)  # fixed chunk shape: one compilation
             lengths = data.trajectories["length"][idx]
-            frames = data.padded_frames(idx, t_max)  # the last frame repeated: zero motion steps
-            scn = shard(jax.tree.map(lambda x: np.asarray(x)[idx], data.scenario))
-            poses = shard(tuple(gather_frames(data.frames[name], frames)
-                                for name in ("object_pos", "object_quat", "carrier_pos", "carrier_quat")))
-            chunk_out = dict(zip(("motion", "rel_pose"), _chunk_motion(cfg, scn, *poses, n_points, image_size, mode,
-                                                                       iterations, trim)))
-            time = gather_frames(data.frames["time"], frames)
-            first = np.arange(t_max)[None] == 0
-            chunk_out["plan"], chunk_out["object_state"] = state_features(
-                scn, shard(time), *poses, shard(np.broadcast_to(first, time.shape)), float(cfg.physics.frame_rate_hz))
-            if images or masks:
-                chunk_out["images"], chunk_out["masks"] = _chunk_images(cfg, scn, *poses, image_size)
-            chunk_out = {k: np.asarray(v) for k, v in chunk_out.items() if k in arrays}
-            for name in ("motion", "rel_pose", "object_state"):
-                if not np.all(np.isfinite(chunk_out[name])):
-                    raise FloatingPointError(f"{name} has non-finite values; check the dataset's poses")
+            chunk_out = _chunk_features(cfg, data, idx, t_max, (n_points, image_size, mode, iterations, trim),
+                                        images or masks)
             for j, i in enumerate(range(lo, min(lo + chunk, n))):
                 for name, values in chunk_out.items():
-                    arrays[name][data.offsets[i]:data.offsets[i + 1]] = values[j, :lengths[j]]
+                    if name in arrays:
+                        arrays[name][data.offsets[i]:data.offsets[i + 1]] = values[j, :lengths[j]]
         np.save(tmp / "physics_params.npy", physics_params(data))
         for arr in arrays.values():
             arr.flush()
