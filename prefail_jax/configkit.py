@@ -60,14 +60,19 @@ def split_override(text: str) -> tuple[str, Any]:
     return key.strip(), value
 
 
-def build_section(name: str, section_type: type, data: Any):
-    """A section dataclass from a mapping: unknown keys refused, lists made tuples where the default is."""
+def _known(name: str, data: Any, fields: dict, what: str) -> dict:
+    """``fields``, after checking that ``data`` is a mapping holding none but them."""
     if not isinstance(data, Mapping):
         raise ConfigError(f"{name}: expected a mapping, got {type(data).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(section_type)}
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise ConfigError(f"{name}: unknown field(s) {unknown}; known: {sorted(fields)}")
+        raise ConfigError(f"{name}: unknown {what} {unknown}; known: {sorted(fields)}")
+    return fields
+
+
+def build_section(name: str, section_type: type, data: Any):
+    """A section dataclass from a mapping: unknown keys refused, lists made tuples where the default is."""
+    fields = _known(name, data, {f.name: f for f in dataclasses.fields(section_type)}, "field(s)")
     kwargs = {}
     for key, value in data.items():
         if isinstance(fields[key].default, tuple):
@@ -84,12 +89,7 @@ def build_section(name: str, section_type: type, data: Any):
 def nested_from_dict(cls: type, data: Mapping[str, Any]):
     """A config whose every field is a section, from ``{section: {field: value}}``; absent sections
     keep their defaults."""
-    if not isinstance(data, Mapping):
-        raise ConfigError(f"config: expected a mapping, got {type(data).__name__}")
-    sections = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(sections))
-    if unknown:
-        raise ConfigError(f"config: unknown section(s) {unknown}; known: {sorted(sections)}")
+    sections = _known("config", data, {f.name: f for f in dataclasses.fields(cls)}, "section(s)")
     return cls(**{name: build_section(name, type(getattr(cls(), name)), data[name])
                   for name in sections if name in data})
 
