@@ -35,7 +35,8 @@ def simulated(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def recording(simulated, tmp_path_factory):
-    return write_test_recording(simulated, tmp_path_factory.mktemp("rec") / "rec", cfg=RecordingConfig(size=192))
+    return write_test_recording(simulated, tmp_path_factory.mktemp("rec") / "rec", cfg=RecordingConfig(size=192),
+                                bag_storages=("mcap", "sqlite3", "ros1"))
 
 
 @pytest.fixture(scope="module")
@@ -223,3 +224,42 @@ def test_ingest_cli_exits_2_with_the_reason_and_writes_nothing(recording, tmp_pa
     assert "no episode folders" in capsys.readouterr().err and not (tmp_path / "out").exists()
     assert main([str(recording / "bags"), "--out", str(tmp_path / "out"), "--top-topic", "/x", "--no-progress"]) == 2
     assert "no topic ['/x']" in capsys.readouterr().err and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "ros1"])
+def test_sqlite_and_ros1_bags_read_like_mcap(recording, storage):
+    paths = sorted((recording / f"bags_{storage}").glob("episode_*"))
+    assert {p.suffix for p in paths} == ({".bag"} if storage == "ros1" else {""})
+    got = list(read_rosbag(paths, TEST_TOPICS))
+    mcap = list(read_rosbag(sorted((recording / "bags").glob("episode_*")), TEST_TOPICS))
+    assert [e.name for e in got] == [e.name for e in mcap]
+    for a, b in zip(got, mcap):
+        for cam in ("top", "side"):
+            np.testing.assert_array_equal(getattr(a, cam).images, getattr(b, cam).images)
+            np.testing.assert_array_equal(getattr(a, cam).masks, getattr(b, cam).masks)
+            np.testing.assert_allclose(getattr(a, cam).stamps, getattr(b, cam).stamps, atol=1e-9)
+        np.testing.assert_allclose(a.joints.position, b.joints.position)
+        np.testing.assert_allclose(a.joints.stamps, b.joints.stamps, atol=1e-9)
+
+
+def test_image_folders_with_png_masks_read_like_the_videos(recording, tmp_path):
+    import cv2
+
+    video = next(read_folder(recording / "folder"))
+    ep_dir = tmp_path / "folder" / "episode_0000"
+    shutil.copytree(recording / "folder" / "episode_0000", ep_dir)
+    shutil.copy(recording / "folder" / "annotations.json", tmp_path / "folder")
+    for cam in ("top", "side"):
+        stream = getattr(video, cam)
+        (ep_dir / f"{cam}.mp4").unlink()
+        (ep_dir / f"{cam}_masks.mp4").unlink()
+        (ep_dir / cam).mkdir()
+        (ep_dir / f"{cam}_masks").mkdir()
+        for k, (img, mask) in enumerate(zip(stream.images, stream.masks)):
+            cv2.imwrite(str(ep_dir / cam / f"{k:05d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            cv2.imwrite(str(ep_dir / f"{cam}_masks" / f"{k:05d}.png"), mask)  # labels 0 / 1 / 2 as they are
+    folder = next(read_folder(tmp_path / "folder"))
+    for cam in ("top", "side"):
+        np.testing.assert_array_equal(getattr(folder, cam).images, getattr(video, cam).images)
+        np.testing.assert_array_equal(getattr(folder, cam).masks, getattr(video, cam).masks)
+        np.testing.assert_allclose(getattr(folder, cam).stamps, getattr(video, cam).stamps)

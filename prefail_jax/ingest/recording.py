@@ -143,37 +143,56 @@ TEST_TOPICS = BagTopics(top_mask="/camera_top/mask", side_mask="/camera_side/mas
 """The topics of the test recording's bags: the default camera and joint topics plus mono8 masks."""
 
 
-def write_bag(path: Path, ep: dict, topics: BagTopics = TEST_TOPICS) -> None:
-    """One episode as a ROS 2 bag in MCAP storage (rosbags' writer)."""
-    from rosbags.rosbag2 import StoragePlugin, Writer
+BAG_STORAGES = ("mcap", "sqlite3", "ros1")
+
+
+def write_bag(path: Path, ep: dict, topics: BagTopics = TEST_TOPICS, storage: str = "mcap") -> None:
+    """One episode as a ROS 2 bag directory (``mcap`` or ``sqlite3`` storage) or a ROS 1 ``.bag`` file
+    (``ros1``), through rosbags' writers."""
     from rosbags.typesys import Stores, get_typestore
 
-    ts = get_typestore(Stores.ROS2_HUMBLE)
+    if storage not in BAG_STORAGES:
+        raise ValueError(f"storage: unknown {storage!r}; choose from {BAG_STORAGES}")
+    ts = get_typestore(Stores.ROS1_NOETIC if storage == "ros1" else Stores.ROS2_HUMBLE)
+    messages = sorted(_bag_messages(ep, topics, ts), key=lambda m: m[0])
+    if storage == "ros1":
+        from rosbags.rosbag1 import Writer as Ros1Writer
+        writer, serialize = Ros1Writer(path), ts.serialize_ros1
+    else:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+        plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+        writer, serialize = Writer(path, version=9, storage_plugin=plugin), ts.serialize_cdr
+    with writer:
+        conns = {}
+        for t, (topic, msgtype), msg in messages:
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, msgtype, typestore=ts)
+            writer.write(conns[topic], int(round(t * 1e9)), serialize(msg, msgtype))
+
+
+def _bag_messages(ep: dict, topics: BagTopics, ts):
+    """(time, (topic, msgtype), message) of every camera image (JPEG), mask (mono8) and joint state."""
     Header, Time = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
     Compressed, Image = ts.types["sensor_msgs/msg/CompressedImage"], ts.types["sensor_msgs/msg/Image"]
     Joint = ts.types["sensor_msgs/msg/JointState"]
-    header = lambda t: Header(stamp=Time(sec=int(t), nanosec=int(round((t - int(t)) * 1e9))), frame_id="")
-    messages = []
+    ros1 = "seq" in Header.__dataclass_fields__
+
+    def header(t):
+        stamp = Time(sec=int(t), nanosec=int(round((t - int(t)) * 1e9)))
+        return Header(seq=0, stamp=stamp, frame_id="") if ros1 else Header(stamp=stamp, frame_id="")
+
     for cam in ("top", "side"):
         conn = (getattr(topics, cam), Compressed.__msgtype__)
         mconn = (getattr(topics, f"{cam}_mask"), Image.__msgtype__)
         for t, img, m in zip(ep["stamps"][cam], ep["images"][cam], ep["masks"][cam]):
             jpg = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])[1]
-            messages.append((t, conn, Compressed(header=header(t), format="jpeg", data=jpg.ravel())))
-            messages.append((t, mconn, Image(header=header(t), height=m.shape[0], width=m.shape[1],
-                                              encoding="mono8", is_bigendian=0, step=m.shape[1], data=m.ravel())))
+            yield t, conn, Compressed(header=header(t), format="jpeg", data=jpg.ravel())
+            yield t, mconn, Image(header=header(t), height=m.shape[0], width=m.shape[1], encoding="mono8",
+                                  is_bigendian=0, step=m.shape[1], data=m.ravel())
     arm = ep["arm"]
     for t, q, qd in zip(arm["timestamp"], arm["q"], arm["qd"]):
-        messages.append((t, (topics.joints, Joint.__msgtype__),
-                         Joint(header=header(t), name=list(topics.joint_names), position=q, velocity=qd,
-                               effort=np.zeros(0))))
-    messages.sort(key=lambda m: m[0])
-    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
-        conns = {}
-        for t, (topic, msgtype), msg in messages:
-            if topic not in conns:
-                conns[topic] = writer.add_connection(topic, msgtype, typestore=ts)
-            writer.write(conns[topic], int(round(t * 1e9)), ts.serialize_cdr(msg, msgtype))
+        yield t, (topics.joints, Joint.__msgtype__), Joint(header=header(t), name=list(topics.joint_names),
+                                                           position=q, velocity=qd, effort=np.zeros(0))
 
 
 def write_lerobot(root: Path, episodes: list[dict], keys: LeRobotKeys = LeRobotKeys()) -> None:
@@ -228,8 +247,10 @@ def write_lerobot(root: Path, episodes: list[dict], keys: LeRobotKeys = LeRobotK
 
 
 def write_test_recording(data, out: str | Path, traj=None, cfg: RecordingConfig = RecordingConfig(),
-                         formats=("folder", "bags", "lerobot")) -> Path:
-    """Writes ``out/<format>/`` for trajectories ``traj`` (default: all) of a simulated dataset."""
+                         formats=("folder", "bags", "lerobot"), bag_storages=("mcap",)) -> Path:
+    """Writes ``out/<format>/`` for trajectories ``traj`` (default: all) of a simulated dataset. Bags
+    go to ``out/bags/`` in each of ``bag_storages``: ``mcap`` (there), ``sqlite3`` (``bags_sqlite3/``;
+    both ROS 2 bag directories) or ``ros1`` (``bags_ros1/<episode>.bag``)."""
     out = Path(out)
     if out.exists():
         raise FileExistsError(f"{out} already exists; choose a new output directory")
@@ -244,11 +265,12 @@ def write_test_recording(data, out: str | Path, traj=None, cfg: RecordingConfig 
         for name, ep in zip(names, episodes):
             write_folder_episode(out / "folder" / name, ep)
         (out / "folder" / "annotations.json").write_text(json.dumps(annotations, indent=2))
-    if "bags" in formats:
-        (out / "bags").mkdir(parents=True)
+    for storage in bag_storages if "bags" in formats else ():
+        folder = out / ("bags" if storage == "mcap" else f"bags_{storage}")
+        folder.mkdir(parents=True)
         for name, ep in zip(names, episodes):
-            write_bag(out / "bags" / name, ep)
-        (out / "bags" / "annotations.json").write_text(json.dumps(annotations, indent=2))
+            write_bag(folder / (f"{name}.bag" if storage == "ros1" else name), ep, storage=storage)
+        (folder / "annotations.json").write_text(json.dumps(annotations, indent=2))
     if "lerobot" in formats:
         write_lerobot(out / "lerobot", episodes)
     return out
