@@ -255,9 +255,17 @@ def test_image_folders_with_png_masks_read_like_the_videos(recording, tmp_path):
         (ep_dir / f"{cam}_masks.mp4").unlink()
         (ep_dir / cam).mkdir()
         (ep_dir / f"{cam}_masks").mkdir()
+        if cam == "side":  # one binary mask per body instead of one label mask
+            (ep_dir / f"{cam}_masks").rmdir()
+            for body in ("carrier", "object"):
+                (ep_dir / f"{cam}_{body}_masks").mkdir()
         for k, (img, mask) in enumerate(zip(stream.images, stream.masks)):
             cv2.imwrite(str(ep_dir / cam / f"{k:05d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-            cv2.imwrite(str(ep_dir / f"{cam}_masks" / f"{k:05d}.png"), mask)  # labels 0 / 1 / 2 as they are
+            if cam == "top":
+                cv2.imwrite(str(ep_dir / f"{cam}_masks" / f"{k:05d}.png"), mask)  # labels 0 / 1 / 2 as they are
+            else:
+                for body, label in (("carrier", 1), ("object", 2)):
+                    cv2.imwrite(str(ep_dir / f"{cam}_{body}_masks" / f"{k:05d}.png"), (mask == label) * np.uint8(255))
     folder = next(read_folder(tmp_path / "folder"))
     for cam in ("top", "side"):
         np.testing.assert_array_equal(getattr(folder, cam).images, getattr(video, cam).images)

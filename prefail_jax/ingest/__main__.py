@@ -47,7 +47,9 @@ def episodes(src: Path, fmt: str, args):
                            top_mask=args.top_mask_topic, side_mask=args.side_mask_topic)
         return read_rosbag(bag_paths(src), topics, annotations=src if src.is_dir() and not
                            (src / "metadata.yaml").is_file() else None)
-    return read_folder(src, FolderLayout(robot_csv=args.robot_csv))
+    return read_folder(src, FolderLayout(robot_csv=args.robot_csv, time_column=args.time_column,
+                                         q_prefix=args.q_prefix, qd_prefix=args.qd_prefix,
+                                         tcp_prefix=args.tcp_prefix, plan_prefix=args.plan_prefix))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -61,7 +63,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="drop camera pairs further apart (default: half the top camera's frame period)")
     p.add_argument("--curve", default=IngestConfig.curve, help="risk curve between the annotated knots")
     p.add_argument("--seed", type=int, default=0, help="train / val / test split")
-    p.add_argument("--robot-csv", default=FolderLayout.robot_csv, help="folder: the arm's RTDE CSV per episode")
+    f = FolderLayout()
+    p.add_argument("--robot-csv", default=f.robot_csv, help="folder: the arm's RTDE CSV per episode")
+    p.add_argument("--time-column", default=f.time_column, help="folder: the CSV's time stamp column (s)")
+    p.add_argument("--q-prefix", default=f.q_prefix, help="folder: joint angle columns <prefix>_0 .. _5")
+    p.add_argument("--qd-prefix", default=f.qd_prefix, help="folder: joint speed columns")
+    p.add_argument("--tcp-prefix", default=f.tcp_prefix, help="folder: TCP pose columns (first 3: position)")
+    p.add_argument("--plan-prefix", default=f.plan_prefix, help="folder: the program's reference joint speeds")
     d = BagTopics()
     p.add_argument("--top-topic", default=d.top)
     p.add_argument("--side-topic", default=d.side)

@@ -141,17 +141,37 @@ def _folder_camera(ep: Path, cam: str, layout: FolderLayout) -> CameraStream:
         stamps = np.arange(images.shape[0]) / fps
     else:
         raise RecordingError(f"{ep.name}: camera {cam} is an image folder without {stamps_file.name}")
-    masks = None
-    mvideo, mfolder = ep / f"{cam}{layout.masks_suffix}.mp4", ep / f"{cam}{layout.masks_suffix}"
-    if mvideo.is_file():
-        masks = decode_masks(read_video(mvideo, grey=True)[0])
-    elif mfolder.is_dir():
-        masks = decode_masks(read_images(mfolder, grey=True))
+    masks = _folder_masks(ep, cam, layout.masks_suffix)
     if stamps.size != images.shape[0]:
         raise RecordingError(f"{ep.name}: camera {cam} has {images.shape[0]} frames and {stamps.size} time stamps")
     if masks is not None and masks.shape[0] != images.shape[0]:
         raise RecordingError(f"{ep.name}: camera {cam} has {images.shape[0]} frames and {masks.shape[0]} masks")
     return CameraStream(stamps=stamps, images=images, masks=masks)
+
+
+def _read_mask_source(stem: Path) -> np.ndarray | None:
+    """Grey masks from ``<stem>.mp4`` or the images of folder ``<stem>/``; None if neither exists."""
+    if stem.with_name(stem.name + ".mp4").is_file():
+        return read_video(stem.with_name(stem.name + ".mp4"), grey=True)[0]
+    if stem.is_dir():
+        return read_images(stem, grey=True)
+    return None
+
+
+def _folder_masks(ep: Path, cam: str, suffix: str) -> np.ndarray | None:
+    """Label masks of one camera: ``<cam><suffix>`` (labels, or grey levels 0 / 100 / 200), or one binary
+    mask per body, ``<cam>_carrier<suffix>`` and ``<cam>_object<suffix>`` (any non-zero pixel is the body;
+    the object wins where both are set); None without masks."""
+    labels = _read_mask_source(ep / f"{cam}{suffix}")
+    if labels is not None:
+        return decode_masks(labels)
+    carrier, obj = (_read_mask_source(ep / f"{cam}_{body}{suffix}") for body in ("carrier", "object"))
+    if carrier is None and obj is None:
+        return None
+    if carrier is None or obj is None or carrier.shape != obj.shape:
+        raise RecordingError(f"{ep.name}: camera {cam} needs both {cam}_carrier{suffix} and {cam}_object{suffix} "
+                             f"masks of one size")
+    return np.where(obj > 127, 2, np.where(carrier > 127, 1, 0)).astype(np.uint8)
 
 
 def folder_joints(path: Path, layout: FolderLayout, where: str) -> JointStream:
