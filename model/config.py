@@ -8,10 +8,9 @@ Overrides use ``section.field=value`` strings, as the simulator's config does.
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any
 
-from prefail_jax.configkit import ConfigError, apply_overrides, nested_from_dict
+from prefail_jax.configkit import ConfigError, apply_overrides, check_choice, check_scalar, nested_from_dict
 from prefail_jax.model.inputs import PAPER_INPUTS, SCHEMA, in_branch
 
 BACKBONES = ("small", "resnet18", "resnet50")
@@ -46,14 +45,11 @@ class ModelConfig:
         self.validate()
 
     def validate(self) -> None:
-        _check("model.window", isinstance(self.window, int) and 2 <= self.window <= 32, self.window,
-               "an integer in [2, 32]")
-        _check("model.backbone", self.backbone in BACKBONES, self.backbone, f"one of {BACKBONES}")
+        check_scalar("model.window", self.window, 2, 32, integer=True)
+        check_choice("model.backbone", self.backbone, BACKBONES)
         for name in ("cnn_width", "image_features", "motion_features", "state_features", "fusion_width"):
-            v = getattr(self, name)
-            _check(f"model.{name}", isinstance(v, int) and 4 <= v <= 4096, v, "an integer in [4, 4096]")
-        _check("model.fusion_blocks", isinstance(self.fusion_blocks, int) and 0 <= self.fusion_blocks <= 16,
-               self.fusion_blocks, "an integer in [0, 16]")
+            check_scalar(f"model.{name}", getattr(self, name), 4, 4096, integer=True)
+        check_scalar("model.fusion_blocks", self.fusion_blocks, 0, 16, integer=True)
         _check("model.inputs", isinstance(self.inputs, tuple) and all(isinstance(n, str) for n in self.inputs),
                self.inputs, "a list of input names")
         unknown = [n for n in self.inputs if n not in SCHEMA]
@@ -124,18 +120,14 @@ class TrainConfig:
         for name, low, high in (("epochs", 1, 100000), ("batch_size", 2, 65536), ("steps_per_chunk", 1, 4096),
                                 ("warmup_steps", 0, 10**7), ("steps_per_epoch", 0, 10**8),
                                 ("val_trajectories", 0, 10**8), ("seed", 0, 2**31 - 1), ("anticipation", 0, 60)):
-            v = getattr(self, name)
-            _check(f"train.{name}", isinstance(v, int) and low <= v <= high, v, f"an integer in [{low}, {high}]")
+            check_scalar(f"train.{name}", getattr(self, name), low, high, integer=True)
         for name, low, high in (("learning_rate", 1e-7, 1.0), ("weight_decay", 0.0, 1.0), ("grad_clip", 0.0, 1e6),
                                 ("alpha", 0.0, 1.0), ("high_risk_fraction", 0.0, 1.0),
                                 ("past_risk_noise", 0.0, 1.0), ("past_risk_dropout", 0.0, 1.0),
                                 ("time_limit_s", 0.0, 1e7)):
-            v = getattr(self, name)
-            _check(f"train.{name}", isinstance(v, (int, float)) and math.isfinite(v) and low <= v <= high, v,
-                   f"a number in [{low}, {high}]")
-        _check("train.device_data", self.device_data in ("auto", "on", "off"), self.device_data,
-               "one of auto, on, off")
-        _check("train.label_curve", self.label_curve in LABEL_CURVES, self.label_curve, f"one of {LABEL_CURVES}")
+            check_scalar(f"train.{name}", getattr(self, name), low, high)
+        check_choice("train.device_data", self.device_data, ("auto", "on", "off"))
+        check_choice("train.label_curve", self.label_curve, LABEL_CURVES)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -90,7 +90,7 @@ def nested_from_dict(cls: type, data: Mapping[str, Any]):
     """A config whose every field is a section, from ``{section: {field: value}}``; absent sections
     keep their defaults."""
     sections = _known("config", data, {f.name: f for f in dataclasses.fields(cls)}, "section(s)")
-    return cls(**{name: build_section(name, type(getattr(cls(), name)), data[name])
+    return cls(**{name: build_section(name, type(sections[name].default), data[name])
                   for name in sections if name in data})
 
 

@@ -13,8 +13,7 @@ import json
 import math
 from typing import Any, Mapping, Sequence
 
-from prefail_jax.configkit import (ConfigError, apply_overrides, check_range, check_scalar,  # noqa: F401
-                                   nested_from_dict)
+from prefail_jax.configkit import ConfigError, apply_overrides, check_range, check_scalar, nested_from_dict
 
 JOINT_SPEED_LIMIT = math.pi  # UR5: 180 deg/s on all six joints (UR5 CB3 user manual, technical specifications).
 MIN_FRICTION = 0.05  # MJX float32 box-box contacts misbehave below this (MJX float32 box-box contacts, MuJoCo issue tracker).

@@ -142,9 +142,19 @@ def _arm_fk(info: SceneInfo):
 def flange_positions(cfg: SimConfig, joint_pos) -> np.ndarray:
     """(..., 3) flange (tool0) position (m, the scene's world frame) of arm joint angles (..., 6): the
     ``ee_pos`` of a simulated frame, for recordings that log no TCP pose."""
-    fk = jax.jit(jax.vmap(_arm_fk(compile_scene(cfg, cfg.object.families[0]))))
-    q = jnp.asarray(joint_pos, jnp.float32)
-    return np.asarray(fk(q.reshape(-1, 6))[2]).reshape(q.shape[:-1] + (3,))
+    q = np.asarray(joint_pos, np.float32)
+    flat = q.reshape(-1, 6)
+    rows = -(-max(flat.shape[0], 1) // 256) * 256  # padded: one compilation per 256 rows, not per length
+    padded = np.zeros((rows, 6), np.float32)
+    padded[:flat.shape[0]] = flat
+    return np.asarray(_flange_fk(cfg)(padded))[:flat.shape[0]].reshape(q.shape[:-1] + (3,))
+
+
+@functools.lru_cache(maxsize=8)
+def _flange_fk(cfg: SimConfig):
+    """The jitted flange kinematics of a scene, compiled once per config (``flange_positions``)."""
+    fk = jax.vmap(_arm_fk(compile_scene(cfg, cfg.object.families[0])))
+    return jax.jit(lambda q: fk(q)[2])
 
 
 def _quat_mul(a, b):

@@ -34,7 +34,9 @@ class Aligned:
     dropped: int  # camera frames without a partner within max_gap_s
 
 
-def _interp(t: np.ndarray, stamps: np.ndarray, values: np.ndarray) -> np.ndarray:
+def resample(t: np.ndarray, stamps: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """(len(t), C) ``values`` (J, C) sampled at ``stamps`` (J,), linearly interpolated at times ``t``
+    (held at the ends)."""
     return np.stack([np.interp(t, stamps, values[:, k]) for k in range(values.shape[1])], 1)
 
 
@@ -66,10 +68,10 @@ def align(ep: Episode, max_gap_s: float | None = None) -> Aligned:
     arm = ep.joints
     plan = None
     if arm.target_velocity is not None:
-        plan = np.concatenate([_interp(t + h, joints, arm.target_velocity) for h in PLAN_HORIZONS_S], 1)
-    return Aligned(time=t, top=i, side=j[i], gap=gap[i], joint_pos=_interp(t, joints, arm.position),
-                   joint_vel=_interp(t, joints, arm.velocity),
-                   tcp=None if arm.tcp is None else _interp(t, joints, arm.tcp), plan=plan,
+        plan = np.concatenate([resample(t + h, joints, arm.target_velocity) for h in PLAN_HORIZONS_S], 1)
+    return Aligned(time=t, top=i, side=j[i], gap=gap[i], joint_pos=resample(t, joints, arm.position),
+                   joint_vel=resample(t, joints, arm.velocity),
+                   tcp=None if arm.tcp is None else resample(t, joints, arm.tcp), plan=plan,
                    dropped=int((~keep).sum()))
 
 

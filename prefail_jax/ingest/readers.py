@@ -141,12 +141,8 @@ def _folder_camera(ep: Path, cam: str, layout: FolderLayout) -> CameraStream:
         stamps = np.arange(images.shape[0]) / fps
     else:
         raise RecordingError(f"{ep.name}: camera {cam} is an image folder without {stamps_file.name}")
-    masks = _folder_masks(ep, cam, layout.masks_suffix)
-    if stamps.size != images.shape[0]:
-        raise RecordingError(f"{ep.name}: camera {cam} has {images.shape[0]} frames and {stamps.size} time stamps")
-    if masks is not None and masks.shape[0] != images.shape[0]:
-        raise RecordingError(f"{ep.name}: camera {cam} has {images.shape[0]} frames and {masks.shape[0]} masks")
-    return CameraStream(stamps=stamps, images=images, masks=masks)
+    # frame, stamp and mask counts are checked with everything else by episode.check_episode
+    return CameraStream(stamps=stamps, images=images, masks=_folder_masks(ep, cam, layout.masks_suffix))
 
 
 def _read_mask_source(stem: Path) -> np.ndarray | None:
@@ -321,12 +317,8 @@ def read_rosbag(paths, topics: BagTopics = BagTopics(), annotations: str | Path 
             stamps, images = streams[getattr(topics, cam)]
             masks = None
             mask_topic = getattr(topics, f"{cam}_mask")
-            if mask_topic:
-                m_stamps, m_images = streams[mask_topic]
-                if m_stamps.size != stamps.size:
-                    raise RecordingError(f"{name}: {mask_topic} has {m_stamps.size} masks, {getattr(topics, cam)} "
-                                         f"{stamps.size} images")
-                masks = decode_masks(np.stack(m_images))
+            if mask_topic:  # as many masks as images: episode.check_episode
+                masks = decode_masks(np.stack(streams[mask_topic][1]))
             cams[cam] = CameraStream(stamps=stamps, images=np.stack(images), masks=masks)
         j_stamps, (pos, vel) = streams[topics.joints]
         yield Episode(name=name, top=cams["top"], side=cams["side"],

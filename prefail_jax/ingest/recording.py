@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from prefail_jax.perception.camera import scenario_cameras
+from prefail_jax.ingest.align import resample
 from prefail_jax.ingest.readers import BagTopics, LeRobotKeys, encode_masks
 from prefail_jax.perception.render import render_rollout, render_scene
 from prefail_jax.sim.config import SimConfig
@@ -105,13 +106,12 @@ def episode_streams(data, i: int, k: int, rendered: dict, cfg: RecordingConfig, 
     jt = np.arange(cfg.clock_start_s - 0.02, t_end, 1.0 / cfg.joint_rate_hz)
     jt = np.sort(jt + rng.normal(0, cfg.jitter_s, jt.shape))
     frame_t = np.asarray(data.frames["time"][lo:lo + n], np.float64) + cfg.clock_start_s
-    interp = lambda v: np.stack([np.interp(jt, frame_t, v[:, j]) for j in range(v.shape[1])], 1)
     scn = jax.tree.map(lambda x: x[k:k + 1], rendered["scenario"])
     _, target = nominal_reference(jax.tree.map(lambda x: jnp.asarray(x)[0], scn),
                                   jnp.asarray(jt - cfg.clock_start_s + float(data.frames["time"][lo]), jnp.float32))
-    arm = {"timestamp": jt, "q": interp(np.asarray(data.frames["joint_pos"][lo:lo + n])),
-           "qd": interp(np.asarray(data.frames["joint_vel"][lo:lo + n])),
-           "tcp": interp(np.asarray(data.frames["ee_pos"][lo:lo + n])), "target_qd": np.asarray(target, np.float64)}
+    arm = {"timestamp": jt, **{key: resample(jt, frame_t, np.asarray(data.frames[name][lo:lo + n]))
+                               for key, name in (("q", "joint_pos"), ("qd", "joint_vel"), ("tcp", "ee_pos"))},
+           "target_qd": np.asarray(target, np.float64)}
     knots = int(data.trajectories["t_stop"][i]), int(data.trajectories["t_fail"][i])
     return {"stamps": stamps, "images": images, "masks": masks, "arm": arm, "knots": knots, "fps": fps}
 
@@ -215,8 +215,7 @@ def write_lerobot(root: Path, episodes: list[dict], keys: LeRobotKeys = LeRobotK
         n = ep["images"]["top"].shape[0]
         t = np.arange(n) / fps
         arm = ep["arm"]
-        q = np.stack([np.interp(t + ep["stamps"]["top"][0], arm["timestamp"], arm["q"][:, j]) for j in range(6)], 1)
-        qd = np.stack([np.interp(t + ep["stamps"]["top"][0], arm["timestamp"], arm["qd"][:, j]) for j in range(6)], 1)
+        q, qd = (resample(t + ep["stamps"]["top"][0], arm["timestamp"], arm[k]) for k in ("q", "qd"))
         rows["episode_index"] += [e] * n
         rows["frame_index"] += list(range(n))
         rows["timestamp"] += list(t)
