@@ -56,9 +56,11 @@ class DatasetConfig:
     """What a dataset run generates. ``sim`` holds overrides of ``SimConfig`` (``section.field`` keys)."""
 
     num_trajectories: int = 384
+    """Scenarios sampled, simulated and labelled (each one trajectory)."""
     box_fraction: float = 0.25
     """Share of box scenarios; the rest are the diverse convex shapes."""
     seed: int = 0
+    """Root of the scenarios' ``jax.random`` keys and of the split: the same seed, the same dataset."""
     shard_size: int = 512
     """Scenarios per shard: each shard is simulated, labelled and written on its own, so an
     interrupted run resumes at the first unfinished shard."""

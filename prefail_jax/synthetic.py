@@ -13,14 +13,13 @@ images (about 21 GB at 64x64) without simulating it. Images are written straight
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from prefail_jax.perception.features import FEATURES_SCHEMA
+from prefail_jax.perception.features import write_features_manifest
 from prefail_jax.model.inputs import SCHEMA
 from prefail_jax.labeling.curves import risk_curve
 from prefail_jax.labeling.dataset import stratified_split, write_arrays
@@ -41,13 +40,35 @@ def write_synthetic_dataset(path: str | os.PathLike, n: int = 40, length: int = 
     rng = np.random.default_rng(seed)
     cfg = SimConfig()
     scn = jax.tree.map(np.asarray, sample_scenarios(jax.random.key(seed), cfg, n))
+    traj, offsets = _trajectories(rng, n, length)
+    traj["split"] = stratified_split(traj["failed"], traj["family"], seed=seed).astype(np.int8)
+    frames, ramp = _frames(rng, cfg, traj, offsets)
+    manifest = {"config": {}, "sim": cfg.to_dict(), "families": list(cfg.object.families),
+                "counts": {"trajectories": n, "failures": int(traj["failed"].sum())}, "synthetic": True}
+    write_arrays(path, offsets, frames, traj, dict(vars(scn)), manifest)
+    _write_features(path / "features", rng, ramp, image_size, chunk_frames)
+    return path
+
+
+def _trajectories(rng: np.random.Generator, n: int, length: int) -> tuple[dict, np.ndarray]:
+    """Outcomes, t_fail, t_stop and lengths of ``n`` trajectories (every other one fails, and ends at
+    its t_fail), and the frame offsets (n + 1,)."""
     failed = np.arange(n) % 2 == 0
     t_fail = np.where(failed, rng.integers(length - 8, length - 1, n), -1)
     t_stop = np.where(failed, t_fail - rng.integers(3, 6, n), -1)
     lengths = np.where(failed, t_fail + 1, length)
     offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
-    total = int(offsets[-1])
-    traj_of_frame = np.repeat(np.arange(n), lengths)
+    traj = {"t_fail": t_fail.astype(np.int32), "t_stop": t_stop.astype(np.int32), "failed": failed,
+            "monotone": np.ones(n, bool), "length": lengths.astype(np.int32), "family": np.zeros(n, np.int32)}
+    return traj, offsets
+
+
+def _frames(rng: np.random.Generator, cfg: SimConfig, traj: dict, offsets: np.ndarray) -> tuple[dict, np.ndarray]:
+    """The per-frame arrays (noise robot state, resting poses, the risk curves and labels), and the
+    signal's ramp (F,): 0 until ``ONSET_FRAMES`` before a failure's t_stop, then 1, 2, ..."""
+    n, total = len(traj["failed"]), int(offsets[-1])
+    failed, t_stop = traj["failed"], traj["t_stop"]
+    traj_of_frame = np.repeat(np.arange(n), traj["length"])
     step = np.arange(total) - offsets[traj_of_frame]  # frame index within its trajectory
     frames = {"time": (step / cfg.physics.frame_rate_hz).astype(np.float32),
               "joint_pos": rng.normal(0, 1, (total, 6)).astype(np.float32),
@@ -61,33 +82,31 @@ def write_synthetic_dataset(path: str | os.PathLike, n: int = 40, length: int = 
     risk = np.zeros(total, np.float32)
     for i in np.flatnonzero(failed):
         lo, hi = offsets[i], offsets[i + 1]
-        risk[lo:hi] = np.asarray(risk_curve(int(t_stop[i]), int(t_fail[i]), int(hi - lo), "hermite"))
+        risk[lo:hi] = np.asarray(risk_curve(int(t_stop[i]), int(traj["t_fail"][i]), int(hi - lo), "hermite"))
     frames["risk"] = risk
     frames["label"] = (failed[traj_of_frame] & (step > t_stop[traj_of_frame])).astype(np.int8)
     onset = np.maximum(t_stop - ONSET_FRAMES, 0)[traj_of_frame]
     signal = failed[traj_of_frame] & (step >= onset)
-    ramp = np.where(signal, step - onset, 0).astype(np.float32)
+    return frames, np.where(signal, step - onset, -1).astype(np.float32)
+
+
+def _write_features(feat: Path, rng: np.random.Generator, ramp: np.ndarray, image_size: int,
+                    chunk_frames: int) -> None:
+    """``feat/``: motion that follows the signal, the schema's other numeric inputs as noise (except the
+    privileged object state, whose carrier-frame x position and velocity follow it too: the object heads
+    for the edge), and images with a bright patch in the top camera once the signal has begun."""
+    total, signal = len(ramp), ramp >= 0
+    ramp = np.maximum(ramp, 0.0)
     motion = rng.normal(0, 0.05, (total, 6)).astype(np.float32)
     motion[:, 0] += 0.2 * ramp
     motion[:, 3] -= 0.2 * ramp
-    family = np.zeros(n, np.int32)
-    traj = {"t_fail": t_fail.astype(np.int32), "t_stop": t_stop.astype(np.int32), "failed": failed,
-            "monotone": np.ones(n, bool), "length": lengths.astype(np.int32),
-            "split": stratified_split(failed, family, seed=seed).astype(np.int8), "family": family}
-    manifest = {"config": {}, "sim": cfg.to_dict(), "families": list(cfg.object.families),
-                "counts": {"trajectories": n, "failures": int(failed.sum())}, "synthetic": True}
-    write_arrays(path, offsets, frames, traj, dict(vars(scn)), manifest)
-
-    # The other numeric inputs of the schema: noise, except the privileged object state, whose carrier-frame
-    # x position and velocity follow the same signal (the object heads for the edge).
-    numeric = {"motion": motion}
+    arrays = {"motion": motion}
     for name in ("rel_pose", "plan", "object_state", "physics_params"):
-        numeric[name] = rng.normal(0, 0.05, (total,) + SCHEMA[name].shape).astype(np.float32)
-    numeric["object_state"][:, 0] += 0.2 * ramp
-    numeric["object_state"][:, 3] += 0.2 * signal
-    feat = path / "features"
+        arrays[name] = rng.normal(0, 0.05, (total,) + SCHEMA[name].shape).astype(np.float32)
+    arrays["object_state"][:, 0] += 0.2 * ramp
+    arrays["object_state"][:, 3] += 0.2 * signal
     feat.mkdir()
-    for name, arr in numeric.items():
+    for name, arr in arrays.items():
         np.save(feat / f"{name}.npy", arr)
     shape = (total, 2, image_size, image_size, 3)
     images = np.lib.format.open_memmap(feat / "images.npy", mode="w+", dtype=np.uint8, shape=shape)
@@ -97,10 +116,6 @@ def write_synthetic_dataset(path: str | os.PathLike, n: int = 40, length: int = 
         block[signal[lo:hi], 0, :4, :4] = 250  # the top camera's patch once the signal has begun
         images[lo:hi] = block
     images.flush()
-    del images
-    (feat / "manifest.json").write_text(json.dumps({
-        "schema_version": FEATURES_SCHEMA, "n_points": 64, "mode": "accumulate",
-        "icp": {"iterations": 20, "trim": 1.0}, "image_size": image_size, "synthetic": True,
-        "arrays": {**{k: {"shape": list(v.shape), "dtype": "float32"} for k, v in numeric.items()},
-                   "images": {"shape": list(shape), "dtype": "uint8"}}}))
-    return path
+    arrays["images"] = images
+    write_features_manifest(feat, arrays, 64, "accumulate", {"iterations": 20, "trim": 1.0}, image_size,
+                            synthetic=True)

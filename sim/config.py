@@ -30,11 +30,15 @@ class PhysicsConfig:
     """
 
     frame_rate_hz: float = 30.0
+    """Frames per second of every trajectory (the cameras' rate, the paper's 30 Hz)."""
     substeps: int = 17
+    """Physics steps per frame."""
     horizon_s: float = 5.0
     """Length of every rollout; trajectories that end earlier hold their last pose."""
     solver_iterations: int = 4
+    """MuJoCo's ``opt.iterations`` (Newton solver)."""
     ls_iterations: int = 6
+    """MuJoCo's ``opt.ls_iterations`` (line search per solver iteration)."""
     impratio: float = 10.0
     """With the elliptic cone, impratio ~10 keeps friction creep near 0.1 mm/s (MuJoCo docs, friction cones)."""
     contact_timeconst: float = 0.01

@@ -35,16 +35,9 @@ def _uniform(key, rng, shape=()):
     return jax.random.uniform(key, shape, minval=rng[0], maxval=rng[1])
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "num"))
-def sample_scenarios(key: jax.Array, cfg: SimConfig, num: int) -> Scenario:
-    """Samples ``num`` scenarios from the ranges in ``cfg``; the same key gives the same batch."""
-    if num < 1:
-        raise ValueError(f"num must be at least 1, got {num}")
-    tables = bucket_tables(cfg)
-    oc, pc, tc, vc = cfg.object, cfg.panel, cfg.trajectory, cfg.visual
-    keys = iter(jax.random.split(key, 40))
-    nk = lambda: next(keys)
-
+def _sample_objects(nk, cfg: SimConfig, num: int) -> dict:
+    """Shape bucket, size, mass, inertia and COM offset of ``num`` objects (``nk()`` gives the keys)."""
+    oc, tables = cfg.object, bucket_tables(cfg)
     # Shape bucket: boxes with probability box_fraction, the mesh families uniformly otherwise.
     families = oc.families
     mesh_ids = [i for i, f in enumerate(families) if f != "box"]
@@ -66,7 +59,13 @@ def sample_scenarios(key: jax.Array, cfg: SimConfig, num: int) -> Scenario:
     inertia = jnp.where(is_box[:, None], box_inertia, mesh_inertia)
     inertia = inertia * _uniform(nk(), oc.inertia_scale, (num, 3))
     com = half * _uniform(nk(), oc.com_offset_frac, (num, 3))
+    return {"bucket": bucket.astype(jnp.int32), "object_half_size": half, "object_mass": mass,
+            "object_inertia": inertia, "object_com": com}
 
+
+def _sample_placement(nk, cfg: SimConfig, half: jax.Array) -> dict:
+    """Panel size and colour, and the object's place and yaw on it (inside the panel at any yaw)."""
+    oc, pc, num = cfg.object, cfg.panel, half.shape[0]
     panel_half = jnp.stack([_uniform(nk(), pc.half_size_x, (num,)),
                             _uniform(nk(), pc.half_size_y, (num,))], axis=1)
     # Room left at the panel's edge for the object's footprint at any yaw.
@@ -74,9 +73,14 @@ def sample_scenarios(key: jax.Array, cfg: SimConfig, num: int) -> Scenario:
     room = jnp.maximum(panel_half - footprint, 0.0)
     object_xy = room * _uniform(nk(), oc.position_frac, (num, 2))
     yaw = jnp.deg2rad(_uniform(nk(), oc.yaw_deg, (num,)))
-    panel_rgb = jax.random.uniform(nk(), (num, 3))
+    return {"panel_half_size": panel_half, "object_xy": object_xy, "object_yaw": yaw,
+            "panel_rgb": jax.random.uniform(nk(), (num, 3))}
 
-    # Waypoints: a shuffled subset of the pool, each perturbed per joint, carrier kept level.
+
+def _sample_motion(nk, cfg: SimConfig, num: int) -> dict:
+    """Waypoints (a shuffled subset of the pool, each perturbed per joint, carrier kept level), speed,
+    acceleration, pauses, and the carrier's tilt."""
+    pc, tc = cfg.panel, cfg.trajectory
     pool = jnp.asarray(np.array(tc.waypoint_pool))
     order = jax.vmap(lambda k: jax.random.permutation(k, pool.shape[0])[: tc.num_waypoints])(
         jax.random.split(nk(), num))
@@ -97,15 +101,26 @@ def sample_scenarios(key: jax.Array, cfg: SimConfig, num: int) -> Scenario:
     # The tilt starts somewhere in the first two thirds of the motion after the initial hold.
     motion_s = jnp.maximum(cfg.physics.horizon_s - pauses[:, 0], 0.0)
     tilt_start = pauses[:, 0] + motion_s * jax.random.uniform(nk(), (num,), maxval=2.0 / 3.0)
+    return {"waypoints": waypoints, "speed": speed, "accel": accel, "pauses": pauses, "tilt_angle": tilt_angle,
+            "tilt_speed": tilt_speed, "tilt_reverse": tilt_reverse, "tilt_start": tilt_start}
 
+
+@functools.partial(jax.jit, static_argnames=("cfg", "num"))
+def sample_scenarios(key: jax.Array, cfg: SimConfig, num: int) -> Scenario:
+    """Samples ``num`` scenarios from the ranges in ``cfg``; the same key gives the same batch."""
+    if num < 1:
+        raise ValueError(f"num must be at least 1, got {num}")
+    oc, pc, vc = cfg.object, cfg.panel, cfg.visual
+    keys = iter(jax.random.split(key, 40))  # drawn in a fixed order: the same key, the same scenarios
+    nk = lambda: next(keys)
+    objects = _sample_objects(nk, cfg, num)
+    placement = _sample_placement(nk, cfg, objects["object_half_size"])
+    motion = _sample_motion(nk, cfg, num)
+    panel_rgb = placement["panel_rgb"]
     return Scenario(
-        bucket=bucket.astype(jnp.int32), object_half_size=half, object_mass=mass,
-        object_inertia=inertia, object_com=com,
+        **objects, **placement, **motion,
         object_friction=_uniform(nk(), oc.friction, (num,)), object_rgb=1.0 - panel_rgb,
-        object_xy=object_xy, object_yaw=yaw, panel_half_size=panel_half,
-        panel_friction=_uniform(nk(), pc.friction, (num,)), panel_rgb=panel_rgb,
-        tilt_angle=tilt_angle, tilt_speed=tilt_speed, tilt_reverse=tilt_reverse, tilt_start=tilt_start,
-        waypoints=waypoints, speed=speed, accel=accel, pauses=pauses,
+        panel_friction=_uniform(nk(), pc.friction, (num,)),
         floor_texture=jax.random.randint(nk(), (num,), 0, vc.num_floor_textures, dtype=jnp.int32),
         floor_texrepeat=_uniform(nk(), vc.floor_texrepeat, (num,)),
         floor_reflectance=_uniform(nk(), vc.floor_reflectance, (num,)),

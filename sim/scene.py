@@ -65,22 +65,18 @@ def _fmt(v) -> str:
     return " ".join(f"{x:.9g}" for x in np.ravel(v))
 
 
-def scene_xml(cfg: SimConfig, family: str) -> str:
-    """The MJCF of the scene with an object of ``family`` (box geometry at its largest size)."""
-    ph, pan, vis = cfg.physics, cfg.panel, cfg.visual
-    half_t = pan.thickness / 2
-    # Compile the resizable boxes at their largest size, so bounding radii stay conservative when a
-    # world shrinks them through geom_size.
-    panel_size = f"{pan.half_size_x[1]} {pan.half_size_y[1]} {half_t}"
+def _object_xml(cfg: SimConfig, family: str) -> tuple[str, str]:
+    """(asset, geom) of the object: a box at its largest size, or the family's mesh."""
     if family == "box":
         h = cfg.object.box_half_size[1]
-        object_geom = f'<geom name="object" type="box" size="{h} {h} {h}"/>'
-        assets = ""
-    else:
-        mesh = shapes.mesh_shape(family, cfg.object.hull_seed)
-        assets = f'<mesh name="object_mesh" vertex="{_fmt(mesh.vertices)}" maxhullvert="32"/>'
-        object_geom = '<geom name="object" type="mesh" mesh="object_mesh"/>'
+        return "", f'<geom name="object" type="box" size="{h} {h} {h}"/>'
+    mesh = shapes.mesh_shape(family, cfg.object.hull_seed)
+    return (f'<mesh name="object_mesh" vertex="{_fmt(mesh.vertices)}" maxhullvert="32"/>',
+            '<geom name="object" type="mesh" mesh="object_mesh"/>')
 
+
+def _arm_xml() -> str:
+    """The UR5's six nested link bodies, each with its joint and a visual capsule (left open)."""
     arm = []
     for i, (name, pos, quat, axis, mass, com, (radius, length)) in enumerate(_LINKS):
         joint = JOINT_NAMES[i]
@@ -89,21 +85,44 @@ def scene_xml(cfg: SimConfig, family: str) -> str:
             f'<inertial pos="{_fmt(com)}" mass="{mass}" diaginertia="{_cylinder_inertia(mass, radius, length)}"/>'
             f'<joint name="{joint}" axis="{axis}" armature="{ARMATURE[i]}" actuatorfrcrange="{-TORQUE_LIMIT[i]} {TORQUE_LIMIT[i]}" actuatorgravcomp="true"/>'
             f'<geom class="visual" type="capsule" size="{radius * 0.8}" fromto="0 0 0 {_fmt(2 * np.array(com) if any(com) else (0, 0, 0.01))}"/>')
-    tail = "</body>" * len(_LINKS)
-    carrier = (
-        '<body name="flange" pos="0 0.0823 0" quat="0.70710678 -0.70710678 0 0" gravcomp="1">'
-        '<site name="ee"/>'
-        f'<body name="carrier" pos="0 0 {half_t}" gravcomp="1">'
-        f'<inertial pos="0 0 0" mass="{pan.mass}" diaginertia="{_cylinder_inertia(pan.mass, 0.12, 0.01)}"/>'
-        f'<geom name="carrier" type="box" size="{panel_size}" rgba="0.8 0.3 0.5 1"/>'
-        '</body></body>')
-    actuators = "".join(
+    return "".join(arm)
+
+
+def _carrier_xml(cfg: SimConfig) -> str:
+    """The flange with the carrier panel, compiled at its largest size (worlds shrink it through
+    geom_size, so bounding radii stay conservative)."""
+    pan = cfg.panel
+    half_t = pan.thickness / 2
+    panel_size = f"{pan.half_size_x[1]} {pan.half_size_y[1]} {half_t}"
+    return ('<body name="flange" pos="0 0.0823 0" quat="0.70710678 -0.70710678 0 0" gravcomp="1">'
+            '<site name="ee"/>'
+            f'<body name="carrier" pos="0 0 {half_t}" gravcomp="1">'
+            f'<inertial pos="0 0 0" mass="{pan.mass}" diaginertia="{_cylinder_inertia(pan.mass, 0.12, 0.01)}"/>'
+            f'<geom name="carrier" type="box" size="{panel_size}" rgba="0.8 0.3 0.5 1"/>'
+            '</body></body>')
+
+
+def _actuators_xml() -> str:
+    """One PD position actuator per joint (gains KP, KD; torque limits)."""
+    return "".join(
         f'<general name="{j}" joint="{j}" gainprm="{KP[i]}" biastype="affine" biasprm="0 {-KP[i]} {-KD[i]}" '
         f'forcerange="{-TORQUE_LIMIT[i]} {TORQUE_LIMIT[i]}"/>' for i, j in enumerate(JOINT_NAMES))
-    materials = "".join(
+
+
+def _materials_xml(cfg: SimConfig) -> str:
+    """The floor textures the renderer may pick from (``visual.num_floor_textures``)."""
+    return "".join(
         f'<texture name="floor_tex{i}" type="2d" builtin="{b}" rgb1="{r1}" rgb2="{r2}" width="64" height="64"/>'
         f'<material name="floor_mat{i}" texture="floor_tex{i}" texrepeat="4 4" reflectance="0.1"/>'
-        for i, (b, r1, r2) in enumerate(_FLOOR_TEXTURES[: vis.num_floor_textures]))
+        for i, (b, r1, r2) in enumerate(_FLOOR_TEXTURES[: cfg.visual.num_floor_textures]))
+
+
+def scene_xml(cfg: SimConfig, family: str) -> str:
+    """The MJCF of the scene with an object of ``family`` (box geometry at its largest size)."""
+    ph, vis = cfg.physics, cfg.visual
+    assets, object_geom = _object_xml(cfg, family)
+    arm, carrier, tail = _arm_xml(), _carrier_xml(cfg), "</body>" * len(_LINKS)
+    actuators, materials = _actuators_xml(), _materials_xml(cfg)
     solref = f"{ph.contact_timeconst} 1"
     fovy = vis.camera_fovy_deg
     return f"""
@@ -123,7 +142,7 @@ def scene_xml(cfg: SimConfig, family: str) -> str:
     <camera name="top" pos="{_fmt(vis.top_camera_pos)}" xyaxes="0 -1 0 1 0 0" fovy="{fovy}"/>
     <camera name="side" pos="{_fmt(vis.side_camera_pos)}" xyaxes="0 1 0 0 0 1" fovy="{fovy}"/>
     <body name="base_link"><geom class="visual" type="cylinder" size="0.075 0.045" pos="0 0 0.045"/>
-      {"".join(arm)}{carrier}{tail}
+      {arm}{carrier}{tail}
     </body>
     <body name="object" pos="0 0 1"><freejoint name="object"/>
       <!-- A non-zero compiled COM offset keeps the body out of MuJoCo's "inertia frame equals body

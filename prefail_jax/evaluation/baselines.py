@@ -25,8 +25,11 @@ from prefail_jax.evaluation.metrics import classify, summarize
 @dataclasses.dataclass(frozen=True)
 class BaselineConfig:
     policy: PolicyConfig = PolicyConfig()
+    """the behaviour-cloning policy whose failures the baselines detect."""
     heads: tuple = ("fm", "dp")
+    """policy heads trained and scored: flow matching and the diffusion-style denoiser."""
     scores: tuple = ("logpZO", "RND", "PCA-kmeans")
+    """Fail-Detect's uncertainty scores (``faildetect.SCORES``)."""
     alpha: float = 0.05
     """band and FIPER: target false-alarm rate on successes."""
     score_steps: int = 2000
@@ -36,7 +39,9 @@ class BaselineConfig:
     samples: int = 8
     """FIPER: action chunks sampled per frame for the entropy."""
     fiper_window: int = 5
+    """FIPER: frames of the causal mean taken of both its scores (RND and action-chunk entropy)."""
     rolling_window: int = 15
+    """the NON-CAUSAL rolling p95 rule (the PREFAIL authors' evaluation of Fail-Detect): centred window."""
 
     def __post_init__(self):
         unknown = [h for h in self.heads if h not in ("fm", "dp")] + [s for s in self.scores if s not in fd.SCORES]

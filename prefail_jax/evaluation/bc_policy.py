@@ -38,11 +38,15 @@ class PolicyConfig:
     backbone: str = "resnet18"
     """image encoder of both cameras: ``resnet18`` (the paper's baseline) or ``small`` (CPU runs)."""
     image_features: int = 128
+    """width of the image embedding (both cameras together)."""
     state_features: int = 64
+    """width of the robot state embedding."""
     chunk: int = 16
     """actions per chunk: the next 16 joint-velocity commands (frames)."""
     width: int = 256
+    """hidden width of the action head."""
     steps: int = 2000
+    """training steps (AdamW at ``lr``, batches of ``batch`` frames)."""
     batch: int = 128
     lr: float = 3e-4
     denoise_steps: int = 16
