@@ -12,6 +12,7 @@ limit the predictor, and a dataset larger than the paper's is the lever; if it i
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 
@@ -27,6 +28,16 @@ from prefail_jax.predictor import to_json
 
 SETS = {
     "privileged object state + robot + plan": ["object_state", "plan", "ee_pos", "joint_pos", "joint_vel", "past_risk"],
+    "privileged object state + robot + plan + carrier": ["object_state", "plan", "carrier_plan", "carrier_stop",
+                                                         "ee_pos", "joint_pos", "joint_vel", "past_risk"],
+    "privileged state + physics + robot + plan + carrier": ["object_state", "physics_params", "plan", "carrier_plan",
+                                                            "carrier_stop", "ee_pos", "joint_pos", "joint_vel",
+                                                            "past_risk"],
+    "the same without past risk": ["object_state", "physics_params", "plan", "carrier_plan", "carrier_stop", "ee_pos",
+                                   "joint_pos", "joint_vel"],
+    "observable without past risk": ["motion", "rel_pose", "plan", "ee_pos", "joint_pos", "joint_vel"],
+    "robot + plan + carrier": ["plan", "carrier_plan", "carrier_stop", "ee_pos", "joint_pos", "joint_vel",
+                               "past_risk"],
     "motion + relative pose + robot + plan": ["motion", "rel_pose", "plan", "ee_pos", "joint_pos", "joint_vel",
                                               "past_risk"],
 }
@@ -63,7 +74,7 @@ def main(argv=None) -> int:
             part = data.with_splits(subset(data, fraction, args.seed))
             cfg = RunConfig().with_overrides(args.set + [f"train.epochs={args.epochs}",
                                                          "model.inputs=" + repr(SETS[name]).replace("'", '"')])
-            run_dir = out / f"{name.split()[0]}_{fraction:g}"
+            run_dir = out / f"{re.sub(r'[^a-z0-9]+', '_', name)}_{fraction:g}"
             print(f"[scaling] {name}, {fraction:g}: {run_dir}", file=sys.stderr)
             fit(part, run_dir, cfg, progress=False, features=features)
             ckpt = load_checkpoint(run_dir, "best")

@@ -23,6 +23,12 @@ PLAN_HORIZONS_S = (0.1, 0.2, 0.3, 0.5, 0.7, 1.0)
 """Look-ahead times (s) of the ``plan`` input: the reference joint velocities at t + h."""
 
 
+CARRIER_HORIZONS_S = tuple(round(0.1 * i, 1) for i in range(11))
+"""Look-ahead times (s) of the ``carrier_plan`` input: 0, 0.1, ..., 1 s along the nominal path."""
+STOP_HORIZONS_S = tuple(round(0.05 * i, 2) for i in range(8))
+"""Times (s) after pressing the e-stop now of the ``carrier_stop`` input: 0, 0.05, ..., 0.35 s."""
+
+
 @dataclasses.dataclass(frozen=True)
 class InputSpec:
     name: str
@@ -57,6 +63,13 @@ SCHEMA: dict[str, InputSpec] = {s.name: s for s in (
     InputSpec("plan", "features", (6 * len(PLAN_HORIZONS_S),), "float32", "state",
               "the robot program's reference joint velocities (rad/s) at t + h for h in PLAN_HORIZONS_S "
               "(beyond the paper; policy-agnostic: from the planned motion the controller executes)"),
+    InputSpec("carrier_plan", "features", (6 * len(CARRIER_HORIZONS_S),), "float32", "state",
+              "what the planned motion does to the carrier at t + h for h in CARRIER_HORIZONS_S, in the "
+              "carrier's frame: specific force (acceleration minus gravity, in g) and angular velocity "
+              "(rad/s) (beyond the paper; policy-agnostic: the robot program through the arm's kinematics)"),
+    InputSpec("carrier_stop", "features", (6 * len(STOP_HORIZONS_S),), "float32", "state",
+              "the same along the braking path if the e-stop were pressed now, at STOP_HORIZONS_S after "
+              "it (beyond the paper: the robot's documented stop behaviour, what t_stop asks about)"),
     InputSpec("object_state", "features", (14,), "float32", "state",
               "PRIVILEGED simulator state (ceilings only): object position (m) and velocity (m/s) in the "
               "carrier frame, margins to the panel edges (fraction of the half size), gravity direction "

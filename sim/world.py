@@ -157,6 +157,42 @@ def _flange_fk(cfg: SimConfig):
     return jax.jit(lambda q: fk(q)[2])
 
 
+GRAVITY = 9.81
+"""m/s^2, the scene's (``-z``); specific forces are in units of it."""
+
+
+def carrier_kinematics(cfg: SimConfig, scn: Scenario, t, stop_time=motion.NEVER, estop=None):
+    """What the reference path does to the carrier, in the carrier's own frame, at times ``t`` (...,):
+    the specific force (the carrier's acceleration minus gravity, in g; (0, 0, 1) at rest and level,
+    what an object on it must resist by friction) and the angular velocity (rad/s), each (..., 3).
+
+    ``scn`` is ONE scenario (vmap over a batch); the path is ``motion.reference`` with the e-stop pressed
+    at ``stop_time`` (``NEVER``: the nominal motion) under ``estop`` (default ``cfg.estop``); derivatives
+    are exact (forward-mode through the arm's forward kinematics), not finite differences."""
+    fk = _arm_fk(compile_scene(cfg, cfg.object.families[0]))  # the arm is the same in every bucket
+    estop = cfg.estop if estop is None else estop
+
+    def pose(tau):
+        q, _ = motion.reference(scn, tau, stop_time, estop)
+        pos, quat, _ = fk(q)
+        return pos, quat
+
+    def velocity(tau):
+        return jax.jvp(pose, (tau,), (jnp.ones_like(tau),))
+
+    def one(tau):
+        ((_, quat), (_, dquat)), ((_, _), (acc, _)) = jax.jvp(velocity, (tau,), (jnp.ones_like(tau),))
+        conj = quat * jnp.array([1.0, -1.0, -1.0, -1.0], quat.dtype)
+        omega = 2.0 * _quat_mul(conj, dquat)[1:]
+        force = rotate(conj, acc + jnp.array([0.0, 0.0, GRAVITY], acc.dtype)) / GRAVITY
+        return force, omega
+
+    t = jnp.asarray(t, jnp.float32)
+    flat = t.reshape(-1)
+    force, omega = jax.vmap(one)(flat)
+    return force.reshape(t.shape + (3,)), omega.reshape(t.shape + (3,))
+
+
 def _quat_mul(a, b):
     w1, x1, y1, z1 = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     w2, x2, y2, z2 = b[..., 0], b[..., 1], b[..., 2], b[..., 3]

@@ -164,6 +164,18 @@ def test_extracted_features_match_the_per_trajectory_computation(tiny_dataset, t
         assert np.all(rows[0] == 0.0)
     with pytest.raises(FileExistsError):
         extract_features(path, progress=False)
+    state = tmp_path / "state_only"  # motion=False: the same state features, no contour arrays
+    shutil.copytree(data.path, state, ignore=shutil.ignore_patterns("features"))
+    extract_features(state, chunk=8, images=False, motion=False, progress=False)
+    only = load_features(state)
+    assert set(only) == {"plan", "carrier_plan", "carrier_stop", "object_state", "physics_params"}
+    for name in only:
+        np.testing.assert_array_equal(only[name], features[name])
+    from prefail_jax.labeling.dataset import DatasetError
+    from prefail_jax.model.config import ModelConfig
+    from prefail_jax.model.data import check_inputs
+    with pytest.raises(DatasetError, match="motion"):
+        check_inputs(load_dataset(state), only, ModelConfig(inputs=("motion", "plan", "joint_vel")))
 
 
 def test_run_killed_after_its_final_rename_is_finished_by_the_same_command(tiny_dataset, tiny_sim, tmp_path,

@@ -66,6 +66,41 @@ def test_arm_forward_kinematics_match_mujoco():
         np.testing.assert_allclose(flange[i], d.site_xpos[info.ee_site], atol=2e-6)
 
 
+def test_carrier_kinematics_match_finite_differences_of_mujoco():
+    """Specific force and angular velocity of the carrier along the reference path equal central
+    differences of C MuJoCo's carrier pose (10 ms steps: the float32 path allows no finer ones; the
+    times lie clear of the trapezoids' corners); at rest it feels gravity alone (|f| = 1 g),
+    and 0.35 s after an e-stop the arm has stopped (no rotation)."""
+    from prefail_jax.sim.motion import reference
+
+    cfg = SimConfig()
+    info = compile_scene(cfg, "box")
+    d = mujoco.MjData(info.model)
+    scn = jax.tree.map(lambda x: np.asarray(x)[0], sample_scenarios(jax.random.key(4), cfg, 1))
+    times = np.array([0.9, 1.37, 1.8, 2.61, 3.33])
+    force, omega = (np.asarray(x) for x in world.carrier_kinematics(cfg, scn, times))
+
+    def carrier_pose(t):
+        q, _ = reference(scn, np.float32(t))
+        d.qpos[:6] = np.asarray(q, np.float64)
+        mujoco.mj_kinematics(info.model, d)
+        return d.xpos[info.carrier_body].copy(), d.xmat[info.carrier_body].reshape(3, 3).copy()
+
+    h = 1e-2
+    for i, t in enumerate(times):
+        (p0, r0), (p1, r1), (pm, rm) = carrier_pose(t), carrier_pose(t + h), carrier_pose(t - h)
+        acc = (p1 - 2 * p0 + pm) / h**2
+        np.testing.assert_allclose(force[i], r0.T @ (acc + [0, 0, world.GRAVITY]) / world.GRAVITY, atol=2e-3)
+        spin = r0.T @ (r1 - rm) / (2 * h)  # skew(omega) in the carrier frame
+        np.testing.assert_allclose(omega[i], [spin[2, 1], spin[0, 2], spin[1, 0]], atol=2e-3)
+    assert np.abs(force).max() > 0.05 and np.abs(omega).max() > 0.1  # the path moves at these times
+    rest, still = world.carrier_kinematics(cfg, scn, np.array([0.0]))
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(rest), axis=-1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(still), 0.0, atol=1e-6)
+    _, stopped = world.carrier_kinematics(cfg, scn, np.array([2.0 + 0.35]), stop_time=2.0)
+    np.testing.assert_allclose(np.asarray(stopped), 0.0, atol=1e-5)
+
+
 def test_per_world_fields_match_what_mujoco_derives():
     """The derived quantities we write per world equal MuJoCo's own (mj_setConst) for that world."""
     cfg = SimConfig()

@@ -289,8 +289,10 @@ class PredictorWatcher:
     def __init__(self, ckpt: Checkpoint, sim: Simulator, n_points: int | None = None):
         self.ckpt, self.sim_cfg, self.n_points = ckpt, sim.cfg, n_points or ckpt.n_points
         self.cfg = ckpt.model
-        if "physics_params" in self.cfg.inputs:
-            raise ValueError("PredictorWatcher: physics_params is not computed in the loop")
+        missing = [n for n in ("physics_params", "carrier_plan", "carrier_stop") if n in self.cfg.inputs]
+        if missing:
+            raise ValueError(f"PredictorWatcher: {missing} are not computed in the loop; train without them "
+                             "for closed loops")
         iters, trim = int(ckpt.icp.get("iterations", 20)), float(ckpt.icp.get("trim", 1.0))
         self._predict = jax.vmap(functools.partial(step, cfg=self.cfg, iterations=iters, trim=trim),
                                  in_axes=(None, 0, 0))

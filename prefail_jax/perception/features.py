@@ -10,6 +10,9 @@
                                camera (``prefail_jax.perception.relative_motion.relative_pose``)
     features/plan.npy          (F, 36) float32 the reference joint velocities at t + h, h in
                                ``prefail_jax.model.inputs.PLAN_HORIZONS_S`` (the robot program's plan)
+    features/carrier_plan.npy  (F, 66) float32 the carrier's specific force and angular velocity along the
+                               plan (``prefail_jax.model.inputs.CARRIER_HORIZONS_S``)
+    features/carrier_stop.npy  (F, 48) float32 the same along an e-stop pressed now (``STOP_HORIZONS_S``)
     features/object_state.npy  (F, 14) float32 PRIVILEGED object state in the carrier frame (ceilings)
     features/physics_params.npy (F, 9) float32 PRIVILEGED scenario constants (friction, mass, ...; ceilings)
     features/images.npy        (F, 2, H, W, 3) uint8 RGB of the top and side camera (``images=True``)
@@ -35,13 +38,13 @@ from prefail_jax.atomic import atomic_directory
 from prefail_jax.perception.camera import body_vertices, project, scenario_cameras, world_vertices
 from prefail_jax.perception.contour import DEFAULT_POINTS, projected_contours
 from prefail_jax.distributed import per_device, round_up, shard
-from prefail_jax.model.inputs import PLAN_HORIZONS_S, SCHEMA
+from prefail_jax.model.inputs import CARRIER_HORIZONS_S, PLAN_HORIZONS_S, SCHEMA, STOP_HORIZONS_S
 from prefail_jax.perception.relative_motion import relative_motion, relative_pose
 from prefail_jax.perception.render import render_rollout, render_scene
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.motion import nominal_reference
 from prefail_jax.sim.types import Scenario
-from prefail_jax.sim.world import in_frame, rotate
+from prefail_jax.sim.world import carrier_kinematics, in_frame, rotate
 
 FEATURES_SCHEMA = 1
 
@@ -91,6 +94,23 @@ def state_features(scn, time, pos_o, quat_o, pos_c, quat_c, first, fps):
     return plan, jnp.concatenate([local, vel, margin, gravity, up], -1)
 
 
+@functools.partial(jax.jit, static_argnums=(0,))
+def carrier_features(cfg: SimConfig, scn: Scenario, time):
+    """``carrier_plan`` (B, T, 66) and ``carrier_stop`` (B, T, 48) of a chunk of frames at ``time`` (B, T)
+    (s): the carrier's specific force and angular velocity (``sim.world.carrier_kinematics``) along the
+    nominal path at t + ``CARRIER_HORIZONS_S``, and along the braking path of an e-stop pressed at t,
+    ``STOP_HORIZONS_S`` after it."""
+    plan_h = jnp.asarray(CARRIER_HORIZONS_S, jnp.float32)
+    stop_h = jnp.asarray(STOP_HORIZONS_S, jnp.float32)
+
+    def one(sc, t):  # t (T,)
+        plan = carrier_kinematics(cfg, sc, t[:, None] + plan_h)
+        stop = jax.vmap(lambda t0: carrier_kinematics(cfg, sc, t0 + stop_h, stop_time=t0))(t)
+        return tuple(jnp.concatenate(fo, -1).reshape(t.shape + (-1,)) for fo in (plan, stop))
+
+    return jax.vmap(one)(scn, time)
+
+
 @functools.partial(jax.jit, static_argnums=(0, 6))
 def _chunk_images(cfg, scn, pos_o, quat_o, pos_c, quat_c, image_size):
     return per_device(lambda *a: _local_images(cfg, *a, image_size))(scn, pos_o, quat_o, pos_c, quat_c)
@@ -127,9 +147,11 @@ def physics_params(data) -> np.ndarray:
     return np.repeat(per_traj, np.diff(data.offsets), axis=0)
 
 
-def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings: tuple, render: bool) -> dict:
+def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings: tuple, render: bool,
+                    motion: bool = True) -> dict:
     """Every feature of trajectories ``idx``, padded to ``t_max`` frames (the last frame repeated):
-    ``settings`` = (contour points, image size, motion mode, ICP iterations, trim)."""
+    ``settings`` = (contour points, image size, motion mode, ICP iterations, trim); ``motion=False``
+    leaves out the contour features."""
     from prefail_jax.labeling.dataset import gather_frames
 
     n_points, image_size, mode, iterations, trim = settings
@@ -137,17 +159,20 @@ def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings:
     scn = shard(jax.tree.map(lambda x: np.asarray(x)[idx], data.scenario))
     poses = shard(tuple(gather_frames(data.frames[name], frames)
                         for name in ("object_pos", "object_quat", "carrier_pos", "carrier_quat")))
-    out = dict(zip(("motion", "rel_pose"), _chunk_motion(cfg, scn, *poses, n_points, image_size, mode, iterations,
-                                                         trim)))
+    out = {}
+    if motion:
+        out = dict(zip(("motion", "rel_pose"), _chunk_motion(cfg, scn, *poses, n_points, image_size, mode,
+                                                             iterations, trim)))
     time = gather_frames(data.frames["time"], frames)
     first = np.arange(t_max)[None] == 0
     out["plan"], out["object_state"] = state_features(scn, shard(time), *poses, shard(np.broadcast_to(first, time.shape)),
                                                       float(cfg.physics.frame_rate_hz))
+    out["carrier_plan"], out["carrier_stop"] = carrier_features(cfg, scn, shard(time))
     if render:
         out["images"], out["masks"] = _chunk_images(cfg, scn, *poses, image_size)
     out = {k: np.asarray(v) for k, v in out.items()}
-    for name in ("motion", "rel_pose", "object_state"):
-        if not np.all(np.isfinite(out[name])):
+    for name in ("motion", "rel_pose", "carrier_plan", "carrier_stop", "object_state"):
+        if name in out and not np.all(np.isfinite(out[name])):
             raise FloatingPointError(f"{name} has non-finite values; check the dataset's poses")
     return out
 
@@ -155,10 +180,13 @@ def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings:
 def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POINTS, mode: str = "accumulate",
                      iterations: int = 20, trim: float = 1.0, chunk: int = 64, images: bool = True,
                      masks: bool = False, image_size: int | None = None, progress: bool = True,
-                     overwrite: bool = False) -> Path:
+                     overwrite: bool = False, motion: bool = True) -> Path:
     """Computes the relative motion (and images, masks) of every frame of a dataset into ``features/``.
 
     ``image_size`` defaults to the dataset's ``visual.image_size``; motion is in pixels of that size.
+    ``motion=False`` leaves out the contour features (``motion``, ``rel_pose``: the ICP, most of the
+    cost) and writes only ``plan``, ``object_state`` and ``physics_params``: enough for the privileged and
+    robot-state ceilings of large datasets; training an input it lacks names the missing array.
     """
     from prefail_jax.labeling.dataset import load_dataset
 
@@ -176,19 +204,20 @@ def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POI
     with atomic_directory(out, overwrite=overwrite) as tmp:
         arrays = {name: np.lib.format.open_memmap(tmp / f"{name}.npy", "w+", np.float32,
                                                   (data.num_frames,) + SCHEMA[name].shape)
-                  for name in ("motion", "rel_pose", "plan", "object_state")}
+                  for name in (("motion", "rel_pose") if motion else ())
+                  + ("plan", "carrier_plan", "carrier_stop", "object_state")}
         if images:
             arrays["images"] = np.lib.format.open_memmap(tmp / "images.npy", "w+", np.uint8,
                                                          (data.num_frames, 2, image_size, image_size, 3))
         if masks:
             arrays["masks"] = np.lib.format.open_memmap(tmp / "masks.npy", "w+", np.int8,
                                                         (data.num_frames, 2, image_size, image_size))
-        what = "relative motion" + (" + images" if images or masks else "")
+        what = ("relative motion" if motion else "state features") + (" + images" if images or masks else "")
         for lo in tqdm(range(0, n, chunk), desc=what, unit="chunk", disable=not progress):
             idx = np.arange(lo, lo + chunk).clip(max=n - 1)  # fixed chunk shape: one compilation
             lengths = data.trajectories["length"][idx]
             chunk_out = _chunk_features(cfg, data, idx, t_max, (n_points, image_size, mode, iterations, trim),
-                                        images or masks)
+                                        images or masks, motion)
             for j, i in enumerate(range(lo, min(lo + chunk, n))):
                 for name, values in chunk_out.items():
                     if name in arrays:
