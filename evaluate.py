@@ -39,7 +39,7 @@ import json
 import sys
 from pathlib import Path
 
-from prefail_jax.evaluation import evaluate_split, format_metric, metrics_table, result_table
+from prefail_jax.evaluation import evaluate_split, fit_validated, format_metric, metrics_table, result_table
 from prefail_jax.perception.features import load_features
 from prefail_jax.labeling.dataset import DatasetError, load_dataset
 from prefail_jax.configkit import ConfigError
@@ -74,9 +74,7 @@ def _slug(name: str) -> str:
 
 def train_and_score(data, features, run_dir: Path, cfg: RunConfig, progress: bool) -> dict:
     """Trains (or resumes) one run on ``data`` and returns its best checkpoint's test metrics."""
-    from prefail_jax.model.training import fit
-
-    fit(data, run_dir, cfg, progress=progress, features=features)
+    fit_validated(data, run_dir, cfg, features=features, progress=progress)
     ckpt = load_checkpoint(run_dir, "best")
     return evaluate_split(ckpt.variables, ckpt.model, data, features, "test", sweep=False)["overall"]
 

@@ -27,7 +27,7 @@ import jax
 
 from prefail_jax.configkit import ConfigError, split_override
 from prefail_jax.distributed import initialize_from_env
-from prefail_jax.evaluation import evaluate_split, result_table
+from prefail_jax.evaluation import evaluate_split, result_table, split_validator
 from prefail_jax.perception.features import extract_features, load_features
 from prefail_jax.labeling import LabelConfig, generate_dataset, load_dataset, preset
 from prefail_jax.labeling.dataset import DatasetError
@@ -54,9 +54,10 @@ def _wait_for_dataset(path: Path) -> None:
 
 
 def ensure_dataset(path: Path, preset_name: str, backend: str | None, sim_overrides: list[str],
-                   needs: tuple[str, ...]) -> None:
+                   needs: tuple[str, ...]):
     """Builds the dataset at ``path`` if absent and its features if absent or lacking one of ``needs``
-    (the model's inputs that live in ``features/``)."""
+    (the model's inputs that live in ``features/``); returns both, loaded once (``Dataset``,
+    ``Features``)."""
     images = "images" in needs
     if path.exists() and not (path / "manifest.json").exists() and jax.process_index() == 0:
         raise DatasetError(f"{path} is not a dataset (no manifest.json: a broken or half-copied one?). Point "
@@ -67,16 +68,17 @@ def ensure_dataset(path: Path, preset_name: str, backend: str | None, sim_overri
         generate_dataset(path, dcfg, LabelConfig(), backend=backend)
     if jax.process_count() > 1:
         _wait_for_dataset(path)
-    data = load_dataset(path)
+    data = load_dataset(path)  # once per process, with the full finiteness scan
     manifest = data.path / "features" / "manifest.json"
-    have = json.loads(manifest.read_text())["arrays"] if manifest.exists() else None
+    have = load_features(data) if manifest.exists() else None
     lacking = [n for n in needs if have is not None and n not in have]
     if lacking:
         print(f"{path}: features lack {lacking}; extracting them again", file=sys.stderr)
-        extract_features(path, images=images, overwrite=True)
-    elif not manifest.exists():
+        extract_features(data, images=images, overwrite=True)
+    elif have is None:
         print(f"extracting features of {path} (relative motion{', images' if images else ''})", file=sys.stderr)
-        extract_features(path, images=images)
+        extract_features(data, images=images)
+    return data, (have if have is not None and not lacking else load_features(data))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -105,12 +107,11 @@ def main(argv: list[str] | None = None) -> int:
         path = Path(args.dataset or f"data/{args.preset}")
         run_dir = Path(args.run or f"runs/{args.preset if args.dataset is None else path.name}_{cfg.model.backbone}")
         needs = tuple(n for n in cfg.model.inputs if SCHEMA[n].source == "features")
-        ensure_dataset(path, args.preset, args.backend, args.sim, needs)
+        data, features = ensure_dataset(path, args.preset, args.backend, args.sim, needs)
         print(f"training {run_dir} on {path} ({jax.default_backend()}, {cfg.train.epochs} epochs)", file=sys.stderr)
-        done = fit(path, run_dir, cfg, progress=not args.no_progress, resume=not args.fresh)
+        done = fit(data, run_dir, cfg, features=features, validate=split_validator(cfg, data, features),
+                   progress=not args.no_progress, resume=not args.fresh)
         ckpt = load_checkpoint(run_dir, "best")
-        data = load_dataset(path, check_finite=False)
-        features = load_features(data)
         result = evaluate_split(ckpt.variables, ckpt.model, data, features, "test", progress=not args.no_progress)
     except (ConfigError, DatasetError, FileExistsError) as err:
         print(f"error: {err}", file=sys.stderr)

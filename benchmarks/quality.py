@@ -31,12 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-from prefail_jax.evaluation import evaluate_split, format_metric
+from prefail_jax.evaluation import evaluate_split, fit_validated, format_metric
 from prefail_jax.perception.features import load_features, physics_params
 from prefail_jax.labeling.dataset import load_dataset
 from prefail_jax.evaluation.metrics import evaluate_risks
 from prefail_jax.model.config import RunConfig
-from prefail_jax.model.training import fit
 from prefail_jax.predictor import load_checkpoint, to_json
 from prefail_jax.sim.world import in_frame
 
@@ -244,7 +243,8 @@ def train_ceiling(name: str, inputs: list[str], args, data, features) -> dict | 
                      f"train.anticipation={lead}"] + args.set
         run_dir = args.out / "".join(c if c.isalnum() else "_" for c in f"{name}_a{lead}").lower()
         t0 = time.time()
-        fit(data, run_dir, RunConfig().with_overrides(overrides), progress=not args.no_progress, features=features)
+        fit_validated(data, run_dir, RunConfig().with_overrides(overrides), features=features,
+                      progress=not args.no_progress)
         ckpt = load_checkpoint(run_dir, "best")
         val = evaluate_split(ckpt.variables, ckpt.model, data, features, "val", sweep=False)
         test = evaluate_split(ckpt.variables, ckpt.model, data, features, "test", sweep=False)

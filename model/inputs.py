@@ -19,16 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 
-PLAN_HORIZONS_S = (0.1, 0.2, 0.3, 0.5, 0.7, 1.0)
-"""Look-ahead times (s) of the ``plan`` input: the reference joint velocities at t + h."""
-
-
-CARRIER_HORIZONS_S = tuple(round(0.1 * i, 1) for i in range(11))
-"""Look-ahead times (s) of the ``carrier_plan`` input: 0, 0.1, ..., 1 s along the nominal path."""
-STOP_HORIZONS_S = tuple(round(0.05 * i, 2) for i in range(8))
-"""Times (s) after pressing the e-stop now of the ``carrier_stop`` input: 0, 0.05, ..., 0.35 s."""
-
-
 @dataclasses.dataclass(frozen=True)
 class InputSpec:
     name: str
@@ -60,15 +50,17 @@ SCHEMA: dict[str, InputSpec] = {s.name: s for s in (
               "relative pose from the contours, per camera: object centroid offset in the carrier's "
               "principal axes normalised by its half extents (u, v; +-1 at the edges), the margin to the "
               "nearest edge (1 - max |u|, |v|), sin and cos of twice the relative principal-axis angle"),
-    InputSpec("plan", "features", (6 * len(PLAN_HORIZONS_S),), "float32", "state",
-              "the robot program's reference joint velocities (rad/s) at t + h for h in PLAN_HORIZONS_S "
+    InputSpec("plan", "features", (36,), "float32", "state",
+              "the robot program's reference joint velocities (rad/s) at t + h, 6 joints x h in "
+              "perception.features.PLAN_HORIZONS_S "
               "(beyond the paper; policy-agnostic: from the planned motion the controller executes)"),
-    InputSpec("carrier_plan", "features", (6 * len(CARRIER_HORIZONS_S),), "float32", "state",
-              "what the planned motion does to the carrier at t + h for h in CARRIER_HORIZONS_S, in the "
+    InputSpec("carrier_plan", "features", (66,), "float32", "state",
+              "what the planned motion does to the carrier at t + h for h in "
+              "perception.features.CARRIER_HORIZONS_S (11 x 6), in the "
               "carrier's frame: specific force (acceleration minus gravity, in g) and angular velocity "
               "(rad/s) (beyond the paper; policy-agnostic: the robot program through the arm's kinematics)"),
-    InputSpec("carrier_stop", "features", (6 * len(STOP_HORIZONS_S),), "float32", "state",
-              "the same along the braking path if the e-stop were pressed now, at STOP_HORIZONS_S after "
+    InputSpec("carrier_stop", "features", (48,), "float32", "state",
+              "the same along the braking path if the e-stop were pressed now, at STOP_HORIZONS_S (8 x 6) after "
               "it (beyond the paper: the robot's documented stop behaviour, what t_stop asks about)"),
     InputSpec("object_state", "features", (14,), "float32", "state",
               "PRIVILEGED simulator state (ceilings only): object position (m) and velocity (m/s) in the "

@@ -1,6 +1,6 @@
 """Training of the risk network: jitted chunks of steps, balanced batches, Orbax checkpoints, resume.
 
-``fit(dataset_dir, run_dir, cfg)`` trains on the dataset's ``train`` split and writes under
+``fit(data, run_dir, cfg, features=..., validate=...)`` trains on the dataset's ``train`` split and writes under
 ``run_dir``::
 
     config.json                 the run record: RunConfig and dataset (a resume must match; model.checkpoint)
@@ -36,8 +36,6 @@ from flax import struct
 from tqdm import tqdm
 
 from prefail_jax.distributed import data_mesh, replicate, shard
-from prefail_jax.perception.features import load_features
-from prefail_jax.labeling.dataset import Dataset, load_dataset
 from prefail_jax.configkit import ConfigError
 from prefail_jax.model import checkpoint
 from prefail_jax.model.config import RunConfig
@@ -280,16 +278,20 @@ def _run_steps(state, t, run_chunk, epoch_end: _EpochEnd, log: "_Log", steps_per
     return state, step, samples, time.time() - t0, stop_after_steps is not None and step < total
 
 
-def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: bool = True,
-        stop_after_steps: int | None = None, devices=None, features: dict | None = None,
-        validate=None) -> dict:
-    """Trains (or resumes) a run on ``dataset_dir`` (a dataset directory, or the ``Dataset`` loaded from
-    it; ``features``: its feature arrays if already loaded); returns the final record (steps, epochs,
-    best validation metrics).
-    ``stop_after_steps`` ends the run early at that step, as an interruption would (tests).
-    ``validate(variables) -> metrics`` scores a state at every epoch end (its ``accuracy`` and ``eta``
-    pick the best checkpoint); default: ``evaluation.evaluate_split`` on the validation split, the
-    first ``train.val_trajectories`` of it.
+def fit(data, run_dir, cfg: RunConfig, *, features, validate, progress: bool = True, resume: bool = True,
+        stop_after_steps: int | None = None, devices=None) -> dict:
+    """Trains (or resumes) a run on a loaded dataset; returns the final record (steps, epochs, best
+    validation metrics). The model takes objects, not paths (``prefail_jax.evaluation.fit_validated``
+    loads them from a directory and wires the usual validation in).
+
+    Args:
+      data: the ``labeling.Dataset`` (its ``train`` split is trained on).
+      run_dir: where the run lives (see the module docstring); an existing run is resumed.
+      features: its features with their manifest (``perception.features.load_features``).
+      validate: ``validate(variables) -> metrics`` scores a state at every epoch end (its ``accuracy``
+        and ``eta`` pick the best checkpoint); ``prefail_jax.evaluation.split_validator`` is the causal
+        evaluation of the validation split.
+      stop_after_steps: ends the run early at that step, as an interruption would (tests).
 
     Data-parallel over ``devices`` (default: all): every batch is split along its batch axis over a
     ``data`` mesh and the state replicated, so XLA all-reduces the gradients; for the same global
@@ -300,11 +302,9 @@ def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: boo
     mesh = data_mesh(devices)
     if t.batch_size % mesh.size:
         raise ConfigError(f"train.batch_size={t.batch_size} must divide over the {mesh.size} devices")
-    data = dataset_dir if isinstance(dataset_dir, Dataset) else load_dataset(dataset_dir, check_finite=False)
-    features = load_features(data) if features is None else features
-    if validate is None:
-        validate = _split_validator(cfg, data, features)
-    feat_manifest = json.loads((data.path / "features" / "manifest.json").read_text())
+    feat_manifest = getattr(features, "manifest", None)
+    if feat_manifest is None:
+        raise TypeError("fit: features must come with their manifest (perception.features.load_features)")
     image_size = int(feat_manifest["image_size"])
     train_src = WindowSource.build(data, features, cfg.model, "train", curve=t.label_curve,
                                    anticipation=t.anticipation)
@@ -337,15 +337,3 @@ def fit(dataset_dir, run_dir, cfg: RunConfig, progress: bool = True, resume: boo
     best.close()
     return {"steps": step, "total_steps": total, "epochs": t.epochs, "steps_per_epoch": steps_per_epoch,
             "history": history, "samples_per_s": samples / max(seconds, 1e-9)}
-
-
-def _split_validator(cfg: RunConfig, data, features):
-    """The default ``validate``: the causal metrics of the validation split (its first
-    ``train.val_trajectories``)."""
-    from prefail_jax.evaluation import evaluate_split  # the evaluation sits above the model
-
-    def validate(variables: dict) -> dict:
-        return evaluate_split(variables, cfg.model, data, features, "val", limit=cfg.train.val_trajectories,
-                              sweep=False)["overall"]
-
-    return validate

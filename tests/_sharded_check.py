@@ -15,7 +15,7 @@ from conftest import box_config, make_synthetic_dataset  # noqa: E402
 from prefail_jax.distributed import data_mesh, shard  # noqa: E402
 from prefail_jax.perception.features import _chunk_motion, scenario_contours  # noqa: E402
 from prefail_jax.model.config import RunConfig  # noqa: E402
-from prefail_jax.model.training import fit  # noqa: E402
+from prefail_jax.evaluation import fit_validated  # noqa: E402
 from prefail_jax.perception.relative_motion import relative_motion  # noqa: E402
 from prefail_jax.sim import SimConfig, Simulator, sample_scenarios  # noqa: E402
 
@@ -29,7 +29,7 @@ def main(tmp: Path) -> dict:
                                       "train.steps_per_chunk=4", "train.epochs=1", "train.warmup_steps=2"])
     losses = {}
     for name, devices in (("two", None), ("one", jax.devices()[:1])):
-        fit(data, tmp / name, cfg, progress=False, stop_after_steps=12, devices=devices)
+        fit_validated(data, tmp / name, cfg, progress=False, stop_after_steps=12, devices=devices)
         losses[name] = [json.loads(line)["loss"] for line in open(tmp / name / "metrics.jsonl")
                         if '"train"' in line]
     out["loss_two"], out["loss_one"] = losses["two"], losses["one"]

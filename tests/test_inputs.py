@@ -11,7 +11,8 @@ from prefail_jax.perception.features import state_features
 from prefail_jax.perception.icp import rotation_matrix
 from prefail_jax.evaluation.metrics import CASES, evaluate_risks
 from prefail_jax.model.config import ConfigError, ModelConfig, RunConfig
-from prefail_jax.model.inputs import PLAN_HORIZONS_S, SCHEMA
+from prefail_jax.model.inputs import SCHEMA
+from prefail_jax.perception.features import CARRIER_HORIZONS_S, PLAN_HORIZONS_S, STOP_HORIZONS_S
 from prefail_jax.model.network import RiskNet, init_variables, input_shapes
 from prefail_jax.perception.relative_motion import relative_pose
 from prefail_jax.sim import SimConfig, sample_scenarios
@@ -165,3 +166,10 @@ def test_quality_yardstick_on_a_small_dataset_beats_the_constant_predictor(tmp_p
     assert floor["recall"] == 0.0 and ceiling["TP"] > 0
     assert ceiling["accuracy"] > floor["accuracy"], (ceiling, floor)
     assert "## Ceilings" in (tmp_path / "q" / "quality.md").read_text()
+
+
+def test_schema_shapes_match_the_horizons_the_features_are_computed_at():
+    """model.inputs states shapes as numbers (the model imports no perception); they must match."""
+    assert SCHEMA["plan"].shape == (6 * len(PLAN_HORIZONS_S),)
+    assert SCHEMA["carrier_plan"].shape == (6 * len(CARRIER_HORIZONS_S),)
+    assert SCHEMA["carrier_stop"].shape == (6 * len(STOP_HORIZONS_S),)

@@ -18,10 +18,7 @@ LAYERS = [("utilities", ("prefail_jax.atomic", "prefail_jax.cache", "prefail_jax
 APART = {("model", "sim"), ("model", "labeling"), ("model", "perception")}
 """Below it in the order but still not for it: the network takes arrays."""
 KNOWN = {  # (importer layer, imported layer): why it is still there
-    ("perception", "model"): "features.py writes the inputs of model.inputs.SCHEMA (the schema belongs below both)",
     ("model", "labeling"): "model.data and model.training take a labeling.Dataset, not arrays",
-    ("model", "perception"): "model.training loads the features itself (objects, not paths)",
-    ("model", "top"): "model.training validates with evaluation.evaluate_split (hand it in as a function)",
 }
 
 

@@ -14,8 +14,8 @@ from prefail_jax.perception.features import load_features
 from prefail_jax.labeling.dataset import DatasetError, load_dataset
 from prefail_jax.model.config import ConfigError, ModelConfig, RunConfig
 from prefail_jax.model.data import BalancedSampler, WindowSource
-from prefail_jax.model.network import RiskNet, dummy_window, init_variables, input_shapes
-from prefail_jax.model.training import fit
+from prefail_jax.model.network import RiskNet, init_variables, input_shapes
+from prefail_jax.evaluation import fit_validated
 
 TINY = ["model.cnn_width=8", "model.image_features=16", "model.motion_features=16", "model.state_features=16",
         "model.fusion_width=32", "train.batch_size=16", "train.steps_per_chunk=4", "train.warmup_steps=2"]
@@ -109,14 +109,14 @@ def test_sampler_balance_and_training_only_noise(synthetic):
 
 def test_training_learns_and_resumes_identically(synthetic, tmp_path):
     cfg = RunConfig().with_overrides(TINY + ["train.epochs=4"])
-    full = fit(synthetic, tmp_path / "full", cfg, progress=False)
+    full = fit_validated(synthetic, tmp_path / "full", cfg, progress=False)
     losses = [json.loads(line)["loss"] for line in open(tmp_path / "full" / "metrics.jsonl")
               if '"train"' in line]
     assert np.mean(losses[-4:]) < 0.5 * np.mean(losses[:2])
     # Interrupted after 1.5 epochs, then resumed: the same final parameters and validation history.
     steps = full["steps_per_epoch"]
-    fit(synthetic, tmp_path / "resumed", cfg, progress=False, stop_after_steps=steps + steps // 2)
-    resumed = fit(synthetic, tmp_path / "resumed", cfg, progress=False)
+    fit_validated(synthetic, tmp_path / "resumed", cfg, progress=False, stop_after_steps=steps + steps // 2)
+    resumed = fit_validated(synthetic, tmp_path / "resumed", cfg, progress=False)
     assert resumed["steps"] == full["steps"]
     assert [h["accuracy"] for h in resumed["history"]] == [h["accuracy"] for h in full["history"]]
     from prefail_jax.predictor import load_checkpoint
@@ -127,7 +127,7 @@ def test_training_learns_and_resumes_identically(synthetic, tmp_path):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
     # A different config cannot resume this run.
     with pytest.raises(ConfigError, match="differs"):
-        fit(synthetic, tmp_path / "full", cfg.with_overrides(["train.alpha=0.9"]), progress=False)
+        fit_validated(synthetic, tmp_path / "full", cfg.with_overrides(["train.alpha=0.9"]), progress=False)
 
 
 def test_bad_inputs_raise_clear_errors(synthetic, tmp_path):
@@ -135,14 +135,19 @@ def test_bad_inputs_raise_clear_errors(synthetic, tmp_path):
     shutil.copytree(synthetic, bare)
     shutil.rmtree(bare / "features")
     with pytest.raises(DatasetError, match="no features"):
-        fit(bare, tmp_path / "run", RunConfig().with_overrides(TINY), progress=False)
+        fit_validated(bare, tmp_path / "run", RunConfig().with_overrides(TINY), progress=False)
     # Features without images for a model that reads images.
     shutil.copytree(synthetic / "features", bare / "features")
     manifest = json.loads((bare / "features" / "manifest.json").read_text())
     del manifest["arrays"]["images"]
     (bare / "features" / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(DatasetError, match="lack"):
-        fit(bare, tmp_path / "run2", RunConfig().with_overrides(TINY), progress=False)
+        fit_validated(bare, tmp_path / "run2", RunConfig().with_overrides(TINY), progress=False)
+    # Features without their manifest (a plain dict): the model reads the image size from it.
+    from prefail_jax.model.training import fit
+    with pytest.raises(TypeError, match="manifest"):
+        fit(load_dataset(synthetic), tmp_path / "run4", RunConfig().with_overrides(TINY),
+            features=dict(load_features(synthetic)), validate=lambda variables: {}, progress=False)
     # NaN in an input the network reads.
     nan = tmp_path / "nan"
     shutil.copytree(synthetic, nan)
@@ -150,13 +155,13 @@ def test_bad_inputs_raise_clear_errors(synthetic, tmp_path):
     motion[5, 2] = np.nan
     np.save(nan / "features" / "motion.npy", motion)
     with pytest.raises(DatasetError, match="non-finite"):
-        fit(nan, tmp_path / "run3", RunConfig().with_overrides(TINY), progress=False)
+        fit_validated(nan, tmp_path / "run3", RunConfig().with_overrides(TINY), progress=False)
 
 
 def test_relative_run_directory_checkpoints(synthetic, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     cfg = RunConfig().with_overrides(TINY + ["train.epochs=1", "train.steps_per_epoch=4"])
-    fit(synthetic, "runs/relative", cfg, progress=False)
+    fit_validated(synthetic, "runs/relative", cfg, progress=False)
     from prefail_jax.predictor import load_checkpoint
 
     assert load_checkpoint("runs/relative").step == 4
@@ -184,12 +189,12 @@ def test_device_batches_are_balanced_and_training_resumes_identically(synthetic,
     np.testing.assert_array_equal(np.asarray(again[1]), np.asarray(risk))
 
     cfg = cfg.with_overrides([NO_IMAGES])  # training itself: an image-free model keeps the test fast
-    full = fit(synthetic, tmp_path / "full", cfg, progress=False)
+    full = fit_validated(synthetic, tmp_path / "full", cfg, progress=False)
     losses = [json.loads(line)["loss"] for line in open(tmp_path / "full" / "metrics.jsonl") if '"train"' in line]
     assert np.mean(losses[-4:]) < 0.5 * np.mean(losses[:2])
     steps = full["steps_per_epoch"]
-    fit(synthetic, tmp_path / "resumed", cfg, progress=False, stop_after_steps=steps + steps // 2)
-    resumed = fit(synthetic, tmp_path / "resumed", cfg, progress=False)
+    fit_validated(synthetic, tmp_path / "resumed", cfg, progress=False, stop_after_steps=steps + steps // 2)
+    resumed = fit_validated(synthetic, tmp_path / "resumed", cfg, progress=False)
     assert [h["accuracy"] for h in resumed["history"]] == [h["accuracy"] for h in full["history"]]
     from prefail_jax.predictor import load_checkpoint
 
@@ -209,7 +214,7 @@ KILL_CFG = TINY + ["train.epochs=3", "train.alpha=0.9", NO_IMAGES]
 @pytest.fixture(scope="module")
 def uninterrupted(synthetic, tmp_path_factory):
     run = tmp_path_factory.mktemp("uninterrupted") / "full"
-    return run, fit(synthetic, run, RunConfig().with_overrides(KILL_CFG), progress=False)
+    return run, fit_validated(synthetic, run, RunConfig().with_overrides(KILL_CFG), progress=False)
 
 
 @pytest.mark.parametrize("second", [False, True])
@@ -234,9 +239,9 @@ def test_run_killed_inside_the_epoch_end_saves_ends_as_an_uninterrupted_one(synt
 
     monkeypatch.setattr(checkpoint, "save", save_or_die)
     with pytest.raises(_Killed):
-        fit(synthetic, tmp_path / "killed", cfg, progress=False)
+        fit_validated(synthetic, tmp_path / "killed", cfg, progress=False)
     monkeypatch.setattr(checkpoint, "save", real_save)
-    resumed = fit(synthetic, tmp_path / "killed", cfg, progress=False)
+    resumed = fit_validated(synthetic, tmp_path / "killed", cfg, progress=False)
     assert [h["score"] for h in resumed["history"]] == [h["score"] for h in full["history"]]
     a, b = load_checkpoint(full_dir, "best"), load_checkpoint(tmp_path / "killed", "best")
     assert a.step == b.step

@@ -10,11 +10,13 @@ from __future__ import annotations
 import numpy as np
 from tqdm import tqdm
 
-from prefail_jax.labeling.dataset import gather_frames
+from prefail_jax.labeling.dataset import Dataset, gather_frames, load_dataset
 from prefail_jax.evaluation.metrics import CASES, evaluate_risks, preventable, threshold_sweep
-from prefail_jax.model.config import ModelConfig
+from prefail_jax.model.config import ModelConfig, RunConfig
 from prefail_jax.model.data import input_array
 from prefail_jax.model.inputs import per_frame
+from prefail_jax.model.training import fit
+from prefail_jax.perception.features import load_features
 from prefail_jax.predictor import causal_risks
 
 
@@ -100,3 +102,23 @@ def result_table(result: dict, label: str | None = None) -> str:
     name = (lambda part: part) if label is None else (lambda part: f"{label} ({part})")
     return metrics_table({name("all"): result["overall"],
                           **{name(k): v for k, v in result["per_family"].items()}})
+
+
+def split_validator(cfg: RunConfig, data, features):
+    """``validate(variables) -> metrics`` for ``model.training.fit``: the causal metrics of the
+    validation split (its first ``train.val_trajectories``; 0: all of it)."""
+
+    def validate(variables: dict) -> dict:
+        return evaluate_split(variables, cfg.model, data, features, "val", limit=cfg.train.val_trajectories,
+                              sweep=False)["overall"]
+
+    return validate
+
+
+def fit_validated(dataset, run_dir, cfg: RunConfig, features=None, **kwargs) -> dict:
+    """``model.training.fit`` on a dataset (its directory, or the ``Dataset`` loaded from it) with its
+    features (loaded once here if not given) and the causal validation of ``split_validator``;
+    ``kwargs`` go to ``fit`` (``progress``, ``resume``, ``stop_after_steps``, ``devices``)."""
+    data = dataset if isinstance(dataset, Dataset) else load_dataset(dataset, check_finite=False)
+    features = load_features(data) if features is None else features
+    return fit(data, run_dir, cfg, features=features, validate=split_validator(cfg, data, features), **kwargs)

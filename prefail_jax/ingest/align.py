@@ -16,7 +16,7 @@ import dataclasses
 import numpy as np
 
 from prefail_jax.ingest.episode import Annotation, Episode, RecordingError
-from prefail_jax.model.inputs import PLAN_HORIZONS_S
+from prefail_jax.perception.features import PLAN_HORIZONS_S
 
 
 @dataclasses.dataclass(frozen=True)

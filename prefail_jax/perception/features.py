@@ -9,9 +9,9 @@
     features/rel_pose.npy      (F, 10) float32 relative pose of object and carrier from the contours, per
                                camera (``prefail_jax.perception.relative_motion.relative_pose``)
     features/plan.npy          (F, 36) float32 the reference joint velocities at t + h, h in
-                               ``prefail_jax.model.inputs.PLAN_HORIZONS_S`` (the robot program's plan)
+                               ``PLAN_HORIZONS_S`` (the robot program's plan)
     features/carrier_plan.npy  (F, 66) float32 the carrier's specific force and angular velocity along the
-                               plan (``prefail_jax.model.inputs.CARRIER_HORIZONS_S``)
+                               plan (``CARRIER_HORIZONS_S``)
     features/carrier_stop.npy  (F, 48) float32 the same along an e-stop pressed now (``STOP_HORIZONS_S``)
     features/object_state.npy  (F, 14) float32 PRIVILEGED object state in the carrier frame (ceilings)
     features/physics_params.npy (F, 9) float32 PRIVILEGED scenario constants (friction, mass, ...; ceilings)
@@ -38,7 +38,6 @@ from prefail_jax.atomic import atomic_directory
 from prefail_jax.perception.camera import body_vertices, project, scenario_cameras, world_vertices
 from prefail_jax.perception.contour import DEFAULT_POINTS, projected_contours
 from prefail_jax.distributed import per_device, round_up, shard
-from prefail_jax.model.inputs import CARRIER_HORIZONS_S, PLAN_HORIZONS_S, SCHEMA, STOP_HORIZONS_S
 from prefail_jax.perception.relative_motion import relative_motion, relative_pose
 from prefail_jax.perception.render import render_rollout, render_scene
 from prefail_jax.sim.config import SimConfig
@@ -47,6 +46,17 @@ from prefail_jax.sim.types import Scenario
 from prefail_jax.sim.world import carrier_kinematics, in_frame, rotate
 
 FEATURES_SCHEMA = 1
+
+PLAN_HORIZONS_S = (0.1, 0.2, 0.3, 0.5, 0.7, 1.0)
+"""Look-ahead times (s) of the ``plan`` feature (``model.inputs.SCHEMA``): the reference joint velocities at t + h."""
+
+
+CARRIER_HORIZONS_S = tuple(round(0.1 * i, 1) for i in range(11))
+"""Look-ahead times (s) of the ``carrier_plan`` input: 0, 0.1, ..., 1 s along the nominal path."""
+STOP_HORIZONS_S = tuple(round(0.05 * i, 2) for i in range(8))
+"""Times (s) after pressing the e-stop now of the ``carrier_stop`` input: 0, 0.05, ..., 0.35 s."""
+
+
 
 
 def scenario_contours(cfg: SimConfig, scn: Scenario, object_pos, object_quat, carrier_pos, carrier_quat,
@@ -177,20 +187,21 @@ def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings:
     return out
 
 
-def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POINTS, mode: str = "accumulate",
+def extract_features(dataset, n_points: int = DEFAULT_POINTS, mode: str = "accumulate",
                      iterations: int = 20, trim: float = 1.0, chunk: int = 64, images: bool = True,
                      masks: bool = False, image_size: int | None = None, progress: bool = True,
                      overwrite: bool = False, motion: bool = True) -> Path:
-    """Computes the relative motion (and images, masks) of every frame of a dataset into ``features/``.
+    """Computes the relative motion (and images, masks) of every frame of a dataset into ``features/``
+    (``dataset``: its directory, or the ``Dataset`` already loaded from it).
 
     ``image_size`` defaults to the dataset's ``visual.image_size``; motion is in pixels of that size.
     ``motion=False`` leaves out the contour features (``motion``, ``rel_pose``: the ICP, most of the
     cost) and writes only ``plan``, ``object_state`` and ``physics_params``: enough for the privileged and
     robot-state ceilings of large datasets; training an input it lacks names the missing array.
     """
-    from prefail_jax.labeling.dataset import load_dataset
+    from prefail_jax.labeling.dataset import Dataset, load_dataset
 
-    data = load_dataset(dataset_dir)
+    data = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
     data.require_scenario("extract_features")
     out = data.path / "features"
     if out.exists() and not overwrite:
@@ -201,23 +212,18 @@ def extract_features(dataset_dir: str | os.PathLike, n_points: int = DEFAULT_POI
         raise ValueError(f"image_size: expected 8-1024 pixels, got {image_size}")
     n, t_max = len(data), int(data.trajectories["length"].max())
     chunk = round_up(chunk)  # whole trajectories per device; chunks are split over all devices
+    skip = {name for name, wanted in (("images", images), ("masks", masks)) if not wanted}
     with atomic_directory(out, overwrite=overwrite) as tmp:
-        arrays = {name: np.lib.format.open_memmap(tmp / f"{name}.npy", "w+", np.float32,
-                                                  (data.num_frames,) + SCHEMA[name].shape)
-                  for name in (("motion", "rel_pose") if motion else ())
-                  + ("plan", "carrier_plan", "carrier_stop", "object_state")}
-        if images:
-            arrays["images"] = np.lib.format.open_memmap(tmp / "images.npy", "w+", np.uint8,
-                                                         (data.num_frames, 2, image_size, image_size, 3))
-        if masks:
-            arrays["masks"] = np.lib.format.open_memmap(tmp / "masks.npy", "w+", np.int8,
-                                                        (data.num_frames, 2, image_size, image_size))
+        arrays = {}
         what = ("relative motion" if motion else "state features") + (" + images" if images or masks else "")
         for lo in tqdm(range(0, n, chunk), desc=what, unit="chunk", disable=not progress):
             idx = np.arange(lo, lo + chunk).clip(max=n - 1)  # fixed chunk shape: one compilation
             lengths = data.trajectories["length"][idx]
             chunk_out = _chunk_features(cfg, data, idx, t_max, (n_points, image_size, mode, iterations, trim),
                                         images or masks, motion)
+            arrays = arrays or {name: np.lib.format.open_memmap(tmp / f"{name}.npy", "w+", v.dtype,
+                                                                (data.num_frames,) + v.shape[2:])
+                                for name, v in chunk_out.items() if name not in skip}  # shaped as computed
             for j, i in enumerate(range(lo, min(lo + chunk, n))):
                 for name, values in chunk_out.items():
                     if name in arrays:
@@ -240,7 +246,22 @@ def write_features_manifest(directory: Path, arrays: dict[str, np.ndarray], n_po
     (Path(directory) / "manifest.json").write_text(json.dumps(manifest, indent=2))
 
 
-def load_features(dataset) -> dict[str, np.ndarray]:
+class Features(dict):
+    """The feature arrays of a dataset, ``name -> (F, ...)`` (memory-mapped), with ``manifest`` (the
+    parsed ``features/manifest.json``: image size, contour points, motion mode, ICP settings): load once,
+    hand to training, evaluation and the benchmarks."""
+
+    def __init__(self, arrays: dict, manifest: dict):
+        super().__init__(arrays)
+        self.manifest = manifest
+
+    @property
+    def image_size(self) -> int:
+        """The image size (px) the motion's pixels and the images refer to."""
+        return int(self.manifest["image_size"])
+
+
+def load_features(dataset) -> Features:
     """The ``features/`` arrays of a dataset (memory-mapped), validated against their manifest.
     ``dataset``: its directory, or the ``Dataset`` already loaded from it."""
     from prefail_jax.labeling.dataset import Dataset, DatasetError, load_dataset
@@ -265,4 +286,4 @@ def load_features(dataset) -> dict[str, np.ndarray]:
             raise DatasetError(f"{path / name}.npy: shape {arr.shape} does not match the manifest "
                                f"{spec['shape']} or the dataset's {data.num_frames} frames")
         out[name] = arr
-    return out
+    return Features(out, manifest)
