@@ -32,4 +32,9 @@ timeout 240 python3 evaluate.py --run runs/paper --closed-loop --loop-backend mj
   --no-progress > "$RES/closed_loop_paper.log" 2>&1; stamp "closed_loop_paper rc $?"
 timeout 300 python3 evaluate.py --run runs/paper --baselines --out "$RES/baselines" --no-progress \
   > "$RES/baselines.log" 2>&1; stamp "baselines rc $?"
+# Issue 12: the CPU ceiling recipe (README experiment log rows 23-25) on the paper preset, same data
+# and budget: without the fed-back risk, fewer oversampled risky frames, a target 10 frames ahead.
+OUT="$RES/paper_recipe" RUN=runs/paper_recipe BASELINES=0 BENCH=0 \
+EXTRA_SET='model.inputs=["images","motion","rel_pose","plan","ee_pos","joint_pos","joint_vel"] train.anticipation=10 train.high_risk_fraction=0.15' \
+  bash benchmarks/paper_run.sh "${1:-300}" 8; stamp "paper_recipe rc $?"
 stamp done

@@ -5,6 +5,7 @@
 #   bash benchmarks/paper_run.sh [SCRIPT_SECONDS_BEFORE_EVALUATION] [EPOCHS]
 #   BASELINES=1 bash benchmarks/paper_run.sh 360 8      # and the Fail-Detect / FIPER table after it
 #   BENCH=0 ...                                          # without the perception benchmarks at the end
+#   RUN=runs/paper_b EXTRA_SET="train.anticipation=10" ...  # another run on the same data, more overrides
 # Training gets whatever is left of SCRIPT_SECONDS_BEFORE_EVALUATION (default 360) after the dataset
 # and features, at least 60 s.
 set -o pipefail
@@ -27,14 +28,15 @@ fi
 stamp "features ready"
 TRAIN_S=$(( BUDGET_S - ($(date +%s) - start) ))
 [ "$TRAIN_S" -lt 60 ] && TRAIN_S=60
-python train.py --dataset data/paper --run runs/paper --epochs "$EPOCHS" --no-progress \
+RUN=${RUN:-runs/paper}
+# shellcheck disable=SC2086  # EXTRA_SET: whitespace-separated overrides
+python train.py --dataset data/paper --run "$RUN" --epochs "$EPOCHS" --no-progress \
   --set train.batch_size=256 train.steps_per_epoch=500 train.val_trajectories=192 \
-        "train.time_limit_s=$TRAIN_S" > "$OUT/train.log" 2>&1
+        "train.time_limit_s=$TRAIN_S" ${EXTRA_SET:-} > "$OUT/train.log" 2>&1
 stamp "trained and evaluated (rc $?)"
-cp runs/paper/report.md runs/paper/metrics.json runs/paper/risk_curves.png runs/paper/threshold_sweep.png \
-   "$OUT/" 2>/dev/null
+cp "$RUN"/report.md "$RUN"/metrics.json "$RUN"/risk_curves.png "$RUN"/threshold_sweep.png "$OUT/" 2>/dev/null
 if [ "${BASELINES:-0}" = 1 ]; then  # issue 16: Fail-Detect and FIPER beside this run (ResNet-18 policy)
-  python evaluate.py --run runs/paper --baselines --out "$OUT/baselines" --no-progress > "$OUT/baselines.log" 2>&1
+  python evaluate.py --run "$RUN" --baselines --out "$OUT/baselines" --no-progress > "$OUT/baselines.log" 2>&1
   stamp "baselines (rc $?)"
 fi
 if [ "${BENCH:-1}" = 1 ]; then  # BENCH=0: no perception benchmarks after the run
