@@ -33,6 +33,7 @@ import numpy as np
 
 import prefail_jax
 from prefail_jax.atomic import atomic_directory
+from prefail_jax.errors import DatasetError
 from prefail_jax.sim.types import Rollout, Scenario
 
 SCHEMA_VERSION = 1
@@ -43,10 +44,6 @@ RECORDED_FIELDS = ("time", "joint_pos", "joint_vel", "ee_pos")
 "recording"``, ``prefail_jax.ingest``): no object poses and no scenario arrays, which only a simulator
 knows."""
 SPLITS = {"train": 0, "val": 1, "test": 2}
-
-
-class DatasetError(ValueError):
-    """A dataset directory is missing, truncated, corrupted or does not match its manifest."""
 
 
 @dataclasses.dataclass
@@ -79,6 +76,21 @@ class Dataset:
         if split.shape != (len(self),) or not np.isin(split, [-1, *SPLITS.values()]).all():
             raise ValueError(f"split: expected ({len(self)},) ids in -1, {sorted(SPLITS.values())}, got {split.shape}")
         return dataclasses.replace(self, trajectories={**self.trajectories, "split": split})
+
+    def relabel(self, curve: str, anticipation: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(F,) float32 risk and (F,) int8 class of every frame, re-drawn with ``curve`` (``hermite``,
+        ``bezier``, ``linear``, ``step``) from the trajectories' t_stop and t_fail, with t_stop
+        ``anticipation`` frames earlier (never before frame 0); unpreventable failures keep -1."""
+        from prefail_jax.labeling.curves import class_labels, risk_curves
+
+        lengths = self.trajectories["length"]
+        t_stop = np.asarray(self.trajectories["t_stop"]).astype(np.int64)
+        t_stop = np.where(t_stop >= 0, np.maximum(t_stop - anticipation, 0), t_stop)
+        t_fail, t_max = self.trajectories["t_fail"], int(lengths.max())
+        curves = np.asarray(risk_curves(t_stop, t_fail, t_max, curve))
+        classes = np.asarray(class_labels(t_stop, t_fail, t_max))
+        join = lambda a: np.concatenate([a[i, :n] for i, n in enumerate(lengths)])
+        return join(curves).astype(np.float32), join(classes).astype(np.int8)
 
     def __len__(self) -> int:
         return self.offsets.size - 1

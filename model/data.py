@@ -22,15 +22,16 @@ batches an uninterrupted one would.
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 
-from prefail_jax.labeling.dataset import Dataset, DatasetError
+from prefail_jax.errors import DatasetError
 from prefail_jax.model.config import ModelConfig
 from prefail_jax.model.inputs import NUMERIC, SCHEMA, per_frame
 
 
-def input_array(data: Dataset, features: dict[str, np.ndarray], name: str) -> np.ndarray:
+def input_array(data, features: dict[str, np.ndarray], name: str) -> np.ndarray:
     """The (F, ...) per-frame array of input ``name``, from where the schema says it lives."""
     return features[name] if SCHEMA[name].source == "features" else data.frames[name]
 
@@ -39,7 +40,7 @@ def input_array(data: Dataset, features: dict[str, np.ndarray], name: str) -> np
 class WindowSource:
     """Windows of one split. ``frames`` holds the global index of every sample's last frame."""
 
-    data: Dataset
+    data: Any  # a labeling.Dataset: path, manifest, offsets, frames, trajectories, split(), relabel()
     features: dict[str, np.ndarray]
     cfg: ModelConfig
     trajectories: np.ndarray  # trajectory indices of the split
@@ -49,7 +50,7 @@ class WindowSource:
     label: np.ndarray  # (F,) int8 class of every frame: 1 strictly after the target's t_stop
 
     @classmethod
-    def build(cls, data: Dataset, features: dict[str, np.ndarray], cfg: ModelConfig, split: str,
+    def build(cls, data, features: dict[str, np.ndarray], cfg: ModelConfig, split: str,
               curve: str = "dataset", anticipation: int = 0) -> "WindowSource":
         """Windows of ``split``; ``curve`` re-interpolates the risk labels from t_stop and t_fail with
         another curve (``hermite``, ``bezier``, ``linear``, ``step``: paper Table III) instead of the
@@ -64,7 +65,7 @@ class WindowSource:
             risk, label = np.asarray(data.frames["risk"]), np.asarray(data.frames["label"])
         else:
             own = data.manifest.get("label", {}).get("curve", "hermite")
-            risk, label = relabel(data, own if curve == "dataset" else curve, anticipation)
+            risk, label = data.relabel(own if curve == "dataset" else curve, anticipation)
         return cls(data, features, cfg, traj, frames, risk[frames] >= 0.5, risk, label)
 
     def __len__(self) -> int:
@@ -89,22 +90,7 @@ class WindowSource:
         return self.risk[last].astype(np.float32), self.label[last].astype(np.float32)
 
 
-def relabel(data: Dataset, curve: str, anticipation: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """(F,) risk and (F,) int8 class of every frame, re-drawn with ``curve`` from the trajectories'
-    t_stop and t_fail, with t_stop ``anticipation`` frames earlier (never before frame 0)."""
-    from prefail_jax.labeling.curves import class_labels, risk_curves
-
-    lengths = data.trajectories["length"]
-    t_stop = np.asarray(data.trajectories["t_stop"]).astype(np.int64)
-    t_stop = np.where(t_stop >= 0, np.maximum(t_stop - anticipation, 0), t_stop)
-    t_fail, t_max = data.trajectories["t_fail"], int(lengths.max())
-    curves = np.asarray(risk_curves(t_stop, t_fail, t_max, curve))
-    classes = np.asarray(class_labels(t_stop, t_fail, t_max))
-    join = lambda a: np.concatenate([a[i, :n] for i, n in enumerate(lengths)])
-    return join(curves).astype(np.float32), join(classes).astype(np.int8)
-
-
-def check_inputs(data: Dataset, features: dict[str, np.ndarray], cfg: ModelConfig) -> None:
+def check_inputs(data, features: dict[str, np.ndarray], cfg: ModelConfig) -> None:
     """Raises ``DatasetError`` when the dataset lacks something the network reads."""
     names = per_frame(cfg.inputs)
     missing = [n for n in names if SCHEMA[n].source == "features" and n not in features]

@@ -17,9 +17,7 @@ LAYERS = [("utilities", ("prefail_jax.atomic", "prefail_jax.cache", "prefail_jax
           ("top", ("prefail_jax.evaluation", "prefail_jax.ingest", "prefail_jax.synthetic"))]
 APART = {("model", "sim"), ("model", "labeling"), ("model", "perception")}
 """Below it in the order but still not for it: the network takes arrays."""
-KNOWN = {  # (importer layer, imported layer): why it is still there
-    ("model", "labeling"): "model.data and model.training take a labeling.Dataset, not arrays",
-}
+KNOWN: dict[tuple[str, str], str] = {}  # (importer layer, imported layer): why it is still there (none now)
 
 
 def layer_of(module: str) -> int:
