@@ -1,7 +1,7 @@
 """Training of the risk network: jitted chunks of steps, balanced batches, Orbax checkpoints, resume.
 
-``fit(data, run_dir, cfg, features=..., validate=...)`` trains on the dataset's ``train`` split and writes under
-``run_dir``::
+``fit(data, run_dir, cfg, features=..., validate=...)`` trains on the dataset's ``train`` split and
+writes under ``run_dir``::
 
     config.json                 the run record: RunConfig and dataset (a resume must match; model.checkpoint)
     metrics.jsonl               one line per chunk of steps (loss terms, learning rate) and per epoch
