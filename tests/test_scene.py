@@ -77,8 +77,9 @@ def test_carrier_kinematics_match_finite_differences_of_mujoco():
     info = compile_scene(cfg, "box")
     d = mujoco.MjData(info.model)
     scn = jax.tree.map(lambda x: np.asarray(x)[0], sample_scenarios(jax.random.key(4), cfg, 1))
-    times = np.array([0.9, 1.37, 1.8, 2.61, 3.33])
-    force, omega = (np.asarray(x) for x in world.carrier_kinematics(cfg, scn, times))
+    kinematics = jax.jit(lambda t, stop: world.carrier_kinematics(cfg, scn, t, stop_time=stop))  # one compile
+    times = np.array([0.9, 1.37, 1.8, 2.61, 3.33, 0.0])
+    force, omega = (np.asarray(x) for x in kinematics(times, 1e6))
 
     def carrier_pose(t):
         q, _ = reference(scn, np.float32(t))
@@ -87,17 +88,16 @@ def test_carrier_kinematics_match_finite_differences_of_mujoco():
         return d.xpos[info.carrier_body].copy(), d.xmat[info.carrier_body].reshape(3, 3).copy()
 
     h = 1e-2
-    for i, t in enumerate(times):
+    for i, t in enumerate(times[:-1]):
         (p0, r0), (p1, r1), (pm, rm) = carrier_pose(t), carrier_pose(t + h), carrier_pose(t - h)
         acc = (p1 - 2 * p0 + pm) / h**2
         np.testing.assert_allclose(force[i], r0.T @ (acc + [0, 0, world.GRAVITY]) / world.GRAVITY, atol=2e-3)
         spin = r0.T @ (r1 - rm) / (2 * h)  # skew(omega) in the carrier frame
         np.testing.assert_allclose(omega[i], [spin[2, 1], spin[0, 2], spin[1, 0]], atol=2e-3)
     assert np.abs(force).max() > 0.05 and np.abs(omega).max() > 0.1  # the path moves at these times
-    rest, still = world.carrier_kinematics(cfg, scn, np.array([0.0]))
-    np.testing.assert_allclose(np.linalg.norm(np.asarray(rest), axis=-1), 1.0, atol=1e-5)
-    np.testing.assert_allclose(np.asarray(still), 0.0, atol=1e-6)
-    _, stopped = world.carrier_kinematics(cfg, scn, np.array([2.0 + 0.35]), stop_time=2.0)
+    np.testing.assert_allclose(np.linalg.norm(force[-1]), 1.0, atol=1e-5)  # t = 0: at rest
+    np.testing.assert_allclose(omega[-1], 0.0, atol=1e-6)
+    _, stopped = kinematics(np.full(6, 2.0 + 0.35), 2.0)
     np.testing.assert_allclose(np.asarray(stopped), 0.0, atol=1e-5)
 
 
