@@ -58,7 +58,9 @@ def main(argv=None) -> int:
     p.add_argument("--dataset", required=True)
     p.add_argument("--out", default="runs/scaling")
     p.add_argument("--fractions", type=float, nargs="+", default=[0.25, 0.5, 1.0])
-    p.add_argument("--sets", nargs="+", default=list(SETS), help=f"input sets, of {list(SETS)}")
+    p.add_argument("--sets", nargs="+", default=[next(iter(SETS)), "motion + relative pose + robot + plan"],
+                   choices=list(SETS), metavar="SET",
+                   help=f"input sets, of {list(SETS)}")
     p.add_argument("--epochs", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", nargs="*", default=[])
