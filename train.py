@@ -62,23 +62,26 @@ def ensure_dataset(path: Path, preset_name: str, backend: str | None, sim_overri
     if path.exists() and not (path / "manifest.json").exists() and jax.process_index() == 0:
         raise DatasetError(f"{path} is not a dataset (no manifest.json: a broken or half-copied one?). Point "
                            f"--dataset at a finished dataset, or move {path} away to build a new one there")
+    data = None
     if not (path / "manifest.json").exists():
         dcfg = preset(preset_name, sim=dict(split_override(o) for o in sim_overrides))
         print(f"building dataset {path} ({preset_name} preset, {dcfg.num_trajectories} scenarios)", file=sys.stderr)
-        generate_dataset(path, dcfg, LabelConfig(), backend=backend)
+        data, _ = generate_dataset(path, dcfg, LabelConfig(), backend=backend)  # None on the other hosts
     if jax.process_count() > 1:
         _wait_for_dataset(path)
-    data = load_dataset(path)  # once per process, with the full finiteness scan
-    manifest = data.path / "features" / "manifest.json"
-    have = load_features(data) if manifest.exists() else None
-    lacking = [n for n in needs if have is not None and n not in have]
+    if data is None:
+        data = load_dataset(path)  # once per process, with the full finiteness scan
+    features = load_features(data) if (data.path / "features" / "manifest.json").exists() else None
+    lacking = [n for n in needs if features is not None and n not in features]
     if lacking:
         print(f"{path}: features lack {lacking}; extracting them again", file=sys.stderr)
         extract_features(data, images=images, overwrite=True)
-    elif have is None:
+    elif features is None:
         print(f"extracting features of {path} (relative motion{', images' if images else ''})", file=sys.stderr)
         extract_features(data, images=images)
-    return data, (have if have is not None and not lacking else load_features(data))
+    if lacking or features is None:
+        features = load_features(data)
+    return data, features
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -312,7 +312,8 @@ def fit(data, run_dir, cfg: RunConfig, *, features, validate, progress: bool = T
                               t.past_risk_dropout)
     steps_per_epoch, total = _schedule(t, train_src)
     run_dir.mkdir(parents=True, exist_ok=True)
-    record = {"config": cfg.to_dict(), "dataset": _dataset_id(data), "image_size": image_size}
+    dataset_id = _dataset_id(data)
+    record = {"config": cfg.to_dict(), "dataset": dataset_id, "image_size": image_size}
     record["config"]["train"].pop("time_limit_s")  # how long a session may train changes no result
     checkpoint.write_run_record(run_dir, record, resume)
     tx = make_optimizer(cfg, total)
@@ -320,7 +321,7 @@ def fit(data, run_dir, cfg: RunConfig, *, features, validate, progress: bool = T
     state, history = _initial_state(cfg, tx, train_src, image_size, latest)
     meta_base = {"config": cfg.to_dict(), "image_size": image_size, "icp": feat_manifest.get("icp", {}),
                  "features": {k_: feat_manifest[k_] for k_ in ("n_points", "mode") if k_ in feat_manifest},
-                 "dataset": _dataset_id(data)}
+                 "dataset": dataset_id}
     state = replicate(state, mesh)
     log = _Log(run_dir)
     run_chunk, close_chunks = _chunk_runner(cfg, tx, sampler, train_src, mesh, int(state.step), total)

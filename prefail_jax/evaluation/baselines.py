@@ -18,7 +18,7 @@ import numpy as np
 
 from prefail_jax.evaluation import faildetect as fd
 from prefail_jax.configkit import check_scalar
-from prefail_jax.evaluation.bc_policy import PolicyConfig, embed, policy_frames, sample_chunks, train_policy
+from prefail_jax.evaluation.bc_policy import HEADS, PolicyConfig, embed, policy_frames, sample_chunks, train_policy
 from prefail_jax.evaluation.metrics import classify, summarize
 
 
@@ -44,9 +44,10 @@ class BaselineConfig:
     """the NON-CAUSAL rolling p95 rule (the PREFAIL authors' evaluation of Fail-Detect): centred window."""
 
     def __post_init__(self):
-        unknown = [h for h in self.heads if h not in ("fm", "dp")] + [s for s in self.scores if s not in fd.SCORES]
+        unknown = [h for h in self.heads if h not in HEADS] + [s for s in self.scores if s not in fd.SCORES]
         if unknown:
-            raise ValueError(f"baselines: unknown heads or scores {unknown}; heads fm, dp; scores {sorted(fd.SCORES)}")
+            raise ValueError(f"baselines: unknown heads or scores {unknown}; heads {', '.join(HEADS)}; "
+                             f"scores {sorted(fd.SCORES)}")
         check_scalar("baselines.alpha", self.alpha, 1e-6, 1 - 1e-6)
         for name in ("score_steps", "score_frames", "samples", "fiper_window", "rolling_window"):
             check_scalar(f"baselines.{name}", getattr(self, name), 2 if name in ("samples", "rolling_window") else 1,

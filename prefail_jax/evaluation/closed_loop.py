@@ -33,8 +33,7 @@ from flax import struct
 from tqdm import tqdm
 
 from prefail_jax.configkit import check_scalar
-from prefail_jax.perception.features import frame_images, scenario_contours, state_features
-from prefail_jax.perception.features import PLAN_HORIZONS_S
+from prefail_jax.perception.features import PLAN_HORIZONS_S, frame_images, scenario_contours, state_features
 from prefail_jax.predictor import Checkpoint, init_stream, step
 from prefail_jax.sim import Simulator, world
 from prefail_jax.sim.simulator import outputs

@@ -49,14 +49,10 @@ FEATURES_SCHEMA = 1
 
 PLAN_HORIZONS_S = (0.1, 0.2, 0.3, 0.5, 0.7, 1.0)
 """Look-ahead times (s) of the ``plan`` feature (``model.inputs.SCHEMA``): the reference joint velocities at t + h."""
-
-
 CARRIER_HORIZONS_S = tuple(round(0.1 * i, 1) for i in range(11))
 """Look-ahead times (s) of the ``carrier_plan`` input: 0, 0.1, ..., 1 s along the nominal path."""
 STOP_HORIZONS_S = tuple(round(0.05 * i, 2) for i in range(8))
 """Times (s) after pressing the e-stop now of the ``carrier_stop`` input: 0, 0.05, ..., 0.35 s."""
-
-
 
 
 def scenario_contours(cfg: SimConfig, scn: Scenario, object_pos, object_quat, carrier_pos, carrier_quat,
@@ -196,8 +192,9 @@ def extract_features(dataset, n_points: int = DEFAULT_POINTS, mode: str = "accum
 
     ``image_size`` defaults to the dataset's ``visual.image_size``; motion is in pixels of that size.
     ``motion=False`` leaves out the contour features (``motion``, ``rel_pose``: the ICP, most of the
-    cost) and writes only ``plan``, ``object_state`` and ``physics_params``: enough for the privileged and
-    robot-state ceilings of large datasets; training an input it lacks names the missing array.
+    cost) and writes only ``plan``, ``carrier_plan``, ``carrier_stop``, ``object_state`` and
+    ``physics_params``: enough for the privileged and robot-state ceilings of large datasets; training an
+    input it lacks names the missing array.
     """
     from prefail_jax.labeling.dataset import Dataset, load_dataset
 
@@ -254,11 +251,6 @@ class Features(dict):
     def __init__(self, arrays: dict, manifest: dict):
         super().__init__(arrays)
         self.manifest = manifest
-
-    @property
-    def image_size(self) -> int:
-        """The image size (px) the motion's pixels and the images refer to."""
-        return int(self.manifest["image_size"])
 
 
 def load_features(dataset) -> Features:
