@@ -11,5 +11,6 @@ from prefail_jax.ingest.readers import BagTopics, FolderLayout, LeRobotKeys, rea
 from prefail_jax.ingest.segment import SegmentConfig, segment
 
 __all__ = ["Aligned", "Annotation", "BagTopics", "CameraStream", "Episode", "FolderLayout", "IngestConfig",
-           "JointStream", "LeRobotKeys", "RecordingConfig", "RecordingError", "TEST_TOPICS", "SegmentConfig", "align", "annotated_frames", "ingest",
-           "load_annotations", "parse_annotation", "read_folder", "read_lerobot", "read_rosbag", "segment", "write_test_recording"]
+           "JointStream", "LeRobotKeys", "RecordingConfig", "RecordingError", "TEST_TOPICS", "SegmentConfig", "align",
+           "annotated_frames", "ingest", "load_annotations", "parse_annotation", "read_folder", "read_lerobot",
+           "read_rosbag", "segment", "write_test_recording"]
