@@ -34,6 +34,8 @@ SETS = {
                                                             "past_risk"],
     "the same without past risk": ["object_state", "physics_params", "plan", "carrier_plan", "carrier_stop", "ee_pos",
                                    "joint_pos", "joint_vel"],
+    "the same + slide forecast": ["object_state", "physics_params", "plan", "carrier_plan", "carrier_stop", "slide",
+                                  "ee_pos", "joint_pos", "joint_vel"],
     "observable without past risk": ["motion", "rel_pose", "plan", "ee_pos", "joint_pos", "joint_vel"],
     "robot + plan + carrier": ["plan", "carrier_plan", "carrier_stop", "ee_pos", "joint_pos", "joint_vel",
                                "past_risk"],

@@ -62,6 +62,11 @@ SCHEMA: dict[str, InputSpec] = {s.name: s for s in (
     InputSpec("carrier_stop", "features", (48,), "float32", "state",
               "the same along the braking path if the e-stop were pressed now, at STOP_HORIZONS_S (8 x 6) after "
               "it (beyond the paper: the robot's documented stop behaviour, what t_stop asks about)"),
+    InputSpec("slide", "features", (8,), "float32", "state",
+              "PRIVILEGED (true place, velocity and friction): a sliding-block forecast of the object along "
+              "the plan (1.5 s) and along an e-stop pressed now (0.6 s), per branch the least margin to the "
+              "edges on the way, the displacement at the end over the half size (x, y), the share of steps "
+              "sliding (perception.features.slide_features)"),
     InputSpec("object_state", "features", (14,), "float32", "state",
               "PRIVILEGED simulator state (ceilings only): object position (m) and velocity (m/s) in the "
               "carrier frame, margins to the panel edges (fraction of the half size), gravity direction "

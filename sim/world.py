@@ -193,6 +193,45 @@ def carrier_kinematics(cfg: SimConfig, scn: Scenario, t, stop_time=motion.NEVER,
     return force.reshape(t.shape + (3,)), omega.reshape(t.shape + (3,))
 
 
+def coulomb_slide(force, pos, vel, mu, dt: float):
+    """A point mass sliding on the carrier under Coulomb friction: where an object would go along a path.
+
+    Args:
+      force: (..., K, 3) the carrier's specific force in its own frame at K steps (g; ``carrier_kinematics``).
+      pos: (..., 2) the object's in-plane position in the carrier frame at step 0 (m).
+      vel: (..., 2) its in-plane velocity relative to the carrier (m/s).
+      mu: (...,) friction coefficient.
+      dt: step (s).
+    Returns:
+      (..., K, 2) positions after each step (m) and (..., K) whether it slides during the step.
+
+    In the carrier frame the object's relative acceleration is -f (in-plane) plus friction, which holds it
+    while |f_xy| <= mu f_z and otherwise opposes the sliding (or, from rest, the impending) direction with
+    mu f_z; a step in which friction would reverse the sliding ends at rest if the object can stick. No
+    rotation of the carrier (its spin terms), no rolling or toppling: a prior, not a simulator."""
+    def step(carry, f):
+        p, v = carry
+        f = f * GRAVITY
+        lateral, normal = f[..., :2], jnp.maximum(f[..., 2], 0.0)
+        hold = mu * normal
+        speed = jnp.linalg.norm(v, axis=-1)
+        resting = speed < 1e-6
+        push = jnp.linalg.norm(lateral, axis=-1)
+        sticks = resting & (push <= hold)
+        # Friction opposes the sliding direction, or from rest the direction it is pushed (-f).
+        direction = jnp.where(resting[..., None], -lateral / jnp.maximum(push, 1e-9)[..., None],
+                              v / jnp.maximum(speed, 1e-9)[..., None])
+        v_new = v + dt * (-lateral - hold[..., None] * direction)
+        reversed_ = (~resting) & (jnp.sum(v_new * v, -1) < 0) & (push <= hold)
+        v_new = jnp.where((sticks | reversed_)[..., None], 0.0, v_new)
+        p_new = p + 0.5 * dt * (v + v_new)
+        return (p_new, v_new), (p_new, ~sticks)
+
+    force = jnp.moveaxis(jnp.asarray(force, jnp.float32), -2, 0)
+    _, (path, sliding) = jax.lax.scan(step, (jnp.asarray(pos, jnp.float32), jnp.asarray(vel, jnp.float32)), force)
+    return jnp.moveaxis(path, 0, -2), jnp.moveaxis(sliding, 0, -1)
+
+
 def _quat_mul(a, b):
     w1, x1, y1, z1 = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     w2, x2, y2, z2 = b[..., 0], b[..., 1], b[..., 2], b[..., 3]

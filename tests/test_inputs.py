@@ -76,6 +76,31 @@ def test_plan_equals_the_reference_motion_and_object_state_known_answer():
     np.testing.assert_allclose(s[:, 11:14], np.tile([0, 0, 1.0], (t, 1)), atol=1e-6)  # object up axis
 
 
+def test_slide_forecast_known_answers():
+    """The ``slide`` input: held by a friction far above any push, the object stays (margin as now, no
+    displacement, no sliding); without friction it slides along the moving plan; each branch is the
+    sliding-block model over the carrier's kinematics of that branch."""
+    from prefail_jax.perception.features import SLIDE_DT_S, SLIDE_PLAN_S, slide_features
+    from prefail_jax.sim.world import carrier_kinematics, coulomb_slide
+
+    cfg = SimConfig()
+    scn = sample_scenarios(jax.random.key(5), cfg, 1)
+    time = jnp.array([[0.0, 1.0, 2.0]])
+    pos = jnp.broadcast_to(jnp.array([0.03, -0.02]), (1, 3, 2))
+    vel = jnp.zeros((1, 3, 2))
+    held = np.asarray(slide_features(cfg, scn, time, pos, vel, jnp.array([100.0])))
+    half = np.asarray(scn.panel_half_size[0])
+    for branch in (0, 4):
+        np.testing.assert_allclose(held[0, :, branch], np.min((half - [0.03, 0.02]) / half), atol=1e-6)
+        np.testing.assert_allclose(held[0, :, branch + 1:branch + 4], 0.0, atol=1e-7)
+    free = np.asarray(slide_features(cfg, scn, time, pos, vel, jnp.array([0.0])))
+    assert free[0, 1:, 3].min() > 0.5 and np.abs(free[0, 1:, 1:3]).max() > 0.05  # the moving plan
+    one = jax.tree.map(lambda x: x[0], scn)
+    steps = SLIDE_DT_S * np.arange(1, round(SLIDE_PLAN_S / SLIDE_DT_S) + 1)
+    path, _ = coulomb_slide(carrier_kinematics(cfg, one, 1.0 + steps)[0], pos[0, 1], vel[0, 1], 0.0, SLIDE_DT_S)
+    np.testing.assert_allclose(free[0, 1, 1:3], (np.asarray(path[-1]) - [0.03, -0.02]) / half, atol=1e-4)
+
+
 def test_schema_drives_the_network_inputs():
     cfg = ModelConfig(inputs=("rel_pose", "plan", "object_state", "past_risk"), fusion_width=16,
                       motion_features=8, state_features=8)
@@ -173,3 +198,4 @@ def test_schema_shapes_match_the_horizons_the_features_are_computed_at():
     assert SCHEMA["plan"].shape == (6 * len(PLAN_HORIZONS_S),)
     assert SCHEMA["carrier_plan"].shape == (6 * len(CARRIER_HORIZONS_S),)
     assert SCHEMA["carrier_stop"].shape == (6 * len(STOP_HORIZONS_S),)
+    assert SCHEMA["slide"].shape == (8,)

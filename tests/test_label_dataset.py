@@ -168,7 +168,7 @@ def test_extracted_features_match_the_per_trajectory_computation(tiny_dataset, t
     shutil.copytree(data.path, state, ignore=shutil.ignore_patterns("features"))
     extract_features(state, chunk=8, images=False, motion=False, progress=False)
     only = load_features(state)
-    assert set(only) == {"plan", "carrier_plan", "carrier_stop", "object_state", "physics_params"}
+    assert set(only) == {"plan", "carrier_plan", "carrier_stop", "slide", "object_state", "physics_params"}
     for name in only:
         np.testing.assert_array_equal(only[name], features[name])
     from prefail_jax.labeling.dataset import DatasetError

@@ -101,6 +101,25 @@ def test_carrier_kinematics_match_finite_differences_of_mujoco():
     np.testing.assert_allclose(np.asarray(stopped), 0.0, atol=1e-5)
 
 
+def test_coulomb_slide_known_answers():
+    """A point mass on the carrier: pushed harder than friction holds it slides at (|f| - mu f_z) g, held
+    it stays, and a slide on a level carrier at rest stops after v^2 / (2 mu g) (within a step)."""
+    k, dt = 30, 1 / 30
+    push = jnp.tile(jnp.array([0.5, 0.0, 1.0]), (k, 1))  # 0.5 g sideways, 1 g into the panel
+    path, sliding = world.coulomb_slide(push, jnp.zeros(2), jnp.zeros(2), jnp.float32(0.3), dt)
+    np.testing.assert_allclose(path[-1], [-0.5 * 0.2 * world.GRAVITY * (k * dt) ** 2, 0.0], rtol=1e-4, atol=1e-6)
+    assert bool(jnp.all(sliding))
+    path, sliding = world.coulomb_slide(push, jnp.array([0.01, 0.02]), jnp.zeros(2), jnp.float32(0.6), dt)
+    np.testing.assert_allclose(path, np.tile([0.01, 0.02], (k, 1)), atol=1e-7)
+    assert not bool(jnp.any(sliding))
+    level = jnp.tile(jnp.array([0.0, 0.0, 1.0]), (k, 1))
+    path, sliding = world.coulomb_slide(level, jnp.zeros(2), jnp.array([0.0, -0.5]), jnp.float32(0.5), dt)
+    stop = 0.25 / (2 * 0.5 * world.GRAVITY)
+    assert abs(float(path[-1, 1]) + stop) < 0.5 * 0.5 * dt and float(path[-1, 0]) == 0.0
+    assert int(sliding.sum()) == int(np.ceil(0.5 / (0.5 * world.GRAVITY) / dt))  # then at rest
+    np.testing.assert_allclose(path[-1], path[-5], atol=1e-9)
+
+
 def test_per_world_fields_match_what_mujoco_derives():
     """The derived quantities we write per world equal MuJoCo's own (mj_setConst) for that world."""
     cfg = SimConfig()

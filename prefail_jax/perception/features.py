@@ -14,6 +14,7 @@
                                plan (``CARRIER_HORIZONS_S``)
     features/carrier_stop.npy  (F, 48) float32 the same along an e-stop pressed now (``STOP_HORIZONS_S``)
     features/object_state.npy  (F, 14) float32 PRIVILEGED object state in the carrier frame (ceilings)
+    features/slide.npy         (F, 8) float32 PRIVILEGED sliding-block forecast from that state (ceilings)
     features/physics_params.npy (F, 9) float32 PRIVILEGED scenario constants (friction, mass, ...; ceilings)
     features/images.npy        (F, 2, H, W, 3) uint8 RGB of the top and side camera (``images=True``)
     features/masks.npy         (F, 2, H, W) int8 0 background, 1 carrier, 2 object (``masks=True``)
@@ -43,7 +44,7 @@ from prefail_jax.perception.render import render_rollout, render_scene
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.motion import nominal_reference
 from prefail_jax.sim.types import Scenario
-from prefail_jax.sim.world import carrier_kinematics, in_frame, rotate
+from prefail_jax.sim.world import carrier_kinematics, coulomb_slide, in_frame, rotate
 
 FEATURES_SCHEMA = 1
 
@@ -53,6 +54,9 @@ CARRIER_HORIZONS_S = tuple(round(0.1 * i, 1) for i in range(11))
 """Look-ahead times (s) of the ``carrier_plan`` input: 0, 0.1, ..., 1 s along the nominal path."""
 STOP_HORIZONS_S = tuple(round(0.05 * i, 2) for i in range(8))
 """Times (s) after pressing the e-stop now of the ``carrier_stop`` input: 0, 0.05, ..., 0.35 s."""
+SLIDE_PLAN_S, SLIDE_STOP_S, SLIDE_DT_S = 1.5, 0.6, 1.0 / 30.0
+"""The ``slide`` input's forecasts: along the plan for 1.5 s, along an e-stop pressed now for 0.6 s (ramp
+and settling), in steps of one frame."""
 
 
 def scenario_contours(cfg: SimConfig, scn: Scenario, object_pos, object_quat, carrier_pos, carrier_quat,
@@ -117,6 +121,31 @@ def carrier_features(cfg: SimConfig, scn: Scenario, time):
     return jax.vmap(one)(scn, time)
 
 
+@functools.partial(jax.jit, static_argnums=(0,))
+def slide_features(cfg: SimConfig, scn: Scenario, time, pos, vel, mu):
+    """``slide`` (B, T, 8) of a chunk of frames at ``time`` (B, T): where a point mass at the object's
+    place ``pos`` (B, T, 2; m, carrier frame) moving at ``vel`` (B, T, 2; m/s) with friction ``mu`` (B,)
+    would slide (``sim.world.coulomb_slide``) along the plan (``SLIDE_PLAN_S``) and along an e-stop
+    pressed now (``SLIDE_STOP_S``). Per branch: the least margin to the panel's edges on the way
+    (fraction of the half size, min over x and y; < 0 off the panel), the displacement at the end over the
+    half size (x, y) and the share of steps sliding."""
+    plan_t = SLIDE_DT_S * jnp.arange(1, round(SLIDE_PLAN_S / SLIDE_DT_S) + 1, dtype=jnp.float32)
+    stop_t = SLIDE_DT_S * jnp.arange(1, round(SLIDE_STOP_S / SLIDE_DT_S) + 1, dtype=jnp.float32)
+
+    def one(sc, t, p, v, m):  # one trajectory: t (T,), p and v (T, 2)
+        half = sc.panel_half_size
+        plan, _ = carrier_kinematics(cfg, sc, t[:, None] + plan_t)  # (T, K, 3)
+        stop, _ = jax.vmap(lambda t0: carrier_kinematics(cfg, sc, t0 + stop_t, stop_time=t0))(t)
+        out = []
+        for force in (plan, stop):
+            path, sliding = coulomb_slide(force, p, v, m, SLIDE_DT_S)  # (T, K, 2), (T, K)
+            margin = jnp.min((half - jnp.abs(path)) / half, axis=(-2, -1))
+            out += [margin[:, None], (path[:, -1] - p) / half, jnp.mean(sliding, -1, keepdims=True)]
+        return jnp.concatenate(out, -1)
+
+    return jax.vmap(one)(scn, time, pos, vel, mu)
+
+
 @functools.partial(jax.jit, static_argnums=(0, 6))
 def _chunk_images(cfg, scn, pos_o, quat_o, pos_c, quat_c, image_size):
     return per_device(lambda *a: _local_images(cfg, *a, image_size))(scn, pos_o, quat_o, pos_c, quat_c)
@@ -174,10 +203,12 @@ def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings:
     out["plan"], out["object_state"] = state_features(scn, shard(time), *poses, shard(np.broadcast_to(first, time.shape)),
                                                       float(cfg.physics.frame_rate_hz))
     out["carrier_plan"], out["carrier_stop"] = carrier_features(cfg, scn, shard(time))
+    state = out["object_state"]  # the slide forecast starts from the true place and velocity
+    out["slide"] = slide_features(cfg, scn, shard(time), state[..., 0:2], state[..., 3:5], scn.contact_friction)
     if render:
         out["images"], out["masks"] = _chunk_images(cfg, scn, *poses, image_size)
     out = {k: np.asarray(v) for k, v in out.items()}
-    for name in ("motion", "rel_pose", "carrier_plan", "carrier_stop", "object_state"):
+    for name in ("motion", "rel_pose", "carrier_plan", "carrier_stop", "slide", "object_state"):
         if name in out and not np.all(np.isfinite(out[name])):
             raise FloatingPointError(f"{name} has non-finite values; check the dataset's poses")
     return out
@@ -192,7 +223,7 @@ def extract_features(dataset, n_points: int = DEFAULT_POINTS, mode: str = "accum
 
     ``image_size`` defaults to the dataset's ``visual.image_size``; motion is in pixels of that size.
     ``motion=False`` leaves out the contour features (``motion``, ``rel_pose``: the ICP, most of the
-    cost) and writes only ``plan``, ``carrier_plan``, ``carrier_stop``, ``object_state`` and
+    cost) and writes only ``plan``, ``carrier_plan``, ``carrier_stop``, ``object_state``, ``slide`` and
     ``physics_params``: enough for the privileged and robot-state ceilings of large datasets; training an
     input it lacks names the missing array.
     """
