@@ -13,7 +13,8 @@ import json
 import math
 from typing import Any, Mapping, Sequence
 
-from prefail_jax.configkit import ConfigError, apply_overrides, check_range, check_scalar, nested_from_dict
+from prefail_jax.configkit import (ConfigError, apply_overrides, check_choice, check_range, check_scalar,
+                                  nested_from_dict)
 
 JOINT_SPEED_LIMIT = math.pi  # UR5: 180 deg/s on all six joints (UR5 CB3 user manual, technical specifications).
 MIN_FRICTION = 0.05  # MJX float32 box-box contacts misbehave below this (MJX float32 box-box contacts, MuJoCo issue tracker).
@@ -204,16 +205,23 @@ class TrajectoryConfig:
 class EStopConfig:
     """The emergency-stop model (UR CB3 manual: braking within 24 ms, speed under a ramp to zero): after ``latency_s`` every joint's velocity ramps
     linearly to zero over ``ramp_s`` (all joints together, so the arm stops on its path), then holds.
-    ``settle_s`` is how long a replay keeps simulating after the arm has stopped."""
+    ``settle_s`` is how long a replay keeps simulating after the arm has stopped.
+
+    ``ramp_from``: ``"current"`` ramps from the speed at the brake instant over ``ramp_s`` whatever it is;
+    ``"max"`` is the UR's monitored limit (a ramp from the maximum joint speed, pi rad/s, to zero over
+    ``ramp_s``; the CB3 manual's 0.5 s): a fixed deceleration, so a slower arm stops sooner, all joints
+    together over ``ramp_s * max_j |qd_j| / pi``."""
 
     latency_s: float = 0.024
     ramp_s: float = 0.3
     settle_s: float = 1.0
+    ramp_from: str = "current"
 
     def validate(self) -> None:
         check_scalar("estop.latency_s", self.latency_s, 0.0, 0.5)
         check_scalar("estop.ramp_s", self.ramp_s, 0.15, 0.5)
         check_scalar("estop.settle_s", self.settle_s, 0.0, 10.0)
+        check_choice("estop.ramp_from", self.ramp_from, ("current", "max"))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -7,12 +7,15 @@ All functions take one scenario (no batch axis); ``jax.vmap`` them over a batch.
 
 from __future__ import annotations
 
+import math
+
 import jax.numpy as jnp
 
 from prefail_jax.sim.config import EStopConfig
 from prefail_jax.sim.scene import KD, KP
 from prefail_jax.sim.types import Scenario
 
+MAX_JOINT_SPEED = math.pi  # rad/s, every UR5 joint (../shared/reference/FACTS.md)
 NEVER = 1e6  # a stop time that never comes (finite, so every expression stays finite)
 
 
@@ -85,15 +88,21 @@ def reference(scn: Scenario, t, stop_time=NEVER, estop: EStopConfig = EStopConfi
 
     E-stop model (UR CB3 manual: a Category 1 stop starts braking within 24 ms): the nominal motion continues for ``estop.latency_s``; then every
     joint's velocity ramps linearly from its value at that instant to zero over ``estop.ramp_s``
-    (all joints together, so the flange stops on its path) and the arm holds still.
+    (all joints together, so the flange stops on its path) and the arm holds still; with
+    ``estop.ramp_from="max"`` the ramp is the UR's limit from the maximum speed (``EStopConfig``).
     """
     q_nom, qd_nom = nominal_reference(scn, t)
     qd_nom = qd_nom * jnp.asarray(rate, qd_nom.dtype)[..., None]
     brake = jnp.minimum(stop_time + estop.latency_s, NEVER)
     q_b, qd_b = nominal_reference(scn, brake)
-    tau = jnp.clip(jnp.asarray(t) - brake, 0.0, estop.ramp_s)[..., None]
-    q_stop = q_b + qd_b * (tau - tau**2 / (2 * estop.ramp_s))
-    qd_stop = qd_b * (1.0 - tau / estop.ramp_s)
+    if estop.ramp_from == "max":  # a fixed deceleration: the ramp lasts as long as the fastest joint needs
+        ramp = estop.ramp_s * jnp.clip(jnp.max(jnp.abs(qd_b), -1, keepdims=True) / MAX_JOINT_SPEED, 1e-3, 1.0)
+        tau = jnp.clip(jnp.asarray(t)[..., None] - brake[..., None], 0.0, ramp)
+    else:
+        ramp = estop.ramp_s
+        tau = jnp.clip(jnp.asarray(t) - brake, 0.0, ramp)[..., None]
+    q_stop = q_b + qd_b * (tau - tau**2 / (2 * ramp))
+    qd_stop = qd_b * (1.0 - tau / ramp)
     braking = (jnp.asarray(t) >= brake)[..., None]
     return jnp.where(braking, q_stop, q_nom), jnp.where(braking, qd_stop, qd_nom)
 

@@ -61,6 +61,34 @@ def test_estop_follows_nominal_then_ramps_to_rest(scenarios):
     np.testing.assert_allclose(np.asarray(qd_half), 0.5 * np.asarray(qd_brake), atol=1e-5)
 
 
+def test_estop_from_the_maximum_speed_is_a_fixed_deceleration(scenarios):
+    """``ramp_from="max"`` (the UR's monitored limit): every joint decelerates at most pi / ramp_s and the
+    fastest exactly so; the arm is at rest after ramp_s * max |qd| / pi; a slower arm stops sooner than
+    under the ramp from the current speed, on the same path."""
+    es = EStopConfig(latency_s=0.024, ramp_s=0.5, ramp_from="max")
+    stop = 1.2
+    brake = stop + es.latency_s
+    _, qd_brake = jax.vmap(lambda s: motion.nominal_reference(s, brake))(scenarios)
+    peak = np.abs(np.asarray(qd_brake)).max(-1)
+    duration = es.ramp_s * peak / math.pi
+    moving = peak > 0.3
+    dt = 1e-3
+    _, qd_a = jax.vmap(lambda s: motion.reference(s, brake + dt, stop, es))(scenarios)
+    decel = np.abs(np.asarray(qd_brake) - np.asarray(qd_a)).max(-1) / dt
+    np.testing.assert_allclose(decel[moving], math.pi / es.ramp_s, rtol=2e-3)
+    _, qd_end = jax.vmap(lambda s, d: motion.reference(s, brake + d + 1e-3, stop, es))(scenarios, duration)
+    np.testing.assert_allclose(np.asarray(qd_end), 0.0, atol=1e-5)
+    _, qd_cur = jax.vmap(lambda s, d: motion.reference(s, brake + 0.9 * d, stop, EStopConfig(ramp_s=0.5)))(
+        scenarios, duration)
+    assert np.all(np.abs(np.asarray(qd_cur)).max(-1)[moving] > 1e-3)  # the current-speed ramp still moves
+    q_cur, _ = jax.vmap(lambda s: motion.reference(s, 4.0, stop, EStopConfig(ramp_s=0.5)))(scenarios)
+    q_max, _ = jax.vmap(lambda s: motion.reference(s, 4.0, stop, es))(scenarios)
+    travel = lambda q: np.abs(np.asarray(q) - np.asarray(jax.vmap(lambda s: motion.nominal_reference(s, brake))(
+        scenarios)[0])).max(-1)
+    np.testing.assert_allclose(travel(q_max)[moving], (peak * duration / 2)[moving], rtol=1e-3)
+    assert np.all(travel(q_max)[moving] < travel(q_cur)[moving])
+
+
 def test_controls_add_velocity_feed_forward(scenarios):
     s = jax.tree.map(lambda x: x[0], scenarios)
     q, qd = motion.reference(s, 1.0)
