@@ -7,15 +7,12 @@ All functions take one scenario (no batch axis); ``jax.vmap`` them over a batch.
 
 from __future__ import annotations
 
-import math
-
 import jax.numpy as jnp
 
-from prefail_jax.sim.config import EStopConfig
+from prefail_jax.sim.config import JOINT_SPEED_LIMIT, EStopConfig
 from prefail_jax.sim.scene import KD, KP
 from prefail_jax.sim.types import Scenario
 
-MAX_JOINT_SPEED = math.pi  # rad/s, every UR5 joint (../shared/reference/FACTS.md)
 NEVER = 1e6  # a stop time that never comes (finite, so every expression stays finite)
 
 
@@ -96,7 +93,7 @@ def reference(scn: Scenario, t, stop_time=NEVER, estop: EStopConfig = EStopConfi
     brake = jnp.minimum(stop_time + estop.latency_s, NEVER)
     q_b, qd_b = nominal_reference(scn, brake)
     if estop.ramp_from == "max":  # a fixed deceleration: the ramp lasts as long as the fastest joint needs
-        ramp = estop.ramp_s * jnp.clip(jnp.max(jnp.abs(qd_b), -1, keepdims=True) / MAX_JOINT_SPEED, 1e-3, 1.0)
+        ramp = estop.ramp_s * jnp.clip(jnp.max(jnp.abs(qd_b), -1, keepdims=True) / JOINT_SPEED_LIMIT, 1e-3, 1.0)
         tau = jnp.clip(jnp.asarray(t)[..., None] - brake[..., None], 0.0, ramp)
     else:
         ramp = estop.ramp_s
