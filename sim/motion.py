@@ -92,12 +92,10 @@ def reference(scn: Scenario, t, stop_time=NEVER, estop: EStopConfig = EStopConfi
     qd_nom = qd_nom * jnp.asarray(rate, qd_nom.dtype)[..., None]
     brake = jnp.minimum(stop_time + estop.latency_s, NEVER)
     q_b, qd_b = nominal_reference(scn, brake)
-    if estop.ramp_from == "max":  # a fixed deceleration: the ramp lasts as long as the fastest joint needs
-        ramp = estop.ramp_s * jnp.clip(jnp.max(jnp.abs(qd_b), -1, keepdims=True) / JOINT_SPEED_LIMIT, 1e-3, 1.0)
-        tau = jnp.clip(jnp.asarray(t)[..., None] - brake[..., None], 0.0, ramp)
-    else:
-        ramp = estop.ramp_s
-        tau = jnp.clip(jnp.asarray(t) - brake, 0.0, ramp)[..., None]
+    ramp = estop.ramp_s  # "max": a fixed deceleration, the ramp as long as the fastest joint needs
+    if estop.ramp_from == "max":
+        ramp = ramp * jnp.clip(jnp.max(jnp.abs(qd_b), -1, keepdims=True) / JOINT_SPEED_LIMIT, 1e-3, 1.0)
+    tau = jnp.clip(jnp.asarray(t)[..., None] - brake[..., None], 0.0, ramp)
     q_stop = q_b + qd_b * (tau - tau**2 / (2 * ramp))
     qd_stop = qd_b * (1.0 - tau / ramp)
     braking = (jnp.asarray(t) >= brake)[..., None]
