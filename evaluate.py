@@ -39,7 +39,7 @@ import json
 import sys
 from pathlib import Path
 
-from prefail_jax.evaluation import evaluate_split, fit_validated, format_metric, metrics_table, result_table
+from prefail_jax.evaluation import evaluate_split, fit_and_score, format_metric, metrics_table, result_table
 from prefail_jax.perception.features import load_features
 from prefail_jax.labeling.dataset import DatasetError, load_dataset
 from prefail_jax.configkit import ConfigError
@@ -72,13 +72,6 @@ def _slug(name: str) -> str:
     return "".join(ch if ch.isalnum() else "_" for ch in name.lower()).strip("_")
 
 
-def train_and_score(data, features, run_dir: Path, cfg: RunConfig, progress: bool) -> dict:
-    """Trains (or resumes) one run on ``data`` and returns its best checkpoint's test metrics."""
-    fit_validated(data, run_dir, cfg, features=features, progress=progress)
-    ckpt = load_checkpoint(run_dir, "best")
-    return evaluate_split(ckpt.variables, ckpt.model, data, features, "test", sweep=False)["overall"]
-
-
 def write_tables(out: Path, name: str, rows: dict, title: str, text: str) -> int:
     """``out/<name>.json`` and ``out/<name>.md`` (under ``title``); prints the Markdown."""
     out.mkdir(parents=True, exist_ok=True)
@@ -98,7 +91,7 @@ def run_ablation(dataset: Path, out: Path, base: list[str], epochs: int, progres
             run_dir = out / _slug(name)
             print(f"[ablation] {name}: {run_dir}", file=sys.stderr)
             rows[name] = {"table": table, "overrides": overrides,
-                          **train_and_score(data, features, run_dir, cfg, progress)}
+                          **fit_and_score(data, run_dir, cfg, features, progress)}
     return rows
 
 
@@ -190,7 +183,7 @@ def cross_validate(args) -> int:
         fold = data.with_splits(np.where(folds == f, 2, np.where(folds == (f + 1) % k, 1, 0)))
         run_dir = out / f"fold_{f}"
         print(f"[folds] {f + 1}/{k}: {run_dir}", file=sys.stderr)
-        rows[f"fold {f}"] = train_and_score(fold, features, run_dir, cfg, not args.no_progress)
+        rows[f"fold {f}"] = fit_and_score(fold, run_dir, cfg, features, not args.no_progress)
     return write_tables(out, "folds", rows, f"{k}-fold cross-validation on {args.dataset} ({args.epochs} epochs "
                         f"each)", folds_markdown(rows))
 

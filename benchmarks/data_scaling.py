@@ -18,9 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from prefail_jax.evaluation import evaluate_split, fit_validated, format_metric
+from prefail_jax.evaluation import fit_and_score, format_metric
 from prefail_jax.labeling.dataset import load_dataset
-from prefail_jax.model.checkpoint import load_checkpoint
 from prefail_jax.model.config import RunConfig
 from prefail_jax.perception.features import load_features
 from prefail_jax.predictor import to_json
@@ -79,9 +78,7 @@ def main(argv=None) -> int:
                                                          "model.inputs=" + repr(SETS[name]).replace("'", '"')])
             run_dir = out / f"{re.sub(r'[^a-z0-9]+', '_', name)}_{fraction:g}"
             print(f"[scaling] {name}, {fraction:g}: {run_dir}", file=sys.stderr)
-            fit_validated(part, run_dir, cfg, features=features, progress=False)
-            ckpt = load_checkpoint(run_dir, "best")
-            r = evaluate_split(ckpt.variables, ckpt.model, part, features, "test", sweep=False)["overall"]
+            r = fit_and_score(part, run_dir, cfg, features)
             rows[f"{name} @ {fraction:g}"] = r
             n = int((part.trajectories["split"] == 0).sum())
             lines.append(f"| {name} | {fraction:g} | {n} | " + " | ".join(format_metric(r[k]) for k in

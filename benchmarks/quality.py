@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from prefail_jax.configkit import split_override
 from prefail_jax.evaluation import evaluate_split, fit_validated, format_metric
 from prefail_jax.perception.features import load_features, physics_params
 from prefail_jax.labeling.dataset import load_dataset
@@ -133,7 +134,7 @@ def variant_physics(variants: list[str], n: int, seed: int = 0) -> tuple[str, di
 
     rows = {}
     for variant in variants:
-        overrides = dict(_parse(o) for o in variant.split() if o)
+        overrides = dict(split_override(o) for o in variant.split())
         cfg = SimConfig().with_overrides(overrides)
         scn = sample_scenarios(jax.random.key(seed), cfg, n)
         _, lab = Labeler(Simulator(cfg, backend="native"), LabelConfig(strategy="sweep")).label_scenarios(scn)
@@ -210,14 +211,6 @@ def estop_hazard_table(data, n: int, every: int = 3, seed: int = 0) -> tuple[str
     lines = ["## Successes that an e-stop would spoil", "", "| quantity | value |", "|---|---|"]
     lines += [f"| {k} | {v:.3f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in rows.items()]
     return "\n".join(lines), rows
-
-
-def _parse(text: str) -> tuple[str, object]:
-    key, _, raw = text.partition("=")
-    try:
-        return key, json.loads(raw)
-    except json.JSONDecodeError:
-        return key, raw
 
 
 def best_rule(val: dict) -> tuple[float, int]:

@@ -22,13 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
-from prefail_jax.evaluation import evaluate_split, fit_validated, format_metric
+from prefail_jax.configkit import split_override
+from prefail_jax.evaluation import fit_and_score, format_metric
 from prefail_jax.labeling import LabelConfig, generate_dataset
 from prefail_jax.labeling.config import DatasetConfig
 from prefail_jax.labeling.dataset import load_dataset
-from prefail_jax.model.checkpoint import load_checkpoint
 from prefail_jax.model.config import RunConfig
-from prefail_jax.perception.features import extract_features, load_features
+from prefail_jax.perception.features import extract_features
 
 RECIPE = ['model.inputs=["object_state", "physics_params", "plan", "carrier_plan", "carrier_stop", "ee_pos", '
           '"joint_pos", "joint_vel"]', "train.anticipation=10", "train.high_risk_fraction=0.15",
@@ -41,13 +41,7 @@ def parse_variant(text: str) -> tuple[dict, LabelConfig]:
     """('section.field=value ...') -> simulator overrides and the label config (``strategy=NAME``)."""
     overrides, lcfg = {}, LabelConfig()
     for item in text.split():
-        key, sep, raw = item.partition("=")
-        if not sep:
-            raise SystemExit(f"variant {text!r}: expected section.field=value items, got {item!r}")
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
+        key, value = split_override(item)
         if key == "strategy":
             lcfg = LabelConfig(strategy=value)
         else:
@@ -79,12 +73,9 @@ def physics_row(data) -> dict:
 
 def ceiling(data, run_dir: Path, overrides: list[str]) -> dict:
     """The recipe trained on the dataset and evaluated on its test split with the paper's rule."""
-    features = load_features(data)
     t0 = time.time()
-    fit_validated(data, run_dir, RunConfig().with_overrides(RECIPE + overrides), features=features, progress=False)
-    ckpt = load_checkpoint(run_dir, "best")
-    test = evaluate_split(ckpt.variables, ckpt.model, data, features, "test", sweep=False)
-    return {**test["overall"], "test trajectories": int(data.split("test").size), "train_s": round(time.time() - t0)}
+    test = fit_and_score(data, run_dir, RunConfig().with_overrides(RECIPE + overrides))
+    return {**test, "test trajectories": int(data.split("test").size), "train_s": round(time.time() - t0)}
 
 
 def table(rows: dict) -> str:

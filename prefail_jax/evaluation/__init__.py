@@ -1,11 +1,12 @@
 """Evaluation, on top of everything else: the paper's causal metrics (``metrics``), a split scored by
-the streaming predictor (``split``: ``evaluate_split``, and ``fit_validated``, training with it as the
-validation; re-exported here), reports and plots
+the streaming predictor (``split``: ``evaluate_split``, ``fit_validated``, training with it as the
+validation, and ``fit_and_score``, both and the test metrics; re-exported here), reports and plots
 (``report``), closed loops in simulation (``closed_loop``, ``closed_loop_mjx``) and the Fail-Detect /
 FIPER baselines (``faildetect``, ``bc_policy``, ``baselines``)."""
 
-from prefail_jax.evaluation.split import (evaluate_split, fit_validated, format_metric, metrics_table,
-                                          predict_dataset, result_table, split_validator, trajectory_frames)
+from prefail_jax.evaluation.split import (evaluate_split, fit_and_score, fit_validated, format_metric,
+                                          metrics_table, predict_dataset, result_table, split_validator,
+                                          trajectory_frames)
 
-__all__ = ["evaluate_split", "fit_validated", "format_metric", "metrics_table", "predict_dataset", "result_table",
-           "split_validator", "trajectory_frames"]
+__all__ = ["evaluate_split", "fit_and_score", "fit_validated", "format_metric", "metrics_table", "predict_dataset",
+           "result_table", "split_validator", "trajectory_frames"]

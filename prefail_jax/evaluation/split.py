@@ -12,6 +12,7 @@ from tqdm import tqdm
 
 from prefail_jax.labeling.dataset import Dataset, gather_frames, load_dataset
 from prefail_jax.evaluation.metrics import CASES, evaluate_risks, preventable, threshold_sweep
+from prefail_jax.model.checkpoint import load_checkpoint
 from prefail_jax.model.config import ModelConfig, RunConfig
 from prefail_jax.model.data import input_array
 from prefail_jax.model.inputs import per_frame
@@ -122,3 +123,13 @@ def fit_validated(dataset, run_dir, cfg: RunConfig, features=None, **kwargs) -> 
     data = dataset if isinstance(dataset, Dataset) else load_dataset(dataset, check_finite=False)
     features = load_features(data) if features is None else features
     return fit(data, run_dir, cfg, features=features, validate=split_validator(cfg, data, features), **kwargs)
+
+
+def fit_and_score(dataset, run_dir, cfg: RunConfig, features=None, progress: bool = False) -> dict:
+    """Trains (or resumes) one run with ``fit_validated`` and returns its best checkpoint's test-split
+    metrics with the paper's rule (``evaluate_split(...)["overall"]``: counts, precision, accuracy, ...)."""
+    data = dataset if isinstance(dataset, Dataset) else load_dataset(dataset, check_finite=False)
+    features = load_features(data) if features is None else features
+    fit_validated(data, run_dir, cfg, features=features, progress=progress)
+    ckpt = load_checkpoint(run_dir, "best")
+    return evaluate_split(ckpt.variables, ckpt.model, data, features, "test", sweep=False)["overall"]
