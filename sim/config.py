@@ -41,7 +41,8 @@ class PhysicsConfig:
     ls_iterations: int = 6
     """MuJoCo's ``opt.ls_iterations`` (line search per solver iteration)."""
     impratio: float = 10.0
-    """With the elliptic cone, impratio ~10 keeps friction creep near 0.1 mm/s (MuJoCo docs, friction cones)."""
+    """MuJoCo's ``opt.impratio`` (frictional-to-normal impedance, documented for elliptic cones); the scene
+    uses the pyramidal cone (README, "Solver settings"), where 1 against 10 hardly matters."""
     contact_timeconst: float = 0.01
     """solref[0] of the object's contacts; must be at least twice the step."""
     max_speed: float = 10.0

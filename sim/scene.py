@@ -7,8 +7,10 @@ UR controller's model-based feed-forward would.
 
 Solver settings, chosen for MJX speed and stability:
 
-- Newton solver, few iterations (``PhysicsConfig``), elliptic cone with ``impratio`` 10 against
-  friction creep, ``implicitfast`` integrator, ``eulerdamp`` off.
+- Newton solver, few iterations (``PhysicsConfig``), pyramidal cone (on a still tilted panel it slides
+  at 0.99-1.21 x mu g and creeps 0.05 mm/s; the elliptic cone at 1.2-1.46 x mu g, 1.3 mm/s: README,
+  "Solver settings"), Euler integrator (``implicitfast`` blew the object up at the first motion),
+  ``eulerdamp`` off.
 - Only explicit contact pairs (object-carrier, object-floor); every other geom has contype 0, so MJX
   collides exactly two pairs per world. The arm never reaches the floor on the sampled waypoints, so
   no carrier-floor pair is needed; the falling object passes through arm links (they have no contacts).
