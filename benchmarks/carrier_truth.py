@@ -4,8 +4,9 @@ Re-simulates saved scenarios of flat-bottomed families on C MuJoCo with every ph
 the carrier's true specific force from MuJoCo's own accelerations (``mj_rnePostConstraint``), against
 the reference motion's (``sim.world.carrier_kinematics``, what ``carrier_plan`` and ``slide`` use):
 
-- the tracking error before t_fail (failures) or over the run (successes), and its high-frequency part;
-- the same carrier with and without the object on it (is the vibration the object's doing?);
+- the tracking error before t_fail (failures) or over the run (successes), split into a slow part (the
+  arm lagging its plan: 39 ms means of both) and a fast one (vibration about the true force's mean);
+- both with and without the object on the carrier (which of them is the object's doing?);
 - the sliding-block forecast (``sim.world.coulomb_slide``, 1.5 s from every frame's true place and
   velocity) driven by the true force against the reference's: the AUC of its least margin for the outcome.
 
@@ -69,11 +70,17 @@ def true_forces(cfg: SimConfig, family: str, scn, frames: int, remove_object: bo
     return out
 
 
-def high_frequency(force: np.ndarray) -> np.ndarray:
-    """|force minus its moving mean over HF_STEPS| per step (g)."""
+def moving_mean(force: np.ndarray) -> np.ndarray:
+    """(n - 2 HF_STEPS, 3) the mean of ``force`` (n, 3) over HF_STEPS steps around each step."""
     kernel = np.ones(HF_STEPS) / HF_STEPS
-    mean = np.stack([np.convolve(force[:, c], kernel, mode="same") for c in range(3)], 1)
-    return np.linalg.norm(force - mean, axis=1)[HF_STEPS:-HF_STEPS]
+    return np.stack([np.convolve(force[:, c], kernel, mode="same") for c in range(3)], 1)[HF_STEPS:-HF_STEPS]
+
+
+def split_error(true: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per step (n - 2 HF_STEPS,): the slow tracking error |mean(true) - mean(ref)| (the arm's lag) and the
+    fast part of the true force |true - mean(true)| (vibration), both in g."""
+    slow = np.linalg.norm(moving_mean(true) - moving_mean(ref), axis=1)
+    return slow, np.linalg.norm(true[HF_STEPS:-HF_STEPS] - moving_mean(true), axis=1)
 
 
 def least_margin(force: np.ndarray, state: np.ndarray, half: np.ndarray, mu: float, substeps: int, dt: float):
@@ -98,9 +105,11 @@ def world_row(cfg, data, features, i: int, true: np.ndarray, idle: np.ndarray) -
     scn = data.scenario
     half, mu = np.asarray(scn.panel_half_size[i]), float(np.asarray(scn.contact_friction)[i])
     margins = [least_margin(f, state, half, mu, s, ph.timestep)[min(10, end - 1):end].min() for f in (true, ref)]
-    return {"failed": failed, "error max": np.linalg.norm(true - ref, axis=1)[3 * s:upto].max(),
-            "hf p99": np.percentile(high_frequency(true[3 * s:upto]), 99),
-            "hf p99 without object": np.percentile(high_frequency(idle[3 * s:upto]), 99),
+    span = slice(3 * s, upto)
+    (slow, fast), (slow_idle, fast_idle) = split_error(true[span], ref[span]), split_error(idle[span], ref[span])
+    return {"failed": failed, "error max": np.linalg.norm(true - ref, axis=1)[span].max(),
+            "slow p99": np.percentile(slow, 99), "slow p99 without object": np.percentile(slow_idle, 99),
+            "fast p99": np.percentile(fast, 99), "fast p99 without object": np.percentile(fast_idle, 99),
             "margin true": margins[0], "margin reference": margins[1]}
 
 
@@ -109,8 +118,10 @@ def summary(rows: list[dict]) -> list[str]:
     col = lambda k: np.array([r[k] for r in rows])
     lines = ["| | failures | successes |", "|---|---:|---:|"]
     for key, text in (("error max", "largest |true - planned| specific force (g), median over runs"),
-                      ("hf p99", "its high-frequency part (minus a 39 ms mean), 99th percentile (g), median"),
-                      ("hf p99 without object", "the same carrier with the object taken off (g), median")):
+                      ("slow p99", "slow tracking error (39 ms means of both), 99th percentile (g), median"),
+                      ("slow p99 without object", "the same with the object taken off the carrier"),
+                      ("fast p99", "vibration (true force minus its 39 ms mean), 99th percentile (g), median"),
+                      ("fast p99 without object", "the same with the object taken off the carrier")):
         lines.append(f"| {text} | {np.median(col(key)[y]):.3f} | {np.median(col(key)[~y]):.3f} |")
     for key in ("margin true", "margin reference"):
         fell = col(key) < 0

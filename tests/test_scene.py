@@ -152,3 +152,25 @@ def test_reset_rests_the_object_on_the_panel():
         assert d.ncon == 0
         dist = mujoco.mj_geomDistance(m, d, info.object_geom, info.carrier_geom, 0.01, None)
         assert 0.0 < dist < 1e-3
+
+
+def test_the_unloaded_carrier_lags_its_plan_but_does_not_shake():
+    """benchmarks/carrier_truth.py's true force (MuJoCo's own accelerations at every physics step) on a
+    carrier without its object: at rest it is gravity alone, as planned; in motion the PD servo (no
+    acceleration feed-forward) lags the reference path's specific force (``carrier_kinematics``, what
+    carrier_plan and slide read) by a slow error of a few tenths of a g at the trapezoids' corners, while
+    its fast part stays small: a shaking carrier is the object's doing (README, experiment log row 35)."""
+    from benchmarks.carrier_truth import split_error, true_forces
+
+    cfg = SimConfig()
+    scn = jax.tree.map(np.asarray, sample_scenarios(jax.random.key(4), cfg, 1))
+    true = true_forces(cfg, "box", scn, 75, remove_object=True)[0]
+    t = (np.arange(true.shape[0]) + 1) * cfg.physics.timestep
+    ref = np.asarray(world.carrier_kinematics(cfg, jax.tree.map(lambda x: x[0], scn), jnp.asarray(t, jnp.float32))[0])
+    rest = slice(60, 150)  # 0.12-0.29 s, before the first move
+    np.testing.assert_allclose(np.linalg.norm(true[rest], axis=1), 1.0, atol=5e-3)
+    np.testing.assert_allclose(true[rest], ref[rest], atol=5e-3)
+    slow, fast = split_error(true, ref)
+    assert np.linalg.norm(ref[:, :2], axis=1).max() > 0.3  # the path moves
+    assert 0.2 < np.percentile(slow, 99) < 0.8 and np.median(slow) < 0.25
+    assert np.percentile(fast, 99) < 0.1
