@@ -5,8 +5,8 @@ it trains on, the image size; a resume must match it) and Orbax checkpoints unde
 ``checkpoints/latest/<step>/`` (every epoch, and when interrupted) and ``checkpoints/best/<step>/``
 (the best epoch by validation score). Each checkpoint holds ``state`` (step, parameters, optimizer
 state, input normalisation: what a resume needs), ``variables`` (parameters and normalisation: what
-the predictor needs) and ``meta`` (config, image size, ICP and contour settings, epoch, validation
-history).
+the predictor needs) and ``meta`` (config, image size, ICP and contour settings, the order of each
+branch's inputs, epoch, validation history).
 """
 
 from __future__ import annotations
@@ -86,6 +86,22 @@ def read_run_record(run_dir: str | Path) -> dict[str, Any]:
     return json.loads(path.read_text())
 
 
+def input_order(cfg: ModelConfig) -> dict[str, list[str]]:
+    """The order in which each MLP branch concatenates its inputs (the schema's row order), saved with
+    every checkpoint: a schema whose rows moved would otherwise feed an old network scrambled inputs."""
+    return {"observation": list(cfg.observation_inputs), "state": list(cfg.state_inputs)}
+
+
+def check_input_order(saved: dict | None, cfg: ModelConfig, where) -> None:
+    """Raises ``ConfigError`` if this version's schema orders a checkpoint's inputs otherwise than the
+    version that trained it (``saved``: its ``input_order``; None for checkpoints older than the record)."""
+    now = input_order(cfg)
+    if saved is not None and {k: list(v) for k, v in saved.items()} != now:
+        raise ConfigError(f"{where}: the network was trained on its inputs in the order {saved}, but this "
+                          f"version's input schema (prefail_jax.model.inputs.SCHEMA) orders them {now}; the "
+                          "schema's rows moved since. Load it with the version that trained it, or retrain.")
+
+
 @dataclasses.dataclass(frozen=True)
 class Checkpoint:
     variables: dict
@@ -117,6 +133,7 @@ def load_checkpoint(path: str | Path, which: str = "best") -> Checkpoint:
                                                                  meta=ocp.args.JsonRestore()))
     meta = restored["meta"]
     cfg = RunConfig.from_dict(meta["config"])
+    check_input_order(meta.get("input_order"), cfg.model, root)
     variables = jax.tree.map(jnp.asarray, dict(restored["variables"]))
     return Checkpoint(variables=variables, config=cfg, image_size=int(meta["image_size"]),
                       icp=dict(meta.get("icp", {})), step=int(step_), path=root,

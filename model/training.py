@@ -321,7 +321,7 @@ def fit(data, run_dir, cfg: RunConfig, *, features, validate, progress: bool = T
     state, history = _initial_state(cfg, tx, train_src, image_size, latest)
     meta_base = {"config": cfg.to_dict(), "image_size": image_size, "icp": feat_manifest.get("icp", {}),
                  "features": {k_: feat_manifest[k_] for k_ in ("n_points", "mode") if k_ in feat_manifest},
-                 "dataset": dataset_id}
+                 "dataset": dataset_id, "input_order": checkpoint.input_order(cfg.model)}
     state = replicate(state, mesh)
     log = _Log(run_dir)
     run_chunk, close_chunks = _chunk_runner(cfg, tx, sampler, train_src, mesh, int(state.step), total)

@@ -164,7 +164,17 @@ def test_relative_run_directory_checkpoints(synthetic, tmp_path, monkeypatch):
     fit_validated(synthetic, "runs/relative", cfg, progress=False)
     from prefail_jax.predictor import load_checkpoint
 
-    assert load_checkpoint("runs/relative").step == 4
+    ckpt = load_checkpoint("runs/relative")
+    assert ckpt.step == 4 and ckpt.model.state_inputs == ("ee_pos", "joint_pos", "joint_vel")
+    # A schema whose rows moved since training would feed the network scrambled inputs: refused by name.
+    import prefail_jax.model.inputs as inputs
+
+    names = list(inputs.SCHEMA)
+    i, j = names.index("ee_pos"), names.index("joint_pos")
+    names[i], names[j] = names[j], names[i]
+    monkeypatch.setattr(inputs, "SCHEMA", {n: inputs.SCHEMA[n] for n in names})
+    with pytest.raises(ConfigError, match="rows moved"):
+        load_checkpoint("runs/relative")
 
 
 NO_IMAGES = 'model.inputs=["motion", "ee_pos", "joint_pos", "joint_vel", "past_risk"]'
