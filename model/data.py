@@ -28,7 +28,7 @@ import numpy as np
 
 from prefail_jax.errors import DatasetError
 from prefail_jax.model.config import ModelConfig
-from prefail_jax.model.inputs import NUMERIC, SCHEMA, per_frame
+from prefail_jax.model.inputs import SCHEMA, numeric, per_frame
 
 
 def input_array(data, features: dict[str, np.ndarray], name: str) -> np.ndarray:
@@ -100,9 +100,9 @@ def check_inputs(data, features: dict[str, np.ndarray], cfg: ModelConfig) -> Non
     for name in names:
         if SCHEMA[name].source == "frames" and name not in data.frames:
             raise DatasetError(f"{data.path}: frames lack {name!r}")
-    numeric = {n: input_array(data, features, n) for n in NUMERIC if cfg.uses(n)}
-    numeric["risk"] = data.frames["risk"]
-    for name, arr in numeric.items():
+    arrays = {n: input_array(data, features, n) for n in numeric() if cfg.uses(n)}
+    arrays["risk"] = data.frames["risk"]
+    for name, arr in arrays.items():
         for lo in range(0, arr.shape[0], 1 << 18):
             bad = ~np.isfinite(np.asarray(arr[lo:lo + (1 << 18)]))
             if bad.any():
@@ -118,7 +118,7 @@ def input_statistics(source: WindowSource, max_frames: int = 200_000, seed: int 
     if frames.size > max_frames:
         frames = np.sort(rng.choice(frames, max_frames, replace=False))
     stats = {}
-    for name in NUMERIC:
+    for name in numeric():
         if not source.cfg.uses(name):
             continue
         arr = input_array(source.data, source.features, name)

@@ -83,8 +83,27 @@ SCHEMA: dict[str, InputSpec] = {s.name: s for s in (
 PAPER_INPUTS = ("images", "motion", "past_risk", "ee_pos", "joint_pos", "joint_vel")
 """The paper's inputs (Fig. 2), the default."""
 
-NUMERIC = tuple(n for n, s in SCHEMA.items() if s.source in ("features", "frames") and s.dtype == "float32")
-"""Numeric per-frame inputs, standardised with the training split's statistics."""
+def numeric() -> tuple[str, ...]:
+    """Numeric per-frame inputs, standardised with the training split's statistics, in schema order
+    (read at call time: ``register`` may have added some)."""
+    return tuple(n for n, s in SCHEMA.items() if s.source in ("features", "frames") and s.dtype == "float32")
+
+
+def register(spec: InputSpec) -> None:
+    """Adds an input of your own to ``SCHEMA`` (after the built-in rows): a per-frame float32 array in
+    ``features/<name>.npy`` or ``frames/<name>.npy`` that an MLP branch reads. Every process that trains on
+    it or loads a checkpoint that reads it must register it the same way, in the same order (a checkpoint
+    records its branches' input order and refuses another). Raises ``ValueError`` on a taken name or an
+    unknown source, dtype or branch."""
+    if spec.name in SCHEMA:
+        raise ValueError(f"input {spec.name!r} is already in the schema")
+    if spec.source not in ("features", "frames") or spec.dtype != "float32" or spec.branch not in ("observation", "state"):
+        raise ValueError(f"input {spec.name!r}: a registered input is a float32 array of features or frames read "
+                         f"by the observation or state branch; got source {spec.source!r}, dtype {spec.dtype!r}, "
+                         f"branch {spec.branch!r}")
+    if not spec.shape or any(int(d) < 1 for d in spec.shape):
+        raise ValueError(f"input {spec.name!r}: per-frame shape must have positive sizes, got {spec.shape}")
+    SCHEMA[spec.name] = spec
 
 
 def check_names(names) -> None:

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from prefail_jax.model.config import ModelConfig
-from prefail_jax.model.inputs import NUMERIC, SCHEMA
+from prefail_jax.model.inputs import SCHEMA, numeric
 
 
 class SmallCNN(nn.Module):
@@ -136,7 +136,7 @@ class RiskNet(nn.Module):
         cfg = self.cfg
         self.norm = {name: (self.variable("norm", f"{name}_mean", jnp.zeros, (SCHEMA[name].size,)),
                             self.variable("norm", f"{name}_std", jnp.ones, (SCHEMA[name].size,)))
-                     for name in NUMERIC if cfg.uses(name)}
+                     for name in numeric() if cfg.uses(name)}
         if cfg.use_images:
             self.E1 = image_encoder(cfg)
         if cfg.observation_inputs:

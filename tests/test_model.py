@@ -257,3 +257,44 @@ def test_run_killed_inside_the_epoch_end_saves_ends_as_an_uninterrupted_one(synt
     assert a.step == b.step
     for x, y in zip(jax.tree.leaves(a.variables), jax.tree.leaves(b.variables)):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+
+
+def test_an_input_of_your_own_registers_trains_and_loads(synthetic, tmp_path):
+    """``inputs.register`` + ``add_features``: a user's own per-frame array becomes an input of the state
+    branch; the network standardises it with the training split's statistics and a checkpoint reads it
+    back. Bad registrations and arrays are refused with the reason."""
+    import prefail_jax.model.inputs as inputs
+
+    try:
+        _own_input(inputs, synthetic, tmp_path)
+    finally:  # the registration stays in this test
+        inputs.SCHEMA.pop("grip", None)
+
+
+def _own_input(inputs, synthetic, tmp_path):
+    from prefail_jax.perception.features import add_features
+    from prefail_jax.predictor import load_checkpoint
+
+    inputs.register(inputs.InputSpec("grip", "features", (2,), "float32", "state", "gripper force (N), 2 pads"))
+    assert inputs.numeric()[-1] == "grip" and ModelConfig(inputs=("grip", "joint_vel")).state_inputs == ("joint_vel", "grip")
+    with pytest.raises(ValueError, match="already"):
+        inputs.register(inputs.SCHEMA["grip"])
+    with pytest.raises(ValueError, match="float32 array"):
+        inputs.register(inputs.InputSpec("cam", "features", (4,), "uint8", "image", ""))
+    data_dir = tmp_path / "own"
+    shutil.copytree(synthetic, data_dir)
+    data = load_dataset(data_dir)
+    grip = np.random.default_rng(0).normal([3.0, -1.0], [2.0, 0.5], (data.num_frames, 2)).astype(np.float32)
+    with pytest.raises(DatasetError, match="one row per frame"):
+        add_features(data, {"grip": grip[1:]})
+    features = add_features(data, {"grip": grip})
+    with pytest.raises(DatasetError, match="exists"):
+        add_features(data, {"grip": grip})
+    np.testing.assert_array_equal(features["grip"], grip)
+    cfg = RunConfig().with_overrides(TINY + ['model.inputs=["grip", "joint_vel"]', "train.epochs=1",
+                                             "train.steps_per_epoch=4"])
+    fit_validated(data, tmp_path / "run", cfg, features, progress=False)
+    norm = load_checkpoint(tmp_path / "run").variables["norm"]
+    train = np.concatenate([grip[data.offsets[i]:data.offsets[i + 1]] for i in data.split("train")])
+    np.testing.assert_allclose(norm["grip_mean"], train.mean(0), atol=0.05)
+    np.testing.assert_allclose(norm["grip_std"], train.std(0), rtol=0.05)

@@ -274,6 +274,35 @@ def write_features_manifest(directory: Path, arrays: dict[str, np.ndarray], n_po
     (Path(directory) / "manifest.json").write_text(json.dumps(manifest, indent=2))
 
 
+def add_features(dataset, arrays: dict[str, np.ndarray], overwrite: bool = False) -> "Features":
+    """Writes arrays of your own into a dataset's ``features/`` (one row per frame, (F, ...) float32) and
+    lists them in its manifest, so that ``model.inputs`` can name them once they are in the input schema
+    (``prefail_jax.model.inputs.register``). Each array is written to a temporary file and renamed, the
+    manifest last, so a crash leaves the features as they were or complete. Returns the features anew.
+    Raises ``DatasetError`` for a dataset without features, a wrong row count or dtype, or a name already
+    there (unless ``overwrite``)."""
+    from prefail_jax.labeling.dataset import Dataset, DatasetError, load_dataset
+
+    data = dataset if isinstance(dataset, Dataset) else load_dataset(dataset, check_finite=False)
+    manifest = load_features(data).manifest
+    path = data.path / "features"
+    for name, arr in arrays.items():
+        arr = np.asarray(arr)
+        if arr.ndim < 2 or arr.shape[0] != data.num_frames or arr.dtype != np.float32:
+            raise DatasetError(f"{name}: expected a float32 array of ({data.num_frames}, ...) (one row per frame), "
+                               f"got {arr.dtype} {arr.shape}")
+        if name in manifest["arrays"] and not overwrite:
+            raise DatasetError(f"{path / name}.npy exists; pass overwrite=True to replace it")
+        tmp = path / f".{name}.tmp.npy"
+        np.save(tmp, arr)
+        os.replace(tmp, path / f"{name}.npy")
+        manifest["arrays"][name] = {"shape": list(arr.shape), "dtype": str(arr.dtype)}
+    tmp = path / ".manifest.tmp.json"
+    tmp.write_text(json.dumps(manifest, indent=2))
+    os.replace(tmp, path / "manifest.json")
+    return load_features(data)
+
+
 class Features(dict):
     """The feature arrays of a dataset, ``name -> (F, ...)`` (memory-mapped), with ``manifest`` (the
     parsed ``features/manifest.json``: image size, contour points, motion mode, ICP settings): load once,
