@@ -97,7 +97,8 @@ def register(spec: InputSpec) -> None:
     unknown source, dtype or branch."""
     if spec.name in SCHEMA:
         raise ValueError(f"input {spec.name!r} is already in the schema")
-    if spec.source not in ("features", "frames") or spec.dtype != "float32" or spec.branch not in ("observation", "state"):
+    mlp = spec.branch in ("observation", "state")
+    if spec.source not in ("features", "frames") or spec.dtype != "float32" or not mlp:
         raise ValueError(f"input {spec.name!r}: a registered input is a float32 array of features or frames read "
                          f"by the observation or state branch; got source {spec.source!r}, dtype {spec.dtype!r}, "
                          f"branch {spec.branch!r}")

@@ -286,7 +286,8 @@ def _own_input(inputs, synthetic, tmp_path):
     data = load_dataset(data_dir)
     grip = np.random.default_rng(0).normal([3.0, -1.0], [2.0, 0.5], (data.num_frames, 2)).astype(np.float32)
     with pytest.raises(DatasetError, match="one row per frame"):
-        add_features(data, {"grip": grip[1:]})
+        add_features(data, {"grip": grip, "short": grip[1:]})
+    assert not (data_dir / "features" / "grip.npy").exists()  # checked before anything is written
     features = add_features(data, {"grip": grip})
     with pytest.raises(DatasetError, match="exists"):
         add_features(data, {"grip": grip})

@@ -278,21 +278,22 @@ def add_features(dataset, arrays: dict[str, np.ndarray], overwrite: bool = False
     """Writes arrays of your own into a dataset's ``features/`` (one row per frame, (F, ...) float32) and
     lists them in its manifest, so that ``model.inputs`` can name them once they are in the input schema
     (``prefail_jax.model.inputs.register``). Each array is written to a temporary file and renamed, the
-    manifest last, so a crash leaves the features as they were or complete. Returns the features anew.
-    Raises ``DatasetError`` for a dataset without features, a wrong row count or dtype, or a name already
-    there (unless ``overwrite``)."""
+    manifest last; every array is checked before any is written. Returns the features anew. Raises
+    ``DatasetError`` for a dataset without features, a wrong row count or dtype, or a name already there
+    (unless ``overwrite``)."""
     from prefail_jax.labeling.dataset import Dataset, DatasetError, load_dataset
 
     data = dataset if isinstance(dataset, Dataset) else load_dataset(dataset, check_finite=False)
     manifest = load_features(data).manifest
     path = data.path / "features"
+    arrays = {name: np.asarray(arr) for name, arr in arrays.items()}
     for name, arr in arrays.items():
-        arr = np.asarray(arr)
         if arr.ndim < 2 or arr.shape[0] != data.num_frames or arr.dtype != np.float32:
             raise DatasetError(f"{name}: expected a float32 array of ({data.num_frames}, ...) (one row per frame), "
                                f"got {arr.dtype} {arr.shape}")
         if name in manifest["arrays"] and not overwrite:
             raise DatasetError(f"{path / name}.npy exists; pass overwrite=True to replace it")
+    for name, arr in arrays.items():
         tmp = path / f".{name}.tmp.npy"
         np.save(tmp, arr)
         os.replace(tmp, path / f"{name}.npy")
