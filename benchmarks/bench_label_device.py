@@ -66,10 +66,10 @@ def main(argv=None) -> int:
 
     for n in args.n:
         _, scn = scenarios(n, 1, overrides)
-        if lab.device_labeler is None:  # compile every bucket first (timed apart, in parallel)
+        if lab.device_labeler is None:  # compile every bucket first (timed apart, in parallel), sized for n
             t0 = time.perf_counter()
-            lab.label_scenarios(jax.tree.map(lambda x: x[: min(n, 64)], scn))
-            print(f"compile + first call {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+            lab.prepare(scn)
+            print(f"compile of every bucket {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
         native = None
         if not args.skip_native:
             nat = Labeler(Simulator(cfg, "native"), LabelConfig())

@@ -123,6 +123,24 @@ class Labeler:
         return Labels(t_fail=t_fail, t_stop=t_stop, failed=failed, valid=valid, monotone=monotone,
                       risk=risk, label=label, length=length)
 
+    def prepare(self, scn: Scenario) -> dict[str, float]:
+        """Builds the device labeller for batches like ``scn`` and compiles the labellers of the buckets
+        ``scn`` holds, without labelling (a benchmark times the compilation apart this way). The first
+        batch fixes the shapes: buckets are labelled one after the other, in calls of as many worlds as
+        the batch's largest bucket holds (padded). Returns the compile seconds per bucket; ``{}`` where
+        not ``on_device``."""
+        if not self.on_device:
+            return {}
+        from prefail_jax.labeling.device import DeviceLabeler  # imports MJX
+
+        families = self.sim.cfg.object.families
+        bucket = np.asarray(scn.bucket)
+        if self._device is None:  # buckets are labelled one by one: sized for the largest
+            worlds = padded_size(int(np.bincount(bucket, minlength=len(families)).max()))
+            self._device = DeviceLabeler(self.sim.cfg, self.cfg, worlds=worlds,
+                                         lanes=min(worlds, self.cfg.lanes))
+        return self._device.compile([f for k, f in enumerate(families) if np.any(bucket == k)], scn)
+
     def label_scenarios(self, scn: Scenario, progress: Callable[[int], None] | None = None
                         ) -> tuple[Rollout, Labels]:
         """Simulates ``scn`` from reset, then labels the rollouts: on the device in one jitted loop per
@@ -130,20 +148,14 @@ class Labeler:
         if not self.on_device:
             rollout = self.sim.rollout(scn)
             return rollout, self.label(scn, rollout, progress)
-        from prefail_jax.labeling.device import DeviceLabeler  # imports MJX
-
         validate_scenarios(scn, self.sim.cfg)
-        if self._device is None:
-            worlds = padded_size(scn.batch_size)
-            self._device = DeviceLabeler(self.sim.cfg, self.cfg, worlds=worlds,
-                                         lanes=min(worlds, self.cfg.lanes))
         scn = jax.tree.map(np.asarray, scn)
+        self.prepare(scn)
         b, t = scn.batch_size, self.sim.num_frames
         info = compile_scene(self.sim.cfg, self.sim.cfg.object.families[0])
         qpos, qvel = np.empty((b, t, info.nq), np.float32), np.empty((b, t, info.nv), np.float32)
         t_fail, t_stop, valid = np.full(b, -1, np.int32), np.full(b, -1, np.int32), np.zeros(b, bool)
         families = self.sim.cfg.object.families
-        self._device.compile([f for k, f in enumerate(families) if np.any(scn.bucket == k)], scn)
         ticks = used = rounds = 0
         for k, family in enumerate(families):
             idx = np.flatnonzero(scn.bucket == k)

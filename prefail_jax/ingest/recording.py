@@ -29,10 +29,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from prefail_jax.perception.camera import scenario_cameras
 from prefail_jax.ingest.align import resample
 from prefail_jax.ingest.readers import BagTopics, LeRobotKeys, encode_masks
-from prefail_jax.perception.render import render_rollout, render_scene
+from prefail_jax.perception.features import render_trajectories
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.motion import nominal_reference
 
@@ -60,7 +59,7 @@ def rendered_episodes(data, traj: np.ndarray, cfg: RecordingConfig) -> dict:
                       panel_rgb=np.broadcast_to(np.float32(BLUE), (traj.size, 3)))
     poses = [jnp.asarray(np.asarray(data.frames[k])[frames])
              for k in ("object_pos", "object_quat", "carrier_pos", "carrier_quat")]
-    rgb, mask = render_rollout(render_scene(sim_cfg, scn), scenario_cameras(sim_cfg, scn, cfg.size), *poses)
+    rgb, mask = render_trajectories(sim_cfg, scn, *poses, cfg.size)
     return {"rgb": np.asarray(rgb), "mask": np.asarray(mask).astype(np.uint8), "scenario": scn, "sim": sim_cfg}
 
 
@@ -90,6 +89,9 @@ def write_video(path: Path, frames: np.ndarray, fps: float) -> None:
     writer.release()
 
 
+_reference = jax.jit(nominal_reference)
+
+
 def episode_streams(data, i: int, k: int, rendered: dict, cfg: RecordingConfig, rng) -> dict:
     """Everything one episode records: camera stamps, noisy images, perturbed masks, arm log."""
     n = int(data.trajectories["length"][i])
@@ -107,8 +109,11 @@ def episode_streams(data, i: int, k: int, rendered: dict, cfg: RecordingConfig, 
     jt = np.sort(jt + rng.normal(0, cfg.jitter_s, jt.shape))
     frame_t = np.asarray(data.frames["time"][lo:lo + n], np.float64) + cfg.clock_start_s
     scn = jax.tree.map(lambda x: x[k:k + 1], rendered["scenario"])
-    _, target = nominal_reference(jax.tree.map(lambda x: jnp.asarray(x)[0], scn),
-                                  jnp.asarray(jt - cfg.clock_start_s + float(data.frames["time"][lo]), jnp.float32))
+    # the plan at the log's stamps, padded to a multiple of 256 stamps so that one compiled function serves
+    t_plan = jt - cfg.clock_start_s + float(data.frames["time"][lo])
+    t_plan = np.pad(t_plan, (0, -t_plan.size % 256), mode="edge")
+    _, target = _reference(jax.tree.map(lambda x: jnp.asarray(x)[0], scn), jnp.asarray(t_plan, jnp.float32))
+    target = np.asarray(target)[:jt.size]
     arm = {"timestamp": jt, **{key: resample(jt, frame_t, np.asarray(data.frames[name][lo:lo + n]))
                                for key, name in (("q", "joint_pos"), ("qd", "joint_vel"), ("tcp", "ee_pos"))},
            "target_qd": np.asarray(target, np.float64)}

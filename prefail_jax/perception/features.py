@@ -147,7 +147,19 @@ def slide_features(cfg: SimConfig, scn: Scenario, time, pos, vel, mu):
 
 
 @functools.partial(jax.jit, static_argnums=(0, 6))
-def _chunk_images(cfg, scn, pos_o, quat_o, pos_c, quat_c, image_size):
+def render_trajectories(cfg: SimConfig, scn: Scenario, pos_o, quat_o, pos_c, quat_c, image_size: int):
+    """Images and masks of B trajectories in both cameras, one trajectory at a time (compiled once per
+    shape; B a multiple of the devices, each renders its share).
+
+    Args:
+      cfg: the dataset's simulation config (cameras and scene); static.
+      scn: the B scenarios.
+      pos_o, quat_o, pos_c, quat_c: object and carrier poses, (B, T, 3) and (B, T, 4).
+      image_size: the square images' side in pixels; static.
+
+    Returns:
+      rgb (B, T, 2, S, S, 3) uint8 and masks (B, T, 2, S, S) int8, cameras ``top``, ``side``.
+    """
     return per_device(lambda *a: _local_images(cfg, *a, image_size))(scn, pos_o, quat_o, pos_c, quat_c)
 
 
@@ -167,7 +179,7 @@ def _local_images(cfg, scn, pos_o, quat_o, pos_c, quat_c, image_size):
 def frame_images(cfg: SimConfig, scn: Scenario, poses: tuple, image_size: int) -> jax.Array:
     """(B, 2, size, size, 3) uint8 images of both cameras at one frame (closed loops); ``poses`` are
     object position, object quaternion, carrier position, carrier quaternion, each (B, 1, ...)."""
-    rgb, _ = _chunk_images(cfg, scn, *poses, image_size)
+    rgb, _ = render_trajectories(cfg, scn, *poses, image_size)
     return rgb[:, 0]
 
 
@@ -206,7 +218,7 @@ def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings:
     state = out["object_state"]  # the slide forecast starts from the true place and velocity
     out["slide"] = slide_features(cfg, scn, shard(time), state[..., 0:2], state[..., 3:5], scn.contact_friction)
     if render:
-        out["images"], out["masks"] = _chunk_images(cfg, scn, *poses, image_size)
+        out["images"], out["masks"] = render_trajectories(cfg, scn, *poses, image_size)
     out = {k: np.asarray(v) for k, v in out.items()}
     for name in ("motion", "rel_pose", "carrier_plan", "carrier_stop", "slide", "object_state"):
         if name in out and not np.all(np.isfinite(out[name])):
