@@ -12,7 +12,8 @@ Rows, each adding one thing to the one before:
 4. the runner end to end (``run_bucket``): + building those models, computing the set-points in JAX,
    and copying the frames out of the per-step states.
 
-Printed: physics steps/s and the ratio to row 1 for each thread count, and the seconds the runner spends
+Printed: physics steps/s and the ratio to row 1 for each thread count (best of the repeats, the cases
+taking turns), and the seconds the runner spends
 outside ``mujoco.rollout`` (model building, set-points). Steps are physics steps per world.
 """
 
@@ -35,15 +36,18 @@ from prefail_jax.sim.scene import compile_scene
 from prefail_jax.sim.types import SimState
 
 
-def best_of(fn, repeats: int) -> float:
-    """Least wall seconds of ``repeats`` calls of ``fn`` after one untimed call."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+def best_of(fns: list, repeats: int) -> list[float]:
+    """Least wall seconds of ``repeats`` calls of each of ``fns`` after one untimed call each; the calls
+    take turns (one of each per round), so a drift of the host's speed falls on all of them alike."""
+    for fn in fns:
         fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+    best = [float("inf")] * len(fns)
+    for _ in range(repeats):
+        for k, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            best[k] = min(best[k], time.perf_counter() - t0)
+    return best
 
 
 def inputs(cfg: SimConfig, n: int, seed: int) -> dict:
@@ -79,8 +83,7 @@ def measure(cfg: SimConfig, x: dict, nthread: int, repeats: int) -> list[dict]:
     cases.append(("runner end to end", lambda: runner.run_bucket("box", x["scn"], x["state"], start,
                                                                  cfg.physics.num_frames, never)))
     rows = []
-    for name, fn in cases:
-        seconds = best_of(fn, repeats)
+    for (name, _), seconds in zip(cases, best_of([fn for _, fn in cases], repeats)):
         rows.append({"case": name, "threads": nthread, "worlds": n, "seconds": seconds,
                      "steps_per_s": n * x["steps"] / seconds})
         print(rows[-1], file=sys.stderr, flush=True)
@@ -103,7 +106,7 @@ def overheads(cfg: SimConfig, x: dict, repeats: int) -> dict:
         return np.asarray(step_controls(scn, times, jnp.full(n, 1e9, jnp.float32), jnp.ones_like(times),
                                         cfg.estop), np.float64)
 
-    return {"build models s": best_of(build, repeats), "set-points s": best_of(controls, repeats)}
+    return dict(zip(("build models s", "set-points s"), best_of([build, controls], repeats)))
 
 
 def main(argv=None) -> int:

@@ -1,17 +1,19 @@
 #!/usr/bin/env bash
-# One GPU hold, most important first, every result written to $RES as soon as it is measured:
-# ICP iterations (issues 13, 14), the device labeller against native (14), the closed-loop benchmark (15),
-# the paper preset built through MJX from a cold cache (14; it is then the dataset of the paper run), the
+# One GPU hold, most important first, every result written to $RES as soon as it is measured: the device
+# labeller against native (14), the native backend against bare mujoco.rollout (14), the closed-loop
+# benchmark (15), the paper preset built through MJX from a cold cache (14; it is then the dataset of the paper run), the
 # cached labeller (14), the paper run, its closed loop on MJX (15) and the Fail-Detect / FIPER baselines (16).
+# The ICP figures of issues 13 and 14 were measured on 2026-12-17 (benchmarks/results/gpu_h100_2026-12-17.md)
+# and are not rerun here.
 #   RES=/tmp/w/res bash benchmarks/gpu_session.sh [TRAIN_BUDGET_S]
 RES=${RES:-/tmp/w/res}; mkdir -p "$RES"
 stamp() { echo "$(date +%T) $*" >> "$RES/steps.log"; }
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
 export PREFAIL_JAX_CACHE=/tmp/w/xla_cold   # an empty persistent cache: the first process compiles cold
-timeout 90 python3 benchmarks/bench_icp.py --points 64 --batch 1000 100000 --json "$RES/icp_gpu.json" \
-  > "$RES/icp_gpu.md" 2> "$RES/icp_gpu.log"; stamp "icp rc $?"
 timeout 360 python3 benchmarks/bench_label_device.py --n 4096 16384 --out "$RES/label_device.md" \
   > "$RES/label_device.log" 2>&1; stamp "label_device rc $?"
+timeout 150 python3 benchmarks/bench_native.py --worlds 128 --threads 1 16 --repeats 2 --json "$RES/native.json" \
+  > "$RES/native.md" 2> "$RES/native.log"; stamp "native rc $?"
 timeout 150 python3 benchmarks/bench_closed_loop.py --n 1024 4096 --out "$RES/closed_loop_gpu.md" \
   > "$RES/closed_loop_gpu.log" 2>&1; stamp "closed_loop_bench rc $?"
 export PREFAIL_JAX_CACHE=/tmp/w/xla_paper  # cold again: the default train.py's dataset step
