@@ -155,6 +155,8 @@ def generate_dataset(out, dcfg: DatasetConfig | None = None, lcfg: LabelConfig |
     if out.exists():
         return _finish_interrupted(out, partial, plan)
     _open_partial(partial, plan)
+    if labeler.on_device:  # shard 0 fixes the device labeller's call size, resumed or not: the same labels
+        labeler.prepare(shard_scenarios(dcfg, 0))
     num_shards = math.ceil(dcfg.num_trajectories / dcfg.shard_size)
     stats = {"shards": num_shards, "resumed_shards": 0, "simulate_s": 0.0, "label_s": 0.0, "write_s": 0.0}
     start = time.perf_counter()

@@ -205,3 +205,30 @@ def test_run_killed_after_its_final_rename_is_finished_by_the_same_command(tiny_
     np.testing.assert_array_equal(data.trajectories["t_stop"], tiny_dataset[0].trajectories["t_stop"])
     with pytest.raises(FileExistsError, match="already exists"):
         generate_dataset(out, TINY, LabelConfig(), sim=tiny_sim, progress=False)
+
+
+def test_device_labeller_is_sized_by_shard_0_even_when_a_run_resumes(tiny_sim, tmp_path, monkeypatch):
+    """The device labeller's call size comes from the first batch it sees; a dataset build hands it shard
+    0 first, also when shard 0 is already on disk, so a resumed build labels with the same shapes
+    (float32 MJX results depend on the batch). The device path itself is stood in for by the native one."""
+    from prefail_jax.labeling.pipeline import shard_scenarios
+
+    sized, calls = [], []
+    monkeypatch.setattr(labeler_module.Labeler, "on_device", property(lambda self: True))
+    monkeypatch.setattr(labeler_module.Labeler, "prepare",
+                        lambda self, scn: sized.append(np.asarray(scn.object_mass).copy()) or {})
+
+    def label_scenarios(self, scn, progress=None):
+        calls.append(scn.batch_size)
+        if len(calls) == 2:
+            raise KeyboardInterrupt("killed in shard 1")
+        rollout = self.sim.rollout(scn)
+        return rollout, self.label(scn, rollout)
+
+    monkeypatch.setattr(labeler_module.Labeler, "label_scenarios", label_scenarios)
+    with pytest.raises(KeyboardInterrupt):
+        generate_dataset(tmp_path / "d", TINY, LabelConfig(), sim=tiny_sim, progress=False)
+    data, stats = generate_dataset(tmp_path / "d", TINY, LabelConfig(), sim=tiny_sim, progress=False)
+    assert stats["resumed_shards"] == 1 and len(data) == TINY.num_trajectories
+    first = np.asarray(shard_scenarios(TINY, 0).object_mass)
+    assert len(sized) == 2 and all(np.array_equal(s, first) for s in sized)
