@@ -2,8 +2,8 @@
 
 For each size n: the same scenarios (``shard_scenarios`` of a dataset config of n) labelled by the
 native backend (C MuJoCo threads, host bisection) and by ``Labeler`` on MJX with the device labeller
-(one jitted loop per shape bucket). The MJX labellers are compiled first, in parallel, and timed
-apart; then every size runs once (compiled). Printed: labelled trajectories/s (simulation and
+(one jitted loop per shape bucket). Each size gets its own labeller, sized by its largest bucket,
+compiled first (in parallel, timed apart); then it runs once (compiled). Printed: labelled trajectories/s (simulation and
 search, not the dataset writing), the ratio to native, compile seconds per bucket (run the script
 twice: the second process reads them from the persistent compilation cache), lane use, and how often
 the two backends agree on the outcome and, where both fail at the same frame, on t_stop.
@@ -45,19 +45,19 @@ def main(argv=None) -> int:
     overrides = {} if args.horizon is None else {"physics.horizon_s": args.horizon}
     cfg, _ = scenarios(max(args.n), 0, overrides)
     mjx_sim = Simulator(cfg, "mjx")
-    lab = Labeler(mjx_sim, LabelConfig(lanes=args.lanes))
-    rows, lines = [], []
+    rows, lines, compiled = [], [], {}
     device = jax.devices()[0].device_kind if jax.default_backend() != "cpu" else "cpu"
 
     def report():
-        lines[:] = [f"Labelling on {device} ({os.cpu_count()} host cores), bisection; device labeller "
-                    f"{lab.cfg.lanes} lanes, {lab.device_labeler.worlds if lab.device_labeler else '-'} worlds per call\n",
-                    "| n | backend | labelled traj/s | ratio to native | fail rate | rounds | lane use | "
-                    "outcome agrees | t_stop equal where t_fail equal |", "|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
+        lines[:] = [f"Labelling on {device} ({os.cpu_count()} host cores), bisection; device labeller of at "
+                    f"most {args.lanes} lanes, one per size, sized by its largest bucket\n",
+                    "| n | backend | labelled traj/s | ratio to native | fail rate | rounds | worlds per call | "
+                    "lane use | outcome agrees | t_stop equal where t_fail equal |",
+                    "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
         lines.extend(r["line"] for r in rows)
-        if lab.device_labeler is not None:
-            lines.append("\ncompile s per bucket (cold unless the cache held them): " + ", ".join(
-                f"{f} {s:.0f}" for f, s in lab.device_labeler.compile_s.items()))
+        for n, (wall, per_bucket) in compiled.items():
+            lines.append(f"\nn = {n}: compile of every bucket {wall:.0f} s in parallel threads (cold unless the "
+                         "cache held them); per bucket: " + ", ".join(f"{f} {t:.0f}" for f, t in per_bucket.items()))
         text = "\n".join(lines)
         if args.out:
             with open(args.out, "w") as f:
@@ -66,10 +66,11 @@ def main(argv=None) -> int:
 
     for n in args.n:
         _, scn = scenarios(n, 1, overrides)
-        if lab.device_labeler is None:  # compile every bucket first (timed apart, in parallel), sized for n
-            t0 = time.perf_counter()
-            lab.prepare(scn)
-            print(f"compile of every bucket {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+        lab = Labeler(mjx_sim, LabelConfig(lanes=args.lanes))  # its own call size: this n's largest bucket
+        t0 = time.perf_counter()
+        per_bucket = lab.prepare(scn)
+        compiled[n] = (time.perf_counter() - t0, per_bucket)
+        print(report(), file=sys.stderr, flush=True)
         native = None
         if not args.skip_native:
             nat = Labeler(Simulator(cfg, "native"), LabelConfig())
@@ -78,9 +79,8 @@ def main(argv=None) -> int:
             nat_rate = n / (time.perf_counter() - t0)
             rows.append({"n": n, "backend": "native", "rate": nat_rate, "line":
                          f"| {n} | native ({default_threads()} threads) | {nat_rate:,.0f} | 1.0 | "
-                         f"{native.failed.mean():.2f} | {nat.stats['rounds']} | - | - | - |"})
+                         f"{native.failed.mean():.2f} | {nat.stats['rounds']} | - | - | - | - |"})
             print(report(), file=sys.stderr, flush=True)
-        replays0 = lab.stats["replays"]
         t0 = time.perf_counter()
         _, dev = lab.label_scenarios(scn)
         rate = n / (time.perf_counter() - t0)
@@ -91,15 +91,16 @@ def main(argv=None) -> int:
             teq = f"{np.mean(dev.t_stop[same] == native.t_stop[same]):.3f} ({same.sum()})" if same.any() else "-"
         ratio = f"{rate / rows[-1]['rate']:.1f}" if native is not None else "-"
         use = lab.stats.get("lane_use", float("nan"))
-        rows.append({"n": n, "backend": "mjx device", "rate": rate, "replays": lab.stats["replays"] - replays0,
+        rows.append({"n": n, "backend": "mjx device", "rate": rate, "replays": lab.stats["replays"],
+                     "worlds": lab.device_labeler.worlds,
                      "line": f"| {n} | mjx, device labeller | {rate:,.0f} | {ratio} | {dev.failed.mean():.2f} | "
-                             f"{lab.stats['last_rounds']} | {use:.2f} | {agree} | {teq} |"})
+                             f"{lab.stats['last_rounds']} | {lab.device_labeler.worlds} | {use:.2f} | {agree} | {teq} |"})
         print(report(), file=sys.stderr, flush=True)
     print(report())
     if args.out:
         with open(os.path.splitext(args.out)[0] + ".json", "w") as f:
             json.dump({"device": device, "rows": [{k: v for k, v in r.items() if k != "line"} for r in rows],
-                       "compile_s": lab.device_labeler.compile_s}, f, indent=2)
+                       "compile_s": {str(n): c for n, c in compiled.items()}}, f, indent=2)
     return 0
 
 

@@ -10,7 +10,7 @@ RES=${RES:-/tmp/w/res}; mkdir -p "$RES"
 stamp() { echo "$(date +%T) $*" >> "$RES/steps.log"; }
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
 export PREFAIL_JAX_CACHE=/tmp/w/xla_cold   # an empty persistent cache: the first process compiles cold
-timeout 360 python3 benchmarks/bench_label_device.py --n 4096 16384 --out "$RES/label_device.md" \
+timeout 540 python3 benchmarks/bench_label_device.py --n 4096 16384 --out "$RES/label_device.md" \
   > "$RES/label_device.log" 2>&1; stamp "label_device rc $?"
 timeout 150 python3 benchmarks/bench_native.py --worlds 128 --threads 1 16 --repeats 2 --json "$RES/native.json" \
   > "$RES/native.md" 2> "$RES/native.log"; stamp "native rc $?"
