@@ -51,7 +51,7 @@ def best_of(fns: list, repeats: int) -> list[float]:
 
 
 def inputs(cfg: SimConfig, n: int, seed: int) -> dict:
-    """Scenarios of the box bucket, their start states, plan set-points and per-world models."""
+    """Scenarios of the box bucket, their start states, step times, plan set-points and per-world models."""
     info = compile_scene(cfg, "box")
     scn = jax.tree.map(np.asarray, sample_scenarios(jax.random.key(seed), cfg, n))
     state = world.reset_states(cfg, scn)
@@ -66,7 +66,7 @@ def inputs(cfg: SimConfig, n: int, seed: int) -> dict:
     updates = world.physics_updates(info, scn, cfg)
     models = [world.world_model(info, scn, cfg, i, updates) for i in range(n)]
     return {"info": info, "scn": scn, "state": SimState(qpos, qvel), "init": init, "plan": plan,
-            "still": still, "models": models, "steps": steps}
+            "still": still, "models": models, "steps": steps, "times": times}
 
 
 def measure(cfg: SimConfig, x: dict, nthread: int, repeats: int) -> list[dict]:
@@ -94,9 +94,7 @@ def measure(cfg: SimConfig, x: dict, nthread: int, repeats: int) -> list[dict]:
 
 def overheads(cfg: SimConfig, x: dict, repeats: int) -> dict:
     """Seconds of the runner's host work outside ``mujoco.rollout`` for the whole batch."""
-    scn, info, n = x["scn"], x["info"], x["init"].shape[0]
-    ph = cfg.physics
-    times = jnp.asarray(np.broadcast_to(np.arange(x["steps"]) * ph.timestep, (n, x["steps"])).astype(np.float32))
+    scn, info, n, times = x["scn"], x["info"], x["init"].shape[0], x["times"]
 
     def build():
         updates = world.physics_updates(info, scn, cfg)

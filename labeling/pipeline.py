@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import math
 import shutil
 import time
@@ -23,6 +22,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from prefail_jax.atomic import atomic_file
 from prefail_jax.labeling import dataset as ds
 from prefail_jax.labeling.config import DatasetConfig, LabelConfig
 from prefail_jax.labeling.labeler import Labeler
@@ -81,9 +81,8 @@ def _open_partial(partial: Path, plan: dict) -> None:
             raise ValueError(f"{partial} holds an interrupted run with different settings ({changed}); "
                              f"rerun with the same settings to resume, or delete it to start over")
     else:
-        tmp = plan_file.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(plan, indent=2))
-        os.replace(tmp, plan_file)  # atomic: a kill mid-write leaves no half-written plan
+        with atomic_file(plan_file) as tmp:  # a kill mid-write leaves no half-written plan
+            tmp.write_text(json.dumps(plan, indent=2))
 
 
 def _shard(i: int, shard_dir: Path, dcfg: DatasetConfig, sim: Simulator, labeler: Labeler,

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import functools
 import json
-import os
 from pathlib import Path
 
 import jax
@@ -35,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from prefail_jax.atomic import atomic_directory
+from prefail_jax.atomic import atomic_directory, atomic_file
 from prefail_jax.perception.camera import body_vertices, project, scenario_cameras, world_vertices
 from prefail_jax.perception.contour import DEFAULT_POINTS, projected_contours
 from prefail_jax.distributed import per_device, round_up, shard
@@ -306,13 +305,11 @@ def add_features(dataset, arrays: dict[str, np.ndarray], overwrite: bool = False
         if name in manifest["arrays"] and not overwrite:
             raise DatasetError(f"{path / name}.npy exists; pass overwrite=True to replace it")
     for name, arr in arrays.items():
-        tmp = path / f".{name}.tmp.npy"
-        np.save(tmp, arr)
-        os.replace(tmp, path / f"{name}.npy")
+        with atomic_file(path / f"{name}.npy") as tmp, open(tmp, "wb") as f:
+            np.save(f, arr)
         manifest["arrays"][name] = {"shape": list(arr.shape), "dtype": str(arr.dtype)}
-    tmp = path / ".manifest.tmp.json"
-    tmp.write_text(json.dumps(manifest, indent=2))
-    os.replace(tmp, path / "manifest.json")
+    with atomic_file(path / "manifest.json") as tmp:
+        tmp.write_text(json.dumps(manifest, indent=2))
     return load_features(data)
 
 
