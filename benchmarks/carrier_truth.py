@@ -27,7 +27,7 @@ from mujoco import rollout as mj_rollout
 from sklearn.metrics import roc_auc_score
 
 from prefail_jax.labeling.dataset import load_dataset
-from prefail_jax.perception.features import load_features
+from prefail_jax.perception.features import OBJECT_STATE, load_features
 from prefail_jax.sim import world
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.motion import NEVER
@@ -88,7 +88,8 @@ def least_margin(force: np.ndarray, state: np.ndarray, half: np.ndarray, mu: flo
     horizon = int(round(1.5 / dt / EVERY))
     steps = np.arange(state.shape[0])[:, None] * substeps + EVERY * np.arange(horizon)[None]
     padded = np.concatenate([force, np.tile([[0.0, 0.0, 1.0]], (EVERY * horizon, 1))])
-    path, _ = coulomb_slide(jnp.asarray(padded[steps], jnp.float32), state[:, 0:2], state[:, 3:5], mu, EVERY * dt)
+    path, _ = coulomb_slide(jnp.asarray(padded[steps], jnp.float32), state[:, OBJECT_STATE["position"]][:, :2],
+                           state[:, OBJECT_STATE["velocity"]][:, :2], mu, EVERY * dt)
     return np.asarray(jnp.min((half - jnp.abs(path)) / half, axis=(-2, -1)))
 
 

@@ -22,7 +22,7 @@ from prefail_jax.evaluation.metrics import evaluate_risks
 from prefail_jax.evaluation.split import predict_dataset
 from prefail_jax.labeling.dataset import load_dataset
 from prefail_jax.model.checkpoint import load_checkpoint
-from prefail_jax.perception.features import load_features
+from prefail_jax.perception.features import OBJECT_STATE, load_features
 
 
 def physics(state: np.ndarray, offsets: np.ndarray, traj: np.ndarray) -> np.ndarray:
@@ -30,9 +30,10 @@ def physics(state: np.ndarray, offsets: np.ndarray, traj: np.ndarray) -> np.ndar
     out = np.empty((traj.size, 3))
     for k, i in enumerate(traj):
         x = state[offsets[i]:offsets[i + 1]]
-        out[k, 0] = np.linalg.norm(x[:, 0:2] - x[0, 0:2], axis=1).max()
-        out[k, 1] = x[:, 6:8].min()
-        out[k, 2] = np.degrees(np.arccos(np.clip(x[:, 13], -1.0, 1.0))).max()  # the up axis' z, carrier frame
+        pos, up = x[:, OBJECT_STATE["position"]][:, :2], x[:, OBJECT_STATE["up"]]
+        out[k, 0] = np.linalg.norm(pos - pos[0], axis=1).max()
+        out[k, 1] = x[:, OBJECT_STATE["margin"]].min()
+        out[k, 2] = np.degrees(np.arccos(np.clip(up[:, 2], -1.0, 1.0))).max()  # the up axis' z, carrier frame
     return out
 
 

@@ -54,6 +54,10 @@ CARRIER_HORIZONS_S = tuple(round(0.1 * i, 1) for i in range(11))
 STOP_HORIZONS_S = tuple(round(0.05 * i, 2) for i in range(8))
 """Times (s) after pressing the e-stop now of the ``carrier_stop`` input: 0, 0.05, ..., 0.35 s."""
 SLIDE_PLAN_S, SLIDE_STOP_S, SLIDE_DT_S = 1.5, 0.6, 1.0 / 30.0
+OBJECT_STATE = {"position": slice(0, 3), "velocity": slice(3, 6), "margin": slice(6, 8),
+                "gravity": slice(8, 11), "up": slice(11, 14)}
+"""The columns of ``object_state`` (F, 14), in the carrier frame: position (m), velocity (m/s), margins to
+the panel's edges along x and y (fraction of the half size), the gravity direction, the object's up axis."""
 """The ``slide`` input's forecasts: along the plan for 1.5 s, along an e-stop pressed now for 0.6 s (ramp
 and settling), in steps of one frame."""
 
@@ -100,7 +104,8 @@ def state_features(scn, time, pos_o, quat_o, pos_c, quat_c, first, fps):
     zero = jnp.zeros_like(local)
     gravity = in_frame(quat_c, zero, jnp.broadcast_to(jnp.array([0.0, 0.0, -1.0]), local.shape))
     up = in_frame(quat_c, zero, rotate(quat_o, jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), local.shape)))
-    return plan, jnp.concatenate([local, vel, margin, gravity, up], -1)
+    parts = {"position": local, "velocity": vel, "margin": margin, "gravity": gravity, "up": up}
+    return plan, jnp.concatenate([parts[k] for k in OBJECT_STATE], -1)
 
 
 @functools.partial(jax.jit, static_argnums=(0,))
@@ -215,7 +220,8 @@ def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings:
                                                       float(cfg.physics.frame_rate_hz))
     out["carrier_plan"], out["carrier_stop"] = carrier_features(cfg, scn, shard(time))
     state = out["object_state"]  # the slide forecast starts from the true place and velocity
-    out["slide"] = slide_features(cfg, scn, shard(time), state[..., 0:2], state[..., 3:5], scn.contact_friction)
+    pos, vel = (state[..., OBJECT_STATE[k]][..., :2] for k in ("position", "velocity"))  # in the panel's plane
+    out["slide"] = slide_features(cfg, scn, shard(time), pos, vel, scn.contact_friction)
     if render:
         out["images"], out["masks"] = render_trajectories(cfg, scn, *poses, image_size)
     out = {k: np.asarray(v) for k, v in out.items()}
