@@ -116,7 +116,7 @@ def _materials_xml(cfg: SimConfig) -> str:
     return "".join(
         f'<texture name="floor_tex{i}" type="2d" builtin="{b}" rgb1="{r1}" rgb2="{r2}" width="64" height="64"/>'
         f'<material name="floor_mat{i}" texture="floor_tex{i}" texrepeat="4 4" reflectance="0.1"/>'
-        for i, (b, r1, r2) in enumerate(_FLOOR_TEXTURES[: cfg.visual.num_floor_textures]))
+        for i, (b, r1, r2) in enumerate(FLOOR_TEXTURES[: cfg.visual.num_floor_textures]))
 
 
 def scene_xml(cfg: SimConfig, family: str) -> str:
@@ -163,7 +163,7 @@ def scene_xml(cfg: SimConfig, family: str) -> str:
 </mujoco>"""
 
 
-_FLOOR_TEXTURES = (
+FLOOR_TEXTURES = (
     ("checker", "0.45 0.45 0.45", "0.3 0.3 0.3"),
     ("checker", "0.55 0.42 0.3", "0.4 0.3 0.2"),
     ("gradient", "0.5 0.55 0.6", "0.2 0.22 0.25"),
@@ -173,6 +173,9 @@ _FLOOR_TEXTURES = (
     ("checker", "0.6 0.6 0.62", "0.5 0.5 0.52"),
     ("flat", "0.3 0.32 0.35", "0.3 0.32 0.35"),
 ) * 2
+"""The floor textures a scenario draws from (``Scenario.floor_texture`` indexes the first
+``visual.num_floor_textures``): MuJoCo builtin, first and second RGB; the scene's XML and the JAX renderer
+read this one table."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -29,7 +29,7 @@ from flax import struct
 from prefail_jax.perception.camera import Cameras, body_vertices, project
 from prefail_jax.perception.contour import hull_polygon
 from prefail_jax.sim.config import SimConfig
-from prefail_jax.sim.scene import _FLOOR_TEXTURES
+from prefail_jax.sim.scene import FLOOR_TEXTURES
 from prefail_jax.sim.types import Scenario
 from prefail_jax.sim.world import rotate
 
@@ -40,7 +40,7 @@ _TEXTURE_KIND = {"flat": 0, "checker": 1, "gradient": 2}
 
 def _floor_table(cfg: SimConfig) -> tuple[np.ndarray, np.ndarray]:
     kinds, colours = [], []
-    for builtin, rgb1, rgb2 in _FLOOR_TEXTURES[: cfg.visual.num_floor_textures]:
+    for builtin, rgb1, rgb2 in FLOOR_TEXTURES[: cfg.visual.num_floor_textures]:
         kinds.append(_TEXTURE_KIND[builtin])
         colours.append([[float(x) for x in rgb1.split()], [float(x) for x in rgb2.split()]])
     return np.asarray(kinds, np.int32), np.asarray(colours, np.float32)
