@@ -52,7 +52,7 @@ def frame_parts(sim_cfg: SimConfig, ckpt: Checkpoint, scn, reps: int) -> dict:
     model = put_model(sim_cfg, "box")
     ph, size = sim_cfg.physics, ckpt.image_size
     times = jnp.broadcast_to(jnp.arange(ph.substeps) * ph.timestep, (scn.batch_size, ph.substeps))
-    ctrl = jax.vmap(lambda s, t: motion.controls(s, t, NEVER, sim_cfg.estop))(scn, times)
+    ctrl = jax.vmap(lambda s, t: motion.controls(s, t, NEVER, sim_cfg.estop, servo=sim_cfg.servo))(scn, times)
     data = start_data(model, qpos, qvel)
     physics = jax.jit(lambda d, u: physics_stepper(sim_cfg, "box", model, scn)(d, u))
     out = world.frame_outputs(sim_cfg, scn, qpos[:, None], qvel[:, None], 0)

@@ -58,8 +58,8 @@ def inputs(cfg: SimConfig, n: int, seed: int) -> dict:
     ph = cfg.physics
     steps = (ph.num_frames - 1) * ph.substeps
     times = jnp.asarray(np.broadcast_to(np.arange(steps) * ph.timestep, (n, steps)).astype(np.float32))
-    plan = np.asarray(step_controls(scn, times, jnp.full(n, 1e9, jnp.float32), jnp.ones_like(times), cfg.estop),
-                      np.float64)
+    plan = np.asarray(step_controls(scn, times, jnp.full(n, 1e9, jnp.float32), jnp.ones_like(times), cfg.estop,
+                                    cfg.servo), np.float64)
     qpos, qvel = np.asarray(state.qpos, np.float64), np.asarray(state.qvel, np.float64)
     init = np.concatenate([np.zeros((n, 1)), qpos, qvel], 1)
     still = np.broadcast_to(qpos[:, None, info.arm_qpos_adr], plan.shape).copy()
@@ -102,7 +102,7 @@ def overheads(cfg: SimConfig, x: dict, repeats: int) -> dict:
 
     def controls():
         return np.asarray(step_controls(scn, times, jnp.full(n, 1e9, jnp.float32), jnp.ones_like(times),
-                                        cfg.estop), np.float64)
+                                        cfg.estop, cfg.servo), np.float64)
 
     return dict(zip(("build models s", "set-points s"), best_of([build, controls], repeats)))
 

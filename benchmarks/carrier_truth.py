@@ -53,7 +53,7 @@ def true_forces(cfg: SimConfig, family: str, scn, frames: int, remove_object: bo
     n = frames * cfg.physics.substeps
     times = np.broadcast_to(np.arange(n) * cfg.physics.timestep, (scn.batch_size, n))
     ctrl = np.asarray(step_controls(scn, jnp.asarray(times, jnp.float32), jnp.full(scn.batch_size, NEVER),
-                                    jnp.ones(times.shape, jnp.float32), cfg.estop), np.float64)
+                                    jnp.ones(times.shape, jnp.float32), cfg.estop, cfg.servo), np.float64)
     init = np.concatenate([np.zeros((scn.batch_size, 1)), qpos, np.asarray(state.qvel, np.float64)], 1)
     with mj_rollout.Rollout(nthread=2) as pool:
         states, _ = pool.rollout(models, [mujoco.MjData(info.model) for _ in range(2)], init, ctrl)

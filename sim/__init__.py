@@ -12,7 +12,7 @@ Typical use::
 """
 
 from prefail_jax.sim.config import (ConfigError, EStopConfig, ObjectConfig, PanelConfig, PhysicsConfig,
-                                    SceneVisualConfig, SimConfig, TrajectoryConfig)
+                                    SceneVisualConfig, ServoConfig, SimConfig, TrajectoryConfig)
 from prefail_jax.sim.motion import NEVER, controls, nominal_reference, reference
 from prefail_jax.sim.scenario import sample_scenarios, validate_scenarios
 from prefail_jax.sim.scene import SceneInfo, compile_scene, scene_xml
@@ -22,7 +22,7 @@ from prefail_jax.sim.types import Rollout, Scenario, SimState
 
 __all__ = [
     "BACKENDS", "ConfigError", "EStopConfig", "NEVER", "ObjectConfig", "PanelConfig", "PhysicsConfig",
-    "Rollout", "Scenario", "SceneInfo", "SceneVisualConfig", "SimConfig", "SimState", "Simulator",
+    "Rollout", "Scenario", "SceneInfo", "SceneVisualConfig", "ServoConfig", "SimConfig", "SimState", "Simulator",
     "TrajectoryConfig", "compile_scene", "controls", "default_backend", "load_batch",
     "nominal_reference", "reference", "sample_scenarios", "save_batch", "scene_xml", "simulate",
     "summarize", "validate_scenarios",

@@ -226,6 +226,31 @@ class EStopConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class ServoConfig:
+    """The arm's joint servos, per joint from the base (shoulder pan) to wrist 3: affine PD position
+    actuators, ``tau = kp (u - q) - kd qdot`` clipped at ``torque_limit`` (N m), on joints whose rotor
+    inertia reflected through the gears is ``armature`` (kg m^2). kp as in MuJoCo Menagerie's UR5e; MuJoCo's
+    Euler integrator treats actuator damping explicitly, stable only while kd * dt / I stays well below 2
+    (I: joint inertia with armature): Menagerie's kd 400 / 100 on armature 0.1 sits at that limit at a 2 ms
+    step and makes the carrier chatter under a light object, so kd 200 / 40 on armature 0.5 / 0.2 keeps
+    kd * dt / I below 0.8. The set-point ``u = q_ref + (kd / kp) qdot_ref`` (``sim.motion.controls``)
+    turns the damping into velocity tracking."""
+
+    kp: tuple[float, ...] = (2000.0, 2000.0, 2000.0, 500.0, 500.0, 500.0)
+    kd: tuple[float, ...] = (200.0, 200.0, 200.0, 40.0, 40.0, 40.0)
+    armature: tuple[float, ...] = (0.5, 0.5, 0.5, 0.2, 0.2, 0.2)
+    torque_limit: tuple[float, ...] = (150.0, 150.0, 150.0, 28.0, 28.0, 28.0)
+
+    def validate(self) -> None:
+        for name, high in (("kp", 1e6), ("kd", 1e5), ("armature", 100.0), ("torque_limit", 1e4)):
+            v = getattr(self, name)
+            if len(v) != 6:
+                raise ConfigError(f"servo.{name}: expected six values (one per joint), got {v!r}")
+            for i, x in enumerate(v):
+                check_scalar(f"servo.{name}[{i}]", x, 1e-9, high)
+
+
+@dataclasses.dataclass(frozen=True)
 class SceneVisualConfig:
     """Background and cameras: floor texture pool, texture scale, reflectance, colour noise, and
     independent perturbations of the two cameras' positions (metres, per axis)."""
@@ -264,6 +289,7 @@ class SimConfig:
     trajectory: TrajectoryConfig = TrajectoryConfig()
     estop: EStopConfig = EStopConfig()
     visual: SceneVisualConfig = SceneVisualConfig()
+    servo: ServoConfig = ServoConfig()
 
     def __post_init__(self):
         for f in dataclasses.fields(self):

@@ -131,7 +131,7 @@ def frame_stepper(cfg: SimConfig, family: str, model: mjx.Model, scn: Scenario, 
     ph = cfg.physics
     advance = physics_stepper(cfg, family, model, scn, unroll)
     sub = jnp.arange(ph.substeps)
-    ctrl_fn = jax.vmap(lambda s, t, st: motion.controls(s, t, st, cfg.estop))
+    ctrl_fn = jax.vmap(lambda s, t, st: motion.controls(s, t, st, cfg.estop, servo=cfg.servo))
 
     def step_frame(data, frame, stop_time):
         times = (frame[:, None] * ph.substeps + sub) * ph.timestep  # (B, substeps)

@@ -8,9 +8,9 @@ All functions take one scenario (no batch axis); ``jax.vmap`` them over a batch.
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
-from prefail_jax.sim.config import JOINT_SPEED_LIMIT, EStopConfig
-from prefail_jax.sim.scene import KD, KP
+from prefail_jax.sim.config import JOINT_SPEED_LIMIT, EStopConfig, ServoConfig
 from prefail_jax.sim.types import Scenario
 
 NEVER = 1e6  # a stop time that never comes (finite, so every expression stays finite)
@@ -102,12 +102,13 @@ def reference(scn: Scenario, t, stop_time=NEVER, estop: EStopConfig = EStopConfi
     return jnp.where(braking, q_stop, q_nom), jnp.where(braking, qd_stop, qd_nom)
 
 
-def controls(scn: Scenario, t, stop_time=NEVER, estop: EStopConfig = EStopConfig(), rate=1.0):
+def controls(scn: Scenario, t, stop_time=NEVER, estop: EStopConfig = EStopConfig(), rate=1.0,
+             servo: ServoConfig = ServoConfig()):
     """Actuator set-points at ``t``: the affine PD actuators give tau = kp (u - q) - kd qdot, so the
-    set-point ``u = q_ref + (kd / kp) qdot_ref`` turns the damping into velocity tracking. ``rate``:
-    the speed override of ``reference``."""
+    set-point ``u = q_ref + (kd / kp) qdot_ref`` turns the damping into velocity tracking (gains of
+    ``servo``). ``rate``: the speed override of ``reference``."""
     q, qd = reference(scn, t, stop_time, estop, rate)
-    return q + jnp.asarray(KD / KP, q.dtype) * qd
+    return q + jnp.asarray(np.asarray(servo.kd) / np.asarray(servo.kp), q.dtype) * qd
 
 
 def motion_end_time(scn: Scenario):

@@ -12,7 +12,7 @@ import numpy as np
 from mujoco import rollout as mj_rollout
 
 from prefail_jax.sim import motion, world
-from prefail_jax.sim.config import SimConfig
+from prefail_jax.sim.config import ServoConfig, SimConfig
 from prefail_jax.sim.scene import compile_scene
 from prefail_jax.sim.types import Scenario, SimState
 
@@ -21,12 +21,13 @@ def default_threads() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 
 
-@functools.partial(jax.jit, static_argnames=("estop",))
-def step_controls(scn: Scenario, times: jax.Array, stop_time: jax.Array, rate: jax.Array, estop):
+@functools.partial(jax.jit, static_argnames=("estop", "servo"))
+def step_controls(scn: Scenario, times: jax.Array, stop_time: jax.Array, rate: jax.Array, estop,
+                  servo: ServoConfig = ServoConfig()):
     """Set-points (B, steps, 6) at per-world step times ``times`` (B, steps), e-stop at ``stop_time`` (B,),
-    speed override ``rate`` (B, steps). Open loops pass rate 1 through the same compiled graph as a
-    closed loop, so both compute bit-identical set-points at rate 1."""
-    return jax.vmap(lambda s, t, st, r: motion.controls(s, t, st, estop, r))(scn, times, stop_time, rate)
+    speed override ``rate`` (B, steps), the servo gains of ``servo``. Open loops pass rate 1 through the
+    same compiled graph as a closed loop, so both compute bit-identical set-points at rate 1."""
+    return jax.vmap(lambda s, t, st, r: motion.controls(s, t, st, estop, r, servo))(scn, times, stop_time, rate)
 
 
 class NativeRunner:
@@ -77,7 +78,7 @@ class NativeRunner:
             rows = np.minimum(np.arange(lo, lo + self.chunk_size), hi - 1)
             times = jnp.asarray(steps[rows].astype(np.float32))
             ctrl = np.asarray(step_controls(scn.take(rows), times, jnp.asarray(stop_time[rows].astype(np.float32)),
-                                            jnp.ones_like(times), cfg.estop), np.float64)[: hi - lo]
+                                            jnp.ones_like(times), cfg.estop, cfg.servo), np.float64)[: hi - lo]
             init = np.concatenate([
                 (start_frame[lo:hi, None] * s * ph.timestep).astype(np.float64),
                 np.asarray(state.qpos[lo:hi], np.float64), np.asarray(state.qvel[lo:hi], np.float64)], 1)

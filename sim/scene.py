@@ -32,15 +32,7 @@ from prefail_jax.sim.config import SimConfig
 
 JOINT_NAMES = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
 ARM_DOF = 6
-# Affine PD gains: tau = kp (u - q) - kd qdot, with kp as in MuJoCo Menagerie's UR5e. The Euler
-# integrator treats actuator damping explicitly, which is stable only while kd * dt / I stays well
-# below 2 (I: joint inertia incl. armature); Menagerie's kd 400 / 100 on armature 0.1 sits right at
-# that limit at a 2 ms step and makes the carrier chatter under a light object. Gear-reflected rotor
-# inertia (armature) of 0.5 / 0.2 kg m^2 with kd 200 / 40 keeps kd * dt / I below 0.8.
-KP = np.array([2000.0, 2000.0, 2000.0, 500.0, 500.0, 500.0])
-KD = np.array([200.0, 200.0, 200.0, 40.0, 40.0, 40.0])
-ARMATURE = np.array([0.5, 0.5, 0.5, 0.2, 0.2, 0.2])
-TORQUE_LIMIT = np.array([150.0, 150.0, 150.0, 28.0, 28.0, 28.0])
+# The servo gains, armature and torque limits are SimConfig.servo (sim.config.ServoConfig).
 HOME_QPOS = np.array([-math.pi / 2, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0])
 OBJECT_FLOOR_FRICTION = 0.8
 INITIAL_GAP = 2e-4  # metres between object and panel at reset, so no contact starts in penetration
@@ -77,15 +69,15 @@ def _object_xml(cfg: SimConfig, family: str) -> tuple[str, str]:
             '<geom name="object" type="mesh" mesh="object_mesh"/>')
 
 
-def _arm_xml() -> str:
+def _arm_xml(cfg: SimConfig) -> str:
     """The UR5's six nested link bodies, each with its joint and a visual capsule (left open)."""
-    arm = []
+    arm, servo = [], cfg.servo
     for i, (name, pos, quat, axis, mass, com, (radius, length)) in enumerate(_LINKS):
         joint = JOINT_NAMES[i]
         arm.append(
             f'<body name="{name}" pos="{pos}" quat="{quat}" gravcomp="1">'
             f'<inertial pos="{_fmt(com)}" mass="{mass}" diaginertia="{_cylinder_inertia(mass, radius, length)}"/>'
-            f'<joint name="{joint}" axis="{axis}" armature="{ARMATURE[i]}" actuatorfrcrange="{-TORQUE_LIMIT[i]} {TORQUE_LIMIT[i]}" actuatorgravcomp="true"/>'
+            f'<joint name="{joint}" axis="{axis}" armature="{servo.armature[i]}" actuatorfrcrange="{-servo.torque_limit[i]} {servo.torque_limit[i]}" actuatorgravcomp="true"/>'
             f'<geom class="visual" type="capsule" size="{radius * 0.8}" fromto="0 0 0 {_fmt(2 * np.array(com) if any(com) else (0, 0, 0.01))}"/>')
     return "".join(arm)
 
@@ -104,11 +96,12 @@ def _carrier_xml(cfg: SimConfig) -> str:
             '</body></body>')
 
 
-def _actuators_xml() -> str:
-    """One PD position actuator per joint (gains KP, KD; torque limits)."""
+def _actuators_xml(cfg: SimConfig) -> str:
+    """One PD position actuator per joint (``cfg.servo``: gains and torque limits)."""
+    kp, kd, limit = cfg.servo.kp, cfg.servo.kd, cfg.servo.torque_limit
     return "".join(
-        f'<general name="{j}" joint="{j}" gainprm="{KP[i]}" biastype="affine" biasprm="0 {-KP[i]} {-KD[i]}" '
-        f'forcerange="{-TORQUE_LIMIT[i]} {TORQUE_LIMIT[i]}"/>' for i, j in enumerate(JOINT_NAMES))
+        f'<general name="{j}" joint="{j}" gainprm="{kp[i]}" biastype="affine" biasprm="0 {-kp[i]} {-kd[i]}" '
+        f'forcerange="{-limit[i]} {limit[i]}"/>' for i, j in enumerate(JOINT_NAMES))
 
 
 def _materials_xml(cfg: SimConfig) -> str:
@@ -123,8 +116,8 @@ def scene_xml(cfg: SimConfig, family: str) -> str:
     """The MJCF of the scene with an object of ``family`` (box geometry at its largest size)."""
     ph, vis = cfg.physics, cfg.visual
     assets, object_geom = _object_xml(cfg, family)
-    arm, carrier, tail = _arm_xml(), _carrier_xml(cfg), "</body>" * len(_LINKS)
-    actuators, materials = _actuators_xml(), _materials_xml(cfg)
+    arm, carrier, tail = _arm_xml(cfg), _carrier_xml(cfg), "</body>" * len(_LINKS)
+    actuators, materials = _actuators_xml(cfg), _materials_xml(cfg)
     solref = f"{ph.contact_timeconst} 1"
     fovy = vis.camera_fovy_deg
     return f"""
@@ -216,7 +209,7 @@ class SceneInfo:
 
 def _config_key(cfg: SimConfig) -> str:
     import json
-    return json.dumps({k: cfg.to_dict()[k] for k in ("physics", "panel", "object", "visual")},
+    return json.dumps({k: cfg.to_dict()[k] for k in ("physics", "panel", "object", "visual", "servo")},
                       sort_keys=True)
 
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from prefail_jax.sim import EStopConfig, SimConfig, sample_scenarios
+from prefail_jax.sim.config import ServoConfig
 from prefail_jax.sim import motion
 
 CFG = SimConfig()
@@ -92,5 +93,8 @@ def test_estop_from_the_maximum_speed_is_a_fixed_deceleration(scenarios):
 def test_controls_add_velocity_feed_forward(scenarios):
     s = jax.tree.map(lambda x: x[0], scenarios)
     q, qd = motion.reference(s, 1.0)
-    from prefail_jax.sim.scene import KD, KP
-    np.testing.assert_allclose(motion.controls(s, 1.0), q + KD / KP * qd, rtol=1e-6)
+    kd_over_kp = np.array([0.1, 0.1, 0.1, 0.08, 0.08, 0.08])  # 200 / 2000 and 40 / 500
+    np.testing.assert_allclose(motion.controls(s, 1.0), q + kd_over_kp * qd, rtol=1e-6)
+    servo = ServoConfig(kd=(400.0,) * 6)
+    np.testing.assert_allclose(motion.controls(s, 1.0, servo=servo),
+                               q + np.array([0.2, 0.2, 0.2, 0.8, 0.8, 0.8]) * qd, rtol=1e-6)

@@ -11,7 +11,10 @@ import pytest
 
 from prefail_jax.sim import SimConfig, Simulator, compile_scene, motion, sample_scenarios
 from prefail_jax.sim import world
+from prefail_jax.sim.config import ServoConfig
 from prefail_jax.sim.scene import HOME_QPOS
+
+SERVO = ServoConfig()
 
 TRACKING_TOLERANCE = 0.03  # rad: documented worst-case joint tracking error at full speed (README)
 
@@ -89,7 +92,7 @@ def test_sliding_starts_near_mu_g(mu):
         qdd[0] = jerk * max(t - 0.2, 0.0)
         qd = qd + qdd * dt
         q = q + qd * dt
-        d.ctrl[:] = q + motion.KD / motion.KP * qd
+        d.ctrl[:] = q + np.asarray(SERVO.kd) / np.asarray(SERVO.kp) * qd
         mujoco.mj_step(m, d)
         positions.append(d.xpos[info.carrier_body].copy())
         rot = d.xmat[info.carrier_body].reshape(3, 3)

@@ -4,9 +4,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from prefail_jax.sim import SimConfig, compile_scene, sample_scenarios
+from prefail_jax.sim import ConfigError, SimConfig, compile_scene, sample_scenarios
 from prefail_jax.sim import world
-from prefail_jax.sim.scene import JOINT_NAMES, TORQUE_LIMIT
+from prefail_jax.sim.config import ServoConfig
+from prefail_jax.sim.scene import JOINT_NAMES
 from prefail_jax.sim.shapes import MAX_HULL_VERTICES
 
 
@@ -19,7 +20,7 @@ def test_every_bucket_compiles_with_the_mjx_friendly_settings(family):
     assert m.opt.solver == mujoco.mjtSolver.mjSOL_NEWTON
     assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_WARMSTART
     assert m.npair == 2 and np.all(m.geom_contype == 0) and np.all(m.geom_conaffinity == 0)
-    np.testing.assert_allclose(np.abs(m.actuator_forcerange[:, 1]), TORQUE_LIMIT)
+    np.testing.assert_allclose(np.abs(m.actuator_forcerange[:, 1]), ServoConfig().torque_limit)
     assert [m.joint(i).name for i in range(6)] == list(JOINT_NAMES)
     if family != "box":
         assert m.mesh_vertnum[0] <= MAX_HULL_VERTICES
@@ -174,3 +175,20 @@ def test_the_unloaded_carrier_lags_its_plan_but_does_not_shake():
     assert np.linalg.norm(ref[:, :2], axis=1).max() > 0.3  # the path moves
     assert 0.2 < np.percentile(slow, 99) < 0.8 and np.median(slow) < 0.25
     assert np.percentile(fast, 99) < 0.1
+
+
+def test_servo_config_reaches_the_compiled_model_and_bad_gains_are_refused():
+    kp, kd = (1000.0, 1000.0, 1000.0, 250.0, 250.0, 250.0), (100.0,) * 3 + (20.0,) * 3
+    cfg = SimConfig().with_overrides({"servo.kp": list(kp), "servo.kd": list(kd), "servo.armature": [0.3] * 6})
+    m = compile_scene(cfg, "box").model
+    np.testing.assert_allclose(m.actuator_gainprm[:, 0], kp)
+    np.testing.assert_allclose(m.actuator_biasprm[:, 1:3], -np.stack([kp, kd], 1))
+    np.testing.assert_allclose(m.dof_armature[:6], 0.3)
+    default = compile_scene(SimConfig(), "box").model
+    np.testing.assert_allclose(default.actuator_gainprm[:, 0], [2000.0] * 3 + [500.0] * 3)
+    np.testing.assert_allclose(default.dof_armature[:6], [0.5] * 3 + [0.2] * 3)
+    assert SimConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ConfigError, match="servo.kp: expected six"):
+        SimConfig().with_overrides(["servo.kp=[1, 2, 3]"])
+    with pytest.raises(ConfigError, match=r"servo.kd\[2\]"):
+        SimConfig().with_overrides(["servo.kd=[1, 1, -1, 1, 1, 1]"])

@@ -206,7 +206,8 @@ def _advance(sim: Simulator, stepper, scn: Scenario, full: np.ndarray, phase: np
     ph = sim.cfg.physics
     path_t = (phase[:, None] + rate[:, None] * np.arange(ph.substeps)) * ph.timestep  # (B, substeps)
     ctrl = step_controls(scn, jnp.asarray(path_t.astype(np.float32)), jnp.full(scn.batch_size, NEVER, jnp.float32),
-                         jnp.asarray(np.broadcast_to(rate[:, None], path_t.shape).astype(np.float32)), sim.cfg.estop)
+                         jnp.asarray(np.broadcast_to(rate[:, None], path_t.shape).astype(np.float32)), sim.cfg.estop,
+                         sim.cfg.servo)
     return stepper.step(full, np.asarray(ctrl, np.float64))
 
 

@@ -86,7 +86,7 @@ def _frame_fn(model, params, scn: Scenario, rate, sim_cfg: SimConfig, family: st
     """The loop body: one frame of outputs, risk, override, set-points and physics, in the native order."""
     ph = sim_cfg.physics
     advance = physics_stepper(sim_cfg, family, model, scn)
-    controls = jax.vmap(lambda s, t, r: motion.controls(s, t, NEVER, sim_cfg.estop, r))
+    controls = jax.vmap(lambda s, t, r: motion.controls(s, t, NEVER, sim_cfg.estop, r, sim_cfg.servo))
     end = jax.vmap(motion.motion_end_time)(scn)
     nominal_steps = (ph.num_frames - 1) * ph.substeps
 
