@@ -123,7 +123,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="runs/friction_bound")
     p.add_argument("--sets", nargs="+", default=["margins", "margins + friction bound"], choices=list(SETS))
     p.add_argument("--speed", type=float, default=0.02, help="privileged slip: object speed over this (m/s)")
-    p.add_argument("--pixels", type=float, default=0.3, help="observed slip: motion change over this (px)")
+    p.add_argument("--pixels", type=float, default=0.5, help="observed slip: motion change over this (px)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", nargs="*", default=[], help="more RunConfig overrides")
     args = p.parse_args(argv)
