@@ -54,12 +54,12 @@ CARRIER_HORIZONS_S = tuple(round(0.1 * i, 1) for i in range(11))
 STOP_HORIZONS_S = tuple(round(0.05 * i, 2) for i in range(8))
 """Times (s) after pressing the e-stop now of the ``carrier_stop`` input: 0, 0.05, ..., 0.35 s."""
 SLIDE_PLAN_S, SLIDE_STOP_S, SLIDE_DT_S = 1.5, 0.6, 1.0 / 30.0
+"""The ``slide`` input's forecasts: along the plan for 1.5 s, along an e-stop pressed now for 0.6 s (ramp
+and settling), in steps of one frame."""
 OBJECT_STATE = {"position": slice(0, 3), "velocity": slice(3, 6), "margin": slice(6, 8),
                 "gravity": slice(8, 11), "up": slice(11, 14)}
 """The columns of ``object_state`` (F, 14), in the carrier frame: position (m), velocity (m/s), margins to
 the panel's edges along x and y (fraction of the half size), the gravity direction, the object's up axis."""
-"""The ``slide`` input's forecasts: along the plan for 1.5 s, along an e-stop pressed now for 0.6 s (ramp
-and settling), in steps of one frame."""
 
 
 def scenario_contours(cfg: SimConfig, scn: Scenario, object_pos, object_quat, carrier_pos, carrier_quat,
