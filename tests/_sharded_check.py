@@ -13,7 +13,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from conftest import box_config, make_synthetic_dataset  # noqa: E402
 
 from prefail_jax.distributed import data_mesh, shard  # noqa: E402
-from prefail_jax.perception.features import _chunk_motion, scenario_contours  # noqa: E402
+from prefail_jax.perception.features import chunk_motion, scenario_contours  # noqa: E402
 from prefail_jax.model.config import RunConfig  # noqa: E402
 from prefail_jax.evaluation import fit_validated  # noqa: E402
 from prefail_jax.perception.relative_motion import relative_motion  # noqa: E402
@@ -38,7 +38,7 @@ def main(tmp: Path) -> dict:
     scn = sample_scenarios(jax.random.key(3), sim_cfg, 4)
     roll = Simulator(sim_cfg, "native").rollout(scn)
     poses = tuple(np.asarray(getattr(roll, k)) for k in ("object_pos", "object_quat", "carrier_pos", "carrier_quat"))
-    sharded, _ = _chunk_motion(sim_cfg, shard(jax.tree.map(np.asarray, scn)), *shard(poses), 64, 64, "accumulate", 20,
+    sharded, _ = chunk_motion(sim_cfg, shard(jax.tree.map(np.asarray, scn)), *shard(poses), 64, 64, "accumulate", 20,
                                1.0)
     out["motion_sharding"] = str(sharded.sharding)
     obj, car = scenario_contours(sim_cfg, scn, *[jnp.asarray(p) for p in poses], 64, 64)

@@ -80,7 +80,11 @@ def scenario_contours(cfg: SimConfig, scn: Scenario, object_pos, object_quat, ca
 
 
 @functools.partial(jax.jit, static_argnums=(0, 6, 7, 8, 9, 10))
-def _chunk_motion(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size, mode, iterations, trim):
+def chunk_motion(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size, mode, iterations, trim):
+    """``motion`` (B, T, 6) and ``rel_pose`` (B, T, 10) of a chunk of B padded trajectories from their
+    poses (B, T, 3) / (B, T, 4), sharded over the local devices (B a multiple of their count): contours of
+    ``n_points`` in both cameras at ``image_size``, then the relative pose and the ICP relative motion
+    (``mode``, ``iterations``, ``trim`` as in ``relative_motion``)."""
     def local(scn, pos_o, quat_o, pos_c, quat_c):
         obj, car = scenario_contours(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size)
         pose = jnp.moveaxis(relative_pose(obj, car), 1, 2)  # (B, 2, T, 5) -> (B, T, 2, 5)
@@ -212,8 +216,8 @@ def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings:
                         for name in ("object_pos", "object_quat", "carrier_pos", "carrier_quat")))
     out = {}
     if motion:
-        out = dict(zip(("motion", "rel_pose"), _chunk_motion(cfg, scn, *poses, n_points, image_size, mode,
-                                                             iterations, trim)))
+        out = dict(zip(("motion", "rel_pose"), chunk_motion(cfg, scn, *poses, n_points, image_size, mode,
+                                                            iterations, trim)))
     time = gather_frames(data.frames["time"], frames)
     first = np.arange(t_max)[None] == 0
     out["plan"], out["object_state"] = state_features(scn, shard(time), *poses, shard(np.broadcast_to(first, time.shape)),
