@@ -95,8 +95,9 @@ def observed_slip(motion: np.ndarray, offsets: np.ndarray, pixels: float) -> np.
     return step > pixels
 
 
-def write_inputs(data, features, speed: float, pixels: float) -> dict:
-    """Computes and writes the margins and both bounds; returns what each slip signal agrees on."""
+def write_inputs(data, features, speed: float, pixels: float):
+    """Computes and writes the margins and both bounds; returns the features anew and what each slip
+    signal agrees on."""
     state = np.asarray(features["object_state"])
     ratio = force_ratio(np.asarray(features["carrier_plan"]))
     true_slip = np.linalg.norm(state[:, OBJECT_STATE["velocity"]][:, :2], axis=1) > speed
@@ -113,8 +114,7 @@ def write_inputs(data, features, speed: float, pixels: float) -> dict:
         if name in arrays:
             stats[f"{name}: correlation of the final lower bound with the friction"] = float(
                 np.corrcoef(mu, arrays[name][last, 0])[0, 1])
-    add_features(data, arrays, overwrite=True)
-    return stats
+    return add_features(data, arrays, overwrite=True), stats
 
 
 def main(argv=None) -> int:
@@ -131,12 +131,12 @@ def main(argv=None) -> int:
         if spec.name not in SCHEMA:
             register(spec)
     data = load_dataset(args.dataset, check_finite=False)
-    needs_motion = any("motion" in SETS[s] for s in args.sets)
-    if needs_motion and "motion" not in load_features(data):
+    features = load_features(data)
+    if any("motion" in SETS[s] for s in args.sets) and "motion" not in features:
         p.error(f"{args.dataset} has no motion features: extract_features(..., motion=True) first")
-    stats = write_inputs(data, load_features(data), args.speed, args.pixels)
+    features, stats = write_inputs(data, features, args.speed, args.pixels)
     print(json.dumps(stats, indent=1), file=sys.stderr)
-    features, out = load_features(data), Path(args.out)
+    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     lines = ["| inputs | precision | accuracy | recall | eta | FP-1 / FP-2 |", "|---|---:|---:|---:|---:|---|"]
     for name in args.sets:

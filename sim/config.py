@@ -241,6 +241,11 @@ class ServoConfig:
     armature: tuple[float, ...] = (0.5, 0.5, 0.5, 0.2, 0.2, 0.2)
     torque_limit: tuple[float, ...] = (150.0, 150.0, 150.0, 28.0, 28.0, 28.0)
 
+    @property
+    def feed_forward(self) -> tuple[float, ...]:
+        """kd / kp per joint: the set-point's velocity term, ``u = q_ref + (kd / kp) qdot_ref``."""
+        return tuple(d / p for d, p in zip(self.kd, self.kp))
+
     def validate(self) -> None:
         for name, high in (("kp", 1e6), ("kd", 1e5), ("armature", 100.0), ("torque_limit", 1e4)):
             v = getattr(self, name)

@@ -8,7 +8,6 @@ All functions take one scenario (no batch axis); ``jax.vmap`` them over a batch.
 from __future__ import annotations
 
 import jax.numpy as jnp
-import numpy as np
 
 from prefail_jax.sim.config import JOINT_SPEED_LIMIT, EStopConfig, ServoConfig
 from prefail_jax.sim.types import Scenario
@@ -108,7 +107,7 @@ def controls(scn: Scenario, t, stop_time=NEVER, estop: EStopConfig = EStopConfig
     set-point ``u = q_ref + (kd / kp) qdot_ref`` turns the damping into velocity tracking (gains of
     ``servo``). ``rate``: the speed override of ``reference``."""
     q, qd = reference(scn, t, stop_time, estop, rate)
-    return q + jnp.asarray(np.asarray(servo.kd) / np.asarray(servo.kp), q.dtype) * qd
+    return q + jnp.asarray(servo.feed_forward, q.dtype) * qd
 
 
 def motion_end_time(scn: Scenario):

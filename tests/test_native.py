@@ -92,7 +92,7 @@ def test_sliding_starts_near_mu_g(mu):
         qdd[0] = jerk * max(t - 0.2, 0.0)
         qd = qd + qdd * dt
         q = q + qd * dt
-        d.ctrl[:] = q + np.asarray(SERVO.kd) / np.asarray(SERVO.kp) * qd
+        d.ctrl[:] = q + np.asarray(SERVO.feed_forward) * qd
         mujoco.mj_step(m, d)
         positions.append(d.xpos[info.carrier_body].copy())
         rot = d.xmat[info.carrier_body].reshape(3, 3)
