@@ -62,6 +62,11 @@ SCHEMA: dict[str, InputSpec] = {s.name: s for s in (
     InputSpec("carrier_stop", "features", (48,), "float32", "state",
               "the same along the braking path if the e-stop were pressed now, at STOP_HORIZONS_S (8 x 6) after "
               "it (beyond the paper: the robot's documented stop behaviour, what t_stop asks about)"),
+    InputSpec("slip_bound", "features", (4,), "float32", "state",
+              "what the slip seen so far tells about the hidden friction (beyond the paper; observable): the "
+              "largest lateral-to-normal specific-force ratio of the plan while the object was still, the "
+              "smallest at a slip onset (3 before any), slipped yet, share of frames slipping; slip is a "
+              "change of the relative motion over 0.5 px at 64 px between frames (perception.slip)"),
     InputSpec("slide", "features", (8,), "float32", "state",
               "PRIVILEGED (true place, velocity and friction): a sliding-block forecast of the object along "
               "the plan (1.5 s) and along an e-stop pressed now (0.6 s), per branch the least margin to the "

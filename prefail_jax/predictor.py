@@ -12,8 +12,10 @@ Data Augmentation").
   ``object_contour`` and ``carrier_contour`` (2 cameras, N, 2) pixels (projected, or from masks with
   ``prefail_jax.perception.contour.contours_from_masks``), ``ee_pos`` (3,), ``joint_pos`` (6,), ``joint_vel``
   (6,); the state accumulates the ICP motion of both bodies from the first frame, exactly as
-  ``prefail_jax.perception.features`` does for datasets. ``step_features`` takes precomputed ``motion`` (6,)
-  instead of the contours (evaluation); the two agree.
+  ``prefail_jax.perception.features`` does for datasets (and the running slip bounds of ``slip_bound``,
+  ``prefail_jax.perception.slip``, where the model reads them: the frame then carries ``carrier_plan``).
+  ``step_features`` takes precomputed ``motion`` (6,) (and ``rel_pose``, ``slip_bound``) instead of the
+  contours (evaluation); the two agree.
 - ``run_stream(variables, frames, cfg)``: the streaming form under ``lax.scan`` over a trajectory's
   frames (leading axis T), vmapped over trajectories by the caller or by ``jax.vmap``;
   ``causal_risks(variables, frames, cfg)`` gives the same risks for whole batches of recorded
@@ -38,8 +40,9 @@ from prefail_jax.model.checkpoint import Checkpoint, load_checkpoint  # noqa: F4
 from prefail_jax.model.config import ModelConfig
 from prefail_jax.model.network import RiskNet, input_shapes
 from prefail_jax.perception.relative_motion import compose_step, relative_pose
+from prefail_jax.perception.slip import SlipState, init_slip, observed_step, threshold_px
 
-CONTOUR_INPUTS = ("motion", "rel_pose")  # what ``step`` computes from the raw contours
+CONTOUR_INPUTS = ("motion", "rel_pose", "slip_bound")  # what ``step`` computes from the raw contours
 
 
 class InputError(ValueError):
@@ -98,15 +101,19 @@ class StreamState:
     prev_contours: jax.Array  # (2 bodies, 2 cameras, N, 2) previous frame's contours
     angle: jax.Array  # (2, 2) accumulated rotation since t0 per body and camera
     translation: jax.Array  # (2, 2, 2) accumulated translation
+    slip: SlipState  # the running friction bounds of ``slip_bound`` (perception.slip)
+    slip_threshold: jax.Array  # () observed-slip threshold in pixels at the model's image size
 
 
 def init_stream(cfg: ModelConfig, image_size: int, n_points: int = 64) -> StreamState:
-    """The empty state before the first frame."""
+    """The empty state before the first frame; ``image_size`` is the side (px) of the images the
+    contours are in (the motion's pixels), ``n_points`` the contours' points."""
     m = cfg.window
     buffers = {k: jnp.zeros(s, d) for k, (s, d) in input_shapes(cfg, image_size).items() if k != "past_risk"}
     return StreamState(buffers=buffers, past_risk=jnp.zeros(m - 1, jnp.float32), count=jnp.zeros((), jnp.int32),
                        prev_contours=jnp.zeros((2, 2, n_points, 2), jnp.float32),
-                       angle=jnp.zeros((2, 2), jnp.float32), translation=jnp.zeros((2, 2, 2), jnp.float32))
+                       angle=jnp.zeros((2, 2), jnp.float32), translation=jnp.zeros((2, 2, 2), jnp.float32),
+                       slip=init_slip(), slip_threshold=jnp.asarray(threshold_px(image_size), jnp.float32))
 
 
 def _check_frame(frame: dict, state: StreamState, needs_contours: bool) -> None:
@@ -120,6 +127,11 @@ def _check_frame(frame: dict, state: StreamState, needs_contours: bool) -> None:
         if name == "images" and frame[name].dtype != jnp.uint8:
             raise InputError(f"frame['images']: expected uint8 RGB, got {frame[name].dtype}")
         _check_finite(f"frame[{name!r}]", frame[name])
+    if needs_contours and "slip_bound" in state.buffers:
+        force = frame.get("carrier_plan")
+        if force is None or tuple(force.shape) != (66,):
+            raise InputError("frame: the model reads 'slip_bound', which needs 'carrier_plan' (66,) (the plan's "
+                             f"force on the carrier now); got {None if force is None else tuple(force.shape)}")
     if needs_contours:
         want = tuple(state.prev_contours.shape[1:])
         for name in ("object_contour", "carrier_contour"):
@@ -147,9 +159,9 @@ def step_features(variables: dict, state: StreamState, frame: dict, cfg: ModelCo
 def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, iterations: int = 20,
          trim: float = 1.0):
     """One frame from raw inputs (images, contours, robot state, and the plan if the model reads it):
-    runs the ICP accumulation (and the contours' relative pose), then ``step_features``. ``iterations``
-    and ``trim`` must be those the training features used
-    (``Checkpoint.icp``)."""
+    runs the ICP accumulation (and, if the model reads them, the contours' relative pose and the slip
+    bounds, from the relative motion and ``frame["carrier_plan"]``), then ``step_features``.
+    ``iterations`` and ``trim`` must be those the training features used (``Checkpoint.icp``)."""
     _check_frame(frame, state, needs_contours=True)
     contours = jnp.stack([jnp.asarray(frame["object_contour"], jnp.float32),
                           jnp.asarray(frame["carrier_contour"], jnp.float32)])  # (2, 2, N, 2)
@@ -164,16 +176,21 @@ def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, ite
     features["motion"] = rel.reshape(6)
     if "rel_pose" in state.buffers:
         features["rel_pose"] = relative_pose(contours[0], contours[1]).reshape(10)
-    state = state.replace(prev_contours=contours, angle=angle, translation=translation)
+    slip = state.slip
+    if "slip_bound" in state.buffers:
+        force = jnp.asarray(frame["carrier_plan"], jnp.float32)[:3]
+        slip, features["slip_bound"] = observed_step(slip, features["motion"], force, state.slip_threshold)
+    state = state.replace(prev_contours=contours, angle=angle, translation=translation, slip=slip)
     return step_features(variables, state, {k: features[k] for k in state.buffers}, cfg)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "raw", "iterations", "trim"))
+@functools.partial(jax.jit, static_argnames=("cfg", "raw", "iterations", "trim", "image_size"))
 def run_stream(variables: dict, frames: dict, cfg: ModelConfig, raw: bool = False, iterations: int = 20,
-               trim: float = 1.0) -> jax.Array:
+               trim: float = 1.0, image_size: int = 64) -> jax.Array:
     """Risks (T,) of one trajectory: the streaming predictor under ``lax.scan`` over ``frames`` (each
-    array with a leading axis T). ``raw``: frames carry contours, else precomputed motion."""
-    image_size = frames["images"].shape[-2] if "images" in frames else 8
+    array with a leading axis T). ``raw``: frames carry contours, else precomputed motion;
+    ``image_size``: the contours' image side (px) where the frames carry no images."""
+    image_size = frames["images"].shape[-2] if "images" in frames else image_size
     n_points = frames["object_contour"].shape[-2] if raw else 64
     state = init_stream(cfg, image_size, n_points)
 

@@ -1,9 +1,15 @@
-"""benchmarks/friction_bound.py (experiment log row 40): the causal friction bounds on known slip series."""
+"""benchmarks/friction_bound.py (experiment log rows 40-41): the inputs it writes into a dataset equal the
+library's per-trajectory computation."""
 
 import importlib.util
 from pathlib import Path
 
 import numpy as np
+from conftest import make_synthetic_dataset
+
+from prefail_jax.labeling.dataset import load_dataset
+from prefail_jax.perception.features import OBJECT_STATE, add_features, load_features
+from prefail_jax.perception.slip import bounds_from_slip, force_ratio, slip_bounds
 
 SPEC = importlib.util.spec_from_file_location("friction_bound", Path(__file__).resolve().parents[1] / "benchmarks" /
                                               "friction_bound.py")
@@ -11,20 +17,22 @@ friction_bound = importlib.util.module_from_spec(SPEC)
 SPEC.loader.exec_module(friction_bound)
 
 
-def test_bounds_follow_the_still_and_the_onset_frames_causally():
-    ratio = np.array([0.1, 0.3, 0.2, 0.5, 0.6, 0.1, 0.1, 0.4, 0.9], np.float32)
-    slip = np.array([0, 0, 0, 0, 1, 1, 0, 0, 0], bool)
-    out = friction_bound.bounds(ratio, slip, np.array([0, 7, 9]))
-    np.testing.assert_allclose(out[:7, 0], [0.1, 0.3, 0.3, 0.5, 0.5, 0.5, 0.5])  # held at 0.5: mu >= 0.5
-    np.testing.assert_allclose(out[:7, 1], [3, 3, 3, 3, 0.6, 0.6, 0.6])  # slid at a peak of 0.6
-    np.testing.assert_allclose(out[:7, 2], [0, 0, 0, 0, 1, 1, 1])
-    np.testing.assert_allclose(out[6, 3], 2 / 7)
-    np.testing.assert_allclose(out[7:], [[0.4, 3, 0, 0], [0.9, 3, 0, 0]])  # a new trajectory starts afresh
-
-
-def test_observed_slip_is_a_change_between_frames_of_one_trajectory():
-    motion = np.zeros((7, 6), np.float32)
-    motion[3:, 1] = 5.0 + 0.5 * np.arange(4)  # the second trajectory starts 5 px off (no step at its frame 0)
-    motion[1, 5] = 1.0  # a side-camera jump in the first
-    seen = friction_bound.observed_slip(motion, np.array([0, 3, 7]), 0.3)
-    np.testing.assert_array_equal(seen, [False, True, True, False, True, True, True])
+def test_written_bounds_equal_each_trajectory_alone(tmp_path):
+    data = load_dataset(make_synthetic_dataset(tmp_path / "syn", n=12, length=20), check_finite=False)
+    rng = np.random.default_rng(1)
+    plan = (rng.normal(0, 0.4, (data.num_frames, 66)) + np.eye(66)[2]).astype(np.float32)
+    features = load_features(data)
+    state = np.asarray(features["object_state"]).copy()
+    state[:, OBJECT_STATE["velocity"]] = rng.normal(0, 0.03, (data.num_frames, 3))  # slips now and then
+    features = add_features(data, {"carrier_plan": plan, "object_state": state}, overwrite=True)
+    features, stats = friction_bound.write_inputs(data, features, speed=0.02, pixels=0.1)
+    assert 0 < stats["privileged slip share"] < 1 and 0 < stats["observed slip share"] < 1
+    for i in (0, 7, 11):
+        rows = slice(data.offsets[i], data.offsets[i + 1])
+        own = np.asarray(slip_bounds(features["motion"][rows][None], plan[rows, :3][None], 0.1))[0]
+        np.testing.assert_array_equal(features["slip_bound"][rows], own)
+        slip = np.linalg.norm(state[rows, 3:5], axis=1) > 0.02
+        true = np.asarray(bounds_from_slip(force_ratio(plan[rows, :3])[None], slip[None]))[0]
+        np.testing.assert_array_equal(features["friction_bound"][rows], true)
+        assert features["slip_bound"][rows][0, 2] == 0  # a trajectory starts without slip
+    np.testing.assert_array_equal(features["margins"], state[:, 6:8])

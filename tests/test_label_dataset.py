@@ -140,6 +140,7 @@ def test_extracted_features_match_the_per_trajectory_computation(tiny_dataset, t
 
     from prefail_jax.perception.features import extract_features, load_features, scenario_contours
     from prefail_jax.perception.relative_motion import relative_motion
+    from prefail_jax.perception.slip import slip_bounds
     from prefail_jax.sim import SimConfig
 
     data, _ = tiny_dataset
@@ -162,6 +163,9 @@ def test_extracted_features_match_the_per_trajectory_computation(tiny_dataset, t
         rows = np.asarray(features["motion"][data.offsets[i]:data.offsets[i + 1]])
         np.testing.assert_allclose(rows, own, atol=0.01)  # measured <= 0.0024 px of up to 96 px
         assert np.all(rows[0] == 0.0)
+        bound = features["slip_bound"][data.offsets[i]:data.offsets[i + 1]]  # from this trajectory's rows alone
+        force = features["carrier_plan"][data.offsets[i]:data.offsets[i + 1], :3]
+        np.testing.assert_array_equal(bound, np.asarray(slip_bounds(rows[None], force[None], 0.5))[0])
     with pytest.raises(FileExistsError):
         extract_features(path, progress=False)
     state = tmp_path / "state_only"  # motion=False: the same state features, no contour arrays

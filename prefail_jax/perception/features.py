@@ -13,6 +13,8 @@
     features/carrier_plan.npy  (F, 66) float32 the carrier's specific force and angular velocity along the
                                plan (``CARRIER_HORIZONS_S``)
     features/carrier_stop.npy  (F, 48) float32 the same along an e-stop pressed now (``STOP_HORIZONS_S``)
+    features/slip_bound.npy    (F, 4) float32 bounds on the friction from the slip seen so far in the
+                               relative motion (``prefail_jax.perception.slip``)
     features/object_state.npy  (F, 14) float32 PRIVILEGED object state in the carrier frame (ceilings)
     features/slide.npy         (F, 8) float32 PRIVILEGED sliding-block forecast from that state (ceilings)
     features/physics_params.npy (F, 9) float32 PRIVILEGED scenario constants (friction, mass, ...; ceilings)
@@ -40,6 +42,7 @@ from prefail_jax.perception.contour import DEFAULT_POINTS, projected_contours
 from prefail_jax.distributed import per_device, round_up, shard
 from prefail_jax.perception.relative_motion import relative_motion, relative_pose
 from prefail_jax.perception.render import render_rollout, render_scene
+from prefail_jax.perception.slip import slip_bounds, threshold_px
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.motion import nominal_reference
 from prefail_jax.sim.types import Scenario
@@ -223,13 +226,15 @@ def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings:
     out["plan"], out["object_state"] = state_features(scn, shard(time), *poses, shard(np.broadcast_to(first, time.shape)),
                                                       float(cfg.physics.frame_rate_hz))
     out["carrier_plan"], out["carrier_stop"] = carrier_features(cfg, scn, shard(time))
+    if motion:  # the plan's specific force now against the slip seen in the relative motion
+        out["slip_bound"] = slip_bounds(out["motion"], out["carrier_plan"][..., :3], threshold_px(image_size))
     state = out["object_state"]  # the slide forecast starts from the true place and velocity
     pos, vel = (state[..., OBJECT_STATE[k]][..., :2] for k in ("position", "velocity"))  # in the panel's plane
     out["slide"] = slide_features(cfg, scn, shard(time), pos, vel, scn.contact_friction)
     if render:
         out["images"], out["masks"] = render_trajectories(cfg, scn, *poses, image_size)
     out = {k: np.asarray(v) for k, v in out.items()}
-    for name in ("motion", "rel_pose", "carrier_plan", "carrier_stop", "slide", "object_state"):
+    for name in ("motion", "rel_pose", "slip_bound", "carrier_plan", "carrier_stop", "slide", "object_state"):
         if name in out and not np.all(np.isfinite(out[name])):
             raise FloatingPointError(f"{name} has non-finite values; check the dataset's poses")
     return out
@@ -243,8 +248,8 @@ def extract_features(dataset, n_points: int = DEFAULT_POINTS, mode: str = "accum
     (``dataset``: its directory, or the ``Dataset`` already loaded from it).
 
     ``image_size`` defaults to the dataset's ``visual.image_size``; motion is in pixels of that size.
-    ``motion=False`` leaves out the contour features (``motion``, ``rel_pose``: the ICP, most of the
-    cost) and writes only ``plan``, ``carrier_plan``, ``carrier_stop``, ``object_state``, ``slide`` and
+    ``motion=False`` leaves out the contour features (``motion``, ``rel_pose``, ``slip_bound``: the ICP,
+    most of the cost) and writes only ``plan``, ``carrier_plan``, ``carrier_stop``, ``object_state``, ``slide`` and
     ``physics_params``: enough for the privileged and robot-state ceilings of large datasets; training an
     input it lacks names the missing array.
     """
