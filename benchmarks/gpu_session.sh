@@ -25,7 +25,7 @@ stamp "paper_build rc $?"
 [ -f data/paper/manifest.json ] || rm -rf data/paper data/paper.partial   # paper_run builds it natively then
 RUN=runs/paper_recipe
 OUT="$RES/paper_recipe" RUN=$RUN BASELINES=0 BENCH=0 \
-EXTRA_SET='model.inputs=["images","motion","rel_pose","plan","ee_pos","joint_pos","joint_vel"] train.anticipation=10 train.high_risk_fraction=0.15' \
+EXTRA_SET='model.inputs=["images","motion","rel_pose","plan","slip_bound","ee_pos","joint_pos","joint_vel"] train.anticipation=10 train.high_risk_fraction=0.15' \
   bash benchmarks/paper_run.sh "${1:-330}" 8; stamp "paper_recipe rc $?"
 timeout 300 python3 evaluate.py --run $RUN --baselines --out "$RES/baselines" --no-progress \
   > "$RES/baselines.log" 2>&1; stamp "baselines rc $?"

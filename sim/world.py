@@ -161,14 +161,16 @@ GRAVITY = 9.81
 """m/s^2, the scene's (``-z``); specific forces are in units of it."""
 
 
-def carrier_kinematics(cfg: SimConfig, scn: Scenario, t, stop_time=motion.NEVER, estop=None):
+def carrier_kinematics(cfg: SimConfig, scn: Scenario, t, stop_time=motion.NEVER, estop=None, rate=1.0):
     """What the reference path does to the carrier, in the carrier's own frame, at times ``t`` (...,):
     the specific force (the carrier's acceleration minus gravity, in g; (0, 0, 1) at rest and level,
     what an object on it must resist by friction) and the angular velocity (rad/s), each (..., 3).
 
     ``scn`` is ONE scenario (vmap over a batch); the path is ``motion.reference`` with the e-stop pressed
     at ``stop_time`` (``NEVER``: the nominal motion) under ``estop`` (default ``cfg.estop``); derivatives
-    are exact (forward-mode through the arm's forward kinematics), not finite differences."""
+    are exact (forward-mode through the arm's forward kinematics), not finite differences. ``rate`` (a
+    scalar): the path run at a constant speed override, ``t`` then being path time, so that the angular
+    velocity scales by ``rate`` and the acceleration by ``rate**2`` (the closed loop's speed policy)."""
     fk = _arm_fk(compile_scene(cfg, cfg.object.families[0]))  # the arm is the same in every bucket
     estop = cfg.estop if estop is None else estop
 
@@ -183,8 +185,8 @@ def carrier_kinematics(cfg: SimConfig, scn: Scenario, t, stop_time=motion.NEVER,
     def one(tau):
         ((_, quat), (_, dquat)), ((_, _), (acc, _)) = jax.jvp(velocity, (tau,), (jnp.ones_like(tau),))
         conj = quat * jnp.array([1.0, -1.0, -1.0, -1.0], quat.dtype)
-        omega = 2.0 * _quat_mul(conj, dquat)[1:]
-        force = rotate(conj, acc + jnp.array([0.0, 0.0, GRAVITY], acc.dtype)) / GRAVITY
+        omega = 2.0 * rate * _quat_mul(conj, dquat)[1:]
+        force = rotate(conj, rate * rate * acc + jnp.array([0.0, 0.0, GRAVITY], acc.dtype)) / GRAVITY
         return force, omega
 
     t = jnp.asarray(t, jnp.float32)

@@ -22,7 +22,8 @@ from prefail_jax.sim import Simulator, sample_scenarios
 from prefail_jax.sim.motion import motion_end_time
 
 TINY = DatasetConfig(num_trajectories=12, box_fraction=0.25, seed=5, shard_size=12)
-STATE_INPUTS = ("motion", "rel_pose", "plan", "object_state", "ee_pos", "joint_pos", "joint_vel", "past_risk")
+STATE_INPUTS = ("motion", "rel_pose", "plan", "carrier_plan", "slip_bound", "object_state", "ee_pos", "joint_pos",
+                "joint_vel", "past_risk")
 
 
 @pytest.fixture(scope="module")
@@ -101,6 +102,25 @@ def test_predictor_in_the_loop_sees_what_the_dataset_features_see(sim, dataset):
         n = min(n, loop.risk.shape[1])
         np.testing.assert_allclose(loop.risk[i, :n], offline[i, :n], atol=2e-3)
     assert np.ptp(offline) > 0.05  # the comparison is not between two constants
+
+
+def test_carrier_plan_under_a_speed_override(sim, dataset):
+    """At full speed the loop's ``carrier_plan`` is the dataset's; under an override the acceleration
+    scales by rate**2 and the spin by rate (f(r) = f(0) + r**2 (f(1) - f(0)) at the same path time)."""
+    from prefail_jax.sim.world import carrier_kinematics
+
+    features = load_features(dataset)
+    scn = _scenarios(dataset, np.arange(3))
+    frame = np.array([10, 25, 40])
+    time = np.asarray(dataset.frames["time"])[dataset.offsets[:3] + frame]
+    full = np.asarray(cl.carrier_plan_at(sim.cfg, scn, jnp.asarray(time), jnp.ones(3)))
+    np.testing.assert_allclose(full, features["carrier_plan"][dataset.offsets[:3] + frame], atol=2e-5)
+    one = jax.tree.map(lambda x: x[0], scn)
+    t = jnp.asarray([0.4, 0.9])
+    (f0, _), (f1, w1), (fr, wr) = (carrier_kinematics(sim.cfg, one, t, rate=r) for r in (0.0, 1.0, 0.6))
+    np.testing.assert_allclose(fr, f0 + 0.36 * (f1 - f0), atol=1e-5)
+    np.testing.assert_allclose(wr, 0.6 * w1, atol=1e-5)
+    assert float(jnp.abs(f1 - f0).max()) > 0.1  # the path accelerates there
 
 
 def test_speed_policy_with_an_oracle_slows_down_and_saves(sim, dataset):

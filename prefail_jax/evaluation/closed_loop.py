@@ -33,7 +33,8 @@ from flax import struct
 from tqdm import tqdm
 
 from prefail_jax.configkit import check_scalar
-from prefail_jax.perception.features import PLAN_HORIZONS_S, frame_images, scenario_contours, state_features
+from prefail_jax.perception.features import (CARRIER_HORIZONS_S, PLAN_HORIZONS_S, frame_images, scenario_contours,
+                                             state_features)
 from prefail_jax.predictor import Checkpoint, init_stream, step
 from prefail_jax.sim import Simulator, world
 from prefail_jax.sim.simulator import outputs
@@ -289,7 +290,7 @@ class PredictorWatcher:
     def __init__(self, ckpt: Checkpoint, sim: Simulator, n_points: int | None = None):
         self.ckpt, self.sim_cfg, self.n_points = ckpt, sim.cfg, n_points or ckpt.n_points
         self.cfg = ckpt.model
-        missing = [n for n in ("physics_params", "carrier_plan", "carrier_stop", "slide", "slip_bound") if n in self.cfg.inputs]
+        missing = [n for n in ("physics_params", "carrier_stop", "slide") if n in self.cfg.inputs]
         if missing:
             raise ValueError(f"PredictorWatcher: {missing} are not computed in the loop; train without them "
                              "for closed loops")
@@ -320,7 +321,9 @@ class PredictorWatcher:
         r, scn = obs.rollout, obs.scenario
         poses = tuple(jnp.asarray(getattr(r, k)[:, 0], jnp.float32)
                       for k in ("object_pos", "object_quat", "carrier_pos", "carrier_quat"))  # (B, ...)
-        names = tuple(n for n in ("plan", "object_state") if n in self.cfg.inputs)
+        names = tuple(n for n in ("plan", "object_state", "carrier_plan") if n in self.cfg.inputs)
+        if "slip_bound" in self.cfg.inputs and "carrier_plan" not in names:
+            names += ("carrier_plan",)  # the slip bounds weigh the slip seen against the plan's force now
         frame = _observe(self.sim_cfg, self.n_points, self.ckpt.image_size, names, scn, poses, prev,
                          jnp.asarray(obs.frame) == 0, jnp.asarray(obs.phase, jnp.float32),
                          jnp.asarray(obs.rate, jnp.float32))
@@ -335,13 +338,15 @@ class PredictorWatcher:
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
 def _observe(sim_cfg, n_points: int, image_size: int, names: tuple, scn: Scenario, poses, prev, first,
              phase, rate) -> dict:
-    """Contours of both bodies in both cameras (B, 2, N, 2), and the ``plan`` and ``object_state``
-    inputs where ``names`` asks for them, of one frame of poses (B, ...); ``prev``: the previous frame's
+    """Contours of both bodies in both cameras (B, 2, N, 2), and the ``plan``, ``object_state`` and
+    ``carrier_plan`` inputs where ``names`` asks for them, of one frame of poses (B, ...); ``prev``: the previous frame's
     (ignored where ``first``, a bool scalar: frame 0 has no velocity)."""
     obj, car = scenario_contours(sim_cfg, scn, *(p[:, None] for p in poses), n_points, image_size)
     frame = {"object_contour": obj[:, :, 0], "carrier_contour": car[:, :, 0]}
     if "plan" in names:
         frame["plan"] = plan_at(scn, phase, rate)
+    if "carrier_plan" in names:
+        frame["carrier_plan"] = carrier_plan_at(sim_cfg, scn, phase, rate)
     if "object_state" in names:
         prev = tuple(jnp.where(first, p, q) for q, p in zip(prev, poses))
         both = tuple(jnp.stack([q, p], 1) for q, p in zip(prev, poses))  # (B, 2, ...)
@@ -358,6 +363,19 @@ def plan_at(scn: Scenario, phase: jax.Array, rate: jax.Array) -> jax.Array:
     horizons = jnp.asarray(PLAN_HORIZONS_S, jnp.float32)
     _, qd = jax.vmap(nominal_reference)(scn, phase[:, None] + rate[:, None] * horizons)  # (B, H, 6)
     return (qd * rate[:, None, None]).reshape(qd.shape[0], -1)
+
+
+def carrier_plan_at(sim_cfg, scn: Scenario, phase: jax.Array, rate: jax.Array) -> jax.Array:
+    """(B, 66) the ``carrier_plan`` input under a speed override: the carrier's specific force and angular
+    velocity after each look-ahead h (``CARRIER_HORIZONS_S``) of the path run on at the current rate (path
+    time phase + rate h; the acceleration scaled by rate**2 and the spin by rate: the override held)."""
+    horizons = jnp.asarray(CARRIER_HORIZONS_S, jnp.float32)
+
+    def one(sc, ph, r):
+        force, omega = world.carrier_kinematics(sim_cfg, sc, ph + r * horizons, rate=r)
+        return jnp.concatenate([force, omega], -1).reshape(-1)
+
+    return jax.vmap(one)(scn, phase, rate)
 
 
 # --- evaluation over a dataset split ------------------------------------------------------------------
