@@ -41,6 +41,9 @@ SETS = {
     "margins": ["margins"] + ROBOT,
     "margins + friction bound": ["margins", "friction_bound"] + ROBOT,
     "margins + true constants": ["margins", "physics_params"] + ROBOT,
+    "margins + true friction": ["margins", "true_friction"] + ROBOT,
+    "margins + true mass and COM": ["margins", "true_mass_com"] + ROBOT,
+    "margins + true sizes": ["margins", "true_sizes"] + ROBOT,
     "observable": OBSERVABLE,
     "observable + slip bound": OBSERVABLE + ["slip_bound"],
     "observable + privileged friction bound": OBSERVABLE + ["friction_bound"],
@@ -55,7 +58,13 @@ INPUTS = (
               "PRIVILEGED: the object's margins to the panel's edges only (object_state's margin columns)"),
     InputSpec("friction_bound", "features", (4,), "float32", "state",
               "slip_bound's friction bounds from the PRIVILEGED slip (benchmarks/friction_bound.py)"),
+    InputSpec("true_friction", "features", (1,), "float32", "state", "PRIVILEGED: physics_params' friction"),
+    InputSpec("true_mass_com", "features", (4,), "float32", "state", "PRIVILEGED: physics_params' mass and COM"),
+    InputSpec("true_sizes", "features", (4,), "float32", "state",
+              "PRIVILEGED: physics_params' object half size and panel aspect"),
 )
+CONSTANTS = {"true_friction": slice(0, 1), "true_mass_com": slice(1, 5), "true_sizes": slice(5, 9)}
+"""Which columns of ``physics_params`` each privileged part holds (``perception.features.physics_params``)."""
 
 
 def per_trajectory(fn, data, *flat):
@@ -68,14 +77,15 @@ def per_trajectory(fn, data, *flat):
 
 
 def write_inputs(data, features, speed: float, pixels: float):
-    """Computes and writes the margins, the privileged bounds and ``slip_bound``; returns the features
-    anew and what both slip signals agree on."""
+    """Computes and writes the margins, the privileged bounds, the parts of the true constants and
+    ``slip_bound``; returns the features anew and what both slip signals agree on."""
     state = np.asarray(features["object_state"])
     force = np.asarray(features["carrier_plan"][:, 0:3])  # horizon 0: the plan's specific force now
     true_slip = np.linalg.norm(state[:, OBJECT_STATE["velocity"]][:, :2], axis=1) > speed
     arrays = {"margins": state[:, OBJECT_STATE["margin"]].astype(np.float32),
               "friction_bound": per_trajectory(lambda f, s: bounds_from_slip(force_ratio(f), s), data, force,
                                                true_slip)}
+    arrays.update({k: np.asarray(features["physics_params"][:, cols]) for k, cols in CONSTANTS.items()})
     stats = {"privileged slip share": float(true_slip.mean())}
     if "motion" in features:
         motion = np.asarray(features["motion"])
