@@ -50,6 +50,10 @@ SCHEMA: dict[str, InputSpec] = {s.name: s for s in (
               "relative pose from the contours, per camera: object centroid offset in the carrier's "
               "principal axes normalised by its half extents (u, v; +-1 at the edges), the margin to the "
               "nearest edge (1 - max |u|, |v|), sin and cos of twice the relative principal-axis angle"),
+    InputSpec("rel_size", "features", (6,), "float32", "observation",
+              "the object's size against the carrier's from the contours, per camera: RMS extents along the "
+              "object outline's principal axes over the square root of the carrier outline's area (major, "
+              "minor) and the area ratio (beyond the paper; what the cameras tell of the hidden size)"),
     InputSpec("plan", "features", (36,), "float32", "state",
               "the robot program's reference joint velocities (rad/s) at t + h, 6 joints x h in "
               "perception.features.PLAN_HORIZONS_S "

@@ -14,8 +14,8 @@ Data Augmentation").
   (6,); the state accumulates the ICP motion of both bodies from the first frame, exactly as
   ``prefail_jax.perception.features`` does for datasets (and the running slip bounds of ``slip_bound``,
   ``prefail_jax.perception.slip``, where the model reads them: the frame then carries ``carrier_plan``).
-  ``step_features`` takes precomputed ``motion`` (6,) (and ``rel_pose``, ``slip_bound``) instead of the
-  contours (evaluation); the two agree.
+  ``step_features`` takes precomputed ``motion`` (6,) (and ``rel_pose``, ``rel_size``, ``slip_bound``)
+  instead of the contours (evaluation); the two agree.
 - ``run_stream(variables, frames, cfg)``: the streaming form under ``lax.scan`` over a trajectory's
   frames (leading axis T), vmapped over trajectories by the caller or by ``jax.vmap``;
   ``causal_risks(variables, frames, cfg)`` gives the same risks for whole batches of recorded
@@ -39,10 +39,10 @@ from prefail_jax.perception.icp import icp
 from prefail_jax.model.checkpoint import Checkpoint, load_checkpoint  # noqa: F401  (the predictor's loader)
 from prefail_jax.model.config import ModelConfig
 from prefail_jax.model.network import RiskNet, input_shapes
-from prefail_jax.perception.relative_motion import compose_step, relative_pose
+from prefail_jax.perception.relative_motion import compose_step, relative_pose, relative_size
 from prefail_jax.perception.slip import SlipState, init_slip, observed_step, threshold_px
 
-CONTOUR_INPUTS = ("motion", "rel_pose", "slip_bound")  # what ``step`` computes from the raw contours
+CONTOUR_INPUTS = ("motion", "rel_pose", "rel_size", "slip_bound")  # what ``step`` computes from the raw contours
 
 
 class InputError(ValueError):
@@ -159,8 +159,8 @@ def step_features(variables: dict, state: StreamState, frame: dict, cfg: ModelCo
 def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, iterations: int = 20,
          trim: float = 1.0):
     """One frame from raw inputs (images, contours, robot state, and the plan if the model reads it):
-    runs the ICP accumulation (and, if the model reads them, the contours' relative pose and the slip
-    bounds, from the relative motion and ``frame["carrier_plan"]``), then ``step_features``.
+    runs the ICP accumulation (and, if the model reads them, the contours' relative pose and size and
+    the slip bounds, from the relative motion and ``frame["carrier_plan"]``), then ``step_features``.
     ``iterations`` and ``trim`` must be those the training features used (``Checkpoint.icp``)."""
     _check_frame(frame, state, needs_contours=True)
     contours = jnp.stack([jnp.asarray(frame["object_contour"], jnp.float32),
@@ -176,6 +176,8 @@ def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, ite
     features["motion"] = rel.reshape(6)
     if "rel_pose" in state.buffers:
         features["rel_pose"] = relative_pose(contours[0], contours[1]).reshape(10)
+    if "rel_size" in state.buffers:
+        features["rel_size"] = relative_size(contours[0], contours[1]).reshape(6)
     slip = state.slip
     if "slip_bound" in state.buffers:
         force = jnp.asarray(frame["carrier_plan"], jnp.float32)[:3]

@@ -38,8 +38,8 @@ def main(tmp: Path) -> dict:
     scn = sample_scenarios(jax.random.key(3), sim_cfg, 4)
     roll = Simulator(sim_cfg, "native").rollout(scn)
     poses = tuple(np.asarray(getattr(roll, k)) for k in ("object_pos", "object_quat", "carrier_pos", "carrier_quat"))
-    sharded, _ = chunk_motion(sim_cfg, shard(jax.tree.map(np.asarray, scn)), *shard(poses), 64, 64, "accumulate", 20,
-                               1.0)
+    sharded = chunk_motion(sim_cfg, shard(jax.tree.map(np.asarray, scn)), *shard(poses), 64, 64, "accumulate", 20,
+                           1.0)[0]
     out["motion_sharding"] = str(sharded.sharding)
     obj, car = scenario_contours(sim_cfg, scn, *[jnp.asarray(p) for p in poses], 64, 64)
     plain = relative_motion(obj, car)

@@ -14,7 +14,7 @@ from prefail_jax.model.config import ConfigError, ModelConfig, RunConfig
 from prefail_jax.model.inputs import SCHEMA
 from prefail_jax.perception.features import CARRIER_HORIZONS_S, PLAN_HORIZONS_S, STOP_HORIZONS_S
 from prefail_jax.model.network import RiskNet, init_variables, input_shapes
-from prefail_jax.perception.relative_motion import relative_pose
+from prefail_jax.perception.relative_motion import relative_pose, relative_size
 from prefail_jax.sim import SimConfig, sample_scenarios
 from prefail_jax.sim.motion import nominal_reference
 
@@ -48,6 +48,21 @@ def test_relative_pose_of_a_drawn_object_on_a_drawn_carrier():
     # Off the panel: the margin goes negative.
     off = np.asarray(relative_pose(jnp.asarray(rectangle(150, 80, 5, 5, 0.0)), jnp.asarray(carrier)))
     assert off[2] < 0 and off[0] > 1.0
+
+
+def test_relative_size_of_a_drawn_object_on_a_drawn_carrier():
+    """A 12 x 6 rectangle on an 80 x 40 one: the outline's second moments along its axes are
+    a^2 (a / 3 + b) / (a + b) and b^2 (b / 3 + a) / (a + b) for half sizes a, b (20 and 7 px^2)."""
+    carrier = rectangle(100, 80, 40, 20, 0.3)
+    obj = rectangle(120, 70, 6, 3, np.pi / 6)
+    size = np.asarray(relative_size(jnp.asarray(obj), jnp.asarray(carrier)))
+    np.testing.assert_allclose(size, [np.sqrt(20 / 3200), np.sqrt(7 / 3200), 72 / 3200], rtol=2e-3)
+    # A rigid motion and a scaling of the whole image change nothing; a larger object is larger.
+    rot = np.asarray(rotation_matrix(jnp.float32(1.0)))
+    moved = [(2.0 * pts) @ rot.T + [7.0, -3.0] for pts in (obj, carrier)]
+    np.testing.assert_allclose(np.asarray(relative_size(jnp.asarray(moved[0]), jnp.asarray(moved[1]))), size, rtol=1e-4)
+    big = np.asarray(relative_size(jnp.asarray(rectangle(120, 70, 12, 6, 0.0)), jnp.asarray(carrier)))
+    np.testing.assert_allclose(big, size * [2, 2, 4], rtol=2e-3)
 
 
 def test_plan_equals_the_reference_motion_and_object_state_known_answer():

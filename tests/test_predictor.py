@@ -133,15 +133,20 @@ def test_raw_stream_equals_features_stream(model):
     pose = jnp.moveaxis(relative_pose(contours[0], contours[1]), 0, 1).reshape(t, 10)
     with_pose = np.asarray(run_stream(variables, {**frames, "rel_pose": pose}, cfg))
     np.testing.assert_allclose(np.asarray(run_stream(variables, raw, cfg, raw=True)), with_pose, rtol=1e-4, atol=1e-5)
-    # And one that reads the slip bounds gets them from the ICP motion and the frame's carrier_plan.
+    # One that reads the size and the slip bounds gets them from the contours, the ICP motion and the
+    # frame's carrier_plan.
     from prefail_jax.perception.slip import slip_bounds, threshold_px
 
-    cfg = dataclasses.replace(CFG, inputs=CFG.inputs + ("rel_pose", "slip_bound"))
+    from prefail_jax.perception.relative_motion import relative_size
+
+    cfg = dataclasses.replace(CFG, inputs=CFG.inputs + ("rel_pose", "rel_size", "slip_bound"))
     variables = init_variables(cfg, 16, jax.random.key(7))
     plan = jnp.asarray(rng.normal(0, 0.3, (t, 66)) + np.eye(66)[2], jnp.float32)  # normal force about 1 g
     bound = slip_bounds(motion[None], plan[None, :, :3], threshold_px(16))[0]  # the images' side sets the pixels
     assert 0 < float(bound[-1, 3]) < 1  # some frames slip, some do not
-    with_bound = np.asarray(run_stream(variables, {**frames, "rel_pose": pose, "slip_bound": bound}, cfg))
+    size = jnp.moveaxis(relative_size(contours[0], contours[1]), 0, 1).reshape(t, 6)
+    with_bound = np.asarray(run_stream(variables, {**frames, "rel_pose": pose, "rel_size": size, "slip_bound": bound},
+                                       cfg))
     from_raw = np.asarray(run_stream(variables, {**raw, "carrier_plan": plan}, cfg, raw=True))
     np.testing.assert_allclose(from_raw, with_bound, rtol=1e-4, atol=1e-5)
     with pytest.raises(InputError, match="carrier_plan"):

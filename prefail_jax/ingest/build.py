@@ -31,7 +31,7 @@ from prefail_jax.ingest.episode import Episode, RecordingError, check_episode
 from prefail_jax.ingest.segment import SegmentConfig, segment
 from prefail_jax.labeling.curves import CURVES, risk_curve
 from prefail_jax.labeling.dataset import save_arrays, stratified_split, summarize_labels
-from prefail_jax.perception.relative_motion import MODES, relative_motion, relative_pose
+from prefail_jax.perception.relative_motion import MODES, relative_motion, relative_pose, relative_size
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.world import flange_positions
 
@@ -86,8 +86,10 @@ def episode_contours(name: str, cam: str, labels: np.ndarray, n: int, size: int
 
 @functools.partial(jax.jit, static_argnums=(2, 3, 4))
 def _motion(obj, car, mode, iterations, trim):
-    pose = jnp.moveaxis(relative_pose(obj, car), 0, 1)  # (2, T, 5) -> (T, 2, 5)
-    return relative_motion(obj, car, mode=mode, iterations=iterations, trim=trim), pose.reshape(-1, 10)
+    """``motion`` (T, 6), ``rel_pose`` (T, 10) and ``rel_size`` (T, 6) of one episode's contours (2, T, N, 2)."""
+    pose, size = (jnp.moveaxis(fn(obj, car), 0, 1) for fn in (relative_pose, relative_size))  # (T, 2, k)
+    return (relative_motion(obj, car, mode=mode, iterations=iterations, trim=trim), pose.reshape(-1, 10),
+            size.reshape(-1, 6))
 
 
 def episode_arrays(ep: Episode, cfg: IngestConfig, sim_cfg: SimConfig) -> dict:
@@ -112,7 +114,7 @@ def episode_arrays(ep: Episode, cfg: IngestConfig, sim_cfg: SimConfig) -> dict:
     padded = np.minimum(np.arange(-(-n // PAD) * PAD), n - 1)  # the last step repeated: zero motion
     obj = np.stack([contours["top"][0], contours["side"][0]])[:, padded]
     car = np.stack([contours["top"][1], contours["side"][1]])[:, padded]
-    motion, pose = (np.asarray(a)[:n] for a in _motion(jnp.asarray(obj), jnp.asarray(car), cfg.mode,
+    motion, pose, size = (np.asarray(a)[:n] for a in _motion(jnp.asarray(obj), jnp.asarray(car), cfg.mode,
                                                          cfg.iterations, cfg.trim))
     rel_stop = t_stop - t0 if t_stop >= 0 else -1
     rel_fail = t_fail - t0 if t_fail >= 0 else -1
@@ -120,6 +122,7 @@ def episode_arrays(ep: Episode, cfg: IngestConfig, sim_cfg: SimConfig) -> dict:
     label = ((np.arange(n) > rel_stop) & (rel_fail >= 0)).astype(np.int8)
     ee = al.tcp[steps] if al.tcp is not None else flange_positions(sim_cfg, al.joint_pos[steps])
     features = {"motion": motion.astype(np.float32), "rel_pose": pose.astype(np.float32),
+                "rel_size": size.astype(np.float32),
                 "images": np.stack(images, 1)}
     if al.plan is not None:
         features["plan"] = al.plan[steps].astype(np.float32)

@@ -13,6 +13,8 @@
     features/carrier_plan.npy  (F, 66) float32 the carrier's specific force and angular velocity along the
                                plan (``CARRIER_HORIZONS_S``)
     features/carrier_stop.npy  (F, 48) float32 the same along an e-stop pressed now (``STOP_HORIZONS_S``)
+    features/rel_size.npy      (F, 6) float32 the object's size against the carrier's from the contours, per
+                               camera (``prefail_jax.perception.relative_motion.relative_size``)
     features/slip_bound.npy    (F, 4) float32 bounds on the friction from the slip seen so far in the
                                relative motion (``prefail_jax.perception.slip``)
     features/object_state.npy  (F, 14) float32 PRIVILEGED object state in the carrier frame (ceilings)
@@ -40,7 +42,7 @@ from prefail_jax.atomic import atomic_directory, atomic_file
 from prefail_jax.perception.camera import body_vertices, project, scenario_cameras, world_vertices
 from prefail_jax.perception.contour import DEFAULT_POINTS, projected_contours
 from prefail_jax.distributed import per_device, round_up, shard
-from prefail_jax.perception.relative_motion import relative_motion, relative_pose
+from prefail_jax.perception.relative_motion import relative_motion, relative_pose, relative_size
 from prefail_jax.perception.render import render_rollout, render_scene
 from prefail_jax.perception.slip import slip_bounds, threshold_px
 from prefail_jax.sim.config import SimConfig
@@ -82,17 +84,33 @@ def scenario_contours(cfg: SimConfig, scn: Scenario, object_pos, object_quat, ca
     return out[0], out[1]
 
 
+def per_frame_pair(fn, obj, car):
+    """``fn`` of both cameras' contours (B, 2, T, N, 2) -> (B, 2, T, k), laid out per frame as (B, T, 2 k)
+    (top camera first)."""
+    out = jnp.moveaxis(fn(obj, car), 1, 2)  # (B, T, 2, k)
+    return out.reshape(out.shape[:2] + (-1,))
+
+
 @functools.partial(jax.jit, static_argnums=(0, 6, 7, 8, 9, 10))
 def chunk_motion(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size, mode, iterations, trim):
-    """``motion`` (B, T, 6) and ``rel_pose`` (B, T, 10) of a chunk of B padded trajectories from their
-    poses (B, T, 3) / (B, T, 4), sharded over the local devices (B a multiple of their count): contours of
-    ``n_points`` in both cameras at ``image_size``, then the relative pose and the ICP relative motion
-    (``mode``, ``iterations``, ``trim`` as in ``relative_motion``)."""
+    """``motion`` (B, T, 6), ``rel_pose`` (B, T, 10) and ``rel_size`` (B, T, 6) of a chunk of B padded
+    trajectories from their poses (B, T, 3) / (B, T, 4), sharded over the local devices (B a multiple of
+    their count): contours of ``n_points`` in both cameras at ``image_size``, then the relative pose and
+    size and the ICP relative motion (``mode``, ``iterations``, ``trim`` as in ``relative_motion``)."""
     def local(scn, pos_o, quat_o, pos_c, quat_c):
         obj, car = scenario_contours(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size)
-        pose = jnp.moveaxis(relative_pose(obj, car), 1, 2)  # (B, 2, T, 5) -> (B, T, 2, 5)
         return (relative_motion(obj, car, mode=mode, iterations=iterations, trim=trim),
-                pose.reshape(pose.shape[:2] + (10,)))
+                per_frame_pair(relative_pose, obj, car), per_frame_pair(relative_size, obj, car))
+    return per_device(local)(scn, pos_o, quat_o, pos_c, quat_c)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 6, 7))
+def chunk_size(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size):
+    """``rel_size`` (B, T, 6) alone, as ``chunk_motion`` computes it, without the ICP (for datasets whose
+    motion was extracted before the input existed: ``benchmarks/hidden_constants.py``)."""
+    def local(scn, pos_o, quat_o, pos_c, quat_c):
+        obj, car = scenario_contours(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size)
+        return per_frame_pair(relative_size, obj, car)
     return per_device(local)(scn, pos_o, quat_o, pos_c, quat_c)
 
 
@@ -219,8 +237,8 @@ def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings:
                         for name in ("object_pos", "object_quat", "carrier_pos", "carrier_quat")))
     out = {}
     if motion:
-        out = dict(zip(("motion", "rel_pose"), chunk_motion(cfg, scn, *poses, n_points, image_size, mode,
-                                                            iterations, trim)))
+        out = dict(zip(("motion", "rel_pose", "rel_size"), chunk_motion(cfg, scn, *poses, n_points, image_size,
+                                                                        mode, iterations, trim)))
     time = gather_frames(data.frames["time"], frames)
     first = np.arange(t_max)[None] == 0
     out["plan"], out["object_state"] = state_features(scn, shard(time), *poses, shard(np.broadcast_to(first, time.shape)),
@@ -234,7 +252,7 @@ def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings:
     if render:
         out["images"], out["masks"] = render_trajectories(cfg, scn, *poses, image_size)
     out = {k: np.asarray(v) for k, v in out.items()}
-    for name in ("motion", "rel_pose", "slip_bound", "carrier_plan", "carrier_stop", "slide", "object_state"):
+    for name in ("motion", "rel_pose", "rel_size", "slip_bound", "carrier_plan", "carrier_stop", "slide", "object_state"):
         if name in out and not np.all(np.isfinite(out[name])):
             raise FloatingPointError(f"{name} has non-finite values; check the dataset's poses")
     return out
@@ -248,9 +266,9 @@ def extract_features(dataset, n_points: int = DEFAULT_POINTS, mode: str = "accum
     (``dataset``: its directory, or the ``Dataset`` already loaded from it).
 
     ``image_size`` defaults to the dataset's ``visual.image_size``; motion is in pixels of that size.
-    ``motion=False`` leaves out the contour features (``motion``, ``rel_pose``, ``slip_bound``: the ICP,
-    most of the cost) and writes only ``plan``, ``carrier_plan``, ``carrier_stop``, ``object_state``, ``slide`` and
-    ``physics_params``: enough for the privileged and robot-state ceilings of large datasets; training an
+    ``motion=False`` leaves out the contour features (``motion``, ``rel_pose``, ``rel_size``,
+    ``slip_bound``: the ICP, most of the cost) and writes only ``plan``, ``carrier_plan``,
+    ``carrier_stop``, ``object_state``, ``slide`` and ``physics_params``: enough for the privileged and robot-state ceilings of large datasets; training an
     input it lacks names the missing array.
     """
     from prefail_jax.labeling.dataset import Dataset, load_dataset

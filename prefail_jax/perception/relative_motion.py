@@ -120,3 +120,26 @@ def relative_pose(object_contour: jax.Array, carrier_contour: jax.Array) -> jax.
     delta = 2.0 * (ao - ac)
     return jnp.concatenate([uv, margin[..., None], (eo * jnp.cos(delta))[..., None],
                             (eo * jnp.sin(delta))[..., None]], -1)
+
+
+@jax.jit
+def relative_size(object_contour: jax.Array, carrier_contour: jax.Array) -> jax.Array:
+    """(..., 3) the object's size against the carrier's in one image, from contours (..., N, 2) (pixels,
+    outlines in order, as ``projected_contours`` and ``contours_from_masks`` give them).
+
+    [major, minor, area]: the object outline's RMS extents along its principal axes (square roots of the
+    second moments' eigenvalues) over the square root of the carrier outline's area, and the area of the
+    object's outline over the carrier's (shoelace). What the cameras tell of the object's hidden size (the
+    top camera its footprint, the side camera its height); invariant to a rigid motion and a scaling of
+    the image, and well defined for round and square outlines alike."""
+    def area(c):
+        x, y = c[..., 0], c[..., 1]
+        return 0.5 * jnp.abs(jnp.sum(x * jnp.roll(y, -1, -1) - jnp.roll(x, -1, -1) * y, -1))
+
+    d = object_contour - jnp.mean(object_contour, axis=-2, keepdims=True)
+    cxx, cyy, cxy = (jnp.mean(a * b, -1) for a, b in ((d[..., 0], d[..., 0]), (d[..., 1], d[..., 1]),
+                                                      (d[..., 0], d[..., 1])))
+    spread = jnp.sqrt((cxx - cyy) ** 2 + 4 * cxy**2)
+    eig = jnp.stack([0.5 * (cxx + cyy + spread), jnp.maximum(0.5 * (cxx + cyy - spread), 0.0)], -1)
+    carrier = jnp.maximum(area(carrier_contour), 1e-6)
+    return jnp.concatenate([jnp.sqrt(eig / carrier[..., None]), (area(object_contour) / carrier)[..., None]], -1)

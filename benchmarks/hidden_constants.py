@@ -1,21 +1,24 @@
-"""Issue 12 lever: what the slip seen so far tells about the hidden friction (experiment log rows 40-41).
+"""Issue 12: what the hidden constants are worth and what a robot sees of them (experiment log rows 40-42).
 
-The bounds are ``prefail_jax.perception.slip`` (the built-in ``slip_bound`` input: the plan's specific
-force now against the slip seen in the relative motion). This benchmark writes them into a dataset's
-features (for datasets extracted before the input existed) beside a PRIVILEGED twin from the true slip
-(the object's speed in the carrier frame, ``object_state``, over ``--speed`` m/s) and the margins-only
-input, and trains each set with the experiment log's recipe (row 25: no fed-back risk, high-risk fraction
-0.15, anticipation 10, 12 epochs of 400 x 256), scored on the test split with the paper's rule:
+The privileged sets give the true constants (``physics_params``, or a part of it: friction; mass and COM;
+sizes) to a model that knows only the object's margins to the panel's edges; the observable sets give
+what the cameras tell of them: ``slip_bound`` (``prefail_jax.perception.slip``: the plan's specific force
+now against the slip seen in the relative motion) and ``rel_size`` (the object's size against the
+carrier's from the contours, ``relative_motion.relative_size``). A PRIVILEGED twin of the slip bound
+takes the true slip (the object's speed in the carrier frame, ``object_state``, over ``--speed`` m/s).
+Each set is trained with the experiment log's recipe (row 25: no fed-back risk, high-risk fraction 0.15,
+anticipation 10, 12 epochs of 400 x 256) and scored on the test split with the paper's rule:
 
-    python benchmarks/friction_bound.py --dataset data/large --out runs/friction_bound \
-        --sets margins "margins + friction bound"            # privileged slip
-    python benchmarks/friction_bound.py --dataset data/large --out runs/friction_bound \
-        --sets observable "observable + slip bound"
+    python benchmarks/hidden_constants.py --dataset data/large --out runs/constants \
+        --sets margins "margins + true sizes" "margins + observed size"
+    python benchmarks/hidden_constants.py --dataset data/large --out runs/constants \
+        --sets observable "observable + slip bound" "observable + slip bound + size"
 
 The dataset needs state features (``extract_features(..., motion=False)``); the observable sets need
-``motion`` as well. ``slip_bound`` (at ``--pixels``, 0.5 at 64 px by default), the privileged bounds and
-the margins-only input are written into its features (``add_features``, overwriting earlier ones); the
-last two are registered as inputs for this process.
+``motion`` as well. For a dataset extracted before the inputs existed, ``slip_bound`` (at ``--pixels``,
+0.5 at 64 px by default) and ``rel_size`` (from contours re-projected from the saved poses, no ICP) are
+computed and written into its features (``add_features``), with the privileged inputs, which are
+registered for this process.
 """
 
 from __future__ import annotations
@@ -26,13 +29,18 @@ import re
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
+from tqdm import tqdm
 
 from prefail_jax.evaluation import fit_and_score, format_metric
 from prefail_jax.labeling.dataset import gather_frames, load_dataset
 from prefail_jax.model.config import RunConfig
 from prefail_jax.model.inputs import SCHEMA, InputSpec, register
-from prefail_jax.perception.features import OBJECT_STATE, add_features, load_features
+from prefail_jax.distributed import round_up, shard
+from prefail_jax.perception.contour import DEFAULT_POINTS
+from prefail_jax.perception.features import OBJECT_STATE, add_features, chunk_size, load_features
+from prefail_jax.sim.config import SimConfig
 from prefail_jax.perception.slip import bounds_from_slip, force_ratio, motion_step, slip_bounds, threshold_px
 
 ROBOT = ["plan", "carrier_plan", "carrier_stop", "ee_pos", "joint_pos", "joint_vel"]
@@ -44,8 +52,13 @@ SETS = {
     "margins + true friction": ["margins", "true_friction"] + ROBOT,
     "margins + true mass and COM": ["margins", "true_mass_com"] + ROBOT,
     "margins + true sizes": ["margins", "true_sizes"] + ROBOT,
+    "margins + true object size": ["margins", "true_object_size"] + ROBOT,
+    "margins + true panel aspect": ["margins", "true_panel_aspect"] + ROBOT,
     "observable": OBSERVABLE,
     "observable + slip bound": OBSERVABLE + ["slip_bound"],
+    "observable + size": OBSERVABLE + ["rel_size"],
+    "observable + slip bound + size": OBSERVABLE + ["slip_bound", "rel_size"],
+    "margins + observed size": ["margins", "rel_size"] + ROBOT,
     "observable + privileged friction bound": OBSERVABLE + ["friction_bound"],
     "observable, no carrier forces": ["motion", "rel_pose", "plan", "ee_pos", "joint_pos", "joint_vel"],
     "observable, no carrier forces, + slip bound": ["motion", "rel_pose", "plan", "ee_pos", "joint_pos", "joint_vel",
@@ -57,13 +70,16 @@ INPUTS = (
     InputSpec("margins", "features", (2,), "float32", "state",
               "PRIVILEGED: the object's margins to the panel's edges only (object_state's margin columns)"),
     InputSpec("friction_bound", "features", (4,), "float32", "state",
-              "slip_bound's friction bounds from the PRIVILEGED slip (benchmarks/friction_bound.py)"),
+              "slip_bound's friction bounds from the PRIVILEGED slip (benchmarks/hidden_constants.py)"),
     InputSpec("true_friction", "features", (1,), "float32", "state", "PRIVILEGED: physics_params' friction"),
     InputSpec("true_mass_com", "features", (4,), "float32", "state", "PRIVILEGED: physics_params' mass and COM"),
     InputSpec("true_sizes", "features", (4,), "float32", "state",
               "PRIVILEGED: physics_params' object half size and panel aspect"),
+    InputSpec("true_object_size", "features", (3,), "float32", "state", "PRIVILEGED: the object's half size"),
+    InputSpec("true_panel_aspect", "features", (1,), "float32", "state", "PRIVILEGED: the panel's aspect"),
 )
-CONSTANTS = {"true_friction": slice(0, 1), "true_mass_com": slice(1, 5), "true_sizes": slice(5, 9)}
+CONSTANTS = {"true_friction": slice(0, 1), "true_mass_com": slice(1, 5), "true_sizes": slice(5, 9),
+             "true_object_size": slice(5, 8), "true_panel_aspect": slice(8, 9)}
 """Which columns of ``physics_params`` each privileged part holds (``perception.features.physics_params``)."""
 
 
@@ -74,6 +90,25 @@ def per_trajectory(fn, data, *flat):
     out = np.asarray(fn(*(gather_frames(x, frames) for x in flat)))
     valid = np.arange(frames.shape[1])[None] < data.trajectories["length"][:, None]
     return out[valid]  # row-major: trajectory after trajectory, each frame in order
+
+
+def observed_size(data, features, chunk: int = 256) -> np.ndarray:
+    """(F, 6) ``rel_size`` of every frame from contours re-projected from the saved poses (the ICP is not
+    needed), in chunks of ``chunk`` trajectories padded to the longest (one compilation)."""
+    cfg = SimConfig.from_dict(data.manifest["sim"])
+    n_points = int(features.manifest.get("n_points", DEFAULT_POINTS))
+    size, t_max, chunk = int(features.manifest["image_size"]), int(data.trajectories["length"].max()), round_up(chunk)
+    out = np.zeros((data.num_frames, 6), np.float32)
+    for lo in tqdm(range(0, len(data), chunk), desc="rel_size from the saved poses", unit="chunk"):
+        idx = np.arange(lo, lo + chunk).clip(max=len(data) - 1)
+        frames = data.padded_frames(idx, t_max)
+        scn = shard(jax.tree.map(lambda x: np.asarray(x)[idx], data.scenario))
+        poses = shard(tuple(gather_frames(data.frames[k], frames)
+                            for k in ("object_pos", "object_quat", "carrier_pos", "carrier_quat")))
+        rel = np.asarray(chunk_size(cfg, scn, *poses, n_points, size))
+        for j, i in enumerate(range(lo, min(lo + chunk, len(data)))):
+            out[data.offsets[i]:data.offsets[i + 1]] = rel[j, :data.trajectories["length"][i]]
+    return out
 
 
 def write_inputs(data, features, speed: float, pixels: float):
@@ -94,6 +129,8 @@ def write_inputs(data, features, speed: float, pixels: float):
         seen[data.offsets[:-1]] = False  # no slip at a trajectory's first frame
         stats.update({"observed slip share": float(seen.mean()),
                       "observed agrees with privileged": float(np.mean(seen == true_slip))})
+    if "rel_size" not in features and "motion" in features:  # extracted before rel_size existed
+        arrays["rel_size"] = observed_size(data, features)
     mu, last = np.asarray(data.scenario.contact_friction), data.offsets[1:] - 1
     for name in ("friction_bound", "slip_bound"):
         if name in arrays:

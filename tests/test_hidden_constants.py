@@ -1,4 +1,4 @@
-"""benchmarks/friction_bound.py (experiment log rows 40-41): the inputs it writes into a dataset equal the
+"""benchmarks/hidden_constants.py (experiment log rows 40-42): the inputs it writes into a dataset equal the
 library's per-trajectory computation."""
 
 import importlib.util
@@ -11,10 +11,10 @@ from prefail_jax.labeling.dataset import load_dataset
 from prefail_jax.perception.features import OBJECT_STATE, add_features, load_features
 from prefail_jax.perception.slip import bounds_from_slip, force_ratio, slip_bounds
 
-SPEC = importlib.util.spec_from_file_location("friction_bound", Path(__file__).resolve().parents[1] / "benchmarks" /
-                                              "friction_bound.py")
-friction_bound = importlib.util.module_from_spec(SPEC)
-SPEC.loader.exec_module(friction_bound)
+SPEC = importlib.util.spec_from_file_location("hidden_constants", Path(__file__).resolve().parents[1] / "benchmarks" /
+                                              "hidden_constants.py")
+hidden_constants = importlib.util.module_from_spec(SPEC)
+SPEC.loader.exec_module(hidden_constants)
 
 
 def test_written_bounds_equal_each_trajectory_alone(tmp_path):
@@ -25,7 +25,7 @@ def test_written_bounds_equal_each_trajectory_alone(tmp_path):
     state = np.asarray(features["object_state"]).copy()
     state[:, OBJECT_STATE["velocity"]] = rng.normal(0, 0.03, (data.num_frames, 3))  # slips now and then
     features = add_features(data, {"carrier_plan": plan, "object_state": state}, overwrite=True)
-    features, stats = friction_bound.write_inputs(data, features, speed=0.02, pixels=0.1)
+    features, stats = hidden_constants.write_inputs(data, features, speed=0.02, pixels=0.1)
     assert 0 < stats["privileged slip share"] < 1 and 0 < stats["observed slip share"] < 1
     for i in (0, 7, 11):
         rows = slice(data.offsets[i], data.offsets[i + 1])
@@ -36,3 +36,7 @@ def test_written_bounds_equal_each_trajectory_alone(tmp_path):
         np.testing.assert_array_equal(features["friction_bound"][rows], true)
         assert features["slip_bound"][rows][0, 2] == 0  # a trajectory starts without slip
     np.testing.assert_array_equal(features["margins"], state[:, 6:8])
+    # rel_size from the re-projected contours: the object smaller than the carrier in both cameras.
+    assert features["rel_size"].shape == (data.num_frames, 6)
+    assert np.all((features["rel_size"] > 0) & (features["rel_size"] < 1))
+    assert np.all(features["rel_size"][:, [0, 3]] >= features["rel_size"][:, [1, 4]])  # major >= minor
