@@ -92,7 +92,7 @@ def per_trajectory(fn, data, *flat):
     return out[valid]  # row-major: trajectory after trajectory, each frame in order
 
 
-def observed_size(data, features, chunk: int = 256) -> np.ndarray:
+def observed_size(data, features, chunk: int = 64) -> np.ndarray:
     """(F, 6) ``rel_size`` of every frame from contours re-projected from the saved poses (the ICP is not
     needed), in chunks of ``chunk`` trajectories padded to the longest (one compilation)."""
     cfg = SimConfig.from_dict(data.manifest["sim"])
