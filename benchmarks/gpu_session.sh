@@ -2,7 +2,8 @@
 # One GPU hold, most important first, every result written to $RES as soon as it is measured: the device
 # labeller against native at 16,384 (14), the paper preset built through MJX from a cold cache (14; it is
 # then the dataset of the paper run), one paper run with the CPU's best observable recipe (12; README
-# experiment log rows 23-25, 40-43: + rel_size and slip_bound), the Fail-Detect / FIPER baselines beside it (16), its closed loop on MJX (15),
+# experiment log rows 23-25 and 40-43: + rel_size and slip_bound), the Fail-Detect / FIPER baselines
+# beside it (16), its closed loop on MJX (15),
 # the cached labeller (14), the native backend against bare mujoco.rollout (14) and the closed-loop
 # benchmark at 4,096 worlds (15). The ICP figures and the 1,024-world closed loop were measured on
 # 2026-12-17 (benchmarks/results/gpu_h100_2026-12-17.md) and are not rerun here.

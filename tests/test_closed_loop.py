@@ -123,6 +123,15 @@ def test_carrier_plan_under_a_speed_override(sim, dataset):
     assert float(jnp.abs(f1 - f0).max()) > 0.1  # the path accelerates there
 
 
+def test_closed_loop_without_validation_successes_says_so_before_simulating(dataset):
+    import dataclasses
+
+    all_failed = dataclasses.replace(dataset, trajectories={**dataset.trajectories,
+                                                            "failed": np.ones(len(dataset), bool)})
+    with pytest.raises(ValueError, match="no successful trajectory to calibrate"):
+        cl.evaluate_closed_loop(None, all_failed, None)
+
+
 def test_speed_policy_with_an_oracle_slows_down_and_saves(sim, dataset):
     failed = dataset.trajectories["failed"].astype(bool)
     idx = np.flatnonzero(failed)[:4]

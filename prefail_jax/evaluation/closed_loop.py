@@ -422,6 +422,11 @@ def evaluate_closed_loop(ckpt: Checkpoint, data, features, split: str = "test", 
     from prefail_jax.sim import SimConfig
 
     scenario = data.require_scenario("the closed loop")
+    val = data.split("val")
+    val_ok = val[~data.trajectories["failed"][val].astype(bool)]  # the conformal threshold's calibration set
+    if val_ok.size == 0:
+        raise ValueError(f"closed loop: the validation split has no successful trajectory to calibrate the "
+                         f"conformal threshold on ({val.size} trajectories, all failures); use a larger dataset")
     sim = Simulator(SimConfig.from_dict(data.manifest["sim"]), backend)
     traj = data.split(split)[:limit or None]
     scn = jax.tree.map(lambda x: np.asarray(x)[traj], scenario)
@@ -443,8 +448,6 @@ def evaluate_closed_loop(ckpt: Checkpoint, data, features, split: str = "test", 
         k, uni, tried = uniform_speed_for(sim, scn, cfg, rows["speed"]["fail_rate"], uniform_rounds,
                                           progress=bar.update)
     rows[f"uniform speed {k:.3f}"] = _uniform_row(k, uni.fell, uni.cycle_time)
-    val = data.split("val")
-    val_ok = val[~data.trajectories["failed"][val].astype(bool)]
     val_risk, val_len = predict_dataset(ckpt.variables, ckpt.model, data, features, val_ok)
     conf = conformal_threshold(_max_risk(val_risk, val_len), alpha)
     test_alarm = alarm_frames(risks, lengths, min(conf["threshold"], 2.0))
