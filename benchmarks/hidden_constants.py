@@ -61,8 +61,8 @@ SETS = {
     "margins + observed size": ["margins", "rel_size"] + ROBOT,
     "observable + privileged friction bound": OBSERVABLE + ["friction_bound"],
     "observable, no carrier forces": ["motion", "rel_pose", "plan", "ee_pos", "joint_pos", "joint_vel"],
-    "observable, no carrier forces, + slip bound": ["motion", "rel_pose", "plan", "ee_pos", "joint_pos", "joint_vel",
-                                            "slip_bound"],
+    "observable, no carrier forces, + slip bound": ["motion", "rel_pose", "plan", "ee_pos", "joint_pos",
+                                                    "joint_vel", "slip_bound"],
 }
 RECIPE = ["train.epochs=12", "train.batch_size=256", "train.steps_per_epoch=400", "train.anticipation=10",
           "train.high_risk_fraction=0.15", "train.device_data=on"]
