@@ -90,15 +90,22 @@ def relative_motion(object_contours: jax.Array, carrier_contours: jax.Array, mod
     return jnp.moveaxis(rel, -3, -2).reshape(batch + (t, 6))
 
 
-def _principal_axes(contour: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-    """Centroid (..., 2), principal-axis angle (...), anisotropy in [0, 1] (...) and the centred
-    points (..., N, 2) of contours (..., N, 2) (arc-length samples: their mean is the outline's centroid)."""
+def _second_moments(contour: jax.Array):
+    """Centroid (..., 2), centred points (..., N, 2), the second moments cxx, cyy, cxy (...) and their
+    eigenvalues' spread sqrt((cxx - cyy)^2 + 4 cxy^2) (...) of contours (..., N, 2) (arc-length samples:
+    their mean is the outline's centroid)."""
     centre = jnp.mean(contour, axis=-2)
     d = contour - centre[..., None, :]
     cxx, cyy = jnp.mean(d[..., 0] ** 2, -1), jnp.mean(d[..., 1] ** 2, -1)
     cxy = jnp.mean(d[..., 0] * d[..., 1], -1)
+    return centre, d, cxx, cyy, cxy, jnp.sqrt((cxx - cyy) ** 2 + 4 * cxy**2)
+
+
+def _principal_axes(contour: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Centroid (..., 2), principal-axis angle (...), anisotropy in [0, 1] (...) and the centred
+    points (..., N, 2) of contours (..., N, 2)."""
+    centre, d, cxx, cyy, cxy, spread = _second_moments(contour)
     angle = 0.5 * jnp.arctan2(2 * cxy, cxx - cyy)
-    spread = jnp.sqrt((cxx - cyy) ** 2 + 4 * cxy**2)
     return centre, angle, spread / jnp.maximum(cxx + cyy, 1e-9), d
 
 
@@ -136,10 +143,7 @@ def relative_size(object_contour: jax.Array, carrier_contour: jax.Array) -> jax.
         x, y = c[..., 0], c[..., 1]
         return 0.5 * jnp.abs(jnp.sum(x * jnp.roll(y, -1, -1) - jnp.roll(x, -1, -1) * y, -1))
 
-    d = object_contour - jnp.mean(object_contour, axis=-2, keepdims=True)
-    cxx, cyy, cxy = (jnp.mean(a * b, -1) for a, b in ((d[..., 0], d[..., 0]), (d[..., 1], d[..., 1]),
-                                                      (d[..., 0], d[..., 1])))
-    spread = jnp.sqrt((cxx - cyy) ** 2 + 4 * cxy**2)
+    _, _, cxx, cyy, _, spread = _second_moments(object_contour)
     eig = jnp.stack([0.5 * (cxx + cyy + spread), jnp.maximum(0.5 * (cxx + cyy - spread), 0.0)], -1)
     carrier = jnp.maximum(area(carrier_contour), 1e-6)
     return jnp.concatenate([jnp.sqrt(eig / carrier[..., None]), (area(object_contour) / carrier)[..., None]], -1)
