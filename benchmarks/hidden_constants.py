@@ -29,7 +29,6 @@ import re
 import sys
 from pathlib import Path
 
-import jax
 import numpy as np
 from tqdm import tqdm
 
@@ -37,9 +36,9 @@ from prefail_jax.evaluation import fit_and_score, format_metric
 from prefail_jax.labeling.dataset import gather_frames, load_dataset
 from prefail_jax.model.config import RunConfig
 from prefail_jax.model.inputs import SCHEMA, InputSpec, register
-from prefail_jax.distributed import round_up, shard
+from prefail_jax.distributed import round_up
 from prefail_jax.perception.contour import DEFAULT_POINTS
-from prefail_jax.perception.features import OBJECT_STATE, add_features, chunk_size, load_features
+from prefail_jax.perception.features import OBJECT_STATE, add_features, chunk_poses, chunk_size, load_features
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.perception.slip import bounds_from_slip, force_ratio, motion_step, slip_bounds, threshold_px
 
@@ -100,11 +99,7 @@ def observed_size(data, features, chunk: int = 64) -> np.ndarray:
     size, t_max, chunk = int(features.manifest["image_size"]), int(data.trajectories["length"].max()), round_up(chunk)
     out = np.zeros((data.num_frames, 6), np.float32)
     for lo in tqdm(range(0, len(data), chunk), desc="rel_size from the saved poses", unit="chunk"):
-        idx = np.arange(lo, lo + chunk).clip(max=len(data) - 1)
-        frames = data.padded_frames(idx, t_max)
-        scn = shard(jax.tree.map(lambda x: np.asarray(x)[idx], data.scenario))
-        poses = shard(tuple(gather_frames(data.frames[k], frames)
-                            for k in ("object_pos", "object_quat", "carrier_pos", "carrier_quat")))
+        scn, poses, _ = chunk_poses(data, np.arange(lo, lo + chunk).clip(max=len(data) - 1), t_max)
         rel = np.asarray(chunk_size(cfg, scn, *poses, n_points, size))
         for j, i in enumerate(range(lo, min(lo + chunk, len(data)))):
             out[data.offsets[i]:data.offsets[i + 1]] = rel[j, :data.trajectories["length"][i]]

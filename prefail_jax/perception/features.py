@@ -223,6 +223,19 @@ def physics_params(data) -> np.ndarray:
     return np.repeat(per_traj, np.diff(data.offsets), axis=0)
 
 
+def chunk_poses(data, idx: np.ndarray, t_max: int):
+    """The scenarios of trajectories ``idx`` and their object and carrier poses (position (B, t_max, 3),
+    quaternion (B, t_max, 4) each), padded to ``t_max`` frames (the last frame repeated) and sharded
+    over the local devices (``idx`` a multiple of their count); also the (B, t_max) frame indices."""
+    from prefail_jax.labeling.dataset import gather_frames
+
+    frames = data.padded_frames(idx, t_max)
+    scn = shard(jax.tree.map(lambda x: np.asarray(x)[idx], data.scenario))
+    poses = shard(tuple(gather_frames(data.frames[name], frames)
+                        for name in ("object_pos", "object_quat", "carrier_pos", "carrier_quat")))
+    return scn, poses, frames
+
+
 def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings: tuple, render: bool,
                     motion: bool = True) -> dict:
     """Every feature of trajectories ``idx``, padded to ``t_max`` frames (the last frame repeated):
@@ -231,10 +244,7 @@ def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings:
     from prefail_jax.labeling.dataset import gather_frames
 
     n_points, image_size, mode, iterations, trim = settings
-    frames = data.padded_frames(idx, t_max)
-    scn = shard(jax.tree.map(lambda x: np.asarray(x)[idx], data.scenario))
-    poses = shard(tuple(gather_frames(data.frames[name], frames)
-                        for name in ("object_pos", "object_quat", "carrier_pos", "carrier_quat")))
+    scn, poses, frames = chunk_poses(data, idx, t_max)
     out = {}
     if motion:
         out = dict(zip(("motion", "rel_pose", "rel_size"), chunk_motion(cfg, scn, *poses, n_points, image_size,
@@ -252,8 +262,8 @@ def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings:
     if render:
         out["images"], out["masks"] = render_trajectories(cfg, scn, *poses, image_size)
     out = {k: np.asarray(v) for k, v in out.items()}
-    for name in ("motion", "rel_pose", "rel_size", "slip_bound", "carrier_plan", "carrier_stop", "slide", "object_state"):
-        if name in out and not np.all(np.isfinite(out[name])):
+    for name, values in out.items():  # every float feature (images and masks are integers)
+        if values.dtype.kind == "f" and not np.all(np.isfinite(values)):
             raise FloatingPointError(f"{name} has non-finite values; check the dataset's poses")
     return out
 
@@ -268,8 +278,8 @@ def extract_features(dataset, n_points: int = DEFAULT_POINTS, mode: str = "accum
     ``image_size`` defaults to the dataset's ``visual.image_size``; motion is in pixels of that size.
     ``motion=False`` leaves out the contour features (``motion``, ``rel_pose``, ``rel_size``,
     ``slip_bound``: the ICP, most of the cost) and writes only ``plan``, ``carrier_plan``,
-    ``carrier_stop``, ``object_state``, ``slide`` and ``physics_params``: enough for the privileged and robot-state ceilings of large datasets; training an
-    input it lacks names the missing array.
+    ``carrier_stop``, ``object_state``, ``slide`` and ``physics_params``: enough for the privileged and
+    robot-state ceilings of large datasets; training an input it lacks names the missing array.
     """
     from prefail_jax.labeling.dataset import Dataset, load_dataset
 
