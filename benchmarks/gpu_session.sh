@@ -1,42 +1,67 @@
 #!/usr/bin/env bash
-# One GPU hold, most important first, every result written to $RES as soon as it is measured: the device
-# labeller against native at 16,384 (14), the paper preset built through MJX from a cold cache (14; it is
-# then the dataset of the paper run), one paper run with the CPU's best observable recipe (12; README
-# experiment log rows 23-25 and 40-43: + rel_size and slip_bound), the Fail-Detect / FIPER baselines
-# beside it (16), its closed loop on MJX (15),
-# the cached labeller (14), the native backend against bare mujoco.rollout (14) and the closed-loop
-# benchmark at 4,096 worlds (15). The ICP figures and the 1,024-world closed loop were measured on
-# 2026-12-17 (benchmarks/results/gpu_h100_2026-12-17.md) and are not rerun here.
+# One GPU hold, most important first, every result written to $RES as soon as it is measured. The steps:
+#   label_device   the device labeller against native at 16,384 (issue 14)
+#   paper_build    the paper preset built through MJX from a cold cache (14; it is then the paper run's dataset)
+#   paper_recipe   one paper run with the CPU's best observable recipe (12; README experiment log rows 23-25
+#                  and 40-43: + rel_size and slip_bound)
+#   baselines      the Fail-Detect / FIPER baselines beside it (16)
+#   closed_loop    its closed loop on MJX (15)
+#   label_cached   the device labeller from the warm persistent cache (14)
+#   native         the native backend against bare mujoco.rollout (14)
+#   closed_bench   the closed-loop benchmark at 4,096 worlds (15)
+# The ICP figures and the 1,024-world closed loop were measured on 2026-12-17
+# (benchmarks/results/gpu_h100_2026-12-17.md) and are not rerun here.
 #   RES=/tmp/w/res bash benchmarks/gpu_session.sh [SECONDS_BEFORE_EVALUATION]
+#   STEPS="paper_recipe label_device baselines" bash benchmarks/gpu_session.sh 270   # a short hold
 RES=${RES:-/tmp/w/res}; mkdir -p "$RES"
+RUN=runs/paper_recipe
+TRAIN_BUDGET=${1:-330}
 stamp() { echo "$(date +%T) $*" >> "$RES/steps.log"; }
-stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-export PREFAIL_JAX_CACHE=/tmp/w/xla_cold   # an empty persistent cache: the first process compiles cold
-timeout 420 python3 benchmarks/bench_label_device.py --n 16384 --out "$RES/label_device.md" \
-  > "$RES/label_device.log" 2>&1; stamp "label_device rc $?"
-export PREFAIL_JAX_CACHE=/tmp/w/xla_paper  # cold again: the default train.py's dataset step
-timeout 240 python3 - > "$RES/paper_build.log" 2>&1 <<'PY'
+
+label_device() {
+  PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 420 python3 benchmarks/bench_label_device.py --n 16384 \
+    --out "$RES/label_device.md" > "$RES/label_device.log" 2>&1
+}
+paper_build() {  # cold again: the default train.py's dataset step
+  PREFAIL_JAX_CACHE=/tmp/w/xla_paper timeout 240 python3 - > "$RES/paper_build.log" 2>&1 <<'PY'
 import time
 t0 = time.perf_counter()
 from prefail_jax.labeling import LabelConfig, generate_dataset, preset
 generate_dataset("data/paper", preset("paper"), LabelConfig(), backend="mjx", progress=False)
 print(f"paper preset built through MJX from a cold cache in {time.perf_counter() - t0:.1f} s (process start included)")
 PY
-stamp "paper_build rc $?"
-[ -f data/paper/manifest.json ] || rm -rf data/paper data/paper.partial   # paper_run builds it natively then
-RUN=runs/paper_recipe
-OUT="$RES/paper_recipe" RUN=$RUN BASELINES=0 BENCH=0 \
-EXTRA_SET='model.inputs=["images","motion","rel_pose","rel_size","plan","slip_bound","ee_pos","joint_pos","joint_vel"] train.anticipation=10 train.high_risk_fraction=0.15' \
-  bash benchmarks/paper_run.sh "${1:-330}" 8; stamp "paper_recipe rc $?"
-timeout 300 python3 evaluate.py --run $RUN --baselines --out "$RES/baselines" --no-progress \
-  > "$RES/baselines.log" 2>&1; stamp "baselines rc $?"
-timeout 240 python3 evaluate.py --run $RUN --closed-loop --loop-backend mjx --out "$RES/closed_loop_paper" \
-  --no-progress > "$RES/closed_loop_paper.log" 2>&1; stamp "closed_loop_paper rc $?"
-PREFAIL_JAX_CACHE=/tmp/w/xla_cold \
-timeout 120 python3 benchmarks/bench_label_device.py --n 16384 --skip-native --out "$RES/label_device_cached.md" \
-  > "$RES/label_device_cached.log" 2>&1; stamp "label_device_cached rc $?"
-timeout 150 python3 benchmarks/bench_native.py --worlds 128 --threads 1 16 --repeats 2 --json "$RES/native.json" \
-  > "$RES/native.md" 2> "$RES/native.log"; stamp "native rc $?"
-timeout 150 python3 benchmarks/bench_closed_loop.py --n 4096 --out "$RES/closed_loop_gpu.md" \
-  > "$RES/closed_loop_gpu.log" 2>&1; stamp "closed_loop_bench rc $?"
+  local rc=$?
+  [ -f data/paper/manifest.json ] || rm -rf data/paper data/paper.partial   # paper_run builds it natively then
+  return $rc
+}
+paper_recipe() {
+  OUT="$RES/paper_recipe" RUN=$RUN BASELINES=0 BENCH=0 \
+  EXTRA_SET='model.inputs=["images","motion","rel_pose","rel_size","plan","slip_bound","ee_pos","joint_pos","joint_vel"] train.anticipation=10 train.high_risk_fraction=0.15' \
+    bash benchmarks/paper_run.sh "$TRAIN_BUDGET" 8
+}
+baselines() {
+  timeout 300 python3 evaluate.py --run $RUN --baselines --out "$RES/baselines" --no-progress > "$RES/baselines.log" 2>&1
+}
+closed_loop() {
+  timeout 240 python3 evaluate.py --run $RUN --closed-loop --loop-backend mjx --out "$RES/closed_loop_paper" \
+    --no-progress > "$RES/closed_loop_paper.log" 2>&1
+}
+label_cached() {
+  PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 120 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
+    --out "$RES/label_device_cached.md" > "$RES/label_device_cached.log" 2>&1
+}
+native() {
+  timeout 150 python3 benchmarks/bench_native.py --worlds 128 --threads 1 16 --repeats 2 --json "$RES/native.json" \
+    > "$RES/native.md" 2> "$RES/native.log"
+}
+closed_bench() {
+  timeout 150 python3 benchmarks/bench_closed_loop.py --n 4096 --out "$RES/closed_loop_gpu.md" \
+    > "$RES/closed_loop_gpu.log" 2>&1
+}
+
+stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
+for step in ${STEPS:-label_device paper_build paper_recipe baselines closed_loop label_cached native closed_bench}; do
+  if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
+  "$step"; stamp "$step rc $?"
+done
 stamp done
