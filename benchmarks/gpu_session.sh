@@ -11,7 +11,7 @@
 #   closed_bench   the closed-loop benchmark at 4,096 worlds (15)
 # The ICP figures and the 1,024-world closed loop were measured on 2026-12-17
 # (benchmarks/results/gpu_h100_2026-12-17.md) and are not rerun here.
-#   RES=/tmp/w/res bash benchmarks/gpu_session.sh [SECONDS_BEFORE_EVALUATION]
+#   RES=/tmp/w/res bash benchmarks/gpu_session.sh [SECONDS_BEFORE_EVALUATION]   # EPOCHS=16 for the paper run
 #   STEPS="paper_recipe label_device baselines" bash benchmarks/gpu_session.sh 270   # a short hold
 RES=${RES:-/tmp/w/res}; mkdir -p "$RES"
 RUN=runs/paper_recipe
@@ -37,7 +37,7 @@ PY
 paper_recipe() {
   OUT="$RES/paper_recipe" RUN=$RUN BASELINES=0 BENCH=0 \
   EXTRA_SET='model.inputs=["images","motion","rel_pose","rel_size","plan","slip_bound","ee_pos","joint_pos","joint_vel"] train.anticipation=10 train.high_risk_fraction=0.15' \
-    bash benchmarks/paper_run.sh "$TRAIN_BUDGET" 8
+    bash benchmarks/paper_run.sh "$TRAIN_BUDGET" "${EPOCHS:-16}"
 }
 baselines() {
   timeout 300 python3 evaluate.py --run $RUN --baselines --out "$RES/baselines" --no-progress > "$RES/baselines.log" 2>&1
