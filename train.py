@@ -38,13 +38,16 @@ from prefail_jax.predictor import load_checkpoint
 from prefail_jax.evaluation.report import write_report
 
 # The default run per machine kind: the CPU run fits the 15-minute budget of a 2-core machine (the
-# paper's inputs and target); with an accelerator, the best configuration of the paper-scale yardstick
-# (benchmarks/results/quality_paper_h200.md): the observable inputs plus the robot's plan, a target
-# that leads t_stop by 6 frames.
+# paper's inputs and target); with an accelerator, the best observable recipe of the experiment log
+# (README, issue 12): the images, the relative motion, pose and size, the robot's plan, the slip bound
+# and the robot state, no fed-back risk, a target that leads t_stop by 10 frames and 15% high-risk
+# samples per batch (row 45: +0.08 precision and +0.11 accuracy over the previous default's recipe on
+# the large CPU set without images, two seeds). Every input is computed by the streaming predictor.
 DEFAULTS = {"cpu": {"preset": "small", "epochs": 3, "set": []},
             "accelerator": {"preset": "paper", "epochs": 30, "set": [
-                'model.inputs=["images", "motion", "rel_pose", "plan", "ee_pos", "joint_pos", "joint_vel", '
-                '"past_risk"]', "train.anticipation=6", "train.batch_size=256"]}}
+                'model.inputs=["images", "motion", "rel_pose", "rel_size", "plan", "slip_bound", "ee_pos", '
+                '"joint_pos", "joint_vel"]', "train.anticipation=10", "train.high_risk_fraction=0.15",
+                "train.batch_size=256"]}}
 
 
 def _wait_for_dataset(path: Path) -> None:

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # One GPU hold, most important first, every result written to $RES as soon as it is measured. The steps:
+#   paper_recipe   one paper run of the accelerator default's recipe (12; README experiment log rows 23-25,
+#                  40-43 and 45: + rel_size and slip_bound), its dataset built natively on 16 threads
 #   label_device   the device labeller against native at 16,384 (issue 14)
-#   paper_build    the paper preset built through MJX from a cold cache (14; it is then the paper run's dataset)
-#   paper_recipe   one paper run with the CPU's best observable recipe (12; README experiment log rows 23-25
-#                  and 40-43: + rel_size and slip_bound)
+#   paper_build    the paper preset built through MJX from a cold cache (14), into data/paper_mjx (removed after)
 #   baselines      the Fail-Detect / FIPER baselines beside it (16)
 #   closed_loop    its closed loop on MJX (15)
 #   label_cached   the device labeller from the warm persistent cache (14)
@@ -27,11 +27,11 @@ paper_build() {  # cold again: the default train.py's dataset step
 import time
 t0 = time.perf_counter()
 from prefail_jax.labeling import LabelConfig, generate_dataset, preset
-generate_dataset("data/paper", preset("paper"), LabelConfig(), backend="mjx", progress=False)
+generate_dataset("data/paper_mjx", preset("paper"), LabelConfig(), backend="mjx", progress=False)
 print(f"paper preset built through MJX from a cold cache in {time.perf_counter() - t0:.1f} s (process start included)")
 PY
   local rc=$?
-  [ -f data/paper/manifest.json ] || rm -rf data/paper data/paper.partial   # paper_run builds it natively then
+  rm -rf data/paper_mjx data/paper_mjx.partial
   return $rc
 }
 paper_recipe() {
@@ -60,7 +60,7 @@ closed_bench() {
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-label_device paper_build paper_recipe baselines closed_loop label_cached native closed_bench}; do
+for step in ${STEPS:-paper_recipe label_device paper_build baselines closed_loop label_cached native closed_bench}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done
