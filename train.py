@@ -57,10 +57,10 @@ def _wait_for_dataset(path: Path) -> None:
 
 
 def ensure_dataset(path: Path, preset_name: str, backend: str | None, sim_overrides: list[str],
-                   needs: tuple[str, ...]):
-    """Builds the dataset at ``path`` if absent and its features if absent or lacking one of ``needs``
-    (the model's inputs that live in ``features/``); returns both, loaded once (``Dataset``,
-    ``Features``)."""
+                   inputs: tuple[str, ...]):
+    """Builds the dataset at ``path`` if absent and its features if absent or lacking one of the model's
+    ``inputs`` that live in ``features/``; returns both, loaded once (``Dataset``, ``Features``)."""
+    needs = tuple(n for n in inputs if SCHEMA[n].source == "features")
     images = "images" in needs
     if path.exists() and not (path / "manifest.json").exists() and jax.process_index() == 0:
         raise DatasetError(f"{path} is not a dataset (no manifest.json: a broken or half-copied one?). Point "
@@ -76,6 +76,11 @@ def ensure_dataset(path: Path, preset_name: str, backend: str | None, sim_overri
         data = load_dataset(path)  # once per process, with the full finiteness scan
     features = load_features(data) if (data.path / "features" / "manifest.json").exists() else None
     lacking = [n for n in needs if features is not None and n not in features]
+    if lacking and data.scenario is None:  # a recording: nothing to re-extract them from
+        rest = json.dumps([n for n in inputs if n not in lacking])
+        raise DatasetError(f"{path}: the recording's features lack {lacking} (the ingest writes motion, rel_pose, "
+                           f"rel_size, images, and plan where every episode logs it); leave them out of "
+                           f"model.inputs, e.g. --set 'model.inputs={rest}'")
     if lacking:
         print(f"{path}: features lack {lacking}; extracting them again", file=sys.stderr)
         extract_features(data, images=images, overwrite=True)
@@ -112,8 +117,7 @@ def main(argv: list[str] | None = None) -> int:
                                          + args.set)
         path = Path(args.dataset or f"data/{args.preset}")
         run_dir = Path(args.run or f"runs/{args.preset if args.dataset is None else path.name}_{cfg.model.backbone}")
-        needs = tuple(n for n in cfg.model.inputs if SCHEMA[n].source == "features")
-        data, features = ensure_dataset(path, args.preset, args.backend, args.sim, needs)
+        data, features = ensure_dataset(path, args.preset, args.backend, args.sim, cfg.model.inputs)
         print(f"training {run_dir} on {path} ({jax.default_backend()}, {cfg.train.epochs} epochs)", file=sys.stderr)
         done = fit(data, run_dir, cfg, features=features, validate=split_validator(cfg, data, features),
                    progress=not args.no_progress, resume=not args.fresh)

@@ -108,6 +108,18 @@ def test_train_and_evaluate_run_on_an_ingested_dataset(ingested, tmp_path):
     assert metrics["split"] == "test" and metrics["evaluated"] == int((load_dataset(path).trajectories["split"] == 2).sum()) >= 2
 
 
+
+def test_train_names_the_inputs_a_recording_lacks(ingested, tmp_path):
+    root = Path(__file__).resolve().parents[1]
+    path, _ = ingested["folder"]
+    out = subprocess.run([sys.executable, "train.py", "--dataset", str(path), "--run", str(tmp_path / "run"),
+                          "--epochs", "1", "--no-progress", "--set",
+                          'model.inputs=["motion", "slip_bound", "joint_vel"]'],
+                         capture_output=True, text=True, cwd=root, timeout=600)
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert "lack ['slip_bound']" in out.stderr and 'model.inputs=["motion", "joint_vel"]' in out.stderr, out.stderr
+    assert not (tmp_path / "run").exists()
+
 def test_colour_segmentation_finds_the_red_object_on_the_blue_carrier(recording):
     ep = next(read_folder(recording / "folder"))
     labels = segment(ep.top.images[:5])
