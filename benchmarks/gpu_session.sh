@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One GPU hold, most important first, every result written to $RES as soon as it is measured. The steps:
-#   paper_recipe   one paper run of the accelerator default's recipe (12; README experiment log rows 23-25,
-#                  40-43 and 45: + rel_size and slip_bound), its dataset built natively on 16 threads
+#   paper_recipe   one paper run of the accelerator default (train.py; issue 12, README experiment log row 45:
+#                  + rel_size and slip_bound), its dataset built natively on 16 threads
 #   label_device   the device labeller against native at 16,384 (issue 14)
 #   paper_build    the paper preset built through MJX from a cold cache (14), into data/paper_mjx (removed after)
 #   baselines      the Fail-Detect / FIPER baselines beside it (16)
@@ -34,10 +34,8 @@ PY
   rm -rf data/paper_mjx data/paper_mjx.partial
   return $rc
 }
-paper_recipe() {
-  OUT="$RES/paper_recipe" RUN=$RUN BASELINES=0 BENCH=0 \
-  EXTRA_SET='model.inputs=["images","motion","rel_pose","rel_size","plan","slip_bound","ee_pos","joint_pos","joint_vel"] train.anticipation=10 train.high_risk_fraction=0.15' \
-    bash benchmarks/paper_run.sh "$TRAIN_BUDGET" "${EPOCHS:-16}"
+paper_recipe() {  # no EXTRA_SET: train.py's accelerator default is the recipe
+  OUT="$RES/paper_recipe" RUN=$RUN BASELINES=0 BENCH=0 bash benchmarks/paper_run.sh "$TRAIN_BUDGET" "${EPOCHS:-16}"
 }
 baselines() {
   timeout 300 python3 evaluate.py --run $RUN --baselines --out "$RES/baselines" --no-progress > "$RES/baselines.log" 2>&1
