@@ -41,8 +41,8 @@ from prefail_jax.evaluation.report import write_report
 # paper's inputs and target); with an accelerator, the best observable recipe of the experiment log
 # (README, issue 12): the images, the relative motion, pose and size, the robot's plan, the slip bound
 # and the robot state, no fed-back risk, a target that leads t_stop by 10 frames and 15% high-risk
-# samples per batch (row 45: +0.08 precision and +0.11 accuracy over the previous default's recipe on
-# the large CPU set without images, two seeds). Every input is computed by the streaming predictor.
+# samples per batch (row 45: +0.07 precision and +0.11 accuracy over the previous default's recipe on
+# the large CPU set without images, three seeds). Every input is computed by the streaming predictor.
 DEFAULTS = {"cpu": {"preset": "small", "epochs": 3, "set": []},
             "accelerator": {"preset": "paper", "epochs": 30, "set": [
                 'model.inputs=["images", "motion", "rel_pose", "rel_size", "plan", "slip_bound", "ee_pos", '
