@@ -78,7 +78,7 @@ class Trajectories:
                             for n in names], 1)
         train = np.concatenate([np.arange(data.offsets[i], data.offsets[i + 1]) for i in data.split("train")])
         self.x = (x - x[train].mean(0)) / np.maximum(x[train].std(0), 1e-3)
-        self.risk, self.label = data.relabel(data.manifest.get("label", {}).get("curve", "hermite"), anticipation)
+        self.risk, self.label = data.relabel("dataset", anticipation)
         self.high_share = float(np.mean(self.risk[train] >= 0.5))
 
     def batch(self, traj: np.ndarray):

@@ -77,11 +77,15 @@ class Dataset:
             raise ValueError(f"split: expected ({len(self)},) ids in -1, {sorted(SPLITS.values())}, got {split.shape}")
         return dataclasses.replace(self, trajectories={**self.trajectories, "split": split})
 
-    def relabel(self, curve: str, anticipation: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    def relabel(self, curve: str = "dataset", anticipation: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """(F,) float32 risk and (F,) int8 class of every frame, re-drawn with ``curve`` (``hermite``,
-        ``bezier``, ``linear``, ``step``) from the trajectories' t_stop and t_fail, with t_stop
-        ``anticipation`` frames earlier (never before frame 0); unpreventable failures keep -1."""
+        ``bezier``, ``linear``, ``step``, or ``dataset``: the one the dataset was labelled with) from the
+        trajectories' t_stop and t_fail, with t_stop ``anticipation`` frames earlier (never before frame
+        0); unpreventable failures keep -1."""
         from prefail_jax.labeling.curves import class_labels, risk_curves
+
+        if curve == "dataset":
+            curve = self.manifest.get("label", {}).get("curve", "hermite")
 
         lengths = self.trajectories["length"]
         t_stop = np.asarray(self.trajectories["t_stop"]).astype(np.int64)

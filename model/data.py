@@ -64,8 +64,7 @@ class WindowSource:
         if curve == "dataset" and not anticipation:
             risk, label = np.asarray(data.frames["risk"]), np.asarray(data.frames["label"])
         else:
-            own = data.manifest.get("label", {}).get("curve", "hermite")
-            risk, label = data.relabel(own if curve == "dataset" else curve, anticipation)
+            risk, label = data.relabel(curve, anticipation)
         return cls(data, features, cfg, traj, frames, risk[frames] >= 0.5, risk, label)
 
     def __len__(self) -> int:
