@@ -31,7 +31,7 @@ from prefail_jax.ingest.episode import Episode, RecordingError, check_episode
 from prefail_jax.ingest.segment import SegmentConfig, segment
 from prefail_jax.labeling.curves import CURVES, risk_curve
 from prefail_jax.labeling.dataset import save_arrays, stratified_split, summarize_labels
-from prefail_jax.perception.relative_motion import MODES, relative_motion, relative_pose, relative_size
+from prefail_jax.perception.relative_motion import MODES, per_frame, relative_motion, relative_pose, relative_size
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.world import flange_positions
 
@@ -87,9 +87,8 @@ def episode_contours(name: str, cam: str, labels: np.ndarray, n: int, size: int
 @functools.partial(jax.jit, static_argnums=(2, 3, 4))
 def _motion(obj, car, mode, iterations, trim):
     """``motion`` (T, 6), ``rel_pose`` (T, 10) and ``rel_size`` (T, 6) of one episode's contours (2, T, N, 2)."""
-    pose, size = (jnp.moveaxis(fn(obj, car), 0, 1) for fn in (relative_pose, relative_size))  # (T, 2, k)
-    return (relative_motion(obj, car, mode=mode, iterations=iterations, trim=trim), pose.reshape(-1, 10),
-            size.reshape(-1, 6))
+    return (relative_motion(obj, car, mode=mode, iterations=iterations, trim=trim),
+            per_frame(relative_pose(obj, car)), per_frame(relative_size(obj, car)))
 
 
 def episode_arrays(ep: Episode, cfg: IngestConfig, sim_cfg: SimConfig) -> dict:

@@ -42,7 +42,7 @@ from prefail_jax.atomic import atomic_directory, atomic_file
 from prefail_jax.perception.camera import body_vertices, project, scenario_cameras, world_vertices
 from prefail_jax.perception.contour import DEFAULT_POINTS, projected_contours
 from prefail_jax.distributed import per_device, round_up, shard
-from prefail_jax.perception.relative_motion import relative_motion, relative_pose, relative_size
+from prefail_jax.perception.relative_motion import per_frame, relative_motion, relative_pose, relative_size
 from prefail_jax.perception.render import render_rollout, render_scene
 from prefail_jax.perception.slip import slip_bounds, threshold_px
 from prefail_jax.sim.config import SimConfig
@@ -84,13 +84,6 @@ def scenario_contours(cfg: SimConfig, scn: Scenario, object_pos, object_quat, ca
     return out[0], out[1]
 
 
-def per_frame_pair(fn, obj, car):
-    """``fn`` of both cameras' contours (B, 2, T, N, 2) -> (B, 2, T, k), laid out per frame as (B, T, 2 k)
-    (top camera first)."""
-    out = jnp.moveaxis(fn(obj, car), 1, 2)  # (B, T, 2, k)
-    return out.reshape(out.shape[:2] + (-1,))
-
-
 @functools.partial(jax.jit, static_argnums=(0, 6, 7, 8, 9, 10))
 def chunk_motion(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size, mode, iterations, trim):
     """``motion`` (B, T, 6), ``rel_pose`` (B, T, 10) and ``rel_size`` (B, T, 6) of a chunk of B padded
@@ -100,7 +93,7 @@ def chunk_motion(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size, m
     def local(scn, pos_o, quat_o, pos_c, quat_c):
         obj, car = scenario_contours(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size)
         return (relative_motion(obj, car, mode=mode, iterations=iterations, trim=trim),
-                per_frame_pair(relative_pose, obj, car), per_frame_pair(relative_size, obj, car))
+                per_frame(relative_pose(obj, car)), per_frame(relative_size(obj, car)))
     return per_device(local)(scn, pos_o, quat_o, pos_c, quat_c)
 
 
@@ -110,7 +103,7 @@ def chunk_size(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size):
     motion was extracted before the input existed: ``benchmarks/hidden_constants.py``)."""
     def local(scn, pos_o, quat_o, pos_c, quat_c):
         obj, car = scenario_contours(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size)
-        return per_frame_pair(relative_size, obj, car)
+        return per_frame(relative_size(obj, car))
     return per_device(local)(scn, pos_o, quat_o, pos_c, quat_c)
 
 

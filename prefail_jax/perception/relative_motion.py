@@ -86,8 +86,14 @@ def relative_motion(object_contours: jax.Array, carrier_contours: jax.Array, mod
         oa, ot = motion(flat(object_contours))
         ca, ct = motion(flat(carrier_contours))
     rel = jnp.concatenate([(oa - ca)[..., None], ot - ct], axis=-1)  # (B * 2, T, 3)
-    rel = rel.reshape(batch + (2, t, 3))
-    return jnp.moveaxis(rel, -3, -2).reshape(batch + (t, 6))
+    return per_frame(rel.reshape(batch + (2, t, 3)))
+
+
+def per_frame(values: jax.Array) -> jax.Array:
+    """Per-camera values (..., 2, T, k) laid out per frame as (..., T, 2 k), the top camera first: the layout
+    of ``motion``, ``rel_pose`` and ``rel_size``."""
+    out = jnp.moveaxis(values, -3, -2)  # (..., T, 2, k)
+    return out.reshape(out.shape[:-2] + (-1,))
 
 
 def _second_moments(contour: jax.Array):
