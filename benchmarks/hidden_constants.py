@@ -33,7 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from prefail_jax.evaluation import fit_and_score, format_metric
-from prefail_jax.labeling.dataset import gather_frames, load_dataset
+from prefail_jax.labeling.dataset import gather_frames, load_dataset, scatter_padded
 from prefail_jax.model.config import RunConfig
 from prefail_jax.model.inputs import SCHEMA, InputSpec, register
 from prefail_jax.distributed import round_up
@@ -100,9 +100,7 @@ def observed_size(data, features, chunk: int = 64) -> np.ndarray:
     out = np.zeros((data.num_frames, 6), np.float32)
     for lo in tqdm(range(0, len(data), chunk), desc="rel_size from the saved poses", unit="chunk"):
         scn, poses, _ = chunk_poses(data, np.arange(lo, lo + chunk).clip(max=len(data) - 1), t_max)
-        rel = np.asarray(chunk_size(cfg, scn, *poses, n_points, size))
-        for j, i in enumerate(range(lo, min(lo + chunk, len(data)))):
-            out[data.offsets[i]:data.offsets[i + 1]] = rel[j, :data.trajectories["length"][i]]
+        scatter_padded(out, data, lo, np.asarray(chunk_size(cfg, scn, *poses, n_points, size)))
     return out
 
 

@@ -129,6 +129,15 @@ def gather_frames(array: np.ndarray, frames: np.ndarray) -> np.ndarray:
     return np.asarray(array[frames.ravel()]).reshape(frames.shape + array.shape[1:])
 
 
+def scatter_padded(dest: np.ndarray, data: Dataset, first: int, values: np.ndarray) -> None:
+    """Writes a chunk of padded per-trajectory values (B, T, ...) of trajectories ``first``, ``first`` + 1,
+    ... (as ``padded_frames`` gathers them) into the per-frame array ``dest`` (F, ...): each trajectory's
+    own frames only; rows past the dataset's last trajectory (a chunk's clipped repeats) are skipped."""
+    lengths = data.trajectories["length"]
+    for j, i in enumerate(range(first, min(first + values.shape[0], len(data)))):
+        dest[data.offsets[i]:data.offsets[i + 1]] = values[j, :lengths[i]]
+
+
 def trajectory_arrays(scn: Scenario, rollout: Rollout, labels, family_index: np.ndarray | None = None
                       ) -> tuple[np.ndarray, dict, dict, dict]:
     """The valid trajectories of a labelled batch as (offsets, frames, trajectories, scenario) arrays,

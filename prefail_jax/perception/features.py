@@ -274,7 +274,7 @@ def extract_features(dataset, n_points: int = DEFAULT_POINTS, mode: str = "accum
     ``carrier_stop``, ``object_state``, ``slide`` and ``physics_params``: enough for the privileged and
     robot-state ceilings of large datasets; training an input it lacks names the missing array.
     """
-    from prefail_jax.labeling.dataset import Dataset, load_dataset
+    from prefail_jax.labeling.dataset import Dataset, load_dataset, scatter_padded
 
     data = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
     data.require_scenario("extract_features")
@@ -293,16 +293,14 @@ def extract_features(dataset, n_points: int = DEFAULT_POINTS, mode: str = "accum
         what = ("relative motion" if motion else "state features") + (" + images" if images or masks else "")
         for lo in tqdm(range(0, n, chunk), desc=what, unit="chunk", disable=not progress):
             idx = np.arange(lo, lo + chunk).clip(max=n - 1)  # fixed chunk shape: one compilation
-            lengths = data.trajectories["length"][idx]
             chunk_out = _chunk_features(cfg, data, idx, t_max, (n_points, image_size, mode, iterations, trim),
                                         images or masks, motion)
             arrays = arrays or {name: np.lib.format.open_memmap(tmp / f"{name}.npy", "w+", v.dtype,
                                                                 (data.num_frames,) + v.shape[2:])
                                 for name, v in chunk_out.items() if name not in skip}  # shaped as computed
-            for j, i in enumerate(range(lo, min(lo + chunk, n))):
-                for name, values in chunk_out.items():
-                    if name in arrays:
-                        arrays[name][data.offsets[i]:data.offsets[i + 1]] = values[j, :lengths[j]]
+            for name, values in chunk_out.items():
+                if name in arrays:
+                    scatter_padded(arrays[name], data, lo, values)
         np.save(tmp / "physics_params.npy", physics_params(data))
         for arr in arrays.values():
             arr.flush()
