@@ -15,8 +15,8 @@ in either camera since the frame before), four values:
 
 One step function, ``bound_step``, serves the streaming predictor (one frame at a time, its state in
 ``SlipState``) and the datasets (``slip_bounds``: the same step under ``lax.scan``), so both give the same
-numbers. The slip signal is any boolean series: ``observed_slip`` makes it from the relative motion; the
-privileged ceilings pass the true one (``benchmarks/friction_bound.py``).
+numbers. The slip signal is any boolean series: ``observed_step`` makes it from the relative motion; the
+privileged ceilings pass the true one to ``bounds_from_slip`` (``benchmarks/hidden_constants.py``).
 """
 
 from __future__ import annotations
