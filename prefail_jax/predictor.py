@@ -13,7 +13,8 @@ Data Augmentation").
   ``prefail_jax.perception.contour.contours_from_masks``), ``ee_pos`` (3,), ``joint_pos`` (6,), ``joint_vel``
   (6,); the state accumulates the ICP motion of both bodies from the first frame, exactly as
   ``prefail_jax.perception.features`` does for datasets (and the running slip bounds of ``slip_bound``,
-  ``prefail_jax.perception.slip``, where the model reads them: the frame then carries ``carrier_plan``).
+  ``prefail_jax.perception.slip``, where the model reads them: the frame then carries the carrier's force
+  now, ``carrier_force`` (3,), or ``carrier_plan``).
   ``step_features`` takes precomputed ``motion`` (6,) (and ``rel_pose``, ``rel_size``, ``slip_bound``)
   instead of the contours (evaluation); the two agree.
 - ``run_stream(variables, frames, cfg)``: the streaming form under ``lax.scan`` over a trajectory's
@@ -128,10 +129,7 @@ def _check_frame(frame: dict, state: StreamState, needs_contours: bool) -> None:
             raise InputError(f"frame['images']: expected uint8 RGB, got {frame[name].dtype}")
         _check_finite(f"frame[{name!r}]", frame[name])
     if needs_contours and "slip_bound" in state.buffers:
-        force = frame.get("carrier_plan")
-        if force is None or tuple(force.shape) != (66,):
-            raise InputError("frame: the model reads 'slip_bound', which needs 'carrier_plan' (66,) (the plan's "
-                             f"force on the carrier now); got {None if force is None else tuple(force.shape)}")
+        carrier_force(frame)
     if needs_contours:
         want = tuple(state.prev_contours.shape[1:])
         for name in ("object_contour", "carrier_contour"):
@@ -140,6 +138,19 @@ def _check_frame(frame: dict, state: StreamState, needs_contours: bool) -> None:
             if tuple(frame[name].shape) != want:
                 raise InputError(f"frame[{name!r}]: expected shape {want}, got {tuple(frame[name].shape)}")
             _check_finite(f"frame[{name!r}]", frame[name])
+
+
+def carrier_force(frame: dict) -> jax.Array:
+    """The carrier's specific force now (3,) that ``slip_bound`` reads: ``frame["carrier_force"]`` (3,) (a
+    robot's: ``prefail_jax.sim.world.carrier_force`` of its joint states), else ``frame["carrier_plan"][:3]``
+    (66,) (simulated frames)."""
+    if "carrier_force" in frame and tuple(jnp.shape(frame["carrier_force"])) == (3,):
+        return jnp.asarray(frame["carrier_force"], jnp.float32)
+    if "carrier_plan" in frame and tuple(jnp.shape(frame["carrier_plan"])) == (66,):
+        return jnp.asarray(frame["carrier_plan"], jnp.float32)[:3]
+    got = {k: tuple(jnp.shape(frame[k])) for k in ("carrier_force", "carrier_plan") if k in frame}
+    raise InputError("frame: the model reads 'slip_bound', which needs the carrier's force now: 'carrier_force' "
+                     f"(3,) or 'carrier_plan' (66,); got {got or 'neither'}")
 
 
 def step_features(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig):
@@ -160,7 +171,8 @@ def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, ite
          trim: float = 1.0):
     """One frame from raw inputs (images, contours, robot state, and the plan if the model reads it):
     runs the ICP accumulation (and, if the model reads them, the contours' relative pose and size and
-    the slip bounds, from the relative motion and ``frame["carrier_plan"]``), then ``step_features``.
+    the slip bounds, from the relative motion and the carrier's force, ``carrier_force``), then
+    ``step_features``.
     ``iterations`` and ``trim`` must be those the training features used (``Checkpoint.icp``)."""
     _check_frame(frame, state, needs_contours=True)
     contours = jnp.stack([jnp.asarray(frame["object_contour"], jnp.float32),
@@ -180,8 +192,8 @@ def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, ite
         features["rel_size"] = relative_size(contours[0], contours[1]).reshape(6)
     slip = state.slip
     if "slip_bound" in state.buffers:
-        force = jnp.asarray(frame["carrier_plan"], jnp.float32)[:3]
-        slip, features["slip_bound"] = observed_step(slip, features["motion"], force, state.slip_threshold)
+        slip, features["slip_bound"] = observed_step(slip, features["motion"], carrier_force(frame),
+                                                       state.slip_threshold)
     state = state.replace(prev_contours=contours, angle=angle, translation=translation, slip=slip)
     return step_features(variables, state, {k: features[k] for k in state.buffers}, cfg)
 

@@ -195,6 +195,45 @@ def carrier_kinematics(cfg: SimConfig, scn: Scenario, t, stop_time=motion.NEVER,
     return force.reshape(t.shape + (3,)), omega.reshape(t.shape + (3,))
 
 
+def carrier_force(cfg: SimConfig, stamps, joint_pos, joint_vel) -> np.ndarray:
+    """The carrier's specific force (J, 3) (g, in its own frame; ``carrier_kinematics``'s force) from a
+    robot's logged joint states: the angles (J, 6) (rad) and speeds (J, 6) (rad/s, measured or the
+    program's ``target_qd``) at increasing ``stamps`` (J,) (s), for recordings, which have no scenario.
+
+    The carrier's velocity is exact at every sample (forward mode through the arm's kinematics along the
+    joint speeds); its acceleration is the central difference of that velocity between samples
+    (``np.gradient`` on the stamps), so the force smooths a jump of the acceleration over one sample
+    interval: log the joints faster than the frames (a UR's RTDE gives 125-500 Hz) and resample the
+    force at the frames."""
+    t = np.asarray(stamps, np.float64)
+    q = np.asarray(joint_pos, np.float32).reshape(-1, 6)
+    qd = np.asarray(joint_vel, np.float32).reshape(-1, 6)
+    if t.ndim != 1 or t.size < 2 or q.shape[0] != t.size or qd.shape[0] != t.size:
+        raise ValueError(f"carrier_force: stamps (J,) with J >= 2 and joint states (J, 6), got {t.shape}, "
+                         f"{np.shape(joint_pos)}, {np.shape(joint_vel)}")
+    if not np.all(np.diff(t) > 0):
+        raise ValueError("carrier_force: the stamps must increase strictly")
+    rows = -(-t.size // 256) * 256  # padded: one compilation per 256 rows, not per length
+    pad = [(0, rows - t.size), (0, 0)]
+    quat, vel = (np.asarray(a)[:t.size] for a in _carrier_velocity(cfg)(np.pad(q, pad), np.pad(qd, pad)))
+    acc = np.gradient(vel.astype(np.float64), t, axis=0)
+    conj = quat * np.array([1.0, -1.0, -1.0, -1.0], np.float32)
+    world = (acc + np.array([0.0, 0.0, GRAVITY])).astype(np.float32)
+    return np.asarray(jax.vmap(rotate)(jnp.asarray(conj), jnp.asarray(world))) / GRAVITY
+
+
+@functools.lru_cache(maxsize=8)
+def _carrier_velocity(cfg: SimConfig):
+    """The jitted carrier orientation and linear velocity of joint states, once per config (``carrier_force``)."""
+    fk = _arm_fk(compile_scene(cfg, cfg.object.families[0]))
+
+    def one(q, qd):
+        (_, quat, _), (vel, _, _) = jax.jvp(fk, (q,), (qd,))
+        return quat, vel
+
+    return jax.jit(jax.vmap(one))
+
+
 def coulomb_slide(force, pos, vel, mu, dt: float):
     """A point mass sliding on the carrier under Coulomb friction: where an object would go along a path.
 

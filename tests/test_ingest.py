@@ -93,6 +93,34 @@ def test_round_trip_gives_the_labels_and_features_within_tolerance(simulated, in
             assert np.median(np.abs(f["plan"] - sim_f["plan"])) < 0.01
         else:
             assert "plan" not in f
+        bound = f["slip_bound"]  # running bounds: the lower one never falls, the upper one never rises
+        assert bound.shape == (data.num_frames, 4) and np.all((bound[:, 2:] >= 0) & (bound[:, 2:] <= 1))
+        for i in range(len(data)):
+            lo, hi = data.offsets[i], data.offsets[i + 1]
+            assert np.all(np.diff(bound[lo:hi, 0]) >= 0) and np.all(np.diff(bound[lo:hi, 1]) <= 0)
+        assert summary["slip_share_median"] == pytest.approx(np.median(bound[data.offsets[1:] - 1, 3]))
+
+
+def test_the_carrier_force_of_a_recording_is_the_plans(simulated, recording):
+    """What ``slip_bound`` reads on a recording: the carrier's force from the RTDE log's joint angles and
+    reference speeds (125 Hz, jittered stamps) at the frames equals the simulated set's plan force
+    (``carrier_plan``'s horizon 0) within 0.015 g at the median (0.008 measured); from the measured speeds of
+    a bag (the arm's actual motion, here the simulated frames') within 0.05 g (0.017)."""
+    from prefail_jax.ingest.build import episode_carrier_force
+    from prefail_jax.sim.config import SimConfig
+
+    plan = load_features(simulated)["carrier_plan"][:, :3]
+    folder = list(read_folder(recording / "folder"))
+    bags = list(read_rosbag(sorted((recording / "bags").glob("episode_*")), TEST_TOPICS))
+    for eps, tol in ((folder, 0.015), (bags, 0.05)):
+        err = []
+        for i, ep in enumerate(eps):
+            al = align(ep)
+            t0 = annotated_frames(ep.name, ep.annotation, al.time)[0]
+            n = int(simulated.trajectories["length"][i])
+            force = episode_carrier_force(ep, al.time[t0:t0 + n], SimConfig())
+            err.append(np.linalg.norm(force - plan[simulated.offsets[i]:simulated.offsets[i + 1]], axis=1))
+        assert np.median(np.concatenate(err)) < tol, (tol, np.median(np.concatenate(err)))
 
 
 def test_train_and_evaluate_run_on_an_ingested_dataset(ingested, tmp_path):
@@ -101,7 +129,7 @@ def test_train_and_evaluate_run_on_an_ingested_dataset(ingested, tmp_path):
     out = subprocess.run([sys.executable, "train.py", "--dataset", str(path), "--run", str(tmp_path / "run"),
                           "--epochs", "1", "--no-progress", "--set", "train.steps_per_epoch=4",
                           "train.batch_size=16", "train.val_trajectories=4",
-                          'model.inputs=["motion", "rel_pose", "plan", "joint_vel", "past_risk"]'],
+                          'model.inputs=["motion", "rel_pose", "rel_size", "plan", "slip_bound", "joint_vel"]'],
                          capture_output=True, text=True, cwd=root, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
@@ -114,10 +142,10 @@ def test_train_names_the_inputs_a_recording_lacks(ingested, tmp_path):
     path, _ = ingested["folder"]
     out = subprocess.run([sys.executable, "train.py", "--dataset", str(path), "--run", str(tmp_path / "run"),
                           "--epochs", "1", "--no-progress", "--set",
-                          'model.inputs=["motion", "slip_bound", "joint_vel"]'],
+                          'model.inputs=["motion", "carrier_stop", "joint_vel"]'],
                          capture_output=True, text=True, cwd=root, timeout=600)
     assert out.returncode == 2, out.stderr[-2000:]
-    assert "lack ['slip_bound']" in out.stderr and 'model.inputs=["motion", "joint_vel"]' in out.stderr, out.stderr
+    assert "lack ['carrier_stop']" in out.stderr and 'model.inputs=["motion", "joint_vel"]' in out.stderr, out.stderr
     assert not (tmp_path / "run").exists()
 
 def test_colour_segmentation_finds_the_red_object_on_the_blue_carrier(recording):

@@ -134,7 +134,7 @@ def test_raw_stream_equals_features_stream(model):
     with_pose = np.asarray(run_stream(variables, {**frames, "rel_pose": pose}, cfg))
     np.testing.assert_allclose(np.asarray(run_stream(variables, raw, cfg, raw=True)), with_pose, rtol=1e-4, atol=1e-5)
     # One that reads the size and the slip bounds gets them from the contours, the ICP motion and the
-    # frame's carrier_plan.
+    # carrier's force now (the frame's carrier_plan, or carrier_force).
     from prefail_jax.perception.slip import slip_bounds, threshold_px
 
     from prefail_jax.perception.relative_motion import relative_size
@@ -149,7 +149,10 @@ def test_raw_stream_equals_features_stream(model):
                                        cfg))
     from_raw = np.asarray(run_stream(variables, {**raw, "carrier_plan": plan}, cfg, raw=True))
     np.testing.assert_allclose(from_raw, with_bound, rtol=1e-4, atol=1e-5)
-    with pytest.raises(InputError, match="carrier_plan"):
+    # a robot passes only the force now (3,): the same risks
+    from_force = np.asarray(run_stream(variables, {**raw, "carrier_force": plan[:, :3]}, cfg, raw=True))
+    np.testing.assert_allclose(from_force, with_bound, rtol=1e-4, atol=1e-5)
+    with pytest.raises(InputError, match="'carrier_force' \\(3,\\) or 'carrier_plan' \\(66,\\); got neither"):
         run_stream(variables, raw, cfg, raw=True)
 
 

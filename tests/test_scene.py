@@ -102,6 +102,28 @@ def test_carrier_kinematics_match_finite_differences_of_mujoco():
     np.testing.assert_allclose(np.asarray(stopped), 0.0, atol=1e-5)
 
 
+def test_carrier_force_from_logged_joints_matches_the_reference_paths():
+    """A recording's carrier force (``carrier_force``, from joint angles and speeds logged at 125 Hz with
+    jittered stamps) equals ``carrier_kinematics``'s exact force of the same reference path: within 0.01 g
+    at the median, and within 0.1 g everywhere but the samples next to a trapezoid's corner (where the
+    acceleration jumps and one sample interval smooths it). Bad stamps are refused."""
+    from prefail_jax.sim.motion import reference
+
+    cfg = SimConfig()
+    scn = jax.tree.map(lambda x: np.asarray(x)[0], sample_scenarios(jax.random.key(4), cfg, 1))
+    stamps = np.arange(0.0, 4.0, 1 / 125) + np.random.default_rng(0).normal(0.0, 4e-4, 500)
+    q, qd = (np.asarray(x) for x in reference(scn, np.float32(stamps)))
+    force = world.carrier_force(cfg, stamps, q, qd)
+    exact = np.asarray(world.carrier_kinematics(cfg, scn, np.float32(stamps))[0])
+    err = np.linalg.norm(force - exact, axis=1)
+    assert np.abs(exact[:, :2]).max() > 0.3  # the path pushes the carrier sideways
+    assert np.median(err) < 0.01 and np.mean(err < 0.1) > 0.95, (np.median(err), np.mean(err < 0.1))
+    with pytest.raises(ValueError, match="increase strictly"):
+        world.carrier_force(cfg, stamps[::-1], q, qd)
+    with pytest.raises(ValueError, match=r"\(J, 6\)"):
+        world.carrier_force(cfg, stamps, q[:10], qd)
+
+
 def test_coulomb_slide_known_answers():
     """A point mass on the carrier: pushed harder than friction holds it slides at (|f| - mu f_z) g, held
     it stays, and a slide on a level carrier at rest stops after v^2 / (2 mu g) (within a step)."""

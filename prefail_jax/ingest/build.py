@@ -4,7 +4,8 @@ Per episode: align the cameras and the arm (``align``), place t0 / t_stop / t_fa
 line, keep the steps from t0 to t_fail (the simulated sets' hard cut-off), take the masks (the
 user's, or by colour, ``segment``), the convex-hull contours of carrier and object per camera scaled to
 the model's image size, then the relative motion by the same ICP as simulated data, the relative pose,
-the images resized to ``image_size`` and, when the arm log holds the program's reference, the plan.
+the images resized to ``image_size``, the slip bounds (from the motion and the carrier's force by the
+arm's kinematics) and, when the arm log holds the program's reference, the plan.
 The manifest says ``"source": "recording"``: no scenario and no object poses, so ``train.py`` and
 ``evaluate.py`` run on it and re-simulating commands (closed loop, feature re-extraction) refuse it.
 """
@@ -26,14 +27,15 @@ from prefail_jax.atomic import atomic_directory
 from prefail_jax.configkit import ConfigError, check_choice, check_scalar
 from prefail_jax.perception.contour import DEFAULT_POINTS, mask_hull_contour
 from prefail_jax.perception.features import write_features_manifest
-from prefail_jax.ingest.align import align, annotated_frames
+from prefail_jax.ingest.align import align, annotated_frames, resample
 from prefail_jax.ingest.episode import Episode, RecordingError, check_episode
 from prefail_jax.ingest.segment import SegmentConfig, segment
 from prefail_jax.labeling.curves import CURVES, risk_curve
 from prefail_jax.labeling.dataset import save_arrays, stratified_split, summarize_labels
 from prefail_jax.perception.relative_motion import MODES, per_frame, relative_motion, relative_pose, relative_size
+from prefail_jax.perception.slip import slip_bounds, threshold_px
 from prefail_jax.sim.config import SimConfig
-from prefail_jax.sim.world import flange_positions
+from prefail_jax.sim.world import carrier_force, flange_positions
 
 PAD = 32  # episodes are padded to a multiple of this many steps: few ICP compilations
 
@@ -91,6 +93,26 @@ def _motion(obj, car, mode, iterations, trim):
             per_frame(relative_pose(obj, car)), per_frame(relative_size(obj, car)))
 
 
+def episode_carrier_force(ep: Episode, time: np.ndarray, sim_cfg: SimConfig) -> np.ndarray:
+    """The carrier's specific force (T, 3) (g, its own frame) at ``time`` (T,) (s, the recording's clock)
+    from the logged joint states at the arm's own rate (``sim.world.carrier_force``), resampled: with the
+    program's reference speeds where the log holds them (``target_qd``; the simulated sets take the plan's
+    force), else with the measured ones."""
+    arm = ep.joints
+    speeds = arm.target_velocity if arm.target_velocity is not None else arm.velocity
+    return resample(time, arm.stamps, carrier_force(sim_cfg, arm.stamps, arm.position, speeds))
+
+
+def episode_slip_bound(force: np.ndarray, motion: np.ndarray, image_size: int) -> np.ndarray:
+    """``slip_bound`` (T, 4) of an episode's steps from the carrier's force (T, 3) and the relative motion
+    (T, 6): the running bounds of simulated data (``perception.slip.slip_bounds``), padded like the motion."""
+    n = motion.shape[0]
+    pad = [(0, 0), (0, -(-n // PAD) * PAD - n), (0, 0)]
+    bound = slip_bounds(np.pad(motion[None], pad, mode="edge"), np.pad(force[None], pad, mode="edge"),
+                        threshold_px(image_size))
+    return np.asarray(bound)[0, :n].astype(np.float32)
+
+
 def episode_arrays(ep: Episode, cfg: IngestConfig, sim_cfg: SimConfig) -> dict:
     """Frames, per-trajectory values, features and a summary of one episode."""
     check_episode(ep)
@@ -125,6 +147,8 @@ def episode_arrays(ep: Episode, cfg: IngestConfig, sim_cfg: SimConfig) -> dict:
                 "images": np.stack(images, 1)}
     if al.plan is not None:
         features["plan"] = al.plan[steps].astype(np.float32)
+    features["slip_bound"] = episode_slip_bound(episode_carrier_force(ep, al.time[steps], sim_cfg),
+                                                features["motion"], cfg.image_size)
     return {"frames": {"time": (al.time[steps] - al.time[t0]).astype(np.float32),
                        "joint_pos": al.joint_pos[steps].astype(np.float32),
                        "joint_vel": al.joint_vel[steps].astype(np.float32), "ee_pos": np.asarray(ee, np.float32),
@@ -134,7 +158,8 @@ def episode_arrays(ep: Episode, cfg: IngestConfig, sim_cfg: SimConfig) -> dict:
             "features": features,
             "summary": {"episode": ep.name, "steps": int(n), "dropped_frames": al.dropped, "unseen_bodies": unseen,
                         "max_gap_ms": float(al.gap.max() * 1e3), "median_gap_ms": float(np.median(al.gap) * 1e3),
-                        "frame_rate_hz": float(1.0 / np.median(np.diff(al.time))), "failed": bool(rel_fail >= 0)}}
+                        "frame_rate_hz": float(1.0 / np.median(np.diff(al.time))), "failed": bool(rel_fail >= 0),
+                        "slip_share": float(features["slip_bound"][-1, 3])}}
 
 
 def ingest(episodes: Iterable[Episode], out: str | Path, cfg: IngestConfig = IngestConfig(), *,
@@ -179,10 +204,12 @@ def ingest(episodes: Iterable[Episode], out: str | Path, cfg: IngestConfig = Ing
 
 
 def summarize(parts: list[dict], source: str) -> dict:
-    """Episodes, failures, steps, dropped frames and clock gaps of an ingest."""
+    """Episodes, failures, steps, dropped frames, clock gaps and the median share of steps the slip
+    detector flags (near 1: the motion's frame-to-frame noise is above ``perception.slip``'s threshold)."""
     s = [p["summary"] for p in parts]
     return {"source": source, "episodes": len(s), "failures": int(sum(x["failed"] for x in s)),
             "steps": int(sum(x["steps"] for x in s)), "dropped_frames": int(sum(x["dropped_frames"] for x in s)),
             "unseen_bodies": int(sum(x["unseen_bodies"] for x in s)),
             "max_gap_ms": max(x["max_gap_ms"] for x in s), "median_gap_ms": float(np.median([x["median_gap_ms"] for x in s])),
-            "frame_rate_hz": float(np.median([x["frame_rate_hz"] for x in s])), "per_episode": s}
+            "frame_rate_hz": float(np.median([x["frame_rate_hz"] for x in s])),
+            "slip_share_median": float(np.median([x["slip_share"] for x in s])), "per_episode": s}
