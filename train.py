@@ -79,7 +79,7 @@ def ensure_dataset(path: Path, preset_name: str, backend: str | None, sim_overri
     if lacking and data.scenario is None:  # a recording: nothing to re-extract them from
         rest = json.dumps([n for n in inputs if n not in lacking])
         raise DatasetError(f"{path}: the recording's features lack {lacking} (the ingest writes motion, rel_pose, "
-                           f"rel_size, images, and plan where every episode logs it); leave them out of "
+                           f"rel_size, slip_bound, images, and plan where every episode logs it); leave them out of "
                            f"model.inputs, e.g. --set 'model.inputs={rest}'")
     if lacking:
         print(f"{path}: features lack {lacking}; extracting them again", file=sys.stderr)
