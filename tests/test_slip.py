@@ -54,3 +54,39 @@ def test_streaming_step_equals_the_batched_scan_and_padding_changes_nothing():
     padded = np.concatenate([motion, np.repeat(motion[:, -1:], 7, 1)], 1)
     np.testing.assert_array_equal(np.asarray(slip_bounds(padded, np.concatenate(
         [force, np.repeat(force[:, -1:], 7, 1)], 1), 0.5))[:, :t], batched)
+
+
+def test_the_centroid_detector_ignores_a_spin_that_the_motion_change_sees():
+    """benchmarks/slip_detectors.py's two signals on drawn outlines (a 3 px square object on a 20 px
+    square carrier, 30 px from the image origin): the object spinning 0.02 rad a frame about its own
+    centre moves it nowhere against the carrier (centroid step 0), while the motion change reads the
+    spin times the lever arm (about 0.02 x 42 px = 0.85 px); a slide of 0.3 px a frame reads 0.3 in both."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    from prefail_jax.perception.relative_motion import relative_motion
+
+    spec = importlib.util.spec_from_file_location("slip_detectors", Path(__file__).resolve().parents[1] /
+                                                  "benchmarks" / "slip_detectors.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["slip_detectors"] = mod
+    spec.loader.exec_module(mod)
+
+    def square(half, centre, angle, n=64):
+        s = np.linspace(0, 4, n, endpoint=False)
+        side, f = np.floor(s).astype(int), s % 1 * 2 - 1
+        corners = np.array([[1, -1], [1, 1], [-1, 1], [-1, -1], [1, -1]], np.float32)
+        pts = half * (corners[side] + (corners[side + 1] - corners[side]) * ((f[:, None] + 1) / 2))
+        c, s_ = np.cos(angle), np.sin(angle)
+        return (pts @ np.array([[c, s_], [-s_, c]], np.float32)) + centre
+
+    t = np.arange(6)
+    car = np.stack([square(10.0, (30.0, 30.0), 0.0)] * 6)
+    spin = np.stack([square(3.0, (30.0, 30.0), 0.02 * k) for k in t])
+    slide = np.stack([square(3.0, (30.0 + 0.3 * k, 30.0), 0.0) for k in t])
+    twin = lambda c: jnp.stack([jnp.asarray(c, jnp.float32)] * 2)
+    for obj, centroid, change in ((spin, 0.0, 0.02 * np.hypot(30.0, 30.0)), (slide, 0.3, 0.3)):
+        np.testing.assert_allclose(mod.centroid_step(obj, car)[1:], centroid, atol=0.02)
+        motion = np.asarray(relative_motion(twin(obj), twin(car), iterations=20))
+        np.testing.assert_allclose(mod.motion_change(motion)[1:], change, atol=0.05)
