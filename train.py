@@ -40,13 +40,14 @@ from prefail_jax.evaluation.report import write_report
 # The default run per machine kind: the CPU run fits the 15-minute budget of a 2-core machine (the
 # paper's inputs and target); with an accelerator, the best observable recipe of the experiment log
 # (README, issue 12): the images, the relative motion, pose and size, the robot's plan, the slip bound
-# and the robot state, no fed-back risk, a target that leads t_stop by 10 frames and 15% high-risk
-# samples per batch (row 45: +0.07 precision and +0.11 accuracy over the previous default's recipe on
-# the large CPU set without images, three seeds). Every input is computed by the streaming predictor.
+# and the robot state over a 10-frame window, no fed-back risk, a target that leads t_stop by 10 frames
+# and 15% high-risk samples per batch (row 45: +0.07 precision and +0.11 accuracy over the previous
+# default's recipe on the large CPU set without images, three seeds; row 50: the 10-frame window another
+# +0.011 / +0.015). Every input is computed by the streaming predictor.
 DEFAULTS = {"cpu": {"preset": "small", "epochs": 3, "set": []},
             "accelerator": {"preset": "paper", "epochs": 30, "set": [
                 'model.inputs=["images", "motion", "rel_pose", "rel_size", "plan", "slip_bound", "ee_pos", '
-                '"joint_pos", "joint_vel"]', "train.anticipation=10", "train.high_risk_fraction=0.15",
+                '"joint_pos", "joint_vel"]', "model.window=10", "train.anticipation=10", "train.high_risk_fraction=0.15",
                 "train.batch_size=256"]}}
 
 

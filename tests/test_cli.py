@@ -88,3 +88,24 @@ def test_evaluate_baselines_needs_a_dataset_and_refuses_a_broken_one(tmp_path):
                           str(tmp_path / "out")], capture_output=True, text=True, cwd=root)
     assert out.returncode == 2 and "not a dataset" in out.stderr, out.stderr[-500:]
     assert not (tmp_path / "out").exists()
+
+
+def test_both_defaults_of_train_py_build_and_read_only_what_a_robot_has():
+    """train.py's per-machine defaults make valid configs (validated when built), and the accelerator's reads
+    no privileged input: every input is a robot's or computed by the streaming predictor."""
+    import importlib.util
+
+    from prefail_jax.model.config import RunConfig
+    from prefail_jax.model.inputs import SCHEMA
+    from prefail_jax.predictor import CONTOUR_INPUTS
+
+    spec = importlib.util.spec_from_file_location("train_cli", Path(__file__).resolve().parents[1] / "train.py")
+    train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train)
+    robot = {"images", "plan", "ee_pos", "joint_pos", "joint_vel", "past_risk"}  # what a live system logs
+    for kind, default in train.DEFAULTS.items():
+        cfg = RunConfig().with_overrides([f"train.epochs={default['epochs']}"] + default["set"])
+        assert set(cfg.model.inputs) <= robot | set(CONTOUR_INPUTS), (kind, cfg.model.inputs)
+        assert not any("PRIVILEGED" in SCHEMA[n].doc for n in cfg.model.inputs), kind
+    accel = RunConfig().with_overrides(train.DEFAULTS["accelerator"]["set"])
+    assert accel.model.window == 10 and accel.train.anticipation == 10 and "slip_bound" in accel.model.inputs
