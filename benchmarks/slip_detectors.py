@@ -27,13 +27,12 @@ from __future__ import annotations
 import argparse
 import sys
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from prefail_jax.labeling import load_dataset
 from prefail_jax.perception.features import OBJECT_STATE, chunk_poses, load_features, scenario_contours
-from prefail_jax.perception.icp import icp_batch
+from prefail_jax.perception.icp import icp_batch, rotate
 from prefail_jax.perception.slip import motion_step
 from prefail_jax.sim.config import SimConfig
 
@@ -45,11 +44,8 @@ def centroid_step(obj: np.ndarray, car: np.ndarray) -> np.ndarray:
     from contours (..., T, N, 2) of both bodies: both ICP steps applied to the object's centroid at t - 1."""
     bodies = jnp.stack([jnp.asarray(obj, jnp.float32), jnp.asarray(car, jnp.float32)])
     steps = icp_batch(bodies[..., :-1, :, :], bodies[..., 1:, :, :], **ICP)
-    angle, shift = np.asarray(steps.angle), np.asarray(steps.translation)
-    centre = np.asarray(obj)[..., :-1, :, :].mean(-2)
-    cos, sin = np.cos(angle), np.sin(angle)
-    moved = np.stack([cos * centre[..., 0] - sin * centre[..., 1], sin * centre[..., 0] + cos * centre[..., 1]],
-                     -1) + shift  # (2 bodies, ..., T - 1, 2)
+    centre = bodies[0, ..., :-1, :, :].mean(-2)
+    moved = np.asarray(rotate(steps.angle, centre) + steps.translation)  # (2 bodies, ..., T - 1, 2)
     step = np.linalg.norm(moved[0] - moved[1], axis=-1)
     return np.concatenate([np.zeros(step.shape[:-1] + (1,)), step], -1)
 
@@ -119,13 +115,13 @@ def noise_table(data, recording: str, n: int) -> str:
     """Part 2: frame-to-frame quantiles of both signals (top camera) for each kind of contours."""
     from prefail_jax.perception.relative_motion import relative_motion
 
+    twin = lambda c: jnp.stack([jnp.asarray(c, jnp.float32)] * 2)  # the top camera twice: (2, T, N, 2)
     rows = [f"Frame-to-frame slip signals of the top camera on {n} episodes of {data.path} and their test "
             f"recording {recording} (px at 64 px; quantiles over every frame pair, slips included)", "",
             "| contours | signal | 25% | median | 75% | 90% |", "|---|---|---:|---:|---:|---:|"]
     for kind, episodes in recording_contours(data, recording, n).items():
         change, centroid = [], []
         for obj, car in episodes:
-            twin = lambda c: jnp.stack([jnp.asarray(c, jnp.float32)] * 2)  # the top camera twice: (2, T, N, 2)
             motion = np.asarray(relative_motion(twin(obj), twin(car), iterations=ICP["iterations"]))
             change.append(motion_change(motion)[1:])
             centroid.append(centroid_step(obj, car)[1:])

@@ -129,7 +129,7 @@ def _check_frame(frame: dict, state: StreamState, needs_contours: bool) -> None:
             raise InputError(f"frame['images']: expected uint8 RGB, got {frame[name].dtype}")
         _check_finite(f"frame[{name!r}]", frame[name])
     if needs_contours and "slip_bound" in state.buffers:
-        carrier_force(frame)
+        _carrier_force_now(frame)
     if needs_contours:
         want = tuple(state.prev_contours.shape[1:])
         for name in ("object_contour", "carrier_contour"):
@@ -140,7 +140,7 @@ def _check_frame(frame: dict, state: StreamState, needs_contours: bool) -> None:
             _check_finite(f"frame[{name!r}]", frame[name])
 
 
-def carrier_force(frame: dict) -> jax.Array:
+def _carrier_force_now(frame: dict) -> jax.Array:
     """The carrier's specific force now (3,) that ``slip_bound`` reads: ``frame["carrier_force"]`` (3,) (a
     robot's: ``prefail_jax.sim.world.carrier_force`` of its joint states), else ``frame["carrier_plan"][:3]``
     (66,) (simulated frames)."""
@@ -171,7 +171,7 @@ def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, ite
          trim: float = 1.0):
     """One frame from raw inputs (images, contours, robot state, and the plan if the model reads it):
     runs the ICP accumulation (and, if the model reads them, the contours' relative pose and size and
-    the slip bounds, from the relative motion and the carrier's force, ``carrier_force``), then
+    the slip bounds, from the relative motion and the carrier's force, ``_carrier_force_now``), then
     ``step_features``.
     ``iterations`` and ``trim`` must be those the training features used (``Checkpoint.icp``)."""
     _check_frame(frame, state, needs_contours=True)
@@ -192,7 +192,7 @@ def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, ite
         features["rel_size"] = relative_size(contours[0], contours[1]).reshape(6)
     slip = state.slip
     if "slip_bound" in state.buffers:
-        slip, features["slip_bound"] = observed_step(slip, features["motion"], carrier_force(frame),
+        slip, features["slip_bound"] = observed_step(slip, features["motion"], _carrier_force_now(frame),
                                                        state.slip_threshold)
     state = state.replace(prev_contours=contours, angle=angle, translation=translation, slip=slip)
     return step_features(variables, state, {k: features[k] for k in state.buffers}, cfg)

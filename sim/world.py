@@ -143,11 +143,17 @@ def flange_positions(cfg: SimConfig, joint_pos) -> np.ndarray:
     """(..., 3) flange (tool0) position (m, the scene's world frame) of arm joint angles (..., 6): the
     ``ee_pos`` of a simulated frame, for recordings that log no TCP pose."""
     q = np.asarray(joint_pos, np.float32)
-    flat = q.reshape(-1, 6)
-    rows = -(-max(flat.shape[0], 1) // 256) * 256  # padded: one compilation per 256 rows, not per length
-    padded = np.zeros((rows, 6), np.float32)
-    padded[:flat.shape[0]] = flat
-    return np.asarray(_flange_fk(cfg)(padded))[:flat.shape[0]].reshape(q.shape[:-1] + (3,))
+    (flange,) = _in_padded_rows(_flange_fk(cfg), q.reshape(-1, 6))
+    return flange.reshape(q.shape[:-1] + (3,))
+
+
+def _in_padded_rows(fn, *rows: np.ndarray) -> tuple[np.ndarray, ...]:
+    """``fn`` (jitted, row-wise) of arrays (J, ...) zero-padded to a multiple of 256 rows, so that it
+    compiles once per 256 rows rather than per length; its outputs cut back to J rows, as NumPy."""
+    n = rows[0].shape[0]
+    size = -(-max(n, 1) // 256) * 256
+    out = fn(*(np.pad(r, [(0, size - n)] + [(0, 0)] * (r.ndim - 1)) for r in rows))
+    return tuple(np.asarray(o)[:n] for o in (out if isinstance(out, tuple) else (out,)))
 
 
 @functools.lru_cache(maxsize=8)
@@ -206,16 +212,13 @@ def carrier_force(cfg: SimConfig, stamps, joint_pos, joint_vel) -> np.ndarray:
     interval: log the joints faster than the frames (a UR's RTDE gives 125-500 Hz) and resample the
     force at the frames."""
     t = np.asarray(stamps, np.float64)
-    q = np.asarray(joint_pos, np.float32).reshape(-1, 6)
-    qd = np.asarray(joint_vel, np.float32).reshape(-1, 6)
-    if t.ndim != 1 or t.size < 2 or q.shape[0] != t.size or qd.shape[0] != t.size:
+    q, qd = np.asarray(joint_pos, np.float32), np.asarray(joint_vel, np.float32)
+    if t.ndim != 1 or t.size < 2 or q.shape != (t.size, 6) or qd.shape != (t.size, 6):
         raise ValueError(f"carrier_force: stamps (J,) with J >= 2 and joint states (J, 6), got {t.shape}, "
-                         f"{np.shape(joint_pos)}, {np.shape(joint_vel)}")
+                         f"{q.shape}, {qd.shape}")
     if not np.all(np.diff(t) > 0):
         raise ValueError("carrier_force: the stamps must increase strictly")
-    rows = -(-t.size // 256) * 256  # padded: one compilation per 256 rows, not per length
-    pad = [(0, rows - t.size), (0, 0)]
-    quat, vel = (np.asarray(a)[:t.size] for a in _carrier_velocity(cfg)(np.pad(q, pad), np.pad(qd, pad)))
+    quat, vel = _in_padded_rows(_carrier_velocity(cfg), q, qd)
     acc = np.gradient(vel.astype(np.float64), t, axis=0)
     conj = quat * np.array([1.0, -1.0, -1.0, -1.0], np.float32)
     world = (acc + np.array([0.0, 0.0, GRAVITY])).astype(np.float32)
