@@ -39,7 +39,8 @@ import json
 import sys
 from pathlib import Path
 
-from prefail_jax.evaluation import evaluate_split, fit_and_score, format_metric, metrics_table, result_table
+from prefail_jax.evaluation import (check_features_match, evaluate_split, fit_and_score, format_metric, metrics_table,
+                                    result_table)
 from prefail_jax.perception.features import load_features
 from prefail_jax.labeling.dataset import DatasetError, load_dataset
 from prefail_jax.configkit import ConfigError
@@ -258,6 +259,7 @@ def main(argv: list[str] | None = None) -> int:
         dataset = Path(args.dataset or read_run_record(args.run)["dataset"]["path"])
         data = load_dataset(dataset, check_finite=False)
         features = load_features(data)
+        check_features_match(ckpt, features)
         if args.closed_loop:
             return closed_loop(ckpt, data, features, args)
         if args.baselines:

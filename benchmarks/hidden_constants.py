@@ -38,7 +38,8 @@ from prefail_jax.model.config import RunConfig
 from prefail_jax.model.inputs import SCHEMA, InputSpec, register
 from prefail_jax.distributed import round_up
 from prefail_jax.perception.contour import DEFAULT_POINTS
-from prefail_jax.perception.features import OBJECT_STATE, add_features, chunk_poses, chunk_size, load_features
+from prefail_jax.perception.features import (OBJECT_STATE, add_features, chunk_poses, chunk_size, load_features,
+                                             motion_reference)
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.perception.slip import bounds_from_slip, force_ratio, motion_step, slip_bounds, threshold_px
 
@@ -150,7 +151,8 @@ def main(argv=None) -> int:
     features = load_features(data)
     if any("motion" in SETS[s] for s in args.sets) and "motion" not in features:
         p.error(f"{args.dataset} has no motion features: extract_features(..., motion=True) first")
-    pixels = args.pixels if args.pixels is not None else threshold_px(int(features.manifest["image_size"]))
+    pixels = args.pixels if args.pixels is not None else threshold_px(int(features.manifest["image_size"]),
+                                                                      motion_reference(features.manifest))
     features, stats = write_inputs(data, features, args.speed, pixels)
     print(json.dumps(stats, indent=1), file=sys.stderr)
     out = Path(args.out)

@@ -4,12 +4,14 @@ mask noise do to it (README experiment log row 48)?
 Two detectors of "the object slides on the carrier between two frames", per camera, the larger of both:
 
 - ``motion change`` (what ``perception.slip.observed_step`` uses): the change of the accumulated
-  relative motion's translation, whose ICP translations are about the image origin, so that the angle
+  relative motion's translation; in part 2, and in part 1 on features taken at the image origin (those
+  before experiment log row 52), its ICP translations are about the image origin, so that the angle
   noise of a small outline (tens of milliradians on pixel masks) leaks in times the lever arm of the
   object's distance from the origin;
 - ``at the centroid``: the two ICP steps of the frame pair (object and carrier) applied to the object
   outline's centroid, their difference: the object's own displacement against the carrier, where the
-  object's angle noise does not reach (not adopted: a candidate, measured here).
+  object's angle noise does not reach (row 48; row 52 made the accumulated motion's translation
+  centroid-referenced, the features' default now, which gives the same agreement).
 
 Part 1 scores both against the privileged slip (the object's speed in the carrier frame over
 ``--speed`` m/s, ``object_state``) on ``--n`` test trajectories of a simulated dataset with ``motion``
@@ -122,7 +124,8 @@ def noise_table(data, recording: str, n: int) -> str:
     for kind, episodes in recording_contours(data, recording, n).items():
         change, centroid = [], []
         for obj, car in episodes:
-            motion = np.asarray(relative_motion(twin(obj), twin(car), iterations=ICP["iterations"]))
+            motion = np.asarray(relative_motion(twin(obj), twin(car), iterations=ICP["iterations"],
+                                                reference="origin"))
             change.append(motion_change(motion)[1:])
             centroid.append(centroid_step(obj, car)[1:])
         for name, values in (("motion change", change), ("at the centroid", centroid)):

@@ -111,6 +111,7 @@ class Checkpoint:
     step: int
     path: Path
     n_points: int = 64  # contour points per body of the features it was trained on
+    features: dict = dataclasses.field(default_factory=dict)  # their settings: n_points, mode, reference
 
     @property
     def model(self) -> ModelConfig:
@@ -137,4 +138,5 @@ def load_checkpoint(path: str | Path, which: str = "best") -> Checkpoint:
     variables = jax.tree.map(jnp.asarray, dict(restored["variables"]))
     return Checkpoint(variables=variables, config=cfg, image_size=int(meta["image_size"]),
                       icp=dict(meta.get("icp", {})), step=int(step_), path=root,
-                      n_points=int(meta.get("features", {}).get("n_points", 64)))
+                      n_points=int(meta.get("features", {}).get("n_points", 64)),
+                      features=dict(meta.get("features", {})))

@@ -44,6 +44,11 @@ from prefail_jax.model.device_data import DeviceSource, device_batch, to_device
 from prefail_jax.model.device_data import fits as device_fits
 from prefail_jax.model.network import RiskNet, init_variables
 
+FEATURE_SETTINGS = ("n_points", "mode", "reference")
+"""What a checkpoint records of its training features' settings (``Checkpoint.features``): contour points,
+motion mode, the motion translation's reference."""
+
+
 @struct.dataclass
 class TrainState:
     step: jax.Array
@@ -320,7 +325,7 @@ def fit(data, run_dir, cfg: RunConfig, *, features, validate, progress: bool = T
     latest, best = checkpoint.managers(run_dir)
     state, history = _initial_state(cfg, tx, train_src, image_size, latest)
     meta_base = {"config": cfg.to_dict(), "image_size": image_size, "icp": feat_manifest.get("icp", {}),
-                 "features": {k_: feat_manifest[k_] for k_ in ("n_points", "mode") if k_ in feat_manifest},
+                 "features": {k_: feat_manifest[k_] for k_ in FEATURE_SETTINGS if k_ in feat_manifest},
                  "dataset": dataset_id, "input_order": checkpoint.input_order(cfg.model)}
     state = replicate(state, mesh)
     log = _Log(run_dir)

@@ -40,7 +40,8 @@ from prefail_jax.perception.icp import icp
 from prefail_jax.model.checkpoint import Checkpoint, load_checkpoint  # noqa: F401  (the predictor's loader)
 from prefail_jax.model.config import ModelConfig
 from prefail_jax.model.network import RiskNet, input_shapes
-from prefail_jax.perception.relative_motion import compose_step, relative_pose, relative_size
+from prefail_jax.perception.relative_motion import (DEFAULT_REFERENCE, REFERENCES, compose_step, relative_at,
+                                                    relative_pose, relative_size)
 from prefail_jax.perception.slip import SlipState, init_slip, observed_step, threshold_px
 
 CONTOUR_INPUTS = ("motion", "rel_pose", "rel_size", "slip_bound")  # what ``step`` computes from the raw contours
@@ -102,19 +103,28 @@ class StreamState:
     prev_contours: jax.Array  # (2 bodies, 2 cameras, N, 2) previous frame's contours
     angle: jax.Array  # (2, 2) accumulated rotation since t0 per body and camera
     translation: jax.Array  # (2, 2, 2) accumulated translation
+    anchor: jax.Array  # (2, 2) the object outline's centroid at the first frame per camera (px)
     slip: SlipState  # the running friction bounds of ``slip_bound`` (perception.slip)
     slip_threshold: jax.Array  # () observed-slip threshold in pixels at the model's image size
+    reference: str = struct.field(pytree_node=False, default=DEFAULT_REFERENCE)  # of the motion's translation
 
 
-def init_stream(cfg: ModelConfig, image_size: int, n_points: int = 64) -> StreamState:
+def init_stream(cfg: ModelConfig, image_size: int, n_points: int = 64,
+                reference: str = DEFAULT_REFERENCE) -> StreamState:
     """The empty state before the first frame; ``image_size`` is the side (px) of the images the
-    contours are in (the motion's pixels), ``n_points`` the contours' points."""
+    contours are in (the motion's pixels), ``n_points`` the contours' points, ``reference`` where the
+    motion's translation is taken (``relative_motion.REFERENCES``; that of the training features:
+    ``motion_reference(checkpoint.features)``)."""
+    if reference not in REFERENCES:
+        raise InputError(f"reference: unknown {reference!r}; choose from {REFERENCES}")
     m = cfg.window
     buffers = {k: jnp.zeros(s, d) for k, (s, d) in input_shapes(cfg, image_size).items() if k != "past_risk"}
     return StreamState(buffers=buffers, past_risk=jnp.zeros(m - 1, jnp.float32), count=jnp.zeros((), jnp.int32),
                        prev_contours=jnp.zeros((2, 2, n_points, 2), jnp.float32),
                        angle=jnp.zeros((2, 2), jnp.float32), translation=jnp.zeros((2, 2, 2), jnp.float32),
-                       slip=init_slip(), slip_threshold=jnp.asarray(threshold_px(image_size), jnp.float32))
+                       anchor=jnp.zeros((2, 2), jnp.float32), slip=init_slip(),
+                       slip_threshold=jnp.asarray(threshold_px(image_size, reference), jnp.float32),
+                       reference=reference)
 
 
 def _check_frame(frame: dict, state: StreamState, needs_contours: bool) -> None:
@@ -183,7 +193,8 @@ def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, ite
     d_angle = jnp.where(first, 0.0, steps.angle)
     d_t = jnp.where(first, 0.0, steps.translation)
     angle, translation = compose_step(state.angle, state.translation, d_angle, d_t)
-    rel = jnp.concatenate([(angle[0] - angle[1])[:, None], translation[0] - translation[1]], -1)  # (2, 3)
+    anchor = jnp.where(first, contours[0].mean(-2), state.anchor)  # (2 cameras, 2)
+    rel = relative_at(angle, translation, anchor, state.reference)  # (2 cameras, 3)
     features = {k: v for k, v in frame.items() if k not in ("object_contour", "carrier_contour")}
     features["motion"] = rel.reshape(6)
     if "rel_pose" in state.buffers:
@@ -194,19 +205,20 @@ def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, ite
     if "slip_bound" in state.buffers:
         slip, features["slip_bound"] = observed_step(slip, features["motion"], _carrier_force_now(frame),
                                                        state.slip_threshold)
-    state = state.replace(prev_contours=contours, angle=angle, translation=translation, slip=slip)
+    state = state.replace(prev_contours=contours, angle=angle, translation=translation, anchor=anchor, slip=slip)
     return step_features(variables, state, {k: features[k] for k in state.buffers}, cfg)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "raw", "iterations", "trim", "image_size"))
+@functools.partial(jax.jit, static_argnames=("cfg", "raw", "iterations", "trim", "image_size", "reference"))
 def run_stream(variables: dict, frames: dict, cfg: ModelConfig, raw: bool = False, iterations: int = 20,
-               trim: float = 1.0, image_size: int = 64) -> jax.Array:
+               trim: float = 1.0, image_size: int = 64, reference: str = DEFAULT_REFERENCE) -> jax.Array:
     """Risks (T,) of one trajectory: the streaming predictor under ``lax.scan`` over ``frames`` (each
     array with a leading axis T). ``raw``: frames carry contours, else precomputed motion;
-    ``image_size``: the contours' image side (px) where the frames carry no images."""
+    ``image_size``: the contours' image side (px) where the frames carry no images; ``reference``: as
+    in ``init_stream``."""
     image_size = frames["images"].shape[-2] if "images" in frames else image_size
     n_points = frames["object_contour"].shape[-2] if raw else 64
-    state = init_stream(cfg, image_size, n_points)
+    state = init_stream(cfg, image_size, n_points, reference)
 
     def body(s, f):
         return step(variables, s, f, cfg, iterations, trim) if raw else step_features(variables, s, f, cfg)

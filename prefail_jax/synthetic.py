@@ -20,6 +20,7 @@ import jax
 import numpy as np
 
 from prefail_jax.perception.features import write_features_manifest
+from prefail_jax.perception.relative_motion import DEFAULT_REFERENCE
 from prefail_jax.model.inputs import SCHEMA
 from prefail_jax.labeling.curves import risk_curve
 from prefail_jax.labeling.dataset import stratified_split, write_arrays
@@ -118,4 +119,4 @@ def _write_features(feat: Path, rng: np.random.Generator, ramp: np.ndarray, imag
     images.flush()
     arrays["images"] = images
     write_features_manifest(feat, arrays, 64, "accumulate", {"iterations": 20, "trim": 1.0}, image_size,
-                            synthetic=True)
+                            reference=DEFAULT_REFERENCE, synthetic=True)

@@ -90,10 +90,10 @@ def test_estop_oracle_prevents_confirmed_failures_and_stops_no_success(sim, data
 
 def test_predictor_in_the_loop_sees_what_the_dataset_features_see(sim, dataset):
     cfg = ModelConfig(inputs=STATE_INPUTS, motion_features=16, state_features=16, fusion_width=32)
+    features = load_features(dataset)
     ckpt = Checkpoint(variables=init_variables(cfg, 16, jax.random.key(2)), config=RunConfig(model=cfg),
                       image_size=int(dataset.manifest["sim"]["visual"]["image_size"]), icp={}, step=0,
-                      path=Path("."), n_points=64)
-    features = load_features(dataset)
+                      path=Path("."), n_points=64, features={"reference": features.manifest["reference"]})
     idx = np.arange(6)
     offline, lengths = predict_dataset(ckpt.variables, cfg, dataset, features, idx)
     scn = _scenarios(dataset, idx)

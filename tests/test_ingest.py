@@ -86,7 +86,7 @@ def test_round_trip_gives_the_labels_and_features_within_tolerance(simulated, in
         pose_err = np.median(np.abs(f["rel_pose"] - sim_f["rel_pose"]), 0)
         assert pose_err[:3].max() < 0.05, (fmt, pose_err)  # top camera: offsets and margin
         motion_err = np.median(np.abs(f["motion"] - sim_f["motion"]), 0)
-        assert motion_err[0] < 0.5 and motion_err[1:3].max() < 8.0, (fmt, motion_err)  # top camera, see README
+        assert motion_err[0] < 0.5 and motion_err[1:3].max() < 1.0, (fmt, motion_err)  # top camera, README row 52
         # the RTDE log's TCP positions, or the flange by the UR5's kinematics where the log has none
         np.testing.assert_allclose(data.frames["ee_pos"], simulated.frames["ee_pos"], atol=0.02)
         if fmt == "folder":  # only the RTDE log holds the program's reference (target_qd): the plan
@@ -160,6 +160,8 @@ def test_colour_segmentation_finds_the_red_object_on_the_blue_carrier(recording)
         assert np.abs(centre(seg) - centre(mask)).max() < 1.0
     with pytest.raises(ValueError, match="object_hsv"):
         SegmentConfig(object_hsv=(((0, 0, 0), (200, 255, 255)),))
+    with pytest.raises(ValueError, match="ingest.reference"):
+        IngestConfig(reference="corner")
 
 
 def _episode(name="ep", n=20, side_shift=0.0, side_n=None, mask_shape=None, ann=Annotation(t0=0.0)):

@@ -140,7 +140,7 @@ def test_extracted_features_match_the_per_trajectory_computation(tiny_dataset, t
 
     from prefail_jax.perception.features import extract_features, load_features, scenario_contours
     from prefail_jax.perception.relative_motion import relative_motion, relative_size
-    from prefail_jax.perception.slip import slip_bounds
+    from prefail_jax.perception.slip import slip_bounds, threshold_px
     from prefail_jax.sim import SimConfig
 
     data, _ = tiny_dataset
@@ -167,7 +167,7 @@ def test_extracted_features_match_the_per_trajectory_computation(tiny_dataset, t
         np.testing.assert_allclose(features["rel_size"][data.offsets[i]:data.offsets[i + 1]], size, rtol=1e-3)  # 4e-5 measured
         bound = features["slip_bound"][data.offsets[i]:data.offsets[i + 1]]  # from this trajectory's rows alone
         force = features["carrier_plan"][data.offsets[i]:data.offsets[i + 1], :3]
-        np.testing.assert_array_equal(bound, np.asarray(slip_bounds(rows[None], force[None], 0.5))[0])
+        np.testing.assert_array_equal(bound, np.asarray(slip_bounds(rows[None], force[None], threshold_px(64)))[0])
     with pytest.raises(FileExistsError):
         extract_features(path, progress=False)
     state = tmp_path / "state_only"  # motion=False: the same state features, no contour arrays

@@ -10,8 +10,8 @@ from scipy.spatial import ConvexHull
 
 from prefail_jax.perception.camera import body_vertices, project, scenario_cameras, world_vertices
 from prefail_jax.perception.contour import contour_from_mask, hull_contour, hull_mask, projected_contours
-from prefail_jax.perception.icp import icp_batch, rotation_matrix
-from prefail_jax.perception.relative_motion import compose, relative_motion
+from prefail_jax.perception.icp import icp_batch, rotate, rotation_matrix
+from prefail_jax.perception.relative_motion import REFERENCES, compose, relative_at, relative_motion
 from prefail_jax.sim import SimConfig, compile_scene, sample_scenarios, world
 
 
@@ -238,7 +238,8 @@ def test_accumulated_motion_of_a_moving_body_matches_ground_truth():
     np.testing.assert_allclose(np.asarray(acc_t), trans, atol=0.05)
 
 
-def test_relative_motion_is_zero_when_the_object_moves_with_the_carrier():
+@pytest.mark.parametrize("reference", ["origin", "centroid"])
+def test_relative_motion_is_zero_when_the_object_moves_with_the_carrier(reference):
     rng = np.random.default_rng(5)
     polys = np.asarray(projected_contours(jnp.asarray(random_polygons(rng, 4) + 32)))  # 2 bodies x 2 cams
     frames = 30
@@ -248,14 +249,43 @@ def test_relative_motion_is_zero_when_the_object_moves_with_the_carrier():
     move = lambda c: np.einsum("tij,nj->tni", rot, c) + trans[:, None]  # the same rigid motion
     obj = np.stack([move(polys[0]), move(polys[1])])[None]  # (1, 2 cams, T, N, 2)
     car = np.stack([move(polys[2]), move(polys[3])])[None]
-    rel = np.asarray(relative_motion(obj, car, iterations=60))
+    rel = np.asarray(relative_motion(obj, car, iterations=60, reference=reference))
     assert rel.shape == (1, frames, 6)
     assert np.abs(rel).max() < 0.02
     # And when the object slides 4 px along u on top of that, T_oc shows it.
     obj_slid = obj.copy()
     obj_slid[0, :, :, :, 0] += np.linspace(0, 4, frames)[None, :, None]
-    rel = np.asarray(relative_motion(obj_slid, car, iterations=60))
+    rel = np.asarray(relative_motion(obj_slid, car, iterations=60, reference=reference))
     np.testing.assert_allclose(rel[0, -1, [1, 4]], 4.0, atol=0.05)
+
+
+def test_an_object_turning_in_place_moves_only_at_the_image_origin():
+    """An object that turns by 0.3 rad about its own centroid (40 px from the image origin) on a still carrier:
+    at the origin reference the ICP translation shows 2 |c| sin(0.15) = 12 px, at the centroid none; both
+    show the angle. ``relative_at`` on hand-made body motions gives the same, exactly."""
+    rng = np.random.default_rng(6)
+    polys = np.asarray(projected_contours(jnp.asarray(random_polygons(rng, 2) * 0.3)))  # small outlines at 0
+    centre = np.array([32.0, 24.0])  # |centre| = 40 px
+    frames = 12
+    angles = np.linspace(0, 0.3, frames)
+    rot = np.asarray(rotation_matrix(jnp.asarray(angles)))
+    obj = np.einsum("tij,nj->tni", rot, polys[0] - polys[0].mean(0)) + centre  # turns about its centroid
+    car = np.broadcast_to(polys[1] * 3 + centre, obj.shape)
+    twin = lambda c: np.stack([c, c])[None]  # (1, 2 cams, T, N, 2)
+    at = {r: np.asarray(relative_motion(twin(obj), twin(car), iterations=60, reference=r))[0, -1] for r in REFERENCES}
+    np.testing.assert_allclose(at["origin"][[0, 3]], 0.3, atol=2e-3)
+    np.testing.assert_allclose(at["centroid"][[0, 3]], 0.3, atol=2e-3)
+    np.testing.assert_allclose(np.linalg.norm(at["origin"][1:3]), 80 * np.sin(0.15), atol=0.1)
+    assert np.linalg.norm(at["centroid"][1:3]) < 0.05
+    # The same from body motions: the carrier turned by 0.5 rad and moved; the object on it turned 0.2 rad
+    # more about its centroid c0 and slid d in the carrier's frame.
+    c0, d, th = np.array([30.0, -10.0]), np.array([1.5, -2.0]), 0.5
+    t_c = np.array([4.0, 7.0])
+    t_o = np.asarray(rotate(th, c0 + d - np.asarray(rotate(0.2, c0)))) + t_c
+    rel = np.asarray(relative_at(np.array([th + 0.2, th]), np.stack([t_o, t_c]), c0, "centroid"))
+    np.testing.assert_allclose(rel, np.concatenate([[0.2], np.asarray(rotate(th, d))]), atol=1e-5)
+    with pytest.raises(ValueError, match="reference: unknown 'corner'"):
+        relative_at(np.zeros(2), np.zeros((2, 2)), c0, "corner")
 
 
 def test_projected_scene_contours_lie_in_the_image():

@@ -156,6 +156,56 @@ def test_raw_stream_equals_features_stream(model):
         run_stream(variables, raw, cfg, raw=True)
 
 
+def test_raw_stream_at_the_centroid_reference_equals_its_features():
+    """With motion taken at the object's t0 centroid (``reference="centroid"``), the streaming step's ICP
+    motion and slip bounds equal ``relative_motion`` and ``slip_bounds`` at that reference, and differ from
+    the origin's where the object turns."""
+    from prefail_jax.perception.relative_motion import relative_motion
+    from prefail_jax.perception.slip import slip_bounds, threshold_px
+
+    rng = np.random.default_rng(1)
+    t, n = 10, 64
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    turn = np.cumsum(rng.normal(0, 0.05, t))  # the object turns about its centroid, away from the origin
+    rot = np.stack([np.stack([np.cos(turn), -np.sin(turn)], -1), np.stack([np.sin(turn), np.cos(turn)], -1)], -2)
+    obj = np.einsum("tij,nj->tni", rot, np.stack([6 * np.cos(ang), 3 * np.sin(ang)], -1)) + 40
+    car = np.broadcast_to(np.stack([20 * np.cos(ang), 12 * np.sin(ang)], -1) + 32, obj.shape)
+    contours = jnp.asarray(np.stack([np.stack([obj, obj]), np.stack([car, car])])
+                           + rng.normal(0, 0.05, (2, 2, t, n, 2)), jnp.float32)  # (body, cam, t, N, 2)
+    cfg = dataclasses.replace(CFG, inputs=CFG.inputs + ("slip_bound",))
+    variables = init_variables(cfg, 16, jax.random.key(8))
+    plan = jnp.asarray(rng.normal(0, 0.3, (t, 66)) + np.eye(66)[2], jnp.float32)
+    frames = _frames(jax.random.key(9), t)
+    raw = {k: v for k, v in frames.items() if k != "motion"}
+    raw.update(object_contour=jnp.moveaxis(contours[0], 1, 0), carrier_contour=jnp.moveaxis(contours[1], 1, 0),
+               carrier_plan=plan)
+    risks = {}
+    for ref in ("origin", "centroid"):
+        motion = relative_motion(contours[0], contours[1], reference=ref)
+        bound = slip_bounds(motion[None], plan[None, :, :3], threshold_px(16, ref))[0]
+        want = np.asarray(run_stream(variables, {**frames, "motion": motion, "slip_bound": bound}, cfg))
+        risks[ref] = np.asarray(run_stream(variables, raw, cfg, raw=True, reference=ref))
+        np.testing.assert_allclose(risks[ref], want, atol=3e-4)  # float32 ICP: batched against one by one
+    assert np.abs(risks["origin"] - risks["centroid"]).max() > 0.05  # the turn shows at the origin only
+    assert threshold_px(64, "centroid") == 0.1
+    with pytest.raises(InputError, match="reference: unknown 'corner'"):
+        init_stream(cfg, 16, reference="corner")
+
+
+def test_a_checkpoint_is_scored_only_on_motion_taken_where_its_own_was():
+    from types import SimpleNamespace
+
+    from prefail_jax.errors import DatasetError
+    from prefail_jax.evaluation import check_features_match
+
+    ckpt = SimpleNamespace(model=CFG, features={"n_points": 64, "reference": "centroid"})
+    check_features_match(ckpt, SimpleNamespace(manifest={"reference": "centroid"}))
+    with pytest.raises(DatasetError, match="reference 'centroid', but these features took it at 'origin'"):
+        check_features_match(ckpt, SimpleNamespace(manifest={}))  # written before the choice: the origin
+    no_motion = SimpleNamespace(model=dataclasses.replace(CFG, inputs=("ee_pos",)), features={"reference": "centroid"})
+    check_features_match(no_motion, SimpleNamespace(manifest={}))  # reads no motion: any features do
+
+
 def test_input_validation(model):
     frames = _frames(jax.random.key(0))
     m = CFG.window

@@ -34,7 +34,8 @@ def test_observed_slip_is_a_change_of_the_relative_motion_in_either_camera():
     np.testing.assert_allclose(out[0, :, 1], [CAP] * 5 + [0.5], rtol=1e-6)
     assert np.all(np.asarray(slip_bounds(motion, force, 0.3))[0, 3:, 2] == 1)  # a lower threshold sees the drift
     np.testing.assert_allclose(float(force_ratio(jnp.array([0.0, 0.0, -1.0]))), 0.0)  # falling: no lateral push
-    assert threshold_px(64) == 0.5 and threshold_px(128) == 1.0
+    assert threshold_px(64, "origin") == 0.5 and threshold_px(128, "origin") == 1.0
+    assert threshold_px(64) == threshold_px(64, "centroid") == 0.1  # the default reference's
 
 
 def test_streaming_step_equals_the_batched_scan_and_padding_changes_nothing():
@@ -88,5 +89,8 @@ def test_the_centroid_detector_ignores_a_spin_that_the_motion_change_sees():
     twin = lambda c: jnp.stack([jnp.asarray(c, jnp.float32)] * 2)
     for obj, centroid, change in ((spin, 0.0, 0.02 * np.hypot(30.0, 30.0)), (slide, 0.3, 0.3)):
         np.testing.assert_allclose(mod.centroid_step(obj, car)[1:], centroid, atol=0.02)
-        motion = np.asarray(relative_motion(twin(obj), twin(car), iterations=20))
+        motion = np.asarray(relative_motion(twin(obj), twin(car), iterations=20, reference="origin"))
         np.testing.assert_allclose(mod.motion_change(motion)[1:], change, atol=0.05)
+        # the accumulated motion taken at the object's centroid (the default) reads what the centroid step does
+        at_centroid = np.asarray(relative_motion(twin(obj), twin(car), iterations=20, reference="centroid"))
+        np.testing.assert_allclose(mod.motion_change(at_centroid)[1:], centroid, atol=0.02)

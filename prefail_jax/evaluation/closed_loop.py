@@ -33,8 +33,8 @@ from flax import struct
 from tqdm import tqdm
 
 from prefail_jax.configkit import check_scalar
-from prefail_jax.perception.features import (CARRIER_HORIZONS_S, PLAN_HORIZONS_S, frame_images, scenario_contours,
-                                             state_features)
+from prefail_jax.perception.features import (CARRIER_HORIZONS_S, PLAN_HORIZONS_S, frame_images, motion_reference,
+                                             scenario_contours, state_features)
 from prefail_jax.predictor import Checkpoint, init_stream, step
 from prefail_jax.sim import Simulator, world
 from prefail_jax.sim.simulator import outputs
@@ -300,7 +300,7 @@ class PredictorWatcher:
         self._host_step = jax.jit(self.pure_step)
 
     def init(self, batch: int):
-        one = init_stream(self.cfg, self.ckpt.image_size, self.n_points)
+        one = init_stream(self.cfg, self.ckpt.image_size, self.n_points, motion_reference(self.ckpt.features))
         poses = (jnp.zeros((batch, 3)), jnp.zeros((batch, 4)), jnp.zeros((batch, 3)), jnp.zeros((batch, 4)))
         return {"stream": jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), one), "prev": poses}
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 from tqdm import tqdm
 
+from prefail_jax.errors import DatasetError
 from prefail_jax.labeling.dataset import Dataset, gather_frames, load_dataset
 from prefail_jax.evaluation.metrics import CASES, evaluate_risks, preventable, threshold_sweep
 from prefail_jax.model.checkpoint import load_checkpoint
@@ -17,8 +18,20 @@ from prefail_jax.model.config import ModelConfig, RunConfig
 from prefail_jax.model.data import input_array
 from prefail_jax.model.inputs import per_frame
 from prefail_jax.model.training import fit
-from prefail_jax.perception.features import load_features
+from prefail_jax.perception.features import load_features, motion_reference
 from prefail_jax.predictor import causal_risks
+
+
+def check_features_match(ckpt, features) -> None:
+    """Raises ``DatasetError`` where a checkpoint's model reads the relative motion (``motion`` or
+    ``slip_bound``) and ``features`` took its translation at another reference than the training
+    features did (``perception.features.motion_reference``): the same numbers would mean other things."""
+    reads = [n for n in ("motion", "slip_bound") if n in ckpt.model.inputs]
+    trained, given = motion_reference(ckpt.features), motion_reference(features.manifest)
+    if reads and trained != given:
+        raise DatasetError(f"the model reads {reads} of motion taken at reference {trained!r}, but these features "
+                           f"took it at {given!r}; extract them with extract_features(..., reference={trained!r}) "
+                           f"(or ingest with ingest.reference={trained})")
 
 
 def trajectory_frames(data, features, cfg: ModelConfig, traj: np.ndarray, t_max: int) -> dict[str, np.ndarray]:

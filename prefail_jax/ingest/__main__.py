@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from prefail_jax.ingest.build import IngestConfig, ingest
+from prefail_jax.perception.relative_motion import REFERENCES
 from prefail_jax.ingest.episode import RecordingError
 from prefail_jax.ingest.readers import BagTopics, FolderLayout, LeRobotKeys, read_folder, read_lerobot, read_rosbag
 
@@ -62,6 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-gap-ms", type=float, default=None,
                    help="drop camera pairs further apart (default: half the top camera's frame period)")
     p.add_argument("--curve", default=IngestConfig.curve, help="risk curve between the annotated knots")
+    p.add_argument("--reference", choices=REFERENCES, default=IngestConfig.reference,
+                   help="where the relative motion's translation is taken: that of the model's training features "
+                        "(origin for checkpoints from before the choice)")
     p.add_argument("--seed", type=int, default=0, help="train / val / test split")
     f = FolderLayout()
     p.add_argument("--robot-csv", default=f.robot_csv, help="folder: the arm's RTDE CSV per episode")
@@ -94,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     fmt = detect(src) if args.format == "auto" else args.format
     try:
-        cfg = IngestConfig(image_size=args.image_size, curve=args.curve, seed=args.seed,
+        cfg = IngestConfig(image_size=args.image_size, curve=args.curve, seed=args.seed, reference=args.reference,
                            max_gap_s=None if args.max_gap_ms is None else args.max_gap_ms / 1e3)
         summary = ingest(episodes(src, fmt, args), args.out, cfg, progress=not args.no_progress,
                          source=f"{src} ({fmt})")

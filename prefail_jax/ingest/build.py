@@ -32,7 +32,8 @@ from prefail_jax.ingest.episode import Episode, RecordingError, check_episode
 from prefail_jax.ingest.segment import SegmentConfig, segment
 from prefail_jax.labeling.curves import CURVES, risk_curve
 from prefail_jax.labeling.dataset import save_arrays, stratified_split, summarize_labels
-from prefail_jax.perception.relative_motion import MODES, per_frame, relative_motion, relative_pose, relative_size
+from prefail_jax.perception.relative_motion import (DEFAULT_REFERENCE, MODES, REFERENCES, per_frame, relative_motion,
+                                                    relative_pose, relative_size)
 from prefail_jax.perception.slip import slip_bounds, threshold_px
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.world import carrier_force, flange_positions
@@ -47,6 +48,7 @@ class IngestConfig:
     mode: str = "accumulate"  # relative-motion mode (``prefail_jax.perception.relative_motion.MODES``)
     iterations: int = 20  # ICP iterations per frame pair
     trim: float = 1.0  # ICP trimming share
+    reference: str = DEFAULT_REFERENCE  # where the relative motion's translation is taken (``REFERENCES``)
     curve: str = "hermite"  # risk curve between the annotated knots (``labeling.curves.CURVES``)
     max_gap_s: float | None = None  # camera pairing limit; None: half the top camera's frame period
     segment: SegmentConfig = SegmentConfig()  # colour segmentation for episodes without masks
@@ -59,6 +61,7 @@ class IngestConfig:
         check_scalar("ingest.iterations", self.iterations, 1, 1000, integer=True)
         check_scalar("ingest.trim", self.trim, 0.1, 1.0)
         check_choice("ingest.mode", self.mode, MODES)
+        check_choice("ingest.reference", self.reference, REFERENCES)
         check_choice("ingest.curve", self.curve, CURVES)
         if self.max_gap_s is not None:
             check_scalar("ingest.max_gap_s", self.max_gap_s, 1e-6, 10.0)
@@ -86,10 +89,10 @@ def episode_contours(name: str, cam: str, labels: np.ndarray, n: int, size: int
     return np.stack(out[2]), np.stack(out[1]), unseen
 
 
-@functools.partial(jax.jit, static_argnums=(2, 3, 4))
-def _motion(obj, car, mode, iterations, trim):
+@functools.partial(jax.jit, static_argnums=(2, 3, 4, 5))
+def _motion(obj, car, mode, iterations, trim, reference):
     """``motion`` (T, 6), ``rel_pose`` (T, 10) and ``rel_size`` (T, 6) of one episode's contours (2, T, N, 2)."""
-    return (relative_motion(obj, car, mode=mode, iterations=iterations, trim=trim),
+    return (relative_motion(obj, car, mode=mode, iterations=iterations, trim=trim, reference=reference),
             per_frame(relative_pose(obj, car)), per_frame(relative_size(obj, car)))
 
 
@@ -103,13 +106,15 @@ def episode_carrier_force(ep: Episode, time: np.ndarray, sim_cfg: SimConfig) -> 
     return resample(time, arm.stamps, carrier_force(sim_cfg, arm.stamps, arm.position, speeds))
 
 
-def episode_slip_bound(force: np.ndarray, motion: np.ndarray, image_size: int) -> np.ndarray:
+def episode_slip_bound(force: np.ndarray, motion: np.ndarray, image_size: int,
+                       reference: str = DEFAULT_REFERENCE) -> np.ndarray:
     """``slip_bound`` (T, 4) of an episode's steps from the carrier's force (T, 3) and the relative motion
-    (T, 6): the running bounds of simulated data (``perception.slip.slip_bounds``), padded like the motion."""
+    (T, 6) taken at ``reference``: the running bounds of simulated data (``perception.slip.slip_bounds``),
+    padded like the motion."""
     n = motion.shape[0]
     pad = [(0, 0), (0, -(-n // PAD) * PAD - n), (0, 0)]
     bound = slip_bounds(np.pad(motion[None], pad, mode="edge"), np.pad(force[None], pad, mode="edge"),
-                        threshold_px(image_size))
+                        threshold_px(image_size, reference))
     return np.asarray(bound)[0, :n].astype(np.float32)
 
 
@@ -136,7 +141,7 @@ def episode_arrays(ep: Episode, cfg: IngestConfig, sim_cfg: SimConfig) -> dict:
     obj = np.stack([contours["top"][0], contours["side"][0]])[:, padded]
     car = np.stack([contours["top"][1], contours["side"][1]])[:, padded]
     motion, pose, size = (np.asarray(a)[:n] for a in _motion(jnp.asarray(obj), jnp.asarray(car), cfg.mode,
-                                                         cfg.iterations, cfg.trim))
+                                                         cfg.iterations, cfg.trim, cfg.reference))
     rel_stop = t_stop - t0 if t_stop >= 0 else -1
     rel_fail = t_fail - t0 if t_fail >= 0 else -1
     risk = np.asarray(risk_curve(rel_stop, rel_fail, n, cfg.curve), np.float32)
@@ -148,7 +153,7 @@ def episode_arrays(ep: Episode, cfg: IngestConfig, sim_cfg: SimConfig) -> dict:
     if al.plan is not None:
         features["plan"] = al.plan[steps].astype(np.float32)
     features["slip_bound"] = episode_slip_bound(episode_carrier_force(ep, al.time[steps], sim_cfg),
-                                                features["motion"], cfg.image_size)
+                                                features["motion"], cfg.image_size, cfg.reference)
     return {"frames": {"time": (al.time[steps] - al.time[t0]).astype(np.float32),
                        "joint_pos": al.joint_pos[steps].astype(np.float32),
                        "joint_vel": al.joint_vel[steps].astype(np.float32), "ee_pos": np.asarray(ee, np.float32),
@@ -199,7 +204,7 @@ def ingest(episodes: Iterable[Episode], out: str | Path, cfg: IngestConfig = Ing
             np.save(tmp / "features" / f"{name}.npy", arr)
         write_features_manifest(tmp / "features", feats, cfg.n_points, cfg.mode,
                                 {"iterations": cfg.iterations, "trim": cfg.trim}, cfg.image_size,
-                                contours="masks (convex hull)")
+                                reference=cfg.reference, contours="masks (convex hull)")
     return summary
 
 

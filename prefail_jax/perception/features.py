@@ -42,7 +42,8 @@ from prefail_jax.atomic import atomic_directory, atomic_file
 from prefail_jax.perception.camera import body_vertices, project, scenario_cameras, world_vertices
 from prefail_jax.perception.contour import DEFAULT_POINTS, projected_contours
 from prefail_jax.distributed import per_device, round_up, shard
-from prefail_jax.perception.relative_motion import per_frame, relative_motion, relative_pose, relative_size
+from prefail_jax.perception.relative_motion import (DEFAULT_REFERENCE, REFERENCES, per_frame, relative_motion,
+                                                    relative_pose, relative_size)
 from prefail_jax.perception.render import render_rollout, render_scene
 from prefail_jax.perception.slip import slip_bounds, threshold_px
 from prefail_jax.sim.config import SimConfig
@@ -84,15 +85,17 @@ def scenario_contours(cfg: SimConfig, scn: Scenario, object_pos, object_quat, ca
     return out[0], out[1]
 
 
-@functools.partial(jax.jit, static_argnums=(0, 6, 7, 8, 9, 10))
-def chunk_motion(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size, mode, iterations, trim):
+@functools.partial(jax.jit, static_argnums=(0, 6, 7, 8, 9, 10, 11))
+def chunk_motion(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size, mode, iterations, trim,
+                 reference=DEFAULT_REFERENCE):
     """``motion`` (B, T, 6), ``rel_pose`` (B, T, 10) and ``rel_size`` (B, T, 6) of a chunk of B padded
     trajectories from their poses (B, T, 3) / (B, T, 4), sharded over the local devices (B a multiple of
     their count): contours of ``n_points`` in both cameras at ``image_size``, then the relative pose and
-    size and the ICP relative motion (``mode``, ``iterations``, ``trim`` as in ``relative_motion``)."""
+    size and the ICP relative motion (``mode``, ``iterations``, ``trim``, ``reference`` as in
+    ``relative_motion``)."""
     def local(scn, pos_o, quat_o, pos_c, quat_c):
         obj, car = scenario_contours(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size)
-        return (relative_motion(obj, car, mode=mode, iterations=iterations, trim=trim),
+        return (relative_motion(obj, car, mode=mode, iterations=iterations, trim=trim, reference=reference),
                 per_frame(relative_pose(obj, car)), per_frame(relative_size(obj, car)))
     return per_device(local)(scn, pos_o, quat_o, pos_c, quat_c)
 
@@ -232,23 +235,24 @@ def chunk_poses(data, idx: np.ndarray, t_max: int):
 def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings: tuple, render: bool,
                     motion: bool = True) -> dict:
     """Every feature of trajectories ``idx``, padded to ``t_max`` frames (the last frame repeated):
-    ``settings`` = (contour points, image size, motion mode, ICP iterations, trim); ``motion=False``
-    leaves out the contour features."""
+    ``settings`` = (contour points, image size, motion mode, ICP iterations, trim, motion reference);
+    ``motion=False`` leaves out the contour features."""
     from prefail_jax.labeling.dataset import gather_frames
 
-    n_points, image_size, mode, iterations, trim = settings
+    n_points, image_size, mode, iterations, trim, reference = settings
     scn, poses, frames = chunk_poses(data, idx, t_max)
     out = {}
     if motion:
         out = dict(zip(("motion", "rel_pose", "rel_size"), chunk_motion(cfg, scn, *poses, n_points, image_size,
-                                                                        mode, iterations, trim)))
+                                                                        mode, iterations, trim, reference)))
     time = gather_frames(data.frames["time"], frames)
     first = np.arange(t_max)[None] == 0
     out["plan"], out["object_state"] = state_features(scn, shard(time), *poses, shard(np.broadcast_to(first, time.shape)),
                                                       float(cfg.physics.frame_rate_hz))
     out["carrier_plan"], out["carrier_stop"] = carrier_features(cfg, scn, shard(time))
     if motion:  # the plan's specific force now against the slip seen in the relative motion
-        out["slip_bound"] = slip_bounds(out["motion"], out["carrier_plan"][..., :3], threshold_px(image_size))
+        out["slip_bound"] = slip_bounds(out["motion"], out["carrier_plan"][..., :3],
+                                        threshold_px(image_size, reference))
     state = out["object_state"]  # the slide forecast starts from the true place and velocity
     pos, vel = (state[..., OBJECT_STATE[k]][..., :2] for k in ("position", "velocity"))  # in the panel's plane
     out["slide"] = slide_features(cfg, scn, shard(time), pos, vel, scn.contact_friction)
@@ -264,11 +268,12 @@ def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings:
 def extract_features(dataset, n_points: int = DEFAULT_POINTS, mode: str = "accumulate",
                      iterations: int = 20, trim: float = 1.0, chunk: int = 64, images: bool = True,
                      masks: bool = False, image_size: int | None = None, progress: bool = True,
-                     overwrite: bool = False, motion: bool = True) -> Path:
+                     overwrite: bool = False, motion: bool = True, reference: str = DEFAULT_REFERENCE) -> Path:
     """Computes the relative motion (and images, masks) of every frame of a dataset into ``features/``
     (``dataset``: its directory, or the ``Dataset`` already loaded from it).
 
-    ``image_size`` defaults to the dataset's ``visual.image_size``; motion is in pixels of that size.
+    ``image_size`` defaults to the dataset's ``visual.image_size``; motion is in pixels of that size, its
+    translation taken at ``reference`` (``relative_motion.REFERENCES``; the manifest records it).
     ``motion=False`` leaves out the contour features (``motion``, ``rel_pose``, ``rel_size``,
     ``slip_bound``: the ICP, most of the cost) and writes only ``plan``, ``carrier_plan``,
     ``carrier_stop``, ``object_state``, ``slide`` and ``physics_params``: enough for the privileged and
@@ -285,6 +290,8 @@ def extract_features(dataset, n_points: int = DEFAULT_POINTS, mode: str = "accum
     image_size = int(image_size or cfg.visual.image_size)
     if not 8 <= image_size <= 1024:
         raise ValueError(f"image_size: expected 8-1024 pixels, got {image_size}")
+    if reference not in REFERENCES:
+        raise ValueError(f"reference: unknown {reference!r}; choose from {REFERENCES}")
     n, t_max = len(data), int(data.trajectories["length"].max())
     chunk = round_up(chunk)  # whole trajectories per device; chunks are split over all devices
     skip = {name for name, wanted in (("images", images), ("masks", masks)) if not wanted}
@@ -293,7 +300,8 @@ def extract_features(dataset, n_points: int = DEFAULT_POINTS, mode: str = "accum
         what = ("relative motion" if motion else "state features") + (" + images" if images or masks else "")
         for lo in tqdm(range(0, n, chunk), desc=what, unit="chunk", disable=not progress):
             idx = np.arange(lo, lo + chunk).clip(max=n - 1)  # fixed chunk shape: one compilation
-            chunk_out = _chunk_features(cfg, data, idx, t_max, (n_points, image_size, mode, iterations, trim),
+            chunk_out = _chunk_features(cfg, data, idx, t_max,
+                                        (n_points, image_size, mode, iterations, trim, reference),
                                         images or masks, motion)
             arrays = arrays or {name: np.lib.format.open_memmap(tmp / f"{name}.npy", "w+", v.dtype,
                                                                 (data.num_frames,) + v.shape[2:])
@@ -305,16 +313,18 @@ def extract_features(dataset, n_points: int = DEFAULT_POINTS, mode: str = "accum
         for arr in arrays.values():
             arr.flush()
         arrays["physics_params"] = np.load(tmp / "physics_params.npy", mmap_mode="r")
-        write_features_manifest(tmp, arrays, n_points, mode, {"iterations": iterations, "trim": trim}, image_size)
+        write_features_manifest(tmp, arrays, n_points, mode, {"iterations": iterations, "trim": trim}, image_size,
+                                reference=reference)
         del arrays
     return out
 
 
 def write_features_manifest(directory: Path, arrays: dict[str, np.ndarray], n_points: int, mode: str, icp: dict,
-                            image_size: int, **extra) -> None:
-    """``directory/manifest.json`` of a features directory whose arrays are ``arrays`` (already saved)."""
+                            image_size: int, *, reference: str, **extra) -> None:
+    """``directory/manifest.json`` of a features directory whose arrays are ``arrays`` (already saved);
+    ``reference`` is where the relative motion's translation was taken (``motion_reference`` reads it)."""
     manifest = {"schema_version": FEATURES_SCHEMA, "n_points": n_points, "mode": mode, "icp": icp,
-                "image_size": image_size, **extra,
+                "image_size": image_size, "reference": reference, **extra,
                 "arrays": {k: {"shape": list(v.shape), "dtype": str(v.dtype)} for k, v in arrays.items()}}
     (Path(directory) / "manifest.json").write_text(json.dumps(manifest, indent=2))
 
@@ -345,6 +355,12 @@ def add_features(dataset, arrays: dict[str, np.ndarray], overwrite: bool = False
     with atomic_file(path / "manifest.json") as tmp:
         tmp.write_text(json.dumps(manifest, indent=2))
     return load_features(data)
+
+
+def motion_reference(manifest: dict) -> str:
+    """Where the relative motion of a features manifest (or a run's ``features`` record) was taken:
+    ``origin`` for those written before the choice existed."""
+    return str(manifest.get("reference", "origin"))
 
 
 class Features(dict):

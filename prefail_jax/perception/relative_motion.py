@@ -5,7 +5,9 @@ For each body and camera, ICP between the contours of adjacent frames gives the 
 (``accumulate``), as the appendix describes. ``mode="direct"`` instead aligns t0 to t_i directly,
 starting each frame from the previous frame's estimate. The relative motion is
 ``R_oc = R_oo - R_cc`` (angles) and ``T_oc = T_oo - T_cc`` (pixels) per camera, 6 values per frame,
-ordered ``[top: angle, tu, tv, side: angle, tu, tv]``; it is 0 at t0.
+ordered ``[top: angle, tu, tv, side: angle, tu, tv]``; it is 0 at t0. The translations are taken at the
+object's t0 centroid by default (``REFERENCES``, ``relative_at``), at the image origin with
+``reference="origin"``.
 
 Defaults are for adjacent frames of projected contours: matching to the contour's segments
 (``closed=True``; nearest-sample matching converges in far fewer iterations, but its per-step bias
@@ -23,6 +25,14 @@ import jax.numpy as jnp
 from prefail_jax.perception.icp import icp, icp_batch, rotate
 
 MODES = ("accumulate", "direct")
+REFERENCES = ("origin", "centroid")
+DEFAULT_REFERENCE = "centroid"
+"""Where the relative translation is taken: ``origin``, the ICP translations about the image origin (the
+paper's T_oo - T_cc; features written before the choice existed); ``centroid`` (the default), the
+displacement of the object outline's frame-0 centroid against the point of the carrier that was there at
+t0, so that a small outline's angle noise on pixel masks does not come in times its distance from the
+image origin: the same quality in simulation, 20x closer to the simulation's on the test recording's
+masks (experiment log row 52)."""
 
 
 def compose_step(angle: jax.Array, t: jax.Array, d_angle: jax.Array,
@@ -45,6 +55,22 @@ def compose(steps_angle: jax.Array, steps_t: jax.Array) -> tuple[jax.Array, jax.
             jnp.concatenate([jnp.zeros((1, 2), ts.dtype), ts]))
 
 
+def relative_at(angle: jax.Array, translation: jax.Array, anchor: jax.Array, reference: str) -> jax.Array:
+    """Relative motion (..., 3) [angle, tu, tv] of the object against the carrier from both bodies'
+    motions since t0, ``angle`` (2 bodies, ...) and ``translation`` (2 bodies, ..., 2), object first.
+
+    ``reference="origin"``: (angle_o - angle_c, t_o - t_c). ``"centroid"``: the translation part is where
+    the object's t0 centroid ``anchor`` (..., 2) went minus where the carrier's motion took it,
+    (R(angle_o) - R(angle_c)) anchor + t_o - t_c, so that the angle noise of a small outline does not
+    come in times its distance from the image origin."""
+    if reference not in REFERENCES:
+        raise ValueError(f"reference: unknown {reference!r}; choose from {REFERENCES}")
+    t = translation[0] - translation[1]
+    if reference == "centroid":
+        t = t + rotate(angle[0], anchor) - rotate(angle[1], anchor)
+    return jnp.concatenate([(angle[0] - angle[1])[..., None], t], -1)
+
+
 def body_motion(contours: jax.Array, mode: str = "accumulate", **icp_kwargs) -> tuple[jax.Array, jax.Array]:
     """Motion from t0 of one body in one camera: contours (T, N, 2) -> angle (T,), translation (T, 2)."""
     if mode not in MODES:
@@ -63,10 +89,12 @@ def body_motion(contours: jax.Array, mode: str = "accumulate", **icp_kwargs) -> 
     return jnp.concatenate([jnp.zeros(1), angles]), jnp.concatenate([jnp.zeros((1, 2)), ts])
 
 
-@functools.partial(jax.jit, static_argnames=("mode", "iterations", "trim", "closed"))
+@functools.partial(jax.jit, static_argnames=("mode", "iterations", "trim", "closed", "reference"))
 def relative_motion(object_contours: jax.Array, carrier_contours: jax.Array, mode: str = "accumulate",
-                    iterations: int = 20, trim: float = 1.0, closed: bool = True) -> jax.Array:
-    """(..., T, 6) relative motion from contours (..., 2 cameras, T, N, 2) of object and carrier."""
+                    iterations: int = 20, trim: float = 1.0, closed: bool = True,
+                    reference: str = DEFAULT_REFERENCE) -> jax.Array:
+    """(..., T, 6) relative motion from contours (..., 2 cameras, T, N, 2) of object and carrier, its
+    translation taken at ``reference`` (``REFERENCES``)."""
     if object_contours.shape[:-2] != carrier_contours.shape[:-2] or object_contours.shape[-4] != 2:
         raise ValueError(f"contours: expected (..., 2, T, N, 2) for both bodies, got "
                          f"{object_contours.shape} and {carrier_contours.shape}")
@@ -85,7 +113,8 @@ def relative_motion(object_contours: jax.Array, carrier_contours: jax.Array, mod
         motion = jax.vmap(lambda c: body_motion(c, mode, **icp_kwargs))
         oa, ot = motion(flat(object_contours))
         ca, ct = motion(flat(carrier_contours))
-    rel = jnp.concatenate([(oa - ca)[..., None], ot - ct], axis=-1)  # (B * 2, T, 3)
+    anchor = flat(object_contours)[:, :1].mean(-2)  # (B * 2, 1, 2) the object's centroid at t0
+    rel = relative_at(jnp.stack([oa, ca]), jnp.stack([ot, ct]), anchor, reference)  # (B * 2, T, 3)
     return per_frame(rel.reshape(batch + (2, t, 3)))
 
 

@@ -27,18 +27,25 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from prefail_jax.perception.relative_motion import DEFAULT_REFERENCE
+
 CAP = 3.0
 """The upper bound before any slip onset (a ratio no carrier motion of the task reaches)."""
 ONSET_FRAMES = 4
 """Frames whose largest ratio is taken as the one that started a slip (the ICP sees it a frame or two late)."""
-SLIP_PIXELS = 0.5
+SLIP_PIXELS = {"origin": 0.5, "centroid": 0.1}
 """Observed slip: a change of the relative motion of more than this many pixels at 64 px images between two
-frames (scaled with the image side: ``threshold_px``)."""
+frames (scaled with the image side: ``threshold_px``), per reference of its translation
+(``relative_motion.REFERENCES``): each the best agreement with the true slip on simulated data (experiment
+log rows 40 and 52)."""
 
 
-def threshold_px(image_size: int) -> float:
-    """The observed-slip threshold in pixels at ``image_size`` (``SLIP_PIXELS`` at 64 px)."""
-    return SLIP_PIXELS * image_size / 64.0
+def threshold_px(image_size: int, reference: str = DEFAULT_REFERENCE) -> float:
+    """The observed-slip threshold in pixels at ``image_size`` for motion taken at ``reference``
+    (``SLIP_PIXELS`` at 64 px)."""
+    if reference not in SLIP_PIXELS:
+        raise ValueError(f"reference: unknown {reference!r}; choose from {tuple(SLIP_PIXELS)}")
+    return SLIP_PIXELS[reference] * image_size / 64.0
 
 
 def force_ratio(force: jax.Array) -> jax.Array:
