@@ -41,7 +41,7 @@ from prefail_jax.perception.contour import DEFAULT_POINTS
 from prefail_jax.perception.features import (OBJECT_STATE, add_features, chunk_poses, chunk_size, load_features,
                                              motion_reference)
 from prefail_jax.sim.config import SimConfig
-from prefail_jax.perception.slip import bounds_from_slip, force_ratio, motion_step, slip_bounds, threshold_px
+from prefail_jax.perception.slip import bounds_from_slip, force_ratio, slip_bounds, slipped, threshold_px
 
 ROBOT = ["plan", "carrier_plan", "carrier_stop", "ee_pos", "joint_pos", "joint_vel"]
 OBSERVABLE = ["motion", "rel_pose"] + ROBOT
@@ -105,7 +105,7 @@ def observed_size(data, features, chunk: int = 64) -> np.ndarray:
     return out
 
 
-def write_inputs(data, features, speed: float, pixels: float):
+def write_inputs(data, features, speed: float, pixels):
     """Computes and writes the margins, the privileged bounds, the parts of the true constants and
     ``slip_bound``; returns the features anew and what both slip signals agree on."""
     state = np.asarray(features["object_state"])
@@ -119,7 +119,7 @@ def write_inputs(data, features, speed: float, pixels: float):
     if "motion" in features:
         motion = np.asarray(features["motion"])
         arrays["slip_bound"] = per_trajectory(lambda m, f: slip_bounds(m, f, pixels), data, motion, force)
-        seen = np.asarray(motion_step(np.concatenate([motion[:1], motion[:-1]]), motion)) > pixels
+        seen = np.array(slipped(np.concatenate([motion[:1], motion[:-1]]), motion, pixels))  # a writable copy
         seen[data.offsets[:-1]] = False  # no slip at a trajectory's first frame
         stats.update({"observed slip share": float(seen.mean()),
                       "observed agrees with privileged": float(np.mean(seen == true_slip))})

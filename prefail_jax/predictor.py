@@ -105,7 +105,7 @@ class StreamState:
     translation: jax.Array  # (2, 2, 2) accumulated translation
     anchor: jax.Array  # (2, 2) the object outline's centroid at the first frame per camera (px)
     slip: SlipState  # the running friction bounds of ``slip_bound`` (perception.slip)
-    slip_threshold: jax.Array  # () observed-slip threshold in pixels at the model's image size
+    slip_threshold: jax.Array  # (2,) observed-slip thresholds (top, side) in pixels at the model's image size
     reference: str = struct.field(pytree_node=False, default=DEFAULT_REFERENCE)  # of the motion's translation
 
 

@@ -187,7 +187,7 @@ def test_raw_stream_at_the_centroid_reference_equals_its_features():
         risks[ref] = np.asarray(run_stream(variables, raw, cfg, raw=True, reference=ref))
         np.testing.assert_allclose(risks[ref], want, atol=3e-4)  # float32 ICP: batched against one by one
     assert np.abs(risks["origin"] - risks["centroid"]).max() > 0.05  # the turn shows at the origin only
-    assert threshold_px(64, "centroid") == 0.1
+    assert threshold_px(64, "centroid") == (0.1, np.inf)
     with pytest.raises(InputError, match="reference: unknown 'corner'"):
         init_stream(cfg, 16, reference="corner")
 

@@ -34,8 +34,11 @@ def test_observed_slip_is_a_change_of_the_relative_motion_in_either_camera():
     np.testing.assert_allclose(out[0, :, 1], [CAP] * 5 + [0.5], rtol=1e-6)
     assert np.all(np.asarray(slip_bounds(motion, force, 0.3))[0, 3:, 2] == 1)  # a lower threshold sees the drift
     np.testing.assert_allclose(float(force_ratio(jnp.array([0.0, 0.0, -1.0]))), 0.0)  # falling: no lateral push
-    assert threshold_px(64, "origin") == 0.5 and threshold_px(128, "origin") == 1.0
-    assert threshold_px(64) == threshold_px(64, "centroid") == 0.1  # the default reference's
+    assert threshold_px(64, "origin") == (0.5, 0.5) and threshold_px(128, "origin") == (1.0, 1.0)
+    assert threshold_px(64) == threshold_px(64, "centroid") == (0.1, np.inf)  # the default: the top camera decides
+    top_only = np.asarray(slip_bounds(motion, force, (0.5, np.inf)))
+    np.testing.assert_allclose(top_only[0, :, 2], 0)  # the side camera's jump is not looked at
+    np.testing.assert_allclose(np.asarray(slip_bounds(motion, force, (0.3, np.inf)))[0, 3:, 2], 1)  # the drift is
 
 
 def test_streaming_step_equals_the_batched_scan_and_padding_changes_nothing():

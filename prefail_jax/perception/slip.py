@@ -4,8 +4,8 @@ rows 40-41).
 A still object under a lateral-to-normal specific-force ratio r = |f_xy| / f_z of the carrier shows that
 its friction coefficient is at least r; the frame at which it starts to slide shows that it is at most
 about r. Per frame, causally, from the plan's specific force now (``carrier_plan``'s horizon 0) and a slip
-signal (the relative motion of the object against the carrier changed by more than ``threshold`` pixels
-in either camera since the frame before), four values:
+signal (the relative motion of the object against the carrier changed by more than a camera's
+``threshold`` pixels since the frame before, in either camera: ``slipped``), four values:
 
     0  lower bound: the largest r seen while the object was still
     1  upper bound: the smallest peak r (this frame and the ``ONSET_FRAMES`` - 1 before) at a slip
@@ -33,19 +33,20 @@ CAP = 3.0
 """The upper bound before any slip onset (a ratio no carrier motion of the task reaches)."""
 ONSET_FRAMES = 4
 """Frames whose largest ratio is taken as the one that started a slip (the ICP sees it a frame or two late)."""
-SLIP_PIXELS = {"origin": 0.5, "centroid": 0.1}
+SLIP_PIXELS = {"origin": (0.5, 0.5), "centroid": (0.1, float("inf"))}
 """Observed slip: a change of the relative motion of more than this many pixels at 64 px images between two
-frames (scaled with the image side: ``threshold_px``), per reference of its translation
-(``relative_motion.REFERENCES``): each the best agreement with the true slip on simulated data (experiment
-log rows 40 and 52)."""
+frames, per camera (top, side; scaled with the image side: ``threshold_px``), per reference of its
+translation (``relative_motion.REFERENCES``): each the best agreement with the true slip on simulated data
+(experiment log rows 40, 52 and 53). At the centroid the top camera alone decides: the side camera sees the
+carrier as a thin sliver, and its motion is the noisier one (in simulation, and more so on masks)."""
 
 
-def threshold_px(image_size: int, reference: str = DEFAULT_REFERENCE) -> float:
-    """The observed-slip threshold in pixels at ``image_size`` for motion taken at ``reference``
-    (``SLIP_PIXELS`` at 64 px)."""
+def threshold_px(image_size: int, reference: str = DEFAULT_REFERENCE) -> tuple[float, float]:
+    """The observed-slip thresholds (top, side) in pixels at ``image_size`` for motion taken at
+    ``reference`` (``SLIP_PIXELS`` at 64 px)."""
     if reference not in SLIP_PIXELS:
         raise ValueError(f"reference: unknown {reference!r}; choose from {tuple(SLIP_PIXELS)}")
-    return SLIP_PIXELS[reference] * image_size / 64.0
+    return tuple(px * image_size / 64.0 for px in SLIP_PIXELS[reference])
 
 
 def force_ratio(force: jax.Array) -> jax.Array:
@@ -54,11 +55,22 @@ def force_ratio(force: jax.Array) -> jax.Array:
     return jnp.linalg.norm(force[..., :2], axis=-1) / jnp.maximum(force[..., 2], 1e-3)
 
 
-def motion_step(prev: jax.Array, motion: jax.Array) -> jax.Array:
-    """The larger of both cameras' translation change (px) from ``prev`` to ``motion`` (..., 6), the
+def camera_steps(prev: jax.Array, motion: jax.Array) -> jax.Array:
+    """Each camera's translation change (..., 2) (px; top, side) from ``prev`` to ``motion`` (..., 6), the
     relative motion's layout [angle, tu, tv] per camera."""
     change = motion - prev
-    return jnp.maximum(jnp.linalg.norm(change[..., 1:3], axis=-1), jnp.linalg.norm(change[..., 4:6], axis=-1))
+    return jnp.stack([jnp.linalg.norm(change[..., 1:3], axis=-1), jnp.linalg.norm(change[..., 4:6], axis=-1)], -1)
+
+
+def motion_step(prev: jax.Array, motion: jax.Array) -> jax.Array:
+    """The larger of both cameras' translation change (px) from ``prev`` to ``motion`` (..., 6)."""
+    return jnp.max(camera_steps(prev, motion), -1)
+
+
+def slipped(prev: jax.Array, motion: jax.Array, threshold) -> jax.Array:
+    """Observed slip (...) bool: a camera's translation change from ``prev`` to ``motion`` (..., 6) over its
+    ``threshold`` (px; one for both cameras, or (top, side) as ``threshold_px`` gives them)."""
+    return jnp.any(camera_steps(prev, motion) > jnp.asarray(threshold, jnp.float32), -1)
 
 
 @struct.dataclass
@@ -96,20 +108,21 @@ def bound_step(state: SlipState, ratio: jax.Array, slip: jax.Array) -> tuple[Sli
     return new, jnp.stack([lower, upper, (slips > 0).astype(jnp.float32), slips / count]).astype(jnp.float32)
 
 
-def observed_step(state: SlipState, motion: jax.Array, force: jax.Array,
-                  threshold: float) -> tuple[SlipState, jax.Array]:
+def observed_step(state: SlipState, motion: jax.Array, force: jax.Array, threshold) -> tuple[SlipState, jax.Array]:
     """One frame of the observed bounds from the relative motion (6,) and the carrier's specific force
-    now (3,): the streaming predictor's form. Returns the new state and ``slip_bound`` (4,)."""
-    slip = motion_step(state.prev_motion, motion) > threshold
+    now (3,), ``threshold`` as in ``slipped``: the streaming predictor's form. Returns the new state and
+    ``slip_bound`` (4,)."""
+    slip = slipped(state.prev_motion, motion, threshold)
     state, bound = bound_step(state, force_ratio(force), slip)
     return state.replace(prev_motion=jnp.asarray(motion, jnp.float32)), bound
 
 
 @functools.partial(jax.jit, static_argnames=("threshold",))
-def slip_bounds(motion: jax.Array, force: jax.Array, threshold: float) -> jax.Array:
+def slip_bounds(motion: jax.Array, force: jax.Array, threshold) -> jax.Array:
     """``slip_bound`` (B, T, 4) of B trajectories from their relative motion (B, T, 6) and the carrier's
     specific force now (B, T, 3), each from frame 0 (padding after a trajectory's end does not change its
-    frames). The same numbers as ``observed_step`` frame by frame."""
+    frames); ``threshold`` as in ``slipped`` (a float or a tuple: static). The same numbers as
+    ``observed_step`` frame by frame."""
     def one(m, f):
         _, out = jax.lax.scan(lambda s, x: observed_step(s, x[0], x[1], threshold), init_slip(), (m, f))
         return out
