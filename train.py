@@ -43,7 +43,8 @@ from prefail_jax.evaluation.report import write_report
 # and the robot state over a 10-frame window, no fed-back risk, a target that leads t_stop by 10 frames
 # and 15% high-risk samples per batch (row 45: +0.07 precision and +0.11 accuracy over the previous
 # default's recipe on the large CPU set without images, three seeds; row 50: the 10-frame window another
-# +0.011 / +0.015). Every input is computed by the streaming predictor.
+# +0.011 / +0.015; rows 52-53: the features' motion at the object's centroid, another +0.010 precision).
+# Every input is computed by the streaming predictor.
 DEFAULTS = {"cpu": {"preset": "small", "epochs": 3, "set": []},
             "accelerator": {"preset": "paper", "epochs": 30, "set": [
                 'model.inputs=["images", "motion", "rel_pose", "rel_size", "plan", "slip_bound", "ee_pos", '
