@@ -70,7 +70,8 @@ SCHEMA: dict[str, InputSpec] = {s.name: s for s in (
               "what the slip seen so far tells about the hidden friction (beyond the paper; observable): the "
               "largest lateral-to-normal specific-force ratio of the plan while the object was still, the "
               "smallest at a slip onset (3 before any), slipped yet, share of frames slipping; slip is a "
-              "change of the relative motion over 0.5 px at 64 px between frames (perception.slip)"),
+              "change of the relative motion's translation between frames over a camera's threshold "
+              "(perception.slip.SLIP_PIXELS: the top camera's 0.1 px at 64 px for motion at the centroid)"),
     InputSpec("slide", "features", (8,), "float32", "state",
               "PRIVILEGED (true place, velocity and friction): a sliding-block forecast of the object along "
               "the plan (1.5 s) and along an e-stop pressed now (0.6 s), per branch the least margin to the "
