@@ -14,9 +14,9 @@ import sys
 from pathlib import Path
 
 from prefail_jax.ingest.build import IngestConfig, ingest
-from prefail_jax.perception.relative_motion import REFERENCES
 from prefail_jax.ingest.episode import RecordingError
 from prefail_jax.ingest.readers import BagTopics, FolderLayout, LeRobotKeys, read_folder, read_lerobot, read_rosbag
+from prefail_jax.perception.relative_motion import REFERENCES
 
 FORMATS = ("auto", "folder", "lerobot", "rosbag")
 BAG_SUFFIXES = (".mcap", ".db3", ".bag")
