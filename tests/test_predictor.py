@@ -160,6 +160,7 @@ def test_raw_stream_at_the_centroid_reference_equals_its_features():
     """With motion taken at the object's t0 centroid (``reference="centroid"``), the streaming step's ICP
     motion and slip bounds equal ``relative_motion`` and ``slip_bounds`` at that reference, and differ from
     the origin's where the object turns."""
+    from prefail_jax.perception.icp import rotation_matrix
     from prefail_jax.perception.relative_motion import relative_motion
     from prefail_jax.perception.slip import slip_bounds, threshold_px
 
@@ -167,7 +168,7 @@ def test_raw_stream_at_the_centroid_reference_equals_its_features():
     t, n = 10, 64
     ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
     turn = np.cumsum(rng.normal(0, 0.05, t))  # the object turns about its centroid, away from the origin
-    rot = np.stack([np.stack([np.cos(turn), -np.sin(turn)], -1), np.stack([np.sin(turn), np.cos(turn)], -1)], -2)
+    rot = np.asarray(rotation_matrix(jnp.asarray(turn)))  # (t, 2, 2)
     obj = np.einsum("tij,nj->tni", rot, np.stack([6 * np.cos(ang), 3 * np.sin(ang)], -1)) + 40
     car = np.broadcast_to(np.stack([20 * np.cos(ang), 12 * np.sin(ang)], -1) + 32, obj.shape)
     contours = jnp.asarray(np.stack([np.stack([obj, obj]), np.stack([car, car])])

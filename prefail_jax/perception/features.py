@@ -42,7 +42,7 @@ from prefail_jax.atomic import atomic_directory, atomic_file
 from prefail_jax.perception.camera import body_vertices, project, scenario_cameras, world_vertices
 from prefail_jax.perception.contour import DEFAULT_POINTS, projected_contours
 from prefail_jax.distributed import per_device, round_up, shard
-from prefail_jax.perception.relative_motion import (DEFAULT_REFERENCE, REFERENCES, per_frame, relative_motion,
+from prefail_jax.perception.relative_motion import (DEFAULT_REFERENCE, check_reference, per_frame, relative_motion,
                                                     relative_pose, relative_size)
 from prefail_jax.perception.render import render_rollout, render_scene
 from prefail_jax.perception.slip import slip_bounds, threshold_px
@@ -290,8 +290,7 @@ def extract_features(dataset, n_points: int = DEFAULT_POINTS, mode: str = "accum
     image_size = int(image_size or cfg.visual.image_size)
     if not 8 <= image_size <= 1024:
         raise ValueError(f"image_size: expected 8-1024 pixels, got {image_size}")
-    if reference not in REFERENCES:
-        raise ValueError(f"reference: unknown {reference!r}; choose from {REFERENCES}")
+    check_reference(reference)
     n, t_max = len(data), int(data.trajectories["length"].max())
     chunk = round_up(chunk)  # whole trajectories per device; chunks are split over all devices
     skip = {name for name, wanted in (("images", images), ("masks", masks)) if not wanted}

@@ -55,6 +55,13 @@ def compose(steps_angle: jax.Array, steps_t: jax.Array) -> tuple[jax.Array, jax.
             jnp.concatenate([jnp.zeros((1, 2), ts.dtype), ts]))
 
 
+def check_reference(reference: str) -> str:
+    """``reference`` if it is one of ``REFERENCES``, else a ``ValueError`` that lists them."""
+    if reference not in REFERENCES:
+        raise ValueError(f"reference: unknown {reference!r}; choose from {REFERENCES}")
+    return reference
+
+
 def relative_at(angle: jax.Array, translation: jax.Array, anchor: jax.Array, reference: str) -> jax.Array:
     """Relative motion (..., 3) [angle, tu, tv] of the object against the carrier from both bodies'
     motions since t0, ``angle`` (2 bodies, ...) and ``translation`` (2 bodies, ..., 2), object first.
@@ -63,10 +70,8 @@ def relative_at(angle: jax.Array, translation: jax.Array, anchor: jax.Array, ref
     the object's t0 centroid ``anchor`` (..., 2) went minus where the carrier's motion took it,
     (R(angle_o) - R(angle_c)) anchor + t_o - t_c, so that the angle noise of a small outline does not
     come in times its distance from the image origin."""
-    if reference not in REFERENCES:
-        raise ValueError(f"reference: unknown {reference!r}; choose from {REFERENCES}")
     t = translation[0] - translation[1]
-    if reference == "centroid":
+    if check_reference(reference) == "centroid":
         t = t + rotate(angle[0], anchor) - rotate(angle[1], anchor)
     return jnp.concatenate([(angle[0] - angle[1])[..., None], t], -1)
 

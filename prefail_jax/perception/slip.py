@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from prefail_jax.perception.relative_motion import DEFAULT_REFERENCE
+from prefail_jax.perception.relative_motion import DEFAULT_REFERENCE, check_reference
 
 CAP = 3.0
 """The upper bound before any slip onset (a ratio no carrier motion of the task reaches)."""
@@ -44,9 +44,7 @@ carrier as a thin sliver, and its motion is the noisier one (in simulation, and 
 def threshold_px(image_size: int, reference: str = DEFAULT_REFERENCE) -> tuple[float, float]:
     """The observed-slip thresholds (top, side) in pixels at ``image_size`` for motion taken at
     ``reference`` (``SLIP_PIXELS`` at 64 px)."""
-    if reference not in SLIP_PIXELS:
-        raise ValueError(f"reference: unknown {reference!r}; choose from {tuple(SLIP_PIXELS)}")
-    return tuple(px * image_size / 64.0 for px in SLIP_PIXELS[reference])
+    return tuple(px * image_size / 64.0 for px in SLIP_PIXELS[check_reference(reference)])
 
 
 def force_ratio(force: jax.Array) -> jax.Array:
