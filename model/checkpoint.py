@@ -1,7 +1,7 @@
 """The run directory's checkpoints and run record: the one module that writes and reads them.
 
 A run directory ``runs/<name>/`` holds ``config.json`` (the run record: the ``RunConfig``, the dataset
-it trains on, the image size; a resume must match it) and Orbax checkpoints under
+it trains on, the image size, the features' contour and motion settings; a resume must match it) and Orbax checkpoints under
 ``checkpoints/latest/<step>/`` (every epoch, and when interrupted) and ``checkpoints/best/<step>/``
 (the best epoch by validation score). Each checkpoint holds ``state`` (step, parameters, optimizer
 state, input normalisation: what a resume needs), ``variables`` (parameters and normalisation: what
@@ -24,6 +24,9 @@ from prefail_jax.configkit import ConfigError
 from prefail_jax.model.config import ModelConfig, RunConfig
 
 CONFIG_FILE = "config.json"
+RECORDED_SINCE = ("features",)
+"""Run-record keys that records written before them lack: a resume of such a run checks them only where
+recorded (``features``: the contour points, motion mode and reference the features were extracted with)."""
 
 
 def managers(run_dir: Path) -> tuple[ocp.CheckpointManager, ocp.CheckpointManager]:
@@ -72,8 +75,9 @@ def write_run_record(run_dir: Path, record: dict, resume: bool = True) -> None:
     if not resume:
         raise FileExistsError(f"{run_dir} already holds a run; choose another run directory")
     old = read_run_record(run_dir)
-    if old != record:
-        diff = [key for key in record if record[key] != old.get(key)]
+    diff = [key for key in record
+            if record[key] != old.get(key) and not (key in RECORDED_SINCE and key not in old)]
+    if diff:
         raise ConfigError(f"{run_dir}: the checkpointed run differs from this one in {diff}; resume it "
                           f"with its own config ({path}) or pick a new run directory")
 

@@ -3,7 +3,7 @@
 ``fit(data, run_dir, cfg, features=..., validate=...)`` trains on the dataset's ``train`` split and
 writes under ``run_dir``::
 
-    config.json                 the run record: RunConfig and dataset (a resume must match; model.checkpoint)
+    config.json                 the run record: RunConfig, dataset, feature settings (model.checkpoint)
     metrics.jsonl               one line per chunk of steps (loss terms, learning rate) and per epoch
                                 (validation metrics); TensorBoard event files too where tensorboardX
                                 is installed
@@ -318,15 +318,15 @@ def fit(data, run_dir, cfg: RunConfig, *, features, validate, progress: bool = T
     steps_per_epoch, total = _schedule(t, train_src)
     run_dir.mkdir(parents=True, exist_ok=True)
     dataset_id = _dataset_id(data)
-    record = {"config": cfg.to_dict(), "dataset": dataset_id, "image_size": image_size}
+    settings = {k_: feat_manifest[k_] for k_ in FEATURE_SETTINGS if k_ in feat_manifest}
+    record = {"config": cfg.to_dict(), "dataset": dataset_id, "image_size": image_size, "features": settings}
     record["config"]["train"].pop("time_limit_s")  # how long a session may train changes no result
     checkpoint.write_run_record(run_dir, record, resume)
     tx = make_optimizer(cfg, total)
     latest, best = checkpoint.managers(run_dir)
     state, history = _initial_state(cfg, tx, train_src, image_size, latest)
     meta_base = {"config": cfg.to_dict(), "image_size": image_size, "icp": feat_manifest.get("icp", {}),
-                 "features": {k_: feat_manifest[k_] for k_ in FEATURE_SETTINGS if k_ in feat_manifest},
-                 "dataset": dataset_id, "input_order": checkpoint.input_order(cfg.model)}
+                 "features": settings, "dataset": dataset_id, "input_order": checkpoint.input_order(cfg.model)}
     state = replicate(state, mesh)
     log = _Log(run_dir)
     run_chunk, close_chunks = _chunk_runner(cfg, tx, sampler, train_src, mesh, int(state.step), total)

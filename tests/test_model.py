@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import make_synthetic_dataset
 
-from prefail_jax.perception.features import load_features
+from prefail_jax.perception.features import Features, load_features, motion_reference
 from prefail_jax.labeling.dataset import DatasetError, load_dataset
 from prefail_jax.model.config import ConfigError, ModelConfig, RunConfig
 from prefail_jax.model.data import BalancedSampler, WindowSource
@@ -128,6 +128,12 @@ def test_training_learns_and_resumes_identically(synthetic, tmp_path):
     # A different config cannot resume this run.
     with pytest.raises(ConfigError, match="differs"):
         fit_validated(synthetic, tmp_path / "full", cfg.with_overrides(["train.alpha=0.9"]), progress=False)
+    # Nor can features re-extracted at another motion reference.
+    feats = load_features(synthetic)
+    other = "origin" if motion_reference(feats.manifest) == "centroid" else "centroid"
+    moved = Features(dict(feats), {**feats.manifest, "reference": other})
+    with pytest.raises(ConfigError, match=r"differs from this one in \['features'\]"):
+        fit_validated(synthetic, tmp_path / "full", cfg, features=moved, progress=False)
 
 
 def test_bad_inputs_raise_clear_errors(synthetic, tmp_path):
