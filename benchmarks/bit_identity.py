@@ -31,7 +31,7 @@ def _strip(value):
     return value
 
 
-def _compare_manifests(x: dict, y: dict) -> str:
+def compare_manifests(x: dict, y: dict) -> str:
     """Manifests compared without timings; an ``arrays`` entry only one side has (a new feature) is
     named, not a difference."""
     x, y = _strip(x), _strip(y)
@@ -56,7 +56,7 @@ def compare(a: Path, b: Path) -> dict:
             out[str(rel)] = "only in " + ("a" if rel in files_a else "b")
             continue
         if rel.suffix == ".json":
-            out[str(rel)] = _compare_manifests(json.loads((a / rel).read_text()), json.loads((b / rel).read_text()))
+            out[str(rel)] = compare_manifests(json.loads((a / rel).read_text()), json.loads((b / rel).read_text()))
             continue
         x, y = np.load(a / rel, mmap_mode="r"), np.load(b / rel, mmap_mode="r")
         if x.dtype != y.dtype or x.shape != y.shape:

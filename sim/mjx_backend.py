@@ -46,7 +46,7 @@ class MjxRunner:
             model = put_model(self.cfg, family)
             self._fns[family] = (
                 jax.jit(per_device(lambda q, v: start_data(model, q, v))),
-                jax.jit(per_device(functools.partial(_advance, self.cfg, family, model, self.unroll,
+                jax.jit(per_device(functools.partial(advance, self.cfg, family, model, self.unroll,
                                                      self.chunk))))
         return self._fns[family]
 
@@ -90,8 +90,8 @@ def start_data(model: mjx.Model, qpos0, qvel0):
     return jax.vmap(lambda q, v: mjx.make_data(model).replace(qpos=q, qvel=v))(qpos0, qvel0)
 
 
-def _advance(cfg: SimConfig, family: str, model: mjx.Model, unroll: int, chunk: int, scn: Scenario,
-             data, start_frame, stop_time):
+def advance(cfg: SimConfig, family: str, model: mjx.Model, unroll: int, chunk: int, scn: Scenario,
+            data, start_frame, stop_time):
     """Advances B worlds, each at its own frame ``start_frame`` (B,), by ``chunk`` frames: the final
     data and the states (B, chunk, nq / nv) at the frames after the start."""
     step_frame = frame_stepper(cfg, family, model, scn, unroll)

@@ -100,7 +100,7 @@ def world_model(info: SceneInfo, scn: Scenario, cfg: SimConfig, i: int,
     return model
 
 
-def _arm_fk(info: SceneInfo):
+def arm_fk(info: SceneInfo):
     """Forward kinematics of the arm chain in plain JAX: arm joint angles (6,) -> carrier position,
     carrier quaternion (wxyz) and flange position. Reads offsets and axes from the compiled model, so
     it is MuJoCo's kinematics restricted to the chain (an oracle test checks it against C MuJoCo)."""
@@ -159,7 +159,7 @@ def _in_padded_rows(fn, *rows: np.ndarray) -> tuple[np.ndarray, ...]:
 @functools.lru_cache(maxsize=8)
 def _flange_fk(cfg: SimConfig):
     """The jitted flange kinematics of a scene, compiled once per config (``flange_positions``)."""
-    fk = jax.vmap(_arm_fk(compile_scene(cfg, cfg.object.families[0])))
+    fk = jax.vmap(arm_fk(compile_scene(cfg, cfg.object.families[0])))
     return jax.jit(lambda q: fk(q)[2])
 
 
@@ -177,7 +177,7 @@ def carrier_kinematics(cfg: SimConfig, scn: Scenario, t, stop_time=motion.NEVER,
     are exact (forward-mode through the arm's forward kinematics), not finite differences. ``rate`` (a
     scalar): the path run at a constant speed override, ``t`` then being path time, so that the angular
     velocity scales by ``rate`` and the acceleration by ``rate**2`` (the closed loop's speed policy)."""
-    fk = _arm_fk(compile_scene(cfg, cfg.object.families[0]))  # the arm is the same in every bucket
+    fk = arm_fk(compile_scene(cfg, cfg.object.families[0]))  # the arm is the same in every bucket
     estop = cfg.estop if estop is None else estop
 
     def pose(tau):
@@ -228,7 +228,7 @@ def carrier_force(cfg: SimConfig, stamps, joint_pos, joint_vel) -> np.ndarray:
 @functools.lru_cache(maxsize=8)
 def _carrier_velocity(cfg: SimConfig):
     """The jitted carrier orientation and linear velocity of joint states, once per config (``carrier_force``)."""
-    fk = _arm_fk(compile_scene(cfg, cfg.object.families[0]))
+    fk = arm_fk(compile_scene(cfg, cfg.object.families[0]))
 
     def one(q, qd):
         (_, quat, _), (vel, _, _) = jax.jvp(fk, (q,), (qd,))
@@ -320,7 +320,7 @@ def reset_state(cfg: SimConfig, scn: Scenario) -> SimState:
     info = compile_scene(cfg, cfg.object.families[0])
     tables = bucket_tables(cfg)
     arm_q, _ = jax.vmap(lambda s: motion.reference(s, 0.0, estop=cfg.estop))(scn)
-    carrier_pos, carrier_quat, _ = jax.vmap(_arm_fk(info))(arm_q)
+    carrier_pos, carrier_quat, _ = jax.vmap(arm_fk(info))(arm_q)
     is_box = jnp.asarray(tables["is_box"])[scn.bucket]
     bottom = jnp.where(is_box, scn.object_half_size[:, 2], jnp.asarray(tables["bottom"])[scn.bucket])
     height = cfg.panel.thickness / 2 + bottom + INITIAL_GAP
@@ -360,7 +360,7 @@ def _checks(cfg: SimConfig, info: SceneInfo, scn: Scenario, qpos: jax.Array, qve
     ``physics.max_speed``."""
     b, t = qpos.shape[:2]
     o = info.object_qpos_adr
-    carrier_pos, carrier_quat, ee = jax.vmap(jax.vmap(_arm_fk(info)))(qpos[..., info.arm_qpos_adr])
+    carrier_pos, carrier_quat, ee = jax.vmap(jax.vmap(arm_fk(info)))(qpos[..., info.arm_qpos_adr])
     object_quat = qpos[..., o + 3:o + 7]
     com = qpos[..., o:o + 3] + rotate(object_quat, jnp.broadcast_to(scn.object_com[:, None], (b, t, 3)))
     lin_speed = jnp.linalg.norm(qvel[..., info.object_dof_adr:info.object_dof_adr + 3], axis=-1)

@@ -32,9 +32,9 @@ def test_bit_identity_finds_every_kind_of_difference(tmp_path):
     np.save(b / "frames" / "risk.npy", risk.astype(np.float64))
     assert bit_identity.compare(a, b)["frames/risk.npy"] == "DIFFERENT (float32(7,) against float64(7,))"
     arrays = {"motion": {"shape": [7, 6]}}
-    assert bit_identity._compare_manifests({"arrays": arrays}, {"arrays": {**arrays, "plan": {"shape": [7, 36]}}}) \
+    assert bit_identity.compare_manifests({"arrays": arrays}, {"arrays": {**arrays, "plan": {"shape": [7, 36]}}}) \
         == "identical (arrays on one side only: plan)"  # a new feature's manifest entry
-    assert bit_identity._compare_manifests({"arrays": arrays}, {"arrays": {"motion": {"shape": [7, 5]}}}) \
+    assert bit_identity.compare_manifests({"arrays": arrays}, {"arrays": {"motion": {"shape": [7, 5]}}}) \
         == "DIFFERENT (manifest)"
     (b / "manifest.json").write_text(json.dumps({"counts": {"trajectories": 4}}))
     assert bit_identity.compare(a, b)["manifest.json"] == "DIFFERENT (manifest)"

@@ -215,13 +215,13 @@ def test_icp_work_queue_matches_one_vmapped_loop(polygon_problems, closed):
 
 
 def test_packed_argmin_is_argmin():
-    from prefail_jax.perception.icp import _argmin_last
+    from prefail_jax.perception.icp import argmin_last
 
     d2 = np.random.default_rng(8).uniform(0, 100, (50, 64, 128)).astype(np.float32)
-    np.testing.assert_array_equal(np.asarray(_argmin_last(jnp.asarray(d2))), d2.argmin(-1))
+    np.testing.assert_array_equal(np.asarray(argmin_last(jnp.asarray(d2))), d2.argmin(-1))
     d2[:, :, 5] = 0.0  # exact zeros and ties: the lowest index wins, as in argmin
     d2[:, :, 9] = 0.0
-    assert (np.asarray(_argmin_last(jnp.asarray(d2))) == 5).all()
+    assert (np.asarray(argmin_last(jnp.asarray(d2))) == 5).all()
 
 
 def test_accumulated_motion_of_a_moving_body_matches_ground_truth():

@@ -56,7 +56,7 @@ def test_ur5_kinematics_match_the_dh_table():
 def test_arm_forward_kinematics_match_mujoco():
     info = compile_scene(SimConfig(), "wedge")
     d = mujoco.MjData(info.model)
-    fk = jax.jit(jax.vmap(world._arm_fk(info)))
+    fk = jax.jit(jax.vmap(world.arm_fk(info)))
     q = np.random.default_rng(0).uniform(-3.0, 3.0, (16, 6))
     pos, quat, flange = (np.asarray(x) for x in fk(jnp.asarray(q, jnp.float32)))
     for i in range(16):

@@ -63,7 +63,7 @@ def _squared_distances(a, b):
     return du * du + dv * dv
 
 
-def _argmin_last(d2):
+def argmin_last(d2):
     """``argmin`` over the last axis of non-negative ``d2`` as one integer ``min`` reduction.
 
     Non-negative IEEE floats order like their bit patterns, so the low ceil(log2 M) mantissa bits can
@@ -109,7 +109,7 @@ def _closest(moved, target, boundary):
     bool ``matched`` (False where the point is nearer a gap of the target than its boundary: it lies
     where the target is missing, e.g. occluded, and has no counterpart). ``boundary`` is
     ``(_boundary_segments, _gap_chords)`` for a closed contour, None for a point set."""
-    nn = _argmin_last(_squared_distances(moved, target))
+    nn = argmin_last(_squared_distances(moved, target))
     vertex = target[nn]
     best, best_d2 = vertex, jnp.sum((moved - vertex) ** 2, -1)
     if boundary is None:
