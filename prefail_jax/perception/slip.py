@@ -5,7 +5,8 @@ A still object under a lateral-to-normal specific-force ratio r = |f_xy| / f_z o
 its friction coefficient is at least r; the frame at which it starts to slide shows that it is at most
 about r. Per frame, causally, from the plan's specific force now (``carrier_plan``'s horizon 0) and a slip
 signal (the relative motion of the object against the carrier changed by more than a camera's
-``threshold`` pixels since the frame before, in either camera: ``slipped``), four values:
+``threshold`` pixels since the frame before, in a camera that has one: ``slipped``, ``SLIP_PIXELS``), four
+values:
 
     0  lower bound: the largest r seen while the object was still
     1  upper bound: the smallest peak r (this frame and the ``ONSET_FRAMES`` - 1 before) at a slip
