@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from scipy.spatial import ConvexHull
 
-from prefail_jax.perception.camera import body_vertices, project, scenario_cameras, world_vertices
+from prefail_jax.perception.camera import (body_vertices, pixel_rays, project, scenario_cameras, triangulate,
+                                          world_vertices)
 from prefail_jax.perception.contour import contour_from_mask, hull_contour, hull_mask, projected_contours
 from prefail_jax.perception.icp import icp_batch, rotate, rotation_matrix
 from prefail_jax.perception.relative_motion import REFERENCES, compose, relative_at, relative_motion
@@ -49,6 +50,24 @@ def test_projection_matches_mujoco_camera():
         px, depth = project(jnp.asarray(points), cams.position[0, k], cams.rotation[k], cams.focal, 96, 96)
         np.testing.assert_allclose(np.asarray(px), expected, atol=1e-3)
         np.testing.assert_allclose(np.asarray(depth), -local[:, 2], atol=1e-6)
+
+
+def test_both_cameras_triangulate_the_points_they_see():
+    cfg = SimConfig()
+    cams = scenario_cameras(cfg, sample_scenarios(jax.random.key(3), cfg, 1), image_size=64)
+    points = jnp.array([[0.3, -0.2, 0.1], [0.5, 0.1, 0.4], [-0.1, 0.25, 0.2]])
+    rays = []
+    for k in range(2):
+        px, _ = project(points, cams.position[0, k], cams.rotation[k], cams.focal, 64, 64)
+        origin, direction = pixel_rays(px, cams.position[0, k], cams.rotation[k], cams.focal, 64, 64)
+        # Each ray leaves the camera and passes through its point.
+        along = jnp.sum((points - origin) * direction, -1)
+        np.testing.assert_allclose(np.asarray(origin + along[:, None] * direction), np.asarray(points), atol=1e-5)
+        rays.append((origin, direction))
+    np.testing.assert_allclose(np.asarray(triangulate(*rays[0], *rays[1])), np.asarray(points), atol=1e-5)
+    # Skew rays: the midpoint of the common perpendicular of x = 0 at z = 0 and y = 0 at z = 1.
+    mid = triangulate(jnp.array([0.0, -1, 0]), jnp.array([0.0, 1, 0]), jnp.array([-1.0, 0, 1]), jnp.array([1.0, 0, 0]))
+    np.testing.assert_allclose(np.asarray(mid), [0.0, 0.0, 0.5], atol=1e-6)
 
 
 def test_hull_matches_scipy():

@@ -73,6 +73,32 @@ def project(points: jax.Array, position: jax.Array, rotation: jax.Array, focal: 
     return jnp.stack([u, v], axis=-1), depth
 
 
+def pixel_rays(pixels: jax.Array, position: jax.Array, rotation: jax.Array, focal: float, width: int,
+               height: int) -> tuple[jax.Array, jax.Array]:
+    """The inverse of ``project`` up to depth: the world rays through pixels (..., 2) of one camera.
+
+    Returns:
+      origins (..., 3), the camera's position broadcast, and unit directions (..., 3) in the world."""
+    x = (pixels[..., 0] - 0.5 * width) / focal
+    y = -(pixels[..., 1] - 0.5 * height) / focal
+    local = jnp.stack([x, y, -jnp.ones_like(x)], -1)  # camera frame: looks along -z, y up
+    direction = local @ jnp.swapaxes(rotation, -1, -2)  # R local
+    direction = direction / jnp.linalg.norm(direction, axis=-1, keepdims=True)
+    return jnp.broadcast_to(position, direction.shape), direction
+
+
+def triangulate(origin_a: jax.Array, dir_a: jax.Array, origin_b: jax.Array, dir_b: jax.Array) -> jax.Array:
+    """The world point (..., 3) nearest to two rays (origins and unit directions (..., 3)): the midpoint of
+    their common perpendicular (for cameras that look at the point from different directions; parallel
+    rays have no single nearest point). Shapes broadcast."""
+    w = origin_a - origin_b
+    b = jnp.sum(dir_a * dir_b, -1)
+    d, e = jnp.sum(dir_a * w, -1), jnp.sum(dir_b * w, -1)
+    den = jnp.maximum(1.0 - b * b, 1e-9)  # |dir| = 1
+    s, t = (b * e - d) / den, (e - b * d) / den
+    return 0.5 * (origin_a + s[..., None] * dir_a + origin_b + t[..., None] * dir_b)
+
+
 @functools.lru_cache(maxsize=16)
 def _family_vertices(cfg: SimConfig) -> np.ndarray:
     rows = []
