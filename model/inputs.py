@@ -72,6 +72,13 @@ SCHEMA: dict[str, InputSpec] = {s.name: s for s in (
               "smallest at a slip onset (3 before any), slipped yet, share of frames slipping; slip is a "
               "change of the relative motion's translation between frames over a camera's threshold "
               "(perception.slip.SLIP_PIXELS: the top camera's 0.1 px at 64 px for motion at the centroid)"),
+    InputSpec("seen_place", "features", (7,), "float32", "state",
+              "where both calibrated cameras place the object on the carrier (beyond the paper; observable with "
+              "the cameras' calibration and the arm's kinematics): position (m) and velocity (m/s) in the "
+              "carrier's frame, margins to the panel's edges (perception.place)"),
+    InputSpec("seen_slide", "features", (8,), "float32", "state",
+              "the sliding-block forecast of slide from seen_place at a nominal friction "
+              "(perception.place.PRIOR_FRICTION) in place of the true state and friction (beyond the paper)"),
     InputSpec("slide", "features", (8,), "float32", "state",
               "PRIVILEGED (true place, velocity and friction): a sliding-block forecast of the object along "
               "the plan (1.5 s) and along an e-stop pressed now (0.6 s), per branch the least margin to the "

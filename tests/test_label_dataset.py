@@ -168,6 +168,14 @@ def test_extracted_features_match_the_per_trajectory_computation(tiny_dataset, t
         bound = features["slip_bound"][data.offsets[i]:data.offsets[i + 1]]  # from this trajectory's rows alone
         force = features["carrier_plan"][data.offsets[i]:data.offsets[i + 1], :3]
         np.testing.assert_array_equal(bound, np.asarray(slip_bounds(rows[None], force[None], threshold_px(64)))[0])
+    # Both cameras place the object where the simulator has it (the triangulated outline centres).
+    seen, true = np.asarray(features["seen_place"]), np.asarray(features["object_state"])
+    err = np.linalg.norm(seen[:, 0:2] - true[:, 0:2], axis=1)  # in the panel's plane (m)
+    # Measured 2.9 mm median, 8.9 mm at the 99th percentile: the outline's centre is not the body's origin
+    # for every shape (wedges, hulls); margins within 0.08 of the half size.
+    assert np.median(err) < 0.005 and np.percentile(err, 99) < 0.015, (np.median(err), np.percentile(err, 99))
+    np.testing.assert_allclose(seen[:, 5:7], true[:, 6:8], atol=0.12)  # margins, fraction of the half size
+    assert features["seen_slide"].shape == (data.num_frames, 8)
     with pytest.raises(FileExistsError):
         extract_features(path, progress=False)
     state = tmp_path / "state_only"  # motion=False: the same state features, no contour arrays

@@ -70,6 +70,19 @@ def test_both_cameras_triangulate_the_points_they_see():
     np.testing.assert_allclose(np.asarray(mid), [0.0, 0.0, 0.5], atol=1e-6)
 
 
+def test_place_features_known_answers():
+    from prefail_jax.perception.place import place_features
+
+    # An object moving 3 mm a frame along x from 0.05 m off-centre on a panel of half size 0.1 x 0.2 m.
+    pos = jnp.stack([0.05 + 0.003 * jnp.arange(4.0), jnp.full(4, -0.05), jnp.full(4, 0.02)], -1)[None]
+    first = jnp.arange(4)[None] == 0
+    out = np.asarray(place_features(pos, first, 30.0, jnp.array([[0.1, 0.2]])))[0]
+    np.testing.assert_allclose(out[:, :3], np.asarray(pos[0]), atol=1e-7)
+    np.testing.assert_allclose(out[:, 3], [0.0, 0.09, 0.09, 0.09], atol=1e-5)  # m/s; none before frame 0
+    np.testing.assert_allclose(out[:, 5], (0.1 - np.asarray(pos[0, :, 0])) / 0.1, atol=1e-6)
+    np.testing.assert_allclose(out[:, 6], 0.75, atol=1e-6)
+
+
 def test_hull_matches_scipy():
     rng = np.random.default_rng(0)
     for _ in range(20):

@@ -17,6 +17,9 @@
                                camera (``prefail_jax.perception.relative_motion.relative_size``)
     features/slip_bound.npy    (F, 4) float32 bounds on the friction from the slip seen so far in the
                                relative motion (``prefail_jax.perception.slip``)
+    features/seen_place.npy    (F, 7) float32 the object's place and velocity on the carrier triangulated from
+                               both cameras' outlines (``prefail_jax.perception.place``)
+    features/seen_slide.npy    (F, 8) float32 the sliding-block forecast from that place (``place``)
     features/object_state.npy  (F, 14) float32 PRIVILEGED object state in the carrier frame (ceilings)
     features/slide.npy         (F, 8) float32 PRIVILEGED sliding-block forecast from that state (ceilings)
     features/physics_params.npy (F, 9) float32 PRIVILEGED scenario constants (friction, mass, ...; ceilings)
@@ -44,6 +47,7 @@ from prefail_jax.perception.contour import DEFAULT_POINTS, projected_contours
 from prefail_jax.distributed import per_device, round_up, shard
 from prefail_jax.perception.relative_motion import (DEFAULT_REFERENCE, check_reference, per_frame, relative_motion,
                                                     relative_pose, relative_size)
+from prefail_jax.perception.place import PLACE, PRIOR_FRICTION, place_features, seen_position
 from prefail_jax.perception.render import render_rollout, render_scene
 from prefail_jax.perception.slip import slip_bounds, threshold_px
 from prefail_jax.sim.config import SimConfig
@@ -110,6 +114,29 @@ def chunk_size(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size):
     return per_device(local)(scn, pos_o, quat_o, pos_c, quat_c)
 
 
+@functools.partial(jax.jit, static_argnums=(0, 7, 8, 9))
+def chunk_place(cfg, scn, pos_o, quat_o, pos_c, quat_c, first, n_points, image_size, fps):
+    """``seen_place`` (B, T, 7) of a chunk of padded trajectories from their contours (re-projected from the
+    poses, as ``chunk_motion`` makes them) and the carrier's pose (``perception.place``); ``first`` (B, T)
+    marks frame 0."""
+    def local(scn, pos_o, quat_o, pos_c, quat_c, first):
+        obj, _ = scenario_contours(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size)
+        where = seen_position(scenario_cameras(cfg, scn, image_size), obj, pos_c, quat_c)
+        return place_features(where, first, fps, scn.panel_half_size)
+    return per_device(local)(scn, pos_o, quat_o, pos_c, quat_c, first)
+
+
+def chunk_seen(cfg: SimConfig, scn: Scenario, poses: tuple, first, time, n_points: int, image_size: int):
+    """``seen_place`` (B, T, 7) and ``seen_slide`` (B, T, 8) of a chunk of padded trajectories: the place
+    both cameras see (``chunk_place``) and the sliding forecast from it at ``place.PRIOR_FRICTION``.
+    ``poses``: object and carrier positions and quaternions (B, T, ...); ``first`` (B, T) marks frame 0,
+    ``time`` (B, T) the frames' times (s)."""
+    place = chunk_place(cfg, scn, *poses, first, n_points, image_size, float(cfg.physics.frame_rate_hz))
+    prior = jnp.full(place.shape[:1], PRIOR_FRICTION, jnp.float32)
+    return place, slide_features(cfg, scn, time, place[..., PLACE["position"]][..., :2],
+                                 place[..., PLACE["velocity"]], prior)
+
+
 @functools.partial(jax.jit, static_argnums=(7,))
 def state_features(scn, time, pos_o, quat_o, pos_c, quat_c, first, fps):
     """``plan`` (B, T, 36) and ``object_state`` (B, T, 14) of a chunk of padded trajectories (B, T);
@@ -150,7 +177,7 @@ def carrier_features(cfg: SimConfig, scn: Scenario, time):
 def slide_features(cfg: SimConfig, scn: Scenario, time, pos, vel, mu):
     """``slide`` (B, T, 8) of a chunk of frames at ``time`` (B, T): where a point mass at the object's
     place ``pos`` (B, T, 2; m, carrier frame) moving at ``vel`` (B, T, 2; m/s) with friction ``mu`` (B,)
-    would slide (``sim.world.coulomb_slide``) along the plan (``SLIDE_PLAN_S``) and along an e-stop
+    or (B, T) would slide (``sim.world.coulomb_slide``) along the plan (``SLIDE_PLAN_S``) and along an e-stop
     pressed now (``SLIDE_STOP_S``). Per branch: the least margin to the panel's edges on the way
     (fraction of the half size, min over x and y; < 0 off the panel), the displacement at the end over the
     half size (x, y) and the share of steps sliding."""
@@ -253,6 +280,8 @@ def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings:
     if motion:  # the plan's specific force now against the slip seen in the relative motion
         out["slip_bound"] = slip_bounds(out["motion"], out["carrier_plan"][..., :3],
                                         threshold_px(image_size, reference))
+        out["seen_place"], out["seen_slide"] = chunk_seen(cfg, scn, poses, shard(np.broadcast_to(first, time.shape)),
+                                                          shard(time), n_points, image_size)
     state = out["object_state"]  # the slide forecast starts from the true place and velocity
     pos, vel = (state[..., OBJECT_STATE[k]][..., :2] for k in ("position", "velocity"))  # in the panel's plane
     out["slide"] = slide_features(cfg, scn, shard(time), pos, vel, scn.contact_friction)

@@ -1,0 +1,139 @@
+"""Issue 12: what the observable model lacks against the privileged ceiling (experiment log row 54).
+
+Row 53's observable set (``motion``, ``rel_pose``, ``rel_size``, ``plan``, ``slip_bound``, robot state; a
+10-frame window, the recipe of rows 25 and 50) plus one privileged part at a time, then the observable
+stand-ins for the one that helps most, the sliding forecast:
+
+    base          the observable set alone
+    params        + the hidden constants (``physics_params``)
+    state         + the true object state (``object_state``)
+    family        + the shape family, one-hot (what a camera could tell)
+    slide         + the privileged forecast (``slide``: true place, velocity and friction)
+    all           + all four
+    slide_prior   + the forecast from the true place and velocity at ``place.PRIOR_FRICTION``
+    slide_clipped + the same at the prior clipped into ``slip_bound``'s bounds (a friction estimate)
+    slide_rest    + the same from rest (velocity 0)
+    seen_slide    + ``seen_slide`` (from the triangulated place, ``perception.place``; no privileged part)
+    seen_both     + ``seen_place`` and ``seen_slide``
+
+    python benchmarks/observable_gap.py --dataset data/large --seeds 0 1 --sets base slide seen_slide
+
+The dataset needs features with the motion (``extract_features``); the stand-ins (family, the slide
+variants) are computed and written into its features when missing (``add_features``), and a feature
+set extracted before ``seen_place`` existed gets it from contours re-projected from the saved poses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from prefail_jax.distributed import shard
+from prefail_jax.evaluation import fit_and_score, format_metric
+from prefail_jax.labeling.dataset import gather_frames, load_dataset, scatter_padded
+from prefail_jax.model.config import RunConfig
+from prefail_jax.model.inputs import SCHEMA, InputSpec, register
+from prefail_jax.perception.features import (OBJECT_STATE, add_features, chunk_poses, chunk_seen, load_features,
+                                             slide_features)
+from prefail_jax.perception.place import PRIOR_FRICTION
+from prefail_jax.sim.config import SimConfig
+
+BASE = ["motion", "rel_pose", "rel_size", "plan", "slip_bound", "ee_pos", "joint_pos", "joint_vel"]
+RECIPE = ["train.epochs=12", "train.batch_size=256", "train.steps_per_epoch=400", "train.anticipation=10",
+          "train.high_risk_fraction=0.15", "train.device_data=on", "model.window=10"]
+SLIDES = ("slide_prior", "slide_clipped", "slide_rest")
+SETS = {"base": [], "params": ["physics_params"], "state": ["object_state"], "family": ["family"],
+        "slide": ["slide"], "all": ["physics_params", "object_state", "slide", "family"],
+        **{name: [name] for name in SLIDES}, "seen_slide": ["seen_slide"], "seen_both": ["seen_place", "seen_slide"]}
+STAND_INS = (InputSpec("family", "features", (6,), "float32", "state", "PRIVILEGED: the shape family, one-hot"),
+             *(InputSpec(name, "features", (8,), "float32", "state", f"PRIVILEGED stand-in: {name}")
+               for name in SLIDES))
+
+
+def slide_variants(data, features, chunk: int = 256) -> dict[str, np.ndarray]:
+    """The three forecasts of ``SLIDES`` (F, 8) from the true place: at the prior, at the prior clipped into
+    ``slip_bound``'s bounds, and from rest at the clipped prior."""
+    cfg = SimConfig.from_dict(data.manifest["sim"])
+    state, bound = np.asarray(features["object_state"]), np.asarray(features["slip_bound"])
+    clipped = np.minimum(np.maximum(PRIOR_FRICTION, bound[:, 0]), bound[:, 1]).astype(np.float32)
+    t_max = int(data.trajectories["length"].max())
+    out = {name: np.zeros((data.num_frames, 8), np.float32) for name in SLIDES}
+    slide = jax.jit(lambda scn, t, p, v, m: slide_features(cfg, scn, t, p, v, m))
+    for lo in tqdm(range(0, len(data), chunk), desc="slide variants", unit="chunk"):
+        idx = np.arange(lo, lo + chunk).clip(max=len(data) - 1)
+        frames = data.padded_frames(idx, t_max)
+        scn = jax.tree.map(lambda x: np.asarray(x)[idx], data.scenario)
+        time, st, mu = (gather_frames(x, frames) for x in (data.frames["time"], state, clipped))
+        pos, vel = st[..., OBJECT_STATE["position"]][..., :2], st[..., OBJECT_STATE["velocity"]][..., :2]
+        prior = np.full(frames.shape, PRIOR_FRICTION, np.float32)
+        for name, v, m in (("slide_prior", vel, prior), ("slide_clipped", vel, mu), ("slide_rest", 0 * vel, mu)):
+            scatter_padded(out[name], data, lo, np.asarray(slide(scn, time, pos, v, m)))
+    return out
+
+
+def seen_inputs(data, features, chunk: int = 256) -> dict[str, np.ndarray]:
+    """``seen_place`` and ``seen_slide`` (F, 7) and (F, 8) as ``extract_features`` writes them, from contours
+    re-projected from the saved poses (no ICP)."""
+    cfg = SimConfig.from_dict(data.manifest["sim"])
+    size, n_points = int(features.manifest["image_size"]), int(features.manifest["n_points"])
+    t_max = int(data.trajectories["length"].max())
+    out = {"seen_place": np.zeros((data.num_frames, 7), np.float32),
+           "seen_slide": np.zeros((data.num_frames, 8), np.float32)}
+    for lo in tqdm(range(0, len(data), chunk), desc="seen place", unit="chunk"):
+        scn, poses, frames = chunk_poses(data, np.arange(lo, lo + chunk).clip(max=len(data) - 1), t_max)
+        first = shard(np.broadcast_to(np.arange(t_max)[None] == 0, frames.shape))
+        time = shard(gather_frames(data.frames["time"], frames))
+        for name, values in zip(out, chunk_seen(cfg, scn, poses, first, time, n_points, size)):
+            scatter_padded(out[name], data, lo, np.asarray(values))
+    return out
+
+
+def stand_ins(data, features, sets):
+    """Writes the stand-ins ``sets`` read and lack into the features; returns the features anew."""
+    needed = {name for s in sets for name in SETS[s]} - set(features)
+    arrays = {}
+    if "family" in needed:
+        family = np.repeat(np.asarray(data.trajectories["family"]), np.diff(data.offsets))
+        arrays["family"] = np.eye(len(data.manifest["families"]), dtype=np.float32)[family]
+    if needed & set(SLIDES):
+        arrays.update(slide_variants(data, features))
+    if needed & {"seen_place", "seen_slide"}:
+        arrays.update(seen_inputs(data, features))
+    return add_features(data, arrays) if arrays else features
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--out", default="runs/gap")
+    p.add_argument("--sets", nargs="+", default=["base", "slide", "seen_slide"], choices=list(SETS))
+    p.add_argument("--seeds", nargs="+", type=int, default=[0])
+    args = p.parse_args(argv)
+    for spec in STAND_INS:
+        if spec.name not in SCHEMA:
+            register(spec)
+    data = load_dataset(args.dataset, check_finite=False)
+    features = stand_ins(data, load_features(data), args.sets)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    lines = ["| set | seed | precision | accuracy | recall | eta | FP-1 / FP-2 |", "|---|---:|---:|---:|---:|---:|---|"]
+    for name in args.sets:
+        for seed in args.seeds:
+            cfg = RunConfig().with_overrides(RECIPE + [f"train.seed={seed}", "model.inputs=" + json.dumps(BASE + SETS[name])])
+            r = fit_and_score(data, out / f"{name}_{seed}", cfg, features)
+            lines.append(f"| {name} | {seed} | " + " | ".join(format_metric(r[k]) for k in
+                                                            ("precision", "accuracy", "recall", "eta"))
+                         + f" | {r['FP-1']} / {r['FP-2']} |")
+            print(lines[-1], flush=True)
+            (out / "table.md").write_text("\n".join(lines) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
