@@ -176,6 +176,10 @@ def test_extracted_features_match_the_per_trajectory_computation(tiny_dataset, t
     assert np.median(err) < 0.005 and np.percentile(err, 99) < 0.015, (np.median(err), np.percentile(err, 99))
     np.testing.assert_allclose(seen[:, 5:7], true[:, 6:8], atol=0.12)  # margins, fraction of the half size
     assert features["seen_slide"].shape == (data.num_frames, 8)
+    from benchmarks.observable_gap import seen_inputs  # its backfill of older feature sets: the same arrays
+    backfill = seen_inputs(data, features, chunk=8)
+    for name in ("seen_place", "seen_slide"):
+        np.testing.assert_allclose(backfill[name], features[name], atol=1e-5)
     with pytest.raises(FileExistsError):
         extract_features(path, progress=False)
     state = tmp_path / "state_only"  # motion=False: the same state features, no contour arrays
