@@ -125,7 +125,8 @@ def main(argv=None) -> int:
     lines = ["| set | seed | precision | accuracy | recall | eta | FP-1 / FP-2 |", "|---|---:|---:|---:|---:|---:|---|"]
     for name in args.sets:
         for seed in args.seeds:
-            cfg = RunConfig().with_overrides(RECIPE + [f"train.seed={seed}", "model.inputs=" + json.dumps(BASE + SETS[name])])
+            inputs = "model.inputs=" + json.dumps(BASE + SETS[name])
+            cfg = RunConfig().with_overrides(RECIPE + [f"train.seed={seed}", inputs])
             r = fit_and_score(data, out / f"{name}_{seed}", cfg, features)
             lines.append(f"| {name} | {seed} | " + " | ".join(format_metric(r[k]) for k in
                                                             ("precision", "accuracy", "recall", "eta"))

@@ -290,7 +290,8 @@ class PredictorWatcher:
     def __init__(self, ckpt: Checkpoint, sim: Simulator, n_points: int | None = None):
         self.ckpt, self.sim_cfg, self.n_points = ckpt, sim.cfg, n_points or ckpt.n_points
         self.cfg = ckpt.model
-        missing = [n for n in ("physics_params", "carrier_stop", "slide", "seen_place", "seen_slide") if n in self.cfg.inputs]
+        missing = [n for n in ("physics_params", "carrier_stop", "slide", "seen_place", "seen_slide")
+                   if n in self.cfg.inputs]
         if missing:
             raise ValueError(f"PredictorWatcher: {missing} are not computed in the loop; train without them "
                              "for closed loops")

@@ -1,5 +1,5 @@
 """Where the object is on the carrier, seen by both calibrated cameras, and where it would slide: the
-``seen_place`` and ``seen_slide`` inputs (beyond the paper; experiment log row 54).
+``seen_place`` and ``seen_slide`` inputs (beyond the paper; experiment log rows 54-55).
 
 A robot with calibrated cameras (intrinsics and poses: ``camera.Cameras``) and joint encoders (the
 carrier's pose by the arm's kinematics, ``sim.world.arm_fk``) can place the object in the carrier's frame
@@ -26,8 +26,8 @@ from prefail_jax.perception.camera import Cameras, pixel_rays, triangulate
 from prefail_jax.sim.world import in_frame
 
 PRIOR_FRICTION = 0.7
-"""The friction coefficient the forecast assumes before the slip tells more (the middle of the task's
-object-panel range, ``SimConfig``'s 0.45-1.0; on a robot, the nominal value for the parts it carries)."""
+"""The friction coefficient ``seen_slide``'s forecast assumes: about the middle of the task's object-panel
+range (``SimConfig``'s 0.45-1.0; the large set's median 0.71); on a robot, the nominal value for its parts."""
 PLACE = {"position": slice(0, 3), "velocity": slice(3, 5), "margin": slice(5, 7)}
 """The columns of ``seen_place`` (..., 7)."""
 
