@@ -39,8 +39,8 @@ from prefail_jax.evaluation import fit_and_score, format_metric
 from prefail_jax.labeling.dataset import gather_frames, load_dataset, scatter_padded
 from prefail_jax.model.config import RunConfig
 from prefail_jax.model.inputs import SCHEMA, InputSpec, register
-from prefail_jax.perception.features import (OBJECT_STATE, add_features, chunk_poses, chunk_seen, load_features,
-                                             slide_features)
+from prefail_jax.perception.features import (OBJECT_STATE, add_features, chunk_centres, chunk_poses, chunk_seen,
+                                             load_features, slide_features)
 from prefail_jax.perception.place import PRIOR_FRICTION
 from prefail_jax.sim.config import SimConfig
 
@@ -89,7 +89,8 @@ def seen_inputs(data, features, chunk: int = 256) -> dict[str, np.ndarray]:
         scn, poses, frames = chunk_poses(data, np.arange(lo, lo + chunk).clip(max=len(data) - 1), t_max)
         first = shard(np.broadcast_to(np.arange(t_max)[None] == 0, frames.shape))
         time = shard(gather_frames(data.frames["time"], frames))
-        for name, values in zip(out, chunk_seen(cfg, scn, poses, first, time, n_points, size)):
+        centres = chunk_centres(cfg, scn, *poses, n_points, size)
+        for name, values in zip(out, chunk_seen(cfg, scn, centres, *poses[2:], first, time, size)):
             scatter_padded(out[name], data, lo, np.asarray(values))
     return out
 

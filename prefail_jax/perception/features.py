@@ -47,7 +47,7 @@ from prefail_jax.perception.contour import DEFAULT_POINTS, projected_contours
 from prefail_jax.distributed import per_device, round_up, shard
 from prefail_jax.perception.relative_motion import (DEFAULT_REFERENCE, check_reference, per_frame, relative_motion,
                                                     relative_pose, relative_size)
-from prefail_jax.perception.place import PLACE, PRIOR_FRICTION, place_features, seen_position
+from prefail_jax.perception.place import PLACE, PRIOR_FRICTION, outline_centres, place_features, seen_position
 from prefail_jax.perception.render import render_rollout, render_scene
 from prefail_jax.perception.slip import slip_bounds, threshold_px
 from prefail_jax.sim.config import SimConfig
@@ -92,15 +92,15 @@ def scenario_contours(cfg: SimConfig, scn: Scenario, object_pos, object_quat, ca
 @functools.partial(jax.jit, static_argnums=(0, 6, 7, 8, 9, 10, 11))
 def chunk_motion(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size, mode, iterations, trim,
                  reference=DEFAULT_REFERENCE):
-    """``motion`` (B, T, 6), ``rel_pose`` (B, T, 10) and ``rel_size`` (B, T, 6) of a chunk of B padded
-    trajectories from their poses (B, T, 3) / (B, T, 4), sharded over the local devices (B a multiple of
-    their count): contours of ``n_points`` in both cameras at ``image_size``, then the relative pose and
-    size and the ICP relative motion (``mode``, ``iterations``, ``trim``, ``reference`` as in
-    ``relative_motion``)."""
+    """``motion`` (B, T, 6), ``rel_pose`` (B, T, 10), ``rel_size`` (B, T, 6) and the object outlines'
+    centres (B, 2 cameras, T, 2) (px; for ``seen_place``) of a chunk of B padded trajectories from their
+    poses (B, T, 3) / (B, T, 4), sharded over the local devices (B a multiple of their count): contours of
+    ``n_points`` in both cameras at ``image_size``, then the relative pose and size and the ICP relative
+    motion (``mode``, ``iterations``, ``trim``, ``reference`` as in ``relative_motion``)."""
     def local(scn, pos_o, quat_o, pos_c, quat_c):
         obj, car = scenario_contours(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size)
         return (relative_motion(obj, car, mode=mode, iterations=iterations, trim=trim, reference=reference),
-                per_frame(relative_pose(obj, car)), per_frame(relative_size(obj, car)))
+                per_frame(relative_pose(obj, car)), per_frame(relative_size(obj, car)), outline_centres(obj))
     return per_device(local)(scn, pos_o, quat_o, pos_c, quat_c)
 
 
@@ -114,24 +114,23 @@ def chunk_size(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size):
     return per_device(local)(scn, pos_o, quat_o, pos_c, quat_c)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 7, 8, 9))
-def chunk_place(cfg, scn, pos_o, quat_o, pos_c, quat_c, first, n_points, image_size, fps):
-    """``seen_place`` (B, T, 7) of a chunk of padded trajectories from their contours (re-projected from the
-    poses, as ``chunk_motion`` makes them) and the carrier's pose (``perception.place``); ``first`` (B, T)
-    marks frame 0."""
-    def local(scn, pos_o, quat_o, pos_c, quat_c, first):
-        obj, _ = scenario_contours(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size)
-        where = seen_position(scenario_cameras(cfg, scn, image_size), obj, pos_c, quat_c)
-        return place_features(where, first, fps, scn.panel_half_size)
-    return per_device(local)(scn, pos_o, quat_o, pos_c, quat_c, first)
+@functools.partial(jax.jit, static_argnums=(0, 6, 7))
+def chunk_centres(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size):
+    """The object outlines' centres (B, 2 cameras, T, 2) alone, as ``chunk_motion`` gives them, without the
+    ICP (for feature sets extracted before ``seen_place`` existed: ``benchmarks/observable_gap.py``)."""
+    def local(scn, pos_o, quat_o, pos_c, quat_c):
+        return outline_centres(scenario_contours(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size)[0])
+    return per_device(local)(scn, pos_o, quat_o, pos_c, quat_c)
 
 
-def chunk_seen(cfg: SimConfig, scn: Scenario, poses: tuple, first, time, n_points: int, image_size: int):
-    """``seen_place`` (B, T, 7) and ``seen_slide`` (B, T, 8) of a chunk of padded trajectories: the place
-    both cameras see (``chunk_place``) and the sliding forecast from it at ``place.PRIOR_FRICTION``.
-    ``poses``: object and carrier positions and quaternions (B, T, ...); ``first`` (B, T) marks frame 0,
-    ``time`` (B, T) the frames' times (s)."""
-    place = chunk_place(cfg, scn, *poses, first, n_points, image_size, float(cfg.physics.frame_rate_hz))
+@functools.partial(jax.jit, static_argnums=(0, 7))
+def chunk_seen(cfg: SimConfig, scn: Scenario, centres, carrier_pos, carrier_quat, first, time, image_size: int):
+    """``seen_place`` (B, T, 7) and ``seen_slide`` (B, T, 8) of a chunk of padded trajectories: where both
+    cameras place the object (``place.seen_position`` of the outlines' ``centres`` (B, 2, T, 2), the
+    carrier's pose (B, T, 3) and (B, T, 4)) and the sliding forecast from there at ``place.PRIOR_FRICTION``.
+    ``first`` (B, T) marks frame 0, ``time`` (B, T) the frames' times (s)."""
+    where = seen_position(scenario_cameras(cfg, scn, image_size), centres, carrier_pos, carrier_quat)
+    place = place_features(where, first, float(cfg.physics.frame_rate_hz), scn.panel_half_size)
     prior = jnp.full(place.shape[:1], PRIOR_FRICTION, jnp.float32)
     return place, slide_features(cfg, scn, time, place[..., PLACE["position"]][..., :2],
                                  place[..., PLACE["velocity"]], prior)
@@ -270,8 +269,8 @@ def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings:
     scn, poses, frames = chunk_poses(data, idx, t_max)
     out = {}
     if motion:
-        out = dict(zip(("motion", "rel_pose", "rel_size"), chunk_motion(cfg, scn, *poses, n_points, image_size,
-                                                                        mode, iterations, trim, reference)))
+        motion_out = chunk_motion(cfg, scn, *poses, n_points, image_size, mode, iterations, trim, reference)
+        out = dict(zip(("motion", "rel_pose", "rel_size"), motion_out[:3]))
     time = gather_frames(data.frames["time"], frames)
     first = np.arange(t_max)[None] == 0
     out["plan"], out["object_state"] = state_features(scn, shard(time), *poses, shard(np.broadcast_to(first, time.shape)),
@@ -280,8 +279,9 @@ def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings:
     if motion:  # the plan's specific force now against the slip seen in the relative motion
         out["slip_bound"] = slip_bounds(out["motion"], out["carrier_plan"][..., :3],
                                         threshold_px(image_size, reference))
-        out["seen_place"], out["seen_slide"] = chunk_seen(cfg, scn, poses, shard(np.broadcast_to(first, time.shape)),
-                                                          shard(time), n_points, image_size)
+        out["seen_place"], out["seen_slide"] = chunk_seen(cfg, scn, motion_out[3], *poses[2:],
+                                                          shard(np.broadcast_to(first, time.shape)), shard(time),
+                                                          image_size)
     state = out["object_state"]  # the slide forecast starts from the true place and velocity
     pos, vel = (state[..., OBJECT_STATE[k]][..., :2] for k in ("position", "velocity"))  # in the panel's plane
     out["slide"] = slide_features(cfg, scn, shard(time), pos, vel, scn.contact_friction)

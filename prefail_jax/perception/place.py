@@ -37,16 +37,14 @@ def outline_centres(contours: jax.Array) -> jax.Array:
     return jnp.mean(contours, axis=-2)
 
 
-def seen_position(cams: Cameras, object_contours: jax.Array, carrier_pos: jax.Array,
-                  carrier_quat: jax.Array) -> jax.Array:
-    """The object's centre in the carrier's frame (B, T, 3) (m), triangulated from its outlines.
+def seen_position(cams: Cameras, centres: jax.Array, carrier_pos: jax.Array, carrier_quat: jax.Array) -> jax.Array:
+    """The object's centre in the carrier's frame (B, T, 3) (m), triangulated from its outlines' centres.
 
     Args:
       cams: the B scenarios' calibrated cameras (top and side).
-      object_contours: (B, 2 cameras, T, N, 2) the object's outlines (pixels of ``cams``' images).
+      centres: (B, 2 cameras, T, 2) the object outlines' centres (``outline_centres``; pixels of ``cams``).
       carrier_pos, carrier_quat: (B, T, 3) and (B, T, 4) the carrier's pose in the world (wxyz).
     """
-    centres = outline_centres(object_contours)  # (B, 2, T, 2)
     rays = [pixel_rays(centres[:, k], cams.position[:, k, None, :], cams.rotation[k], cams.focal, cams.width,
                        cams.height) for k in range(2)]
     return in_frame(carrier_quat, carrier_pos, triangulate(*rays[0], *rays[1]))
