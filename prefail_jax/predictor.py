@@ -40,8 +40,8 @@ from prefail_jax.perception.icp import icp
 from prefail_jax.model.checkpoint import Checkpoint, load_checkpoint  # noqa: F401  (the predictor's loader)
 from prefail_jax.model.config import ModelConfig
 from prefail_jax.model.network import RiskNet, input_shapes
-from prefail_jax.perception.relative_motion import (DEFAULT_REFERENCE, REFERENCES, compose_step, relative_at,
-                                                    relative_pose, relative_size)
+from prefail_jax.perception.relative_motion import (DEFAULT_REFERENCE, check_reference, compose_step, outline_centres,
+                                                    relative_at, relative_pose, relative_size)
 from prefail_jax.perception.slip import SlipState, init_slip, observed_step, threshold_px
 
 CONTOUR_INPUTS = ("motion", "rel_pose", "rel_size", "slip_bound")  # what ``step`` computes from the raw contours
@@ -115,8 +115,10 @@ def init_stream(cfg: ModelConfig, image_size: int, n_points: int = 64,
     contours are in (the motion's pixels), ``n_points`` the contours' points, ``reference`` where the
     motion's translation is taken (``relative_motion.REFERENCES``; that of the training features:
     ``motion_reference(checkpoint.features)``)."""
-    if reference not in REFERENCES:
-        raise InputError(f"reference: unknown {reference!r}; choose from {REFERENCES}")
+    try:
+        check_reference(reference)
+    except ValueError as err:
+        raise InputError(str(err)) from None
     m = cfg.window
     buffers = {k: jnp.zeros(s, d) for k, (s, d) in input_shapes(cfg, image_size).items() if k != "past_risk"}
     return StreamState(buffers=buffers, past_risk=jnp.zeros(m - 1, jnp.float32), count=jnp.zeros((), jnp.int32),
@@ -193,7 +195,7 @@ def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, ite
     d_angle = jnp.where(first, 0.0, steps.angle)
     d_t = jnp.where(first, 0.0, steps.translation)
     angle, translation = compose_step(state.angle, state.translation, d_angle, d_t)
-    anchor = jnp.where(first, contours[0].mean(-2), state.anchor)  # (2 cameras, 2)
+    anchor = jnp.where(first, outline_centres(contours[0]), state.anchor)  # (2 cameras, 2)
     rel = relative_at(angle, translation, anchor, state.reference)  # (2 cameras, 3)
     features = {k: v for k, v in frame.items() if k not in ("object_contour", "carrier_contour")}
     features["motion"] = rel.reshape(6)

@@ -4,9 +4,9 @@ validation, and ``fit_and_score``, both and the test metrics; re-exported here),
 (``report``), closed loops in simulation (``closed_loop``, ``closed_loop_mjx``) and the Fail-Detect /
 FIPER baselines (``faildetect``, ``bc_policy``, ``baselines``)."""
 
-from prefail_jax.evaluation.split import (check_features_match, evaluate_split, fit_and_score, fit_validated, format_metric,
-                                          metrics_table, predict_dataset, result_table, split_validator,
+from prefail_jax.evaluation.split import (check_features_match, evaluate_split, fit_and_score, fit_validated,
+                                          format_metric, metrics_table, predict_dataset, result_table, split_validator,
                                           trajectory_frames)
 
-__all__ = ["check_features_match", "evaluate_split", "fit_and_score", "fit_validated", "format_metric", "metrics_table", "predict_dataset",
-           "result_table", "split_validator", "trajectory_frames"]
+__all__ = ["check_features_match", "evaluate_split", "fit_and_score", "fit_validated", "format_metric", "metrics_table",
+           "predict_dataset", "result_table", "split_validator", "trajectory_frames"]

@@ -13,7 +13,6 @@ The manifest says ``"source": "recording"``: no scenario and no object poses, so
 from __future__ import annotations
 
 import dataclasses
-import functools
 from pathlib import Path
 from typing import Iterable
 
@@ -32,8 +31,7 @@ from prefail_jax.ingest.episode import Episode, RecordingError, check_episode
 from prefail_jax.ingest.segment import SegmentConfig, segment
 from prefail_jax.labeling.curves import CURVES, risk_curve
 from prefail_jax.labeling.dataset import save_arrays, stratified_split, summarize_labels
-from prefail_jax.perception.relative_motion import (DEFAULT_REFERENCE, MODES, REFERENCES, per_frame, relative_motion,
-                                                    relative_pose, relative_size)
+from prefail_jax.perception.relative_motion import DEFAULT_REFERENCE, MODES, REFERENCES, contour_features
 from prefail_jax.perception.slip import slip_bounds, threshold_px
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.world import carrier_force, flange_positions
@@ -89,11 +87,8 @@ def episode_contours(name: str, cam: str, labels: np.ndarray, n: int, size: int
     return np.stack(out[2]), np.stack(out[1]), unseen
 
 
-@functools.partial(jax.jit, static_argnums=(2, 3, 4, 5))
-def _motion(obj, car, mode, iterations, trim, reference):
-    """``motion`` (T, 6), ``rel_pose`` (T, 10) and ``rel_size`` (T, 6) of one episode's contours (2, T, N, 2)."""
-    return (relative_motion(obj, car, mode=mode, iterations=iterations, trim=trim, reference=reference),
-            per_frame(relative_pose(obj, car)), per_frame(relative_size(obj, car)))
+_motion = jax.jit(contour_features, static_argnums=(2, 3, 4, 5))
+"""``motion`` (T, 6), ``rel_pose`` (T, 10) and ``rel_size`` (T, 6) of one episode's contours (2, T, N, 2)."""
 
 
 def episode_carrier_force(ep: Episode, time: np.ndarray, sim_cfg: SimConfig) -> np.ndarray:

@@ -45,9 +45,9 @@ from prefail_jax.atomic import atomic_directory, atomic_file
 from prefail_jax.perception.camera import body_vertices, project, scenario_cameras, world_vertices
 from prefail_jax.perception.contour import DEFAULT_POINTS, projected_contours
 from prefail_jax.distributed import per_device, round_up, shard
-from prefail_jax.perception.relative_motion import (DEFAULT_REFERENCE, check_reference, per_frame, relative_motion,
-                                                    relative_pose, relative_size)
-from prefail_jax.perception.place import PLACE, PRIOR_FRICTION, outline_centres, place_features, seen_position
+from prefail_jax.perception.relative_motion import (DEFAULT_REFERENCE, check_reference, contour_features,
+                                                    outline_centres, per_frame, relative_size)
+from prefail_jax.perception.place import PLACE, PRIOR_FRICTION, place_features, seen_position
 from prefail_jax.perception.render import render_rollout, render_scene
 from prefail_jax.perception.slip import slip_bounds, threshold_px
 from prefail_jax.sim.config import SimConfig
@@ -99,8 +99,7 @@ def chunk_motion(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size, m
     motion (``mode``, ``iterations``, ``trim``, ``reference`` as in ``relative_motion``)."""
     def local(scn, pos_o, quat_o, pos_c, quat_c):
         obj, car = scenario_contours(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size)
-        return (relative_motion(obj, car, mode=mode, iterations=iterations, trim=trim, reference=reference),
-                per_frame(relative_pose(obj, car)), per_frame(relative_size(obj, car)), outline_centres(obj))
+        return (*contour_features(obj, car, mode, iterations, trim, reference), outline_centres(obj))
     return per_device(local)(scn, pos_o, quat_o, pos_c, quat_c)
 
 

@@ -32,17 +32,12 @@ PLACE = {"position": slice(0, 3), "velocity": slice(3, 5), "margin": slice(5, 7)
 """The columns of ``seen_place`` (..., 7)."""
 
 
-def outline_centres(contours: jax.Array) -> jax.Array:
-    """Centroids (..., 2) of outlines (..., N, 2) sampled evenly along their length (pixels)."""
-    return jnp.mean(contours, axis=-2)
-
-
 def seen_position(cams: Cameras, centres: jax.Array, carrier_pos: jax.Array, carrier_quat: jax.Array) -> jax.Array:
     """The object's centre in the carrier's frame (B, T, 3) (m), triangulated from its outlines' centres.
 
     Args:
       cams: the B scenarios' calibrated cameras (top and side).
-      centres: (B, 2 cameras, T, 2) the object outlines' centres (``outline_centres``; pixels of ``cams``).
+      centres: (B, 2 cameras, T, 2) the object outlines' centres (``relative_motion.outline_centres``; pixels of ``cams``).
       carrier_pos, carrier_quat: (B, T, 3) and (B, T, 4) the carrier's pose in the world (wxyz).
     """
     rays = [pixel_rays(centres[:, k], cams.position[:, k, None, :], cams.rotation[k], cams.focal, cams.width,

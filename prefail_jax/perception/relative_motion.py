@@ -55,6 +55,11 @@ def compose(steps_angle: jax.Array, steps_t: jax.Array) -> tuple[jax.Array, jax.
             jnp.concatenate([jnp.zeros((1, 2), ts.dtype), ts]))
 
 
+def outline_centres(contours: jax.Array) -> jax.Array:
+    """Centroids (..., 2) of outlines (..., N, 2) sampled evenly along their length (their mean; pixels)."""
+    return jnp.mean(contours, axis=-2)
+
+
 def check_reference(reference: str) -> str:
     """``reference`` if it is one of ``REFERENCES``, else a ``ValueError`` that lists them."""
     if reference not in REFERENCES:
@@ -118,7 +123,7 @@ def relative_motion(object_contours: jax.Array, carrier_contours: jax.Array, mod
         motion = jax.vmap(lambda c: body_motion(c, mode, **icp_kwargs))
         oa, ot = motion(flat(object_contours))
         ca, ct = motion(flat(carrier_contours))
-    anchor = flat(object_contours)[:, :1].mean(-2)  # (B * 2, 1, 2) the object's centroid at t0
+    anchor = outline_centres(flat(object_contours)[:, :1])  # (B * 2, 1, 2) the object's centroid at t0
     rel = relative_at(jnp.stack([oa, ca]), jnp.stack([ot, ct]), anchor, reference)  # (B * 2, T, 3)
     return per_frame(rel.reshape(batch + (2, t, 3)))
 
@@ -134,7 +139,7 @@ def _second_moments(contour: jax.Array):
     """Centroid (..., 2), centred points (..., N, 2), the second moments cxx, cyy, cxy (...) and their
     eigenvalues' spread sqrt((cxx - cyy)^2 + 4 cxy^2) (...) of contours (..., N, 2) (arc-length samples:
     their mean is the outline's centroid)."""
-    centre = jnp.mean(contour, axis=-2)
+    centre = outline_centres(contour)
     d = contour - centre[..., None, :]
     cxx, cyy = jnp.mean(d[..., 0] ** 2, -1), jnp.mean(d[..., 1] ** 2, -1)
     cxy = jnp.mean(d[..., 0] * d[..., 1], -1)
@@ -187,3 +192,14 @@ def relative_size(object_contour: jax.Array, carrier_contour: jax.Array) -> jax.
     eig = jnp.stack([0.5 * (cxx + cyy + spread), jnp.maximum(0.5 * (cxx + cyy - spread), 0.0)], -1)
     carrier = jnp.maximum(area(carrier_contour), 1e-6)
     return jnp.concatenate([jnp.sqrt(eig / carrier[..., None]), (area(object_contour) / carrier)[..., None]], -1)
+
+
+def contour_features(object_contours: jax.Array, carrier_contours: jax.Array, mode: str, iterations: int,
+                     trim: float, reference: str) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``motion`` (..., T, 6), ``rel_pose`` (..., T, 10) and ``rel_size`` (..., T, 6) of contours (..., 2
+    cameras, T, N, 2) of object and carrier: what the datasets' extraction and the ingest of recordings
+    compute from the contours (``mode``, ``iterations``, ``trim``, ``reference`` as in ``relative_motion``)."""
+    return (relative_motion(object_contours, carrier_contours, mode=mode, iterations=iterations, trim=trim,
+                            reference=reference),
+            per_frame(relative_pose(object_contours, carrier_contours)),
+            per_frame(relative_size(object_contours, carrier_contours)))
