@@ -14,7 +14,9 @@ Data Augmentation").
   (6,); the state accumulates the ICP motion of both bodies from the first frame, exactly as
   ``prefail_jax.perception.features`` does for datasets (and the running slip bounds of ``slip_bound``,
   ``prefail_jax.perception.slip``, where the model reads them: the frame then carries the carrier's force
-  now, ``carrier_force`` (3,), or ``carrier_plan``).
+  now, ``carrier_force`` (3,), or ``carrier_plan``; and where it reads the seen place and slide,
+  ``perception.place``, the carrier's pose ``carrier_pos`` (3,) and ``carrier_quat`` (4,; wxyz, the arm's
+  kinematics of ``joint_pos``) and ``carrier_path`` (63, 3), with the cell's calibration passed as ``cell``).
   ``step_features`` takes precomputed ``motion`` (6,) (and ``rel_pose``, ``rel_size``, ``slip_bound``)
   instead of the contours (evaluation); the two agree.
 - ``run_stream(variables, frames, cfg)``: the streaming form under ``lax.scan`` over a trajectory's
@@ -42,9 +44,13 @@ from prefail_jax.model.config import ModelConfig
 from prefail_jax.model.network import RiskNet, input_shapes
 from prefail_jax.perception.relative_motion import (DEFAULT_REFERENCE, check_reference, compose_step, outline_centres,
                                                     relative_at, relative_pose, relative_size)
+from prefail_jax.perception.place import PRIOR_FRICTION, SLIDE_STEPS, Cell, place_row, seen_position, slide_forecast
 from prefail_jax.perception.slip import SlipState, init_slip, observed_step, threshold_px
 
-CONTOUR_INPUTS = ("motion", "rel_pose", "rel_size", "slip_bound")  # what ``step`` computes from the raw contours
+CONTOUR_INPUTS = ("motion", "rel_pose", "rel_size", "slip_bound", "seen_place", "seen_slide")
+"""What ``step`` computes from the raw contours (and, for the seen place, the cell's calibration)."""
+SEEN_INPUTS = ("seen_place", "seen_slide")
+"""The inputs that need the cell's calibration (``step``'s ``cell``) and the carrier's pose in the frame."""
 
 
 class InputError(ValueError):
@@ -106,6 +112,7 @@ class StreamState:
     anchor: jax.Array  # (2, 2) the object outline's centroid at the first frame per camera (px)
     slip: SlipState  # the running friction bounds of ``slip_bound`` (perception.slip)
     slip_threshold: jax.Array  # (2,) observed-slip thresholds (top, side) in pixels at the model's image size
+    place: jax.Array  # (3,) the previous frame's seen place of the object in the carrier's frame (m)
     reference: str = struct.field(pytree_node=False, default=DEFAULT_REFERENCE)  # of the motion's translation
 
 
@@ -126,6 +133,7 @@ def init_stream(cfg: ModelConfig, image_size: int, n_points: int = 64,
                        angle=jnp.zeros((2, 2), jnp.float32), translation=jnp.zeros((2, 2, 2), jnp.float32),
                        anchor=jnp.zeros((2, 2), jnp.float32), slip=init_slip(),
                        slip_threshold=jnp.asarray(threshold_px(image_size, reference), jnp.float32),
+                       place=jnp.zeros(3, jnp.float32),
                        reference=reference)
 
 
@@ -142,6 +150,16 @@ def _check_frame(frame: dict, state: StreamState, needs_contours: bool) -> None:
         _check_finite(f"frame[{name!r}]", frame[name])
     if needs_contours and "slip_bound" in state.buffers:
         _carrier_force_now(frame)
+    if needs_contours and any(n in state.buffers for n in SEEN_INPUTS):
+        wants = {"carrier_pos": (3,), "carrier_quat": (4,)}
+        if "seen_slide" in state.buffers:
+            wants["carrier_path"] = (sum(SLIDE_STEPS), 3)
+        for name, shape in wants.items():
+            if name not in frame or tuple(jnp.shape(frame[name])) != shape:
+                got = tuple(jnp.shape(frame[name])) if name in frame else "missing"
+                raise InputError(f"frame[{name!r}]: expected shape {shape}, got {got} (the model reads "
+                                 f"{[n for n in SEEN_INPUTS if n in state.buffers]}; perception.place)")
+            _check_finite(f"frame[{name!r}]", frame[name])
     if needs_contours:
         want = tuple(state.prev_contours.shape[1:])
         for name in ("object_contour", "carrier_contour"):
@@ -180,12 +198,14 @@ def step_features(variables: dict, state: StreamState, frame: dict, cfg: ModelCo
 
 
 def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, iterations: int = 20,
-         trim: float = 1.0):
+         trim: float = 1.0, cell: Cell | None = None):
     """One frame from raw inputs (images, contours, robot state, and the plan if the model reads it):
-    runs the ICP accumulation (and, if the model reads them, the contours' relative pose and size and
-    the slip bounds, from the relative motion and the carrier's force, ``_carrier_force_now``), then
-    ``step_features``.
-    ``iterations`` and ``trim`` must be those the training features used (``Checkpoint.icp``)."""
+    runs the ICP accumulation (and, if the model reads them, the contours' relative pose and size, the
+    slip bounds from the relative motion and the carrier's force, ``_carrier_force_now``, and the seen
+    place and slide, ``_seen``), then ``step_features``.
+    ``iterations`` and ``trim`` must be those the training features used (``Checkpoint.icp``); ``cell``
+    (``perception.place.Cell``, the cameras' calibration and the panel's size) is needed by a model that
+    reads ``seen_place`` or ``seen_slide``."""
     _check_frame(frame, state, needs_contours=True)
     contours = jnp.stack([jnp.asarray(frame["object_contour"], jnp.float32),
                           jnp.asarray(frame["carrier_contour"], jnp.float32)])  # (2, 2, N, 2)
@@ -195,7 +215,8 @@ def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, ite
     d_angle = jnp.where(first, 0.0, steps.angle)
     d_t = jnp.where(first, 0.0, steps.translation)
     angle, translation = compose_step(state.angle, state.translation, d_angle, d_t)
-    anchor = jnp.where(first, outline_centres(contours[0]), state.anchor)  # (2 cameras, 2)
+    centres = outline_centres(contours[0])  # (2 cameras, 2)
+    anchor = jnp.where(first, centres, state.anchor)
     rel = relative_at(angle, translation, anchor, state.reference)  # (2 cameras, 3)
     features = {k: v for k, v in frame.items() if k not in ("object_contour", "carrier_contour")}
     features["motion"] = rel.reshape(6)
@@ -207,23 +228,46 @@ def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, ite
     if "slip_bound" in state.buffers:
         slip, features["slip_bound"] = observed_step(slip, features["motion"], _carrier_force_now(frame),
                                                        state.slip_threshold)
-    state = state.replace(prev_contours=contours, angle=angle, translation=translation, anchor=anchor, slip=slip)
+    place = state.place
+    if any(n in state.buffers for n in SEEN_INPUTS):
+        place, seen = _seen(cell, centres, frame, state.place, first)
+        features.update({k: v for k, v in seen.items() if k in state.buffers})
+    state = state.replace(prev_contours=contours, angle=angle, translation=translation, anchor=anchor, slip=slip,
+                          place=place)
     return step_features(variables, state, {k: features[k] for k in state.buffers}, cfg)
+
+
+def _seen(cell: Cell | None, centres: jax.Array, frame: dict, prev: jax.Array, first: jax.Array):
+    """The seen place (3,) and the ``seen_place`` (7,) and ``seen_slide`` (8,) rows of one frame, as
+    ``perception.features.chunk_seen`` computes them for datasets, from the object outlines' ``centres``
+    (2 cameras, 2), the frame's carrier pose (and ``carrier_path`` for the slide) and the previous place."""
+    if cell is None:
+        raise InputError("step: the model reads seen_place / seen_slide, which need the cell's calibration: "
+                         "pass cell=perception.place.Cell(cameras, panel_half, frame_rate_hz)")
+    where = seen_position(cell.cameras, centres, jnp.asarray(frame["carrier_pos"], jnp.float32),
+                          jnp.asarray(frame["carrier_quat"], jnp.float32))
+    vel = jnp.where(first, 0.0, (where[:2] - prev[:2]) * cell.frame_rate_hz)
+    out = {"seen_place": place_row(where, vel, cell.panel_half)}
+    if "carrier_path" in frame:
+        out["seen_slide"] = slide_forecast(jnp.asarray(frame["carrier_path"], jnp.float32), where[:2], vel,
+                                           jnp.float32(PRIOR_FRICTION), cell.panel_half)
+    return where, out
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "raw", "iterations", "trim", "image_size", "reference"))
 def run_stream(variables: dict, frames: dict, cfg: ModelConfig, raw: bool = False, iterations: int = 20,
-               trim: float = 1.0, image_size: int = 64, reference: str = DEFAULT_REFERENCE) -> jax.Array:
+               trim: float = 1.0, image_size: int = 64, reference: str = DEFAULT_REFERENCE,
+               cell: Cell | None = None) -> jax.Array:
     """Risks (T,) of one trajectory: the streaming predictor under ``lax.scan`` over ``frames`` (each
     array with a leading axis T). ``raw``: frames carry contours, else precomputed motion;
     ``image_size``: the contours' image side (px) where the frames carry no images; ``reference``: as
-    in ``init_stream``."""
+    in ``init_stream``; ``cell``: as in ``step``."""
     image_size = frames["images"].shape[-2] if "images" in frames else image_size
     n_points = frames["object_contour"].shape[-2] if raw else 64
     state = init_stream(cfg, image_size, n_points, reference)
 
     def body(s, f):
-        return step(variables, s, f, cfg, iterations, trim) if raw else step_features(variables, s, f, cfg)
+        return step(variables, s, f, cfg, iterations, trim, cell) if raw else step_features(variables, s, f, cfg)
 
     _, risks = jax.lax.scan(body, state, frames)
     return risks

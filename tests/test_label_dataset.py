@@ -180,6 +180,7 @@ def test_extracted_features_match_the_per_trajectory_computation(tiny_dataset, t
     backfill = seen_inputs(data, features, chunk=8)
     for name in ("seen_place", "seen_slide"):
         np.testing.assert_allclose(backfill[name], features[name], atol=1e-5)
+    _check_streamed_seen_inputs(data, features, cfg, (0, 11))
     with pytest.raises(FileExistsError):
         extract_features(path, progress=False)
     state = tmp_path / "state_only"  # motion=False: the same state features, no contour arrays
@@ -194,6 +195,47 @@ def test_extracted_features_match_the_per_trajectory_computation(tiny_dataset, t
     from prefail_jax.model.data import check_inputs
     with pytest.raises(DatasetError, match="motion"):
         check_inputs(load_dataset(state), only, ModelConfig(inputs=("motion", "plan", "joint_vel")))
+
+
+def _check_streamed_seen_inputs(data, features, cfg, rows):
+    """The streaming predictor's step computes seen_place and seen_slide as the extraction did, frame by
+    frame from the same projected contours, the carrier's pose, its carrier_path and the cell's calibration."""
+    import jax
+    import jax.numpy as jnp
+
+    from prefail_jax.model.config import ModelConfig
+    from prefail_jax.model.network import init_variables
+    from prefail_jax.perception.features import carrier_path, scenario_contours
+    from prefail_jax.perception.place import scenario_cells
+    from prefail_jax.predictor import InputError, init_stream, step
+
+    model = ModelConfig(inputs=("motion", "seen_place", "seen_slide", "joint_pos"), window=3, cnn_width=8,
+                        image_features=8, motion_features=8, state_features=8, fusion_width=16)
+    variables = init_variables(model, 64, jax.random.key(0))
+    for i in rows:
+        tr, scn = data.trajectory(i), data.scenario.take(np.array([i]))
+        poses = [jnp.asarray(np.asarray(tr[k])[None]) for k in ("object_pos", "object_quat", "carrier_pos", "carrier_quat")]
+        obj, car = scenario_contours(cfg, scn, *poses, 64, 64)  # (1, 2 cameras, T, N, 2)
+        one = jax.tree.map(lambda x: jnp.asarray(x)[0], scn)
+        frames = {"object_contour": jnp.moveaxis(obj[0], 0, 1), "carrier_contour": jnp.moveaxis(car[0], 0, 1),
+                  "carrier_pos": poses[2][0], "carrier_quat": poses[3][0], "joint_pos": jnp.asarray(tr["joint_pos"]),
+                  "carrier_path": carrier_path(cfg, one, jnp.asarray(tr["time"], jnp.float32))}
+        cell = jax.tree.map(lambda x: x[0], scenario_cells(cfg, scn, 64))
+
+        def body(state, frame):
+            state, _ = step(variables, state, frame, model, cell=cell)
+            return state, (state.buffers["seen_place"][-1], state.buffers["seen_slide"][-1])
+
+        _, (place, slide) = jax.lax.scan(body, init_stream(model, 64), frames)
+        lo, hi = data.offsets[i], data.offsets[i + 1]
+        np.testing.assert_allclose(np.asarray(place), features["seen_place"][lo:hi], atol=1e-4)
+        np.testing.assert_allclose(np.asarray(slide), features["seen_slide"][lo:hi], atol=1e-3)
+        assert np.abs(features["seen_place"][lo + 1:hi, 3:5]).max() > 0.01  # the object moves on the carrier
+    frame = jax.tree.map(lambda x: x[0], frames)
+    with pytest.raises(InputError, match="cell's calibration"):
+        step(variables, init_stream(model, 64), frame, model)
+    with pytest.raises(InputError, match=r"frame\['carrier_path'\]: expected shape \(63, 3\), got missing"):
+        step(variables, init_stream(model, 64), {k: v for k, v in frame.items() if k != "carrier_path"}, model, cell=cell)
 
 
 def test_run_killed_after_its_final_rename_is_finished_by_the_same_command(tiny_dataset, tiny_sim, tmp_path,

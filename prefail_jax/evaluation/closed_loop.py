@@ -33,9 +33,10 @@ from flax import struct
 from tqdm import tqdm
 
 from prefail_jax.configkit import check_scalar
-from prefail_jax.perception.features import (CARRIER_HORIZONS_S, PLAN_HORIZONS_S, frame_images, motion_reference,
-                                             scenario_contours, state_features)
-from prefail_jax.predictor import Checkpoint, init_stream, step
+from prefail_jax.perception.features import (CARRIER_HORIZONS_S, PLAN_HORIZONS_S, carrier_path, frame_images,
+                                             motion_reference, scenario_contours, state_features)
+from prefail_jax.perception.place import scenario_cells
+from prefail_jax.predictor import SEEN_INPUTS, Checkpoint, init_stream, step
 from prefail_jax.sim import Simulator, world
 from prefail_jax.sim.simulator import outputs
 from prefail_jax.sim.motion import NEVER, motion_end_time, nominal_reference
@@ -290,14 +291,13 @@ class PredictorWatcher:
     def __init__(self, ckpt: Checkpoint, sim: Simulator, n_points: int | None = None):
         self.ckpt, self.sim_cfg, self.n_points = ckpt, sim.cfg, n_points or ckpt.n_points
         self.cfg = ckpt.model
-        missing = [n for n in ("physics_params", "carrier_stop", "slide", "seen_place", "seen_slide")
-                   if n in self.cfg.inputs]
+        missing = [n for n in ("physics_params", "carrier_stop", "slide") if n in self.cfg.inputs]
         if missing:
             raise ValueError(f"PredictorWatcher: {missing} are not computed in the loop; train without them "
                              "for closed loops")
         iters, trim = int(ckpt.icp.get("iterations", 20)), float(ckpt.icp.get("trim", 1.0))
-        self._predict = jax.vmap(functools.partial(step, cfg=self.cfg, iterations=iters, trim=trim),
-                                 in_axes=(None, 0, 0))
+        self._predict = jax.vmap(lambda v, s, f, c: step(v, s, f, self.cfg, iters, trim, c), in_axes=(None, 0, 0, 0))
+        self._seen = any(n in self.cfg.inputs for n in SEEN_INPUTS)
         self._host_step = jax.jit(self.pure_step)
 
     def init(self, batch: int):
@@ -310,7 +310,8 @@ class PredictorWatcher:
 
     def pure_step(self, params, state, obs: FrameObs):
         frame, poses = self._frame(obs, state["prev"])
-        stream, risk = self._predict(params, state["stream"], frame)
+        cell = scenario_cells(self.sim_cfg, obs.scenario, self.ckpt.image_size) if self._seen else None
+        stream, risk = self._predict(params, state["stream"], frame, cell)
         return {"stream": stream, "prev": poses}, risk
 
     def step(self, state, obs: FrameObs):
@@ -325,9 +326,13 @@ class PredictorWatcher:
         names = tuple(n for n in ("plan", "object_state", "carrier_plan") if n in self.cfg.inputs)
         if "slip_bound" in self.cfg.inputs and "carrier_plan" not in names:
             names += ("carrier_plan",)  # the slip bounds weigh the slip seen against the plan's force now
+        if "seen_slide" in self.cfg.inputs:
+            names += ("carrier_path",)  # the forces the seen slide's forecast runs along
         frame = _observe(self.sim_cfg, self.n_points, self.ckpt.image_size, names, scn, poses, prev,
                          jnp.asarray(obs.frame) == 0, jnp.asarray(obs.phase, jnp.float32),
                          jnp.asarray(obs.rate, jnp.float32))
+        if self._seen:  # the carrier's pose: on a robot, the arm's kinematics of its joint angles
+            frame.update(carrier_pos=poses[2], carrier_quat=poses[3])
         frame.update(ee_pos=jnp.asarray(r.ee_pos[:, 0], jnp.float32),
                      joint_pos=jnp.asarray(r.joint_pos[:, 0], jnp.float32),
                      joint_vel=jnp.asarray(r.joint_vel[:, 0], jnp.float32))
@@ -339,8 +344,8 @@ class PredictorWatcher:
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
 def _observe(sim_cfg, n_points: int, image_size: int, names: tuple, scn: Scenario, poses, prev, first,
              phase, rate) -> dict:
-    """Contours of both bodies in both cameras (B, 2, N, 2), and the ``plan``, ``object_state`` and
-    ``carrier_plan`` inputs where ``names`` asks for them, of one frame of poses (B, ...); ``prev``: the previous frame's
+    """Contours of both bodies in both cameras (B, 2, N, 2), and the ``plan``, ``object_state``,
+    ``carrier_plan`` and ``carrier_path`` inputs where ``names`` asks for them, of one frame of poses (B, ...); ``prev``: the previous frame's
     (ignored where ``first``, a bool scalar: frame 0 has no velocity)."""
     obj, car = scenario_contours(sim_cfg, scn, *(p[:, None] for p in poses), n_points, image_size)
     frame = {"object_contour": obj[:, :, 0], "carrier_contour": car[:, :, 0]}
@@ -348,6 +353,8 @@ def _observe(sim_cfg, n_points: int, image_size: int, names: tuple, scn: Scenari
         frame["plan"] = plan_at(scn, phase, rate)
     if "carrier_plan" in names:
         frame["carrier_plan"] = carrier_plan_at(sim_cfg, scn, phase, rate)
+    if "carrier_path" in names:  # the e-stop branch as if its braking ran at the override too (exact at rate 1)
+        frame["carrier_path"] = jax.vmap(lambda sc, ph, r: carrier_path(sim_cfg, sc, ph[None], r)[0])(scn, phase, rate)
     if "object_state" in names:
         prev = tuple(jnp.where(first, p, q) for q, p in zip(prev, poses))
         both = tuple(jnp.stack([q, p], 1) for q, p in zip(prev, poses))  # (B, 2, ...)

@@ -82,7 +82,7 @@ def pixel_rays(pixels: jax.Array, position: jax.Array, rotation: jax.Array, foca
     x = (pixels[..., 0] - 0.5 * width) / focal
     y = -(pixels[..., 1] - 0.5 * height) / focal
     local = jnp.stack([x, y, -jnp.ones_like(x)], -1)  # camera frame: looks along -z, y up
-    direction = local @ jnp.swapaxes(rotation, -1, -2)  # R local
+    direction = jnp.einsum("...ij,...j->...i", rotation, local)  # R local; leading axes broadcast
     direction = direction / jnp.linalg.norm(direction, axis=-1, keepdims=True)
     return jnp.broadcast_to(position, direction.shape), direction
 

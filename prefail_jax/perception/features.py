@@ -47,13 +47,14 @@ from prefail_jax.perception.contour import DEFAULT_POINTS, projected_contours
 from prefail_jax.distributed import per_device, round_up, shard
 from prefail_jax.perception.relative_motion import (DEFAULT_REFERENCE, check_reference, contour_features,
                                                     outline_centres, per_frame, relative_size)
-from prefail_jax.perception.place import PLACE, PRIOR_FRICTION, place_features, seen_position
+from prefail_jax.perception.place import (PLACE, PRIOR_FRICTION, SLIDE_DT_S, SLIDE_PLAN_S, SLIDE_STEPS,  # noqa: F401
+                                         SLIDE_STOP_S, place_features, seen_position, slide_forecast)
 from prefail_jax.perception.render import render_rollout, render_scene
 from prefail_jax.perception.slip import slip_bounds, threshold_px
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.motion import nominal_reference
 from prefail_jax.sim.types import Scenario
-from prefail_jax.sim.world import carrier_kinematics, coulomb_slide, in_frame, rotate
+from prefail_jax.sim.world import carrier_kinematics, in_frame, rotate
 
 FEATURES_SCHEMA = 1
 
@@ -63,9 +64,6 @@ CARRIER_HORIZONS_S = tuple(round(0.1 * i, 1) for i in range(11))
 """Look-ahead times (s) of the ``carrier_plan`` input: 0, 0.1, ..., 1 s along the nominal path."""
 STOP_HORIZONS_S = tuple(round(0.05 * i, 2) for i in range(8))
 """Times (s) after pressing the e-stop now of the ``carrier_stop`` input: 0, 0.05, ..., 0.35 s."""
-SLIDE_PLAN_S, SLIDE_STOP_S, SLIDE_DT_S = 1.5, 0.6, 1.0 / 30.0
-"""The ``slide`` input's forecasts: along the plan for 1.5 s, along an e-stop pressed now for 0.6 s (ramp
-and settling), in steps of one frame."""
 OBJECT_STATE = {"position": slice(0, 3), "velocity": slice(3, 6), "margin": slice(6, 8),
                 "gravity": slice(8, 11), "up": slice(11, 14)}
 """The columns of ``object_state`` (F, 14), in the carrier frame: position (m), velocity (m/s), margins to
@@ -128,7 +126,9 @@ def chunk_seen(cfg: SimConfig, scn: Scenario, centres, carrier_pos, carrier_quat
     cameras place the object (``place.seen_position`` of the outlines' ``centres`` (B, 2, T, 2), the
     carrier's pose (B, T, 3) and (B, T, 4)) and the sliding forecast from there at ``place.PRIOR_FRICTION``.
     ``first`` (B, T) marks frame 0, ``time`` (B, T) the frames' times (s)."""
-    where = seen_position(scenario_cameras(cfg, scn, image_size), centres, carrier_pos, carrier_quat)
+    cams = scenario_cameras(cfg, scn, image_size)
+    where = seen_position(cams.replace(position=cams.position[:, None]), jnp.swapaxes(centres, 1, 2), carrier_pos,
+                          carrier_quat)
     place = place_features(where, first, float(cfg.physics.frame_rate_hz), scn.panel_half_size)
     prior = jnp.full(place.shape[:1], PRIOR_FRICTION, jnp.float32)
     return place, slide_features(cfg, scn, time, place[..., PLACE["position"]][..., :2],
@@ -172,26 +172,26 @@ def carrier_features(cfg: SimConfig, scn: Scenario, time):
 
 
 @functools.partial(jax.jit, static_argnums=(0,))
+def carrier_path(cfg: SimConfig, sc: Scenario, t: jax.Array, rate=1.0) -> jax.Array:
+    """The ``carrier_path`` (T, 63, 3) of ONE scenario at times ``t`` (T,) (s; path time under a speed
+    override ``rate``, as in ``sim.world.carrier_kinematics``): the carrier's specific force after each
+    ``SLIDE_DT_S`` step along the plan (``SLIDE_STEPS[0]``), then along an e-stop pressed at t
+    (``SLIDE_STEPS[1]``). What the sliding forecasts read; a robot's controller computes the same from its
+    program."""
+    plan_t = SLIDE_DT_S * jnp.arange(1, SLIDE_STEPS[0] + 1, dtype=jnp.float32)
+    stop_t = SLIDE_DT_S * jnp.arange(1, SLIDE_STEPS[1] + 1, dtype=jnp.float32)
+    plan, _ = carrier_kinematics(cfg, sc, t[:, None] + rate * plan_t, rate=rate)  # (T, K, 3)
+    stop, _ = jax.vmap(lambda t0: carrier_kinematics(cfg, sc, t0 + rate * stop_t, stop_time=t0, rate=rate))(t)
+    return jnp.concatenate([plan, stop], -2)
+
+
 def slide_features(cfg: SimConfig, scn: Scenario, time, pos, vel, mu):
     """``slide`` (B, T, 8) of a chunk of frames at ``time`` (B, T): where a point mass at the object's
     place ``pos`` (B, T, 2; m, carrier frame) moving at ``vel`` (B, T, 2; m/s) with friction ``mu`` (B,)
-    or (B, T) would slide (``sim.world.coulomb_slide``) along the plan (``SLIDE_PLAN_S``) and along an e-stop
-    pressed now (``SLIDE_STOP_S``). Per branch: the least margin to the panel's edges on the way
-    (fraction of the half size, min over x and y; < 0 off the panel), the displacement at the end over the
-    half size (x, y) and the share of steps sliding."""
-    plan_t = SLIDE_DT_S * jnp.arange(1, round(SLIDE_PLAN_S / SLIDE_DT_S) + 1, dtype=jnp.float32)
-    stop_t = SLIDE_DT_S * jnp.arange(1, round(SLIDE_STOP_S / SLIDE_DT_S) + 1, dtype=jnp.float32)
-
+    or (B, T) would slide along the plan and along an e-stop pressed now (``place.slide_forecast`` of the
+    scenarios' ``carrier_path``)."""
     def one(sc, t, p, v, m):  # one trajectory: t (T,), p and v (T, 2)
-        half = sc.panel_half_size
-        plan, _ = carrier_kinematics(cfg, sc, t[:, None] + plan_t)  # (T, K, 3)
-        stop, _ = jax.vmap(lambda t0: carrier_kinematics(cfg, sc, t0 + stop_t, stop_time=t0))(t)
-        out = []
-        for force in (plan, stop):
-            path, sliding = coulomb_slide(force, p, v, m, SLIDE_DT_S)  # (T, K, 2), (T, K)
-            margin = jnp.min((half - jnp.abs(path)) / half, axis=(-2, -1))
-            out += [margin[:, None], (path[:, -1] - p) / half, jnp.mean(sliding, -1, keepdims=True)]
-        return jnp.concatenate(out, -1)
+        return slide_forecast(carrier_path(cfg, sc, t), p, v, jnp.broadcast_to(m, t.shape), sc.panel_half_size)
 
     return jax.vmap(one)(scn, time, pos, vel, mu)
 
