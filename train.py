@@ -43,13 +43,17 @@ from prefail_jax.evaluation.report import write_report
 # and the robot state over a 10-frame window, no fed-back risk, a target that leads t_stop by 10 frames
 # and 15% high-risk samples per batch (row 45: +0.07 precision and +0.11 accuracy over the previous
 # default's recipe on the large CPU set without images, three seeds; row 50: the 10-frame window another
-# +0.011 / +0.015; rows 52-53: the features' motion at the object's centroid, another +0.010 precision).
-# Every input is computed by the streaming predictor.
+# +0.011 / +0.015; rows 52-53: the features' motion at the object's centroid, another +0.010 precision;
+# rows 55-56: where both calibrated cameras place the object and the sliding forecast from there, another
+# +0.023 precision / +0.022 accuracy). Every input is computed by the streaming predictor and the closed
+# loops; a recording (no calibration) trains on the same list without the seen place (``CELL_INPUTS``).
 DEFAULTS = {"cpu": {"preset": "small", "epochs": 3, "set": []},
             "accelerator": {"preset": "paper", "epochs": 30, "set": [
-                'model.inputs=["images", "motion", "rel_pose", "rel_size", "plan", "slip_bound", "ee_pos", '
-                '"joint_pos", "joint_vel"]', "model.window=10", "train.anticipation=10", "train.high_risk_fraction=0.15",
-                "train.batch_size=256"]}}
+                'model.inputs=["images", "motion", "rel_pose", "rel_size", "plan", "slip_bound", "seen_place", '
+                '"seen_slide", "ee_pos", "joint_pos", "joint_vel"]', "model.window=10", "train.anticipation=10",
+                "train.high_risk_fraction=0.15", "train.batch_size=256"]}}
+CELL_INPUTS = ("seen_place", "seen_slide")
+"""Default inputs that need the cameras' calibration, which recordings lack: the default leaves them out there."""
 
 
 def _wait_for_dataset(path: Path) -> None:
@@ -59,9 +63,10 @@ def _wait_for_dataset(path: Path) -> None:
 
 
 def ensure_dataset(path: Path, preset_name: str, backend: str | None, sim_overrides: list[str],
-                   inputs: tuple[str, ...]):
+                   inputs: tuple[str, ...], optional: tuple[str, ...] = ()):
     """Builds the dataset at ``path`` if absent and its features if absent or lacking one of the model's
-    ``inputs`` that live in ``features/``; returns both, loaded once (``Dataset``, ``Features``)."""
+    ``inputs`` that live in ``features/``; returns both, loaded once (``Dataset``, ``Features``). A recording
+    may lack the ``optional`` inputs (the caller leaves them out)."""
     needs = tuple(n for n in inputs if SCHEMA[n].source == "features")
     images = "images" in needs
     if path.exists() and not (path / "manifest.json").exists() and jax.process_index() == 0:
@@ -78,7 +83,9 @@ def ensure_dataset(path: Path, preset_name: str, backend: str | None, sim_overri
         data = load_dataset(path)  # once per process, with the full finiteness scan
     features = load_features(data) if (data.path / "features" / "manifest.json").exists() else None
     lacking = [n for n in needs if features is not None and n not in features]
-    if lacking and data.scenario is None:  # a recording: nothing to re-extract them from
+    if data.scenario is None:  # a recording: nothing to re-extract them from
+        lacking = [n for n in lacking if n not in optional]
+    if lacking and data.scenario is None:
         rest = json.dumps([n for n in inputs if n not in lacking])
         raise DatasetError(f"{path}: the recording's features lack {lacking} (the ingest writes motion, rel_pose, "
                            f"rel_size, slip_bound, images, and plan where every episode logs it); leave them out of "
@@ -92,6 +99,15 @@ def ensure_dataset(path: Path, preset_name: str, backend: str | None, sim_overri
     if lacking or features is None:
         features = load_features(data)
     return data, features
+
+
+def without_cell_inputs(cfg: RunConfig, data, features) -> RunConfig:
+    """The default's inputs without ``CELL_INPUTS`` where the dataset is a recording that lacks them."""
+    drop = [n for n in CELL_INPUTS if n in cfg.model.inputs and data.scenario is None and n not in features]
+    if not drop:
+        return cfg
+    print(f"{data.path}: a recording has no camera calibration; the default inputs without {drop}", file=sys.stderr)
+    return cfg.with_overrides(["model.inputs=" + json.dumps([n for n in cfg.model.inputs if n not in drop])])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -119,7 +135,10 @@ def main(argv: list[str] | None = None) -> int:
                                          + args.set)
         path = Path(args.dataset or f"data/{args.preset}")
         run_dir = Path(args.run or f"runs/{args.preset if args.dataset is None else path.name}_{cfg.model.backbone}")
-        data, features = ensure_dataset(path, args.preset, args.backend, args.sim, cfg.model.inputs)
+        default_inputs = not any(o.strip().startswith("model.inputs=") for o in args.set)
+        data, features = ensure_dataset(path, args.preset, args.backend, args.sim, cfg.model.inputs,
+                                        CELL_INPUTS if default_inputs else ())
+        cfg = without_cell_inputs(cfg, data, features) if default_inputs else cfg
         print(f"training {run_dir} on {path} ({jax.default_backend()}, {cfg.train.epochs} epochs)", file=sys.stderr)
         done = fit(data, run_dir, cfg, features=features, validate=split_validator(cfg, data, features),
                    progress=not args.no_progress, resume=not args.fresh)

@@ -109,3 +109,11 @@ def test_both_defaults_of_train_py_build_and_read_only_what_a_robot_has():
         assert not any("PRIVILEGED" in SCHEMA[n].doc for n in cfg.model.inputs), kind
     accel = RunConfig().with_overrides(train.DEFAULTS["accelerator"]["set"])
     assert accel.model.window == 10 and accel.train.anticipation == 10 and "slip_bound" in accel.model.inputs
+    # A recording has no camera calibration: the default goes on without the seen place, a simulated set keeps it.
+    from types import SimpleNamespace
+
+    assert set(train.CELL_INPUTS) <= set(accel.model.inputs)
+    recording = SimpleNamespace(scenario=None, path=Path("rec"))
+    kept = train.without_cell_inputs(accel, recording, {"motion": None}).model.inputs
+    assert kept == tuple(n for n in accel.model.inputs if n not in train.CELL_INPUTS)
+    assert train.without_cell_inputs(accel, SimpleNamespace(scenario=object(), path=Path("sim")), {}) is accel
