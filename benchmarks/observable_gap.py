@@ -15,6 +15,9 @@ stand-ins for the one that helps most, the sliding forecast:
     slide_rest    + the same from rest (velocity 0)
     seen_slide    + ``seen_slide`` (from the triangulated place, ``perception.place``; no privileged part)
     seen_both     + ``seen_place`` and ``seen_slide``
+    gravity       seen_both + gravity in the carrier's frame (exact from the arm's kinematics; the true
+                  carrier pose's, ``object_state``'s gravity columns)
+    gravity_up    gravity + the object's up axis in the carrier's frame (PRIVILEGED: its tilt)
 
     python benchmarks/observable_gap.py --dataset data/large --seeds 0 1 --sets base slide seen_slide
 
@@ -50,10 +53,16 @@ RECIPE = ["train.epochs=12", "train.batch_size=256", "train.steps_per_epoch=400"
 SLIDES = ("slide_prior", "slide_clipped", "slide_rest")
 SETS = {"base": [], "params": ["physics_params"], "state": ["object_state"], "family": ["family"],
         "slide": ["slide"], "all": ["physics_params", "object_state", "slide", "family"],
-        **{name: [name] for name in SLIDES}, "seen_slide": ["seen_slide"], "seen_both": ["seen_place", "seen_slide"]}
+        **{name: [name] for name in SLIDES}, "seen_slide": ["seen_slide"], "seen_both": ["seen_place", "seen_slide"],
+        "gravity": ["seen_place", "seen_slide", "carrier_gravity"],
+        "gravity_up": ["seen_place", "seen_slide", "carrier_gravity", "object_up"]}
 STAND_INS = (InputSpec("family", "features", (6,), "float32", "state", "PRIVILEGED: the shape family, one-hot"),
              *(InputSpec(name, "features", (8,), "float32", "state", f"PRIVILEGED stand-in: {name}")
-               for name in SLIDES))
+               for name in SLIDES),
+             InputSpec("carrier_gravity", "features", (3,), "float32", "state",
+                       "gravity in the carrier's frame (the arm's kinematics; from object_state)"),
+             InputSpec("object_up", "features", (3,), "float32", "state", "PRIVILEGED: the object's up axis"))
+STATE_PARTS = {"carrier_gravity": "gravity", "object_up": "up"}
 
 
 def slide_variants(data, features, chunk: int = 256) -> dict[str, np.ndarray]:
@@ -104,6 +113,8 @@ def stand_ins(data, features, sets):
         arrays["family"] = np.eye(len(data.manifest["families"]), dtype=np.float32)[family]
     if needed & set(SLIDES):
         arrays.update(slide_variants(data, features))
+    for name in needed & set(STATE_PARTS):
+        arrays[name] = np.ascontiguousarray(np.asarray(features["object_state"])[:, OBJECT_STATE[STATE_PARTS[name]]])
     if needed & {"seen_place", "seen_slide"}:
         arrays.update(seen_inputs(data, features))
     return add_features(data, arrays) if arrays else features
