@@ -18,6 +18,7 @@ stand-ins for the one that helps most, the sliding forecast:
     gravity       seen_both + gravity in the carrier's frame (exact from the arm's kinematics; the true
                   carrier pose's, ``object_state``'s gravity columns)
     gravity_up    gravity + the object's up axis in the carrier's frame (PRIVILEGED: its tilt)
+    brackets      seen_both + the seen forecast at the task's lowest and highest friction (0.45, 1.0)
 
     python benchmarks/observable_gap.py --dataset data/large --seeds 0 1 --sets base slide seen_slide
 
@@ -44,7 +45,7 @@ from prefail_jax.model.config import RunConfig
 from prefail_jax.model.inputs import SCHEMA, InputSpec, register
 from prefail_jax.perception.features import (OBJECT_STATE, add_features, chunk_centres, chunk_poses, chunk_seen,
                                              load_features, slide_features)
-from prefail_jax.perception.place import PRIOR_FRICTION
+from prefail_jax.perception.place import PLACE, PRIOR_FRICTION
 from prefail_jax.sim.config import SimConfig
 
 BASE = ["motion", "rel_pose", "rel_size", "plan", "slip_bound", "ee_pos", "joint_pos", "joint_vel"]
@@ -55,35 +56,58 @@ SETS = {"base": [], "params": ["physics_params"], "state": ["object_state"], "fa
         "slide": ["slide"], "all": ["physics_params", "object_state", "slide", "family"],
         **{name: [name] for name in SLIDES}, "seen_slide": ["seen_slide"], "seen_both": ["seen_place", "seen_slide"],
         "gravity": ["seen_place", "seen_slide", "carrier_gravity"],
-        "gravity_up": ["seen_place", "seen_slide", "carrier_gravity", "object_up"]}
+        "gravity_up": ["seen_place", "seen_slide", "carrier_gravity", "object_up"],
+        "brackets": ["seen_place", "seen_slide", "seen_slide_lo", "seen_slide_hi"]}
+BRACKETS = {"seen_slide_lo": 0.45, "seen_slide_hi": 1.0}
 STAND_INS = (InputSpec("family", "features", (6,), "float32", "state", "PRIVILEGED: the shape family, one-hot"),
              *(InputSpec(name, "features", (8,), "float32", "state", f"PRIVILEGED stand-in: {name}")
                for name in SLIDES),
              InputSpec("carrier_gravity", "features", (3,), "float32", "state",
                        "gravity in the carrier's frame (the arm's kinematics; from object_state)"),
-             InputSpec("object_up", "features", (3,), "float32", "state", "PRIVILEGED: the object's up axis"))
+             InputSpec("object_up", "features", (3,), "float32", "state", "PRIVILEGED: the object's up axis"),
+             *(InputSpec(name, "features", (8,), "float32", "state", f"seen_slide at friction {mu}")
+               for name, mu in BRACKETS.items()))
 STATE_PARTS = {"carrier_gravity": "gravity", "object_up": "up"}
 
 
-def slide_variants(data, features, chunk: int = 256) -> dict[str, np.ndarray]:
-    """The three forecasts of ``SLIDES`` (F, 8) from the true place: at the prior, at the prior clipped into
-    ``slip_bound``'s bounds, and from rest at the clipped prior."""
+def forecasts(data, sources: dict, variants: dict, desc: str, chunk: int = 256) -> dict[str, np.ndarray]:
+    """Sliding forecasts (F, 8) of a dataset, one per variant: ``sources`` name (F, C) arrays gathered per
+    chunk of padded trajectories, ``variants`` name -> a function of the gathered dict that gives the
+    forecast's start (place (B, T, 2), velocity (B, T, 2), friction (B, T))."""
     cfg = SimConfig.from_dict(data.manifest["sim"])
-    state, bound = np.asarray(features["object_state"]), np.asarray(features["slip_bound"])
-    clipped = np.minimum(np.maximum(PRIOR_FRICTION, bound[:, 0]), bound[:, 1]).astype(np.float32)
     t_max = int(data.trajectories["length"].max())
-    out = {name: np.zeros((data.num_frames, 8), np.float32) for name in SLIDES}
+    out = {name: np.zeros((data.num_frames, 8), np.float32) for name in variants}
     slide = jax.jit(lambda scn, t, p, v, m: slide_features(cfg, scn, t, p, v, m))
-    for lo in tqdm(range(0, len(data), chunk), desc="slide variants", unit="chunk"):
+    for lo in tqdm(range(0, len(data), chunk), desc=desc, unit="chunk"):
         idx = np.arange(lo, lo + chunk).clip(max=len(data) - 1)
         frames = data.padded_frames(idx, t_max)
         scn = jax.tree.map(lambda x: np.asarray(x)[idx], data.scenario)
-        time, st, mu = (gather_frames(x, frames) for x in (data.frames["time"], state, clipped))
-        pos, vel = st[..., OBJECT_STATE["position"]][..., :2], st[..., OBJECT_STATE["velocity"]][..., :2]
-        prior = np.full(frames.shape, PRIOR_FRICTION, np.float32)
-        for name, v, m in (("slide_prior", vel, prior), ("slide_clipped", vel, mu), ("slide_rest", 0 * vel, mu)):
-            scatter_padded(out[name], data, lo, np.asarray(slide(scn, time, pos, v, m)))
+        rows = {k: gather_frames(x, frames) for k, x in {"time": data.frames["time"], **sources}.items()}
+        for name, start in variants.items():
+            scatter_padded(out[name], data, lo, np.asarray(slide(scn, rows["time"], *start(rows))))
     return out
+
+
+def slide_variants(data, features) -> dict[str, np.ndarray]:
+    """The three forecasts of ``SLIDES`` (F, 8) from the true place: at the prior, at the prior clipped into
+    ``slip_bound``'s bounds, and from rest at the clipped prior."""
+    bound = np.asarray(features["slip_bound"])
+    clipped = np.minimum(np.maximum(PRIOR_FRICTION, bound[:, 0]), bound[:, 1]).astype(np.float32)
+    pos = lambda r: r["state"][..., OBJECT_STATE["position"]][..., :2]  # noqa: E731
+    vel = lambda r: r["state"][..., OBJECT_STATE["velocity"]][..., :2]  # noqa: E731
+    variants = {"slide_prior": lambda r: (pos(r), vel(r), np.full(r["time"].shape, PRIOR_FRICTION, np.float32)),
+                "slide_clipped": lambda r: (pos(r), vel(r), r["mu"]),
+                "slide_rest": lambda r: (pos(r), 0 * vel(r), r["mu"])}
+    return forecasts(data, {"state": np.asarray(features["object_state"]), "mu": clipped}, variants, "slide variants")
+
+
+def seen_brackets(data, features, frictions: dict = BRACKETS, chunk: int = 256) -> dict[str, np.ndarray]:
+    """``seen_slide`` (F, 8) at the ``frictions`` (name -> coefficient) instead of the prior, from ``seen_place``."""
+    def start(mu):
+        return lambda r: (r["seen"][..., PLACE["position"]][..., :2], r["seen"][..., PLACE["velocity"]],
+                          np.full(r["time"].shape, mu, np.float32))
+    variants = {name: start(mu) for name, mu in frictions.items()}
+    return forecasts(data, {"seen": np.asarray(features["seen_place"])}, variants, "seen brackets", chunk)
 
 
 def seen_inputs(data, features, chunk: int = 256) -> dict[str, np.ndarray]:
@@ -117,6 +141,8 @@ def stand_ins(data, features, sets):
         arrays[name] = np.ascontiguousarray(np.asarray(features["object_state"])[:, OBJECT_STATE[STATE_PARTS[name]]])
     if needed & {"seen_place", "seen_slide"}:
         arrays.update(seen_inputs(data, features))
+    if needed & set(BRACKETS):
+        arrays.update(seen_brackets(data, features))
     return add_features(data, arrays) if arrays else features
 
 

@@ -180,6 +180,10 @@ def test_extracted_features_match_the_per_trajectory_computation(tiny_dataset, t
     backfill = seen_inputs(data, features, chunk=8)
     for name in ("seen_place", "seen_slide"):
         np.testing.assert_allclose(backfill[name], features[name], atol=1e-5)
+    from benchmarks.observable_gap import seen_brackets  # its forecasts from the seen place, at the prior: seen_slide
+    from prefail_jax.perception.place import PRIOR_FRICTION
+    again = seen_brackets(data, features, {"prior": PRIOR_FRICTION}, chunk=8)["prior"]
+    np.testing.assert_allclose(again, features["seen_slide"], atol=1e-5)
     _check_streamed_seen_inputs(data, features, cfg, (0, 11))
     with pytest.raises(FileExistsError):
         extract_features(path, progress=False)
