@@ -44,15 +44,16 @@ from prefail_jax.evaluation.report import write_report
 # and 15% high-risk samples per batch (row 45: +0.07 precision and +0.11 accuracy over the previous
 # default's recipe on the large CPU set without images, three seeds; row 50: the 10-frame window another
 # +0.011 / +0.015; rows 52-53: the features' motion at the object's centroid, another +0.010 precision;
-# rows 55-56: where both calibrated cameras place the object and the sliding forecast from there, another
-# +0.023 precision / +0.022 accuracy). Every input is computed by the streaming predictor and the closed
-# loops; a recording (no calibration) trains on the same list without the seen place (``CELL_INPUTS``).
+# rows 55-57: where both calibrated cameras place the object and the sliding forecast from there, another
+# +0.023 precision / +0.022 accuracy; row 59: the forecast also at the ends of the friction range, another
+# +0.028 / +0.019 on five seeds). Every input is computed by the streaming predictor and the closed loops;
+# a recording (no calibration) trains on the same list without the seen place (``CELL_INPUTS``).
 DEFAULTS = {"cpu": {"preset": "small", "epochs": 3, "set": []},
             "accelerator": {"preset": "paper", "epochs": 30, "set": [
                 'model.inputs=["images", "motion", "rel_pose", "rel_size", "plan", "slip_bound", "seen_place", '
-                '"seen_slide", "ee_pos", "joint_pos", "joint_vel"]', "model.window=10", "train.anticipation=10",
-                "train.high_risk_fraction=0.15", "train.batch_size=256"]}}
-CELL_INPUTS = ("seen_place", "seen_slide")
+                '"seen_slide", "seen_slide_range", "ee_pos", "joint_pos", "joint_vel"]', "model.window=10",
+                "train.anticipation=10", "train.high_risk_fraction=0.15", "train.batch_size=256"]}}
+CELL_INPUTS = ("seen_place", "seen_slide", "seen_slide_range")
 """Default inputs that need the cameras' calibration, which recordings lack: the default leaves them out there."""
 
 

@@ -18,7 +18,7 @@ stand-ins for the one that helps most, the sliding forecast:
     gravity       seen_both + gravity in the carrier's frame (exact from the arm's kinematics; the true
                   carrier pose's, ``object_state``'s gravity columns)
     gravity_up    gravity + the object's up axis in the carrier's frame (PRIVILEGED: its tilt)
-    brackets      seen_both + the seen forecast at the task's lowest and highest friction (0.45, 1.0)
+    range         seen_both + ``seen_slide_range`` (the seen forecast at the ends of the friction range)
 
     python benchmarks/observable_gap.py --dataset data/large --seeds 0 1 --sets base slide seen_slide
 
@@ -45,7 +45,7 @@ from prefail_jax.model.config import RunConfig
 from prefail_jax.model.inputs import SCHEMA, InputSpec, register
 from prefail_jax.perception.features import (OBJECT_STATE, add_features, chunk_centres, chunk_poses, chunk_seen,
                                              load_features, slide_features)
-from prefail_jax.perception.place import PLACE, PRIOR_FRICTION
+from prefail_jax.perception.place import PLACE, PRIOR_FRICTION, SEEN_FRICTIONS
 from prefail_jax.sim.config import SimConfig
 
 BASE = ["motion", "rel_pose", "rel_size", "plan", "slip_bound", "ee_pos", "joint_pos", "joint_vel"]
@@ -57,16 +57,14 @@ SETS = {"base": [], "params": ["physics_params"], "state": ["object_state"], "fa
         **{name: [name] for name in SLIDES}, "seen_slide": ["seen_slide"], "seen_both": ["seen_place", "seen_slide"],
         "gravity": ["seen_place", "seen_slide", "carrier_gravity"],
         "gravity_up": ["seen_place", "seen_slide", "carrier_gravity", "object_up"],
-        "brackets": ["seen_place", "seen_slide", "seen_slide_lo", "seen_slide_hi"]}
-BRACKETS = {"seen_slide_lo": 0.45, "seen_slide_hi": 1.0}
+        "range": ["seen_place", "seen_slide", "seen_slide_range"]}
+SEEN = ("seen_place", *SEEN_FRICTIONS)
 STAND_INS = (InputSpec("family", "features", (6,), "float32", "state", "PRIVILEGED: the shape family, one-hot"),
              *(InputSpec(name, "features", (8,), "float32", "state", f"PRIVILEGED stand-in: {name}")
                for name in SLIDES),
              InputSpec("carrier_gravity", "features", (3,), "float32", "state",
                        "gravity in the carrier's frame (the arm's kinematics; from object_state)"),
-             InputSpec("object_up", "features", (3,), "float32", "state", "PRIVILEGED: the object's up axis"),
-             *(InputSpec(name, "features", (8,), "float32", "state", f"seen_slide at friction {mu}")
-               for name, mu in BRACKETS.items()))
+             InputSpec("object_up", "features", (3,), "float32", "state", "PRIVILEGED: the object's up axis"))
 STATE_PARTS = {"carrier_gravity": "gravity", "object_up": "up"}
 
 
@@ -101,29 +99,30 @@ def slide_variants(data, features) -> dict[str, np.ndarray]:
     return forecasts(data, {"state": np.asarray(features["object_state"]), "mu": clipped}, variants, "slide variants")
 
 
-def seen_brackets(data, features, frictions: dict = BRACKETS, chunk: int = 256) -> dict[str, np.ndarray]:
-    """``seen_slide`` (F, 8) at the ``frictions`` (name -> coefficient) instead of the prior, from ``seen_place``."""
+def seen_from_place(data, features, names=tuple(SEEN_FRICTIONS), chunk: int = 256) -> dict[str, np.ndarray]:
+    """The seen forecast inputs ``names`` (F, 8 k) from the stored ``seen_place`` (``place.SEEN_FRICTIONS``:
+    8 columns per friction), for feature sets extracted before they existed."""
     def start(mu):
         return lambda r: (r["seen"][..., PLACE["position"]][..., :2], r["seen"][..., PLACE["velocity"]],
                           np.full(r["time"].shape, mu, np.float32))
-    variants = {name: start(mu) for name, mu in frictions.items()}
-    return forecasts(data, {"seen": np.asarray(features["seen_place"])}, variants, "seen brackets", chunk)
+    variants = {(n, k): start(mu) for n in names for k, mu in enumerate(SEEN_FRICTIONS[n])}
+    parts = forecasts(data, {"seen": np.asarray(features["seen_place"])}, variants, "seen forecasts", chunk)
+    return {n: np.concatenate([parts[(n, k)] for k in range(len(SEEN_FRICTIONS[n]))], -1) for n in names}
 
 
 def seen_inputs(data, features, chunk: int = 256) -> dict[str, np.ndarray]:
-    """``seen_place`` and ``seen_slide`` (F, 7) and (F, 8) as ``extract_features`` writes them, from contours
-    re-projected from the saved poses (no ICP)."""
+    """``seen_place``, ``seen_slide`` and ``seen_slide_range`` (F, 7), (F, 8), (F, 16) as ``extract_features``
+    writes them, from contours re-projected from the saved poses (no ICP)."""
     cfg = SimConfig.from_dict(data.manifest["sim"])
     size, n_points = int(features.manifest["image_size"]), int(features.manifest["n_points"])
     t_max = int(data.trajectories["length"].max())
-    out = {"seen_place": np.zeros((data.num_frames, 7), np.float32),
-           "seen_slide": np.zeros((data.num_frames, 8), np.float32)}
+    out = {name: np.zeros((data.num_frames,) + SCHEMA[name].shape, np.float32) for name in SEEN}
     for lo in tqdm(range(0, len(data), chunk), desc="seen place", unit="chunk"):
         scn, poses, frames = chunk_poses(data, np.arange(lo, lo + chunk).clip(max=len(data) - 1), t_max)
         first = shard(np.broadcast_to(np.arange(t_max)[None] == 0, frames.shape))
         time = shard(gather_frames(data.frames["time"], frames))
         centres = chunk_centres(cfg, scn, *poses, n_points, size)
-        for name, values in zip(out, chunk_seen(cfg, scn, centres, *poses[2:], first, time, size)):
+        for name, values in chunk_seen(cfg, scn, centres, *poses[2:], first, time, size).items():
             scatter_padded(out[name], data, lo, np.asarray(values))
     return out
 
@@ -139,10 +138,10 @@ def stand_ins(data, features, sets):
         arrays.update(slide_variants(data, features))
     for name in needed & set(STATE_PARTS):
         arrays[name] = np.ascontiguousarray(np.asarray(features["object_state"])[:, OBJECT_STATE[STATE_PARTS[name]]])
-    if needed & {"seen_place", "seen_slide"}:
+    if "seen_place" in needed:
         arrays.update(seen_inputs(data, features))
-    if needed & set(BRACKETS):
-        arrays.update(seen_brackets(data, features))
+    elif needed & set(SEEN):  # the forecasts alone, from the stored place
+        arrays.update(seen_from_place(data, features, tuple(needed & set(SEEN_FRICTIONS))))
     return add_features(data, arrays) if arrays else features
 
 

@@ -79,6 +79,10 @@ SCHEMA: dict[str, InputSpec] = {s.name: s for s in (
     InputSpec("seen_slide", "features", (8,), "float32", "state",
               "the sliding-block forecast of slide from seen_place at a nominal friction "
               "(perception.place.PRIOR_FRICTION) in place of the true state and friction (beyond the paper)"),
+    InputSpec("seen_slide_range", "features", (16,), "float32", "state",
+              "seen_slide's forecast at the ends of the task's friction range (perception.place.FRICTION_RANGE: "
+              "0.45 and 1.0), how far the object would go if it held worse or better than the prior (beyond the "
+              "paper; experiment log row 59)"),
     InputSpec("slide", "features", (8,), "float32", "state",
               "PRIVILEGED (true place, velocity and friction): a sliding-block forecast of the object along "
               "the plan (1.5 s) and along an e-stop pressed now (0.6 s), per branch the least margin to the "

@@ -16,7 +16,8 @@ Data Augmentation").
   ``prefail_jax.perception.slip``, where the model reads them: the frame then carries the carrier's force
   now, ``carrier_force`` (3,), or ``carrier_plan``; and where it reads the seen place and slide,
   ``perception.place``, the carrier's pose ``carrier_pos`` (3,) and ``carrier_quat`` (4,; wxyz, the arm's
-  kinematics of ``joint_pos``) and ``carrier_path`` (63, 3), with the cell's calibration passed as ``cell``).
+  kinematics of ``joint_pos``) and, for the forecasts, ``carrier_path`` (63, 3), with the cell's calibration
+  passed as ``cell``).
   ``step_features`` takes precomputed ``motion`` (6,) (and ``rel_pose``, ``rel_size``, ``slip_bound``)
   instead of the contours (evaluation); the two agree.
 - ``run_stream(variables, frames, cfg)``: the streaming form under ``lax.scan`` over a trajectory's
@@ -44,12 +45,13 @@ from prefail_jax.model.config import ModelConfig
 from prefail_jax.model.network import RiskNet, input_shapes
 from prefail_jax.perception.relative_motion import (DEFAULT_REFERENCE, check_reference, compose_step, outline_centres,
                                                     relative_at, relative_pose, relative_size)
-from prefail_jax.perception.place import PRIOR_FRICTION, SLIDE_STEPS, Cell, place_row, seen_position, slide_forecast
+from prefail_jax.perception.place import SEEN_FRICTIONS, SLIDE_STEPS, Cell, place_row, seen_forecasts, seen_position
 from prefail_jax.perception.slip import SlipState, init_slip, observed_step, threshold_px
 
-CONTOUR_INPUTS = ("motion", "rel_pose", "rel_size", "slip_bound", "seen_place", "seen_slide")
+SEEN_INPUTS = ("seen_place", *SEEN_FRICTIONS)
+"""The inputs that need the cell's calibration (``step``'s ``cell``) and the carrier's pose in the frame."""
+CONTOUR_INPUTS = ("motion", "rel_pose", "rel_size", "slip_bound", *SEEN_INPUTS)
 """What ``step`` computes from the raw contours (and, for the seen place, the cell's calibration)."""
-SEEN_INPUTS = ("seen_place", "seen_slide")
 """The inputs that need the cell's calibration (``step``'s ``cell``) and the carrier's pose in the frame."""
 
 
@@ -152,7 +154,7 @@ def _check_frame(frame: dict, state: StreamState, needs_contours: bool) -> None:
         _carrier_force_now(frame)
     if needs_contours and any(n in state.buffers for n in SEEN_INPUTS):
         wants = {"carrier_pos": (3,), "carrier_quat": (4,)}
-        if "seen_slide" in state.buffers:
+        if any(n in state.buffers for n in SEEN_FRICTIONS):
             wants["carrier_path"] = (sum(SLIDE_STEPS), 3)
         for name, shape in wants.items():
             if name not in frame or tuple(jnp.shape(frame[name])) != shape:
@@ -238,9 +240,10 @@ def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, ite
 
 
 def _seen(cell: Cell | None, centres: jax.Array, frame: dict, prev: jax.Array, first: jax.Array):
-    """The seen place (3,) and the ``seen_place`` (7,) and ``seen_slide`` (8,) rows of one frame, as
-    ``perception.features.chunk_seen`` computes them for datasets, from the object outlines' ``centres``
-    (2 cameras, 2), the frame's carrier pose (and ``carrier_path`` for the slide) and the previous place."""
+    """The seen place (3,) and the ``seen_place`` (7,) row of one frame and its forecasts (``seen_slide``
+    (8,), ``seen_slide_range`` (16,)), as ``perception.features.chunk_seen`` computes them for datasets, from
+    the object outlines' ``centres`` (2 cameras, 2), the frame's carrier pose (and ``carrier_path`` for the
+    forecasts) and the previous place."""
     if cell is None:
         raise InputError("step: the model reads seen_place / seen_slide, which need the cell's calibration: "
                          "pass cell=perception.place.Cell(cameras, panel_half, frame_rate_hz)")
@@ -249,8 +252,7 @@ def _seen(cell: Cell | None, centres: jax.Array, frame: dict, prev: jax.Array, f
     vel = jnp.where(first, 0.0, (where[:2] - prev[:2]) * cell.frame_rate_hz)
     out = {"seen_place": place_row(where, vel, cell.panel_half)}
     if "carrier_path" in frame:
-        out["seen_slide"] = slide_forecast(jnp.asarray(frame["carrier_path"], jnp.float32), where[:2], vel,
-                                           jnp.float32(PRIOR_FRICTION), cell.panel_half)
+        out.update(seen_forecasts(jnp.asarray(frame["carrier_path"], jnp.float32), where[:2], vel, cell.panel_half))
     return where, out
 
 

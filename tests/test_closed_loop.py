@@ -22,8 +22,8 @@ from prefail_jax.sim import Simulator, sample_scenarios
 from prefail_jax.sim.motion import motion_end_time
 
 TINY = DatasetConfig(num_trajectories=12, box_fraction=0.25, seed=5, shard_size=12)
-STATE_INPUTS = ("motion", "rel_pose", "plan", "carrier_plan", "slip_bound", "seen_place", "seen_slide", "object_state",
-                "ee_pos", "joint_pos", "joint_vel", "past_risk")
+STATE_INPUTS = ("motion", "rel_pose", "plan", "carrier_plan", "slip_bound", "seen_place", "seen_slide",
+                "seen_slide_range", "object_state", "ee_pos", "joint_pos", "joint_vel", "past_risk")
 
 
 @pytest.fixture(scope="module")

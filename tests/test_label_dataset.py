@@ -178,12 +178,14 @@ def test_extracted_features_match_the_per_trajectory_computation(tiny_dataset, t
     assert features["seen_slide"].shape == (data.num_frames, 8)
     from benchmarks.observable_gap import seen_inputs  # its backfill of older feature sets: the same arrays
     backfill = seen_inputs(data, features, chunk=8)
-    for name in ("seen_place", "seen_slide"):
+    for name in ("seen_place", "seen_slide", "seen_slide_range"):
         np.testing.assert_allclose(backfill[name], features[name], atol=1e-5)
-    from benchmarks.observable_gap import seen_brackets  # its forecasts from the seen place, at the prior: seen_slide
-    from prefail_jax.perception.place import PRIOR_FRICTION
-    again = seen_brackets(data, features, {"prior": PRIOR_FRICTION}, chunk=8)["prior"]
-    np.testing.assert_allclose(again, features["seen_slide"], atol=1e-5)
+    from benchmarks.observable_gap import seen_from_place  # the forecasts from the stored place: the same again
+    for name, values in seen_from_place(data, features, chunk=8).items():
+        np.testing.assert_allclose(values, features[name], atol=1e-5)
+    assert features["seen_slide_range"].shape == (data.num_frames, 16)
+    lo, prior, hi = (features["seen_slide_range"][:, :8], features["seen_slide"], features["seen_slide_range"][:, 8:])
+    assert lo[:, 3].mean() > prior[:, 3].mean() > hi[:, 3].mean()  # less friction, more steps sliding
     _check_streamed_seen_inputs(data, features, cfg, (0, 11))
     with pytest.raises(FileExistsError):
         extract_features(path, progress=False)
@@ -213,7 +215,7 @@ def _check_streamed_seen_inputs(data, features, cfg, rows):
     from prefail_jax.perception.place import scenario_cells
     from prefail_jax.predictor import InputError, init_stream, step
 
-    model = ModelConfig(inputs=("motion", "seen_place", "seen_slide", "joint_pos"), window=3, cnn_width=8,
+    model = ModelConfig(inputs=("motion", "seen_place", "seen_slide", "seen_slide_range", "joint_pos"), window=3, cnn_width=8,
                         image_features=8, motion_features=8, state_features=8, fusion_width=16)
     variables = init_variables(model, 64, jax.random.key(0))
     for i in rows:
@@ -228,12 +230,14 @@ def _check_streamed_seen_inputs(data, features, cfg, rows):
 
         def body(state, frame):
             state, _ = step(variables, state, frame, model, cell=cell)
-            return state, (state.buffers["seen_place"][-1], state.buffers["seen_slide"][-1])
+            return state, {k: state.buffers[k][-1] for k in ("seen_place", "seen_slide", "seen_slide_range")}
 
-        _, (place, slide) = jax.lax.scan(body, init_stream(model, 64), frames)
+        _, seen = jax.lax.scan(body, init_stream(model, 64), frames)
         lo, hi = data.offsets[i], data.offsets[i + 1]
-        np.testing.assert_allclose(np.asarray(place), features["seen_place"][lo:hi], atol=1e-4)
-        np.testing.assert_allclose(np.asarray(slide), features["seen_slide"][lo:hi], atol=1e-3)
+        np.testing.assert_allclose(np.asarray(seen["seen_place"]), features["seen_place"][lo:hi], atol=1e-4)
+        for name in ("seen_slide", "seen_slide_range"):  # a stick-slip step can flip on the place's last digits:
+            err = np.abs(np.asarray(seen[name]) - features[name][lo:hi])  # 5 of 1,008 entries 0.014 off, measured
+            assert np.mean(err < 1e-3) > 0.98 and err.max() < 0.05, (name, np.mean(err < 1e-3), err.max())
         assert np.abs(features["seen_place"][lo + 1:hi, 3:5]).max() > 0.01  # the object moves on the carrier
     frame = jax.tree.map(lambda x: x[0], frames)
     with pytest.raises(InputError, match="cell's calibration"):

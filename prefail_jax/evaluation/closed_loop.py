@@ -35,7 +35,7 @@ from tqdm import tqdm
 from prefail_jax.configkit import check_scalar
 from prefail_jax.perception.features import (CARRIER_HORIZONS_S, PLAN_HORIZONS_S, carrier_path, frame_images,
                                              motion_reference, scenario_contours, state_features)
-from prefail_jax.perception.place import scenario_cells
+from prefail_jax.perception.place import SEEN_FRICTIONS, scenario_cells
 from prefail_jax.predictor import SEEN_INPUTS, Checkpoint, init_stream, step
 from prefail_jax.sim import Simulator, world
 from prefail_jax.sim.simulator import outputs
@@ -326,8 +326,8 @@ class PredictorWatcher:
         names = tuple(n for n in ("plan", "object_state", "carrier_plan") if n in self.cfg.inputs)
         if "slip_bound" in self.cfg.inputs and "carrier_plan" not in names:
             names += ("carrier_plan",)  # the slip bounds weigh the slip seen against the plan's force now
-        if "seen_slide" in self.cfg.inputs:
-            names += ("carrier_path",)  # the forces the seen slide's forecast runs along
+        if any(n in self.cfg.inputs for n in SEEN_FRICTIONS):
+            names += ("carrier_path",)  # the forces the seen forecasts run along
         frame = _observe(self.sim_cfg, self.n_points, self.ckpt.image_size, names, scn, poses, prev,
                          jnp.asarray(obs.frame) == 0, jnp.asarray(obs.phase, jnp.float32),
                          jnp.asarray(obs.rate, jnp.float32))

@@ -20,6 +20,7 @@
     features/seen_place.npy    (F, 7) float32 the object's place and velocity on the carrier triangulated from
                                both cameras' outlines (``prefail_jax.perception.place``)
     features/seen_slide.npy    (F, 8) float32 the sliding-block forecast from that place (``place``)
+    features/seen_slide_range.npy (F, 16) float32 the same at the ends of the friction range (``place``)
     features/object_state.npy  (F, 14) float32 PRIVILEGED object state in the carrier frame (ceilings)
     features/slide.npy         (F, 8) float32 PRIVILEGED sliding-block forecast from that state (ceilings)
     features/physics_params.npy (F, 9) float32 PRIVILEGED scenario constants (friction, mass, ...; ceilings)
@@ -47,8 +48,8 @@ from prefail_jax.perception.contour import DEFAULT_POINTS, projected_contours
 from prefail_jax.distributed import per_device, round_up, shard
 from prefail_jax.perception.relative_motion import (DEFAULT_REFERENCE, check_reference, contour_features,
                                                     outline_centres, per_frame, relative_size)
-from prefail_jax.perception.place import (PLACE, PRIOR_FRICTION, SLIDE_DT_S, SLIDE_PLAN_S, SLIDE_STEPS,  # noqa: F401
-                                         SLIDE_STOP_S, place_features, seen_position, slide_forecast)
+from prefail_jax.perception.place import (PLACE, SLIDE_DT_S, SLIDE_PLAN_S, SLIDE_STEPS, SLIDE_STOP_S,  # noqa: F401
+                                         place_features, seen_forecasts, seen_position, slide_forecast)
 from prefail_jax.perception.render import render_rollout, render_scene
 from prefail_jax.perception.slip import slip_bounds, threshold_px
 from prefail_jax.sim.config import SimConfig
@@ -121,18 +122,19 @@ def chunk_centres(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size):
 
 
 @functools.partial(jax.jit, static_argnums=(0, 7))
-def chunk_seen(cfg: SimConfig, scn: Scenario, centres, carrier_pos, carrier_quat, first, time, image_size: int):
-    """``seen_place`` (B, T, 7) and ``seen_slide`` (B, T, 8) of a chunk of padded trajectories: where both
-    cameras place the object (``place.seen_position`` of the outlines' ``centres`` (B, 2, T, 2), the
-    carrier's pose (B, T, 3) and (B, T, 4)) and the sliding forecast from there at ``place.PRIOR_FRICTION``.
-    ``first`` (B, T) marks frame 0, ``time`` (B, T) the frames' times (s)."""
+def chunk_seen(cfg: SimConfig, scn: Scenario, centres, carrier_pos, carrier_quat, first, time, image_size: int) -> dict:
+    """``seen_place`` (B, T, 7), ``seen_slide`` (B, T, 8) and ``seen_slide_range`` (B, T, 16) of a chunk of
+    padded trajectories: where both cameras place the object (``place.seen_position`` of the outlines'
+    ``centres`` (B, 2, T, 2), the carrier's pose (B, T, 3) and (B, T, 4)) and the sliding forecasts from there
+    (``place.seen_forecasts`` along each frame's ``carrier_path``). ``first`` (B, T) marks frame 0, ``time``
+    (B, T) the frames' times (s)."""
     cams = scenario_cameras(cfg, scn, image_size)
     where = seen_position(cams.replace(position=cams.position[:, None]), jnp.swapaxes(centres, 1, 2), carrier_pos,
                           carrier_quat)
     place = place_features(where, first, float(cfg.physics.frame_rate_hz), scn.panel_half_size)
-    prior = jnp.full(place.shape[:1], PRIOR_FRICTION, jnp.float32)
-    return place, slide_features(cfg, scn, time, place[..., PLACE["position"]][..., :2],
-                                 place[..., PLACE["velocity"]], prior)
+    path = jax.vmap(lambda sc, t: carrier_path(cfg, sc, t))(scn, time)  # (B, T, 63, 3)
+    return {"seen_place": place, **seen_forecasts(path, place[..., PLACE["position"]][..., :2],
+                                                  place[..., PLACE["velocity"]], scn.panel_half_size[:, None, :])}
 
 
 @functools.partial(jax.jit, static_argnums=(7,))
@@ -278,9 +280,8 @@ def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings:
     if motion:  # the plan's specific force now against the slip seen in the relative motion
         out["slip_bound"] = slip_bounds(out["motion"], out["carrier_plan"][..., :3],
                                         threshold_px(image_size, reference))
-        out["seen_place"], out["seen_slide"] = chunk_seen(cfg, scn, motion_out[3], *poses[2:],
-                                                          shard(np.broadcast_to(first, time.shape)), shard(time),
-                                                          image_size)
+        out.update(chunk_seen(cfg, scn, motion_out[3], *poses[2:], shard(np.broadcast_to(first, time.shape)),
+                              shard(time), image_size))
     state = out["object_state"]  # the slide forecast starts from the true place and velocity
     pos, vel = (state[..., OBJECT_STATE[k]][..., :2] for k in ("position", "velocity"))  # in the panel's plane
     out["slide"] = slide_features(cfg, scn, shard(time), pos, vel, scn.contact_friction)

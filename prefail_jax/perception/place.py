@@ -12,6 +12,8 @@ From the place per frame:
     seen_slide (8)   the sliding-block forecast of ``perception.features.slide_features`` (along the plan
                      and along an e-stop pressed now) from the seen place and velocity at ``PRIOR_FRICTION``,
                      in place of the true place, velocity and friction of the privileged ``slide``
+    seen_slide_range (16)  the same forecast at the two ends of the task's friction range
+                     (``FRICTION_RANGE``): how far the object would go if it held worse or better than the prior
 
 The streaming predictor computes both per frame (``predictor.step``) from the same outlines, given the
 cell's calibration once (``Cell``: the cameras and the panel's size) and per frame the carrier's pose and
@@ -36,6 +38,10 @@ from prefail_jax.sim.world import coulomb_slide, in_frame
 PRIOR_FRICTION = 0.7
 """The friction coefficient ``seen_slide``'s forecast assumes: about the middle of the task's object-panel
 range (``SimConfig``'s 0.45-1.0; the large set's median 0.71); on a robot, the nominal value for its parts."""
+FRICTION_RANGE = (0.45, 1.0)
+"""The ends of the task's object-panel friction range (``SimConfig``): the frictions of ``seen_slide_range``."""
+SEEN_FRICTIONS = {"seen_slide": (PRIOR_FRICTION,), "seen_slide_range": FRICTION_RANGE}
+"""The seen forecast inputs and the frictions each is the forecast at (8 columns per friction)."""
 PLACE = {"position": slice(0, 3), "velocity": slice(3, 5), "margin": slice(5, 7)}
 """The columns of ``seen_place`` (..., 7)."""
 SLIDE_PLAN_S, SLIDE_STOP_S, SLIDE_DT_S = 1.5, 0.6, 1.0 / 30.0
@@ -116,3 +122,12 @@ def slide_forecast(path: jax.Array, pos: jax.Array, vel: jax.Array, mu: jax.Arra
         margin = jnp.min((half - jnp.abs(way)) / half, axis=(-2, -1))
         out += [margin[..., None], (way[..., -1, :] - pos) / panel_half, jnp.mean(sliding, -1, keepdims=True)]
     return jnp.concatenate(out, -1)
+
+
+def seen_forecasts(path: jax.Array, pos: jax.Array, vel: jax.Array, panel_half: jax.Array,
+                   names: tuple[str, ...] = tuple(SEEN_FRICTIONS)) -> dict[str, jax.Array]:
+    """The seen forecast inputs ``names`` (``SEEN_FRICTIONS``): name -> (..., 8 k), ``slide_forecast`` along
+    ``path`` (..., 63, 3) from the seen place ``pos`` and velocity ``vel`` (..., 2) at each of its k frictions."""
+    def at(mu):
+        return slide_forecast(path, pos, vel, jnp.full(pos.shape[:-1], mu, jnp.float32), panel_half)
+    return {n: jnp.concatenate([at(mu) for mu in SEEN_FRICTIONS[n]], -1) for n in names}
