@@ -52,7 +52,6 @@ SEEN_INPUTS = ("seen_place", *SEEN_FRICTIONS)
 """The inputs that need the cell's calibration (``step``'s ``cell``) and the carrier's pose in the frame."""
 CONTOUR_INPUTS = ("motion", "rel_pose", "rel_size", "slip_bound", *SEEN_INPUTS)
 """What ``step`` computes from the raw contours (and, for the seen place, the cell's calibration)."""
-"""The inputs that need the cell's calibration (``step``'s ``cell``) and the carrier's pose in the frame."""
 
 
 class InputError(ValueError):
@@ -207,7 +206,7 @@ def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, ite
     place and slide, ``_seen``), then ``step_features``.
     ``iterations`` and ``trim`` must be those the training features used (``Checkpoint.icp``); ``cell``
     (``perception.place.Cell``, the cameras' calibration and the panel's size) is needed by a model that
-    reads ``seen_place`` or ``seen_slide``."""
+    reads one of ``SEEN_INPUTS``."""
     _check_frame(frame, state, needs_contours=True)
     contours = jnp.stack([jnp.asarray(frame["object_contour"], jnp.float32),
                           jnp.asarray(frame["carrier_contour"], jnp.float32)])  # (2, 2, N, 2)
@@ -245,7 +244,7 @@ def _seen(cell: Cell | None, centres: jax.Array, frame: dict, prev: jax.Array, f
     the object outlines' ``centres`` (2 cameras, 2), the frame's carrier pose (and ``carrier_path`` for the
     forecasts) and the previous place."""
     if cell is None:
-        raise InputError("step: the model reads seen_place / seen_slide, which need the cell's calibration: "
+        raise InputError(f"step: the model reads one of {SEEN_INPUTS}, which need the cell's calibration: "
                          "pass cell=perception.place.Cell(cameras, panel_half, frame_rate_hz)")
     where = seen_position(cell.cameras, centres, jnp.asarray(frame["carrier_pos"], jnp.float32),
                           jnp.asarray(frame["carrier_quat"], jnp.float32))

@@ -187,6 +187,7 @@ def carrier_path(cfg: SimConfig, sc: Scenario, t: jax.Array, rate=1.0) -> jax.Ar
     return jnp.concatenate([plan, stop], -2)
 
 
+@functools.partial(jax.jit, static_argnums=(0,))
 def slide_features(cfg: SimConfig, scn: Scenario, time, pos, vel, mu):
     """``slide`` (B, T, 8) of a chunk of frames at ``time`` (B, T): where a point mass at the object's
     place ``pos`` (B, T, 2; m, carrier frame) moving at ``vel`` (B, T, 2; m/s) with friction ``mu`` (B,)

@@ -15,7 +15,7 @@ From the place per frame:
     seen_slide_range (16)  the same forecast at the two ends of the task's friction range
                      (``FRICTION_RANGE``): how far the object would go if it held worse or better than the prior
 
-The streaming predictor computes both per frame (``predictor.step``) from the same outlines, given the
+The streaming predictor computes them per frame (``predictor.step``) from the same outlines, given the
 cell's calibration once (``Cell``: the cameras and the panel's size) and per frame the carrier's pose and
 the forces the plan and an e-stop now put on it (``carrier_path``: ``SLIDE_STEPS`` rows of the carrier's
 specific force, as ``perception.features.carrier_path`` computes them from a scenario).
