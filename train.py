@@ -46,8 +46,9 @@ from prefail_jax.evaluation.report import write_report
 # +0.011 / +0.015; rows 52-53: the features' motion at the object's centroid, another +0.010 precision;
 # rows 55-57: where both calibrated cameras place the object and the sliding forecast from there, another
 # +0.023 precision / +0.022 accuracy; row 59: the forecast also at the ends of the friction range, another
-# +0.028 / +0.019 on five seeds). Every input is computed by the streaming predictor and the closed loops;
-# a recording (no calibration) trains on the same list without the seen place (``CELL_INPUTS``).
+# +0.021 / +0.011 on five seeds, precision higher on every seed). Every input is computed by the
+# streaming predictor and the closed loops; a recording (no calibration) trains on the same list without
+# the seen place (``CELL_INPUTS``).
 DEFAULTS = {"cpu": {"preset": "small", "epochs": 3, "set": []},
             "accelerator": {"preset": "paper", "epochs": 30, "set": [
                 'model.inputs=["images", "motion", "rel_pose", "rel_size", "plan", "slip_bound", "seen_place", '
