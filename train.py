@@ -85,10 +85,10 @@ def ensure_dataset(path: Path, preset_name: str, backend: str | None, sim_overri
         data = load_dataset(path)  # once per process, with the full finiteness scan
     features = load_features(data) if (data.path / "features" / "manifest.json").exists() else None
     lacking = [n for n in needs if features is not None and n not in features]
-    if data.scenario is None:  # a recording: nothing to re-extract them from
-        lacking = [n for n in lacking if n not in optional]
-    if lacking and data.scenario is None:
-        rest = json.dumps([n for n in inputs if n not in lacking])
+    skipped = [n for n in lacking if n in optional] if data.scenario is None else []
+    lacking = [n for n in lacking if n not in skipped]
+    if lacking and data.scenario is None:  # a recording: nothing to re-extract them from
+        rest = json.dumps([n for n in inputs if n not in lacking + skipped])
         raise DatasetError(f"{path}: the recording's features lack {lacking} (the ingest writes motion, rel_pose, "
                            f"rel_size, slip_bound, images, and plan where every episode logs it); leave them out of "
                            f"model.inputs, e.g. --set 'model.inputs={rest}'")

@@ -148,6 +148,31 @@ def test_train_names_the_inputs_a_recording_lacks(ingested, tmp_path):
     assert "lack ['carrier_stop']" in out.stderr and 'model.inputs=["motion", "joint_vel"]' in out.stderr, out.stderr
     assert not (tmp_path / "run").exists()
 
+def test_the_accelerator_default_trains_on_a_recording_without_the_seen_place(ingested):
+    """A recording has no camera calibration: train.py's default goes on without the seen inputs, and where
+    the recording lacks another of its inputs, the suggested list leaves both out."""
+    import importlib.util
+
+    from prefail_jax.model.config import RunConfig
+    from prefail_jax.model.inputs import SCHEMA
+
+    spec = importlib.util.spec_from_file_location("train_cli", Path(__file__).resolve().parents[1] / "train.py")
+    train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train)
+    cfg = RunConfig().with_overrides(train.DEFAULTS["accelerator"]["set"])
+    path, _ = ingested["folder"]  # the RTDE log holds the plan
+    data, features = train.ensure_dataset(path, "small", None, [], cfg.model.inputs, train.CELL_INPUTS)
+    kept = train.without_cell_inputs(cfg, data, features).model.inputs
+    assert set(kept) == set(cfg.model.inputs) - set(train.CELL_INPUTS)
+    assert all(n in features for n in kept if SCHEMA[n].source == "features")
+    with pytest.raises(DatasetError, match="seen_place"):  # asked for by name, they are refused by name
+        train.ensure_dataset(path, "small", None, [], cfg.model.inputs)
+    bags, _ = ingested["bags"]  # no plan in the bags
+    with pytest.raises(DatasetError, match=r"lack \['plan'\]") as err:
+        train.ensure_dataset(bags, "small", None, [], cfg.model.inputs, train.CELL_INPUTS)
+    assert "seen_" not in str(err.value).split("model.inputs=")[1]
+
+
 def test_colour_segmentation_finds_the_red_object_on_the_blue_carrier(recording):
     ep = next(read_folder(recording / "folder"))
     labels = segment(ep.top.images[:5])
