@@ -215,12 +215,13 @@ def _check_streamed_seen_inputs(data, features, cfg, rows):
     from prefail_jax.perception.place import scenario_cells
     from prefail_jax.predictor import InputError, init_stream, step
 
-    model = ModelConfig(inputs=("motion", "seen_place", "seen_slide", "seen_slide_range", "joint_pos"), window=3, cnn_width=8,
-                        image_features=8, motion_features=8, state_features=8, fusion_width=16)
+    model = ModelConfig(inputs=("motion", "seen_place", "seen_slide", "seen_slide_range", "joint_pos"), window=3,
+                        cnn_width=8, image_features=8, motion_features=8, state_features=8, fusion_width=16)
     variables = init_variables(model, 64, jax.random.key(0))
     for i in rows:
         tr, scn = data.trajectory(i), data.scenario.take(np.array([i]))
-        poses = [jnp.asarray(np.asarray(tr[k])[None]) for k in ("object_pos", "object_quat", "carrier_pos", "carrier_quat")]
+        poses = [jnp.asarray(np.asarray(tr[k])[None])
+                 for k in ("object_pos", "object_quat", "carrier_pos", "carrier_quat")]
         obj, car = scenario_contours(cfg, scn, *poses, 64, 64)  # (1, 2 cameras, T, N, 2)
         one = jax.tree.map(lambda x: jnp.asarray(x)[0], scn)
         frames = {"object_contour": jnp.moveaxis(obj[0], 0, 1), "carrier_contour": jnp.moveaxis(car[0], 0, 1),
@@ -243,7 +244,8 @@ def _check_streamed_seen_inputs(data, features, cfg, rows):
     with pytest.raises(InputError, match="cell's calibration"):
         step(variables, init_stream(model, 64), frame, model)
     with pytest.raises(InputError, match=r"frame\['carrier_path'\]: expected shape \(63, 3\), got missing"):
-        step(variables, init_stream(model, 64), {k: v for k, v in frame.items() if k != "carrier_path"}, model, cell=cell)
+        step(variables, init_stream(model, 64), {k: v for k, v in frame.items() if k != "carrier_path"}, model,
+             cell=cell)
 
 
 def test_run_killed_after_its_final_rename_is_finished_by_the_same_command(tiny_dataset, tiny_sim, tmp_path,

@@ -345,8 +345,9 @@ class PredictorWatcher:
 def _observe(sim_cfg, n_points: int, image_size: int, names: tuple, scn: Scenario, poses, prev, first,
              phase, rate) -> dict:
     """Contours of both bodies in both cameras (B, 2, N, 2), and the ``plan``, ``object_state``,
-    ``carrier_plan`` and ``carrier_path`` inputs where ``names`` asks for them, of one frame of poses (B, ...); ``prev``: the previous frame's
-    (ignored where ``first``, a bool scalar: frame 0 has no velocity)."""
+    ``carrier_plan`` and ``carrier_path`` inputs where ``names`` asks for them, of one frame of poses
+    (B, ...); ``prev``: the previous frame's (ignored where ``first``, a bool scalar: frame 0 has no
+    velocity)."""
     obj, car = scenario_contours(sim_cfg, scn, *(p[:, None] for p in poses), n_points, image_size)
     frame = {"object_contour": obj[:, :, 0], "carrier_contour": car[:, :, 0]}
     if "plan" in names:
@@ -354,7 +355,8 @@ def _observe(sim_cfg, n_points: int, image_size: int, names: tuple, scn: Scenari
     if "carrier_plan" in names:
         frame["carrier_plan"] = carrier_plan_at(sim_cfg, scn, phase, rate)
     if "carrier_path" in names:  # the e-stop branch as if its braking ran at the override too (exact at rate 1)
-        frame["carrier_path"] = jax.vmap(lambda sc, ph, r: carrier_path(sim_cfg, sc, ph[None], r)[0])(scn, phase, rate)
+        one = lambda sc, ph, r: carrier_path(sim_cfg, sc, ph[None], r)[0]  # noqa: E731
+        frame["carrier_path"] = jax.vmap(one)(scn, phase, rate)
     if "object_state" in names:
         prev = tuple(jnp.where(first, p, q) for q, p in zip(prev, poses))
         both = tuple(jnp.stack([q, p], 1) for q, p in zip(prev, poses))  # (B, 2, ...)

@@ -122,7 +122,8 @@ def chunk_centres(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size):
 
 
 @functools.partial(jax.jit, static_argnums=(0, 7))
-def chunk_seen(cfg: SimConfig, scn: Scenario, centres, carrier_pos, carrier_quat, first, time, image_size: int) -> dict:
+def chunk_seen(cfg: SimConfig, scn: Scenario, centres, carrier_pos, carrier_quat, first, time,
+               image_size: int) -> dict:
     """``seen_place`` (B, T, 7), ``seen_slide`` (B, T, 8) and ``seen_slide_range`` (B, T, 16) of a chunk of
     padded trajectories: where both cameras place the object (``place.seen_position`` of the outlines'
     ``centres`` (B, 2, T, 2), the carrier's pose (B, T, 3) and (B, T, 4)) and the sliding forecasts from there

@@ -101,7 +101,8 @@ def place_features(position: jax.Array, first: jax.Array, fps: float, panel_half
     return place_row(position, jnp.where(first[..., None], 0.0, vel), panel_half[:, None, :])
 
 
-def slide_forecast(path: jax.Array, pos: jax.Array, vel: jax.Array, mu: jax.Array, panel_half: jax.Array) -> jax.Array:
+def slide_forecast(path: jax.Array, pos: jax.Array, vel: jax.Array, mu: jax.Array,
+                   panel_half: jax.Array) -> jax.Array:
     """Where a point mass would slide (``sim.world.coulomb_slide``) along a ``carrier_path``: (..., 8).
 
     Args:
