@@ -43,9 +43,10 @@ from prefail_jax.evaluation import fit_and_score, format_metric
 from prefail_jax.labeling.dataset import gather_frames, load_dataset, scatter_padded
 from prefail_jax.model.config import RunConfig
 from prefail_jax.model.inputs import SCHEMA, InputSpec, register
-from prefail_jax.perception.features import (OBJECT_STATE, add_features, chunk_centres, chunk_poses, chunk_seen,
-                                             load_features, slide_features)
+from prefail_jax.perception.features import (OBJECT_STATE, add_features, chunk_centres, chunk_paths, chunk_poses,
+                                             chunk_seen, load_features, slide_along)
 from prefail_jax.perception.place import PLACE, PRIOR_FRICTION, SEEN_FRICTIONS
+from prefail_jax.predictor import SEEN_INPUTS
 from prefail_jax.sim.config import SimConfig
 
 BASE = ["motion", "rel_pose", "rel_size", "plan", "slip_bound", "ee_pos", "joint_pos", "joint_vel"]
@@ -58,7 +59,6 @@ SETS = {"base": [], "params": ["physics_params"], "state": ["object_state"], "fa
         "gravity": ["seen_place", "seen_slide", "carrier_gravity"],
         "gravity_up": ["seen_place", "seen_slide", "carrier_gravity", "object_up"],
         "range": ["seen_place", "seen_slide", "seen_slide_range"]}
-SEEN = ("seen_place", *SEEN_FRICTIONS)
 STAND_INS = (InputSpec("family", "features", (6,), "float32", "state", "PRIVILEGED: the shape family, one-hot"),
              *(InputSpec(name, "features", (8,), "float32", "state", f"PRIVILEGED stand-in: {name}")
                for name in SLIDES),
@@ -75,14 +75,14 @@ def forecasts(data, sources: dict, variants: dict, desc: str, chunk: int = 256) 
     cfg = SimConfig.from_dict(data.manifest["sim"])
     t_max = int(data.trajectories["length"].max())
     out = {name: np.zeros((data.num_frames, 8), np.float32) for name in variants}
-    slide = jax.jit(lambda scn, t, p, v, m: slide_features(cfg, scn, t, p, v, m))
     for lo in tqdm(range(0, len(data), chunk), desc=desc, unit="chunk"):
         idx = np.arange(lo, lo + chunk).clip(max=len(data) - 1)
         frames = data.padded_frames(idx, t_max)
         scn = jax.tree.map(lambda x: np.asarray(x)[idx], data.scenario)
         rows = {k: gather_frames(x, frames) for k, x in {"time": data.frames["time"], **sources}.items()}
+        path = chunk_paths(cfg, scn, rows["time"])  # once for every variant
         for name, start in variants.items():
-            scatter_padded(out[name], data, lo, np.asarray(slide(scn, rows["time"], *start(rows))))
+            scatter_padded(out[name], data, lo, np.asarray(slide_along(path, scn, *start(rows))))
     return out
 
 
@@ -116,13 +116,13 @@ def seen_inputs(data, features, chunk: int = 256) -> dict[str, np.ndarray]:
     cfg = SimConfig.from_dict(data.manifest["sim"])
     size, n_points = int(features.manifest["image_size"]), int(features.manifest["n_points"])
     t_max = int(data.trajectories["length"].max())
-    out = {name: np.zeros((data.num_frames,) + SCHEMA[name].shape, np.float32) for name in SEEN}
+    out = {name: np.zeros((data.num_frames,) + SCHEMA[name].shape, np.float32) for name in SEEN_INPUTS}
     for lo in tqdm(range(0, len(data), chunk), desc="seen place", unit="chunk"):
         scn, poses, frames = chunk_poses(data, np.arange(lo, lo + chunk).clip(max=len(data) - 1), t_max)
         first = shard(np.broadcast_to(np.arange(t_max)[None] == 0, frames.shape))
         time = shard(gather_frames(data.frames["time"], frames))
         centres = chunk_centres(cfg, scn, *poses, n_points, size)
-        for name, values in chunk_seen(cfg, scn, centres, *poses[2:], first, time, size).items():
+        for name, values in chunk_seen(cfg, scn, centres, *poses[2:], first, chunk_paths(cfg, scn, time), size).items():
             scatter_padded(out[name], data, lo, np.asarray(values))
     return out
 
@@ -140,7 +140,7 @@ def stand_ins(data, features, sets):
         arrays[name] = np.ascontiguousarray(np.asarray(features["object_state"])[:, OBJECT_STATE[STATE_PARTS[name]]])
     if "seen_place" in needed:
         arrays.update(seen_inputs(data, features))
-    elif needed & set(SEEN):  # the forecasts alone, from the stored place
+    elif needed & set(SEEN_INPUTS):  # the forecasts alone, from the stored place
         arrays.update(seen_from_place(data, features, tuple(needed & set(SEEN_FRICTIONS))))
     return add_features(data, arrays) if arrays else features
 

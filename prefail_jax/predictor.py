@@ -231,18 +231,20 @@ def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, ite
                                                        state.slip_threshold)
     place = state.place
     if any(n in state.buffers for n in SEEN_INPUTS):
-        place, seen = _seen(cell, centres, frame, state.place, first)
-        features.update({k: v for k, v in seen.items() if k in state.buffers})
+        forecasts = tuple(n for n in SEEN_FRICTIONS if n in state.buffers)
+        place, seen = _seen(cell, centres, frame, state.place, first, forecasts)
+        features.update(seen)
     state = state.replace(prev_contours=contours, angle=angle, translation=translation, anchor=anchor, slip=slip,
                           place=place)
     return step_features(variables, state, {k: features[k] for k in state.buffers}, cfg)
 
 
-def _seen(cell: Cell | None, centres: jax.Array, frame: dict, prev: jax.Array, first: jax.Array):
-    """The seen place (3,) and the ``seen_place`` (7,) row of one frame and its forecasts (``seen_slide``
-    (8,), ``seen_slide_range`` (16,)), as ``perception.features.chunk_seen`` computes them for datasets, from
-    the object outlines' ``centres`` (2 cameras, 2), the frame's carrier pose (and ``carrier_path`` for the
-    forecasts) and the previous place."""
+def _seen(cell: Cell | None, centres: jax.Array, frame: dict, prev: jax.Array, first: jax.Array,
+          forecasts: tuple[str, ...]):
+    """The seen place (3,) and the ``seen_place`` (7,) row of one frame and the ``forecasts`` the model reads
+    (``seen_slide`` (8,), ``seen_slide_range`` (16,)), as ``perception.features.chunk_seen`` computes them for
+    datasets, from the object outlines' ``centres`` (2 cameras, 2), the frame's carrier pose (and
+    ``carrier_path`` for the forecasts) and the previous place."""
     if cell is None:
         raise InputError(f"step: the model reads one of {SEEN_INPUTS}, which need the cell's calibration: "
                          "pass cell=perception.place.Cell(cameras, panel_half, frame_rate_hz)")
@@ -250,8 +252,9 @@ def _seen(cell: Cell | None, centres: jax.Array, frame: dict, prev: jax.Array, f
                           jnp.asarray(frame["carrier_quat"], jnp.float32))
     vel = jnp.where(first, 0.0, (where[:2] - prev[:2]) * cell.frame_rate_hz)
     out = {"seen_place": place_row(where, vel, cell.panel_half)}
-    if "carrier_path" in frame:
-        out.update(seen_forecasts(jnp.asarray(frame["carrier_path"], jnp.float32), where[:2], vel, cell.panel_half))
+    if forecasts:
+        out.update(seen_forecasts(jnp.asarray(frame["carrier_path"], jnp.float32), where[:2], vel, cell.panel_half,
+                                  forecasts))
     return where, out
 
 

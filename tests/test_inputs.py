@@ -95,7 +95,8 @@ def test_slide_forecast_known_answers():
     """The ``slide`` input: held by a friction far above any push, the object stays (margin as now, no
     displacement, no sliding); without friction it slides along the moving plan; each branch is the
     sliding-block model over the carrier's kinematics of that branch."""
-    from prefail_jax.perception.features import SLIDE_DT_S, SLIDE_PLAN_S, slide_features
+    from prefail_jax.perception.features import slide_features
+    from prefail_jax.perception.place import SLIDE_DT_S, SLIDE_PLAN_S
     from prefail_jax.sim.world import carrier_kinematics, coulomb_slide
 
     cfg = SimConfig()

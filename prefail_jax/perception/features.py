@@ -48,8 +48,8 @@ from prefail_jax.perception.contour import DEFAULT_POINTS, projected_contours
 from prefail_jax.distributed import per_device, round_up, shard
 from prefail_jax.perception.relative_motion import (DEFAULT_REFERENCE, check_reference, contour_features,
                                                     outline_centres, per_frame, relative_size)
-from prefail_jax.perception.place import (PLACE, SLIDE_DT_S, SLIDE_PLAN_S, SLIDE_STEPS, SLIDE_STOP_S,  # noqa: F401
-                                         place_features, seen_forecasts, seen_position, slide_forecast)
+from prefail_jax.perception.place import (PLACE, SLIDE_DT_S, SLIDE_STEPS, place_features, seen_forecasts,
+                                         seen_position, slide_forecast)
 from prefail_jax.perception.render import render_rollout, render_scene
 from prefail_jax.perception.slip import slip_bounds, threshold_px
 from prefail_jax.sim.config import SimConfig
@@ -122,18 +122,17 @@ def chunk_centres(cfg, scn, pos_o, quat_o, pos_c, quat_c, n_points, image_size):
 
 
 @functools.partial(jax.jit, static_argnums=(0, 7))
-def chunk_seen(cfg: SimConfig, scn: Scenario, centres, carrier_pos, carrier_quat, first, time,
+def chunk_seen(cfg: SimConfig, scn: Scenario, centres, carrier_pos, carrier_quat, first, path,
                image_size: int) -> dict:
     """``seen_place`` (B, T, 7), ``seen_slide`` (B, T, 8) and ``seen_slide_range`` (B, T, 16) of a chunk of
     padded trajectories: where both cameras place the object (``place.seen_position`` of the outlines'
     ``centres`` (B, 2, T, 2), the carrier's pose (B, T, 3) and (B, T, 4)) and the sliding forecasts from there
-    (``place.seen_forecasts`` along each frame's ``carrier_path``). ``first`` (B, T) marks frame 0, ``time``
-    (B, T) the frames' times (s)."""
+    (``place.seen_forecasts`` along each frame's ``carrier_path``, ``path`` (B, T, 63, 3): ``chunk_paths``).
+    ``first`` (B, T) marks frame 0."""
     cams = scenario_cameras(cfg, scn, image_size)
     where = seen_position(cams.replace(position=cams.position[:, None]), jnp.swapaxes(centres, 1, 2), carrier_pos,
                           carrier_quat)
     place = place_features(where, first, float(cfg.physics.frame_rate_hz), scn.panel_half_size)
-    path = jax.vmap(lambda sc, t: carrier_path(cfg, sc, t))(scn, time)  # (B, T, 63, 3)
     return {"seen_place": place, **seen_forecasts(path, place[..., PLACE["position"]][..., :2],
                                                   place[..., PLACE["velocity"]], scn.panel_half_size[:, None, :])}
 
@@ -189,15 +188,24 @@ def carrier_path(cfg: SimConfig, sc: Scenario, t: jax.Array, rate=1.0) -> jax.Ar
 
 
 @functools.partial(jax.jit, static_argnums=(0,))
-def slide_features(cfg: SimConfig, scn: Scenario, time, pos, vel, mu):
-    """``slide`` (B, T, 8) of a chunk of frames at ``time`` (B, T): where a point mass at the object's
-    place ``pos`` (B, T, 2; m, carrier frame) moving at ``vel`` (B, T, 2; m/s) with friction ``mu`` (B,)
-    or (B, T) would slide along the plan and along an e-stop pressed now (``place.slide_forecast`` of the
-    scenarios' ``carrier_path``)."""
-    def one(sc, t, p, v, m):  # one trajectory: t (T,), p and v (T, 2)
-        return slide_forecast(carrier_path(cfg, sc, t), p, v, jnp.broadcast_to(m, t.shape), sc.panel_half_size)
+def chunk_paths(cfg: SimConfig, scn: Scenario, time) -> jax.Array:
+    """The ``carrier_path`` (B, T, 63, 3) of a chunk of frames at ``time`` (B, T) (s), once for every
+    forecast of the chunk."""
+    return jax.vmap(lambda sc, t: carrier_path(cfg, sc, t))(scn, time)
 
-    return jax.vmap(one)(scn, time, pos, vel, mu)
+
+@jax.jit
+def slide_along(path, scn: Scenario, pos, vel, mu):
+    """``slide`` (B, T, 8) along a chunk's ``path`` (B, T, 63, 3; ``chunk_paths``): where a point mass at the
+    object's place ``pos`` (B, T, 2; m, carrier frame) moving at ``vel`` (B, T, 2; m/s) with friction ``mu``
+    (B,) or (B, T) would slide along the plan and along an e-stop pressed now (``place.slide_forecast``)."""
+    mu = jnp.broadcast_to(mu[:, None] if jnp.ndim(mu) == 1 else mu, pos.shape[:2])
+    return slide_forecast(path, pos, vel, mu, scn.panel_half_size[:, None, :])
+
+
+def slide_features(cfg: SimConfig, scn: Scenario, time, pos, vel, mu):
+    """``slide_along`` the chunk's own ``chunk_paths`` at ``time`` (B, T)."""
+    return slide_along(chunk_paths(cfg, scn, time), scn, pos, vel, mu)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 6))
@@ -279,14 +287,15 @@ def _chunk_features(cfg: SimConfig, data, idx: np.ndarray, t_max: int, settings:
     out["plan"], out["object_state"] = state_features(scn, shard(time), *poses, shard(np.broadcast_to(first, time.shape)),
                                                       float(cfg.physics.frame_rate_hz))
     out["carrier_plan"], out["carrier_stop"] = carrier_features(cfg, scn, shard(time))
+    path = chunk_paths(cfg, scn, shard(time))  # what both sliding forecasts run along
     if motion:  # the plan's specific force now against the slip seen in the relative motion
         out["slip_bound"] = slip_bounds(out["motion"], out["carrier_plan"][..., :3],
                                         threshold_px(image_size, reference))
         out.update(chunk_seen(cfg, scn, motion_out[3], *poses[2:], shard(np.broadcast_to(first, time.shape)),
-                              shard(time), image_size))
+                              path, image_size))
     state = out["object_state"]  # the slide forecast starts from the true place and velocity
     pos, vel = (state[..., OBJECT_STATE[k]][..., :2] for k in ("position", "velocity"))  # in the panel's plane
-    out["slide"] = slide_features(cfg, scn, shard(time), pos, vel, scn.contact_friction)
+    out["slide"] = slide_along(path, scn, pos, vel, scn.contact_friction)
     if render:
         out["images"], out["masks"] = render_trajectories(cfg, scn, *poses, image_size)
     out = {k: np.asarray(v) for k, v in out.items()}
