@@ -34,7 +34,7 @@ from prefail_jax.labeling.dataset import DatasetError
 from prefail_jax.model.config import RunConfig
 from prefail_jax.model.inputs import SCHEMA
 from prefail_jax.model.training import fit
-from prefail_jax.predictor import load_checkpoint
+from prefail_jax.predictor import SEEN_INPUTS, load_checkpoint
 from prefail_jax.evaluation.report import write_report
 
 # The default run per machine kind: the CPU run fits the 15-minute budget of a 2-core machine (the
@@ -54,7 +54,7 @@ DEFAULTS = {"cpu": {"preset": "small", "epochs": 3, "set": []},
                 'model.inputs=["images", "motion", "rel_pose", "rel_size", "plan", "slip_bound", "seen_place", '
                 '"seen_slide", "seen_slide_range", "ee_pos", "joint_pos", "joint_vel"]', "model.window=10",
                 "train.anticipation=10", "train.high_risk_fraction=0.15", "train.batch_size=256"]}}
-CELL_INPUTS = ("seen_place", "seen_slide", "seen_slide_range")
+CELL_INPUTS = SEEN_INPUTS
 """Default inputs that need the cameras' calibration, which recordings lack: the default leaves them out there."""
 
 
