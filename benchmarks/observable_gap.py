@@ -19,6 +19,7 @@ stand-ins for the one that helps most, the sliding forecast:
                   carrier pose's, ``object_state``'s gravity columns)
     gravity_up    gravity + the object's up axis in the carrier's frame (PRIVILEGED: its tilt)
     range         seen_both + ``seen_slide_range`` (the seen forecast at the ends of the friction range)
+    range5        range + the seen forecast at two frictions between (``MID_FRICTIONS``: five in all)
 
     python benchmarks/observable_gap.py --dataset data/large --seeds 0 1 --sets base slide seen_slide
 
@@ -58,13 +59,18 @@ SETS = {"base": [], "params": ["physics_params"], "state": ["object_state"], "fa
         **{name: [name] for name in SLIDES}, "seen_slide": ["seen_slide"], "seen_both": ["seen_place", "seen_slide"],
         "gravity": ["seen_place", "seen_slide", "carrier_gravity"],
         "gravity_up": ["seen_place", "seen_slide", "carrier_gravity", "object_up"],
-        "range": ["seen_place", "seen_slide", "seen_slide_range"]}
+        "range": ["seen_place", "seen_slide", "seen_slide_range"],
+        "range5": ["seen_place", "seen_slide", "seen_slide_range", "seen_slide_mid"]}
+MID_FRICTIONS = {"seen_slide_mid": (0.575, 0.85)}
+"""Stand-in forecasts (8 columns per friction) halfway between ``place.SEEN_FRICTIONS``' prior and range ends."""
 STAND_INS = (InputSpec("family", "features", (6,), "float32", "state", "PRIVILEGED: the shape family, one-hot"),
              *(InputSpec(name, "features", (8,), "float32", "state", f"PRIVILEGED stand-in: {name}")
                for name in SLIDES),
              InputSpec("carrier_gravity", "features", (3,), "float32", "state",
                        "gravity in the carrier's frame (the arm's kinematics; from object_state)"),
-             InputSpec("object_up", "features", (3,), "float32", "state", "PRIVILEGED: the object's up axis"))
+             InputSpec("object_up", "features", (3,), "float32", "state", "PRIVILEGED: the object's up axis"),
+             *(InputSpec(name, "features", (8 * len(mus),), "float32", "state", f"the seen forecast at {mus}")
+               for name, mus in MID_FRICTIONS.items()))
 STATE_PARTS = {"carrier_gravity": "gravity", "object_up": "up"}
 
 
@@ -99,15 +105,15 @@ def slide_variants(data, features) -> dict[str, np.ndarray]:
     return forecasts(data, {"state": np.asarray(features["object_state"]), "mu": clipped}, variants, "slide variants")
 
 
-def seen_from_place(data, features, names=tuple(SEEN_FRICTIONS), chunk: int = 256) -> dict[str, np.ndarray]:
-    """The seen forecast inputs ``names`` (F, 8 k) from the stored ``seen_place`` (``place.SEEN_FRICTIONS``:
-    8 columns per friction), for feature sets extracted before they existed."""
+def seen_from_place(data, place, frictions: dict, chunk: int = 256) -> dict[str, np.ndarray]:
+    """Seen forecasts (F, 8 k) from ``seen_place`` ``place`` (F, 7), one per name of ``frictions`` (name -> its k
+    frictions, as ``place.SEEN_FRICTIONS``), for feature sets extracted before they existed and stand-ins."""
     def start(mu):
         return lambda r: (r["seen"][..., PLACE["position"]][..., :2], r["seen"][..., PLACE["velocity"]],
                           np.full(r["time"].shape, mu, np.float32))
-    variants = {(n, k): start(mu) for n in names for k, mu in enumerate(SEEN_FRICTIONS[n])}
-    parts = forecasts(data, {"seen": np.asarray(features["seen_place"])}, variants, "seen forecasts", chunk)
-    return {n: np.concatenate([parts[(n, k)] for k in range(len(SEEN_FRICTIONS[n]))], -1) for n in names}
+    variants = {(n, k): start(mu) for n, mus in frictions.items() for k, mu in enumerate(mus)}
+    parts = forecasts(data, {"seen": np.asarray(place)}, variants, "seen forecasts", chunk)
+    return {n: np.concatenate([parts[(n, k)] for k in range(len(mus))], -1) for n, mus in frictions.items()}
 
 
 def seen_inputs(data, features, chunk: int = 256) -> dict[str, np.ndarray]:
@@ -140,8 +146,9 @@ def stand_ins(data, features, sets):
         arrays[name] = np.ascontiguousarray(np.asarray(features["object_state"])[:, OBJECT_STATE[STATE_PARTS[name]]])
     if "seen_place" in needed:
         arrays.update(seen_inputs(data, features))
-    elif needed & set(SEEN_INPUTS):  # the forecasts alone, from the stored place
-        arrays.update(seen_from_place(data, features, tuple(needed & set(SEEN_FRICTIONS))))
+    forecast = {n: mus for n, mus in {**SEEN_FRICTIONS, **MID_FRICTIONS}.items() if n in needed - set(arrays)}
+    if forecast:  # the forecasts alone, from the place
+        arrays.update(seen_from_place(data, arrays.get("seen_place", features.get("seen_place")), forecast))
     return add_features(data, arrays) if arrays else features
 
 

@@ -180,9 +180,14 @@ def test_extracted_features_match_the_per_trajectory_computation(tiny_dataset, t
     backfill = seen_inputs(data, features, chunk=8)
     for name in ("seen_place", "seen_slide", "seen_slide_range"):
         np.testing.assert_allclose(backfill[name], features[name], atol=1e-5)
-    from benchmarks.observable_gap import seen_from_place  # the forecasts from the stored place: the same again
-    for name, values in seen_from_place(data, features, chunk=8).items():
-        np.testing.assert_allclose(values, features[name], atol=1e-5)
+    from benchmarks.observable_gap import MID_FRICTIONS, seen_from_place  # from the stored place: the same again
+    from prefail_jax.perception.place import SEEN_FRICTIONS
+    again = seen_from_place(data, features["seen_place"], {**SEEN_FRICTIONS, **MID_FRICTIONS}, chunk=8)
+    for name in SEEN_FRICTIONS:
+        np.testing.assert_allclose(again[name], features[name], atol=1e-5)
+    mid = again["seen_slide_mid"]  # frictions between the range's ends and the prior: their sliding shares between
+    assert features["seen_slide_range"][:, 3].mean() > mid[:, 3].mean() > features["seen_slide"][:, 3].mean()
+    assert features["seen_slide"][:, 3].mean() > mid[:, 11].mean() > features["seen_slide_range"][:, 11].mean()
     assert features["seen_slide_range"].shape == (data.num_frames, 16)
     lo, prior, hi = (features["seen_slide_range"][:, :8], features["seen_slide"], features["seen_slide_range"][:, 8:])
     assert lo[:, 3].mean() > prior[:, 3].mean() > hi[:, 3].mean()  # less friction, more steps sliding
@@ -237,8 +242,9 @@ def _check_streamed_seen_inputs(data, features, cfg, rows):
         lo, hi = data.offsets[i], data.offsets[i + 1]
         np.testing.assert_allclose(np.asarray(seen["seen_place"]), features["seen_place"][lo:hi], atol=1e-4)
         for name in ("seen_slide", "seen_slide_range"):  # a stick-slip step can flip on the place's last digits:
-            err = np.abs(np.asarray(seen[name]) - features[name][lo:hi])  # 5 of 1,008 entries 0.014 off, measured
-            assert np.mean(err < 1e-3) > 0.98 and err.max() < 0.05, (name, np.mean(err < 1e-3), err.max())
+            err = np.abs(np.asarray(seen[name]) - features[name][lo:hi])  # 5 of 1,008 entries 0.014 off, measured;
+            assert np.mean(err < 1e-3) > 0.98 and err.max() < 0.15, (name, np.mean(err < 1e-3), err.max())  # 0.07
+            # with another MuJoCo build (4.2.0: 0.55% of the entries off): a flip early in a forecast moves its end
         assert np.abs(features["seen_place"][lo + 1:hi, 3:5]).max() > 0.01  # the object moves on the carrier
     frame = jax.tree.map(lambda x: x[0], frames)
     with pytest.raises(InputError, match="cell's calibration"):
