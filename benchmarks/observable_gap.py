@@ -22,6 +22,8 @@ stand-ins for the one that helps most, the sliding forecast:
     range5        range + the seen forecast at two frictions between (``MID_FRICTIONS``: five in all)
 
     python benchmarks/observable_gap.py --dataset data/large --seeds 0 1 --sets base slide seen_slide
+    python benchmarks/observable_gap.py --dataset data/large --sets range --set train.high_risk_fraction=0.05 \\
+        --out runs/gap_hr05                                                  # the recipe overridden
 
 The dataset needs features with the motion (``extract_features``); the stand-ins (family, the slide
 variants) are computed and written into its features when missing (``add_features``), and a feature
@@ -158,7 +160,10 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="runs/gap")
     p.add_argument("--sets", nargs="+", default=["base", "slide", "seen_slide"], choices=list(SETS))
     p.add_argument("--seeds", nargs="+", type=int, default=[0])
+    p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="overrides of the recipe (RECIPE), e.g. train.high_risk_fraction=0.05")
     args = p.parse_args(argv)
+    RunConfig().with_overrides(RECIPE + args.set)  # a bad override stops here, before the data are read
     for spec in STAND_INS:
         if spec.name not in SCHEMA:
             register(spec)
@@ -170,7 +175,7 @@ def main(argv=None) -> int:
     for name in args.sets:
         for seed in args.seeds:
             inputs = "model.inputs=" + json.dumps(BASE + SETS[name])
-            cfg = RunConfig().with_overrides(RECIPE + [f"train.seed={seed}", inputs])
+            cfg = RunConfig().with_overrides(RECIPE + args.set + [f"train.seed={seed}", inputs])
             r = fit_and_score(data, out / f"{name}_{seed}", cfg, features)
             lines.append(f"| {name} | {seed} | " + " | ".join(format_metric(r[k]) for k in
                                                             ("precision", "accuracy", "recall", "eta"))
