@@ -4,8 +4,9 @@ A run directory ``runs/<name>/`` holds ``config.json`` (the run record: the ``Ru
 it trains on, the image size, the features' contour and motion settings; a resume must match it) and Orbax checkpoints under
 ``checkpoints/latest/<step>/`` (every epoch, and when interrupted) and ``checkpoints/best/<step>/``
 (the best epoch by validation score). Each checkpoint holds ``state`` (step, parameters, optimizer
-state, input normalisation: what a resume needs), ``variables`` (parameters and normalisation: what
-the predictor needs) and ``meta`` (config, image size, ICP and contour settings, the order of each
+state, input normalisation and, with ``train.ema``, the parameters' moving average: what a resume
+needs), ``variables`` (parameters, the averaged ones with ``train.ema``, and normalisation: what the
+predictor needs) and ``meta`` (config, image size, ICP and contour settings, the order of each
 branch's inputs, epoch, validation history).
 """
 
@@ -27,6 +28,8 @@ CONFIG_FILE = "config.json"
 RECORDED_SINCE = ("features",)
 """Run-record keys that records written before them lack: a resume of such a run checks them only where
 recorded (``features``: the contour points, motion mode and reference the features were extracted with)."""
+UNRECORDED = (("train", "time_limit_s"),)
+"""Config fields the run record leaves out: how long a session may train changes no result."""
 
 
 def managers(run_dir: Path) -> tuple[ocp.CheckpointManager, ocp.CheckpointManager]:
@@ -39,17 +42,23 @@ def managers(run_dir: Path) -> tuple[ocp.CheckpointManager, ocp.CheckpointManage
     return latest, best
 
 
+def state_dict(state) -> dict:
+    """What a checkpoint's ``state`` holds of a training state: step, params, opt_state, norm, and ema
+    where the run keeps a moving average of its parameters (``train.ema``)."""
+    out = {"step": state.step, "params": state.params, "opt_state": state.opt_state, "norm": state.norm}
+    return out if state.ema is None else {**out, "ema": state.ema}
+
+
 def save(mngr: ocp.CheckpointManager, state, meta: dict, metrics: dict | None = None) -> None:
-    """Saves a training state (fields step, params, opt_state, norm) with its ``meta`` at its step,
-    synchronously (a step already saved is left as it is)."""
+    """Saves a training state (``model.training.TrainState``) with its ``meta`` at its step, synchronously
+    (a step already saved is left as it is); its ``variables`` are ``state.variables()``, the averaged
+    parameters where kept."""
     step = int(state.step)
     if step in mngr.all_steps():
         return
     host = jax.device_get(state)
     mngr.save(step, args=ocp.args.Composite(
-        state=ocp.args.StandardSave({"step": host.step, "params": host.params, "opt_state": host.opt_state,
-                                     "norm": host.norm}),
-        variables=ocp.args.StandardSave({"params": host.params, "norm": host.norm}),
+        state=ocp.args.StandardSave(state_dict(host)), variables=ocp.args.StandardSave(host.variables()),
         meta=ocp.args.JsonSave(meta)), metrics=metrics)
     mngr.wait_until_finished()
 
@@ -75,11 +84,29 @@ def write_run_record(run_dir: Path, record: dict, resume: bool = True) -> None:
     if not resume:
         raise FileExistsError(f"{run_dir} already holds a run; choose another run directory")
     old = read_run_record(run_dir)
+    if isinstance(old.get("config"), dict):
+        old["config"] = config_with_defaults(old["config"])
     diff = [key for key in record
             if record[key] != old.get(key) and not (key in RECORDED_SINCE and key not in old)]
     if diff:
         raise ConfigError(f"{run_dir}: the checkpointed run differs from this one in {diff}; resume it "
                           f"with its own config ({path}) or pick a new run directory")
+
+
+def recorded_config(cfg: RunConfig) -> dict:
+    """A config as the run record holds it: JSON types, without the fields in ``UNRECORDED``."""
+    out = json.loads(json.dumps(cfg.to_dict()))
+    for section, field in UNRECORDED:
+        out[section].pop(field, None)
+    return out
+
+
+def config_with_defaults(old: dict) -> dict:
+    """An older run record's config with the fields added to ``RunConfig`` since (absent there) at their
+    defaults: a run trained before a field existed resumes as one with it at its default."""
+    defaults = recorded_config(RunConfig())
+    return {section: {**defaults[section], **fields} if section in defaults and isinstance(fields, dict) else fields
+            for section, fields in old.items()}
 
 
 def read_run_record(run_dir: str | Path) -> dict[str, Any]:

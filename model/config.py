@@ -108,6 +108,11 @@ class TrainConfig:
     device_data: str = "auto"
     """Training batches gathered on the device ("on"), on host threads ("off"), or "auto": on the device
     with one accelerator whose memory holds the inputs (``prefail_jax.model.device_data``)."""
+    ema: float = 0.0
+    """Polyak averaging of the parameters (``optax.incremental_update``): the decay per step of an exponential
+    moving average that validation, the checkpoints' ``variables`` and so the predictor use; 0 keeps the
+    raw parameters (off). The decay ramps as ``min(ema, (1 + step) / (10 + step))`` so that the average
+    forgets its initial value early."""
     anticipation: int = 0
     """Frames by which the training target leads t_stop: class 1 from t_stop - anticipation + 1 on and the
     risk curve through 0.5 at t_stop - anticipation, so that an alarm at 0.5 comes in time (metrics
@@ -122,7 +127,7 @@ class TrainConfig:
                                 ("val_trajectories", 0, 10**8), ("seed", 0, 2**31 - 1), ("anticipation", 0, 60)):
             check_scalar(f"train.{name}", getattr(self, name), low, high, integer=True)
         for name, low, high in (("learning_rate", 1e-7, 1.0), ("weight_decay", 0.0, 1.0), ("grad_clip", 0.0, 1e6),
-                                ("alpha", 0.0, 1.0), ("high_risk_fraction", 0.0, 1.0),
+                                ("alpha", 0.0, 1.0), ("high_risk_fraction", 0.0, 1.0), ("ema", 0.0, 0.99999),
                                 ("past_risk_noise", 0.0, 1.0), ("past_risk_dropout", 0.0, 1.0),
                                 ("time_limit_s", 0.0, 1e7)):
             check_scalar(f"train.{name}", getattr(self, name), low, high)

@@ -55,6 +55,19 @@ class TrainState:
     params: Any
     opt_state: Any
     norm: Any
+    ema: Any = None
+    """the moving average of ``params`` (``train.ema`` > 0), None when off."""
+
+    def variables(self) -> dict:
+        """What validation and the predictor use: the averaged parameters where kept, and the normalisation."""
+        return {"params": self.params if self.ema is None else self.ema, "norm": self.norm}
+
+
+def average(ema, params, step, decay: float):
+    """One Polyak step: the moving average of the parameters after step ``step`` (0-based), its decay ramped
+    as ``min(decay, (1 + step) / (10 + step))``."""
+    ramp = jnp.minimum(decay, (1.0 + step) / (10.0 + step))
+    return optax.incremental_update(params, ema, 1.0 - ramp)
 
 
 def make_optimizer(cfg: RunConfig, total_steps: int) -> optax.GradientTransformation:
@@ -83,7 +96,8 @@ def _update(cfg: RunConfig, tx: optax.GradientTransformation):
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         metrics = {"loss": loss, **aux, "grad_norm": optax.tree.norm(grads)}
-        return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+        ema = None if state.ema is None else average(state.ema, params, state.step, cfg.train.ema)
+        return state.replace(step=state.step + 1, params=params, opt_state=opt_state, ema=ema), metrics
 
     return one
 
@@ -213,13 +227,14 @@ def _initial_state(cfg: RunConfig, tx, train_src: WindowSource, image_size: int,
     norm = {k_: jnp.asarray(v) for k_, v in input_statistics(train_src, seed=t.seed).items()}
     norm = {**jax.tree.map(jnp.asarray, dict(variables.get("norm", {}))), **norm}
     state = TrainState(step=jnp.zeros((), jnp.int32), params=variables["params"],
-                       opt_state=tx.init(variables["params"]), norm=norm)
-    abstract = {"step": state.step, "params": state.params, "opt_state": state.opt_state, "norm": state.norm}
-    restored = checkpoint.restore_state(latest, abstract)
+                       opt_state=tx.init(variables["params"]), norm=norm,
+                       ema=jax.tree.map(jnp.copy, variables["params"]) if t.ema > 0 else None)  # donated apart
+    restored = checkpoint.restore_state(latest, checkpoint.state_dict(state))
     if restored is None:
         return state, []
     s, meta = restored
-    state = TrainState(step=jnp.asarray(s["step"]), params=s["params"], opt_state=s["opt_state"], norm=s["norm"])
+    state = TrainState(step=jnp.asarray(s["step"]), params=s["params"], opt_state=s["opt_state"], norm=s["norm"],
+                       ema=s.get("ema"))
     return state, list(meta.get("history", []))
 
 
@@ -231,7 +246,7 @@ class _EpochEnd:
         self.log, self.best, self.latest = log, best, latest
 
     def __call__(self, state: TrainState, step: int, epoch: float, bar) -> None:
-        val = self.validate({"params": state.params, "norm": state.norm})
+        val = self.validate(state.variables())
         score = _validation_score(val)
         entry = {"step": step, "kind": "val", "epoch": epoch, "score": score, **val}
         self.history.append(entry)
@@ -319,8 +334,8 @@ def fit(data, run_dir, cfg: RunConfig, *, features, validate, progress: bool = T
     run_dir.mkdir(parents=True, exist_ok=True)
     dataset_id = _dataset_id(data)
     settings = {k_: feat_manifest[k_] for k_ in FEATURE_SETTINGS if k_ in feat_manifest}
-    record = {"config": cfg.to_dict(), "dataset": dataset_id, "image_size": image_size, "features": settings}
-    record["config"]["train"].pop("time_limit_s")  # how long a session may train changes no result
+    record = {"config": checkpoint.recorded_config(cfg), "dataset": dataset_id, "image_size": image_size,
+              "features": settings}
     checkpoint.write_run_record(run_dir, record, resume)
     tx = make_optimizer(cfg, total)
     latest, best = checkpoint.managers(run_dir)

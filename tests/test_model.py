@@ -75,6 +75,8 @@ def test_config_validation_and_overrides():
         RunConfig().with_overrides(["model.backbone=vgg"])
     with pytest.raises(ConfigError, match="alpha"):
         RunConfig().with_overrides(["train.alpha=1.5"])
+    with pytest.raises(ConfigError, match="ema"):
+        RunConfig().with_overrides(["train.ema=1"])  # an average that never moves
     with pytest.raises(ConfigError, match="unknown field"):
         RunConfig().with_overrides(["train.epoch=2"])
     with pytest.raises(ConfigError, match="empty"):
@@ -128,12 +130,51 @@ def test_training_learns_and_resumes_identically(synthetic, tmp_path):
     # A different config cannot resume this run.
     with pytest.raises(ConfigError, match="differs"):
         fit_validated(synthetic, tmp_path / "full", cfg.with_overrides(["train.alpha=0.9"]), progress=False)
+    # A run record written before a config field existed resumes as one with the field at its default.
+    record = json.loads((tmp_path / "full" / "config.json").read_text())
+    del record["config"]["train"]["ema"]
+    (tmp_path / "full" / "config.json").write_text(json.dumps(record))
+    assert fit_validated(synthetic, tmp_path / "full", cfg, progress=False)["steps"] == full["steps"]
     # Nor can features re-extracted at another motion reference.
     feats = load_features(synthetic)
     other = "origin" if motion_reference(feats.manifest) == "centroid" else "centroid"
     moved = Features(dict(feats), {**feats.manifest, "reference": other})
     with pytest.raises(ConfigError, match=r"differs from this one in \['features'\]"):
         fit_validated(synthetic, tmp_path / "full", cfg, features=moved, progress=False)
+
+
+def test_parameter_average_known_answer():
+    from prefail_jax.model.training import average
+
+    ema, params = {"w": jnp.array([1.0, 2.0])}, {"w": jnp.array([3.0, 6.0])}
+    # Step 0: the decay ramps to 1/10, the average is 0.9 of the new parameters.
+    np.testing.assert_allclose(average(ema, params, 0, 0.99)["w"], [2.8, 5.6], rtol=1e-6)
+    # Late steps: the configured decay.
+    np.testing.assert_allclose(average(ema, params, 10_000, 0.99)["w"], [1.02, 2.04], rtol=1e-6)
+
+
+def test_averaged_parameters_are_what_the_checkpoint_serves_and_resume_identically(synthetic, tmp_path):
+    import orbax.checkpoint as ocp
+
+    from prefail_jax.model.checkpoint import managers
+    from prefail_jax.predictor import load_checkpoint
+
+    cfg = RunConfig().with_overrides(TINY + ["train.epochs=2", "train.steps_per_epoch=8", "train.ema=0.9"])
+    fit_validated(synthetic, tmp_path / "full", cfg, progress=False)
+    fit_validated(synthetic, tmp_path / "resumed", cfg, progress=False, stop_after_steps=12)
+    fit_validated(synthetic, tmp_path / "resumed", cfg, progress=False)
+    latest, best = managers(tmp_path / "full")
+    step = latest.latest_step()
+    state = latest.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
+    latest.close(), best.close()
+    served = load_checkpoint(tmp_path / "full", "latest").variables["params"]
+    resumed = load_checkpoint(tmp_path / "resumed", "latest").variables["params"]
+    for avg, raw, srv, res in zip(jax.tree.leaves(state["ema"]), jax.tree.leaves(state["params"]),
+                                  jax.tree.leaves(served), jax.tree.leaves(resumed)):
+        np.testing.assert_array_equal(np.asarray(srv), np.asarray(avg))  # the predictor gets the average
+        np.testing.assert_allclose(np.asarray(res), np.asarray(avg), rtol=1e-5, atol=1e-6)
+    assert max(float(np.abs(np.asarray(a) - np.asarray(r)).max())
+               for a, r in zip(jax.tree.leaves(state["ema"]), jax.tree.leaves(state["params"]))) > 1e-4
 
 
 def test_bad_inputs_raise_clear_errors(synthetic, tmp_path):
