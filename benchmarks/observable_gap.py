@@ -41,6 +41,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from prefail_jax.configkit import ConfigError
 from prefail_jax.distributed import shard
 from prefail_jax.evaluation import fit_and_score, format_metric
 from prefail_jax.labeling.dataset import gather_frames, load_dataset, scatter_padded
@@ -163,7 +164,10 @@ def main(argv=None) -> int:
     p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
                    help="overrides of the recipe (RECIPE), e.g. train.high_risk_fraction=0.05")
     args = p.parse_args(argv)
-    RunConfig().with_overrides(RECIPE + args.set)  # a bad override stops here, before the data are read
+    try:  # a bad override stops here, before the data are read
+        RunConfig().with_overrides(RECIPE + args.set)
+    except ConfigError as e:
+        p.error(f"--set: {e}")
     for spec in STAND_INS:
         if spec.name not in SCHEMA:
             register(spec)
