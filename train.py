@@ -46,14 +46,16 @@ from prefail_jax.evaluation.report import write_report
 # +0.011 / +0.015; rows 52-53: the features' motion at the object's centroid, another +0.010 precision;
 # rows 55-57: where both calibrated cameras place the object and the sliding forecast from there, another
 # +0.023 precision / +0.022 accuracy; row 59: the forecast also at the ends of the friction range, another
-# +0.021 / +0.011 on five seeds, precision higher on every seed). Every input is computed by the
+# +0.021 / +0.011 on five seeds, precision higher on every seed; row 62: validation and the predictor on
+# a moving average of the parameters, another +0.016 / +0.009 on five seeds, higher on every seed; 0.9999
+# keeps the paper run's 30 epochs, as the CPU runs, within the decay's ramp). Every input is computed by the
 # streaming predictor and the closed loops; a recording (no calibration) trains on the same list without
 # the seen place (``CELL_INPUTS``).
 DEFAULTS = {"cpu": {"preset": "small", "epochs": 3, "set": []},
             "accelerator": {"preset": "paper", "epochs": 30, "set": [
                 'model.inputs=["images", "motion", "rel_pose", "rel_size", "plan", "slip_bound", "seen_place", '
                 '"seen_slide", "seen_slide_range", "ee_pos", "joint_pos", "joint_vel"]', "model.window=10",
-                "train.anticipation=10", "train.high_risk_fraction=0.15", "train.batch_size=256"]}}
+                "train.anticipation=10", "train.high_risk_fraction=0.15", "train.batch_size=256", "train.ema=0.9999"]}}
 CELL_INPUTS = SEEN_INPUTS
 """Default inputs that need the cameras' calibration, which recordings lack: the default leaves them out there."""
 

@@ -111,8 +111,10 @@ class TrainConfig:
     ema: float = 0.0
     """Polyak averaging of the parameters (``optax.incremental_update``): the decay per step of an exponential
     moving average that validation, the checkpoints' ``variables`` and so the predictor use; 0 keeps the
-    raw parameters (off). The decay ramps as ``min(ema, (1 + step) / (10 + step))`` so that the average
-    forgets its initial value early."""
+    raw parameters (off). The decay ramps as ``min(ema, (1 + step) / (10 + step))``, so that the average
+    forgets its initial value early: for the first ``(10 ema - 1) / (1 - ema)`` steps (8,990 at 0.999,
+    89,990 at 0.9999) the ramp is the decay, and the average after S steps weighs step k about as
+    ``(k / S) ** 8`` (its mean age S / 10); after, about the last ``1 / (1 - ema)`` steps."""
     anticipation: int = 0
     """Frames by which the training target leads t_stop: class 1 from t_stop - anticipation + 1 on and the
     risk curve through 0.5 at t_stop - anticipation, so that an alarm at 0.5 comes in time (metrics
