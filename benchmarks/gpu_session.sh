@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One GPU hold, most important first, every result written to $RES as soon as it is measured. The steps:
-#   paper_recipe   one paper run of the accelerator default (train.py; issue 12, README experiment log rows 45, 50:
-#                  + rel_size and slip_bound, a 10-frame window), its dataset built natively on 16 threads
+#   paper_recipe   one paper run of the accelerator default (train.py's DEFAULTS; issue 12, README experiment log
+#                  rows 45-62), its dataset built natively on 16 threads
 #   label_device   the device labeller against native at 16,384 (issue 14)
 #   paper_build    the paper preset built through MJX from a cold cache (14), into data/paper_mjx (removed after)
 #   baselines      the Fail-Detect / FIPER baselines beside it (16)
