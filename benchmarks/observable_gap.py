@@ -165,7 +165,7 @@ def main(argv=None) -> int:
                    help="overrides of the recipe (RECIPE), e.g. train.high_risk_fraction=0.05")
     args = p.parse_args(argv)
     try:  # a bad override stops here, before the data are read
-        RunConfig().with_overrides(RECIPE + args.set)
+        recipe = RunConfig().with_overrides(RECIPE + args.set)
     except ConfigError as e:
         p.error(f"--set: {e}")
     for spec in STAND_INS:
@@ -179,7 +179,7 @@ def main(argv=None) -> int:
     for name in args.sets:
         for seed in args.seeds:
             inputs = "model.inputs=" + json.dumps(BASE + SETS[name])
-            cfg = RunConfig().with_overrides(RECIPE + args.set + [f"train.seed={seed}", inputs])
+            cfg = recipe.with_overrides([f"train.seed={seed}", inputs])
             r = fit_and_score(data, out / f"{name}_{seed}", cfg, features)
             lines.append(f"| {name} | {seed} | " + " | ".join(format_metric(r[k]) for k in
                                                             ("precision", "accuracy", "recall", "eta"))

@@ -169,12 +169,13 @@ def test_averaged_parameters_are_what_the_checkpoint_serves_and_resume_identical
     latest.close(), best.close()
     served = load_checkpoint(tmp_path / "full", "latest").variables["params"]
     resumed = load_checkpoint(tmp_path / "resumed", "latest").variables["params"]
+    moved = 0.0
     for avg, raw, srv, res in zip(jax.tree.leaves(state["ema"]), jax.tree.leaves(state["params"]),
                                   jax.tree.leaves(served), jax.tree.leaves(resumed)):
         np.testing.assert_array_equal(np.asarray(srv), np.asarray(avg))  # the predictor gets the average
         np.testing.assert_allclose(np.asarray(res), np.asarray(avg), rtol=1e-5, atol=1e-6)
-    assert max(float(np.abs(np.asarray(a) - np.asarray(r)).max())
-               for a, r in zip(jax.tree.leaves(state["ema"]), jax.tree.leaves(state["params"]))) > 1e-4
+        moved = max(moved, float(np.abs(np.asarray(avg) - np.asarray(raw)).max()))
+    assert moved > 1e-4  # the average is not the raw parameters
 
 
 def test_bad_inputs_raise_clear_errors(synthetic, tmp_path):
