@@ -12,7 +12,8 @@ TN, FN, FP-1 or FP-2 (``prefail_jax.evaluation.metrics``). Writes ``metrics.json
 ``--closed-loop`` re-simulates the split's scenarios with the predictor in the loop (``prefail_jax.evaluation.closed_loop``):
 the e-stop policy (press at the first alarm), the risk-aware speed policy (the paper's Sec. VI), the
 full-speed and the matching uniform-speed baselines, and a split-conformal threshold; writes
-``closed_loop.md``, ``closed_loop.json`` and ``closed_loop.png``.
+``closed_loop.md``, ``closed_loop.json`` and ``closed_loop.png``, and ``closed_loop_rows.jsonl`` row by row as each
+is measured (what a stopped run keeps).
 
 ``--baselines`` trains the Fail-Detect baseline's behaviour-cloning policy (flow-matching and diffusion
 heads) on the training successes, scores its embeddings (logpZO, RND, PCA-kmeans), calibrates the
@@ -123,11 +124,18 @@ def ablation_markdown(rows: dict) -> str:
 def closed_loop(ckpt, data, features, args) -> int:
     from prefail_jax.evaluation.closed_loop import LoopConfig, closed_loop_markdown, evaluate_closed_loop, plot_closed_loop
 
-    result = evaluate_closed_loop(ckpt, data, features, args.split, LoopConfig(min_speed=args.min_speed),
-                                  limit=args.limit, alpha=args.alpha, progress=not args.no_progress,
-                                  backend=args.loop_backend)
     out = Path(args.out or args.run)
     out.mkdir(parents=True, exist_ok=True)
+    partial = out / "closed_loop_rows.jsonl"  # each row as soon as it is measured: a stopped run keeps them
+    partial.write_text("")
+
+    def keep(name: str, row: dict) -> None:
+        with partial.open("a") as f:
+            f.write(to_json({"row": name, **row}, indent=None) + "\n")
+
+    result = evaluate_closed_loop(ckpt, data, features, args.split, LoopConfig(min_speed=args.min_speed),
+                                  limit=args.limit, alpha=args.alpha, progress=not args.no_progress,
+                                  backend=args.loop_backend, on_row=keep)
     text = closed_loop_markdown(result)
     (out / "closed_loop.md").write_text(f"# Closed loop: {args.run}\n\n{text}\n")
     (out / "closed_loop.json").write_text(to_json({k: v for k, v in result.items() if k not in ("speed", "cycle_nominal_s")}))

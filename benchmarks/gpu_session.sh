@@ -1,17 +1,20 @@
 #!/usr/bin/env bash
 # One GPU hold, most important first, every result written to $RES as soon as it is measured. The steps:
 #   paper_recipe   one paper run of the accelerator default (train.py's DEFAULTS; issue 12, README experiment log
-#                  rows 45-62), its dataset built natively on 16 threads
+#                  rows 45-65), its dataset built natively on 16 threads
+#   closed_loop    its closed loop on MJX (15)
+#   closed_bench   the closed-loop benchmark at 4,096 worlds (15)
 #   label_device   the device labeller against native at 16,384 (issue 14)
+#   label_cached   the device labeller from the warm persistent cache (14; after label_device in the same hold)
 #   paper_build    the paper preset built through MJX from a cold cache (14), into data/paper_mjx (removed after)
 #   baselines      the Fail-Detect / FIPER baselines beside it (16)
-#   closed_loop    its closed loop on MJX (15)
-#   label_cached   the device labeller from the warm persistent cache (14)
 #   native         the native backend against bare mujoco.rollout (14)
-#   closed_bench   the closed-loop benchmark at 4,096 worlds (15)
 # The ICP figures and the 1,024-world closed loop were measured on 2026-12-17
-# (benchmarks/results/gpu_h100_2026-12-17.md) and are not rerun here.
-#   RES=/tmp/w/res bash benchmarks/gpu_session.sh [SECONDS_BEFORE_EVALUATION]   # EPOCHS=16 for the paper run
+# (benchmarks/results/gpu_h100_2026-12-17.md), the paper run, the baselines, the device labeller cold, the MJX
+# paper build and the native table on 2026-12-21 (benchmarks/results/gpu_h200_2026-12-21.md): the default
+# order below puts first what is still missing (the closed loops of issue 15, the warm-cache labeller of 14).
+# The paper run's best validation came at 1-2 k steps (row 65), so 6 epochs of 512 steps are enough for it.
+#   RES=/tmp/w/res bash benchmarks/gpu_session.sh [SECONDS_BEFORE_EVALUATION]   # EPOCHS=20 for the paper run
 #   STEPS="paper_recipe label_device baselines" bash benchmarks/gpu_session.sh 270   # a short hold
 RES=${RES:-/tmp/w/res}; mkdir -p "$RES"
 RUN=runs/paper_recipe
@@ -35,13 +38,13 @@ PY
   return $rc
 }
 paper_recipe() {  # no EXTRA_SET: train.py's accelerator default is the recipe
-  OUT="$RES/paper_recipe" RUN=$RUN BASELINES=0 BENCH=0 bash benchmarks/paper_run.sh "$TRAIN_BUDGET" "${EPOCHS:-16}"
+  OUT="$RES/paper_recipe" RUN=$RUN BASELINES=0 BENCH=0 bash benchmarks/paper_run.sh "$TRAIN_BUDGET" "${EPOCHS:-6}"
 }
 baselines() {
   timeout 300 python3 evaluate.py --run $RUN --baselines --out "$RES/baselines" --no-progress > "$RES/baselines.log" 2>&1
 }
-closed_loop() {
-  timeout 240 python3 evaluate.py --run $RUN --closed-loop --loop-backend mjx --out "$RES/closed_loop_paper" \
+closed_loop() {  # 2026-12-21: past 240 s (six buckets' loops compiled); rows land in closed_loop_rows.jsonl
+  timeout 540 python3 evaluate.py --run $RUN --closed-loop --loop-backend mjx --out "$RES/closed_loop_paper" \
     --no-progress > "$RES/closed_loop_paper.log" 2>&1
 }
 label_cached() {
@@ -52,13 +55,13 @@ native() {
   timeout 150 python3 benchmarks/bench_native.py --worlds 128 --threads 1 16 --repeats 2 --json "$RES/native.json" \
     > "$RES/native.md" 2> "$RES/native.log"
 }
-closed_bench() {
-  timeout 150 python3 benchmarks/bench_closed_loop.py --n 4096 --out "$RES/closed_loop_gpu.md" \
+closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls and the parts)
+  timeout 360 python3 benchmarks/bench_closed_loop.py --n 4096 --out "$RES/closed_loop_gpu.md" \
     > "$RES/closed_loop_gpu.log" 2>&1
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-paper_recipe label_device paper_build baselines closed_loop label_cached native closed_bench}; do
+for step in ${STEPS:-paper_recipe closed_loop closed_bench label_device label_cached paper_build baselines native}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done

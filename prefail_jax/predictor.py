@@ -325,8 +325,8 @@ def _scan_head(variables, encoded, state_windows, cfg):
     return jnp.moveaxis(risks, 0, 1)
 
 
-def to_json(obj) -> str:
-    """JSON with NaN written as null (metrics with empty denominators)."""
+def to_json(obj, indent: int | None = 2) -> str:
+    """JSON with NaN written as null (metrics with empty denominators); ``indent=None``: one line."""
     def clean(x):
         if isinstance(x, float) and not np.isfinite(x):
             return None
@@ -337,4 +337,4 @@ def to_json(obj) -> str:
         if isinstance(x, (np.floating, np.integer)):
             return clean(x.item())
         return x
-    return json.dumps(clean(obj), indent=2)
+    return json.dumps(clean(obj), indent=indent)

@@ -106,6 +106,37 @@ def test_predictor_in_the_loop_sees_what_the_dataset_features_see(sim, dataset):
     assert np.ptp(offline) > 0.05  # the comparison is not between two constants
 
 
+def test_closed_loop_table_hands_over_each_row_as_it_is_measured(dataset):
+    """The whole table on four training scenarios with an untrained predictor: every row reaches
+    ``on_row`` in the order measured and equals the result's; the counts add up."""
+    cfg = ModelConfig(inputs=("motion", "plan", "joint_vel"), motion_features=8, state_features=8, fusion_width=16)
+    features = load_features(dataset)
+    ckpt = Checkpoint(variables=init_variables(cfg, 16, jax.random.key(3)), config=RunConfig(model=cfg),
+                      image_size=int(dataset.manifest["sim"]["visual"]["image_size"]), icp={}, step=0,
+                      path=Path("."), n_points=64, features={"reference": features.manifest["reference"]})
+    import dataclasses
+
+    from prefail_jax.labeling.dataset import SPLITS
+
+    split, train = dataset.trajectories["split"].copy(), dataset.split("train")
+    split[train[4:][~dataset.trajectories["failed"][train[4:]].astype(bool)]] = SPLITS["val"]  # this tiny set's
+    dataset = dataclasses.replace(dataset, trajectories={**dataset.trajectories, "split": split})  # val: 1 fall
+    seen = []
+    result = cl.evaluate_closed_loop(ckpt, dataset, features, "train", limit=4, uniform_rounds=1,
+                                     on_row=lambda name, row: seen.append((name, row)))
+    names = [name for name, _ in seen]
+    assert names[:3] == ["estop", "speed", "full speed, no monitor"] and names[3].startswith("uniform speed ")
+    assert names[4].startswith("e-stop at the conformal threshold") and len(seen) == 5
+    assert {name: row for name, row in seen[:4]} == result["rows"]
+    assert seen[4][1] == result["conformal"]["closed_loop"]
+    failures = int(dataset.trajectories["failed"][dataset.split("train")[:4]].sum())
+    for row in (result["rows"]["estop"], result["rows"]["speed"]):
+        assert row["n"] == 4 and row["unattended_failures"] == failures
+        assert 0 <= row["prevented"] <= failures and row["in_time_not_prevented"] <= failures - row["prevented"]
+    assert result["resimulated_fail_frame_mismatch"] == 0  # native: the dataset's own outcomes again
+    assert result["rows"]["full speed, no monitor"]["fail_rate"] * 4 == failures
+
+
 def test_carrier_plan_under_a_speed_override(sim, dataset):
     """At full speed the loop's ``carrier_plan`` is the dataset's; under an override the acceleration
     scales by rate**2 and the spin by rate (f(r) = f(0) + r**2 (f(1) - f(0)) at the same path time)."""

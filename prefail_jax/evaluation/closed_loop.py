@@ -417,7 +417,7 @@ def _speed_row(failed, t_stop, out: SpeedOutcome, cfg: LoopConfig) -> dict:
 
 def evaluate_closed_loop(ckpt: Checkpoint, data, features, split: str = "test", cfg: LoopConfig = LoopConfig(),
                          limit: int = 0, alpha: float = 0.05, uniform_rounds: int = 6,
-                         progress: bool = False, backend: str = "native") -> dict:
+                         progress: bool = False, backend: str = "native", on_row=None) -> dict:
     """The closed-loop table of a trained run on a split's scenarios, re-simulated (native) from their
     saved parameters: per policy (e-stop, speed) the failures prevented, false interventions on
     scenarios that succeed unattended, failures the paper's rule calls in time that still fell,
@@ -426,48 +426,72 @@ def evaluate_closed_loop(ckpt: Checkpoint, data, features, split: str = "test", 
     with its realised false-stop rate on this split, open and closed loop (e-stop). ``backend``: the
     simulator of the re-simulation (``"mjx"``: the speed loops as one jitted loop per shape bucket; its
     float32 physics may part from the dataset's native outcomes, counted in
-    ``resimulated_fail_frame_mismatch``)."""
+    ``resimulated_fail_frame_mismatch``). ``on_row(name, row)``, when given, receives each row of the
+    table as soon as it is measured (a long run keeps what it has measured when it stops)."""
     from prefail_jax.evaluation.split import predict_dataset
-    from prefail_jax.evaluation.metrics import alarm_frames, conformal_threshold
+    from prefail_jax.evaluation.metrics import alarm_frames
     from prefail_jax.sim import SimConfig
 
-    scenario = data.require_scenario("the closed loop")
-    val = data.split("val")
-    val_ok = val[~data.trajectories["failed"][val].astype(bool)]  # the conformal threshold's calibration set
-    if val_ok.size == 0:
-        raise ValueError(f"closed loop: the validation split has no successful trajectory to calibrate the "
-                         f"conformal threshold on ({val.size} trajectories, all failures); use a larger dataset")
+    traj, val_ok = _loop_trajectories(data, split, limit)
     sim = Simulator(SimConfig.from_dict(data.manifest["sim"]), backend)
-    traj = data.split(split)[:limit or None]
-    scn = jax.tree.map(lambda x: np.asarray(x)[traj], scenario)
+    scn = jax.tree.map(lambda x: np.asarray(x)[traj], data.require_scenario("the closed loop"))
     failed = data.trajectories["failed"][traj].astype(bool)
     t_stop = data.trajectories["t_stop"][traj]
     risks, lengths = predict_dataset(ckpt.variables, ckpt.model, data, features, traj)
     nominal = sim.rollout(scn)
     resim = np.asarray(nominal.fail_frame)
-    rows = {"estop": _estop_row(failed, t_stop, alarm := alarm_frames(risks, lengths, cfg.threshold),
-                                estop_loop(sim, scn, alarm, nominal))}
-    watcher = PredictorWatcher(ckpt, sim, ckpt.n_points)
+    rows = {}
+
+    def add(name: str, row: dict) -> None:
+        rows[name] = row
+        if on_row is not None:
+            on_row(name, row)
+
+    add("estop", _estop_row(failed, t_stop, alarm := alarm_frames(risks, lengths, cfg.threshold),
+                            estop_loop(sim, scn, alarm, nominal)))
     with tqdm(desc="closed loop, speed policy", unit="frame", disable=not progress) as bar:
-        speed = speed_loop(sim, scn, cfg, watcher, progress=bar.update)
-    rows["speed"] = _speed_row(failed, t_stop, speed, cfg)
+        speed = speed_loop(sim, scn, cfg, PredictorWatcher(ckpt, sim, ckpt.n_points), progress=bar.update)
+    add("speed", _speed_row(failed, t_stop, speed, cfg))
     end = np.asarray(jax.vmap(motion_end_time)(jax.tree.map(jnp.asarray, scn)), np.float64)
     unattended = resim >= 0
-    rows["full speed, no monitor"] = _uniform_row(1.0, unattended, np.where(unattended, np.nan, end))
+    add("full speed, no monitor", _uniform_row(1.0, unattended, np.where(unattended, np.nan, end)))
     with tqdm(desc="uniform speed, bisection", unit="run", disable=not progress) as bar:
         k, uni, tried = uniform_speed_for(sim, scn, cfg, rows["speed"]["fail_rate"], uniform_rounds,
                                           progress=bar.update)
-    rows[f"uniform speed {k:.3f}"] = _uniform_row(k, uni.fell, uni.cycle_time)
+    add(f"uniform speed {k:.3f}", _uniform_row(k, uni.fell, uni.cycle_time))
     val_risk, val_len = predict_dataset(ckpt.variables, ckpt.model, data, features, val_ok)
-    conf = conformal_threshold(_max_risk(val_risk, val_len), alpha)
-    test_alarm = alarm_frames(risks, lengths, min(conf["threshold"], 2.0))
-    conf_loop = estop_loop(sim, scn, test_alarm, nominal)
-    conf.update(open_loop_false_alarm_rate=float((test_alarm[~failed] >= 0).mean()),
-                closed_loop_false_stop_rate=float(conf_loop.pressed[~failed].mean()),
-                closed_loop=_estop_row(failed, t_stop, test_alarm, conf_loop))
+    conf = _conformal(sim, scn, nominal, failed, t_stop, (risks, lengths), (val_risk, val_len), alpha)
+    if on_row is not None:  # its row lives under "conformal" in the result, not among the policies
+        on_row(f"e-stop at the conformal threshold {conf['threshold']:.3f}", conf["closed_loop"])
     return {"split": split, "backend": backend, "n": int(traj.size), "config": dataclasses.asdict(cfg), "rows": rows,
             "uniform_tried": tried, "conformal": conf, "resimulated_fail_frame_mismatch":
             int((resim != data.trajectories["t_fail"][traj]).sum()), "speed": speed, "cycle_nominal_s": end}
+
+
+def _loop_trajectories(data, split: str, limit: int) -> tuple[np.ndarray, np.ndarray]:
+    """The split's trajectories (the first ``limit`` when > 0) and the validation successes that
+    calibrate the conformal threshold (a clear error when there are none)."""
+    val = data.split("val")
+    val_ok = val[~data.trajectories["failed"][val].astype(bool)]
+    if val_ok.size == 0:
+        raise ValueError(f"closed loop: the validation split has no successful trajectory to calibrate the "
+                         f"conformal threshold on ({val.size} trajectories, all failures); use a larger dataset")
+    return data.split(split)[:limit or None], val_ok
+
+
+def _conformal(sim: Simulator, scn: Scenario, nominal: Rollout, failed, t_stop, test, val, alpha: float) -> dict:
+    """The split-conformal threshold from the validation successes' maximum risks ``val`` = (risks,
+    lengths) and its realised false-alarm rates on ``test`` = (risks, lengths), open loop and closed
+    loop (the e-stop pressed at its alarms)."""
+    from prefail_jax.evaluation.metrics import alarm_frames, conformal_threshold
+
+    conf = conformal_threshold(_max_risk(*val), alpha)
+    test_alarm = alarm_frames(*test, min(conf["threshold"], 2.0))
+    loop = estop_loop(sim, scn, test_alarm, nominal)
+    conf.update(open_loop_false_alarm_rate=float((test_alarm[~failed] >= 0).mean()),
+                closed_loop_false_stop_rate=float(loop.pressed[~failed].mean()),
+                closed_loop=_estop_row(failed, t_stop, test_alarm, loop))
+    return conf
 
 
 def _max_risk(risks: np.ndarray, lengths: np.ndarray) -> np.ndarray:
