@@ -39,6 +39,13 @@ def dataset(tmp_path_factory, sim):
     return load_dataset(out)
 
 
+def _untrained(cfg: ModelConfig, data, features, key) -> Checkpoint:
+    """A checkpoint of an untrained network of ``cfg`` for ``data``'s images and motion reference."""
+    return Checkpoint(variables=init_variables(cfg, 16, key), config=RunConfig(model=cfg),
+                      image_size=int(data.manifest["sim"]["visual"]["image_size"]), icp={}, step=0,
+                      path=Path("."), n_points=64, features={"reference": features.manifest["reference"]})
+
+
 def _scenarios(data, idx):
     return jax.tree.map(lambda x: np.asarray(x)[idx], data.scenario)
 
@@ -91,9 +98,7 @@ def test_estop_oracle_prevents_confirmed_failures_and_stops_no_success(sim, data
 def test_predictor_in_the_loop_sees_what_the_dataset_features_see(sim, dataset):
     cfg = ModelConfig(inputs=STATE_INPUTS, motion_features=16, state_features=16, fusion_width=32)
     features = load_features(dataset)
-    ckpt = Checkpoint(variables=init_variables(cfg, 16, jax.random.key(2)), config=RunConfig(model=cfg),
-                      image_size=int(dataset.manifest["sim"]["visual"]["image_size"]), icp={}, step=0,
-                      path=Path("."), n_points=64, features={"reference": features.manifest["reference"]})
+    ckpt = _untrained(cfg, dataset, features, jax.random.key(2))
     idx = np.arange(6)
     offline, lengths = predict_dataset(ckpt.variables, cfg, dataset, features, idx)
     scn = _scenarios(dataset, idx)
@@ -111,9 +116,7 @@ def test_closed_loop_table_hands_over_each_row_as_it_is_measured(dataset):
     ``on_row`` in the order measured and equals the result's; the counts add up."""
     cfg = ModelConfig(inputs=("motion", "plan", "joint_vel"), motion_features=8, state_features=8, fusion_width=16)
     features = load_features(dataset)
-    ckpt = Checkpoint(variables=init_variables(cfg, 16, jax.random.key(3)), config=RunConfig(model=cfg),
-                      image_size=int(dataset.manifest["sim"]["visual"]["image_size"]), icp={}, step=0,
-                      path=Path("."), n_points=64, features={"reference": features.manifest["reference"]})
+    ckpt = _untrained(cfg, dataset, features, jax.random.key(3))
     import dataclasses
 
     from prefail_jax.labeling.dataset import SPLITS
