@@ -10,6 +10,7 @@ the two backends agree on the outcome and, where both fail at the same frame, on
 
     python benchmarks/bench_label_device.py --n 4096 16384 --out results.md     # GPU host
     python benchmarks/bench_label_device.py --n 8 --lanes 8 --horizon 1.0       # CPU smoke run
+    python benchmarks/bench_label_device.py --n 16384 --strategy kary --k 3      # K replays a failure a round
 """
 
 from __future__ import annotations
@@ -38,10 +39,14 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--n", type=int, nargs="+", default=[4096, 16384])
     p.add_argument("--lanes", type=int, default=4096)
+    p.add_argument("--strategy", choices=("bisection", "kary"), default="bisection",
+                   help="t_stop search of both labellers (kary: --k replays per failure per round)")
+    p.add_argument("--k", type=int, default=3, help="candidate stop frames per failure per K-ary round")
     p.add_argument("--horizon", type=float, default=None, help="physics.horizon_s override (smoke runs)")
     p.add_argument("--skip-native", action="store_true")
     p.add_argument("--out", default=None, help="markdown table, rewritten after every row")
     args = p.parse_args(argv)
+    label = LabelConfig(lanes=args.lanes, strategy=args.strategy, k=args.k)  # checked here, before any work
     overrides = {} if args.horizon is None else {"physics.horizon_s": args.horizon}
     cfg, _ = scenarios(max(args.n), 0, overrides)
     mjx_sim = Simulator(cfg, "mjx")
@@ -49,7 +54,8 @@ def main(argv=None) -> int:
     device = jax.devices()[0].device_kind if jax.default_backend() != "cpu" else "cpu"
 
     def report():
-        lines[:] = [f"Labelling on {device} ({os.cpu_count()} host cores), bisection; device labeller of at "
+        search = "bisection" if args.strategy == "bisection" else f"K-ary search, K = {args.k}"
+        lines[:] = [f"Labelling on {device} ({os.cpu_count()} host cores), {search}; device labeller of at "
                     f"most {args.lanes} lanes, one per size, sized by its largest bucket\n",
                     "| n | backend | labelled traj/s | ratio to native | fail rate | rounds | worlds per call | "
                     "lane use | outcome agrees | t_stop equal where t_fail equal |",
@@ -66,14 +72,14 @@ def main(argv=None) -> int:
 
     for n in args.n:
         _, scn = scenarios(n, 1, overrides)
-        lab = Labeler(mjx_sim, LabelConfig(lanes=args.lanes))  # its own call size: this n's largest bucket
+        lab = Labeler(mjx_sim, label)  # its own call size: this n's largest bucket
         t0 = time.perf_counter()
         per_bucket = lab.prepare(scn)
         compiled[n] = (time.perf_counter() - t0, per_bucket)
         print(report(), file=sys.stderr, flush=True)
         native = None
         if not args.skip_native:
-            nat = Labeler(Simulator(cfg, "native"), LabelConfig())
+            nat = Labeler(Simulator(cfg, "native"), label)  # the same search on the host
             t0 = time.perf_counter()
             _, native = nat.label_scenarios(scn)
             nat_rate = n / (time.perf_counter() - t0)
@@ -99,7 +105,7 @@ def main(argv=None) -> int:
     print(report())
     if args.out:
         with open(os.path.splitext(args.out)[0] + ".json", "w") as f:
-            json.dump({"device": device, "rows": [{k: v for k, v in r.items() if k != "line"} for r in rows],
+            json.dump({"device": device, "strategy": args.strategy, "k": args.k, "rows": [{k: v for k, v in r.items() if k != "line"} for r in rows],
                        "compile_s": {str(n): c for n, c in compiled.items()}}, f, indent=2)
     return 0
 

@@ -6,6 +6,8 @@
 #   closed_bench   the closed-loop benchmark at 4,096 worlds (15)
 #   label_device   the device labeller against native at 16,384 (issue 14)
 #   label_cached   the device labeller from the warm persistent cache (14; after label_device in the same hold)
+#   label_kary     the device labeller with K-ary rounds (K = 3): more lanes busy, fewer rounds (14; 2026-12-21's
+#                  bisection kept a third of its lanes busy); compare with label_device's native row
 #   paper_build    the paper preset built through MJX from a cold cache (14), into data/paper_mjx (removed after)
 #   baselines      the Fail-Detect / FIPER baselines beside it (16)
 #   native         the native backend against bare mujoco.rollout (14)
@@ -47,6 +49,10 @@ closed_loop() {  # 2026-12-21: past 240 s (six buckets' loops compiled); rows la
   timeout 540 python3 evaluate.py --run $RUN --closed-loop --loop-backend mjx --out "$RES/closed_loop_paper" \
     --no-progress > "$RES/closed_loop_paper.log" 2>&1
 }
+label_kary() {
+  PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
+    --strategy kary --k 3 --out "$RES/label_kary.md" > "$RES/label_kary.log" 2>&1
+}
 label_cached() {
   PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 120 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
     --out "$RES/label_device_cached.md" > "$RES/label_device_cached.log" 2>&1
@@ -61,7 +67,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-paper_recipe closed_loop closed_bench label_device label_cached paper_build baselines native}; do
+for step in ${STEPS:-paper_recipe closed_loop closed_bench label_device label_cached label_kary paper_build baselines native}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done
