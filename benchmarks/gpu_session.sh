@@ -2,6 +2,8 @@
 # One GPU hold, most important first, every result written to $RES as soon as it is measured. The steps:
 #   paper_recipe   one paper run of the accelerator default (train.py's DEFAULTS; issue 12, README experiment log
 #                  rows 45-65), its dataset built natively on 16 threads
+#   paper_noimages the same run without the images, on the same data (issue 12, row 66: on the CPU the paper
+#                  preset without images gave 0.665 / 0.693 precision against the GPU run's 0.644 / 0.628 with them)
 #   closed_loop    its closed loop on MJX (15)
 #   closed_bench   the closed-loop benchmark at 4,096 worlds (15)
 #   label_device   the device labeller against native at 16,384 (issue 14)
@@ -42,6 +44,12 @@ PY
 paper_recipe() {  # no EXTRA_SET: train.py's accelerator default is the recipe
   OUT="$RES/paper_recipe" RUN=$RUN BASELINES=0 BENCH=0 bash benchmarks/paper_run.sh "$TRAIN_BUDGET" "${EPOCHS:-6}"
 }
+paper_noimages() {  # the accelerator default's inputs less "images"; the dataset and features are paper_recipe's
+  local inputs
+  inputs=$(python3 -c 'import json, train; s = train.DEFAULTS["accelerator"]["set"][0].split("=", 1)[1]; print(json.dumps([n for n in json.loads(s) if n != "images"], separators=(",", ":")))')
+  OUT="$RES/paper_noimages" RUN=runs/paper_noimages EXTRA_SET="model.inputs=$inputs" BASELINES=0 BENCH=0 \
+    bash benchmarks/paper_run.sh "$TRAIN_BUDGET" "${EPOCHS:-6}"
+}
 baselines() {
   timeout 300 python3 evaluate.py --run $RUN --baselines --out "$RES/baselines" --no-progress > "$RES/baselines.log" 2>&1
 }
@@ -67,7 +75,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-paper_recipe closed_loop closed_bench label_device label_cached label_kary paper_build baselines native}; do
+for step in ${STEPS:-paper_recipe paper_noimages closed_loop closed_bench label_device label_cached label_kary paper_build baselines native}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done

@@ -29,9 +29,10 @@ stamp "features ready"
 TRAIN_S=$(( BUDGET_S - ($(date +%s) - start) ))
 [ "$TRAIN_S" -lt 60 ] && TRAIN_S=60
 RUN=${RUN:-runs/paper}
+# Validation on the whole split (train.py's default): 192 trajectories picked worse epochs (experiment log row 67).
 # shellcheck disable=SC2086  # EXTRA_SET: whitespace-separated overrides
 python train.py --dataset data/paper --run "$RUN" --epochs "$EPOCHS" --no-progress \
-  --set train.batch_size=256 train.steps_per_epoch=500 train.val_trajectories=192 \
+  --set train.batch_size=256 train.steps_per_epoch=500 \
         "train.time_limit_s=$TRAIN_S" ${EXTRA_SET:-} > "$OUT/train.log" 2>&1
 stamp "trained and evaluated (rc $?)"
 cp "$RUN"/report.md "$RUN"/metrics.json "$RUN"/risk_curves.png "$RUN"/threshold_sweep.png "$OUT/" 2>/dev/null
