@@ -105,7 +105,8 @@ def main(argv=None) -> int:
     print(report())
     if args.out:
         with open(os.path.splitext(args.out)[0] + ".json", "w") as f:
-            json.dump({"device": device, "strategy": args.strategy, "k": args.k, "rows": [{k: v for k, v in r.items() if k != "line"} for r in rows],
+            json.dump({"device": device, "strategy": args.strategy, "k": args.k,
+                       "rows": [{k: v for k, v in r.items() if k != "line"} for r in rows],
                        "compile_s": {str(n): c for n, c in compiled.items()}}, f, indent=2)
     return 0
 

@@ -1,6 +1,7 @@
 """Closed loops in simulation (issue 15): the e-stop and speed policies, the predictor in the loop, and
 the conformal alarm threshold."""
 
+import dataclasses
 import shutil
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from prefail_jax.evaluation import closed_loop as cl
 from prefail_jax.evaluation import predict_dataset
 from prefail_jax.perception.features import extract_features, load_features
 from prefail_jax.labeling import DatasetConfig, LabelConfig, Labeler, generate_dataset, load_dataset
+from prefail_jax.labeling.dataset import SPLITS
 from prefail_jax.evaluation.metrics import conformal_threshold
 from prefail_jax.model.config import ModelConfig, RunConfig
 from prefail_jax.model.network import init_variables
@@ -117,10 +119,6 @@ def test_closed_loop_table_hands_over_each_row_as_it_is_measured(dataset):
     cfg = ModelConfig(inputs=("motion", "plan", "joint_vel"), motion_features=8, state_features=8, fusion_width=16)
     features = load_features(dataset)
     ckpt = _untrained(cfg, dataset, features, jax.random.key(3))
-    import dataclasses
-
-    from prefail_jax.labeling.dataset import SPLITS
-
     split, train = dataset.trajectories["split"].copy(), dataset.split("train")
     split[train[4:][~dataset.trajectories["failed"][train[4:]].astype(bool)]] = SPLITS["val"]  # this tiny set's
     dataset = dataclasses.replace(dataset, trajectories={**dataset.trajectories, "split": split})  # val: 1 fall
@@ -133,6 +131,7 @@ def test_closed_loop_table_hands_over_each_row_as_it_is_measured(dataset):
     assert {name: row for name, row in seen[:4]} == result["rows"]
     assert seen[4][1] == result["conformal"]["closed_loop"]
     failures = int(dataset.trajectories["failed"][dataset.split("train")[:4]].sum())
+    assert 1 <= failures < 4  # both kinds among the four
     for row in (result["rows"]["estop"], result["rows"]["speed"]):
         assert row["n"] == 4 and row["unattended_failures"] == failures
         assert 0 <= row["prevented"] <= failures and row["in_time_not_prevented"] <= failures - row["prevented"]
@@ -160,8 +159,6 @@ def test_carrier_plan_under_a_speed_override(sim, dataset):
 
 
 def test_closed_loop_without_validation_successes_says_so_before_simulating(dataset):
-    import dataclasses
-
     all_failed = dataclasses.replace(dataset, trajectories={**dataset.trajectories,
                                                             "failed": np.ones(len(dataset), bool)})
     with pytest.raises(ValueError, match="no successful trajectory to calibrate"):

@@ -432,9 +432,10 @@ def evaluate_closed_loop(ckpt: Checkpoint, data, features, split: str = "test", 
     from prefail_jax.evaluation.metrics import alarm_frames
     from prefail_jax.sim import SimConfig
 
+    scenario = data.require_scenario("the closed loop")  # a recording has none: said first
     traj, val_ok = _loop_trajectories(data, split, limit)
     sim = Simulator(SimConfig.from_dict(data.manifest["sim"]), backend)
-    scn = jax.tree.map(lambda x: np.asarray(x)[traj], data.require_scenario("the closed loop"))
+    scn = jax.tree.map(lambda x: np.asarray(x)[traj], scenario)
     failed = data.trajectories["failed"][traj].astype(bool)
     t_stop = data.trajectories["t_stop"][traj]
     risks, lengths = predict_dataset(ckpt.variables, ckpt.model, data, features, traj)
