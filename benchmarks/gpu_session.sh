@@ -2,8 +2,9 @@
 # One GPU hold, most important first, every result written to $RES as soon as it is measured. The steps:
 #   paper_recipe   one paper run of the accelerator default (train.py's DEFAULTS; issue 12, README experiment log
 #                  rows 45-65), its dataset built natively on 16 threads
-#   paper_noimages the same run without the images, on the same data (issue 12, row 66: on the CPU the paper
-#                  preset without images gave 0.665 / 0.693 precision against the GPU run's 0.644 / 0.628 with them)
+#   paper_noimages the same run without the images, on the same data (issue 12, rows 66-67: on the CPU the paper
+#                  preset without images gave 0.665 / 0.693 precision, 0.626 / 0.686 when validated on 192
+#                  trajectories as the GPU run with them was, which gave 0.644 / 0.628: the A/B on one dataset)
 #   closed_loop    its closed loop on MJX (15)
 #   closed_bench   the closed-loop benchmark at 4,096 worlds (15)
 #   label_device   the device labeller against native at 16,384 (issue 14)
