@@ -47,7 +47,9 @@ paper_recipe() {  # no EXTRA_SET: train.py's accelerator default is the recipe
 }
 paper_noimages() {  # the accelerator default's inputs less "images"; the dataset and features are paper_recipe's
   local inputs
-  inputs=$(python3 -c 'import json, train; s = train.DEFAULTS["accelerator"]["set"][0].split("=", 1)[1]; print(json.dumps([n for n in json.loads(s) if n != "images"], separators=(",", ":")))')
+  inputs=$(python3 -c 'import json, train; from prefail_jax.model.config import RunConfig
+names = RunConfig().with_overrides(train.DEFAULTS["accelerator"]["set"]).model.inputs
+print(json.dumps([n for n in names if n != "images"], separators=(",", ":")))')
   OUT="$RES/paper_noimages" RUN=runs/paper_noimages EXTRA_SET="model.inputs=$inputs" BASELINES=0 BENCH=0 \
     bash benchmarks/paper_run.sh "$TRAIN_BUDGET" "${EPOCHS:-6}"
 }

@@ -130,7 +130,7 @@ def test_closed_loop_table_hands_over_each_row_as_it_is_measured(dataset):
     assert names[4].startswith("e-stop at the conformal threshold") and len(seen) == 5
     assert {name: row for name, row in seen[:4]} == result["rows"]
     assert seen[4][1] == result["conformal"]["closed_loop"]
-    failures = int(dataset.trajectories["failed"][dataset.split("train")[:4]].sum())
+    failures = int(dataset.trajectories["failed"][train[:4]].sum())  # the four stay in train
     assert 1 <= failures < 4  # both kinds among the four
     for row in (result["rows"]["estop"], result["rows"]["speed"]):
         assert row["n"] == 4 and row["unattended_failures"] == failures

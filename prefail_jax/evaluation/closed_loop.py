@@ -33,6 +33,7 @@ from flax import struct
 from tqdm import tqdm
 
 from prefail_jax.configkit import check_scalar
+from prefail_jax.evaluation.metrics import alarm_frames, conformal_threshold
 from prefail_jax.perception.features import (CARRIER_HORIZONS_S, PLAN_HORIZONS_S, carrier_path, frame_images,
                                              motion_reference, scenario_contours, state_features)
 from prefail_jax.perception.place import SEEN_FRICTIONS, scenario_cells
@@ -429,7 +430,6 @@ def evaluate_closed_loop(ckpt: Checkpoint, data, features, split: str = "test", 
     ``resimulated_fail_frame_mismatch``). ``on_row(name, row)``, when given, receives each row of the
     table as soon as it is measured (a long run keeps what it has measured when it stops)."""
     from prefail_jax.evaluation.split import predict_dataset
-    from prefail_jax.evaluation.metrics import alarm_frames
     from prefail_jax.sim import SimConfig
 
     scenario = data.require_scenario("the closed loop")  # a recording has none: said first
@@ -484,8 +484,6 @@ def _conformal(sim: Simulator, scn: Scenario, nominal: Rollout, failed, t_stop, 
     """The split-conformal threshold from the validation successes' maximum risks ``val`` = (risks,
     lengths) and its realised false-alarm rates on ``test`` = (risks, lengths), open loop and closed
     loop (the e-stop pressed at its alarms)."""
-    from prefail_jax.evaluation.metrics import alarm_frames, conformal_threshold
-
     conf = conformal_threshold(_max_risk(*val), alpha)
     test_alarm = alarm_frames(*test, min(conf["threshold"], 2.0))
     loop = estop_loop(sim, scn, test_alarm, nominal)
