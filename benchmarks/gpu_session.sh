@@ -17,7 +17,8 @@
 # The ICP figures and the 1,024-world closed loop were measured on 2026-12-17
 # (benchmarks/results/gpu_h100_2026-12-17.md), the paper run, the baselines, the device labeller cold, the MJX
 # paper build and the native table on 2026-12-21 (benchmarks/results/gpu_h200_2026-12-21.md): the default
-# order below puts first what is still missing (the closed loops of issue 15, the warm-cache labeller of 14).
+# order below puts first what is still missing (the closed loops of issue 15, now with the shape buckets'
+# compilations overlapping in threads; the A/B without images of 12; the warm-cache and K-ary labellers of 14).
 # The paper run's best validation came at 1-2 k steps (row 65), so 6 epochs of 512 steps are enough for it.
 #   RES=/tmp/w/res bash benchmarks/gpu_session.sh [SECONDS_BEFORE_EVALUATION]   # EPOCHS=20 for the paper run
 #   STEPS="paper_recipe label_device baselines" bash benchmarks/gpu_session.sh 270   # a short hold
@@ -56,7 +57,7 @@ print(json.dumps([n for n in names if n != "images"], separators=(",", ":")))')
 baselines() {
   timeout 300 python3 evaluate.py --run $RUN --baselines --out "$RES/baselines" --no-progress > "$RES/baselines.log" 2>&1
 }
-closed_loop() {  # 2026-12-21: past 240 s (six buckets' loops compiled); rows land in closed_loop_rows.jsonl
+closed_loop() {  # 2026-12-21: past 240 s (six buckets compiled one after another); rows land in closed_loop_rows.jsonl
   timeout 540 python3 evaluate.py --run $RUN --closed-loop --loop-backend mjx --out "$RES/closed_loop_paper" \
     --no-progress > "$RES/closed_loop_paper.log" 2>&1
 }
@@ -78,7 +79,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-paper_recipe paper_noimages closed_loop closed_bench label_device label_cached label_kary paper_build baselines native}; do
+for step in ${STEPS:-paper_recipe closed_loop closed_bench paper_noimages label_device label_cached label_kary}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done

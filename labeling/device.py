@@ -20,9 +20,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import io
-import os
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -32,6 +30,7 @@ from flax import struct
 with contextlib.redirect_stdout(io.StringIO()):  # MJX prints a notice when the optional Warp is absent
     from mujoco import mjx
 
+from prefail_jax.distributed import concurrently
 from prefail_jax.labeling.config import LabelConfig
 from prefail_jax.labeling.search import candidates, narrow
 from prefail_jax.sim import world
@@ -148,10 +147,9 @@ class DeviceLabeler:
             args = (padded.replace(bucket=jnp.full_like(padded.bucket, k)), jnp.int32(1))
             return fn.lower(*args).compile(), time.perf_counter() - t0
 
-        with ThreadPoolExecutor(max(1, min(len(todo), os.cpu_count() or 1))) as pool:
-            for family, (fn, seconds) in zip(todo, pool.map(build, todo)):
-                self._fns[family] = fn
-                self.compile_s[family] = seconds
+        for family, (fn, seconds) in zip(todo, concurrently(build, todo)):
+            self._fns[family] = fn
+            self.compile_s[family] = seconds
         return {f: self.compile_s[f] for f in families}
 
     def label_bucket(self, family: str, scn: Scenario) -> BucketLabels:

@@ -15,6 +15,7 @@ detects itself (SLURM, Open MPI) when ``PREFAIL_DISTRIBUTED=1``.
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import numpy as np
@@ -94,3 +95,16 @@ def per_device(fn, mesh: Mesh | None = None):
     if mesh.size == 1:
         return fn
     return jax.shard_map(fn, mesh=mesh, in_specs=P(AXIS), out_specs=P(AXIS), check_vma=False)
+
+
+def concurrently(fn, items) -> list:
+    """``[fn(x) for x in items]``, one thread per item (at most one per CPU core), in order.
+
+    For per-shape-bucket device work: each bucket's first call compiles its own program, and XLA
+    compiles outside the GIL, so the buckets' compilations overlap (the device runs their programs one
+    after another as it would anyway). The first exception raised is re-raised."""
+    items = list(items)
+    if len(items) <= 1:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(min(len(items), os.cpu_count() or 1)) as pool:
+        return list(pool.map(fn, items))

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from prefail_jax.distributed import concurrently
 from prefail_jax.sim import world
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.motion import NEVER
@@ -112,14 +113,19 @@ class Simulator:
         qpos = np.empty((b, num_frames, info.nq), dtype)
         qvel = np.empty((b, num_frames, info.nv), dtype)
         t0 = time.perf_counter()
-        for k, family in enumerate(self.cfg.object.families):
-            idx = np.flatnonzero(bucket == k)
-            if idx.size == 0:
-                continue
-            sub_state = SimState(qpos0[idx], qvel0[idx])
-            qp, qv = self._runner.run_bucket(family, scn.take(idx), sub_state, start[idx], num_frames,
-                                             stop[idx], progress=progress)
-            qpos[idx], qvel[idx] = np.asarray(qp), np.asarray(qv)
+        jobs = [(family, np.flatnonzero(bucket == k)) for k, family in enumerate(self.cfg.object.families)]
+        jobs = [(family, idx) for family, idx in jobs if idx.size]
+
+        def run(job):
+            family, idx = job
+            qp, qv = self._runner.run_bucket(family, scn.take(idx), SimState(qpos0[idx], qvel0[idx]), start[idx],
+                                             num_frames, stop[idx], progress=progress)
+            return np.asarray(qp), np.asarray(qv)
+
+        # MJX: the buckets' compilations overlap in threads; native: each call already uses every thread.
+        results = concurrently(run, jobs) if self.backend == "mjx" else [run(job) for job in jobs]
+        for (_, idx), (qp, qv) in zip(jobs, results):
+            qpos[idx], qvel[idx] = qp, qv
         self.stats["seconds"] += time.perf_counter() - t0
         self.stats["steps"] += b * (num_frames - 1) * self.cfg.physics.substeps
         return outputs(self.cfg, scn, qpos, qvel, start)

@@ -27,3 +27,32 @@ def test_sharded_runs_match_one_device(tmp_path):
     assert out["motion_max_diff"] < 0.05
     # MJX per device runs a differently shaped program: float differences of the solver, not outcomes.
     assert out["mjx_max_diff"] < 1e-3
+
+
+def test_concurrently_keeps_the_order_runs_in_threads_and_reraises():
+    import threading
+    import time
+
+    import pytest
+
+    from prefail_jax.distributed import concurrently
+
+    seen = set()
+
+    def work(x):
+        seen.add(threading.get_ident())
+        time.sleep(0.05 * (3 - x))  # the first item finishes last
+        return x * x
+
+    assert concurrently(work, [0, 1, 2]) == [0, 1, 4]  # in the items' order, not the finishing order
+    if (os.cpu_count() or 1) > 1:
+        assert len(seen) > 1
+    assert concurrently(work, []) == []
+
+    def fails(x):
+        if x == 1:
+            raise ValueError("bucket 1")
+        return x
+
+    with pytest.raises(ValueError, match="bucket 1"):
+        concurrently(fails, [0, 1, 2])

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from prefail_jax.evaluation.closed_loop import FrameObs, LoopConfig, SpeedOutcome, cycle_time, frame_flags, policy_rate
-from prefail_jax.distributed import round_up, shard
+from prefail_jax.distributed import concurrently, round_up, shard
 from prefail_jax.sim import Simulator, motion, world
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.mjx_backend import physics_stepper, put_model, start_data
@@ -46,11 +46,10 @@ def speed_loop_mjx(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None,
     slowest = min(cfg.min_speed, 1.0 if rate is None else float(rate))
     max_frames = math.ceil((sim.num_frames - 1) / slowest) + 1
     reset = world.reset_states(sim.cfg, scn)
-    parts = []
-    for k, family in enumerate(sim.cfg.object.families):
-        idx = np.flatnonzero(scn.bucket == k)
-        if idx.size == 0:
-            continue
+    jobs = [(family, np.flatnonzero(scn.bucket == k)) for k, family in enumerate(sim.cfg.object.families)]
+
+    def run(job):
+        family, idx = job
         # Padded (repeating the bucket's first world) to a few fixed batch sizes that split over devices.
         rows = idx[np.minimum(np.arange(round_up(padded_size(idx.size))), idx.size - 1)]
         params = None if watcher is None else watcher.params_for(rows)
@@ -59,8 +58,10 @@ def speed_loop_mjx(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None,
         out = _bucket_loop(put_model(sim.cfg, family), params, *args, jnp.float32(1.0 if rate is None else rate),
                            sim_cfg=sim.cfg, family=family, cfg=cfg, watcher=watcher, max_frames=max_frames)
         out = jax.tree.map(np.asarray, out)
-        parts.append((idx, {k: (v if k == "frames" else v[:idx.size]) for k, v in out.items()}))
-    return _merge(parts, scn.batch_size)
+        return idx, {k: (v if k == "frames" else v[:idx.size]) for k, v in out.items()}
+
+    # One thread per bucket: their compilations (tens of seconds each on a GPU) overlap.
+    return _merge(concurrently(run, [job for job in jobs if job[1].size]), scn.batch_size)
 
 
 @functools.partial(jax.jit, static_argnames=("sim_cfg", "family", "cfg", "watcher", "max_frames"))
