@@ -18,7 +18,8 @@
 # (benchmarks/results/gpu_h100_2026-12-17.md), the paper run, the baselines, the device labeller cold, the MJX
 # paper build and the native table on 2026-12-21 (benchmarks/results/gpu_h200_2026-12-21.md): the default
 # order below puts first what is still missing (the closed loops of issue 15, now with the shape buckets'
-# compilations overlapping in threads; the A/B without images of 12; the warm-cache and K-ary labellers of 14).
+# compilations overlapping in threads; the paper build of 14 with its shards labelled in one group (235 s with
+# 2,048-scenario calls on 2026-12-21); the A/B without images of 12; the warm-cache and K-ary labellers of 14).
 # The paper run's best validation came at 1-2 k steps (row 65), so 6 epochs of 512 steps are enough for it.
 #   RES=/tmp/w/res bash benchmarks/gpu_session.sh [SECONDS_BEFORE_EVALUATION]   # EPOCHS=20 for the paper run
 #   STEPS="paper_recipe label_device baselines" bash benchmarks/gpu_session.sh 270   # a short hold
@@ -79,7 +80,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-paper_recipe closed_loop closed_bench paper_noimages label_device label_cached label_kary}; do
+for step in ${STEPS:-paper_recipe closed_loop closed_bench paper_build paper_noimages label_device label_cached label_kary}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done

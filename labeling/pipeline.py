@@ -5,7 +5,8 @@
 shard's content does not depend on which shards ran before it. Finished shards are written atomically
 under ``<out>.partial/``; a rerun with the same settings skips them. When every shard is there they are
 joined, split 8:1:1 stratified by outcome and family, written atomically to ``out``, and the partial
-directory is removed.
+directory is removed. The device labeller takes shards in groups of up to ``DEVICE_GROUP`` scenarios
+(one labelling per group, then each shard written), so that its calls fill the accelerator.
 """
 
 from __future__ import annotations
@@ -85,33 +86,74 @@ def _open_partial(partial: Path, plan: dict) -> None:
             tmp.write_text(json.dumps(plan, indent=2))
 
 
-def _shard(i: int, shard_dir: Path, dcfg: DatasetConfig, sim: Simulator, labeler: Labeler,
-           stats: dict) -> tuple[ds.Dataset, bool]:
-    """Shard ``i``: the finished one on disk (resumed: True), or simulated, labelled and written."""
+DEVICE_GROUP = 16384
+"""Scenarios the device labeller takes in one go: shards are labelled together up to this many, since
+its calls are sized by the group's largest shape bucket and a small shard's calls would leave most
+lanes of the accelerator idle (the paper preset's 2,048-scenario shards: 18 calls of about 512 worlds
+against 6 of about 1,024). The host path labels shard by shard."""
+
+
+def _shard_groups(indices: list[int], dcfg: DatasetConfig, on_device: bool) -> list[list[int]]:
+    """Shard ``indices`` in the groups that are simulated and labelled together."""
+    size = max(1, DEVICE_GROUP // dcfg.shard_size) if on_device else 1
+    return [indices[k:k + size] for k in range(0, len(indices), size)]
+
+
+def _group_scenarios(dcfg: DatasetConfig, indices: list[int]):
+    """The scenarios of shards ``indices``, one batch in their order."""
+    parts = [shard_scenarios(dcfg, i) for i in indices]
+    return parts[0] if len(parts) == 1 else jax.tree.map(lambda *x: np.concatenate(x), *parts)
+
+
+def _load_shard(shard_dir: Path) -> ds.Dataset | None:
+    """A finished shard from disk, or None (a shard that never finished cleanly is removed)."""
     if shard_dir.exists():
         try:
-            return ds.load_dataset(shard_dir), True
+            return ds.load_dataset(shard_dir)
         except ds.DatasetError:
             shutil.rmtree(shard_dir)  # never finished cleanly: redo it
-    scn = shard_scenarios(dcfg, i)
+    return None
+
+
+def _shard_group(indices: list[int], partial: Path, dcfg: DatasetConfig, sim: Simulator, labeler: Labeler,
+                 stats: dict) -> list[tuple[ds.Dataset, bool]]:
+    """Shards ``indices`` as (dataset, resumed): the finished ones from disk, the others simulated and
+    labelled together, then written shard by shard."""
+    done = {i: _load_shard(partial / f"shard_{i:05d}") for i in indices}
+    todo = [i for i in indices if done[i] is None]
+    if todo:
+        scn = _group_scenarios(dcfg, todo)
+        t0 = time.perf_counter()
+        if labeler.on_device:  # rollouts and search in one jitted loop: no separate simulate time
+            rollout, labels = labeler.label_scenarios(scn)
+            t1 = t0
+        else:
+            rollout = sim.rollout(scn)
+            t1 = time.perf_counter()
+            labels = labeler.label(scn, rollout)
+        stats["simulate_s"] += t1 - t0
+        stats["label_s"] += time.perf_counter() - t1
+        lo = 0
+        for i in todo:
+            rows = np.arange(lo, lo + min(dcfg.shard_size, dcfg.num_trajectories - i * dcfg.shard_size))
+            lo += rows.size
+            if len(todo) == 1:
+                parts = (scn, rollout, labels)
+            else:
+                parts = (scn.take(rows),) + tuple(jax.tree.map(lambda x: np.asarray(x)[rows], t) for t in (rollout, labels))
+            done[i] = _write_shard(i, partial / f"shard_{i:05d}", *parts, stats)
+    return [(done[i], i not in todo) for i in indices]
+
+
+def _write_shard(i: int, shard_dir: Path, scn, rollout, labels, stats: dict) -> ds.Dataset:
+    """Writes shard ``i`` atomically and reopens it memory-mapped, so finished shards leave memory."""
     t0 = time.perf_counter()
-    if labeler.on_device:  # rollouts and search in one jitted loop: no separate simulate time
-        rollout, labels = labeler.label_scenarios(scn)
-        t1 = t0
-    else:
-        rollout = sim.rollout(scn)
-        t1 = time.perf_counter()
-        labels = labeler.label(scn, rollout)
-    t2 = time.perf_counter()
     offsets, frames, traj, scenario = ds.trajectory_arrays(scn, rollout, labels)
     ds.write_arrays(shard_dir, offsets, frames, traj, scenario,
                     {"shard": i, "scenarios": scn.batch_size, "invalid": int((~np.asarray(labels.valid)).sum())})
-    stats["simulate_s"] += t1 - t0
-    stats["label_s"] += t2 - t1
-    stats["write_s"] += time.perf_counter() - t2
-    # Reopened memory-mapped so finished shards leave memory; just written, so no finiteness pass
-    # (the joined dataset is checked when it is loaded at the end).
-    return ds.load_dataset(shard_dir, check_finite=False), False
+    stats["write_s"] += time.perf_counter() - t0
+    # Just written, so no finiteness pass (the joined dataset is checked when it is loaded at the end).
+    return ds.load_dataset(shard_dir, check_finite=False)
 
 
 def _join(out: Path, shards: list, dcfg: DatasetConfig, plan: dict, sim: Simulator, labeler: Labeler) -> dict:
@@ -154,22 +196,23 @@ def generate_dataset(out, dcfg: DatasetConfig | None = None, lcfg: LabelConfig |
     if out.exists():
         return _finish_interrupted(out, partial, plan)
     _open_partial(partial, plan)
-    if labeler.on_device:  # shard 0 fixes the device labeller's call size, resumed or not: the same labels
-        labeler.prepare(shard_scenarios(dcfg, 0))
     num_shards = math.ceil(dcfg.num_trajectories / dcfg.shard_size)
-    stats = {"shards": num_shards, "resumed_shards": 0, "simulate_s": 0.0, "label_s": 0.0, "write_s": 0.0}
-    start = time.perf_counter()
-    bar = tqdm(total=dcfg.num_trajectories, unit="traj", desc=f"labelling ({sim.backend})", disable=not progress)
     # Across hosts (jax.distributed), process p labels shards p, p + P, ...; process 0 then waits for
     # the others' shards (a shared filesystem) and writes the dataset.
     rank, ranks = jax.process_index(), jax.process_count()
+    groups = _shard_groups(list(range(rank, num_shards, ranks)), dcfg, labeler.on_device)
+    if labeler.on_device:  # the first group fixes the device labeller's call size, resumed or not: the same labels
+        labeler.prepare(_group_scenarios(dcfg, _shard_groups(list(range(num_shards)), dcfg, True)[0]))
+    stats = {"shards": num_shards, "resumed_shards": 0, "simulate_s": 0.0, "label_s": 0.0, "write_s": 0.0}
+    start = time.perf_counter()
+    bar = tqdm(total=dcfg.num_trajectories, unit="traj", desc=f"labelling ({sim.backend})", disable=not progress)
     shards = []
-    for i in range(rank, num_shards, ranks):
-        shard, resumed = _shard(i, partial / f"shard_{i:05d}", dcfg, sim, labeler, stats)
-        shards.append(shard)
-        stats["resumed_shards"] += int(resumed)
-        bar.update(shard.manifest["scenarios"])
-        bar.set_postfix(fail=f"{np.mean(shard.trajectories['failed']):.2f}", replays=labeler.stats["replays"])
+    for group in groups:
+        for shard, resumed in _shard_group(group, partial, dcfg, sim, labeler, stats):
+            shards.append(shard)
+            stats["resumed_shards"] += int(resumed)
+            bar.update(shard.manifest["scenarios"])
+            bar.set_postfix(fail=f"{np.mean(shard.trajectories['failed']):.2f}", replays=labeler.stats["replays"])
     bar.close()
     if ranks > 1:
         if rank != 0:

@@ -283,28 +283,54 @@ def test_run_killed_after_its_final_rename_is_finished_by_the_same_command(tiny_
         generate_dataset(out, TINY, LabelConfig(), sim=tiny_sim, progress=False)
 
 
-def test_device_labeller_is_sized_by_shard_0_even_when_a_run_resumes(tiny_sim, tmp_path, monkeypatch):
-    """The device labeller's call size comes from the first batch it sees; a dataset build hands it shard
-    0 first, also when shard 0 is already on disk, so a resumed build labels with the same shapes
-    (float32 MJX results depend on the batch). The device path itself is stood in for by the native one."""
-    from prefail_jax.labeling.pipeline import shard_scenarios
-
-    sized, calls = [], []
+def _stand_in_device(monkeypatch, sized: list, calls: list, kill_at: int = 0):
+    """The device path stood in for by the native one: ``prepare`` records the batch that sizes it,
+    ``label_scenarios`` the batch sizes it labels (and raises at call ``kill_at``, when given)."""
     monkeypatch.setattr(labeler_module.Labeler, "on_device", property(lambda self: True))
     monkeypatch.setattr(labeler_module.Labeler, "prepare",
                         lambda self, scn: sized.append(np.asarray(scn.object_mass).copy()) or {})
 
     def label_scenarios(self, scn, progress=None):
         calls.append(scn.batch_size)
-        if len(calls) == 2:
-            raise KeyboardInterrupt("killed in shard 1")
+        if len(calls) == kill_at:
+            raise KeyboardInterrupt(f"killed in call {kill_at}")
         rollout = self.sim.rollout(scn)
         return rollout, self.label(scn, rollout)
 
     monkeypatch.setattr(labeler_module.Labeler, "label_scenarios", label_scenarios)
+
+
+def test_device_labeller_is_sized_by_the_first_group_even_when_a_run_resumes(tiny_sim, tmp_path, monkeypatch):
+    """The device labeller's call size comes from the first batch it sees; a dataset build hands it the
+    first group of shards first, also when it is already on disk, so a resumed build labels with the
+    same shapes (float32 MJX results depend on the batch). Here a group is one shard."""
+    from prefail_jax.labeling import pipeline
+    from prefail_jax.labeling.pipeline import shard_scenarios
+
+    monkeypatch.setattr(pipeline, "DEVICE_GROUP", TINY.shard_size)
+    sized, calls = [], []
+    _stand_in_device(monkeypatch, sized, calls, kill_at=2)
     with pytest.raises(KeyboardInterrupt):
         generate_dataset(tmp_path / "d", TINY, LabelConfig(), sim=tiny_sim, progress=False)
     data, stats = generate_dataset(tmp_path / "d", TINY, LabelConfig(), sim=tiny_sim, progress=False)
     assert stats["resumed_shards"] == 1 and len(data) == TINY.num_trajectories
     first = np.asarray(shard_scenarios(TINY, 0).object_mass)
     assert len(sized) == 2 and all(np.array_equal(s, first) for s in sized)
+
+
+def test_device_path_labels_a_group_of_shards_at_once_and_writes_each(tiny_sim, tiny_dataset, tmp_path, monkeypatch):
+    """On the device, shards are labelled together (one call for the group: its calls fill the
+    accelerator) and split again on writing: the same dataset as shard by shard."""
+    from prefail_jax.labeling import pipeline
+
+    monkeypatch.setattr(pipeline, "DEVICE_GROUP", 2 * TINY.shard_size)
+    sized, calls = [], []
+    _stand_in_device(monkeypatch, sized, calls)
+    data, stats = generate_dataset(tmp_path / "g", TINY, LabelConfig(), sim=tiny_sim, progress=False)
+    assert calls == [TINY.num_trajectories] and sized[0].size == TINY.num_trajectories  # 2 shards, one call
+    assert stats["shards"] == 2 and stats["resumed_shards"] == 0
+    ref = tiny_dataset[0]
+    for k in ("t_fail", "t_stop", "failed", "split", "family"):
+        np.testing.assert_array_equal(data.trajectories[k], ref.trajectories[k])
+    for k in ("object_pos", "joint_pos"):
+        np.testing.assert_array_equal(np.asarray(data.frames[k]), np.asarray(ref.frames[k]))
