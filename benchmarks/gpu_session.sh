@@ -14,12 +14,14 @@
 #   paper_build    the paper preset built through MJX from a cold cache (14), into data/paper_mjx (removed after)
 #   baselines      the Fail-Detect / FIPER baselines beside it (16)
 #   native         the native backend against bare mujoco.rollout (14)
-# The ICP figures and the 1,024-world closed loop were measured on 2026-12-17
-# (benchmarks/results/gpu_h100_2026-12-17.md), the paper run, the baselines, the device labeller cold, the MJX
-# paper build and the native table on 2026-12-21 (benchmarks/results/gpu_h200_2026-12-21.md): the default
-# order below puts first what is still missing (the closed loops of issue 15, now with the shape buckets'
-# compilations overlapping in threads; the paper build of 14 with its shards labelled in one group (235 s with
-# 2,048-scenario calls on 2026-12-21); the A/B without images of 12; the warm-cache and K-ary labellers of 14).
+# Measured so far: the ICP figures and the 1,024-world closed loop on 2026-12-17
+# (benchmarks/results/gpu_h100_2026-12-17.md); the paper run, the baselines, the device labeller cold, the MJX
+# paper build and the native table on 2026-12-21 (gpu_h200_2026-12-21.md); the paper run again, three rows of the
+# MJX closed loop at paper scale and the 4,096-world closed-loop benchmark on 2026-12-22 (gpu_h200_2026-12-22.md).
+# The default order below puts first what is still missing: the whole MJX closed-loop table (its uniform speed
+# now a batched 2-loop grid, not an 8-loop bisection), the paper build through MJX with its shards labelled in
+# one group (235 s in 2,048-scenario groups on 2026-12-21), the A/B without images (12), the warm-cache and
+# K-ary labellers (14).
 # The paper run's best validation came at 1-2 k steps (row 65), so 6 epochs of 512 steps are enough for it.
 #   RES=/tmp/w/res bash benchmarks/gpu_session.sh [SECONDS_BEFORE_EVALUATION]   # EPOCHS=20 for the paper run
 #   STEPS="paper_recipe label_device baselines" bash benchmarks/gpu_session.sh 270   # a short hold
@@ -58,7 +60,7 @@ print(json.dumps([n for n in names if n != "images"], separators=(",", ":")))')
 baselines() {
   timeout 300 python3 evaluate.py --run $RUN --baselines --out "$RES/baselines" --no-progress > "$RES/baselines.log" 2>&1
 }
-closed_loop() {  # 2026-12-21: past 240 s (six buckets compiled one after another); rows land in closed_loop_rows.jsonl
+closed_loop() {  # 2026-12-22: 3 rows in 540 s, then the 8-loop uniform bisection (now a 2-loop grid); rows land in closed_loop_rows.jsonl
   timeout 540 python3 evaluate.py --run $RUN --closed-loop --loop-backend mjx --out "$RES/closed_loop_paper" \
     --no-progress > "$RES/closed_loop_paper.log" 2>&1
 }
@@ -80,7 +82,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-paper_recipe closed_loop closed_bench paper_build paper_noimages label_device label_cached label_kary}; do
+for step in ${STEPS:-paper_recipe closed_loop paper_build paper_noimages label_device label_cached label_kary}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done

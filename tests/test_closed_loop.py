@@ -74,6 +74,32 @@ def test_speed_override_full_speed_is_the_open_loop_and_half_speed_takes_twice_a
     assert np.abs(half.qpos[ok][:, f, :6] - nominal.qpos[ok][:, f, :6]).max() > 10 * lag  # and it is slower
 
 
+def test_per_world_rates_and_the_uniform_speed_grid(sim, dataset):
+    """A loop with one rate per world is, world by world, the loops at each rate (bit for bit, native);
+    the grid search returns the fastest factor it tried whose failure rate meets the target."""
+    scn = _scenarios(dataset, np.arange(4))
+    cfg = cl.LoopConfig(min_speed=0.5)
+    both = cl.speed_loop(sim, scn.take(np.tile(np.arange(4), 2)), cfg, rate=np.repeat([0.5, 1.0], 4))
+    for k, rate in enumerate((0.5, 1.0)):
+        one = cl.speed_loop(sim, scn, cfg, rate=rate)
+        rows = slice(4 * k, 4 * k + 4)
+        for name in ("fell", "fail_frame", "cycle_time", "frames"):
+            np.testing.assert_array_equal(getattr(both, name)[rows], getattr(one, name))
+        np.testing.assert_array_equal(both.qpos[rows, :one.qpos.shape[1]], one.qpos)
+    full_rate = float(one.fell.mean())
+    assert 0 < full_rate < 1  # the four hold both outcomes at full speed
+    k, out, tried = cl.uniform_speed_for(sim, scn, cfg, full_rate, rounds=2, points=3)
+    assert k == 1.0 and len(tried) == 3 and out.fell.mean() <= full_rate  # full speed passes: one round
+    k, out, tried = cl.uniform_speed_for(sim, scn, cfg, -1.0, rounds=2, points=3)
+    assert k == 0.5 and len(tried) == 3  # nothing passes: the slowest, after one round
+    target = min(rate for _, rate in tried)
+    k, out, tried = cl.uniform_speed_for(sim, scn, cfg, target, rounds=2, points=3)
+    assert dict(tried)[k] <= target and out.fell.mean() == dict(tried)[k]
+    assert all(rate > target for factor, rate in tried if factor > k)  # the fastest that passed
+    with pytest.raises(ValueError, match="points"):
+        cl.uniform_speed_for(sim, scn, cfg, 0.5, points=1)
+
+
 def test_estop_oracle_prevents_confirmed_failures_and_stops_no_success(sim, dataset):
     t_stop = dataset.trajectories["t_stop"]
     failed = dataset.trajectories["failed"].astype(bool)
@@ -123,7 +149,7 @@ def test_closed_loop_table_hands_over_each_row_as_it_is_measured(dataset):
     split[train[4:][~dataset.trajectories["failed"][train[4:]].astype(bool)]] = SPLITS["val"]  # this tiny set's
     dataset = dataclasses.replace(dataset, trajectories={**dataset.trajectories, "split": split})  # val: 1 fall
     seen = []
-    result = cl.evaluate_closed_loop(ckpt, dataset, features, "train", limit=4, uniform_rounds=1,
+    result = cl.evaluate_closed_loop(ckpt, dataset, features, "train", limit=4, uniform_rounds=1, uniform_points=2,
                                      on_row=lambda name, row: seen.append((name, row)))
     names = [name for name, _ in seen]
     assert names[:3] == ["estop", "speed", "full speed, no monitor"] and names[3].startswith("uniform speed ")

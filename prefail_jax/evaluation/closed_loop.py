@@ -139,11 +139,12 @@ class SpeedOutcome:
     qpos: np.ndarray  # (B, T, nq) simulator positions at every frame (float64)
 
 
-def speed_loop(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None, rate: float | None = None,
+def speed_loop(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None, rate=None,
                progress=None) -> SpeedOutcome:
-    """Closed loop under the speed policy (``watcher`` gives the risks) or, with ``rate``, a uniform
-    speed override and no watcher. Runs until every world's path time reaches the nominal horizon
-    (motion + settle), at most horizon / ``min_speed`` (or / ``rate``)."""
+    """Closed loop under the speed policy (``watcher`` gives the risks) or, with ``rate`` (a float, or
+    (B,) floats: one per world), a uniform speed override and no watcher. Runs until every world's
+    path time reaches the nominal horizon (motion + settle), at most horizon / ``min_speed`` (or / the
+    slowest ``rate``)."""
     if (watcher is None) == (rate is None):
         raise ValueError("speed_loop: pass a watcher (the speed policy) or a uniform rate, not both")
     if sim.backend == "mjx":
@@ -156,7 +157,7 @@ def speed_loop(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None, rat
     nq = world.compile_scene(sim.cfg, sim.cfg.object.families[0]).nq
     full = stepper.full_state(world.reset_states(sim.cfg, scn), 0)
     nominal_steps = (sim.num_frames - 1) * ph.substeps
-    slowest = rate if rate is not None else cfg.min_speed
+    slowest = float(np.min(rate)) if rate is not None else cfg.min_speed
     max_frames = math.ceil((sim.num_frames - 1) / slowest) + 1
     phase = np.zeros(b)  # path time in physics steps (integers at rate 1: the open loop bit for bit)
     applied = np.ones(b)
@@ -171,7 +172,7 @@ def speed_loop(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None, rat
         if np.all((done_frame >= 0) | (fail_frame >= 0)):
             break
         if watcher is None:
-            risk, r = np.zeros(b), np.full(b, float(rate))
+            risk, r = np.zeros(b), np.broadcast_to(np.asarray(rate, np.float64), (b,)).copy()
         else:
             state, risk = watcher.step(state, FrameObs(f, scn, out, phase * ph.timestep, applied))
             r = np.asarray(policy_rate(cfg, ph.frame_rate_hz, risk, applied), np.float64)
@@ -224,29 +225,40 @@ def sim_frame(sim: Simulator, scn: Scenario, full: np.ndarray, frame: int, nq: i
     return outputs(sim.cfg, scn, full[:, None, 1:1 + nq], full[:, None, 1 + nq:], frame)
 
 
-def uniform_speed_for(sim: Simulator, scn: Scenario, cfg: LoopConfig, fail_rate: float, rounds: int = 6,
-                      progress=None) -> tuple[float, SpeedOutcome, list[tuple[float, float]]]:
-    """The fastest uniform speed factor whose failure rate on ``scn`` is at most ``fail_rate``, by
-    bisection on [min_speed, 1] (assumes fewer failures when slower). Returns it, its outcome and the
-    (factor, failure rate) pairs tried."""
-    runs = {}
-
-    def rate_at(k):
-        runs[k] = speed_loop(sim, scn, cfg, rate=k)
+def uniform_speed_for(sim: Simulator, scn: Scenario, cfg: LoopConfig, fail_rate: float, rounds: int = 2,
+                      points: int = 8, progress=None) -> tuple[float, SpeedOutcome, list[tuple[float, float]]]:
+    """The fastest uniform speed factor whose failure rate on ``scn`` is at most ``fail_rate``, on a
+    grid refined ``rounds`` times: each round is one batched loop of every scenario at ``points``
+    factors spread evenly over the bracket (first [min_speed, 1]); the next bracket runs from the
+    fastest factor that passed to the grid's next one. Two rounds of 8 resolve the factor to 0.75 / 49
+    = 0.015 in 2 loops, where a bisection needs 8 loops for 0.75 / 64 (its ends and 6 rounds): on MJX,
+    where a loop's time is the latency of its frames more than its worlds, that is 4 times faster; and
+    no round assumes fewer failures when slower.
+    Returns the factor, its outcome and the (factor, failure rate) pairs tried."""
+    if rounds < 1 or points < 2:
+        raise ValueError(f"uniform_speed_for: rounds >= 1 and points >= 2, got {rounds} and {points}")
+    b, lo, hi = scn.batch_size, cfg.min_speed, 1.0
+    tiled = scn.take(np.tile(np.arange(b), points))
+    tried, best = [], None
+    for _ in range(rounds):
+        grid = np.linspace(lo, hi, points)
+        out = speed_loop(sim, tiled, cfg, rate=np.repeat(grid, b))
+        rates = out.fell.reshape(points, b).mean(1)
+        tried += [(float(k), float(r)) for k, r in zip(grid, rates)]
         if progress is not None:
             progress(1)
-        return float(np.mean(runs[k].fell))
+        passed = np.flatnonzero(rates <= fail_rate)
+        j = int(passed.max()) if passed.size else 0  # none passes: the slowest factor of the grid
+        if best is None or passed.size:
+            best = (float(grid[j]), _rows(out, slice(j * b, (j + 1) * b)))
+        if not passed.size or j == points - 1:
+            break
+        lo, hi = grid[j], grid[j + 1]
+    return best[0], best[1], tried
 
-    lo, hi = cfg.min_speed, 1.0
-    tried = [(hi, rate_at(hi))]
-    if tried[0][1] <= fail_rate:
-        return hi, runs[hi], tried
-    tried.append((lo, rate_at(lo)))
-    for _ in range(rounds):
-        mid = 0.5 * (lo + hi)
-        tried.append((mid, rate_at(mid)))
-        lo, hi = (mid, hi) if tried[-1][1] <= fail_rate else (lo, mid)
-    return lo, runs[lo], tried
+
+def _rows(out: SpeedOutcome, rows) -> SpeedOutcome:
+    return SpeedOutcome(**{f.name: getattr(out, f.name)[rows] for f in dataclasses.fields(out)})
 
 
 # --- watchers -----------------------------------------------------------------------------------------
@@ -417,7 +429,7 @@ def _speed_row(failed, t_stop, out: SpeedOutcome, cfg: LoopConfig) -> dict:
 
 
 def evaluate_closed_loop(ckpt: Checkpoint, data, features, split: str = "test", cfg: LoopConfig = LoopConfig(),
-                         limit: int = 0, alpha: float = 0.05, uniform_rounds: int = 6,
+                         limit: int = 0, alpha: float = 0.05, uniform_rounds: int = 2, uniform_points: int = 8,
                          progress: bool = False, backend: str = "native", on_row=None) -> dict:
     """The closed-loop table of a trained run on a split's scenarios, re-simulated (native) from their
     saved parameters: per policy (e-stop, speed) the failures prevented, false interventions on
@@ -456,8 +468,8 @@ def evaluate_closed_loop(ckpt: Checkpoint, data, features, split: str = "test", 
     end = np.asarray(jax.vmap(motion_end_time)(jax.tree.map(jnp.asarray, scn)), np.float64)
     unattended = resim >= 0
     add("full speed, no monitor", _uniform_row(1.0, unattended, np.where(unattended, np.nan, end)))
-    with tqdm(desc="uniform speed, bisection", unit="run", disable=not progress) as bar:
-        k, uni, tried = uniform_speed_for(sim, scn, cfg, rows["speed"]["fail_rate"], uniform_rounds,
+    with tqdm(desc="uniform speed, grid", unit="round", disable=not progress) as bar:
+        k, uni, tried = uniform_speed_for(sim, scn, cfg, rows["speed"]["fail_rate"], uniform_rounds, uniform_points,
                                           progress=bar.update)
     add(f"uniform speed {k:.3f}", _uniform_row(k, uni.fell, uni.cycle_time))
     val_risk, val_len = predict_dataset(ckpt.variables, ckpt.model, data, features, val_ok)

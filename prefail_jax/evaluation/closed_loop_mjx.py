@@ -32,18 +32,19 @@ from prefail_jax.sim.types import Scenario
 from prefail_jax.sim.world import padded_size
 
 
-def speed_loop_mjx(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None, rate: float | None = None) -> SpeedOutcome:
+def speed_loop_mjx(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None, rate=None) -> SpeedOutcome:
     """``closed_loop.speed_loop`` on MJX (``sim.backend == "mjx"``): per shape bucket, one jitted loop
     over frames that stops where every world is done (as the native loop), at most
-    ``horizon / min_speed`` frames (``/ rate`` for a slower uniform rate). Uniform rates from
-    ``min_speed`` to 1 share one compilation (the rate is traced). Called by ``speed_loop``, which
-    checks that exactly one of ``watcher`` and ``rate`` is given."""
+    ``horizon / min_speed`` frames (``/ rate`` for a slower uniform rate). Uniform rates, a float or
+    (B,) floats (one per world), share one compilation per batch size (the rates are traced). Called
+    by ``speed_loop``, which checks that exactly one of ``watcher`` and ``rate`` is given."""
     if watcher is not None and not hasattr(watcher, "pure_step"):
         raise TypeError(f"speed_loop on MJX: the watcher {type(watcher).__name__} has no pure_step(params, "
                         "state, obs), so it cannot run inside the jitted loop; use the native backend")
     scn = jax.tree.map(np.asarray, scn)
     validate_scenarios(scn, sim.cfg)
-    slowest = min(cfg.min_speed, 1.0 if rate is None else float(rate))
+    slowest = min(cfg.min_speed, 1.0 if rate is None else float(np.min(rate)))
+    rates = np.broadcast_to(np.asarray(1.0 if rate is None else rate, np.float32), (scn.batch_size,))
     max_frames = math.ceil((sim.num_frames - 1) / slowest) + 1
     reset = world.reset_states(sim.cfg, scn)
     jobs = [(family, np.flatnonzero(scn.bucket == k)) for k, family in enumerate(sim.cfg.object.families)]
@@ -55,7 +56,7 @@ def speed_loop_mjx(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None,
         params = None if watcher is None else watcher.params_for(rows)
         args = shard((jax.tree.map(jnp.asarray, scn.take(rows)), jnp.asarray(reset.qpos[rows], jnp.float32),
                       jnp.asarray(reset.qvel[rows], jnp.float32)))
-        out = _bucket_loop(put_model(sim.cfg, family), params, *args, jnp.float32(1.0 if rate is None else rate),
+        out = _bucket_loop(put_model(sim.cfg, family), params, *args, shard(jnp.asarray(rates[rows])),
                            sim_cfg=sim.cfg, family=family, cfg=cfg, watcher=watcher, max_frames=max_frames)
         out = jax.tree.map(np.asarray, out)
         return idx, {k: (v if k == "frames" else v[:idx.size]) for k, v in out.items()}
@@ -96,7 +97,7 @@ def _frame_fn(model, params, scn: Scenario, rate, sim_cfg: SimConfig, family: st
         out = world.frame_outputs(sim_cfg, scn, c["data"].qpos[:, None], c["data"].qvel[:, None], f)
         fail, done = frame_flags(jnp, f, out, c["fail"], c["done"], c["phase"] >= nominal_steps)
         if watcher is None:
-            watch, risk, r = None, jnp.zeros(fail.shape), jnp.full(fail.shape, rate)
+            watch, risk, r = None, jnp.zeros(fail.shape), rate
         else:
             obs = FrameObs(f, scn, out, c["phase"] * ph.timestep, c["applied"])
             watch, risk = watcher.pure_step(params, c["watch"], obs)
