@@ -109,10 +109,12 @@ class DeviceLabeler:
       worlds: scenarios per call W; more are labelled in calls of W, fewer padded (one compilation per
         bucket for the whole run).
       lanes: simulated worlds L stepped together (at most ``worlds``).
+      bucket_lanes: family -> lanes of that bucket's labeller (at most ``lanes``; the others get
+        ``lanes``): a bucket that holds fewer scenarios than the largest steps no lanes it cannot fill.
     """
 
     def __init__(self, cfg: SimConfig, label_cfg: LabelConfig | None = None, *, worlds: int = 4096,
-                 lanes: int | None = None):
+                 lanes: int | None = None, bucket_lanes: dict[str, int] | None = None):
         self.cfg, self.label_cfg = cfg, label_cfg or LabelConfig()
         if self.label_cfg.strategy not in DEVICE_STRATEGIES:
             raise ValueError(f"label.strategy: the device labeller runs {DEVICE_STRATEGIES}, not "
@@ -121,10 +123,19 @@ class DeviceLabeler:
         if not (isinstance(worlds, int) and isinstance(lanes, int) and 1 <= lanes <= worlds):
             raise ValueError(f"worlds, lanes: expected ints with 1 <= lanes <= worlds, got {worlds}, {lanes}")
         self.worlds, self.lanes = worlds, lanes
+        self.bucket_lanes = dict(bucket_lanes or {})
+        bad = {f: n for f, n in self.bucket_lanes.items()
+               if f not in cfg.object.families or not isinstance(n, int) or not 1 <= n <= lanes}
+        if bad:
+            raise ValueError(f"bucket_lanes: expected families of the config with 1 <= lanes <= {lanes}, got {bad}")
         self.k = 1 if self.label_cfg.strategy == "bisection" else self.label_cfg.k
         self.replay_frames = cfg.replay_frames
         self._fns = {}
         self.compile_s: dict[str, float] = {}  # seconds each bucket's labeller took to compile
+
+    def lanes_of(self, family: str) -> int:
+        """The lanes of bucket ``family``'s labeller."""
+        return self.bucket_lanes.get(family, self.lanes)
 
     def _padded(self, scn: Scenario, lo: int = 0) -> tuple[Scenario, int]:
         """Scenarios lo .. lo + W of ``scn`` as one call's input (the last repeated), and the real count."""
@@ -141,7 +152,7 @@ class DeviceLabeler:
         def build(family):
             t0 = time.perf_counter()
             model = put_model(self.cfg, family)
-            fn = jax.jit(functools.partial(_label, self.cfg, family, model, self.lanes, self.k,
+            fn = jax.jit(functools.partial(_label, self.cfg, family, model, self.lanes_of(family), self.k,
                                            self.replay_frames))
             k = self.cfg.object.families.index(family)
             args = (padded.replace(bucket=jnp.full_like(padded.bucket, k)), jnp.int32(1))
@@ -175,7 +186,7 @@ class DeviceLabeler:
             stats["replays"] += replays
             stats["ticks"] += ticks
             stats["busy"] += busy
-            stats["lane_frames"] += ticks * self.lanes
+            stats["lane_frames"] += ticks * self.lanes_of(family)
         qpos, qvel, t_fail, t_stop, valid = (np.concatenate(x) for x in zip(*parts))
         stats["lane_use"] = stats.pop("busy") / max(stats.pop("lane_frames"), 1)
         return BucketLabels(qpos=qpos, qvel=qvel, t_fail=t_fail, t_stop=t_stop, valid=valid, stats=stats)

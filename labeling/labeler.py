@@ -44,6 +44,14 @@ class Labels:
     invalid rollouts (which never enter a dataset)."""
 
 
+def bucket_lanes(families, counts: np.ndarray, cap: int) -> dict[str, int]:
+    """Lanes per bucket of the device labeller: as many as the bucket's scenarios in the first batch
+    and a tenth more (later batches of the run may hold a few more), in multiples of 64, at most
+    ``cap``; not the largest bucket's power of two for all (the paper preset: its 540 boxes on 640
+    lanes, not 2,048). Every tick steps all lanes, busy or not."""
+    return {f: min(cap, -(-int(1.1 * c + 0.5) // 64) * 64) for f, c in zip(families, counts) if c}
+
+
 class Labeler:
     """Finds t_stop for the failures of a batch by replays on ``sim`` (either backend)."""
 
@@ -135,10 +143,12 @@ class Labeler:
 
         families = self.sim.cfg.object.families
         bucket = np.asarray(scn.bucket)
-        if self._device is None:  # buckets are labelled one by one: sized for the largest
-            worlds = padded_size(int(np.bincount(bucket, minlength=len(families)).max()))
-            self._device = DeviceLabeler(self.sim.cfg, self.cfg, worlds=worlds,
-                                         lanes=min(worlds, self.cfg.lanes))
+        if self._device is None:  # buckets are labelled one by one: calls sized for the largest
+            counts = np.bincount(bucket, minlength=len(families))
+            worlds = padded_size(int(counts.max()))
+            lanes = min(worlds, self.cfg.lanes)
+            self._device = DeviceLabeler(self.sim.cfg, self.cfg, worlds=worlds, lanes=lanes,
+                                         bucket_lanes=bucket_lanes(families, counts, lanes))
         return self._device.compile([f for k, f in enumerate(families) if np.any(bucket == k)], scn)
 
     def label_scenarios(self, scn: Scenario, progress: Callable[[int], None] | None = None

@@ -9,6 +9,7 @@ import pytest
 
 from conftest import box_config
 from prefail_jax.labeling import LabelConfig, Labeler
+from prefail_jax.labeling.labeler import bucket_lanes
 from prefail_jax.labeling.config import ConfigError
 from prefail_jax.labeling.device import DeviceLabeler
 from prefail_jax.sim import Simulator, sample_scenarios
@@ -52,6 +53,17 @@ def test_device_labeller_rejects_what_it_cannot_run(labelled):
         DeviceLabeler(cfg, LabelConfig(), worlds=4, lanes=8)
     with pytest.raises(ValueError, match="bucket"):
         DeviceLabeler(cfg, LabelConfig(), worlds=8).label_bucket("box", scn.replace(bucket=scn.bucket + 1))
+    with pytest.raises(ValueError, match="bucket_lanes"):
+        DeviceLabeler(cfg, LabelConfig(), worlds=8, lanes=8, bucket_lanes={"box": 9})
+
+
+def test_buckets_step_the_lanes_their_scenarios_fill():
+    """Each bucket's labeller gets its scenarios' count and a tenth, in multiples of 64, at most the cap:
+    the paper preset's 540 boxes and 1,067 cylinders on 640 and 1,216 lanes, not the 2,048 of the largest."""
+    lanes = bucket_lanes(["box", "cylinder", "wedge"], np.array([540, 1067, 0]), 2048)
+    assert lanes == {"box": 640, "cylinder": 1216}  # no labeller for an empty bucket
+    assert bucket_lanes(["box"], np.array([6]), 4) == {"box": 4}  # the cap (LabelConfig.lanes) holds
+    assert bucket_lanes(["box"], np.array([3000]), 4096) == {"box": 3328}
 
 
 def test_device_labels_equal_the_native_labeller_where_the_backends_agree(labelled):
