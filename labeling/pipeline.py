@@ -89,8 +89,8 @@ def _open_partial(partial: Path, plan: dict) -> None:
 DEVICE_GROUP = 16384
 """Scenarios the device labeller takes in one go: shards are labelled together up to this many, since
 its calls are sized by the group's largest shape bucket and a small shard's calls would leave most
-lanes of the accelerator idle (the paper preset's 2,048-scenario shards: 18 calls of about 512 worlds
-against 6 of about 1,024). The host path labels shard by shard."""
+lanes of the accelerator idle (the paper preset's three 2,048-scenario shards: 18 calls of about 350
+scenarios each, against 6 of about 1,000). The host path labels shard by shard."""
 
 
 def _shard_groups(indices: list[int], dcfg: DatasetConfig, on_device: bool) -> list[list[int]]:
