@@ -4,7 +4,8 @@ For every test trajectory the privileged ``object_state`` features give how far 
 carrier, its least margin to the panel's edges (fraction of the half size) and its largest tilt. The
 successes that raise an alarm (FP-1, paper rule at 0.5) are compared with those that do not, and the
 metrics are recomputed without the near-miss successes (least margin below ``--margin`` or tilt above
-``--tilt``): what the run would score on a task whose successes are clean.
+``--tilt``): what the run would score on a task whose successes are clean. Then the failures alarmed in
+time against those alarmed late: how much the object had moved by t_stop.
 
     python benchmarks/near_misses.py --dataset data/large --run runs/slide_large/the_same_slide_forecast_1
 
@@ -44,6 +45,26 @@ def summary(name: str, rows: np.ndarray) -> str:
             f"({np.percentile(tilt, 90):.1f}) |")
 
 
+def late_alarms(state: np.ndarray, offsets: np.ndarray, traj: np.ndarray, t_fail, t_stop, first) -> list[str]:
+    """Table lines: the failures alarmed in time (TP) against those alarmed late (FP-2, alarm after t_stop):
+    the lead t_fail - t_stop, how far the object had slid by t_stop and its least margin up to t_stop (what
+    the cameras could have seen when the e-stop was last useful), and the alarm's frame against t_stop."""
+    lines = ["| failures | n | t_fail - t_stop, frames: median (10th-90th) | slid by t_stop, mm: median (90th) | "
+             "least margin up to t_stop: median | alarm - t_stop, frames: median |", "|---|---:|---:|---:|---:|---:|"]
+    slid, margin = np.empty(traj.size), np.empty(traj.size)
+    for k, i in enumerate(traj):
+        x = state[offsets[i]:offsets[i] + max(int(t_stop[k]), 0) + 1]
+        pos = x[:, OBJECT_STATE["position"]][:, :2]
+        slid[k], margin[k] = np.linalg.norm(pos - pos[0], axis=1).max(), x[:, OBJECT_STATE["margin"]].min()
+    for name, keep in (("alarm in time (TP)", (first >= 0) & (first <= t_stop)), ("alarm late (FP-2)", first > t_stop)):
+        lead = t_fail[keep] - t_stop[keep]
+        lines.append(f"| {name} | {keep.sum()} | {np.median(lead):.0f} ({np.percentile(lead, 10):.0f}-"
+                     f"{np.percentile(lead, 90):.0f}) | {np.median(slid[keep]) * 1e3:.0f} "
+                     f"({np.percentile(slid[keep], 90) * 1e3:.0f}) | {np.median(margin[keep]):.2f} | "
+                     f"{np.median(first[keep] - t_stop[keep]):+.0f} |")
+    return lines
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--dataset", required=True)
@@ -78,6 +99,10 @@ def main(argv=None) -> int:
         s = evaluate_risks(risk[keep], length[keep], failed[keep], t_stop[keep])[0]
         print(f"| {name} | {s['precision']:.3f} | {s['accuracy']:.3f} | {s['recall']:.3f} | {s['TP']} | "
               f"{s['FP-1']} | {s['FP-2']} |")
+    fails = failed & (t_stop >= 0)
+    first = np.array([np.argmax(risk[k, :length[k]] >= 0.5) if alarm[k] else -1 for k in range(traj.size)])
+    print("\n" + "\n".join(late_alarms(np.asarray(features["object_state"]), data.offsets, traj[fails],
+                                         data.trajectories["t_fail"][traj][fails], t_stop[fails], first[fails])))
     return 0
 
 
