@@ -252,3 +252,10 @@ def test_mjx_loop_gives_the_native_numbers():
     np.testing.assert_allclose(mjx.qpos[..., :6], nat.qpos[..., :6], atol=1e-3)
     np.testing.assert_array_equal(mjx.frames, nat.frames)
     np.testing.assert_array_equal(mjx.fail_frame, nat.fail_frame)
+    # The uniform-speed grid's loop: one rate per world (two worlds at 0.5 and at 1), no watcher.
+    tiled, rates = scn.take(np.array([0, 1, 0, 1])), np.repeat([0.5, 1.0], 2)
+    grid = {b: cl.speed_loop(Simulator(sim_cfg, b), tiled, loop_cfg, rate=rates) for b in ("native", "mjx")}
+    np.testing.assert_array_equal(grid["mjx"].frames, grid["native"].frames)
+    np.testing.assert_array_equal(grid["mjx"].rate[:, 0], rates)
+    np.testing.assert_allclose(grid["mjx"].qpos[..., :6], grid["native"].qpos[..., :6], atol=1e-3)  # measured 1.5e-5
+    assert grid["native"].frames[0] > grid["native"].frames[2]  # half speed takes longer
