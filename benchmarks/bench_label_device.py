@@ -35,6 +35,12 @@ def scenarios(n: int, seed: int, sim_overrides: dict):
     return dcfg.sim_config(), shard_scenarios(dcfg, 0)
 
 
+def per_s(rate: float) -> str:
+    """A rate for the table: whole numbers from 10 on, two significant digits below (MJX on a CPU labels
+    well under one trajectory a second, which a whole-number format printed as 0)."""
+    return f"{rate:,.0f}" if rate >= 10 else f"{rate:.2g}"
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--n", type=int, nargs="+", default=[4096, 16384])
@@ -84,7 +90,7 @@ def main(argv=None) -> int:
             _, native = nat.label_scenarios(scn)
             nat_rate = n / (time.perf_counter() - t0)
             rows.append({"n": n, "backend": "native", "rate": nat_rate, "line":
-                         f"| {n} | native ({default_threads()} threads) | {nat_rate:,.0f} | 1.0 | "
+                         f"| {n} | native ({default_threads()} threads) | {per_s(nat_rate)} | 1.0 | "
                          f"{native.failed.mean():.2f} | {nat.stats['rounds']} | - | - | - | - |"})
             print(report(), file=sys.stderr, flush=True)
         t0 = time.perf_counter()
@@ -99,7 +105,7 @@ def main(argv=None) -> int:
         use = lab.stats.get("lane_use", float("nan"))
         rows.append({"n": n, "backend": "mjx device", "rate": rate, "replays": lab.stats["replays"],
                      "worlds": lab.device_labeler.worlds,
-                     "line": f"| {n} | mjx, device labeller | {rate:,.0f} | {ratio} | {dev.failed.mean():.2f} | "
+                     "line": f"| {n} | mjx, device labeller | {per_s(rate)} | {ratio} | {dev.failed.mean():.2f} | "
                              f"{lab.stats['last_rounds']} | {lab.device_labeler.worlds} | {use:.2f} | {agree} | {teq} |"})
         print(report(), file=sys.stderr, flush=True)
     print(report())
