@@ -19,7 +19,7 @@ import sys
 
 import numpy as np
 
-from prefail_jax.evaluation.metrics import evaluate_risks
+from prefail_jax.evaluation.metrics import alarm_frames, evaluate_risks
 from prefail_jax.evaluation.split import predict_dataset
 from prefail_jax.labeling.dataset import load_dataset
 from prefail_jax.model.checkpoint import load_checkpoint
@@ -53,7 +53,7 @@ def late_alarms(state: np.ndarray, offsets: np.ndarray, traj: np.ndarray, t_fail
              "least margin up to t_stop: median | alarm - t_stop, frames: median |", "|---|---:|---:|---:|---:|---:|"]
     slid, margin = np.empty(traj.size), np.empty(traj.size)
     for k, i in enumerate(traj):
-        x = state[offsets[i]:offsets[i] + max(int(t_stop[k]), 0) + 1]
+        x = state[offsets[i]:offsets[i] + int(t_stop[k]) + 1]  # failures with a safe frame: t_stop >= 0
         pos = x[:, OBJECT_STATE["position"]][:, :2]
         slid[k], margin[k] = np.linalg.norm(pos - pos[0], axis=1).max(), x[:, OBJECT_STATE["margin"]].min()
     for name, keep in (("alarm in time (TP)", (first >= 0) & (first <= t_stop)), ("alarm late (FP-2)", first > t_stop)):
@@ -81,7 +81,8 @@ def main(argv=None) -> int:
     failed = data.trajectories["failed"][traj].astype(bool)
     t_stop = data.trajectories["t_stop"][traj]
     risk, length = predict_dataset(ckpt.variables, ckpt.model, data, features, traj)
-    alarm = np.array([(risk[k, :length[k]] >= 0.5).any() for k in range(traj.size)])
+    first = alarm_frames(risk, length, 0.5)  # the paper rule's alarm frame, -1 if none
+    alarm = first >= 0
     phys = physics(np.asarray(features["object_state"]), data.offsets, traj)
     success = ~failed
     print(f"Test split of {args.dataset} ({traj.size} trajectories), run {args.run}, paper rule at 0.5\n")
@@ -100,7 +101,6 @@ def main(argv=None) -> int:
         print(f"| {name} | {s['precision']:.3f} | {s['accuracy']:.3f} | {s['recall']:.3f} | {s['TP']} | "
               f"{s['FP-1']} | {s['FP-2']} |")
     fails = failed & (t_stop >= 0)
-    first = np.array([np.argmax(risk[k, :length[k]] >= 0.5) if alarm[k] else -1 for k in range(traj.size)])
     print("\n" + "\n".join(late_alarms(np.asarray(features["object_state"]), data.offsets, traj[fails],
                                          data.trajectories["t_fail"][traj][fails], t_stop[fails], first[fails])))
     return 0

@@ -17,7 +17,7 @@ from flax import struct
 from prefail_jax.labeling.config import LabelConfig
 from prefail_jax.labeling.curves import class_labels, risk_curves
 from prefail_jax.labeling.search import SearchResult, search_stop_frames
-from prefail_jax.sim.scenario import validate_scenarios
+from prefail_jax.sim.scenario import bucket_rows, validate_scenarios
 from prefail_jax.sim.scene import compile_scene
 from prefail_jax.sim.simulator import Simulator, outputs
 from prefail_jax.sim.world import padded_size
@@ -149,7 +149,7 @@ class Labeler:
             lanes = min(worlds, self.cfg.lanes)
             self._device = DeviceLabeler(self.sim.cfg, self.cfg, worlds=worlds, lanes=lanes,
                                          bucket_lanes=bucket_lanes(families, counts, lanes))
-        return self._device.compile([f for k, f in enumerate(families) if np.any(bucket == k)], scn)
+        return self._device.compile([family for family, _ in bucket_rows(self.sim.cfg, scn)], scn)
 
     def label_scenarios(self, scn: Scenario, progress: Callable[[int], None] | None = None
                         ) -> tuple[Rollout, Labels]:
@@ -165,22 +165,19 @@ class Labeler:
         info = compile_scene(self.sim.cfg, self.sim.cfg.object.families[0])
         qpos, qvel = np.empty((b, t, info.nq), np.float32), np.empty((b, t, info.nv), np.float32)
         t_fail, t_stop, valid = np.full(b, -1, np.int32), np.full(b, -1, np.int32), np.zeros(b, bool)
-        families = self.sim.cfg.object.families
         ticks = used = rounds = 0
-        for k, family in enumerate(families):
-            idx = np.flatnonzero(scn.bucket == k)
-            if idx.size:
-                out = self._device.label_bucket(family, scn.take(idx))
-                qpos[idx], qvel[idx], t_fail[idx], t_stop[idx], valid[idx] = (
-                    out.qpos, out.qvel, out.t_fail, out.t_stop, out.valid)
-                self.stats["rounds"] += out.stats["rounds"]
-                self.stats["replays"] += out.stats["replays"]
-                rounds = max(rounds, out.stats["rounds"])
-                ticks += out.stats["ticks"]
-                used += out.stats["lane_use"] * out.stats["ticks"]
-                self.stats["replay_steps"] += out.stats["replays"] * (self.replay_frames - 1) * self.sim.cfg.physics.substeps
-                if progress is not None:
-                    progress(idx.size)
+        for family, idx in bucket_rows(self.sim.cfg, scn):
+            out = self._device.label_bucket(family, scn.take(idx))
+            qpos[idx], qvel[idx], t_fail[idx], t_stop[idx], valid[idx] = (
+                out.qpos, out.qvel, out.t_fail, out.t_stop, out.valid)
+            self.stats["rounds"] += out.stats["rounds"]
+            self.stats["replays"] += out.stats["replays"]
+            rounds = max(rounds, out.stats["rounds"])
+            ticks += out.stats["ticks"]
+            used += out.stats["lane_use"] * out.stats["ticks"]
+            self.stats["replay_steps"] += out.stats["replays"] * (self.replay_frames - 1) * self.sim.cfg.physics.substeps
+            if progress is not None:
+                progress(idx.size)
         # This call's figures: the most rounds any scenario needed, the share of lane-frames that ran.
         self.stats.update(last_rounds=rounds, lane_use=used / max(ticks, 1))
         rollout = outputs(self.sim.cfg, scn, qpos, qvel)

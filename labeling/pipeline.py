@@ -36,12 +36,15 @@ def _plan(dcfg: DatasetConfig, lcfg: LabelConfig, sim: Simulator) -> dict[str, A
             "backend": sim.backend}
 
 
+def _shard_count(dcfg: DatasetConfig, index: int) -> int:
+    """Scenarios in shard ``index`` (the last shard holds the rest)."""
+    return min(dcfg.shard_size, dcfg.num_trajectories - index * dcfg.shard_size)
+
+
 def shard_scenarios(dcfg: DatasetConfig, index: int):
     """The scenarios of shard ``index`` (deterministic in the seed and the index)."""
-    lo = index * dcfg.shard_size
-    count = min(dcfg.shard_size, dcfg.num_trajectories - lo)
     key = jax.random.fold_in(jax.random.key(dcfg.seed), index)
-    return sample_scenarios(key, dcfg.sim_config(), count)
+    return sample_scenarios(key, dcfg.sim_config(), _shard_count(dcfg, index))
 
 
 def _wait_for_shard(path: Path, timeout_s: float = 24 * 3600.0) -> ds.Dataset:
@@ -135,12 +138,9 @@ def _shard_group(indices: list[int], partial: Path, dcfg: DatasetConfig, sim: Si
         stats["label_s"] += time.perf_counter() - t1
         lo = 0
         for i in todo:
-            rows = np.arange(lo, lo + min(dcfg.shard_size, dcfg.num_trajectories - i * dcfg.shard_size))
-            lo += rows.size
-            if len(todo) == 1:
-                parts = (scn, rollout, labels)
-            else:
-                parts = (scn.take(rows),) + tuple(jax.tree.map(lambda x: np.asarray(x)[rows], t) for t in (rollout, labels))
+            rows = slice(lo, lo + _shard_count(dcfg, i))  # views: the group's arrays are not copied
+            lo = rows.stop
+            parts = tuple(jax.tree.map(lambda x: np.asarray(x)[rows], t) for t in (scn, rollout, labels))
             done[i] = _write_shard(i, partial / f"shard_{i:05d}", *parts, stats)
     return [(done[i], i not in todo) for i in indices]
 

@@ -13,6 +13,7 @@ from mujoco import rollout as mj_rollout
 
 from prefail_jax.sim import motion, world
 from prefail_jax.sim.config import ServoConfig, SimConfig
+from prefail_jax.sim.scenario import bucket_rows
 from prefail_jax.sim.scene import compile_scene
 from prefail_jax.sim.types import Scenario, SimState
 
@@ -109,10 +110,7 @@ class FrameStepper:
         scn = jax.tree.map(np.asarray, scn)
         self.batch_size = scn.batch_size
         self._groups = []
-        for k, family in enumerate(self.cfg.object.families):
-            idx = np.flatnonzero(scn.bucket == k)
-            if idx.size == 0:
-                continue
+        for family, idx in bucket_rows(self.cfg, scn):
             info = compile_scene(self.cfg, family)
             sub = scn.take(idx)
             updates = world.physics_updates(info, sub, self.cfg)

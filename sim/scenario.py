@@ -130,6 +130,14 @@ def sample_scenarios(key: jax.Array, cfg: SimConfig, num: int) -> Scenario:
     )
 
 
+def bucket_rows(cfg: SimConfig, scn: Scenario) -> list[tuple[str, np.ndarray]]:
+    """(family, row indices) of every shape bucket that ``scn`` holds, in the config's order: the
+    batches that each bucket's own compiled model simulates."""
+    bucket = np.asarray(scn.bucket)
+    rows = [(family, np.flatnonzero(bucket == k)) for k, family in enumerate(cfg.object.families)]
+    return [(family, idx) for family, idx in rows if idx.size]
+
+
 def validate_scenarios(scn: Scenario, cfg: SimConfig) -> None:
     """Checks a (possibly user-made) scenario batch: consistent batch shapes, finite values, and
     physical ranges (positive mass and inertia, friction at least 0.05, speed within the joint limit).

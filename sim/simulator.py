@@ -19,7 +19,7 @@ from prefail_jax.distributed import concurrently
 from prefail_jax.sim import world
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.motion import NEVER
-from prefail_jax.sim.scenario import validate_scenarios
+from prefail_jax.sim.scenario import bucket_rows, validate_scenarios
 from prefail_jax.sim.types import Rollout, Scenario, SimState
 from prefail_jax.sim.world import padded_size
 
@@ -108,13 +108,11 @@ class Simulator:
         stop = np.where(np.isfinite(stop), np.minimum(stop, NEVER), NEVER)
 
         scn = jax.tree.map(np.asarray, scn)  # host copy: per-bucket selection stays off the device
-        bucket = scn.bucket
         dtype = np.float64 if self.backend == "native" else np.float32
         qpos = np.empty((b, num_frames, info.nq), dtype)
         qvel = np.empty((b, num_frames, info.nv), dtype)
         t0 = time.perf_counter()
-        jobs = [(family, np.flatnonzero(bucket == k)) for k, family in enumerate(self.cfg.object.families)]
-        jobs = [(family, idx) for family, idx in jobs if idx.size]
+        jobs = bucket_rows(self.cfg, scn)
 
         def run(job):
             family, idx = job

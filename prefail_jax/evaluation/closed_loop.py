@@ -243,11 +243,11 @@ def uniform_speed_for(sim: Simulator, scn: Scenario, cfg: LoopConfig, fail_rate:
     for _ in range(rounds):
         grid = np.linspace(lo, hi, points)
         out = speed_loop(sim, tiled, cfg, rate=np.repeat(grid, b))
-        rates = out.fell.reshape(points, b).mean(1)
-        tried += [(float(k), float(r)) for k, r in zip(grid, rates)]
+        fail_rates = out.fell.reshape(points, b).mean(1)
+        tried += [(float(k), float(r)) for k, r in zip(grid, fail_rates)]
         if progress is not None:
             progress(1)
-        passed = np.flatnonzero(rates <= fail_rate)
+        passed = np.flatnonzero(fail_rates <= fail_rate)
         j = int(passed.max()) if passed.size else 0  # none passes: the slowest factor of the grid
         if best is None or passed.size:
             best = (float(grid[j]), _rows(out, slice(j * b, (j + 1) * b)))

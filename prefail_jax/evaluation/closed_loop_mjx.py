@@ -27,7 +27,7 @@ from prefail_jax.sim import Simulator, motion, world
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.mjx_backend import physics_stepper, put_model, start_data
 from prefail_jax.sim.motion import NEVER
-from prefail_jax.sim.scenario import validate_scenarios
+from prefail_jax.sim.scenario import bucket_rows, validate_scenarios
 from prefail_jax.sim.types import Scenario
 from prefail_jax.sim.world import padded_size
 
@@ -47,7 +47,6 @@ def speed_loop_mjx(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None,
     rates = np.broadcast_to(np.asarray(1.0 if rate is None else rate, np.float32), (scn.batch_size,))
     max_frames = math.ceil((sim.num_frames - 1) / slowest) + 1
     reset = world.reset_states(sim.cfg, scn)
-    jobs = [(family, np.flatnonzero(scn.bucket == k)) for k, family in enumerate(sim.cfg.object.families)]
 
     def run(job):
         family, idx = job
@@ -62,7 +61,7 @@ def speed_loop_mjx(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None,
         return idx, {k: (v if k == "frames" else v[:idx.size]) for k, v in out.items()}
 
     # One thread per bucket: their compilations (tens of seconds each on a GPU) overlap.
-    return _merge(concurrently(run, [job for job in jobs if job[1].size]), scn.batch_size)
+    return _merge(concurrently(run, bucket_rows(sim.cfg, scn)), scn.batch_size)
 
 
 @functools.partial(jax.jit, static_argnames=("sim_cfg", "family", "cfg", "watcher", "max_frames"))
