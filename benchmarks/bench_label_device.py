@@ -6,16 +6,21 @@ native backend (C MuJoCo threads, host bisection) and by ``Labeler`` on MJX with
 compiled first (in parallel, timed apart); then it runs once (compiled). Printed: labelled trajectories/s (simulation and
 search, not the dataset writing), the ratio to native, compile seconds per bucket (run the script
 twice: the second process reads them from the persistent compilation cache), lane use, and how often
-the two backends agree on the outcome and, where both fail at the same frame, on t_stop.
+the two backends agree on the outcome and, where both fail at the same frame, on t_stop, and the replay
+frames a failure cost (the device labeller ends a replay once the object is at rest: ``--compare-rest``
+adds a row without that, whose agreement columns compare it with the first device row when there is no
+native row).
 
     python benchmarks/bench_label_device.py --n 4096 16384 --out results.md     # GPU host
     python benchmarks/bench_label_device.py --n 8 --lanes 8 --horizon 1.0       # CPU smoke run
     python benchmarks/bench_label_device.py --n 16384 --strategy kary --k 3      # K replays a failure a round
+    python benchmarks/bench_label_device.py --n 16384 --depth 2 --skip-native    # 2 bisection levels a round
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -41,6 +46,24 @@ def per_s(rate: float) -> str:
     return f"{rate:,.0f}" if rate >= 10 else f"{rate:.2g}"
 
 
+def agreement(dev, ref) -> tuple[str, str]:
+    """Outcome agreement of two labellings of the same scenarios, and t_stop equality where both fail at
+    the same frame (with the count)."""
+    same = dev.failed & ref.failed & (dev.t_fail == ref.t_fail)
+    teq = f"{np.mean(dev.t_stop[same] == ref.t_stop[same]):.3f} ({same.sum()})" if same.any() else "-"
+    return f"{np.mean(dev.failed == ref.failed):.3f}", teq
+
+
+def device_labelers(lab, sim, label, compare_rest: bool, scn):
+    """(name, labeller) of the device rows: the prepared one, then (``compare_rest``) one without the rest
+    exit, compiled before it runs (its compile time is not in its rate)."""
+    yield "device labeller", lab
+    if compare_rest:
+        plain = Labeler(sim, dataclasses.replace(label, rest_speed=0.0))
+        plain.prepare(scn)
+        yield "device labeller, no rest exit", plain
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--n", type=int, nargs="+", default=[4096, 16384])
@@ -48,11 +71,15 @@ def main(argv=None) -> int:
     p.add_argument("--strategy", choices=("bisection", "kary"), default="bisection",
                    help="t_stop search of both labellers (kary: --k replays per failure per round)")
     p.add_argument("--k", type=int, default=3, help="candidate stop frames per failure per K-ary round")
+    p.add_argument("--depth", type=int, default=1,
+                   help="bisection: levels of the bisection tree a round (the same t_stop, fewer rounds)")
     p.add_argument("--horizon", type=float, default=None, help="physics.horizon_s override (smoke runs)")
     p.add_argument("--skip-native", action="store_true")
+    p.add_argument("--compare-rest", action="store_true",
+                   help="a second device row without the rest exit of replays (label.rest_speed=0), same scenarios")
     p.add_argument("--out", default=None, help="markdown table, rewritten after every row")
     args = p.parse_args(argv)
-    label = LabelConfig(lanes=args.lanes, strategy=args.strategy, k=args.k)  # checked here, before any work
+    label = LabelConfig(lanes=args.lanes, strategy=args.strategy, k=args.k, depth=args.depth)  # checked before any work
     overrides = {} if args.horizon is None else {"physics.horizon_s": args.horizon}
     cfg, _ = scenarios(max(args.n), 0, overrides)
     mjx_sim = Simulator(cfg, "mjx")
@@ -60,12 +87,13 @@ def main(argv=None) -> int:
     device = jax.devices()[0].device_kind if jax.default_backend() != "cpu" else "cpu"
 
     def report():
-        search = "bisection" if args.strategy == "bisection" else f"K-ary search, K = {args.k}"
+        search = (f"bisection, {args.depth} level(s) a round" if args.strategy == "bisection"
+                  else f"K-ary search, K = {args.k}")
         lines[:] = [f"Labelling on {device} ({os.cpu_count()} host cores), {search}; device labeller of at "
                     f"most {args.lanes} lanes, one per size, sized by its largest bucket\n",
                     "| n | backend | labelled traj/s | ratio to native | fail rate | rounds | worlds per call | "
-                    "lane use | outcome agrees | t_stop equal where t_fail equal |",
-                    "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+                    "lane use | replay frames per failure | outcome agrees | t_stop equal where t_fail equal |",
+                    "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         lines.extend(r["line"] for r in rows)
         for n, (wall, per_bucket) in compiled.items():
             lines.append(f"\nn = {n}: compile of every bucket {wall:.0f} s in parallel threads (cold unless the "
@@ -91,27 +119,31 @@ def main(argv=None) -> int:
             nat_rate = n / (time.perf_counter() - t0)
             rows.append({"n": n, "backend": "native", "rate": nat_rate, "line":
                          f"| {n} | native ({default_threads()} threads) | {per_s(nat_rate)} | 1.0 | "
-                         f"{native.failed.mean():.2f} | {nat.stats['rounds']} | - | - | - | - |"})
+                         f"{native.failed.mean():.2f} | {nat.stats['rounds']} | - | - | "
+                         f"{nat.stats['replay_steps'] / cfg.physics.substeps / max(int(native.failed.sum()), 1):.0f} | - | - |"})
             print(report(), file=sys.stderr, flush=True)
-        t0 = time.perf_counter()
-        _, dev = lab.label_scenarios(scn)
-        rate = n / (time.perf_counter() - t0)
-        agree = teq = "-"
-        if native is not None:
-            agree = f"{np.mean(dev.failed == native.failed):.3f}"
-            same = dev.failed & native.failed & (dev.t_fail == native.t_fail)
-            teq = f"{np.mean(dev.t_stop[same] == native.t_stop[same]):.3f} ({same.sum()})" if same.any() else "-"
-        ratio = f"{rate / rows[-1]['rate']:.1f}" if native is not None else "-"
-        use = lab.stats.get("lane_use", float("nan"))
-        rows.append({"n": n, "backend": "mjx device", "rate": rate, "replays": lab.stats["replays"],
-                     "worlds": lab.device_labeler.worlds,
-                     "line": f"| {n} | mjx, device labeller | {per_s(rate)} | {ratio} | {dev.failed.mean():.2f} | "
-                             f"{lab.stats['last_rounds']} | {lab.device_labeler.worlds} | {use:.2f} | {agree} | {teq} |"})
-        print(report(), file=sys.stderr, flush=True)
+        first = None
+        for name, lab in device_labelers(lab, mjx_sim, label, args.compare_rest, scn):
+            t0 = time.perf_counter()
+            _, dev = lab.label_scenarios(scn)
+            rate = n / (time.perf_counter() - t0)
+            ref = native if native is not None else first  # no native row: the first device row
+            agree, teq = agreement(dev, ref) if ref is not None else ("-", "-")
+            ratio = f"{rate / nat_rate:.1f}" if native is not None else "-"
+            st = lab.stats
+            per_failure = st["replay_steps"] / cfg.physics.substeps / max(int(dev.failed.sum()), 1)
+            rows.append({"n": n, "backend": f"mjx {name}", "rate": rate, "replays": st["replays"],
+                         "rest_exits": st.get("rest_exits", 0), "replay_frames_per_failure": per_failure,
+                         "worlds": lab.device_labeler.worlds,
+                         "line": f"| {n} | mjx, {name} | {per_s(rate)} | {ratio} | {dev.failed.mean():.2f} | "
+                                 f"{st['last_rounds']} | {lab.device_labeler.worlds} | {st.get('lane_use', float('nan')):.2f} | "
+                                 f"{per_failure:.0f} | {agree} | {teq} |"})
+            first = dev if first is None else first
+            print(report(), file=sys.stderr, flush=True)
     print(report())
     if args.out:
         with open(os.path.splitext(args.out)[0] + ".json", "w") as f:
-            json.dump({"device": device, "strategy": args.strategy, "k": args.k,
+            json.dump({"device": device, "strategy": args.strategy, "k": args.k, "depth": args.depth,
                        "rows": [{k: v for k, v in r.items() if k != "line"} for r in rows],
                        "compile_s": {str(n): c for n, c in compiled.items()}}, f, indent=2)
     return 0

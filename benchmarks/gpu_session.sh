@@ -7,8 +7,9 @@
 #                  trajectories as the GPU run with them was, which gave 0.644 / 0.628: the A/B on one dataset)
 #   closed_loop    its closed loop on MJX (15)
 #   closed_bench   the closed-loop benchmark at 4,096 worlds (15)
-#   label_device   the device labeller against native at 16,384 (issue 14)
+#   label_device   the device labeller against native at 16,384, and without its rest exit (issue 14)
 #   label_cached   the device labeller from the warm persistent cache (14; after label_device in the same hold)
+#   label_depth    the device labeller with two levels of the bisection tree a round (14: the same labels)
 #   label_kary     the device labeller with K-ary rounds (K = 3): more lanes busy, fewer rounds (14; 2026-12-21's
 #                  bisection kept a third of its lanes busy); compare with label_device's native row
 #   paper_build    the paper preset built through MJX from a cold cache (14), into data/paper_mjx (removed after)
@@ -18,10 +19,10 @@
 # (benchmarks/results/gpu_h100_2026-12-17.md); the paper run, the baselines, the device labeller cold, the MJX
 # paper build and the native table on 2026-12-21 (gpu_h200_2026-12-21.md); the paper run again, three rows of the
 # MJX closed loop at paper scale and the 4,096-world closed-loop benchmark on 2026-12-22 (gpu_h200_2026-12-22.md).
-# The default order below puts first what is still missing: the whole MJX closed-loop table (its uniform speed
-# now a batched 2-loop grid, not an 8-loop bisection), the paper build through MJX with its shards labelled in
-# one group (235 s in 2,048-scenario groups on 2026-12-21), the A/B without images (12), the warm-cache and
-# K-ary labellers (14).
+# The default order below puts first what is still missing: the device labeller at 16,384 with the rest exit of
+# replays against without it and native (14), the paper build through MJX with its shards labelled in one group
+# (235 s in 2,048-scenario groups on 2026-12-21), the A/B without images (12), the K-ary and warm-cache labellers
+# (14), the whole MJX closed-loop table (15, resolved; its uniform speed now a batched grid).
 # The paper run's best validation came at 1-2 k steps (row 65), so 6 epochs of 512 steps are enough for it.
 #   RES=/tmp/w/res bash benchmarks/gpu_session.sh [SECONDS_BEFORE_EVALUATION]   # EPOCHS=20 for the paper run
 #   STEPS="paper_recipe label_device baselines" bash benchmarks/gpu_session.sh 270   # a short hold
@@ -30,8 +31,8 @@ RUN=runs/paper_recipe
 TRAIN_BUDGET=${1:-330}
 stamp() { echo "$(date +%T) $*" >> "$RES/steps.log"; }
 
-label_device() {
-  PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 420 python3 benchmarks/bench_label_device.py --n 16384 \
+label_device() {  # with a row without the rest exit of replays (2026-12-22: 237/s, lane use 0.33, before it)
+  PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 540 python3 benchmarks/bench_label_device.py --n 16384 --compare-rest \
     --out "$RES/label_device.md" > "$RES/label_device.log" 2>&1
 }
 paper_build() {  # cold again: the default train.py's dataset step
@@ -68,6 +69,10 @@ label_kary() {
   PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
     --strategy kary --k 3 --out "$RES/label_kary.md" > "$RES/label_kary.log" 2>&1
 }
+label_depth() {  # two levels of the bisection tree a round: bisection's labels in half the rounds (14)
+  PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
+    --depth 2 --out "$RES/label_depth.md" > "$RES/label_depth.log" 2>&1
+}
 label_cached() {
   PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 120 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
     --out "$RES/label_device_cached.md" > "$RES/label_device_cached.log" 2>&1
@@ -82,7 +87,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-paper_recipe closed_loop paper_build paper_noimages label_device label_cached label_kary}; do
+for step in ${STEPS:-label_device label_depth paper_build paper_recipe paper_noimages label_kary label_cached closed_loop}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done

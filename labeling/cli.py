@@ -29,6 +29,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, help="native threads (default: all cores)")
     p.add_argument("--strategy", choices=STRATEGIES, default="bisection", help="t_stop search")
     p.add_argument("--k", type=int, default=7, help="candidates per round for --strategy kary")
+    p.add_argument("--depth", type=int, default=1,
+                   help="bisection: levels of the bisection tree a round (the same labels in fewer rounds)")
     p.add_argument("--curve", choices=CURVES, default="hermite", help="risk interpolation")
     p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
                    help="simulator config overrides, e.g. physics.horizon_s=4")
@@ -45,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
         base = PRESETS[args.preset]
         sim = {**dict(base.sim), **dict(split_override(o) for o in args.set)}
         dcfg = preset(args.preset, **fields, sim=sim)
-        lcfg = LabelConfig(strategy=args.strategy, k=args.k, curve=args.curve)
+        lcfg = LabelConfig(strategy=args.strategy, k=args.k, depth=args.depth, curve=args.curve)
         data, stats = generate_dataset(args.out, dcfg, lcfg, backend=args.backend, nthread=args.threads)
     except (ConfigError, FileExistsError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)

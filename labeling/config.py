@@ -13,7 +13,7 @@ from typing import Any, Mapping
 from prefail_jax.configkit import ConfigError, check_choice, check_scalar
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.labeling.curves import CURVES
-from prefail_jax.labeling.search import STRATEGIES
+from prefail_jax.labeling.search import MAX_DEPTH, STRATEGIES
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,6 +28,9 @@ class LabelConfig:
     """``bisection`` (the paper's), ``kary`` or ``sweep`` (every frame; checks monotonicity)."""
     k: int = 7
     """Candidate frames per rollout per round of the K-ary search, 1-64."""
+    depth: int = 1
+    """Bisection: levels of the bisection tree run per round, 1-6 (``search.tree_candidates``): the same
+    t_stop as plain bisection in ceil(rounds / depth) rounds, for 2^depth - 1 replays a failure a round."""
     curve: str = "hermite"
     """Risk interpolation: ``hermite``, ``bezier``, ``linear`` or ``step``."""
     max_replays_per_call: int = 16384
@@ -39,16 +42,31 @@ class LabelConfig:
     from the host. ``on`` refuses the sweep."""
     lanes: int = 4096
     """Worlds the device labeller steps together (at most the scenarios per call)."""
+    rest_speed: float = 0.002
+    """Device labeller: a replay ends as safe once, after the arm has stopped, the object has moved slower
+    than this (m/s) and turned slower than ``rest_spin`` for ``rest_frames`` frames in a row (its lane
+    then takes the next job; the host search runs every replay to the end). 0 turns the rest exit off.
+    ``benchmarks/rest_exit.py`` (full-length C MuJoCo replays at every stop frame from t_stop - 8 to
+    t_fail - 1 of 1,626 failures, 32 k replays): no replay that this rule ends fell later, nor at 2.5x the
+    thresholds; at 5x one of 6,500 did (README, "The rest exit")."""
+    rest_spin: float = 0.02
+    """Device labeller's rest exit: the object's angular speed under this (rad/s)."""
+    rest_frames: int = 3
+    """Device labeller's rest exit: frames in a row at rest."""
 
     def __post_init__(self):
         check_choice("label.strategy", self.strategy, STRATEGIES)
         check_choice("label.curve", self.curve, CURVES)
         check_scalar("label.k", self.k, 1, 64, integer=True)
+        check_scalar("label.depth", self.depth, 1, MAX_DEPTH, integer=True)
         check_scalar("label.max_replays_per_call", self.max_replays_per_call, 1, 1 << 20, integer=True)
         check_choice("label.device", self.device, ("auto", "on", "off"))
         if self.device == "on" and self.strategy == "sweep":
             raise ConfigError("label.device: the device labeller runs bisection and kary, not the sweep")
         check_scalar("label.lanes", self.lanes, 1, 1 << 20, integer=True)
+        check_scalar("label.rest_speed", self.rest_speed, 0.0, 1.0)
+        check_scalar("label.rest_spin", self.rest_spin, 0.0, 10.0)
+        check_scalar("label.rest_frames", self.rest_frames, 1, 1000, integer=True)
 
 
 @dataclasses.dataclass(frozen=True)

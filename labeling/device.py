@@ -20,7 +20,9 @@ from __future__ import annotations
 import contextlib
 import functools
 import io
+import math
 import time
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -32,7 +34,7 @@ with contextlib.redirect_stdout(io.StringIO()):  # MJX prints a notice when the 
 
 from prefail_jax.distributed import concurrently
 from prefail_jax.labeling.config import LabelConfig
-from prefail_jax.labeling.search import candidates, narrow
+from prefail_jax.labeling.search import Round
 from prefail_jax.sim import world
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.mjx_backend import frame_stepper, put_model
@@ -74,7 +76,22 @@ class _Lanes:
     end: jax.Array  # (L,) int32 last frame of the job
     stop: jax.Array  # (L,) float32 e-stop time (s); NEVER for rollouts
     fell: jax.Array  # (L,) bool replay: object down or state invalid so far
+    rest: jax.Array  # (L,) int32 replay: frames in a row at rest since the arm stopped (``rest_count``)
     data: mjx.Data  # (L, ...)
+
+
+class _Ctx(NamedTuple):
+    """What every step of one labelling call shares (static or loop-invariant)."""
+
+    cfg: SimConfig
+    info: Any  # the bucket's SceneInfo
+    model: mjx.Model
+    fresh: mjx.Data  # (L, ...) a lane's data before its job's state is set
+    reset: Any  # SimState (W,) of every scenario's reset
+    replay_frames: int
+    count: jax.Array  # () int32 real scenarios of the call
+    rest: tuple | None  # (speed m/s, angular speed rad/s, frames) of the rest exit, None: off
+    rule: Round  # the search's rounds
 
 
 @struct.dataclass
@@ -87,8 +104,35 @@ class BucketLabels:
     t_stop: np.ndarray  # (N,) int32 -1 for successes, invalid rollouts and failures with no safe frame
     valid: np.ndarray  # (N,) bool
     stats: dict
-    """rounds (the most any scenario needed), replays, ticks (loop iterations), lane_use (share of
-    lane-frames that ran a job), seconds (run time, compilation excluded)."""
+    """rounds (the most any scenario needed), replays, rest_exits (replays ended at rest, before their last
+    frame), replay_frames (frames the replays stepped), ticks (loop iterations), lane_use (share of lane-frames that ran a job), seconds (run time,
+    compilation excluded)."""
+
+
+def arm_stop_frames(cfg: SimConfig) -> int:
+    """Frames after an e-stop's frame by which the arm has stopped (latency and ramp; the ``max`` ramp is
+    never longer)."""
+    return math.ceil((cfg.estop.latency_s + cfg.estop.ramp_s) * cfg.physics.frame_rate_hz - 1e-9)
+
+
+def rest_count(count, still, since_stop, arm_stop: int):
+    """One frame of the rest test of replays: ``count`` (P,) frames the object has been ``still`` (P,)
+    bool in a row since the arm stopped (``since_stop`` (P,) frames after the stop frame). A replay
+    whose count reaches ``LabelConfig.rest_frames`` is safe: a carrier that holds still keeps an
+    object at rest on it (checked against full-length replays: ``benchmarks/rest_exit.py``)."""
+    return jnp.where(still & (since_stop >= arm_stop), count + 1, 0)
+
+
+def rest_exit_frames(cfg: SimConfig, still_lin: np.ndarray, still_ang: np.ndarray, hold: int) -> np.ndarray:
+    """Frame of full-length replays (P, R) at which the rest test ends them (-1: never): ``still_lin``
+    and ``still_ang`` (P, R) bool, the object's speed and angular speed under the thresholds."""
+    still = np.asarray(still_lin) & np.asarray(still_ang)
+    count = np.zeros(still.shape[0], np.int32)
+    out = np.full(still.shape[0], -1, np.int32)
+    for i in range(still.shape[1]):
+        count = np.asarray(rest_count(count, still[:, i], np.full_like(count, i), arm_stop_frames(cfg)))
+        out = np.where((out < 0) & (count >= hold), i, out)
+    return out
 
 
 def _gather(tree, idx):
@@ -128,8 +172,10 @@ class DeviceLabeler:
                if f not in cfg.object.families or not isinstance(n, int) or not 1 <= n <= lanes}
         if bad:
             raise ValueError(f"bucket_lanes: expected families of the config with 1 <= lanes <= {lanes}, got {bad}")
-        self.k = 1 if self.label_cfg.strategy == "bisection" else self.label_cfg.k
+        self.rule = Round(self.label_cfg.strategy, self.label_cfg.k, self.label_cfg.depth)
         self.replay_frames = cfg.replay_frames
+        lc = self.label_cfg
+        self.rest = (lc.rest_speed, lc.rest_spin, lc.rest_frames) if lc.rest_speed > 0 else None
         self._fns = {}
         self.compile_s: dict[str, float] = {}  # seconds each bucket's labeller took to compile
 
@@ -152,8 +198,8 @@ class DeviceLabeler:
         def build(family):
             t0 = time.perf_counter()
             model = put_model(self.cfg, family)
-            fn = jax.jit(functools.partial(_label, self.cfg, family, model, self.lanes_of(family), self.k,
-                                           self.replay_frames))
+            fn = jax.jit(functools.partial(_label, self.cfg, family, model, self.lanes_of(family), self.rule,
+                                           self.replay_frames, self.rest))
             k = self.cfg.object.families.index(family)
             args = (padded.replace(bucket=jnp.full_like(padded.bucket, k)), jnp.int32(1))
             return fn.lower(*args).compile(), time.perf_counter() - t0
@@ -171,7 +217,8 @@ class DeviceLabeler:
             raise ValueError(f"scn: every scenario must be of bucket {family!r} ({k}); got buckets "
                              f"{sorted(set(bucket.tolist()))}")
         self.compile([family], scn)
-        parts, stats = [], {"rounds": 0, "replays": 0, "ticks": 0, "lane_frames": 0, "busy": 0, "seconds": 0.0}
+        parts, stats = [], {"rounds": 0, "replays": 0, "rest_exits": 0, "replay_frames": 0, "ticks": 0, "lane_frames": 0, "busy": 0,
+                            "seconds": 0.0}
         for lo in range(0, scn.batch_size, self.worlds):
             padded, count = self._padded(scn, lo)
             t0 = time.perf_counter()
@@ -184,19 +231,22 @@ class DeviceLabeler:
             rounds, replays, ticks, busy = (int(x) for x in out[5:9])
             stats["rounds"] = max(stats["rounds"], rounds)
             stats["replays"] += replays
+            stats["rest_exits"] += int(out[10])
             stats["ticks"] += ticks
             stats["busy"] += busy
+            stats["replay_frames"] += busy - count * (self.cfg.physics.num_frames - 1)  # the rest: rollouts
             stats["lane_frames"] += ticks * self.lanes_of(family)
         qpos, qvel, t_fail, t_stop, valid = (np.concatenate(x) for x in zip(*parts))
         stats["lane_use"] = stats.pop("busy") / max(stats.pop("lane_frames"), 1)
         return BucketLabels(qpos=qpos, qvel=qvel, t_fail=t_fail, t_stop=t_stop, valid=valid, stats=stats)
 
 
-def _label(cfg: SimConfig, family: str, model: mjx.Model, lanes: int, k: int, replay_frames: int,
-           scn: Scenario, count: jax.Array):
-    """The whole labelling of W scenarios of one bucket (the first ``count`` real) on ``lanes`` lanes."""
+def _label(cfg: SimConfig, family: str, model: mjx.Model, lanes: int, rule: Round, replay_frames: int,
+           rest: tuple | None, scn: Scenario, count: jax.Array):
+    """The whole labelling of W scenarios of one bucket (the first ``count`` real) on ``lanes`` lanes;
+    ``rest``: (speed, angular speed, frames) of the rest exit of replays, None for none."""
     info = compile_scene(cfg, family)
-    w, t = scn.batch_size, cfg.physics.num_frames
+    w, t, k = scn.batch_size, cfg.physics.num_frames, rule.slots
     reset = world.reset_state(cfg, scn)
     worlds = _Worlds(
         qpos=jnp.zeros((w, t, info.nq), jnp.float32), qvel=jnp.zeros((w, t, info.nv), jnp.float32),
@@ -209,40 +259,42 @@ def _label(cfg: SimConfig, family: str, model: mjx.Model, lanes: int, k: int, re
     idle = _Lanes(world=jnp.full(lanes, w, jnp.int32), slot=jnp.zeros(lanes, jnp.int32),
                   kind=jnp.zeros(lanes, jnp.int32), frame=jnp.zeros(lanes, jnp.int32),
                   end=jnp.zeros(lanes, jnp.int32), stop=jnp.full(lanes, NEVER, jnp.float32),
-                  fell=jnp.zeros(lanes, bool), data=fresh)
-    ctx = (cfg, info, model, fresh, reset, replay_frames, count)
+                  fell=jnp.zeros(lanes, bool), rest=jnp.zeros(lanes, jnp.int32), data=fresh)
+    ctx = _Ctx(cfg, info, model, fresh, reset, replay_frames, count, rest, rule)
     worlds, lanes_, next_world, replays = _assign(ctx, worlds, idle, jnp.ones(lanes, bool), jnp.int32(0),
                                                   jnp.int32(0))
 
     def body(c):
-        worlds, lanes_, next_world, replays, ticks, busy = c
+        worlds, lanes_, next_world, replays, ticks, busy, rested = c
         busy = busy + jnp.sum(lanes_.kind != IDLE)
         s = _gather(scn, jnp.minimum(lanes_.world, w - 1))  # each lane's scenario, once per tick
         lanes_ = _advance(ctx, s, lanes_)
         worlds, lanes_ = _observe(ctx, s, worlds, lanes_)
-        ended = (lanes_.kind != IDLE) & ((lanes_.frame >= lanes_.end) | ((lanes_.kind == REPLAY) & lanes_.fell))
+        replay_over = lanes_.fell if rest is None else lanes_.fell | (lanes_.rest >= rest[2])
+        ended = (lanes_.kind != IDLE) & ((lanes_.frame >= lanes_.end) | ((lanes_.kind == REPLAY) & replay_over))
+        rested = rested + jnp.sum(ended & (lanes_.kind == REPLAY) & ~lanes_.fell & (lanes_.frame < lanes_.end))
         worlds, lanes_, next_world, replays = jax.lax.cond(
             jnp.any(ended), lambda a: _turnover(ctx, *a), lambda a: a[:4],
             (worlds, lanes_, next_world, replays, ended))
-        return worlds, lanes_, next_world, replays, ticks + 1, busy
+        return worlds, lanes_, next_world, replays, ticks + 1, busy, rested
 
     # A bound no correct run reaches: every job run one after another on one lane.
     rounds_max = int(np.ceil(np.log2(t + 1))) + 1
     max_ticks = w * (t + k * rounds_max * replay_frames) + t
-    worlds, _, _, replays, ticks, busy = jax.lax.while_loop(
+    worlds, _, _, replays, ticks, busy, rested = jax.lax.while_loop(
         lambda c: jnp.any(c[0].phase != DONE) & (c[4] < max_ticks), body,
-        (worlds, lanes_, next_world, replays, jnp.int32(0), jnp.int32(0)))
+        (worlds, lanes_, next_world, replays, jnp.int32(0), jnp.int32(0), jnp.int32(0)))
     valid = worlds.sane
     t_fail = jnp.where(valid, worlds.t_fall, -1)
     t_stop = jnp.where(t_fail >= 0, worlds.lo, -1)
     return (worlds.qpos, worlds.qvel, t_fail, t_stop, valid, jnp.max(worlds.rounds), replays, ticks, busy,
-            jnp.all(worlds.phase == DONE))
+            jnp.all(worlds.phase == DONE), rested)
 
 
 def _advance(ctx, s: Scenario, lanes: _Lanes) -> _Lanes:
     """Every lane one frame on: the substeps of its scenario's (``s``, one per lane) controls, e-stop
     at its stop time."""
-    cfg, info, model, *_ = ctx
+    cfg, info, model = ctx.cfg, ctx.info, ctx.model
     data = frame_stepper(cfg, info.family, model, s)(lanes.data, lanes.frame, lanes.stop)
     return lanes.replace(data=data, frame=lanes.frame + 1)
 
@@ -250,7 +302,7 @@ def _advance(ctx, s: Scenario, lanes: _Lanes) -> _Lanes:
 def _observe(ctx, s: Scenario, worlds: _Worlds, lanes: _Lanes) -> tuple[_Worlds, _Lanes]:
     """Records the new frame: rollout lanes save their state and first fall, replays note a fall.
     ``s``: each lane's scenario."""
-    cfg = ctx[0]
+    cfg = ctx.cfg
     w = worlds.t_fall.shape[0]
     fallen, sane = world.frame_flags(cfg, s, lanes.data.qpos, lanes.data.qvel)
     nominal = lanes.kind == NOMINAL
@@ -261,7 +313,17 @@ def _observe(ctx, s: Scenario, worlds: _Worlds, lanes: _Lanes) -> tuple[_Worlds,
         qvel=worlds.qvel.at[rows, lanes.frame].set(lanes.data.qvel, mode="drop"),
         t_fall=worlds.t_fall.at[jnp.where(first, lanes.world, w)].set(lanes.frame, mode="drop"),
         sane=worlds.sane.at[jnp.where(nominal & ~sane, lanes.world, w)].set(False, mode="drop"))
-    return worlds, lanes.replace(fell=lanes.fell | ((lanes.kind == REPLAY) & (fallen | ~sane)))
+    replay = lanes.kind == REPLAY
+    lanes = lanes.replace(fell=lanes.fell | (replay & (fallen | ~sane)))
+    rest = ctx.rest
+    if rest is None:
+        return worlds, lanes
+    o = ctx.info.object_dof_adr
+    speed = jnp.linalg.norm(lanes.data.qvel[:, o:o + 3], axis=-1)
+    spin = jnp.linalg.norm(lanes.data.qvel[:, o + 3:o + 6], axis=-1)
+    since_stop = lanes.frame - (lanes.end - ctx.replay_frames + 1)  # a replay's end is its stop frame + R - 1
+    count = rest_count(lanes.rest, (speed < rest[0]) & (spin < rest[1]), since_stop, arm_stop_frames(cfg))
+    return worlds, lanes.replace(rest=jnp.where(replay, count, 0))
 
 
 def _turnover(ctx, worlds: _Worlds, lanes: _Lanes, next_world, replays, ended):
@@ -278,10 +340,10 @@ def _turnover(ctx, worlds: _Worlds, lanes: _Lanes, next_world, replays, ended):
     hi = jnp.where(rolled, worlds.t_fall, worlds.hi)
     idle_search = (phase == SEARCHING) & ~jnp.any(outcome >= PENDING, axis=1)
     settle = idle_search & jnp.any((outcome == SAFE) | (outcome == FAILS), axis=1)
-    new_lo, new_hi = narrow(lo, hi, worlds.cand, outcome)
+    new_lo, new_hi = ctx.rule.narrow(lo, hi, worlds.cand, outcome)
     lo, hi = jnp.where(settle, new_lo, lo), jnp.where(settle, new_hi, hi)
     again = idle_search & (hi - lo > 1)
-    cand, ok = candidates(lo, hi, k)
+    cand, ok = ctx.rule.candidates(lo, hi)
     worlds = worlds.replace(
         phase=jnp.where(idle_search & ~again, DONE, phase), lo=lo, hi=hi,
         cand=jnp.where(again[:, None], cand, worlds.cand),
@@ -292,7 +354,7 @@ def _turnover(ctx, worlds: _Worlds, lanes: _Lanes, next_world, replays, ended):
 
 def _assign(ctx, worlds: _Worlds, lanes: _Lanes, free, next_world, replays):
     """Free lanes take pending replays (in scenario order), then the next scenarios' rollouts."""
-    cfg, _, _, fresh, reset, replay_frames, count = ctx
+    cfg, fresh, reset, replay_frames, count = ctx.cfg, ctx.fresh, ctx.reset, ctx.replay_frames, ctx.count
     w, k = worlds.cand.shape
     n_lanes = lanes.kind.shape[0]
     rank = jnp.cumsum(free) - 1
@@ -317,7 +379,7 @@ def _assign(ctx, worlds: _Worlds, lanes: _Lanes, free, next_world, replays):
         end=jnp.where(assigned, jnp.where(take_rep, start + replay_frames - 1, cfg.physics.num_frames - 1),
                       lanes.end),
         stop=jnp.where(assigned, jnp.where(take_rep, start / cfg.physics.frame_rate_hz, NEVER), lanes.stop),
-        fell=jnp.where(assigned, False, lanes.fell),
+        fell=jnp.where(assigned, False, lanes.fell), rest=jnp.where(assigned, 0, lanes.rest),
         data=_where(assigned, fresh.replace(qpos=q0, qvel=v0), lanes.data))
     worlds = worlds.replace(
         outcome=worlds.outcome.at[jnp.where(take_rep, rw, w), rs].set(RUNNING, mode="drop"),

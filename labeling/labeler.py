@@ -117,7 +117,7 @@ class Labeler:
             fails = self.oracle(scn, rollout)
             res: SearchResult = search_stop_frames(
                 lambda rows, frames: fails(idx[rows], frames), t_fail[idx], self.cfg.strategy,
-                self.cfg.k, progress)
+                self.cfg.k, progress, depth=self.cfg.depth)
             t_stop[idx], monotone[idx] = res.t_stop, res.monotone
             self.stats["rounds"] += res.rounds
             self.stats["replays"] += res.replays
@@ -172,10 +172,11 @@ class Labeler:
                 out.qpos, out.qvel, out.t_fail, out.t_stop, out.valid)
             self.stats["rounds"] += out.stats["rounds"]
             self.stats["replays"] += out.stats["replays"]
+            self.stats["rest_exits"] = self.stats.get("rest_exits", 0) + out.stats["rest_exits"]
             rounds = max(rounds, out.stats["rounds"])
             ticks += out.stats["ticks"]
             used += out.stats["lane_use"] * out.stats["ticks"]
-            self.stats["replay_steps"] += out.stats["replays"] * (self.replay_frames - 1) * self.sim.cfg.physics.substeps
+            self.stats["replay_steps"] += out.stats["replay_frames"] * self.sim.cfg.physics.substeps
             if progress is not None:
                 progress(idx.size)
         # This call's figures: the most rounds any scenario needed, the share of lane-frames that ran.

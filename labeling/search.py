@@ -9,7 +9,12 @@ The search interval is ``(lo, hi)`` with ``lo = -1`` (a virtual "stop before the
 ``hi = t_fail`` (an e-stop at t_fail cannot help: the object is already down), so a rollout without any
 safe frame gets ``t_stop = -1``.
 
-- ``bisection``: one candidate per rollout per round, the midpoint; ceil(log2(t_fail + 1)) rounds.
+- ``bisection``: one candidate per rollout per round, the midpoint; ceil(log2(t_fail + 1)) rounds. With
+  ``depth`` d > 1 a round runs the next d levels of the bisection tree at once (2^d - 1 candidates: the
+  midpoint, the midpoints of both halves, ...) and then walks them as d sequential rounds would:
+  **the same t_stop as plain bisection for any outcomes**, monotone or not, in ceil(rounds / d) rounds
+  for (2^d - 1) / d times the replays (speculative bisection: fewer sequential rounds where a round's
+  latency, not its replays, is the cost, as on the device labeller).
 - ``kary``: K evenly spaced candidates per rollout per round; ceil(log_{K+1}(t_fail + 1)) rounds. The
   interval shrinks to the gap between the last safe candidate before the first failing one and it.
 - ``sweep``: every frame 0 .. t_fail - 1 in one round. It defines t_stop for rollouts whose outcome is
@@ -48,8 +53,9 @@ class SearchResult:
 
 
 def search_stop_frames(oracle: Oracle, t_fail: np.ndarray, strategy: str = "bisection", k: int = 7,
-                       progress: Callable[[int], None] | None = None) -> SearchResult:
-    """t_stop for rollouts failing at ``t_fail`` (B,) (every entry >= 0) with the given strategy.
+                       progress: Callable[[int], None] | None = None, depth: int = 1) -> SearchResult:
+    """t_stop for rollouts failing at ``t_fail`` (B,) (every entry >= 0) with the given strategy
+    (``k``: K-ary candidates a round; ``depth``: bisection levels a round).
 
     ``progress`` is called with the number of replays after each round."""
     t_fail = np.asarray(t_fail, np.int64)
@@ -60,9 +66,74 @@ def search_stop_frames(oracle: Oracle, t_fail: np.ndarray, strategy: str = "bise
         raise ValueError(f"strategy: unknown {strategy!r}; choose from {STRATEGIES}")
     if strategy == "kary" and k < 1:
         raise ValueError(f"k: K-ary search needs k >= 1 candidates per round, got {k}")
+    if not (isinstance(depth, int) and 1 <= depth <= MAX_DEPTH):
+        raise ValueError(f"depth: bisection levels a round must be an int in 1..{MAX_DEPTH}, got {depth!r}")
     if strategy == "sweep":
         return _sweep(oracle, t_fail, progress)
-    return _narrow(oracle, t_fail, 1 if strategy == "bisection" else k, progress)
+    return _narrow(oracle, t_fail, Round(strategy, k, depth), progress)
+
+
+MAX_DEPTH = 6
+"""At most 63 candidates a round for the bisection tree."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Round:
+    """One round's rule of the interval strategies: ``kary`` (``k`` evenly spaced candidates) or
+    ``bisection`` (``depth`` levels of the bisection tree). NumPy in, NumPy out; JAX in, JAX out."""
+
+    strategy: str
+    k: int = 7
+    depth: int = 1
+
+    @property
+    def slots(self) -> int:
+        """Candidates a rollout can get in one round."""
+        return 2 ** self.depth - 1 if self.strategy == "bisection" else self.k
+
+    def candidates(self, lo, hi):
+        """(cand, ok), each (B, slots): the round's candidate frames inside (lo, hi) and which run."""
+        return tree_candidates(lo, hi, self.depth) if self.strategy == "bisection" else candidates(lo, hi, self.k)
+
+    def narrow(self, lo, hi, cand, outcome):
+        """(lo, hi) after the round's ``outcome`` (B, slots): 0 not run, 1 safe, 2 fails."""
+        if self.strategy == "bisection":
+            return tree_narrow(lo, hi, cand, outcome)
+        return narrow(lo, hi, cand, outcome)
+
+
+def tree_candidates(lo, hi, depth: int):
+    """The nodes of the bisection tree of ``depth`` levels inside (lo, hi) (B,), in heap order (node i's
+    fails child 2i + 1 holds the lower half (lo, m), its safe child 2i + 2 the upper half (m, hi)), and
+    which are run (B, 2^depth - 1): a node runs where its interval has an inner frame, its midpoint
+    lo + (hi - lo) // 2 (plain bisection's candidate). Distinct nodes of one row are distinct frames."""
+    xp = np if isinstance(lo, np.ndarray) else jnp
+    bounds, cand, ok = [(lo, hi)], [], []
+    for i in range(2 ** depth - 1):
+        l, h = bounds[i]
+        m = l + (h - l) // 2
+        run = h - l > 1
+        cand.append(m)
+        ok.append(run)
+        bounds += [(l, xp.where(run, m, h)), (xp.where(run, m, l), h)]  # an empty node's children: empty
+    return xp.stack(cand, axis=1), xp.stack(ok, axis=1)
+
+
+def tree_narrow(lo, hi, cand, outcome):
+    """(lo, hi) after a round of ``tree_candidates``: the path that sequential bisection would take,
+    node by node, until a node that did not run (its interval has no inner frame)."""
+    xp = np if isinstance(lo, np.ndarray) else jnp
+    rows = xp.arange(lo.shape[0])
+    node = xp.zeros(lo.shape[0], lo.dtype)
+    n = cand.shape[1]
+    for _ in range(int(math.log2(n + 1))):
+        at = xp.minimum(node, n - 1)
+        o = xp.where(node < n, outcome[rows, at], 0)
+        c = cand[rows, at]
+        hi = xp.where(o == 2, c, hi)
+        lo = xp.where(o == 1, c, lo)
+        node = xp.where(o == 2, 2 * node + 1, xp.where(o == 1, 2 * node + 2, n))
+    return lo, hi
 
 
 def candidates(lo, hi, k: int):
@@ -94,7 +165,7 @@ def narrow(lo, hi, cand, outcome):
     return new_lo, new_hi
 
 
-def _narrow(oracle: Oracle, t_fail: np.ndarray, k: int, progress) -> SearchResult:
+def _narrow(oracle: Oracle, t_fail: np.ndarray, rule: Round, progress) -> SearchResult:
     b = t_fail.size
     lo = np.full(b, -1, np.int64)
     hi = t_fail.copy()
@@ -103,14 +174,14 @@ def _narrow(oracle: Oracle, t_fail: np.ndarray, k: int, progress) -> SearchResul
         active = np.flatnonzero(hi - lo > 1)
         if active.size == 0:
             break
-        cand, ok = candidates(lo[active], hi[active], k)
+        cand, ok = rule.candidates(lo[active], hi[active])
         rows, cols = np.nonzero(ok)
         fails = np.asarray(oracle(active[rows], cand[rows, cols]), bool)
         rounds += 1
         replays += rows.size
         outcome = np.zeros(cand.shape, np.int8)  # 0: not run, 1: safe, 2: fails
         outcome[rows, cols] = np.where(fails, 2, 1)
-        lo[active], hi[active] = narrow(lo[active], hi[active], cand, outcome)
+        lo[active], hi[active] = rule.narrow(lo[active], hi[active], cand, outcome)
         if progress is not None:
             progress(rows.size)
     return SearchResult(lo.astype(np.int32), np.ones(b, bool), rounds, replays)
@@ -135,9 +206,9 @@ def _sweep(oracle: Oracle, t_fail: np.ndarray, progress) -> SearchResult:
     return SearchResult(t_stop, monotone, 1 if rows.size else 0, int(rows.size))
 
 
-def expected_rounds(t_fail: int, strategy: str, k: int = 7) -> int:
+def expected_rounds(t_fail: int, strategy: str, k: int = 7, depth: int = 1) -> int:
     """Rounds a strategy needs for one rollout failing at ``t_fail`` (search space t_fail + 1 gaps)."""
     if strategy == "sweep":
         return 1 if t_fail > 0 else 0
-    base = 2 if strategy == "bisection" else k + 1
+    base = 2 ** depth if strategy == "bisection" else k + 1
     return math.ceil(math.log(t_fail + 1, base) - 1e-12) if t_fail > 0 else 0

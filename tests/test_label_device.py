@@ -18,7 +18,9 @@ from prefail_jax.sim.types import SimState
 
 @pytest.fixture(scope="module")
 def labelled():
-    cfg = box_config(**{"physics.horizon_s": 1.0, "estop.settle_s": 0.2})
+    # settle 0.4 s: 23-frame replays, long enough for safe ones to end at rest (natively 5 of the 6 the
+    # search runs, at frames 15-19)
+    cfg = box_config(**{"physics.horizon_s": 1.0, "estop.settle_s": 0.4})
     scn = sample_scenarios(jax.random.key(21), cfg, 6)
     sim = Simulator(cfg, "mjx")
     labeler = Labeler(sim, LabelConfig(lanes=4))  # fewer lanes than scenarios: lanes take new jobs
@@ -41,6 +43,26 @@ def test_device_labels_meet_the_t_stop_definition(labelled):
     fell = (np.asarray(rep.fail_frame) >= 0) | ~np.asarray(rep.valid)
     np.testing.assert_array_equal(fell, np.r_[np.zeros(failed.size, bool), np.ones(failed.size, bool)])
     assert np.all(labels.t_stop[~labels.failed] == -1)
+    # Safe replays ended at rest (23 frames, the arm still from frame 10, 3 frames held), and the host's
+    # full-length replays above still find t_stop safe: the exit called nothing safe that falls later.
+    assert labeler.stats["rest_exits"] >= 1
+    assert 0 < labeler.stats["replay_steps"] < labeler.stats["replays"] * (labeler.replay_frames - 1) * 17
+
+
+def test_rest_exit_counts_frames_at_rest_after_the_arm_stops():
+    """Known answers of the rest test (defaults: the arm still 10 frames after the stop frame)."""
+    from prefail_jax.labeling.device import arm_stop_frames, rest_exit_frames
+    from prefail_jax.sim import SimConfig
+
+    cfg = SimConfig()
+    assert arm_stop_frames(cfg) == 10  # ceil((0.024 + 0.3) * 30)
+    still = np.ones((4, 41), bool)
+    still[1, 11] = False  # moving at frame 11: the count starts again
+    still[2, 10:] = False  # never at rest after the stop
+    ang = np.ones((4, 41), bool)
+    ang[3, :13] = False  # spinning until frame 12
+    np.testing.assert_array_equal(rest_exit_frames(cfg, still, ang, 3), [12, 14, -1, 15])
+    np.testing.assert_array_equal(rest_exit_frames(cfg, still, ang, 1), [10, 10, -1, 13])
 
 
 def test_device_labeller_rejects_what_it_cannot_run(labelled):
@@ -78,3 +100,14 @@ def test_device_labels_equal_the_native_labeller_where_the_backends_agree(labell
     assert both.sum() >= 2
     assert np.all(np.abs(native.t_fail[both] - labels.t_fail[both]) <= 3)  # as tests/test_mjx.py allows
     np.testing.assert_array_equal(labels.t_stop[both], native.t_stop[both])
+
+
+def test_device_bisection_tree_gives_plain_bisections_labels(labelled):
+    """Two levels of the bisection tree a round on the device: the same labels as one level, in fewer
+    rounds and more replays (the same compiled rollouts, so the same t_fail too)."""
+    cfg, scn, sim, labeler, _, labels = labelled
+    tree = Labeler(sim, LabelConfig(lanes=4, depth=2))
+    _, out = tree.label_scenarios(scn)
+    np.testing.assert_array_equal(out.t_fail, labels.t_fail)
+    np.testing.assert_array_equal(out.t_stop, labels.t_stop)
+    assert tree.stats["rounds"] < labeler.stats["rounds"] and tree.stats["replays"] > labeler.stats["replays"]

@@ -67,6 +67,65 @@ def test_non_monotone_outcome():
         assert safe[t] and not safe[t + 1], (strategy, t)
 
 
+@pytest.mark.parametrize("depth", [2, 3, 5])
+def test_bisection_tree_gives_bisections_t_stop_for_any_outcome(depth):
+    """Speculative bisection (``depth`` levels a round) walks the tree as plain bisection would: the same
+    t_stop on random, mostly non-monotone outcomes, in ceil(rounds / depth) rounds, never more than
+    2^depth - 1 distinct frames a rollout a round, and for the paper's t_fail of 149 at most 8 levels."""
+    rng = np.random.default_rng(depth)
+    t_fail = np.concatenate([rng.integers(0, 150, 400), [0, 1, 2, 149]])
+    fails_at = [rng.random(int(t)) < rng.random() for t in t_fail]
+    calls = []
+
+    def oracle(rows, frames):
+        calls.append((rows.copy(), frames.copy()))
+        return np.array([fails_at[r][f] for r, f in zip(rows, frames)], bool)
+
+    plain = search_stop_frames(oracle, t_fail, "bisection")
+    calls.clear()
+    tree = search_stop_frames(oracle, t_fail, "bisection", depth=depth)
+    np.testing.assert_array_equal(tree.t_stop, plain.t_stop)
+    assert tree.rounds == -(-plain.rounds // depth) == max(expected_rounds(int(f), "bisection", depth=depth)
+                                                            for f in t_fail)
+    assert plain.replays < tree.replays <= plain.replays * (2 ** depth - 1)
+    for rows, frames in calls:
+        assert np.all((frames >= 0) & (frames < t_fail[rows]))
+        assert len(set(zip(rows.tolist(), frames.tolist()))) == rows.size
+        assert np.bincount(rows).max() <= 2 ** depth - 1
+
+
+def test_bisection_tree_known_nodes():
+    """The depth-2 tree inside (-1, 149): the midpoint 74, then 36 below it and 111 above; inside (3, 5)
+    only 4 runs."""
+    from prefail_jax.labeling.search import tree_candidates, tree_narrow
+
+    cand, ok = tree_candidates(np.array([-1, 3]), np.array([149, 5]), 2)
+    np.testing.assert_array_equal(cand[0], [74, 36, 111])
+    np.testing.assert_array_equal(ok, [[True, True, True], [True, False, False]])
+    # 74 fails, 36 is safe: (36, 74), as two rounds of bisection would leave it.
+    lo, hi = tree_narrow(np.array([-1]), np.array([149]), cand[:1], np.array([[2, 1, 0]]))
+    assert (lo[0], hi[0]) == (36, 74)
+
+
+def test_bisection_tree_is_the_same_in_jax():
+    """The device labeller runs the same rule on JAX arrays (inside its jitted loop)."""
+    import jax.numpy as jnp
+    from prefail_jax.labeling.search import Round
+
+    rng = np.random.default_rng(7)
+    lo = rng.integers(-1, 100, 64)
+    hi = lo + rng.integers(1, 60, 64)
+    rule = Round("bisection", depth=3)
+    cand, ok = rule.candidates(lo, hi)
+    jcand, jok = rule.candidates(jnp.asarray(lo), jnp.asarray(hi))
+    np.testing.assert_array_equal(np.asarray(jcand), cand)
+    np.testing.assert_array_equal(np.asarray(jok), ok)
+    outcome = np.where(ok, rng.integers(1, 3, cand.shape), 0)
+    for a, b in zip(rule.narrow(lo, hi, cand, outcome),
+                    rule.narrow(jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(cand), jnp.asarray(outcome))):
+        np.testing.assert_array_equal(np.asarray(b), a)
+
+
 def test_bad_input():
     oracle, _ = threshold_oracle(np.array([0]))
     with pytest.raises(ValueError, match="strategy"):
@@ -75,3 +134,5 @@ def test_bad_input():
         search_stop_frames(oracle, np.array([-1]), "bisection")
     with pytest.raises(ValueError, match="k"):
         search_stop_frames(oracle, np.array([3]), "kary", k=0)
+    with pytest.raises(ValueError, match="depth"):
+        search_stop_frames(oracle, np.array([3]), "bisection", depth=0)
