@@ -36,7 +36,7 @@ label_device() {  # with a row without the rest exit of replays (2026-12-22: 237
     --out "$RES/label_device.md" > "$RES/label_device.log" 2>&1
 }
 paper_build() {  # cold again: the default train.py's dataset step
-  PREFAIL_JAX_CACHE=/tmp/w/xla_paper timeout 240 python3 - > "$RES/paper_build.log" 2>&1 <<'PY'
+  PREFAIL_JAX_CACHE=/tmp/w/xla_paper timeout 300 python3 - > "$RES/paper_build.log" 2>&1 <<'PY'
 import time
 t0 = time.perf_counter()
 from prefail_jax.labeling import LabelConfig, generate_dataset, preset
@@ -87,7 +87,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-label_device label_depth paper_build paper_recipe paper_noimages label_kary label_cached closed_loop}; do
+for step in ${STEPS:-label_device paper_build label_depth paper_recipe paper_noimages label_kary label_cached closed_loop}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done
