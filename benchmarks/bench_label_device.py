@@ -13,6 +13,7 @@ native row).
 
     python benchmarks/bench_label_device.py --n 4096 16384 --out results.md     # GPU host
     python benchmarks/bench_label_device.py --n 8 --lanes 8 --horizon 1.0       # CPU smoke run
+    python benchmarks/bench_label_device.py --n 64 --lanes 64 --families box --skip-native --compare-rest  # CPU: ticks
     python benchmarks/bench_label_device.py --n 16384 --strategy kary --k 3      # K replays a failure a round
     python benchmarks/bench_label_device.py --n 16384 --depth 2 --skip-native    # 2 bisection levels a round
 """
@@ -31,12 +32,14 @@ import numpy as np
 
 from prefail_jax.labeling import DatasetConfig, LabelConfig, Labeler
 from prefail_jax.labeling.pipeline import shard_scenarios
-from prefail_jax.sim import Simulator
+from prefail_jax.sim import SimConfig, Simulator
 from prefail_jax.sim.native import default_threads
 
 
 def scenarios(n: int, seed: int, sim_overrides: dict):
-    dcfg = DatasetConfig(num_trajectories=n, shard_size=n, seed=seed, sim=sim_overrides)
+    families = sim_overrides.get("object.families")
+    share = DatasetConfig.box_fraction if families is None else SimConfig().with_families(families).object.box_fraction
+    dcfg = DatasetConfig(num_trajectories=n, shard_size=n, seed=seed, sim=sim_overrides, box_fraction=share)
     return dcfg.sim_config(), shard_scenarios(dcfg, 0)
 
 
@@ -74,6 +77,7 @@ def main(argv=None) -> int:
     p.add_argument("--depth", type=int, default=1,
                    help="bisection: levels of the bisection tree a round (the same t_stop, fewer rounds)")
     p.add_argument("--horizon", type=float, default=None, help="physics.horizon_s override (smoke runs)")
+    p.add_argument("--families", nargs="+", default=None, help="shape buckets sampled (CPU runs: box alone)")
     p.add_argument("--skip-native", action="store_true")
     p.add_argument("--compare-rest", action="store_true",
                    help="a second device row without the rest exit of replays (label.rest_speed=0), same scenarios")
@@ -81,6 +85,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     label = LabelConfig(lanes=args.lanes, strategy=args.strategy, k=args.k, depth=args.depth)  # checked before any work
     overrides = {} if args.horizon is None else {"physics.horizon_s": args.horizon}
+    if args.families:
+        overrides["object.families"] = list(args.families)
     cfg, _ = scenarios(max(args.n), 0, overrides)
     mjx_sim = Simulator(cfg, "mjx")
     rows, lines, compiled = [], [], {}
@@ -92,8 +98,8 @@ def main(argv=None) -> int:
         lines[:] = [f"Labelling on {device} ({os.cpu_count()} host cores), {search}; device labeller of at "
                     f"most {args.lanes} lanes, one per size, sized by its largest bucket\n",
                     "| n | backend | labelled traj/s | ratio to native | fail rate | rounds | worlds per call | "
-                    "lane use | replay frames per failure | outcome agrees | t_stop equal where t_fail equal |",
-                    "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+                    "loop ticks | lane use | replay frames per failure | outcome agrees | t_stop equal where t_fail equal |",
+                    "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         lines.extend(r["line"] for r in rows)
         for n, (wall, per_bucket) in compiled.items():
             lines.append(f"\nn = {n}: compile of every bucket {wall:.0f} s in parallel threads (cold unless the "
@@ -119,7 +125,7 @@ def main(argv=None) -> int:
             nat_rate = n / (time.perf_counter() - t0)
             rows.append({"n": n, "backend": "native", "rate": nat_rate, "line":
                          f"| {n} | native ({default_threads()} threads) | {per_s(nat_rate)} | 1.0 | "
-                         f"{native.failed.mean():.2f} | {nat.stats['rounds']} | - | - | "
+                         f"{native.failed.mean():.2f} | {nat.stats['rounds']} | - | - | - | "
                          f"{nat.stats['replay_steps'] / cfg.physics.substeps / max(int(native.failed.sum()), 1):.0f} | - | - |"})
             print(report(), file=sys.stderr, flush=True)
         first = None
@@ -134,9 +140,11 @@ def main(argv=None) -> int:
             per_failure = st["replay_steps"] / cfg.physics.substeps / max(int(dev.failed.sum()), 1)
             rows.append({"n": n, "backend": f"mjx {name}", "rate": rate, "replays": st["replays"],
                          "rest_exits": st.get("rest_exits", 0), "replay_frames_per_failure": per_failure,
+                         "ticks": st["last_ticks"], "lane_use": st.get("lane_use"),
                          "worlds": lab.device_labeler.worlds,
                          "line": f"| {n} | mjx, {name} | {per_s(rate)} | {ratio} | {dev.failed.mean():.2f} | "
-                                 f"{st['last_rounds']} | {lab.device_labeler.worlds} | {st.get('lane_use', float('nan')):.2f} | "
+                                 f"{st['last_rounds']} | {lab.device_labeler.worlds} | {st['last_ticks']} | "
+                                 f"{st.get('lane_use', float('nan')):.2f} | "
                                  f"{per_failure:.0f} | {agree} | {teq} |"})
             first = dev if first is None else first
             print(report(), file=sys.stderr, flush=True)

@@ -179,8 +179,10 @@ class Labeler:
             self.stats["replay_steps"] += out.stats["replay_frames"] * self.sim.cfg.physics.substeps
             if progress is not None:
                 progress(idx.size)
-        # This call's figures: the most rounds any scenario needed, the share of lane-frames that ran.
-        self.stats.update(last_rounds=rounds, lane_use=used / max(ticks, 1))
+        # This call's figures: the most rounds any scenario needed, the loop's iterations over its buckets
+        # (each one frame of every lane: the wall time where a frame's latency is the cost), the share of
+        # lane-frames that ran.
+        self.stats.update(last_rounds=rounds, last_ticks=ticks, lane_use=used / max(ticks, 1))
         rollout = outputs(self.sim.cfg, scn, qpos, qvel)
         # The rollout's own tests of the same saved states; a disagreement would be a rounding
         # difference between two compiled programs, counted so that it shows.
