@@ -105,8 +105,8 @@ class BucketLabels:
     valid: np.ndarray  # (N,) bool
     stats: dict
     """rounds (the most any scenario needed), replays, rest_exits (replays ended at rest, before their last
-    frame), replay_frames (frames the replays stepped), ticks (loop iterations), lane_use (share of lane-frames that ran a job), seconds (run time,
-    compilation excluded)."""
+    frame), replay_frames (frames the replays stepped), ticks (loop iterations), lane_use (share of
+    lane-frames that ran a job), seconds (run time, compilation excluded)."""
 
 
 def arm_stop_frames(cfg: SimConfig) -> int:
@@ -217,8 +217,9 @@ class DeviceLabeler:
             raise ValueError(f"scn: every scenario must be of bucket {family!r} ({k}); got buckets "
                              f"{sorted(set(bucket.tolist()))}")
         self.compile([family], scn)
-        parts, stats = [], {"rounds": 0, "replays": 0, "rest_exits": 0, "replay_frames": 0, "ticks": 0, "lane_frames": 0, "busy": 0,
-                            "seconds": 0.0}
+        parts = []
+        stats = {"rounds": 0, "replays": 0, "rest_exits": 0, "replay_frames": 0, "ticks": 0, "lane_frames": 0,
+                 "busy": 0, "seconds": 0.0}
         for lo in range(0, scn.batch_size, self.worlds):
             padded, count = self._padded(scn, lo)
             t0 = time.perf_counter()
