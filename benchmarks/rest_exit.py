@@ -4,8 +4,8 @@ A replay runs ``SimConfig.replay_frames`` frames (the stop frame, then latency +
 and fails if the object falls within them. Once the arm has stopped the carrier holds still, so an object
 that has come to rest on it stays there: a replay could end as safe at the first frame, after the arm's
 stop, from which the object has been at rest for ``hold`` frames (the device labeller's
-``LabelConfig.rest_speed``, ``rest_spin``, ``rest_frames``). This script runs full-length replays with C MuJoCo around the boundaries
-that the t_stop search probes (every frame from ``t_stop - before`` to ``t_fail - 1`` of each failure)
+``LabelConfig.rest_speed``, ``rest_spin``, ``rest_frames``). This script runs full-length replays with
+C MuJoCo around the boundaries that the t_stop search probes (every frame from ``t_stop - before`` to ``t_fail - 1`` of each failure)
 and counts, for rest rules of several thresholds, the replays the rule would have called safe that
 fell later (must be 0) and the replay frames it saves.
 
