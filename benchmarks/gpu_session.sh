@@ -19,6 +19,7 @@
 # (benchmarks/results/gpu_h100_2026-12-17.md); the paper run, the baselines, the device labeller cold, the MJX
 # paper build and the native table on 2026-12-21 (gpu_h200_2026-12-21.md); the paper run again, three rows of the
 # MJX closed loop at paper scale and the 4,096-world closed-loop benchmark on 2026-12-22 (gpu_h200_2026-12-22.md).
+# The second session of 2026-12-22 got no machine (eight failed starts): none of the order below has run yet.
 # The default order below puts first what is still missing: the device labeller at 16,384 with the rest exit of
 # replays against without it and native (14), the paper build through MJX with its shards labelled in one group
 # (235 s in 2,048-scenario groups on 2026-12-21), the A/B without images (12), the K-ary and warm-cache labellers

@@ -28,13 +28,11 @@ def labelled():
     return cfg, scn, sim, labeler, rollout, labels
 
 
-def test_device_labels_meet_the_t_stop_definition(labelled):
-    cfg, scn, sim, labeler, rollout, labels = labelled
-    assert labeler.on_device and labeler.stats["fail_frame_mismatch"] == 0
-    np.testing.assert_array_equal(labels.t_fail, rollout.fail_frame)  # the saved states' own t_fail
+def assert_boundaries(cfg, scn, sim, labeler, rollout, labels):
+    """An e-stop at t_stop is safe and one frame later it is not: host replays (full length) of the kept
+    states; successes have no t_stop."""
     failed = np.flatnonzero(labels.failed & (labels.t_stop >= 0))
-    assert failed.size >= 1 and labeler.stats["replays"] >= 3
-    # An e-stop at t_stop is safe and one frame later it is not: host replays of the kept states.
+    assert failed.size >= 1
     rows = np.concatenate([failed, failed])
     frames = np.concatenate([labels.t_stop[failed], labels.t_stop[failed] + 1])
     state = SimState(np.asarray(rollout.qpos)[rows, frames], np.asarray(rollout.qvel)[rows, frames])
@@ -43,6 +41,14 @@ def test_device_labels_meet_the_t_stop_definition(labelled):
     fell = (np.asarray(rep.fail_frame) >= 0) | ~np.asarray(rep.valid)
     np.testing.assert_array_equal(fell, np.r_[np.zeros(failed.size, bool), np.ones(failed.size, bool)])
     assert np.all(labels.t_stop[~labels.failed] == -1)
+
+
+def test_device_labels_meet_the_t_stop_definition(labelled):
+    cfg, scn, sim, labeler, rollout, labels = labelled
+    assert labeler.on_device and labeler.stats["fail_frame_mismatch"] == 0
+    np.testing.assert_array_equal(labels.t_fail, rollout.fail_frame)  # the saved states' own t_fail
+    assert labeler.stats["replays"] >= 3
+    assert_boundaries(*labelled)
     # Safe replays ended at rest (23 frames, the arm still from frame 10, 3 frames held), and the host's
     # full-length replays above still find t_stop safe: the exit called nothing safe that falls later.
     assert labeler.stats["rest_exits"] >= 1
@@ -111,3 +117,14 @@ def test_device_bisection_tree_gives_plain_bisections_labels(labelled):
     np.testing.assert_array_equal(out.t_fail, labels.t_fail)
     np.testing.assert_array_equal(out.t_stop, labels.t_stop)
     assert tree.stats["rounds"] < labeler.stats["rounds"] and tree.stats["replays"] > labeler.stats["replays"]
+
+
+def test_device_kary_search_ends_on_boundaries(labelled):
+    """K-ary rounds on the device (K = 3 slots a failure a round): every t_stop a boundary by full-length
+    host replays, in fewer rounds than bisection."""
+    cfg, scn, sim, labeler, rollout, labels = labelled
+    kary = Labeler(sim, LabelConfig(lanes=4, strategy="kary", k=3))
+    _, out = kary.label_scenarios(scn)
+    np.testing.assert_array_equal(out.t_fail, labels.t_fail)
+    assert_boundaries(cfg, scn, sim, kary, rollout, out)
+    assert kary.stats["rounds"] < labeler.stats["rounds"]
