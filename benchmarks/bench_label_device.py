@@ -67,7 +67,7 @@ def device_labelers(lab, sim, label, compare_rest: bool, scn):
         yield "device labeller, no rest exit", plain
 
 
-def main(argv=None) -> int:
+def parse_args(argv):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--n", type=int, nargs="+", default=[4096, 16384])
     p.add_argument("--lanes", type=int, default=4096)
@@ -82,7 +82,45 @@ def main(argv=None) -> int:
     p.add_argument("--compare-rest", action="store_true",
                    help="a second device row without the rest exit of replays (label.rest_speed=0), same scenarios")
     p.add_argument("--out", default=None, help="markdown table, rewritten after every row")
-    args = p.parse_args(argv)
+    return p.parse_args(argv)
+
+
+def replay_frames_per_failure(stats: dict, labels, substeps: int) -> float:
+    return stats["replay_steps"] / substeps / max(int(labels.failed.sum()), 1)
+
+
+def native_row(n: int, cfg, label: LabelConfig, scn) -> tuple[dict, object]:
+    """The native labeller's row (the same search on the host threads) and its labels."""
+    nat = Labeler(Simulator(cfg, "native"), label)
+    t0 = time.perf_counter()
+    _, labels = nat.label_scenarios(scn)
+    rate = n / (time.perf_counter() - t0)
+    per_failure = replay_frames_per_failure(nat.stats, labels, cfg.physics.substeps)
+    return {"n": n, "backend": "native", "rate": rate, "replay_frames_per_failure": per_failure,
+            "line": f"| {n} | native ({default_threads()} threads) | {per_s(rate)} | 1.0 | {labels.failed.mean():.2f} | "
+                    f"{nat.stats['rounds']} | - | - | - | {per_failure:.0f} | - | - |"}, labels
+
+
+def device_row(n: int, name: str, lab: Labeler, scn, ref, native_rate) -> tuple[dict, object]:
+    """A device labeller's row and its labels; ``ref``: the labels its agreement columns compare with
+    (None: none), ``native_rate``: the native row's rate (None: none)."""
+    t0 = time.perf_counter()
+    _, labels = lab.label_scenarios(scn)
+    rate = n / (time.perf_counter() - t0)
+    agree, teq = agreement(labels, ref) if ref is not None else ("-", "-")
+    ratio = f"{rate / native_rate:.1f}" if native_rate else "-"
+    st, worlds = lab.stats, lab.device_labeler.worlds
+    per_failure = replay_frames_per_failure(st, labels, lab.sim.cfg.physics.substeps)
+    return {"n": n, "backend": f"mjx {name}", "rate": rate, "replays": st["replays"],
+            "rest_exits": st.get("rest_exits", 0), "replay_frames_per_failure": per_failure,
+            "ticks": st["last_ticks"], "lane_use": st.get("lane_use"), "worlds": worlds,
+            "line": f"| {n} | mjx, {name} | {per_s(rate)} | {ratio} | {labels.failed.mean():.2f} | "
+                    f"{st['last_rounds']} | {worlds} | {st['last_ticks']} | {st.get('lane_use', float('nan')):.2f} | "
+                    f"{per_failure:.0f} | {agree} | {teq} |"}, labels
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
     label = LabelConfig(lanes=args.lanes, strategy=args.strategy, k=args.k, depth=args.depth)  # checked before any work
     overrides = {} if args.horizon is None else {"physics.horizon_s": args.horizon}
     if args.families:
@@ -108,6 +146,7 @@ def main(argv=None) -> int:
         if args.out:
             with open(args.out, "w") as f:
                 f.write(text + "\n")
+        print(text, file=sys.stderr, flush=True)
         return text
 
     for n in args.n:
@@ -116,38 +155,18 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         per_bucket = lab.prepare(scn)
         compiled[n] = (time.perf_counter() - t0, per_bucket)
-        print(report(), file=sys.stderr, flush=True)
-        native = None
+        report()
+        ref = native_rate = None
         if not args.skip_native:
-            nat = Labeler(Simulator(cfg, "native"), label)  # the same search on the host
-            t0 = time.perf_counter()
-            _, native = nat.label_scenarios(scn)
-            nat_rate = n / (time.perf_counter() - t0)
-            rows.append({"n": n, "backend": "native", "rate": nat_rate, "line":
-                         f"| {n} | native ({default_threads()} threads) | {per_s(nat_rate)} | 1.0 | "
-                         f"{native.failed.mean():.2f} | {nat.stats['rounds']} | - | - | - | "
-                         f"{nat.stats['replay_steps'] / cfg.physics.substeps / max(int(native.failed.sum()), 1):.0f} | - | - |"})
-            print(report(), file=sys.stderr, flush=True)
-        first = None
+            row, ref = native_row(n, cfg, label, scn)
+            rows.append(row)
+            native_rate = row["rate"]
+            report()
         for name, lab in device_labelers(lab, mjx_sim, label, args.compare_rest, scn):
-            t0 = time.perf_counter()
-            _, dev = lab.label_scenarios(scn)
-            rate = n / (time.perf_counter() - t0)
-            ref = native if native is not None else first  # no native row: the first device row
-            agree, teq = agreement(dev, ref) if ref is not None else ("-", "-")
-            ratio = f"{rate / nat_rate:.1f}" if native is not None else "-"
-            st = lab.stats
-            per_failure = st["replay_steps"] / cfg.physics.substeps / max(int(dev.failed.sum()), 1)
-            rows.append({"n": n, "backend": f"mjx {name}", "rate": rate, "replays": st["replays"],
-                         "rest_exits": st.get("rest_exits", 0), "replay_frames_per_failure": per_failure,
-                         "ticks": st["last_ticks"], "lane_use": st.get("lane_use"),
-                         "worlds": lab.device_labeler.worlds,
-                         "line": f"| {n} | mjx, {name} | {per_s(rate)} | {ratio} | {dev.failed.mean():.2f} | "
-                                 f"{st['last_rounds']} | {lab.device_labeler.worlds} | {st['last_ticks']} | "
-                                 f"{st.get('lane_use', float('nan')):.2f} | "
-                                 f"{per_failure:.0f} | {agree} | {teq} |"})
-            first = dev if first is None else first
-            print(report(), file=sys.stderr, flush=True)
+            row, labels = device_row(n, name, lab, scn, ref, native_rate)
+            rows.append(row)
+            ref = labels if ref is None else ref  # no native row: the first device row
+            report()
     print(report())
     if args.out:
         with open(os.path.splitext(args.out)[0] + ".json", "w") as f:
