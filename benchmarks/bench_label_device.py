@@ -112,7 +112,7 @@ def device_row(n: int, name: str, lab: Labeler, scn, ref, native_rate) -> tuple[
     st, worlds = lab.stats, lab.device_labeler.worlds
     per_failure = replay_frames_per_failure(st, labels, lab.sim.cfg.physics.substeps)
     return {"n": n, "backend": f"mjx {name}", "rate": rate, "replays": st["replays"],
-            "rest_exits": st.get("rest_exits", 0), "replay_frames_per_failure": per_failure,
+            "rest_exits": st["rest_exits"], "replay_frames_per_failure": per_failure,
             "ticks": st["last_ticks"], "lane_use": st.get("lane_use"), "worlds": worlds,
             "line": f"| {n} | mjx, {name} | {per_s(rate)} | {ratio} | {labels.failed.mean():.2f} | "
                     f"{st['last_rounds']} | {worlds} | {st['last_ticks']} | {st.get('lane_use', float('nan')):.2f} | "
@@ -146,8 +146,10 @@ def main(argv=None) -> int:
         if args.out:
             with open(args.out, "w") as f:
                 f.write(text + "\n")
-        print(text, file=sys.stderr, flush=True)
         return text
+
+    def progress():  # the table so far, after every row
+        print(report(), file=sys.stderr, flush=True)
 
     for n in args.n:
         _, scn = scenarios(n, 1, overrides)
@@ -155,18 +157,18 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         per_bucket = lab.prepare(scn)
         compiled[n] = (time.perf_counter() - t0, per_bucket)
-        report()
+        progress()
         ref = native_rate = None
         if not args.skip_native:
             row, ref = native_row(n, cfg, label, scn)
             rows.append(row)
             native_rate = row["rate"]
-            report()
+            progress()
         for name, lab in device_labelers(lab, mjx_sim, label, args.compare_rest, scn):
             row, labels = device_row(n, name, lab, scn, ref, native_rate)
             rows.append(row)
             ref = labels if ref is None else ref  # no native row: the first device row
-            report()
+            progress()
     print(report())
     if args.out:
         with open(os.path.splitext(args.out)[0] + ".json", "w") as f:

@@ -21,7 +21,7 @@ import jax
 import numpy as np
 
 from prefail_jax.labeling import LabelConfig, Labeler
-from prefail_jax.labeling.device import rest_exit_frames
+from prefail_jax.labeling.device import object_motion, rest_exit_frames
 from prefail_jax.sim import SimConfig, Simulator, sample_scenarios
 from prefail_jax.sim.scene import compile_scene
 from prefail_jax.sim.types import SimState
@@ -51,9 +51,7 @@ def replay_speeds(sim: Simulator, scn, rollout, rows, frames) -> tuple[np.ndarra
     state = SimState(np.asarray(rollout.qpos)[rows, frames], np.asarray(rollout.qvel)[rows, frames])
     rep = sim.replay(jax.tree.map(lambda x: np.asarray(x)[rows], scn), state, frames, r,
                      stop_time=frames / sim.cfg.physics.frame_rate_hz)
-    qvel = np.asarray(rep.qvel)
-    o = info.object_dof_adr
-    lin, ang = np.linalg.norm(qvel[..., o:o + 3], axis=-1), np.linalg.norm(qvel[..., o + 3:o + 6], axis=-1)
+    lin, ang = (np.asarray(x) for x in object_motion(info, np.asarray(rep.qvel)))
     fall = np.where(np.asarray(rep.fail_frame) >= 0, np.asarray(rep.fail_frame) - frames, -1)
     return lin, ang, np.where(np.asarray(rep.valid), fall, 0)
 

@@ -90,7 +90,7 @@ class _Ctx(NamedTuple):
     reset: Any  # SimState (W,) of every scenario's reset
     replay_frames: int
     count: jax.Array  # () int32 real scenarios of the call
-    rest: tuple | None  # (speed m/s, angular speed rad/s, frames) of the rest exit, None: off
+    rest: RestExit | None  # the rest exit of replays, None: off
     rule: Round  # the search's rounds
 
 
@@ -107,6 +107,21 @@ class BucketLabels:
     """rounds (the most any scenario needed), replays, rest_exits (replays ended at rest, before their last
     frame), replay_frames (frames the replays stepped), ticks (loop iterations), lane_use (share of
     lane-frames that ran a job), seconds (run time, compilation excluded)."""
+
+
+class RestExit(NamedTuple):
+    """The rest exit of replays (``LabelConfig.rest_speed``, ``rest_spin``, ``rest_frames``)."""
+
+    speed: float  # m/s
+    spin: float  # rad/s
+    frames: int  # in a row
+
+
+def object_motion(info, qvel):
+    """(speed m/s, angular speed rad/s) of the object from states' velocities qvel (..., nv): what the
+    rest exit compares with its thresholds (NumPy or JAX in, JAX out)."""
+    o = info.object_dof_adr
+    return jnp.linalg.norm(qvel[..., o:o + 3], axis=-1), jnp.linalg.norm(qvel[..., o + 3:o + 6], axis=-1)
 
 
 def arm_stop_frames(cfg: SimConfig) -> int:
@@ -129,8 +144,9 @@ def rest_exit_frames(cfg: SimConfig, still_lin: np.ndarray, still_ang: np.ndarra
     still = np.asarray(still_lin) & np.asarray(still_ang)
     count = np.zeros(still.shape[0], np.int32)
     out = np.full(still.shape[0], -1, np.int32)
+    arm_stop = arm_stop_frames(cfg)
     for i in range(still.shape[1]):
-        count = np.asarray(rest_count(count, still[:, i], np.full_like(count, i), arm_stop_frames(cfg)))
+        count = np.asarray(rest_count(count, still[:, i], np.full_like(count, i), arm_stop))
         out = np.where((out < 0) & (count >= hold), i, out)
     return out
 
@@ -175,7 +191,7 @@ class DeviceLabeler:
         self.rule = Round(self.label_cfg.strategy, self.label_cfg.k, self.label_cfg.depth)
         self.replay_frames = cfg.replay_frames
         lc = self.label_cfg
-        self.rest = (lc.rest_speed, lc.rest_spin, lc.rest_frames) if lc.rest_speed > 0 else None
+        self.rest = RestExit(lc.rest_speed, lc.rest_spin, lc.rest_frames) if lc.rest_speed > 0 else None
         self._fns = {}
         self.compile_s: dict[str, float] = {}  # seconds each bucket's labeller took to compile
 
@@ -243,9 +259,9 @@ class DeviceLabeler:
 
 
 def _label(cfg: SimConfig, family: str, model: mjx.Model, lanes: int, rule: Round, replay_frames: int,
-           rest: tuple | None, scn: Scenario, count: jax.Array):
+           rest: RestExit | None, scn: Scenario, count: jax.Array):
     """The whole labelling of W scenarios of one bucket (the first ``count`` real) on ``lanes`` lanes;
-    ``rest``: (speed, angular speed, frames) of the rest exit of replays, None for none."""
+    ``rest``: the rest exit of replays, None for none."""
     info = compile_scene(cfg, family)
     w, t, k = scn.batch_size, cfg.physics.num_frames, rule.slots
     reset = world.reset_state(cfg, scn)
@@ -271,7 +287,7 @@ def _label(cfg: SimConfig, family: str, model: mjx.Model, lanes: int, rule: Roun
         s = _gather(scn, jnp.minimum(lanes_.world, w - 1))  # each lane's scenario, once per tick
         lanes_ = _advance(ctx, s, lanes_)
         worlds, lanes_ = _observe(ctx, s, worlds, lanes_)
-        replay_over = lanes_.fell if rest is None else lanes_.fell | (lanes_.rest >= rest[2])
+        replay_over = lanes_.fell if rest is None else lanes_.fell | (lanes_.rest >= rest.frames)
         ended = (lanes_.kind != IDLE) & ((lanes_.frame >= lanes_.end) | ((lanes_.kind == REPLAY) & replay_over))
         rested = rested + jnp.sum(ended & (lanes_.kind == REPLAY) & ~lanes_.fell & (lanes_.frame < lanes_.end))
         worlds, lanes_, next_world, replays = jax.lax.cond(
@@ -319,11 +335,9 @@ def _observe(ctx, s: Scenario, worlds: _Worlds, lanes: _Lanes) -> tuple[_Worlds,
     rest = ctx.rest
     if rest is None:
         return worlds, lanes
-    o = ctx.info.object_dof_adr
-    speed = jnp.linalg.norm(lanes.data.qvel[:, o:o + 3], axis=-1)
-    spin = jnp.linalg.norm(lanes.data.qvel[:, o + 3:o + 6], axis=-1)
+    speed, spin = object_motion(ctx.info, lanes.data.qvel)
     since_stop = lanes.frame - (lanes.end - ctx.replay_frames + 1)  # a replay's end is its stop frame + R - 1
-    count = rest_count(lanes.rest, (speed < rest[0]) & (spin < rest[1]), since_stop, arm_stop_frames(cfg))
+    count = rest_count(lanes.rest, (speed < rest.speed) & (spin < rest.spin), since_stop, arm_stop_frames(cfg))
     return worlds, lanes.replace(rest=jnp.where(replay, count, 0))
 
 

@@ -58,7 +58,7 @@ class Labeler:
     def __init__(self, sim: Simulator, cfg: LabelConfig | None = None):
         self.sim = sim
         self.cfg = cfg or LabelConfig()
-        self.stats = {"rounds": 0, "replays": 0, "replay_steps": 0, "invalid_replays": 0}
+        self.stats = {"rounds": 0, "replays": 0, "replay_steps": 0, "invalid_replays": 0, "rest_exits": 0}
         self._device = None  # the DeviceLabeler, built on the first batch (its size fixes the shapes)
 
     @property
@@ -172,7 +172,7 @@ class Labeler:
                 out.qpos, out.qvel, out.t_fail, out.t_stop, out.valid)
             self.stats["rounds"] += out.stats["rounds"]
             self.stats["replays"] += out.stats["replays"]
-            self.stats["rest_exits"] = self.stats.get("rest_exits", 0) + out.stats["rest_exits"]
+            self.stats["rest_exits"] += out.stats["rest_exits"]
             rounds = max(rounds, out.stats["rounds"])
             ticks += out.stats["ticks"]
             used += out.stats["lane_use"] * out.stats["ticks"]
