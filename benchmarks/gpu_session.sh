@@ -9,7 +9,7 @@
 #   closed_bench   the closed-loop benchmark at 4,096 worlds (15)
 #   label_device   the device labeller against native at 16,384, and without its rest exit (issue 14)
 #   label_cached   the device labeller from the warm persistent cache (14; after label_device in the same hold)
-#   label_depth    the device labeller with two levels of the bisection tree a round (14: the same labels)
+#   label_depth    the device labeller with 2 and 3 levels of the bisection tree a round (DEPTHS; 14: the same labels)
 #   label_kary     the device labeller with K-ary rounds (K = 3): more lanes busy, fewer rounds (14; 2026-12-21's
 #                  bisection kept a third of its lanes busy); compare with label_device's native row
 #   paper_build    the paper preset built through MJX from a cold cache (14), into data/paper_mjx (removed after)
@@ -70,9 +70,15 @@ label_kary() {
   PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
     --strategy kary --k 3 --out "$RES/label_kary.md" > "$RES/label_kary.log" 2>&1
 }
-label_depth() {  # two levels of the bisection tree a round: bisection's labels in half the rounds (14)
-  PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
-    --depth 2 --out "$RES/label_depth.md" > "$RES/label_depth.log" 2>&1
+label_depth() {  # d levels of the bisection tree a round: bisection's labels in ceil(rounds / d) rounds (14); a
+  # frame of 2,700 lanes is latency-bound (MJX: 1.1 ms a step at 1,024 worlds, 1.5 at 4,096), so more replays
+  # a round cost little and fewer rounds cut the ticks; DEPTHS="2 3" by default, one table each
+  local d rc=0
+  for d in ${DEPTHS:-2 3}; do
+    PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 240 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
+      --depth "$d" --out "$RES/label_depth$d.md" > "$RES/label_depth$d.log" 2>&1 || rc=$?
+  done
+  return $rc
 }
 label_cached() {
   PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 120 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
