@@ -74,8 +74,9 @@ def parse_args(argv):
     p.add_argument("--strategy", choices=("bisection", "kary"), default="bisection",
                    help="t_stop search of both labellers (kary: --k replays per failure per round)")
     p.add_argument("--k", type=int, default=3, help="candidate stop frames per failure per K-ary round")
-    p.add_argument("--depth", type=int, default=1,
-                   help="bisection: levels of the bisection tree a round (the same t_stop, fewer rounds)")
+    p.add_argument("--depth", type=int, default=None,
+                   help="bisection: levels of the bisection tree a round, the same t_stop in fewer rounds "
+                        "(default: LabelConfig's, 2 on the device labeller and 1 for the native row)")
     p.add_argument("--horizon", type=float, default=None, help="physics.horizon_s override (smoke runs)")
     p.add_argument("--families", nargs="+", default=None, help="shape buckets sampled (CPU runs: box alone)")
     p.add_argument("--skip-native", action="store_true")
@@ -131,7 +132,8 @@ def main(argv=None) -> int:
     device = jax.devices()[0].device_kind if jax.default_backend() != "cpu" else "cpu"
 
     def report():
-        search = (f"bisection, {args.depth} level(s) a round" if args.strategy == "bisection"
+        search = (f"bisection, {label.search_depth(True)} level(s) a round on the device, "
+                  f"{label.search_depth(False)} on the host" if args.strategy == "bisection"
                   else f"K-ary search, K = {args.k}")
         lines[:] = [f"Labelling on {device} ({os.cpu_count()} host cores), {search}; device labeller of at "
                     f"most {args.lanes} lanes, one per size, sized by its largest bucket\n",

@@ -2,14 +2,13 @@
 # One GPU hold, most important first, every result written to $RES as soon as it is measured. The steps:
 #   paper_recipe   one paper run of the accelerator default (train.py's DEFAULTS; issue 12, README experiment log
 #                  rows 45-65), its dataset built natively on 16 threads
-#   paper_noimages the same run without the images, on the same data (issue 12, rows 66-67: on the CPU the paper
-#                  preset without images gave 0.665 / 0.693 precision, 0.626 / 0.686 when validated on 192
-#                  trajectories as the GPU run with them was, which gave 0.644 / 0.628: the A/B on one dataset)
+#   paper_noimages the same run without the images, on the same data (issue 12, row 75: 0.636 against 0.648 with
+#                  them, seed 0, 2026-12-22)
 #   closed_loop    its closed loop on MJX (15)
 #   closed_bench   the closed-loop benchmark at 4,096 worlds (15)
 #   label_device   the device labeller against native at 16,384, and without its rest exit (issue 14)
 #   label_cached   the device labeller from the warm persistent cache (14; after label_device in the same hold)
-#   label_depth    the device labeller with 2 and 3 levels of the bisection tree a round (DEPTHS; 14: the same labels)
+#   label_depth    the device labeller at 1 and 3 levels of the bisection tree a round (DEPTHS; default 2; 14)
 #   label_kary     the device labeller with K-ary rounds (K = 3): more lanes busy, fewer rounds (14; 2026-12-21's
 #                  bisection kept a third of its lanes busy); compare with label_device's native row
 #   paper_build    the paper preset built through MJX from a cold cache (14), into data/paper_mjx (removed after)
@@ -18,12 +17,10 @@
 # Measured so far: the ICP figures and the 1,024-world closed loop on 2026-12-17
 # (benchmarks/results/gpu_h100_2026-12-17.md); the paper run, the baselines, the device labeller cold, the MJX
 # paper build and the native table on 2026-12-21 (gpu_h200_2026-12-21.md); the paper run again, three rows of the
-# MJX closed loop at paper scale and the 4,096-world closed-loop benchmark on 2026-12-22 (gpu_h200_2026-12-22.md).
-# The second session of 2026-12-22 got no machine (eight failed starts): none of the order below has run yet.
-# The default order below puts first what is still missing: the device labeller at 16,384 with the rest exit of
-# replays against without it and native (14), the paper build through MJX with its shards labelled in one group
-# (235 s in 2,048-scenario groups on 2026-12-21), the A/B without images (12), the K-ary and warm-cache labellers
-# (14), the whole MJX closed-loop table (15, resolved; its uniform speed now a batched grid).
+# MJX closed loop at paper scale and the 4,096-world closed-loop benchmark on 2026-12-22 (gpu_h200_2026-12-22.md);
+# the device labeller with and without the rest exit and at 2 and 3 levels a round, the MJX paper build (112 s)
+# and the A/B without images, later on 2026-12-22 (gpu_h200_2026-12-22b.md). Still missing, first in the default
+# order: the K-ary and warm-cache labellers (14) and the whole MJX closed-loop table (15, resolved).
 # The paper run's best validation came at 1-2 k steps (row 65), so 6 epochs of 512 steps are enough for it.
 #   RES=/tmp/w/res bash benchmarks/gpu_session.sh [SECONDS_BEFORE_EVALUATION]   # EPOCHS=20 for the paper run
 #   STEPS="paper_recipe label_device baselines" bash benchmarks/gpu_session.sh 270   # a short hold
@@ -32,7 +29,7 @@ RUN=runs/paper_recipe
 TRAIN_BUDGET=${1:-330}
 stamp() { echo "$(date +%T) $*" >> "$RES/steps.log"; }
 
-label_device() {  # with a row without the rest exit of replays (2026-12-22: 237/s, lane use 0.33, before it)
+label_device() {  # with a row without the rest exit of replays (2026-12-22: 273 / 261 per s at one level a round)
   PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 540 python3 benchmarks/bench_label_device.py --n 16384 --compare-rest \
     --out "$RES/label_device.md" > "$RES/label_device.log" 2>&1
 }
@@ -71,10 +68,10 @@ label_kary() {
     --strategy kary --k 3 --out "$RES/label_kary.md" > "$RES/label_kary.log" 2>&1
 }
 label_depth() {  # d levels of the bisection tree a round: bisection's labels in ceil(rounds / d) rounds (14); a
-  # frame of 2,700 lanes is latency-bound (MJX: 1.1 ms a step at 1,024 worlds, 1.5 at 4,096), so more replays
-  # a round cost little and fewer rounds cut the ticks; DEPTHS="2 3" by default, one table each
+  # tick is latency-bound (25 ms at 2,752-4,096 lanes), so fewer rounds pay: 2026-12-22 gave 273 / 328 / 314 per s
+  # at 1 / 2 / 3 levels, and 2 became the device default; DEPTHS="1 3" by default (the rest beside it), a table each
   local d rc=0
-  for d in ${DEPTHS:-2 3}; do
+  for d in ${DEPTHS:-1 3}; do
     PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 240 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
       --depth "$d" --out "$RES/label_depth$d.md" > "$RES/label_depth$d.log" 2>&1 || rc=$?
   done
@@ -94,7 +91,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-label_device paper_build label_depth paper_recipe paper_noimages label_kary label_cached closed_loop}; do
+for step in ${STEPS:-label_kary label_device label_cached paper_build paper_recipe closed_loop paper_noimages label_depth}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done

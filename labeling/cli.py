@@ -29,8 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, help="native threads (default: all cores)")
     p.add_argument("--strategy", choices=STRATEGIES, default="bisection", help="t_stop search")
     p.add_argument("--k", type=int, default=7, help="candidates per round for --strategy kary")
-    p.add_argument("--depth", type=int, default=1,
-                   help="bisection: levels of the bisection tree a round (the same labels in fewer rounds)")
+    p.add_argument("--depth", type=int, default=None,
+                   help="bisection: levels of the bisection tree a round, the same labels in fewer rounds "
+                        "(default: 2 on the device labeller, 1 for the host search)")
     p.add_argument("--curve", choices=CURVES, default="hermite", help="risk interpolation")
     p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
                    help="simulator config overrides, e.g. physics.horizon_s=4")

@@ -15,6 +15,10 @@ from prefail_jax.sim.config import SimConfig
 from prefail_jax.labeling.curves import CURVES
 from prefail_jax.labeling.search import MAX_DEPTH, STRATEGIES
 
+DEVICE_DEPTH = 2
+"""Bisection levels a round of the device labeller when ``LabelConfig.depth`` is None (GPU and CPU MJX:
+fewer ticks of the loop for the same labels; 3 levels gave no more, benchmarks/results)."""
+
 
 @dataclasses.dataclass(frozen=True)
 class LabelConfig:
@@ -28,9 +32,12 @@ class LabelConfig:
     """``bisection`` (the paper's), ``kary`` or ``sweep`` (every frame; checks monotonicity)."""
     k: int = 7
     """Candidate frames per rollout per round of the K-ary search, 1-64."""
-    depth: int = 1
+    depth: int | None = None
     """Bisection: levels of the bisection tree run per round, 1-6 (``search.tree_candidates``): the same
-    t_stop as plain bisection in ceil(rounds / depth) rounds, for 2^depth - 1 replays a failure a round."""
+    t_stop as plain bisection in ceil(rounds / depth) rounds, for 2^depth - 1 replays a failure a round.
+    ``None`` (the default): ``DEVICE_DEPTH`` on the device labeller, where a frame's latency is the cost
+    (H200, 16,384 scenarios: 328 labelled trajectories/s at 2 against 273 at 1 and 314 at 3), 1 for the
+    host search, where the replays' work is (native on 2 cores: 2 levels about 15% slower)."""
     curve: str = "hermite"
     """Risk interpolation: ``hermite``, ``bezier``, ``linear`` or ``step``."""
     max_replays_per_call: int = 16384
@@ -58,7 +65,8 @@ class LabelConfig:
         check_choice("label.strategy", self.strategy, STRATEGIES)
         check_choice("label.curve", self.curve, CURVES)
         check_scalar("label.k", self.k, 1, 64, integer=True)
-        check_scalar("label.depth", self.depth, 1, MAX_DEPTH, integer=True)
+        if self.depth is not None:
+            check_scalar("label.depth", self.depth, 1, MAX_DEPTH, integer=True)
         check_scalar("label.max_replays_per_call", self.max_replays_per_call, 1, 1 << 20, integer=True)
         check_choice("label.device", self.device, ("auto", "on", "off"))
         if self.device == "on" and self.strategy == "sweep":
@@ -67,6 +75,13 @@ class LabelConfig:
         check_scalar("label.rest_speed", self.rest_speed, 0.0, 1.0)
         check_scalar("label.rest_spin", self.rest_spin, 0.0, 10.0)
         check_scalar("label.rest_frames", self.rest_frames, 1, 1000, integer=True)
+
+    def search_depth(self, on_device: bool) -> int:
+        """Bisection levels a round of the search: ``depth``, or where it is None, ``DEVICE_DEPTH`` for the
+        device labeller (``on_device``) and 1 for the host-driven search."""
+        if self.depth is not None:
+            return self.depth
+        return DEVICE_DEPTH if on_device else 1
 
 
 @dataclasses.dataclass(frozen=True)

@@ -188,9 +188,9 @@ class DeviceLabeler:
                if f not in cfg.object.families or not isinstance(n, int) or not 1 <= n <= lanes}
         if bad:
             raise ValueError(f"bucket_lanes: expected families of the config with 1 <= lanes <= {lanes}, got {bad}")
-        self.rule = Round(self.label_cfg.strategy, self.label_cfg.k, self.label_cfg.depth)
-        self.replay_frames = cfg.replay_frames
         lc = self.label_cfg
+        self.rule = Round(lc.strategy, lc.k, lc.search_depth(on_device=True))
+        self.replay_frames = cfg.replay_frames
         self.rest = RestExit(lc.rest_speed, lc.rest_spin, lc.rest_frames) if lc.rest_speed > 0 else None
         self._fns = {}
         self.compile_s: dict[str, float] = {}  # seconds each bucket's labeller took to compile

@@ -117,7 +117,7 @@ class Labeler:
             fails = self.oracle(scn, rollout)
             res: SearchResult = search_stop_frames(
                 lambda rows, frames: fails(idx[rows], frames), t_fail[idx], self.cfg.strategy,
-                self.cfg.k, progress, depth=self.cfg.depth)
+                self.cfg.k, progress, depth=self.cfg.search_depth(on_device=False))
             t_stop[idx], monotone[idx] = res.t_stop, res.monotone
             self.stats["rounds"] += res.rounds
             self.stats["replays"] += res.replays

@@ -117,3 +117,17 @@ def test_one_config_kit_serves_every_config():
     assert cfg.model.inputs == ("motion", "past_risk") and RunConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(configkit.ConfigError, match="unknown section"):
         RunConfig.from_dict({"modle": {}})
+
+
+def test_label_depth_defaults_to_where_the_search_runs():
+    """``label.depth`` None: 2 levels a round on the device labeller (latency-bound), 1 for the host
+    search (work-bound); a set depth holds for both; out of range is refused."""
+    from prefail_jax import configkit
+    from prefail_jax.labeling.config import DEVICE_DEPTH, LabelConfig
+
+    assert DEVICE_DEPTH == 2
+    assert (LabelConfig().search_depth(on_device=True), LabelConfig().search_depth(on_device=False)) == (2, 1)
+    assert {LabelConfig(depth=3).search_depth(on_device=d) for d in (True, False)} == {3}
+    for bad in (0, 7, 1.5):
+        with pytest.raises(configkit.ConfigError, match=r"label\.depth"):
+            LabelConfig(depth=bad)

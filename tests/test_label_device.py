@@ -108,23 +108,31 @@ def test_device_labels_equal_the_native_labeller_where_the_backends_agree(labell
     np.testing.assert_array_equal(labels.t_stop[both], native.t_stop[both])
 
 
-def test_device_bisection_tree_gives_plain_bisections_labels(labelled):
-    """Two levels of the bisection tree a round on the device: the same labels as one level, in fewer
-    rounds and more replays (the same compiled rollouts, so the same t_fail too)."""
-    cfg, scn, sim, labeler, _, labels = labelled
-    tree = Labeler(sim, LabelConfig(lanes=4, depth=2))
-    _, out = tree.label_scenarios(scn)
+@pytest.fixture(scope="module")
+def plain(labelled):
+    """The fixture's scenarios by plain bisection on the device (one level a round): (labeller, labels)."""
+    _, scn, sim, *_ = labelled
+    labeler = Labeler(sim, LabelConfig(lanes=4, depth=1))
+    return labeler, labeler.label_scenarios(scn)[1]
+
+
+def test_device_bisection_tree_gives_plain_bisections_labels(labelled, plain):
+    """The device labeller's default, two levels of the bisection tree a round: the same labels as one
+    level, in fewer rounds and more replays (the same compiled rollouts, so the same t_fail too)."""
+    _, _, _, labeler, _, labels = labelled
+    one, out = plain
+    assert labeler.device_labeler.rule.depth == 2 and one.device_labeler.rule.depth == 1
     np.testing.assert_array_equal(out.t_fail, labels.t_fail)
     np.testing.assert_array_equal(out.t_stop, labels.t_stop)
-    assert tree.stats["rounds"] < labeler.stats["rounds"] and tree.stats["replays"] > labeler.stats["replays"]
+    assert labeler.stats["rounds"] < one.stats["rounds"] and labeler.stats["replays"] > one.stats["replays"]
 
 
-def test_device_kary_search_ends_on_boundaries(labelled):
+def test_device_kary_search_ends_on_boundaries(labelled, plain):
     """K-ary rounds on the device (K = 3 slots a failure a round): every t_stop a boundary by full-length
-    host replays, in fewer rounds than bisection."""
+    host replays, in fewer rounds than plain bisection."""
     cfg, scn, sim, labeler, rollout, labels = labelled
     kary = Labeler(sim, LabelConfig(lanes=4, strategy="kary", k=3))
     _, out = kary.label_scenarios(scn)
     np.testing.assert_array_equal(out.t_fail, labels.t_fail)
     assert_boundaries(cfg, scn, sim, kary, rollout, out)
-    assert kary.stats["rounds"] < labeler.stats["rounds"]
+    assert kary.stats["rounds"] < plain[0].stats["rounds"]
