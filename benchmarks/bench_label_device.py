@@ -15,7 +15,7 @@ native row).
     python benchmarks/bench_label_device.py --n 8 --lanes 8 --horizon 1.0       # CPU smoke run
     python benchmarks/bench_label_device.py --n 64 --lanes 64 --families box --skip-native --compare-rest  # CPU: ticks
     python benchmarks/bench_label_device.py --n 16384 --strategy kary --k 3      # K replays a failure a round
-    python benchmarks/bench_label_device.py --n 16384 --depth 2 --skip-native    # 2 bisection levels a round
+    python benchmarks/bench_label_device.py --n 16384 --depth 1 --skip-native    # 1 bisection level a round (default 2)
 """
 
 from __future__ import annotations

@@ -37,7 +37,7 @@ class LabelConfig:
     t_stop as plain bisection in ceil(rounds / depth) rounds, for 2^depth - 1 replays a failure a round.
     ``None`` (the default): ``DEVICE_DEPTH`` on the device labeller, where a frame's latency is the cost
     (H200, 16,384 scenarios: 328 labelled trajectories/s at 2 against 273 at 1 and 314 at 3), 1 for the
-    host search, where the replays' work is (native on 2 cores: 2 levels about 15% slower)."""
+    host search, where the replays' work is (native on 2 cores: the search 1.3-1.5x as long at 2)."""
     curve: str = "hermite"
     """Risk interpolation: ``hermite``, ``bezier``, ``linear`` or ``step``."""
     max_replays_per_call: int = 16384
