@@ -69,7 +69,7 @@ label_kary() {
 }
 label_depth() {  # d levels of the bisection tree a round: bisection's labels in ceil(rounds / d) rounds (14); a
   # tick is latency-bound (25 ms at 2,752-4,096 lanes), so fewer rounds pay: 2026-12-22 gave 273 / 328 / 314 per s
-  # at 1 / 2 / 3 levels, and 2 became the device default; DEPTHS="1 3" by default (the rest beside it), a table each
+  # at 1 / 2 / 3 levels, and 2 became the device default (label_device runs it); DEPTHS="1 3" here, a table each
   local d rc=0
   for d in ${DEPTHS:-1 3}; do
     PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 240 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
