@@ -132,8 +132,8 @@ def main(argv=None) -> int:
     device = jax.devices()[0].device_kind if jax.default_backend() != "cpu" else "cpu"
 
     def report():
-        search = (f"bisection, {label.search_depth(True)} level(s) a round on the device, "
-                  f"{label.search_depth(False)} on the host" if args.strategy == "bisection"
+        search = (f"bisection, {label.search_depth(on_device=True)} level(s) a round on the device, "
+                  f"{label.search_depth(on_device=False)} on the host" if args.strategy == "bisection"
                   else f"K-ary search, K = {args.k}")
         lines[:] = [f"Labelling on {device} ({os.cpu_count()} host cores), {search}; device labeller of at "
                     f"most {args.lanes} lanes, one per size, sized by its largest bucket\n",
