@@ -104,14 +104,19 @@ def advance(cfg: SimConfig, family: str, model: mjx.Model, unroll: int, chunk: i
     return data, jnp.swapaxes(qpos, 0, 1), jnp.swapaxes(qvel, 0, 1)
 
 
+def batched_model(cfg: SimConfig, family: str, model: mjx.Model, scn: Scenario):
+    """The MJX model of bucket ``family`` with the per-world fields of scenarios ``scn`` (B,), and the
+    ``vmap`` axes that map over those fields and share the rest (jittable)."""
+    fields = world.batched_fields(compile_scene(cfg, family), scn, cfg)
+    in_axes = jax.tree.map(lambda _: None, model).tree_replace({k: 0 for k in fields})
+    return model.tree_replace(fields), in_axes
+
+
 def physics_stepper(cfg: SimConfig, family: str, model: mjx.Model, scn: Scenario, unroll: int = 1):
     """``advance(data, ctrl)``: B worlds of scenarios ``scn`` (B,) through the substeps of one frame
     under set-points ``ctrl`` (B, substeps, 6) (jittable). The per-world physics of ``scn`` is
     batched into the model once here."""
-    info = compile_scene(cfg, family)
-    fields = world.batched_fields(info, scn, cfg)
-    batched = model.tree_replace(fields)
-    in_axes = jax.tree.map(lambda _: None, model).tree_replace({k: 0 for k in fields})
+    batched, in_axes = batched_model(cfg, family, model, scn)
     step = jax.vmap(mjx.step, in_axes=(in_axes, 0))
 
     def advance(data, ctrl):

@@ -14,7 +14,7 @@ from mujoco import rollout as mj_rollout
 from prefail_jax.sim import motion, world
 from prefail_jax.sim.config import ServoConfig, SimConfig
 from prefail_jax.sim.scenario import bucket_rows
-from prefail_jax.sim.scene import compile_scene
+from prefail_jax.sim.scene import MIXED, compile_scene
 from prefail_jax.sim.types import Scenario, SimState
 
 
@@ -56,6 +56,9 @@ class NativeRunner:
                    num_frames: int, stop_time: np.ndarray, progress=None) -> tuple[np.ndarray, np.ndarray]:
         """Simulates ``num_frames`` frames from ``state`` at per-world ``start_frame`` (B,); returns the
         state at every frame, ``qpos`` (B, T, nq) and ``qvel`` (B, T, nv), float64."""
+        if family == MIXED:
+            raise ValueError("run_bucket: the MIXED scene is MJX's (C MuJoCo's convex collider still reports "
+                             "contacts of pairs switched off by their margin); run each bucket on its own scene")
         cfg, info = self.cfg, compile_scene(self.cfg, family)
         ph = cfg.physics
         b = scn.batch_size

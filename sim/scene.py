@@ -59,14 +59,40 @@ def _fmt(v) -> str:
     return " ".join(f"{x:.9g}" for x in np.ravel(v))
 
 
-def _object_xml(cfg: SimConfig, family: str) -> tuple[str, str]:
-    """(asset, geom) of the object: a box at its largest size, or the family's mesh."""
+MIXED = "mixed"
+"""The scene of every family at once (``compile_scene(cfg, MIXED)``): one object body holding one geom per
+family of ``object.families``, each with its own carrier and floor pairs; a world switches off the
+pairs of the families it is not (``world.physics_updates``: pair margin ``PAIR_OFF``), so one MJX model
+simulates every bucket (``LabelConfig.mixed``). MJX collides every pair and counts a contact only
+within its margin, so the forces are each bucket's own scene's (tests/test_scene.py); C MuJoCo's
+convex collider reports the overlapping geoms' contacts shifted by the margin, so the native runner
+refuses this scene. On an H100 a world's frame costs 1.5x a bucket's (it collides every geom):
+benchmarks/results/gpu_h100_2026-12-22c.md."""
+PAIR_OFF = -1.0e3
+"""Pair margin (m) of a switched-off object pair: contacts count only within -1 km of touching."""
+
+
+def _object_xml(cfg: SimConfig, family: str) -> tuple[str, str, str]:
+    """(asset, geom, contact pairs) of the object: a box at its largest size, the family's mesh, or
+    (``MIXED``) one geom of each family, named ``object_<family>``, each with its pairs."""
+    if family == MIXED:
+        parts = [_object_xml(cfg, f) for f in cfg.object.families]
+        rename = lambda x, f: x.replace('"object"', f'"object_{f}"').replace(
+            "object_mesh", f"object_mesh_{f}").replace('"object_carrier"', f'"object_carrier_{f}"').replace(
+            '"object_floor"', f'"object_floor_{f}"')
+        return tuple("".join(rename(p[i], f) for p, f in zip(parts, cfg.object.families)) for i in range(3))
+    solref = f"{cfg.physics.contact_timeconst} 1"
+    mu = OBJECT_FLOOR_FRICTION
+    pairs = (f'<pair name="object_carrier" geom1="object" geom2="carrier" condim="3" solref="{solref}" '
+             'friction="0.6 0.6 0.005 0.0001 0.0001"/>'
+             f'<pair name="object_floor" geom1="object" geom2="floor" condim="3" solref="{solref}" '
+             f'friction="{mu} {mu} 0.005 0.0001 0.0001"/>')
     if family == "box":
         h = cfg.object.box_half_size[1]
-        return "", f'<geom name="object" type="box" size="{h} {h} {h}"/>'
+        return "", f'<geom name="object" type="box" size="{h} {h} {h}"/>', pairs
     mesh = shapes.mesh_shape(family, cfg.object.hull_seed)
     return (f'<mesh name="object_mesh" vertex="{_fmt(mesh.vertices)}" maxhullvert="32"/>',
-            '<geom name="object" type="mesh" mesh="object_mesh"/>')
+            '<geom name="object" type="mesh" mesh="object_mesh"/>', pairs)
 
 
 def _arm_xml(cfg: SimConfig) -> str:
@@ -113,12 +139,12 @@ def _materials_xml(cfg: SimConfig) -> str:
 
 
 def scene_xml(cfg: SimConfig, family: str) -> str:
-    """The MJCF of the scene with an object of ``family`` (box geometry at its largest size)."""
+    """The MJCF of the scene with an object of ``family`` (box geometry at its largest size; ``MIXED``:
+    one object geom of every family)."""
     ph, vis = cfg.physics, cfg.visual
-    assets, object_geom = _object_xml(cfg, family)
+    assets, object_geom, pairs = _object_xml(cfg, family)
     arm, carrier, tail = _arm_xml(cfg), _carrier_xml(cfg), "</body>" * len(_LINKS)
     actuators, materials = _actuators_xml(cfg), _materials_xml(cfg)
-    solref = f"{ph.contact_timeconst} 1"
     fovy = vis.camera_fovy_deg
     return f"""
 <mujoco model="prefail_ur5_{family}">
@@ -146,12 +172,7 @@ def scene_xml(cfg: SimConfig, family: str) -> str:
       {object_geom}
     </body>
   </worldbody>
-  <contact>
-    <pair name="object_carrier" geom1="object" geom2="carrier" condim="3" solref="{solref}"
-          friction="0.6 0.6 0.005 0.0001 0.0001"/>
-    <pair name="object_floor" geom1="object" geom2="floor" condim="3" solref="{solref}"
-          friction="{OBJECT_FLOOR_FRICTION} {OBJECT_FLOOR_FRICTION} 0.005 0.0001 0.0001"/>
-  </contact>
+  <contact>{pairs}</contact>
   <actuator>{actuators}</actuator>
 </mujoco>"""
 
@@ -197,6 +218,10 @@ class SceneInfo:
     per unit half-size)."""
     unit_inertia: np.ndarray
     """Solid-body diagonal inertia per kg (box: per kg and unit half-size squared, per axis pair)."""
+    bucket_geoms: tuple[int, ...] = ()
+    """``MIXED``: the object geom of each family of ``object.families`` (the others: empty)."""
+    bucket_pairs: tuple[tuple[int, int], ...] = ()
+    """``MIXED``: (object-carrier, object-floor) pair of each family (the others: empty)."""
 
     @property
     def nq(self) -> int:
@@ -221,8 +246,12 @@ def _compile(cfg_key: str, family: str) -> SceneInfo:
     name = lambda obj, n: mujoco.mj_name2id(model, obj, n)
     joints = [name(mujoco.mjtObj.mjOBJ_JOINT, j) for j in JOINT_NAMES]
     obj_joint = name(mujoco.mjtObj.mjOBJ_JOINT, "object")
-    obj_geom = name(mujoco.mjtObj.mjOBJ_GEOM, "object")
-    if family == "box":
+    families = cfg.object.families if family == MIXED else ()
+    suffix = f"_{families[0]}" if families else ""
+    obj_geom = name(mujoco.mjtObj.mjOBJ_GEOM, "object" + suffix)
+    if family == MIXED:  # no one shape: the per-family geometry is each family's own scene's
+        verts, bottom, unit_inertia = np.zeros((0, 3)), float("nan"), np.full(3, np.nan)
+    elif family == "box":
         verts = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
         bottom = 1.0
         unit_inertia = np.array([2.0, 2.0, 2.0]) / 3.0  # m/3 (b^2 + c^2) at unit half-sizes
@@ -245,10 +274,13 @@ def _compile(cfg_key: str, family: str) -> SceneInfo:
         flange_body=name(mujoco.mjtObj.mjOBJ_BODY, "flange"),
         object_geom=obj_geom, carrier_geom=name(mujoco.mjtObj.mjOBJ_GEOM, "carrier"),
         floor_geom=name(mujoco.mjtObj.mjOBJ_GEOM, "floor"),
-        pair_object_carrier=name(mujoco.mjtObj.mjOBJ_PAIR, "object_carrier"),
-        pair_object_floor=name(mujoco.mjtObj.mjOBJ_PAIR, "object_floor"),
+        pair_object_carrier=name(mujoco.mjtObj.mjOBJ_PAIR, "object_carrier" + suffix),
+        pair_object_floor=name(mujoco.mjtObj.mjOBJ_PAIR, "object_floor" + suffix),
         ee_site=name(mujoco.mjtObj.mjOBJ_SITE, "ee"),
-        object_vertices=verts, object_bottom=bottom, unit_inertia=unit_inertia)
+        object_vertices=verts, object_bottom=bottom, unit_inertia=unit_inertia,
+        bucket_geoms=tuple(name(mujoco.mjtObj.mjOBJ_GEOM, f"object_{f}") for f in families),
+        bucket_pairs=tuple((name(mujoco.mjtObj.mjOBJ_PAIR, f"object_carrier_{f}"),
+                            name(mujoco.mjtObj.mjOBJ_PAIR, f"object_floor_{f}")) for f in families))
 
 
 def _hull_unit_inertia(cfg: SimConfig, family: str) -> np.ndarray:
@@ -265,7 +297,8 @@ def _hull_unit_inertia(cfg: SimConfig, family: str) -> np.ndarray:
 
 
 def compile_scene(cfg: SimConfig, family: str) -> SceneInfo:
-    """The compiled scene for one shape bucket (cached per configuration and family)."""
-    if family not in cfg.object.families:
+    """The compiled scene for one shape bucket, or (``MIXED``) for all of them at once (cached per
+    configuration and family)."""
+    if family != MIXED and family not in cfg.object.families:
         raise ValueError(f"family {family!r} is not in object.families {cfg.object.families}")
     return _compile(_config_key(cfg), family)

@@ -19,7 +19,7 @@ import numpy as np
 from prefail_jax.sim import motion
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.scenario import bucket_tables
-from prefail_jax.sim.scene import INITIAL_GAP, SceneInfo, compile_scene
+from prefail_jax.sim.scene import INITIAL_GAP, MIXED, PAIR_OFF, SceneInfo, compile_scene
 from prefail_jax.sim.types import Rollout, Scenario, SimState
 
 
@@ -46,7 +46,6 @@ def physics_updates(info: SceneInfo, scn: Scenario, cfg: SimConfig) -> list[tupl
         # from the compiled mass, so it is updated with the mass (free body: 1/m, mean of 1/I).
         ("body_invweight0", (info.object_body,),
          xp.stack([1.0 / scn.object_mass, xp.mean(1.0 / scn.object_inertia, axis=1)], axis=1)),
-        ("pair_friction", (info.pair_object_carrier, slice(0, 2)), xp.stack([mu, mu], axis=1)),
         ("body_subtreemass", (info.object_body,), scn.object_mass),
         # The diagonal of the mass matrix at qpos0 enters the constraint solver; a stale value makes
         # light objects lose friction. Free joint: m for translation, the inertia about the body
@@ -56,8 +55,26 @@ def physics_updates(info: SceneInfo, scn: Scenario, cfg: SimConfig) -> list[tupl
             scn.object_inertia + scn.object_mass[:, None] * (
                 xp.sum(scn.object_com ** 2, axis=1, keepdims=True) - scn.object_com ** 2)], axis=1)),
     ]
-    if info.family == "box":
-        updates.append(("geom_size", (info.object_geom,), scn.object_half_size))
+    return updates + _object_pair_updates(info, scn, cfg, xp)
+
+
+def _object_pair_updates(info: SceneInfo, scn: Scenario, cfg: SimConfig, xp) -> list[tuple[str, tuple, Any]]:
+    """The object geom's size (box) and its carrier friction; in the ``MIXED`` scene, those of every
+    family's geom, with the pairs of the families a world is not switched off (margin ``PAIR_OFF``)."""
+    mu = scn.contact_friction
+    friction = xp.stack([mu, mu], axis=1)
+    if info.family != MIXED:
+        updates = [("pair_friction", (info.pair_object_carrier, slice(0, 2)), friction)]
+        if info.family == "box":
+            updates.append(("geom_size", (info.object_geom,), scn.object_half_size))
+        return updates
+    updates = []
+    for k, (family, geom, pairs) in enumerate(zip(cfg.object.families, info.bucket_geoms, info.bucket_pairs)):
+        margin = xp.where(scn.bucket == k, 0.0, PAIR_OFF)
+        updates += [("pair_friction", (pairs[0], slice(0, 2)), friction),
+                    ("pair_margin", (pairs[0],), margin), ("pair_margin", (pairs[1],), margin)]
+        if family == "box":
+            updates.append(("geom_size", (geom,), scn.object_half_size))
     return updates
 
 

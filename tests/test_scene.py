@@ -7,7 +7,8 @@ import pytest
 from prefail_jax.sim import ConfigError, SimConfig, compile_scene, sample_scenarios
 from prefail_jax.sim import world
 from prefail_jax.sim.config import ServoConfig
-from prefail_jax.sim.scene import JOINT_NAMES
+from prefail_jax.sim.native import NativeRunner
+from prefail_jax.sim.scene import JOINT_NAMES, MIXED, PAIR_OFF
 from prefail_jax.sim.shapes import MAX_HULL_VERTICES
 
 
@@ -214,3 +215,56 @@ def test_servo_config_reaches_the_compiled_model_and_bad_gains_are_refused():
         SimConfig().with_overrides(["servo.kp=[1, 2, 3]"])
     with pytest.raises(ConfigError, match=r"servo.kd\[2\]"):
         SimConfig().with_overrides(["servo.kd=[1, 1, -1, 1, 1, 1]"])
+
+
+def test_mixed_scene_holds_each_family_as_its_own_scene_does():
+    """One object geom per family, placed as in that family's scene, each with its own two pairs; a
+    world's pairs of the other families get the off margin, its own the compiled one (known answers)."""
+    cfg = SimConfig().with_families(["box", "cylinder", "wedge"])
+    mixed = compile_scene(cfg, MIXED)
+    assert (mixed.nq, mixed.nv, mixed.model.npair) == (13, 12, 6) and len(mixed.bucket_geoms) == 3
+    for k, family in enumerate(cfg.object.families):
+        own, g = compile_scene(cfg, family), mixed.bucket_geoms[k]
+        for field in ("geom_type", "geom_pos", "geom_quat", "geom_size", "geom_rbound"):
+            np.testing.assert_allclose(getattr(mixed.model, field)[g], getattr(own.model, field)[own.object_geom])
+        geoms = {frozenset((int(mixed.model.pair_geom1[p]), int(mixed.model.pair_geom2[p]))) for p in mixed.bucket_pairs[k]}
+        assert geoms == {frozenset((g, mixed.carrier_geom)), frozenset((g, mixed.floor_geom))}
+    scn = jax.tree.map(np.asarray, sample_scenarios(jax.random.key(4), cfg, 24))
+    margins = {}
+    for name, index, values in world.physics_updates(mixed, scn, cfg):
+        if name == "pair_margin":
+            margins[index[0]] = values
+    for k, (carrier, floor) in enumerate(mixed.bucket_pairs):
+        expected = np.where(scn.bucket == k, 0.0, PAIR_OFF)
+        np.testing.assert_array_equal(margins[carrier], expected)
+        np.testing.assert_array_equal(margins[floor], expected)
+    with pytest.raises(ValueError, match="MIXED"):
+        NativeRunner(cfg, nthread=1).run_bucket(MIXED, scn, world.reset_states(cfg, scn), np.zeros(24, int), 2,
+                                                np.full(24, np.inf))
+
+
+def test_mixed_scene_forces_equal_each_buckets_own_on_mjx():
+    """Oracle: on MJX the mixed scene's contact forces on the object are its bucket's own scene's, in
+    worlds pressed into the panel where the other families' geoms overlap it too (their contacts are off)."""
+    from mujoco import mjx
+
+    from prefail_jax.sim import Simulator
+    from prefail_jax.sim.mjx_backend import batched_model, put_model
+
+    cfg = SimConfig().with_families(["box", "cylinder"]).with_overrides({"physics.horizon_s": 0.5})
+    scn = sample_scenarios(jax.random.key(6), cfg, 8)
+    cyl = scn.take(np.flatnonzero(np.asarray(scn.bucket) == 1))
+    roll = Simulator(cfg, "native").rollout(cyl)  # frame 5: resting on the panel, in contact
+    qpos, qvel = jnp.asarray(roll.qpos[:, 5], jnp.float32), jnp.asarray(roll.qvel[:, 5], jnp.float32)
+
+    def forces(family):
+        model = put_model(cfg, family)
+        batched, in_axes = batched_model(cfg, family, model, cyl)
+        d0 = mjx.make_data(model)
+        fwd = jax.vmap(lambda m, q, v: mjx.forward(m, d0.replace(qpos=q, qvel=v)).qfrc_constraint,
+                       in_axes=(in_axes, 0, 0))
+        return np.asarray(jax.jit(fwd)(batched, qpos, qvel))[:, 6:]
+
+    own, mixed = forces("cylinder"), forces(MIXED)
+    assert np.abs(own).max() > 0.1  # the panel holds the object up
+    np.testing.assert_allclose(mixed, own, rtol=1e-4, atol=1e-4)
