@@ -16,6 +16,7 @@ native row).
     python benchmarks/bench_label_device.py --n 64 --lanes 64 --families box --skip-native --compare-rest  # CPU: ticks
     python benchmarks/bench_label_device.py --n 16384 --strategy kary --k 3      # K replays a failure a round
     python benchmarks/bench_label_device.py --n 16384 --depth 1 --skip-native    # 1 bisection level a round (default 2)
+    python benchmarks/bench_label_device.py --n 16384 --compare-mixed            # + every bucket in one loop
 """
 
 from __future__ import annotations
@@ -57,14 +58,23 @@ def agreement(dev, ref) -> tuple[str, str]:
     return f"{np.mean(dev.failed == ref.failed):.3f}", teq
 
 
-def device_labelers(lab, sim, label, compare_rest: bool, scn):
-    """(name, labeller) of the device rows: the prepared one, then (``compare_rest``) one without the rest
-    exit, compiled before it runs (its compile time is not in its rate)."""
-    yield "device labeller", lab
-    if compare_rest:
-        plain = Labeler(sim, dataclasses.replace(label, rest_speed=0.0))
-        plain.prepare(scn)
-        yield "device labeller, no rest exit", plain
+def device_labelers(lab, sim, label, args, scn, compiled: dict):
+    """(name, labeller) of the device rows: the prepared one, then (``--compare-rest``) one without the
+    rest exit and (``--compare-mixed``) one of every bucket in one loop on ``--mixed-lanes`` lanes, each
+    compiled before it runs (its compile time is not in its rate; ``compiled``: name -> seconds)."""
+    yield "device labeller" + (", all buckets in one loop" if label.mixed else ""), lab
+    variants = []
+    if args.compare_rest:
+        variants.append(("device labeller, no rest exit", dataclasses.replace(label, rest_speed=0.0)))
+    if args.compare_mixed and not label.mixed:
+        variants.append(("device labeller, all buckets in one loop",
+                         dataclasses.replace(label, mixed=True, lanes=args.mixed_lanes)))
+    for name, cfg in variants:
+        other = Labeler(sim, cfg)
+        t0 = time.perf_counter()
+        other.prepare(scn)
+        compiled[f"n = {scn.batch_size}, {name}"] = time.perf_counter() - t0
+        yield name, other
 
 
 def parse_args(argv):
@@ -82,6 +92,12 @@ def parse_args(argv):
     p.add_argument("--skip-native", action="store_true")
     p.add_argument("--compare-rest", action="store_true",
                    help="a second device row without the rest exit of replays (label.rest_speed=0), same scenarios")
+    p.add_argument("--mixed", action="store_true",
+                   help="the device labeller with every bucket in one loop (label.mixed) on --mixed-lanes lanes")
+    p.add_argument("--compare-mixed", action="store_true",
+                   help="a device row with every bucket in one loop (label.mixed), same scenarios")
+    p.add_argument("--unroll", type=int, default=1, help="label.unroll: substeps a scan iteration of the device labeller")
+    p.add_argument("--mixed-lanes", type=int, default=16384, help="lanes of the one-loop labeller")
     p.add_argument("--out", default=None, help="markdown table, rewritten after every row")
     return p.parse_args(argv)
 
@@ -122,13 +138,14 @@ def device_row(n: int, name: str, lab: Labeler, scn, ref, native_rate) -> tuple[
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    label = LabelConfig(lanes=args.lanes, strategy=args.strategy, k=args.k, depth=args.depth)  # checked before any work
+    label = LabelConfig(lanes=args.mixed_lanes if args.mixed else args.lanes, strategy=args.strategy, k=args.k,
+                        depth=args.depth, mixed=args.mixed, unroll=args.unroll)  # checked before any work
     overrides = {} if args.horizon is None else {"physics.horizon_s": args.horizon}
     if args.families:
         overrides["object.families"] = list(args.families)
     cfg, _ = scenarios(max(args.n), 0, overrides)
     mjx_sim = Simulator(cfg, "mjx")
-    rows, lines, compiled = [], [], {}
+    rows, lines, compiled, compiled_rows = [], [], {}, {}
     device = jax.devices()[0].device_kind if jax.default_backend() != "cpu" else "cpu"
 
     def report():
@@ -136,7 +153,9 @@ def main(argv=None) -> int:
                   f"{label.search_depth(on_device=False)} on the host" if args.strategy == "bisection"
                   else f"K-ary search, K = {args.k}")
         lines[:] = [f"Labelling on {device} ({os.cpu_count()} host cores), {search}; device labeller of at "
-                    f"most {args.lanes} lanes, one per size, sized by its largest bucket\n",
+                    f"most {args.lanes} lanes, one per size, sized by its largest bucket"
+                    + (f"; every bucket in one loop on at most {args.mixed_lanes} lanes" if args.mixed or args.compare_mixed
+                       else "") + (f"; {args.unroll} substeps a scan iteration" if args.unroll != 1 else "") + "\n",
                     "| n | backend | labelled traj/s | ratio to native | fail rate | rounds | worlds per call | "
                     "loop ticks | lane use | replay frames per failure | outcome agrees | t_stop equal where t_fail equal |",
                     "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -144,6 +163,7 @@ def main(argv=None) -> int:
         for n, (wall, per_bucket) in compiled.items():
             lines.append(f"\nn = {n}: compile of every bucket {wall:.0f} s in parallel threads (cold unless the "
                          "cache held them); per bucket: " + ", ".join(f"{f} {t:.0f}" for f, t in per_bucket.items()))
+        lines.extend(f"compile of {name}: {t:.0f} s" for name, t in compiled_rows.items())
         text = "\n".join(lines)
         if args.out:
             with open(args.out, "w") as f:
@@ -166,7 +186,7 @@ def main(argv=None) -> int:
             rows.append(row)
             native_rate = row["rate"]
             progress()
-        for name, lab in device_labelers(lab, mjx_sim, label, args.compare_rest, scn):
+        for name, lab in device_labelers(lab, mjx_sim, label, args, scn, compiled_rows):
             row, labels = device_row(n, name, lab, scn, ref, native_rate)
             rows.append(row)
             ref = labels if ref is None else ref  # no native row: the first device row
@@ -176,7 +196,8 @@ def main(argv=None) -> int:
         with open(os.path.splitext(args.out)[0] + ".json", "w") as f:
             json.dump({"device": device, "strategy": args.strategy, "k": args.k, "depth": args.depth,
                        "rows": [{k: v for k, v in r.items() if k != "line"} for r in rows],
-                       "compile_s": {str(n): c for n, c in compiled.items()}}, f, indent=2)
+                       "compile_s": {str(n): c for n, c in compiled.items()}, "compile_rows_s": compiled_rows},
+                      f, indent=2)
     return 0
 
 

@@ -7,11 +7,16 @@
 #   closed_loop    its closed loop on MJX (15)
 #   closed_bench   the closed-loop benchmark at 4,096 worlds (15)
 #   label_device   the device labeller against native at 16,384, and without its rest exit (issue 14)
+#   label_mixed    every bucket in one loop on one MJX model (label.mixed), beside the default and native (14)
+#   mixed_lanes    the one-loop labeller at other lane counts (LANES, default 8192, at most the worlds; 14)
+#   xla_graphs     one bucket's device labeller under three XLA command-buffer (CUDA graph) settings (14)
+#   unroll         one bucket's device labeller at 1, 6 and 17 substeps a scan iteration (UNROLLS; 14)
 #   label_cached   the device labeller from the warm persistent cache (14; after label_device in the same hold)
 #   label_depth    the device labeller at 1 and 3 levels of the bisection tree a round (DEPTHS; default 2; 14)
 #   label_kary     the device labeller with K-ary rounds (K = 3): more lanes busy, fewer rounds (14; 2026-12-21's
 #                  bisection kept a third of its lanes busy); compare with label_device's native row
 #   paper_build    the paper preset built through MJX from a cold cache (14), into data/paper_mjx (removed after)
+#   paper_build_mixed  the same with every bucket in one loop (label.mixed; 14)
 #   baselines      the Fail-Detect / FIPER baselines beside it (16)
 #   native         the native backend against bare mujoco.rollout (14)
 # Measured so far: the ICP figures and the 1,024-world closed loop on 2026-12-17
@@ -19,8 +24,10 @@
 # paper build and the native table on 2026-12-21 (gpu_h200_2026-12-21.md); the paper run again, three rows of the
 # MJX closed loop at paper scale and the 4,096-world closed-loop benchmark on 2026-12-22 (gpu_h200_2026-12-22.md);
 # the device labeller with and without the rest exit and at 2 and 3 levels a round, the MJX paper build (112 s)
-# and the A/B without images, later on 2026-12-22 (gpu_h200_2026-12-22b.md). Still missing, first in the default
-# order: the K-ary and warm-cache labellers (14) and the whole MJX closed-loop table (15, resolved).
+# and the A/B without images, later on 2026-12-22 (gpu_h200_2026-12-22b.md); the one-loop labeller (label.mixed),
+# the K-ary and warm-cache labellers, XLA's command buffers and the scan unroll on an H100, later still
+# (gpu_h100_2026-12-22c.md). Still missing, first in the default order: the paper build with every bucket in one
+# loop against the per-bucket one in the same hold (14), and the whole MJX closed-loop table (15, resolved).
 # The paper run's best validation came at 1-2 k steps (row 65), so 6 epochs of 512 steps are enough for it.
 #   RES=/tmp/w/res bash benchmarks/gpu_session.sh [SECONDS_BEFORE_EVALUATION]   # EPOCHS=20 for the paper run
 #   STEPS="paper_recipe label_device baselines" bash benchmarks/gpu_session.sh 270   # a short hold
@@ -40,6 +47,19 @@ t0 = time.perf_counter()
 from prefail_jax.labeling import LabelConfig, generate_dataset, preset
 generate_dataset("data/paper_mjx", preset("paper"), LabelConfig(), backend="mjx", progress=False)
 print(f"paper preset built through MJX from a cold cache in {time.perf_counter() - t0:.1f} s (process start included)")
+PY
+  local rc=$?
+  rm -rf data/paper_mjx data/paper_mjx.partial
+  return $rc
+}
+paper_build_mixed() {  # the same from a cold cache with every bucket in one loop (label.mixed): one compile of
+  # 22 s instead of six, and a shard's 2,048 scenarios on 2,048 lanes instead of six loops of ~350 (14)
+  PREFAIL_JAX_CACHE=/tmp/w/xla_paper_mixed timeout 300 python3 - > "$RES/paper_build_mixed.log" 2>&1 <<'PY'
+import time
+t0 = time.perf_counter()
+from prefail_jax.labeling import LabelConfig, generate_dataset, preset
+generate_dataset("data/paper_mjx", preset("paper"), LabelConfig(mixed=True), backend="mjx", progress=False)
+print(f"paper preset built through MJX, all buckets in one loop, from a cold cache in {time.perf_counter() - t0:.1f} s")
 PY
   local rc=$?
   rm -rf data/paper_mjx data/paper_mjx.partial
@@ -77,6 +97,36 @@ label_depth() {  # d levels of the bisection tree a round: bisection's labels in
   done
   return $rc
 }
+label_mixed() {  # every bucket in one loop on one MJX model (label.mixed) beside the per-bucket default and native
+  PREFAIL_JAX_CACHE=/tmp/w/xla_mixed timeout 560 python3 benchmarks/bench_label_device.py --n 16384 --compare-mixed \
+    --mixed-lanes "${MIXED_LANES:-16384}" --out "$RES/label_mixed.md" > "$RES/label_mixed.log" 2>&1
+}
+mixed_lanes() {  # the one-loop labeller on other lane counts (LANES), from the warm cache of label_mixed
+  local l rc=0
+  for l in ${LANES:-8192}; do
+    PREFAIL_JAX_CACHE=/tmp/w/xla_mixed timeout 200 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
+      --mixed --mixed-lanes "$l" --out "$RES/mixed_lanes$l.md" > "$RES/mixed_lanes$l.log" 2>&1 || rc=$?
+  done
+  return $rc
+}
+xla_graphs() {  # one bucket's device labeller under XLA's command-buffer (CUDA graph) settings: a tick costs 25 ms at
+  # 4,096 lanes whatever they do, a launch-latency cost that graphs of the loop body might cut (14)
+  local i=0 flags
+  for flags in "" "--xla_gpu_enable_command_buffer=" \
+      "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"; do
+    i=$((i + 1))
+    echo "XLA_FLAGS='$flags'" > "$RES/xla_graphs$i.log"
+    XLA_FLAGS="$flags" PREFAIL_JAX_CACHE=/tmp/w/xla_graphs$i timeout 200 python3 benchmarks/bench_label_device.py --n 4096 \
+      --families cylinder --skip-native --out "$RES/xla_graphs$i.md" >> "$RES/xla_graphs$i.log" 2>&1
+  done
+}
+unroll() {  # one bucket's device labeller with 1, 6 and 17 physics substeps a scan iteration (label.unroll; 14)
+  local u
+  for u in ${UNROLLS:-1 6 17}; do
+    PREFAIL_JAX_CACHE=/tmp/w/xla_unroll timeout 240 python3 benchmarks/bench_label_device.py --n 4096 --families cylinder \
+      --skip-native --unroll "$u" --out "$RES/unroll$u.md" > "$RES/unroll$u.log" 2>&1
+  done
+}
 label_cached() {
   PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 120 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
     --out "$RES/label_device_cached.md" > "$RES/label_device_cached.log" 2>&1
@@ -91,7 +141,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-label_kary label_device label_cached paper_build paper_recipe closed_loop paper_noimages label_depth}; do
+for step in ${STEPS:-paper_build_mixed paper_build label_device label_cached paper_recipe closed_loop paper_noimages label_depth}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done

@@ -49,6 +49,12 @@ class LabelConfig:
     from the host. ``on`` refuses the sweep."""
     lanes: int = 4096
     """Worlds the device labeller steps together (at most the scenarios per call)."""
+    mixed: bool = False
+    """Device labeller: every shape bucket in one loop, on one MJX model that holds every family's object
+    geom (``sim.scene.MIXED``; a world switches off the other families' contact pairs), instead of one
+    loop per bucket after the other. A tick then steps every scenario's lanes at once; its worlds
+    collide six geoms where a bucket's collide one. MJX only (C MuJoCo does not honour the switch); off
+    the device labeller it has no effect."""
     rest_speed: float = 0.002
     """Device labeller: a replay ends as safe once, after the arm has stopped, the object has moved slower
     than this (m/s) and turned slower than ``rest_spin`` for ``rest_frames`` frames in a row (its lane
@@ -60,6 +66,10 @@ class LabelConfig:
     """Device labeller's rest exit: the object's angular speed under this (rad/s)."""
     rest_frames: int = 3
     """Device labeller's rest exit: frames in a row at rest."""
+    unroll: int = 1
+    """Device labeller: physics substeps per iteration of the scan over a frame's substeps (XLA's
+    ``unroll``, 1-200; ``physics.substeps``, 17, unrolls a frame): a longer loop body per launch for a
+    longer compile (H100: 15% faster ticks at 6 or 17, compiles of 175-221 s instead of 20)."""
 
     def __post_init__(self):
         check_choice("label.strategy", self.strategy, STRATEGIES)
@@ -72,9 +82,12 @@ class LabelConfig:
         if self.device == "on" and self.strategy == "sweep":
             raise ConfigError("label.device: the device labeller runs bisection and kary, not the sweep")
         check_scalar("label.lanes", self.lanes, 1, 1 << 20, integer=True)
+        if not isinstance(self.mixed, bool):
+            raise ConfigError(f"label.mixed: expected true or false, got {self.mixed!r}")
         check_scalar("label.rest_speed", self.rest_speed, 0.0, 1.0)
         check_scalar("label.rest_spin", self.rest_spin, 0.0, 10.0)
         check_scalar("label.rest_frames", self.rest_frames, 1, 1000, integer=True)
+        check_scalar("label.unroll", self.unroll, 1, 200, integer=True)
 
     def search_depth(self, on_device: bool) -> int:
         """Bisection levels a round of the search: ``depth``, or where it is None, ``DEVICE_DEPTH`` for the

@@ -39,7 +39,7 @@ from prefail_jax.sim import world
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.mjx_backend import frame_stepper, put_model
 from prefail_jax.sim.motion import NEVER
-from prefail_jax.sim.scene import compile_scene
+from prefail_jax.sim.scene import MIXED, compile_scene
 from prefail_jax.sim.types import Scenario
 
 DEVICE_STRATEGIES = ("bisection", "kary")
@@ -92,6 +92,7 @@ class _Ctx(NamedTuple):
     count: jax.Array  # () int32 real scenarios of the call
     rest: RestExit | None  # the rest exit of replays, None: off
     rule: Round  # the search's rounds
+    unroll: int  # substeps a scan iteration (LabelConfig.unroll)
 
 
 @struct.dataclass
@@ -168,9 +169,12 @@ class DeviceLabeler:
       label_cfg: ``strategy`` must be ``bisection`` or ``kary`` (``k`` slots per round).
       worlds: scenarios per call W; more are labelled in calls of W, fewer padded (one compilation per
         bucket for the whole run).
-      lanes: simulated worlds L stepped together (at most ``worlds``).
+      lanes: simulated worlds L stepped together (at most ``worlds`` times one more than a round's replays
+        of a scenario: every rollout and every replay of a round at once).
       bucket_lanes: family -> lanes of that bucket's labeller (at most ``lanes``; the others get
         ``lanes``): a bucket that holds fewer scenarios than the largest steps no lanes it cannot fill.
+
+    The family ``sim.scene.MIXED`` labels scenarios of every bucket in one loop (``LabelConfig.mixed``).
     """
 
     def __init__(self, cfg: SimConfig, label_cfg: LabelConfig | None = None, *, worlds: int = 4096,
@@ -179,17 +183,18 @@ class DeviceLabeler:
         if self.label_cfg.strategy not in DEVICE_STRATEGIES:
             raise ValueError(f"label.strategy: the device labeller runs {DEVICE_STRATEGIES}, not "
                              f"{self.label_cfg.strategy!r} (use the host search for it)")
+        lc = self.label_cfg
+        self.rule = Round(lc.strategy, lc.k, lc.search_depth(on_device=True))
         lanes = worlds if lanes is None else lanes
-        if not (isinstance(worlds, int) and isinstance(lanes, int) and 1 <= lanes <= worlds):
-            raise ValueError(f"worlds, lanes: expected ints with 1 <= lanes <= worlds, got {worlds}, {lanes}")
+        if not (isinstance(worlds, int) and isinstance(lanes, int) and 1 <= lanes <= worlds * (1 + self.rule.slots)):
+            raise ValueError(f"worlds, lanes: expected ints with 1 <= lanes <= worlds x {1 + self.rule.slots} (a "
+                             f"rollout and a round's replays each), got {worlds}, {lanes}")
         self.worlds, self.lanes = worlds, lanes
         self.bucket_lanes = dict(bucket_lanes or {})
         bad = {f: n for f, n in self.bucket_lanes.items()
-               if f not in cfg.object.families or not isinstance(n, int) or not 1 <= n <= lanes}
+               if f not in cfg.object.families + (MIXED,) or not isinstance(n, int) or not 1 <= n <= lanes}
         if bad:
             raise ValueError(f"bucket_lanes: expected families of the config with 1 <= lanes <= {lanes}, got {bad}")
-        lc = self.label_cfg
-        self.rule = Round(lc.strategy, lc.k, lc.search_depth(on_device=True))
         self.replay_frames = cfg.replay_frames
         self.rest = RestExit(lc.rest_speed, lc.rest_spin, lc.rest_frames) if lc.rest_speed > 0 else None
         self._fns = {}
@@ -215,9 +220,10 @@ class DeviceLabeler:
             t0 = time.perf_counter()
             model = put_model(self.cfg, family)
             fn = jax.jit(functools.partial(_label, self.cfg, family, model, self.lanes_of(family), self.rule,
-                                           self.replay_frames, self.rest))
-            k = self.cfg.object.families.index(family)
-            args = (padded.replace(bucket=jnp.full_like(padded.bucket, k)), jnp.int32(1))
+                                           self.replay_frames, self.rest, self.label_cfg.unroll))
+            own = padded if family == MIXED else padded.replace(  # the example as this bucket's scenarios
+                bucket=jnp.full_like(padded.bucket, self.cfg.object.families.index(family)))
+            args = (own, jnp.int32(1))
             return fn.lower(*args).compile(), time.perf_counter() - t0
 
         for family, (fn, seconds) in zip(todo, concurrently(build, todo)):
@@ -226,10 +232,11 @@ class DeviceLabeler:
         return {f: self.compile_s[f] for f in families}
 
     def label_bucket(self, family: str, scn: Scenario) -> BucketLabels:
-        """Nominal rollouts and labels of scenarios ``scn`` (N,), all of bucket ``family``."""
-        k = self.cfg.object.families.index(family)
+        """Nominal rollouts and labels of scenarios ``scn`` (N,), all of bucket ``family`` (``MIXED``: of
+        any)."""
+        k = -1 if family == MIXED else self.cfg.object.families.index(family)
         bucket = np.asarray(scn.bucket)
-        if np.any(bucket != k):
+        if k >= 0 and np.any(bucket != k):
             raise ValueError(f"scn: every scenario must be of bucket {family!r} ({k}); got buckets "
                              f"{sorted(set(bucket.tolist()))}")
         self.compile([family], scn)
@@ -259,9 +266,10 @@ class DeviceLabeler:
 
 
 def _label(cfg: SimConfig, family: str, model: mjx.Model, lanes: int, rule: Round, replay_frames: int,
-           rest: RestExit | None, scn: Scenario, count: jax.Array):
-    """The whole labelling of W scenarios of one bucket (the first ``count`` real) on ``lanes`` lanes;
-    ``rest``: the rest exit of replays, None for none."""
+           rest: RestExit | None, unroll: int, scn: Scenario, count: jax.Array):
+    """The whole labelling of W scenarios of one bucket (``MIXED``: of any; the first ``count`` real) on
+    ``lanes`` lanes; ``rest``: the rest exit of replays, None for none; ``unroll``: physics substeps a scan
+    iteration."""
     info = compile_scene(cfg, family)
     w, t, k = scn.batch_size, cfg.physics.num_frames, rule.slots
     reset = world.reset_state(cfg, scn)
@@ -277,7 +285,7 @@ def _label(cfg: SimConfig, family: str, model: mjx.Model, lanes: int, rule: Roun
                   kind=jnp.zeros(lanes, jnp.int32), frame=jnp.zeros(lanes, jnp.int32),
                   end=jnp.zeros(lanes, jnp.int32), stop=jnp.full(lanes, NEVER, jnp.float32),
                   fell=jnp.zeros(lanes, bool), rest=jnp.zeros(lanes, jnp.int32), data=fresh)
-    ctx = _Ctx(cfg, info, model, fresh, reset, replay_frames, count, rest, rule)
+    ctx = _Ctx(cfg, info, model, fresh, reset, replay_frames, count, rest, rule, unroll)
     worlds, lanes_, next_world, replays = _assign(ctx, worlds, idle, jnp.ones(lanes, bool), jnp.int32(0),
                                                   jnp.int32(0))
 
@@ -312,7 +320,7 @@ def _advance(ctx, s: Scenario, lanes: _Lanes) -> _Lanes:
     """Every lane one frame on: the substeps of its scenario's (``s``, one per lane) controls, e-stop
     at its stop time."""
     cfg, info, model = ctx.cfg, ctx.info, ctx.model
-    data = frame_stepper(cfg, info.family, model, s)(lanes.data, lanes.frame, lanes.stop)
+    data = frame_stepper(cfg, info.family, model, s, ctx.unroll)(lanes.data, lanes.frame, lanes.stop)
     return lanes.replace(data=data, frame=lanes.frame + 1)
 
 

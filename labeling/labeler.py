@@ -18,7 +18,7 @@ from prefail_jax.labeling.config import LabelConfig
 from prefail_jax.labeling.curves import class_labels, risk_curves
 from prefail_jax.labeling.search import SearchResult, search_stop_frames
 from prefail_jax.sim.scenario import bucket_rows, validate_scenarios
-from prefail_jax.sim.scene import compile_scene
+from prefail_jax.sim.scene import MIXED, compile_scene
 from prefail_jax.sim.simulator import Simulator, outputs
 from prefail_jax.sim.world import padded_size
 from prefail_jax.sim.types import Rollout, Scenario, SimState
@@ -135,26 +135,35 @@ class Labeler:
         """Builds the device labeller for batches like ``scn`` and compiles the labellers of the buckets
         ``scn`` holds, without labelling (a benchmark times the compilation apart this way). The first
         batch fixes the shapes: buckets are labelled one after the other, in calls of as many worlds as
-        the batch's largest bucket holds (padded). Returns the compile seconds per bucket; ``{}`` where
-        not ``on_device``."""
+        the batch's largest bucket holds (padded), or (``label.mixed``) all at once in calls of the
+        batch's size. Returns the compile seconds per bucket (``sim.scene.MIXED`` for the one of a mixed
+        run); ``{}`` where not ``on_device``."""
         if not self.on_device:
             return {}
         from prefail_jax.labeling.device import DeviceLabeler  # imports MJX
 
-        families = self.sim.cfg.object.families
-        bucket = np.asarray(scn.bucket)
-        if self._device is None:  # buckets are labelled one by one: calls sized for the largest
-            counts = np.bincount(bucket, minlength=len(families))
+        jobs = self._device_jobs(scn)
+        if self._device is None:  # calls sized for the largest job
+            families = [family for family, _ in jobs]
+            counts = np.array([idx.size for _, idx in jobs])
             worlds = padded_size(int(counts.max()))
+            # A tick's cost grows with its lanes (H100: twice the lanes of the worlds gave 133 labelled/s
+            # against 242 at as many), so no more lanes than worlds.
             lanes = min(worlds, self.cfg.lanes)
-            self._device = DeviceLabeler(self.sim.cfg, self.cfg, worlds=worlds, lanes=lanes,
-                                         bucket_lanes=bucket_lanes(families, counts, lanes))
-        return self._device.compile([family for family, _ in bucket_rows(self.sim.cfg, scn)], scn)
+            self._device = DeviceLabeler(self.sim.cfg, self.cfg, worlds=worlds, lanes=lanes, bucket_lanes=(
+                None if self.cfg.mixed else bucket_lanes(families, counts, lanes)))
+        return self._device.compile([family for family, _ in jobs], scn)
+
+    def _device_jobs(self, scn: Scenario) -> list[tuple[str, np.ndarray]]:
+        """(family, rows) of the device labeller's calls: one per bucket, or one ``MIXED`` for all."""
+        if self.cfg.mixed:
+            return [(MIXED, np.arange(scn.batch_size))]
+        return bucket_rows(self.sim.cfg, scn)
 
     def label_scenarios(self, scn: Scenario, progress: Callable[[int], None] | None = None
                         ) -> tuple[Rollout, Labels]:
         """Simulates ``scn`` from reset, then labels the rollouts: on the device in one jitted loop per
-        shape bucket where ``on_device``, else a rollout and host-driven replays."""
+        shape bucket (``label.mixed``: one for all) where ``on_device``, else a rollout and host-driven replays."""
         if not self.on_device:
             rollout = self.sim.rollout(scn)
             return rollout, self.label(scn, rollout, progress)
@@ -166,7 +175,7 @@ class Labeler:
         qpos, qvel = np.empty((b, t, info.nq), np.float32), np.empty((b, t, info.nv), np.float32)
         t_fail, t_stop, valid = np.full(b, -1, np.int32), np.full(b, -1, np.int32), np.zeros(b, bool)
         ticks = used = rounds = 0
-        for family, idx in bucket_rows(self.sim.cfg, scn):
+        for family, idx in self._device_jobs(scn):
             out = self._device.label_bucket(family, scn.take(idx))
             qpos[idx], qvel[idx], t_fail[idx], t_stop[idx], valid[idx] = (
                 out.qpos, out.qvel, out.t_fail, out.t_stop, out.valid)

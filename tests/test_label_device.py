@@ -78,7 +78,7 @@ def test_device_labeller_rejects_what_it_cannot_run(labelled):
     with pytest.raises(ConfigError, match="device"):
         LabelConfig(strategy="sweep", device="on")
     with pytest.raises(ValueError, match="lanes"):
-        DeviceLabeler(cfg, LabelConfig(), worlds=4, lanes=8)
+        DeviceLabeler(cfg, LabelConfig(), worlds=4, lanes=4 * (1 + 3) + 1)  # 3 replays a round at depth 2
     with pytest.raises(ValueError, match="bucket"):
         DeviceLabeler(cfg, LabelConfig(), worlds=8).label_bucket("box", scn.replace(bucket=scn.bucket + 1))
     with pytest.raises(ValueError, match="bucket_lanes"):
