@@ -66,6 +66,13 @@ class LabelConfig:
     """Device labeller's rest exit: the object's angular speed under this (rad/s)."""
     rest_frames: int = 3
     """Device labeller's rest exit: frames in a row at rest."""
+    rollout_exit: bool = True
+    """Device labeller: a nominal rollout ends at its first fallen (or invalid) frame, where a dataset cuts
+    a failure off and before which every replay starts, or once, after its reference motion has ended, the
+    object has been at rest by the rest exit's thresholds (``rest_speed`` 0: never at rest); its later
+    frames hold that frame's state. The labels are those of full rollouts (``benchmarks/rollout_exit.py``:
+    no rollout that this rule ends at rest fell later); a failure that goes invalid only after its fall
+    stays valid. False: every rollout runs all frames."""
     unroll: int = 1
     """Device labeller: physics substeps per iteration of the scan over a frame's substeps (XLA's
     ``unroll``, 1-200; ``physics.substeps``, 17, unrolls a frame): a longer loop body per launch for a
@@ -88,6 +95,8 @@ class LabelConfig:
         check_scalar("label.rest_spin", self.rest_spin, 0.0, 10.0)
         check_scalar("label.rest_frames", self.rest_frames, 1, 1000, integer=True)
         check_scalar("label.unroll", self.unroll, 1, 200, integer=True)
+        if not isinstance(self.rollout_exit, bool):
+            raise ConfigError(f"label.rollout_exit: expected true or false, got {self.rollout_exit!r}")
 
     def search_depth(self, on_device: bool) -> int:
         """Bisection levels a round of the search: ``depth``, or where it is None, ``DEVICE_DEPTH`` for the

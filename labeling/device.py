@@ -3,7 +3,9 @@
 A fixed pool of L *lanes* (simulated worlds) advances one frame per iteration of one
 ``lax.while_loop``. Each lane runs a job: the nominal rollout of one scenario (all T frames, its states
 kept on the device) or one e-stop replay (R frames from a kept state, ended early once the object is
-down). A lane whose job ends takes the next one, pending replays first, then the next scenario's
+down). With ``LabelConfig.rollout_exit`` a rollout also ends early: at its first fallen or invalid frame,
+or at rest after its reference motion has ended; the frames after its end hold its last state. A lane
+whose job ends takes the next one, pending replays first, then the next scenario's
 rollout. So rollouts and every search round share one compiled MJX step per shape bucket, frame counts,
 start frames and stop times are data, and no lane waits for a round to end elsewhere. Each scenario
 carries its own search interval; its rounds follow ``search.candidates`` and ``search.narrow``, the
@@ -38,7 +40,7 @@ from prefail_jax.labeling.search import Round
 from prefail_jax.sim import world
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.mjx_backend import frame_stepper, put_model
-from prefail_jax.sim.motion import NEVER
+from prefail_jax.sim.motion import NEVER, motion_end_time
 from prefail_jax.sim.scene import MIXED, compile_scene
 from prefail_jax.sim.types import Scenario
 
@@ -63,6 +65,8 @@ class _Worlds:
     cand: jax.Array  # (W, K) int32 this round's candidate stop frames
     outcome: jax.Array  # (W, K) int32 UNUSED .. RUNNING
     rounds: jax.Array  # (W,) int32 search rounds done
+    last: jax.Array  # (W,) int32 last frame the nominal rollout simulated (T - 1 unless it ended early)
+    motion_end: jax.Array  # (W,) int32 first frame at or after the end of the reference motion
 
 
 @struct.dataclass
@@ -75,8 +79,9 @@ class _Lanes:
     frame: jax.Array  # (L,) int32 frame of the lane's current state
     end: jax.Array  # (L,) int32 last frame of the job
     stop: jax.Array  # (L,) float32 e-stop time (s); NEVER for rollouts
-    fell: jax.Array  # (L,) bool replay: object down or state invalid so far
-    rest: jax.Array  # (L,) int32 replay: frames in a row at rest since the arm stopped (``rest_count``)
+    fell: jax.Array  # (L,) bool object down or state invalid so far
+    rest: jax.Array  # (L,) int32 frames in a row at rest since the arm stopped (``rest_count``; rollouts:
+    # since their motion ended)
     data: mjx.Data  # (L, ...)
 
 
@@ -93,6 +98,7 @@ class _Ctx(NamedTuple):
     rest: RestExit | None  # the rest exit of replays, None: off
     rule: Round  # the search's rounds
     unroll: int  # substeps a scan iteration (LabelConfig.unroll)
+    rollout_exit: bool  # rollouts end at their fall or at rest after the motion (LabelConfig.rollout_exit)
 
 
 @struct.dataclass
@@ -106,7 +112,8 @@ class BucketLabels:
     valid: np.ndarray  # (N,) bool
     stats: dict
     """rounds (the most any scenario needed), replays, rest_exits (replays ended at rest, before their last
-    frame), replay_frames (frames the replays stepped), ticks (loop iterations), lane_use (share of
+    frame), replay_frames (frames the replays stepped), rollout_frames (frames the nominal rollouts
+    stepped), rollout_rest_exits (rollouts ended at rest), ticks (loop iterations), lane_use (share of
     lane-frames that ran a job), seconds (run time, compilation excluded)."""
 
 
@@ -220,7 +227,8 @@ class DeviceLabeler:
             t0 = time.perf_counter()
             model = put_model(self.cfg, family)
             fn = jax.jit(functools.partial(_label, self.cfg, family, model, self.lanes_of(family), self.rule,
-                                           self.replay_frames, self.rest, self.label_cfg.unroll))
+                                           self.replay_frames, self.rest, self.label_cfg.unroll,
+                                           self.label_cfg.rollout_exit))
             own = padded if family == MIXED else padded.replace(  # the example as this bucket's scenarios
                 bucket=jnp.full_like(padded.bucket, self.cfg.object.families.index(family)))
             args = (own, jnp.int32(1))
@@ -241,79 +249,105 @@ class DeviceLabeler:
                              f"{sorted(set(bucket.tolist()))}")
         self.compile([family], scn)
         parts = []
-        stats = {"rounds": 0, "replays": 0, "rest_exits": 0, "replay_frames": 0, "ticks": 0, "lane_frames": 0,
-                 "busy": 0, "seconds": 0.0}
+        stats = dict.fromkeys(("rounds", "replays", "rest_exits", "replay_frames", "rollout_frames",
+                               "rollout_rest_exits", "ticks", "lane_frames", "busy"), 0) | {"seconds": 0.0}
         for lo in range(0, scn.batch_size, self.worlds):
             padded, count = self._padded(scn, lo)
             t0 = time.perf_counter()
-            out = jax.device_get(self._fns[family](padded, jnp.int32(count)))
+            arrays, run = jax.device_get(self._fns[family](padded, jnp.int32(count)))
             stats["seconds"] += time.perf_counter() - t0
-            if not out[9]:
+            if not run.pop("done"):
                 raise RuntimeError(f"device labeller: {family!r} did not finish within its tick bound "
-                                   f"({int(out[7])} ticks); this is a bug, please report it")
-            parts.append(jax.tree.map(lambda x: x[:count], out[:5]))
-            rounds, replays, ticks, busy = (int(x) for x in out[5:9])
-            stats["rounds"] = max(stats["rounds"], rounds)
-            stats["replays"] += replays
-            stats["rest_exits"] += int(out[10])
-            stats["ticks"] += ticks
-            stats["busy"] += busy
-            stats["replay_frames"] += busy - count * (self.cfg.physics.num_frames - 1)  # the rest: rollouts
-            stats["lane_frames"] += ticks * self.lanes_of(family)
+                                   f"({int(run['ticks'])} ticks); this is a bug, please report it")
+            parts.append(jax.tree.map(lambda x: x[:count], arrays))
+            stats["rounds"] = max(stats["rounds"], int(run.pop("rounds")))
+            for key, value in run.items():
+                stats[key] += int(value)
+            stats["lane_frames"] += int(run["ticks"]) * self.lanes_of(family)
+        stats["replay_frames"] = stats["busy"] - stats["rollout_frames"]
         qpos, qvel, t_fail, t_stop, valid = (np.concatenate(x) for x in zip(*parts))
         stats["lane_use"] = stats.pop("busy") / max(stats.pop("lane_frames"), 1)
         return BucketLabels(qpos=qpos, qvel=qvel, t_fail=t_fail, t_stop=t_stop, valid=valid, stats=stats)
 
 
 def _label(cfg: SimConfig, family: str, model: mjx.Model, lanes: int, rule: Round, replay_frames: int,
-           rest: RestExit | None, unroll: int, scn: Scenario, count: jax.Array):
+           rest: RestExit | None, unroll: int, rollout_exit: bool, scn: Scenario, count: jax.Array):
     """The whole labelling of W scenarios of one bucket (``MIXED``: of any; the first ``count`` real) on
-    ``lanes`` lanes; ``rest``: the rest exit of replays, None for none; ``unroll``: physics substeps a scan
-    iteration."""
+    ``lanes`` lanes; ``rest``: the rest exit of replays (and of rollouts), None for none; ``unroll``:
+    physics substeps a scan iteration; ``rollout_exit``: rollouts end at their fall or at rest.
+
+    Returns ((qpos, qvel, t_fail, t_stop, valid) per scenario, the run's counts: rounds, replays, ticks,
+    busy lane-frames, rollout_frames, rest_exits, rollout_rest_exits, and done, False where the tick
+    bound stopped the loop)."""
     info = compile_scene(cfg, family)
     w, t, k = scn.batch_size, cfg.physics.num_frames, rule.slots
     reset = world.reset_state(cfg, scn)
-    worlds = _Worlds(
-        qpos=jnp.zeros((w, t, info.nq), jnp.float32), qvel=jnp.zeros((w, t, info.nv), jnp.float32),
-        t_fall=jnp.full(w, -1, jnp.int32), sane=jnp.ones(w, bool),
-        phase=jnp.where(jnp.arange(w) < count, WAITING, DONE).astype(jnp.int32),
-        lo=jnp.full(w, -1, jnp.int32), hi=jnp.full(w, -1, jnp.int32), cand=jnp.zeros((w, k), jnp.int32),
-        outcome=jnp.zeros((w, k), jnp.int32), rounds=jnp.zeros(w, jnp.int32))
     d0 = mjx.make_data(model)
     fresh = jax.tree.map(lambda x: jnp.broadcast_to(x, (lanes,) + x.shape), d0)
     idle = _Lanes(world=jnp.full(lanes, w, jnp.int32), slot=jnp.zeros(lanes, jnp.int32),
                   kind=jnp.zeros(lanes, jnp.int32), frame=jnp.zeros(lanes, jnp.int32),
                   end=jnp.zeros(lanes, jnp.int32), stop=jnp.full(lanes, NEVER, jnp.float32),
                   fell=jnp.zeros(lanes, bool), rest=jnp.zeros(lanes, jnp.int32), data=fresh)
-    ctx = _Ctx(cfg, info, model, fresh, reset, replay_frames, count, rest, rule, unroll)
-    worlds, lanes_, next_world, replays = _assign(ctx, worlds, idle, jnp.ones(lanes, bool), jnp.int32(0),
-                                                  jnp.int32(0))
+    ctx = _Ctx(cfg, info, model, fresh, reset, replay_frames, count, rest, rule, unroll, rollout_exit)
+    worlds, lanes_, next_world, replays = _assign(ctx, _fresh_worlds(cfg, info, scn, count, k), idle,
+                                                  jnp.ones(lanes, bool), jnp.int32(0), jnp.int32(0))
+    zero = jnp.int32(0)
+    run = {"ticks": zero, "busy": zero, "rollout_frames": zero, "rest_exits": zero, "rollout_rest_exits": zero}
 
     def body(c):
-        worlds, lanes_, next_world, replays, ticks, busy, rested = c
-        busy = busy + jnp.sum(lanes_.kind != IDLE)
+        worlds, lanes_, next_world, replays, run = c
+        run = run | {"busy": run["busy"] + jnp.sum(lanes_.kind != IDLE),
+                     "rollout_frames": run["rollout_frames"] + jnp.sum(lanes_.kind == NOMINAL)}
         s = _gather(scn, jnp.minimum(lanes_.world, w - 1))  # each lane's scenario, once per tick
         lanes_ = _advance(ctx, s, lanes_)
         worlds, lanes_ = _observe(ctx, s, worlds, lanes_)
-        replay_over = lanes_.fell if rest is None else lanes_.fell | (lanes_.rest >= rest.frames)
-        ended = (lanes_.kind != IDLE) & ((lanes_.frame >= lanes_.end) | ((lanes_.kind == REPLAY) & replay_over))
-        rested = rested + jnp.sum(ended & (lanes_.kind == REPLAY) & ~lanes_.fell & (lanes_.frame < lanes_.end))
+        over = lanes_.fell if rest is None else lanes_.fell | (lanes_.rest >= rest.frames)
+        early = over & ((lanes_.kind == REPLAY) | ((lanes_.kind == NOMINAL) & rollout_exit))
+        ended = (lanes_.kind != IDLE) & ((lanes_.frame >= lanes_.end) | early)
+        rested = ended & ~lanes_.fell & (lanes_.frame < lanes_.end)
+        run = run | {"ticks": run["ticks"] + 1,
+                     "rest_exits": run["rest_exits"] + jnp.sum(rested & (lanes_.kind == REPLAY)),
+                     "rollout_rest_exits": run["rollout_rest_exits"] + jnp.sum(rested & (lanes_.kind == NOMINAL))}
         worlds, lanes_, next_world, replays = jax.lax.cond(
             jnp.any(ended), lambda a: _turnover(ctx, *a), lambda a: a[:4],
             (worlds, lanes_, next_world, replays, ended))
-        return worlds, lanes_, next_world, replays, ticks + 1, busy, rested
+        return worlds, lanes_, next_world, replays, run
 
     # A bound no correct run reaches: every job run one after another on one lane.
     rounds_max = int(np.ceil(np.log2(t + 1))) + 1
     max_ticks = w * (t + k * rounds_max * replay_frames) + t
-    worlds, _, _, replays, ticks, busy, rested = jax.lax.while_loop(
-        lambda c: jnp.any(c[0].phase != DONE) & (c[4] < max_ticks), body,
-        (worlds, lanes_, next_world, replays, jnp.int32(0), jnp.int32(0), jnp.int32(0)))
+    worlds, _, _, replays, run = jax.lax.while_loop(
+        lambda c: jnp.any(c[0].phase != DONE) & (c[4]["ticks"] < max_ticks), body,
+        (worlds, lanes_, next_world, replays, run))
     valid = worlds.sane
     t_fail = jnp.where(valid, worlds.t_fall, -1)
     t_stop = jnp.where(t_fail >= 0, worlds.lo, -1)
-    return (worlds.qpos, worlds.qvel, t_fail, t_stop, valid, jnp.max(worlds.rounds), replays, ticks, busy,
-            jnp.all(worlds.phase == DONE), rested)
+    qpos, qvel = _held_after_end(worlds)
+    run = run | {"rounds": jnp.max(worlds.rounds), "replays": replays, "done": jnp.all(worlds.phase == DONE)}
+    return (qpos, qvel, t_fail, t_stop, valid), run
+
+
+def _fresh_worlds(cfg: SimConfig, info, scn: Scenario, count, k: int) -> _Worlds:
+    """The per-scenario state before any job: the first ``count`` of W scenarios waiting, the rest done."""
+    w, t = scn.batch_size, cfg.physics.num_frames
+    end = jax.vmap(motion_end_time)(scn) * cfg.physics.frame_rate_hz
+    return _Worlds(
+        qpos=jnp.zeros((w, t, info.nq), jnp.float32), qvel=jnp.zeros((w, t, info.nv), jnp.float32),
+        t_fall=jnp.full(w, -1, jnp.int32), sane=jnp.ones(w, bool),
+        phase=jnp.where(jnp.arange(w) < count, WAITING, DONE).astype(jnp.int32),
+        lo=jnp.full(w, -1, jnp.int32), hi=jnp.full(w, -1, jnp.int32), cand=jnp.zeros((w, k), jnp.int32),
+        outcome=jnp.zeros((w, k), jnp.int32), rounds=jnp.zeros(w, jnp.int32),
+        last=jnp.full(w, t - 1, jnp.int32), motion_end=jnp.ceil(end - 1e-6).astype(jnp.int32))
+
+
+def _held_after_end(worlds: _Worlds) -> tuple[jax.Array, jax.Array]:
+    """The nominal states (W, T, ...) with each rollout's frames after its last simulated one holding
+    that frame's state (a rollout that ended at its fall or at rest)."""
+    w, t = worlds.qpos.shape[:2]
+    after = (jnp.arange(t)[None, :] > worlds.last[:, None])[..., None]
+    rows = jnp.arange(w)
+    return (jnp.where(after, worlds.qpos[rows, worlds.last][:, None], worlds.qpos),
+            jnp.where(after, worlds.qvel[rows, worlds.last][:, None], worlds.qvel))
 
 
 def _advance(ctx, s: Scenario, lanes: _Lanes) -> _Lanes:
@@ -325,8 +359,8 @@ def _advance(ctx, s: Scenario, lanes: _Lanes) -> _Lanes:
 
 
 def _observe(ctx, s: Scenario, worlds: _Worlds, lanes: _Lanes) -> tuple[_Worlds, _Lanes]:
-    """Records the new frame: rollout lanes save their state and first fall, replays note a fall.
-    ``s``: each lane's scenario."""
+    """Records the new frame: rollout lanes save their state and first fall, every lane notes a fall (or
+    an invalid state) and counts its frames at rest. ``s``: each lane's scenario."""
     cfg = ctx.cfg
     w = worlds.t_fall.shape[0]
     fallen, sane = world.frame_flags(cfg, s, lanes.data.qpos, lanes.data.qvel)
@@ -339,21 +373,25 @@ def _observe(ctx, s: Scenario, worlds: _Worlds, lanes: _Lanes) -> tuple[_Worlds,
         t_fall=worlds.t_fall.at[jnp.where(first, lanes.world, w)].set(lanes.frame, mode="drop"),
         sane=worlds.sane.at[jnp.where(nominal & ~sane, lanes.world, w)].set(False, mode="drop"))
     replay = lanes.kind == REPLAY
-    lanes = lanes.replace(fell=lanes.fell | (replay & (fallen | ~sane)))
+    lanes = lanes.replace(fell=lanes.fell | ((lanes.kind != IDLE) & (fallen | ~sane)))
     rest = ctx.rest
     if rest is None:
         return worlds, lanes
     speed, spin = object_motion(ctx.info, lanes.data.qvel)
-    since_stop = lanes.frame - (lanes.end - ctx.replay_frames + 1)  # a replay's end is its stop frame + R - 1
-    count = rest_count(lanes.rest, (speed < rest.speed) & (spin < rest.spin), since_stop, arm_stop_frames(cfg))
-    return worlds, lanes.replace(rest=jnp.where(replay, count, 0))
+    # A replay's arm stops latency + ramp after its stop frame (its end is the stop frame + R - 1), a
+    # rollout's when its reference motion ends.
+    motion_end = worlds.motion_end[jnp.minimum(lanes.world, w - 1)]
+    since_stop = jnp.where(replay, lanes.frame - (lanes.end - ctx.replay_frames + 1), lanes.frame - motion_end)
+    count = rest_count(lanes.rest, (speed < rest.speed) & (spin < rest.spin), since_stop,
+                       jnp.where(replay, arm_stop_frames(cfg), 0))
+    return worlds, lanes.replace(rest=jnp.where(lanes.kind != IDLE, count, 0))
 
 
 def _turnover(ctx, worlds: _Worlds, lanes: _Lanes, next_world, replays, ended):
     """Ended jobs report, finished rounds narrow their intervals, and free lanes take new jobs."""
     w, k = worlds.cand.shape
-    rolled = jnp.zeros(w, bool).at[jnp.where(ended & (lanes.kind == NOMINAL), lanes.world, w)].set(
-        True, mode="drop")
+    rolled_rows = jnp.where(ended & (lanes.kind == NOMINAL), lanes.world, w)
+    rolled = jnp.zeros(w, bool).at[rolled_rows].set(True, mode="drop")
     failed = worlds.sane & (worlds.t_fall >= 0)
     rep = ended & (lanes.kind == REPLAY)
     outcome = worlds.outcome.at[jnp.where(rep, lanes.world, w), lanes.slot].set(
@@ -371,7 +409,7 @@ def _turnover(ctx, worlds: _Worlds, lanes: _Lanes, next_world, replays, ended):
         phase=jnp.where(idle_search & ~again, DONE, phase), lo=lo, hi=hi,
         cand=jnp.where(again[:, None], cand, worlds.cand),
         outcome=jnp.where(again[:, None], jnp.where(ok, PENDING, UNUSED), jnp.where(idle_search[:, None], UNUSED, outcome)),
-        rounds=worlds.rounds + settle)
+        rounds=worlds.rounds + settle, last=worlds.last.at[rolled_rows].set(lanes.frame, mode="drop"))
     return _assign(ctx, worlds, lanes, ended | (lanes.kind == IDLE), next_world, replays)
 
 

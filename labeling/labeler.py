@@ -174,7 +174,7 @@ class Labeler:
         info = compile_scene(self.sim.cfg, self.sim.cfg.object.families[0])
         qpos, qvel = np.empty((b, t, info.nq), np.float32), np.empty((b, t, info.nv), np.float32)
         t_fail, t_stop, valid = np.full(b, -1, np.int32), np.full(b, -1, np.int32), np.zeros(b, bool)
-        ticks = used = rounds = 0
+        ticks = used = rounds = steps = 0
         for family, idx in self._device_jobs(scn):
             out = self._device.label_bucket(family, scn.take(idx))
             qpos[idx], qvel[idx], t_fail[idx], t_stop[idx], valid[idx] = (
@@ -186,6 +186,9 @@ class Labeler:
             ticks += out.stats["ticks"]
             used += out.stats["lane_use"] * out.stats["ticks"]
             self.stats["replay_steps"] += out.stats["replay_frames"] * self.sim.cfg.physics.substeps
+            for key in ("rollout_frames", "rollout_rest_exits"):
+                self.stats[key] = self.stats.get(key, 0) + out.stats[key]
+            steps += out.stats["rollout_frames"] * self.sim.cfg.physics.substeps
             if progress is not None:
                 progress(idx.size)
         # This call's figures: the most rounds any scenario needed, the loop's iterations over its buckets
@@ -197,7 +200,7 @@ class Labeler:
         # difference between two compiled programs, counted so that it shows.
         self.stats["fail_frame_mismatch"] = self.stats.get("fail_frame_mismatch", 0) + int(
             np.sum(np.asarray(rollout.fail_frame) != t_fail))
-        self.sim.stats["steps"] += b * (t - 1) * self.sim.cfg.physics.substeps
+        self.sim.stats["steps"] += steps
         return rollout, self._labels(t_fail, t_stop, valid, np.ones(b, bool), t)
 
 

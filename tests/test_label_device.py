@@ -13,6 +13,7 @@ from prefail_jax.labeling.labeler import bucket_lanes
 from prefail_jax.labeling.config import ConfigError
 from prefail_jax.labeling.device import DeviceLabeler
 from prefail_jax.sim import Simulator, sample_scenarios
+from prefail_jax.sim.motion import motion_end_time
 from prefail_jax.sim.types import SimState
 
 
@@ -53,6 +54,46 @@ def test_device_labels_meet_the_t_stop_definition(labelled):
     # full-length replays above still find t_stop safe: the exit called nothing safe that falls later.
     assert labeler.stats["rest_exits"] >= 1
     assert 0 < labeler.stats["replay_steps"] < labeler.stats["replays"] * (labeler.replay_frames - 1) * 17
+    # Rollouts end at their fall (LabelConfig.rollout_exit; these motions end after the 1 s horizon, so
+    # none at rest): a failure's frames from t_fail on hold the fall's state, and the rollouts stepped
+    # t_fail frames each for failures, all 29 for successes.
+    t = cfg.physics.num_frames
+    assert labeler.stats["rollout_rest_exits"] == 0
+    assert labeler.stats["rollout_frames"] == np.sum(np.where(labels.failed, labels.t_fail, t - 1))
+    for i in np.flatnonzero(labels.failed):
+        np.testing.assert_array_equal(rollout.qpos[i, labels.t_fail[i]:], np.broadcast_to(
+            rollout.qpos[i, labels.t_fail[i]], rollout.qpos[i, labels.t_fail[i]:].shape))
+
+
+def test_device_rollouts_end_at_rest_after_their_motion(labelled):
+    """Short motions (one small move, done by frame 22 of 30): the labeller ends the rollouts once the
+    object has been at rest for 3 frames after the motion's end, and holds that state; in C MuJoCo's
+    full-length rollouts of the same scenarios the object moves less than a millimetre after those
+    frames and never falls (so the labels are those of full rollouts)."""
+    cfg, scn, sim, *_ = labelled
+    w = np.asarray(scn.waypoints)
+    short = w.copy()
+    short[:, 1] = w[:, 0] + 0.2 * (w[:, 1] - w[:, 0])
+    short[:, 2:] = short[:, 1:2]
+    pauses = np.zeros_like(np.asarray(scn.pauses))
+    pauses[:, 0] = 0.2
+    scn = scn.replace(waypoints=short, tilt_angle=np.zeros_like(np.asarray(scn.tilt_angle)), pauses=pauses)
+    labeler = Labeler(sim, LabelConfig(lanes=4))  # the fixture's program (the persistent cache has it)
+    rollout, labels = labeler.label_scenarios(scn)
+    native = Simulator(cfg, "native").rollout(scn)
+    assert not np.any(np.asarray(native.failed)) and not np.any(labels.failed)
+    # each rollout stepped until the first frame of the state it holds (29 = the horizon: not at rest);
+    # in MJX 5 of the 6 come to rest within the second (natively all settle below 2 mm/s by frame 24)
+    pos = np.asarray(rollout.object_pos)
+    held = np.array([np.argmax(np.all(p == p[-1], axis=-1)) for p in pos])
+    assert labeler.stats["rollout_rest_exits"] == np.sum(held < cfg.physics.num_frames - 1) >= 4
+    assert labeler.stats["rollout_frames"] == held.sum()
+    # at rest on 3 frames from the first frame at or after the motion's end
+    assert np.all(held >= np.ceil(np.asarray(jax.vmap(motion_end_time)(scn)) * 30) + 2)
+    # and natively the object moves less than a millimetre after the frame the rollout stopped at
+    nat = np.asarray(native.object_pos)
+    drift = [np.abs(nat[i, held[i]:] - nat[i, held[i]]).max() for i in range(len(held))]
+    assert max(drift) < 1e-3
 
 
 def test_rest_exit_counts_frames_at_rest_after_the_arm_stops():
