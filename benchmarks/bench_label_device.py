@@ -9,7 +9,8 @@ twice: the second process reads them from the persistent compilation cache), lan
 the two backends agree on the outcome and, where both fail at the same frame, on t_stop, and the replay
 frames a failure cost (the device labeller ends a replay once the object is at rest: ``--compare-rest``
 adds a row without that, whose agreement columns compare it with the first device row when there is no
-native row).
+native row; a nominal rollout ends at its fall or at rest after the motion: ``--compare-rollout-exit``
+adds a row of full-length rollouts).
 
     python benchmarks/bench_label_device.py --n 4096 16384 --out results.md     # GPU host
     python benchmarks/bench_label_device.py --n 8 --lanes 8 --horizon 1.0       # CPU smoke run
@@ -17,6 +18,7 @@ native row).
     python benchmarks/bench_label_device.py --n 16384 --strategy kary --k 3      # K replays a failure a round
     python benchmarks/bench_label_device.py --n 16384 --depth 1 --skip-native    # 1 bisection level a round (default 2)
     python benchmarks/bench_label_device.py --n 16384 --compare-mixed            # + every bucket in one loop
+    python benchmarks/bench_label_device.py --n 16384 --skip-native --compare-rollout-exit  # + full rollouts
 """
 
 from __future__ import annotations
@@ -60,12 +62,14 @@ def agreement(dev, ref) -> tuple[str, str]:
 
 def device_labelers(lab, sim, label, args, scn, compiled: dict):
     """(name, labeller) of the device rows: the prepared one, then (``--compare-rest``) one without the
-    rest exit and (``--compare-mixed``) one of every bucket in one loop on ``--mixed-lanes`` lanes, each
+    rest exit, (``--compare-rollout-exit``) one whose rollouts run every frame and (``--compare-mixed``) one of every bucket in one loop on ``--mixed-lanes`` lanes, each
     compiled before it runs (its compile time is not in its rate; ``compiled``: name -> seconds)."""
     yield "device labeller" + (", all buckets in one loop" if label.mixed else ""), lab
     variants = []
     if args.compare_rest:
         variants.append(("device labeller, no rest exit", dataclasses.replace(label, rest_speed=0.0)))
+    if args.compare_rollout_exit:
+        variants.append(("device labeller, full-length rollouts", dataclasses.replace(label, rollout_exit=False)))
     if args.compare_mixed and not label.mixed:
         variants.append(("device labeller, all buckets in one loop",
                          dataclasses.replace(label, mixed=True, lanes=args.mixed_lanes)))
@@ -92,6 +96,8 @@ def parse_args(argv):
     p.add_argument("--skip-native", action="store_true")
     p.add_argument("--compare-rest", action="store_true",
                    help="a second device row without the rest exit of replays (label.rest_speed=0), same scenarios")
+    p.add_argument("--compare-rollout-exit", action="store_true",
+                   help="add a row whose nominal rollouts run every frame (label.rollout_exit false)")
     p.add_argument("--mixed", action="store_true",
                    help="the device labeller with every bucket in one loop (label.mixed) on --mixed-lanes lanes")
     p.add_argument("--compare-mixed", action="store_true",
@@ -115,7 +121,7 @@ def native_row(n: int, cfg, label: LabelConfig, scn) -> tuple[dict, object]:
     per_failure = replay_frames_per_failure(nat.stats, labels, cfg.physics.substeps)
     return {"n": n, "backend": "native", "rate": rate, "replay_frames_per_failure": per_failure,
             "line": f"| {n} | native ({default_threads()} threads) | {per_s(rate)} | 1.0 | {labels.failed.mean():.2f} | "
-                    f"{nat.stats['rounds']} | - | - | - | {per_failure:.0f} | - | - |"}, labels
+                    f"{nat.stats['rounds']} | - | - | - | - | {per_failure:.0f} | - | - |"}, labels
 
 
 def device_row(n: int, name: str, lab: Labeler, scn, ref, native_rate) -> tuple[dict, object]:
@@ -128,12 +134,14 @@ def device_row(n: int, name: str, lab: Labeler, scn, ref, native_rate) -> tuple[
     ratio = f"{rate / native_rate:.1f}" if native_rate else "-"
     st, worlds = lab.stats, lab.device_labeler.worlds
     per_failure = replay_frames_per_failure(st, labels, lab.sim.cfg.physics.substeps)
+    per_rollout = st["rollout_frames"] / n
     return {"n": n, "backend": f"mjx {name}", "rate": rate, "replays": st["replays"],
             "rest_exits": st["rest_exits"], "replay_frames_per_failure": per_failure,
+            "rollout_frames_per_scenario": per_rollout, "rollout_rest_exits": st["rollout_rest_exits"],
             "ticks": st["last_ticks"], "lane_use": st.get("lane_use"), "worlds": worlds,
             "line": f"| {n} | mjx, {name} | {per_s(rate)} | {ratio} | {labels.failed.mean():.2f} | "
                     f"{st['last_rounds']} | {worlds} | {st['last_ticks']} | {st.get('lane_use', float('nan')):.2f} | "
-                    f"{per_failure:.0f} | {agree} | {teq} |"}, labels
+                    f"{per_rollout:.0f} | {per_failure:.0f} | {agree} | {teq} |"}, labels
 
 
 def main(argv=None) -> int:
@@ -157,8 +165,9 @@ def main(argv=None) -> int:
                     + (f"; every bucket in one loop on at most {args.mixed_lanes} lanes" if args.mixed or args.compare_mixed
                        else "") + (f"; {args.unroll} substeps a scan iteration" if args.unroll != 1 else "") + "\n",
                     "| n | backend | labelled traj/s | ratio to native | fail rate | rounds | worlds per call | "
-                    "loop ticks | lane use | replay frames per failure | outcome agrees | t_stop equal where t_fail equal |",
-                    "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+                    "loop ticks | lane use | rollout frames per scenario | replay frames per failure | outcome agrees | "
+                    "t_stop equal where t_fail equal |",
+                    "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         lines.extend(r["line"] for r in rows)
         for n, (wall, per_bucket) in compiled.items():
             lines.append(f"\nn = {n}: compile of every bucket {wall:.0f} s in parallel threads (cold unless the "

@@ -7,10 +7,13 @@
 #   closed_loop    its closed loop on MJX (15)
 #   closed_bench   the closed-loop benchmark at 4,096 worlds (15)
 #   label_device   the device labeller against native at 16,384, and without its rest exit (issue 14)
+#   rollout_exit   the device labeller at 16,384 with full-length nominal rollouts beside the default (rollouts end
+#                  at the fall or at rest: 40% of rollout frames on the CPU; 14; after label_device: its cache)
 #   label_mixed    every bucket in one loop on one MJX model (label.mixed), beside the default and native (14)
 #   mixed_lanes    the one-loop labeller at other lane counts (LANES, default 8192, at most the worlds; 14)
 #   xla_graphs     one bucket's device labeller under three XLA command-buffer (CUDA graph) settings (14)
 #   unroll         one bucket's device labeller at 1, 6 and 17 substeps a scan iteration (UNROLLS; 14)
+#   solver_levers  fewer Newton iterations: the labels they change and the MJX time they save (14)
 #   label_cached   the device labeller from the warm persistent cache (14; after label_device in the same hold)
 #   label_depth    the device labeller at 1 and 3 levels of the bisection tree a round (DEPTHS; default 2; 14)
 #   label_kary     the device labeller with K-ary rounds (K = 3): more lanes busy, fewer rounds (14; 2026-12-21's
@@ -26,8 +29,9 @@
 # the device labeller with and without the rest exit and at 2 and 3 levels a round, the MJX paper build (112 s)
 # and the A/B without images, later on 2026-12-22 (gpu_h200_2026-12-22b.md); the one-loop labeller (label.mixed),
 # the K-ary and warm-cache labellers, XLA's command buffers and the scan unroll on an H100, later still
-# (gpu_h100_2026-12-22c.md). Still missing, first in the default order: the paper build with every bucket in one
-# loop against the per-bucket one in the same hold (14), and the whole MJX closed-loop table (15, resolved).
+# (gpu_h100_2026-12-22c.md). Still missing, first in the default order: the rollout exit's rate (14), the paper
+# build with it, with every bucket in one loop against the per-bucket one in the same hold (14), the solver's
+# iteration caps (14), and the whole MJX closed-loop table (15, resolved).
 # The paper run's best validation came at 1-2 k steps (row 65), so 6 epochs of 512 steps are enough for it.
 #   RES=/tmp/w/res bash benchmarks/gpu_session.sh [SECONDS_BEFORE_EVALUATION]   # EPOCHS=20 for the paper run
 #   STEPS="paper_recipe label_device baselines" bash benchmarks/gpu_session.sh 270   # a short hold
@@ -127,6 +131,16 @@ unroll() {  # one bucket's device labeller with 1, 6 and 17 physics substeps a s
       --skip-native --unroll "$u" --out "$RES/unroll$u.md" > "$RES/unroll$u.log" 2>&1
   done
 }
+solver_levers() {  # the Newton solver's iteration caps: native labels against the default's, and MJX rollout time
+  # ratios of one bucket at 16,384 worlds (14: a cheaper step per world is what 1,000/s needs)
+  PREFAIL_JAX_CACHE=/tmp/w/xla_levers timeout 540 python3 benchmarks/solver_levers.py --n 4096 --mjx-worlds 16384 \
+    --mjx-families cylinder --out "$RES/solver_levers.md" > "$RES/solver_levers.log" 2>&1
+}
+rollout_exit() {  # the default (rollouts end at the fall or at rest) against full-length rollouts; the default's
+  # programs from label_device's cache, the other's compiled cold
+  PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 540 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
+    --compare-rollout-exit --out "$RES/rollout_exit.md" > "$RES/rollout_exit.log" 2>&1
+}
 label_cached() {
   PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 120 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
     --out "$RES/label_device_cached.md" > "$RES/label_device_cached.log" 2>&1
@@ -141,7 +155,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-paper_build_mixed paper_build label_device label_cached paper_recipe closed_loop paper_noimages label_depth}; do
+for step in ${STEPS:-label_device rollout_exit paper_build paper_build_mixed solver_levers label_cached paper_recipe closed_loop paper_noimages label_depth}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done

@@ -58,7 +58,8 @@ class Labeler:
     def __init__(self, sim: Simulator, cfg: LabelConfig | None = None):
         self.sim = sim
         self.cfg = cfg or LabelConfig()
-        self.stats = {"rounds": 0, "replays": 0, "replay_steps": 0, "invalid_replays": 0, "rest_exits": 0}
+        self.stats = {"rounds": 0, "replays": 0, "replay_steps": 0, "invalid_replays": 0, "rest_exits": 0,
+                      "rollout_frames": 0, "rollout_rest_exits": 0}
         self._device = None  # the DeviceLabeler, built on the first batch (its size fixes the shapes)
 
     @property
@@ -179,15 +180,12 @@ class Labeler:
             out = self._device.label_bucket(family, scn.take(idx))
             qpos[idx], qvel[idx], t_fail[idx], t_stop[idx], valid[idx] = (
                 out.qpos, out.qvel, out.t_fail, out.t_stop, out.valid)
-            self.stats["rounds"] += out.stats["rounds"]
-            self.stats["replays"] += out.stats["replays"]
-            self.stats["rest_exits"] += out.stats["rest_exits"]
+            for key in ("rounds", "replays", "rest_exits", "rollout_frames", "rollout_rest_exits"):
+                self.stats[key] += out.stats[key]
             rounds = max(rounds, out.stats["rounds"])
             ticks += out.stats["ticks"]
             used += out.stats["lane_use"] * out.stats["ticks"]
             self.stats["replay_steps"] += out.stats["replay_frames"] * self.sim.cfg.physics.substeps
-            for key in ("rollout_frames", "rollout_rest_exits"):
-                self.stats[key] = self.stats.get(key, 0) + out.stats[key]
             steps += out.stats["rollout_frames"] * self.sim.cfg.physics.substeps
             if progress is not None:
                 progress(idx.size)
