@@ -71,17 +71,39 @@ def rule_row(cfg: SimConfig, lin, ang, fall, rule) -> dict:
             "late_falls": sorted(zip(exit_at[wrong].tolist(), fall[wrong].tolist()))}
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def late_falls(row: dict) -> str:
+    """The table cell of a rule's exits that fell later: their count and the first four (exit, fall) frames."""
+    late = " ".join(f"({e}, {f})" for e, f in row["late_falls"][:4]) + (" ..." if row["wrong"] > 4 else "")
+    return f"{row['wrong']} {late}"
+
+
+def emit(lines: list[str], out: str | None) -> None:
+    """Prints the table and writes it to ``out`` (None: nowhere)."""
+    text = "\n".join(lines)
+    print(text)
+    if out:
+        with open(out, "w") as f:
+            f.write(text + "\n")
+
+
+def native_draw(doc: str, argv, **extra) -> tuple:
+    """(args, cfg, sim, scenarios) of a rest benchmark: ``--n`` default scenarios of ``--seed`` on the native
+    backend of ``--threads``; ``extra``: more integer options, name -> (default, help)."""
+    p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--n", type=int, default=1024)
     p.add_argument("--seed", type=int, default=5)
-    p.add_argument("--before", type=int, default=8, help="frames before t_stop probed")
+    for name, (default, text) in extra.items():
+        p.add_argument(f"--{name}", type=int, default=default, help=text)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     cfg = SimConfig()
     sim = Simulator(cfg, "native", nthread=args.threads)
-    scn = sample_scenarios(jax.random.key(args.seed), cfg, args.n)
+    return args, cfg, sim, sample_scenarios(jax.random.key(args.seed), cfg, args.n)
+
+
+def main(argv=None) -> int:
+    args, cfg, sim, scn = native_draw(__doc__, argv, before=(8, "frames before t_stop probed"))
     rollout, labels = Labeler(sim, LabelConfig()).label_scenarios(scn)
     failed = np.flatnonzero(labels.failed & (labels.t_stop >= 0))
     rows, frames = probes(labels.t_fail[failed], labels.t_stop[failed], args.before)
@@ -94,14 +116,9 @@ def main(argv=None) -> int:
              "|---:|---:|---:|---:|---:|---:|---|---:|---:|"]
     for rule in dict.fromkeys(RULES):  # the default once, first
         r = rule_row(cfg, lin, ang, fall, rule)
-        late = " ".join(f"({e}, {f})" for e, f in r["late_falls"][:4]) + (" ..." if r["wrong"] > 4 else "")
         lines.append(f"| {rule[0]} | {rule[1]} | {rule[2]} | {rows.size - r['safe']} | {r['safe']} | {r['exits']} | "
-                     f"{r['wrong']} {late} | {r['median_exit']:.0f} | {r['saved'] / r['frames']:.1%} |")
-    text = "\n".join(lines)
-    print(text)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(text + "\n")
+                     f"{late_falls(r)} | {r['median_exit']:.0f} | {r['saved'] / r['frames']:.1%} |")
+    emit(lines, args.out)
     return 0
 
 

@@ -20,7 +20,6 @@ share of rollout frames saved.
 
 from __future__ import annotations
 
-import argparse
 import math
 
 import jax
@@ -29,9 +28,10 @@ import numpy as np
 
 from prefail_jax.labeling import LabelConfig
 from prefail_jax.labeling.device import object_motion, rest_count
-from prefail_jax.sim import SimConfig, Simulator, sample_scenarios, world
+from prefail_jax.sim import world
 from prefail_jax.sim.motion import motion_end_time
 from prefail_jax.sim.scene import compile_scene
+from rest_exit import emit, late_falls, native_draw
 
 _DEFAULT = LabelConfig()
 RULES = [(_DEFAULT.rest_speed, _DEFAULT.rest_spin, _DEFAULT.rest_frames), (0.002, 0.02, 3), (0.005, 0.05, 3),
@@ -135,30 +135,17 @@ def _invalid_after_fall(cfg, scn, rollout) -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--n", type=int, default=1024)
-    p.add_argument("--seed", type=int, default=5)
-    p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--out", default=None)
-    args = p.parse_args(argv)
-    cfg = SimConfig()
-    sim = Simulator(cfg, "native", nthread=args.threads)
-    scn = sample_scenarios(jax.random.key(args.seed), cfg, args.n)
+    args, cfg, sim, scn = native_draw(__doc__, argv)
     rollout = sim.rollout(scn)
     info = compile_scene(cfg, cfg.object.families[0])
     motion_end = motion_end_frames(cfg, scn)
     lines = header(args, cfg, scn, rollout, motion_end)
     for rule in dict.fromkeys(RULES):
         r = rule_row(cfg, info, rollout, motion_end, rule)
-        late = " ".join(f"({e}, {f})" for e, f in r["late_falls"][:4]) + (" ..." if r["wrong"] > 4 else "")
-        lines.append(f"| {rule[0]} | {rule[1]} | {rule[2]} | {r['exits']} | {r['wrong']} {late} | "
+        lines.append(f"| {rule[0]} | {rule[1]} | {rule[2]} | {r['exits']} | {late_falls(r)} | "
                      f"{r['median_exit']:.0f} | {r['pos']:.2f} / {r['pos_p99']:.2f}, {r['rot']:.2f}, {r['arm']:.4f} | "
                      f"{r['frames']:.1f} | {r['saved']:.1%} |")
-    text = "\n".join(lines)
-    print(text)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(text + "\n")
+    emit(lines, args.out)
     return 0
 
 
