@@ -9,6 +9,8 @@
 #   label_device   the device labeller against native at 16,384, and without its rest exit (issue 14)
 #   rollout_exit   the device labeller at 16,384 with full-length nominal rollouts beside the default (rollouts end
 #                  at the fall or at rest: 40% of rollout frames on the CPU; 14; after label_device: its cache)
+#   label_lanes    the per-bucket labeller on fewer lanes than a bucket's scenarios (LANES_PB, default "2048 1024"):
+#                  rollouts queue and keep the lanes busy once the rollout exit frees them (14)
 #   label_mixed    every bucket in one loop on one MJX model (label.mixed), beside the default and native (14)
 #   mixed_lanes    the one-loop labeller at other lane counts (LANES, default 8192, at most the worlds; 14)
 #   xla_graphs     one bucket's device labeller under three XLA command-buffer (CUDA graph) settings (14)
@@ -113,6 +115,15 @@ mixed_lanes() {  # the one-loop labeller on other lane counts (LANES), from the 
   done
   return $rc
 }
+label_lanes() {  # at most LANES_PB lanes a bucket (the default gives a bucket 1.1x its scenarios, at 16,384 up to
+  # 3,264): a tick's cost goes with its lanes, so fewer lanes that stay busy may label faster
+  local l rc=0
+  for l in ${LANES_PB:-2048 1024}; do
+    PREFAIL_JAX_CACHE=/tmp/w/xla_lanes$l timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
+      --lanes "$l" --out "$RES/label_lanes$l.md" > "$RES/label_lanes$l.log" 2>&1 || rc=$?
+  done
+  return $rc
+}
 xla_graphs() {  # one bucket's device labeller under XLA's command-buffer (CUDA graph) settings: a tick costs 25 ms at
   # 4,096 lanes whatever they do, a launch-latency cost that graphs of the loop body might cut (14)
   local i=0 flags
@@ -155,7 +166,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-label_device rollout_exit paper_build paper_build_mixed solver_levers label_cached paper_recipe closed_loop paper_noimages label_depth}; do
+for step in ${STEPS:-label_device rollout_exit label_lanes paper_build paper_build_mixed solver_levers label_cached paper_recipe closed_loop paper_noimages label_depth}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done
