@@ -27,9 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from prefail_jax.labeling import LabelConfig
-from prefail_jax.labeling.device import object_motion, rest_count
+from prefail_jax.labeling.device import motion_end_frames, object_motion, rest_exit_frames
 from prefail_jax.sim import world
-from prefail_jax.sim.motion import motion_end_time
 from prefail_jax.sim.scene import compile_scene
 from rest_exit import emit, late_falls, native_draw
 
@@ -37,26 +36,6 @@ _DEFAULT = LabelConfig()
 RULES = [(_DEFAULT.rest_speed, _DEFAULT.rest_spin, _DEFAULT.rest_frames), (0.002, 0.02, 3), (0.005, 0.05, 3),
          (0.01, 0.1, 3), (0.002, 0.02, 1), (0.02, 0.2, 3)]
 """(object speed m/s, angular speed rad/s, frames held) of the rules tried; the first is the default."""
-
-
-def motion_end_frames(cfg: SimConfig, scn) -> np.ndarray:
-    """(B,) int32 first frame at or after the end of each scenario's reference motion."""
-    end = np.asarray(jax.vmap(motion_end_time)(scn))
-    return np.ceil(end * cfg.physics.frame_rate_hz - 1e-6).astype(np.int32)
-
-
-def rest_exits(cfg: SimConfig, lin, ang, motion_end: np.ndarray, rule) -> np.ndarray:
-    """(B,) frame at which ``rule`` ends each rollout at rest (-1: never): the object's speed ``lin`` and
-    angular speed ``ang`` (B, T) under the rule's thresholds for its frames in a row, counted from the
-    motion's end frame on."""
-    v, w, hold = rule
-    still = (lin < v) & (ang < w)
-    count = np.zeros(lin.shape[0], np.int32)
-    out = np.full(lin.shape[0], -1, np.int32)
-    for i in range(lin.shape[1]):  # the replays' rest test, the arm's stop being the motion's end
-        count = np.asarray(rest_count(count, still[:, i], i - motion_end, 0))
-        out = np.where((out < 0) & (count >= hold), i, out)
-    return out
 
 
 def held_error(info, qpos: np.ndarray, exit_at: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -81,7 +60,7 @@ def rule_row(cfg, info, rollout, motion_end, rule) -> dict:
     lin, ang = (np.asarray(x) for x in object_motion(info, qvel))
     t = qpos.shape[1]
     fall = np.asarray(rollout.fail_frame)
-    exit_at = rest_exits(cfg, lin, ang, motion_end, rule)
+    exit_at = rest_exit_frames(cfg, lin < rule[0], ang < rule[1], rule[2], start=motion_end)
     exits = (exit_at >= 0) & ((fall < 0) | (fall > exit_at))
     wrong = exits & (fall >= 0)
     right = np.where(exits & ~wrong, exit_at, -1)
@@ -138,7 +117,7 @@ def main(argv=None) -> int:
     args, cfg, sim, scn = native_draw(__doc__, argv)
     rollout = sim.rollout(scn)
     info = compile_scene(cfg, cfg.object.families[0])
-    motion_end = motion_end_frames(cfg, scn)
+    motion_end = np.asarray(motion_end_frames(cfg, scn))
     lines = header(args, cfg, scn, rollout, motion_end)
     for rule in dict.fromkeys(RULES):
         r = rule_row(cfg, info, rollout, motion_end, rule)

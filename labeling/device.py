@@ -146,17 +146,27 @@ def rest_count(count, still, since_stop, arm_stop: int):
     return jnp.where(still & (since_stop >= arm_stop), count + 1, 0)
 
 
-def rest_exit_frames(cfg: SimConfig, still_lin: np.ndarray, still_ang: np.ndarray, hold: int) -> np.ndarray:
+def rest_exit_frames(cfg: SimConfig, still_lin: np.ndarray, still_ang: np.ndarray, hold: int,
+                     start: np.ndarray | None = None) -> np.ndarray:
     """Frame of full-length replays (P, R) at which the rest test ends them (-1: never): ``still_lin``
-    and ``still_ang`` (P, R) bool, the object's speed and angular speed under the thresholds."""
+    and ``still_ang`` (P, R) bool, the object's speed and angular speed under the thresholds; ``start``
+    (P,) the first frame the count may include (None: ``arm_stop_frames``, a replay's; a nominal
+    rollout's is ``motion_end_frames``)."""
     still = np.asarray(still_lin) & np.asarray(still_ang)
     count = np.zeros(still.shape[0], np.int32)
     out = np.full(still.shape[0], -1, np.int32)
-    arm_stop = arm_stop_frames(cfg)
+    start = np.broadcast_to(arm_stop_frames(cfg) if start is None else np.asarray(start), count.shape)
     for i in range(still.shape[1]):
-        count = np.asarray(rest_count(count, still[:, i], np.full_like(count, i), arm_stop))
+        count = np.asarray(rest_count(count, still[:, i], i - start, 0))
         out = np.where((out < 0) & (count >= hold), i, out)
     return out
+
+
+def motion_end_frames(cfg: SimConfig, scn: Scenario) -> jax.Array:
+    """(B,) int32 first frame at or after the end of each scenario's reference motion, from which a
+    nominal rollout's rest test counts."""
+    end = jax.vmap(motion_end_time)(scn) * cfg.physics.frame_rate_hz
+    return jnp.ceil(end - 1e-6).astype(jnp.int32)
 
 
 def _gather(tree, idx):
@@ -330,14 +340,13 @@ def _label(cfg: SimConfig, family: str, model: mjx.Model, lanes: int, rule: Roun
 def _fresh_worlds(cfg: SimConfig, info, scn: Scenario, count, k: int) -> _Worlds:
     """The per-scenario state before any job: the first ``count`` of W scenarios waiting, the rest done."""
     w, t = scn.batch_size, cfg.physics.num_frames
-    end = jax.vmap(motion_end_time)(scn) * cfg.physics.frame_rate_hz
     return _Worlds(
         qpos=jnp.zeros((w, t, info.nq), jnp.float32), qvel=jnp.zeros((w, t, info.nv), jnp.float32),
         t_fall=jnp.full(w, -1, jnp.int32), sane=jnp.ones(w, bool),
         phase=jnp.where(jnp.arange(w) < count, WAITING, DONE).astype(jnp.int32),
         lo=jnp.full(w, -1, jnp.int32), hi=jnp.full(w, -1, jnp.int32), cand=jnp.zeros((w, k), jnp.int32),
         outcome=jnp.zeros((w, k), jnp.int32), rounds=jnp.zeros(w, jnp.int32),
-        last=jnp.full(w, t - 1, jnp.int32), motion_end=jnp.ceil(end - 1e-6).astype(jnp.int32))
+        last=jnp.full(w, t - 1, jnp.int32), motion_end=motion_end_frames(cfg, scn))
 
 
 def _held_after_end(worlds: _Worlds) -> tuple[jax.Array, jax.Array]:

@@ -97,7 +97,8 @@ def test_device_rollouts_end_at_rest_after_their_motion(labelled):
 
 
 def test_rest_exit_counts_frames_at_rest_after_the_arm_stops():
-    """Known answers of the rest test (defaults: the arm still 10 frames after the stop frame)."""
+    """Known answers of the rest test (defaults: the arm still 10 frames after the stop frame; or from a
+    start frame per row)."""
     from prefail_jax.labeling.device import arm_stop_frames, rest_exit_frames
     from prefail_jax.sim import SimConfig
 
@@ -110,6 +111,8 @@ def test_rest_exit_counts_frames_at_rest_after_the_arm_stops():
     ang[3, :13] = False  # spinning until frame 12
     np.testing.assert_array_equal(rest_exit_frames(cfg, still, ang, 3), [12, 14, -1, 15])
     np.testing.assert_array_equal(rest_exit_frames(cfg, still, ang, 1), [10, 10, -1, 13])
+    # a rollout's count starts at its own frame (its motion's end), not at the arm's stop
+    np.testing.assert_array_equal(rest_exit_frames(cfg, still, ang, 3, start=[0, 12, 0, 0]), [2, 14, 2, 15])
 
 
 def test_device_labeller_rejects_what_it_cannot_run(labelled):
