@@ -19,6 +19,7 @@ adds a row of full-length rollouts).
     python benchmarks/bench_label_device.py --n 16384 --depth 1 --skip-native    # 1 bisection level a round (default 2)
     python benchmarks/bench_label_device.py --n 16384 --compare-mixed            # + every bucket in one loop
     python benchmarks/bench_label_device.py --n 16384 --skip-native --compare-rollout-exit  # + full rollouts
+    python benchmarks/bench_label_device.py --n 16384 --compare-concurrent       # + the buckets' loops at once
 """
 
 from __future__ import annotations
@@ -61,10 +62,15 @@ def agreement(dev, ref) -> tuple[str, str]:
 
 
 def device_labelers(lab, sim, label, args, scn, compiled: dict):
-    """(name, labeller) of the device rows: the prepared one, then (``--compare-rest``) one without the
+    """(name, labeller) of the device rows: the prepared one, (``--compare-concurrent``) its compiled
+    programs launched the other way (``label.concurrent``), then (``--compare-rest``) one without the
     rest exit, (``--compare-rollout-exit``) one whose rollouts run every frame and (``--compare-mixed``) one of every bucket in one loop on ``--mixed-lanes`` lanes, each
     compiled before it runs (its compile time is not in its rate; ``compiled``: name -> seconds)."""
-    yield "device labeller" + (", all buckets in one loop" if label.mixed else ""), lab
+    yield "device labeller" + (", all buckets in one loop" if label.mixed else "") + (
+        ", buckets at once" if label.concurrent else ""), lab
+    if args.compare_concurrent and not label.mixed:  # the same compiled programs, launched the other way
+        other = lab.sharing_programs(dataclasses.replace(label, concurrent=not label.concurrent))
+        yield "device labeller, " + ("buckets one after another" if label.concurrent else "buckets at once"), other
     variants = []
     if args.compare_rest:
         variants.append(("device labeller, no rest exit", dataclasses.replace(label, rest_speed=0.0)))
@@ -102,6 +108,10 @@ def parse_args(argv):
                    help="the device labeller with every bucket in one loop (label.mixed) on --mixed-lanes lanes")
     p.add_argument("--compare-mixed", action="store_true",
                    help="a device row with every bucket in one loop (label.mixed), same scenarios")
+    p.add_argument("--concurrent", action="store_true",
+                   help="label.concurrent: the buckets' loops launched at once, one host thread each")
+    p.add_argument("--compare-concurrent", action="store_true",
+                   help="a row of the same compiled labeller launched the other way (label.concurrent toggled)")
     p.add_argument("--unroll", type=int, default=1, help="label.unroll: substeps a scan iteration of the device labeller")
     p.add_argument("--mixed-lanes", type=int, default=16384, help="lanes of the one-loop labeller")
     p.add_argument("--out", default=None, help="markdown table, rewritten after every row")
@@ -147,7 +157,8 @@ def device_row(n: int, name: str, lab: Labeler, scn, ref, native_rate) -> tuple[
 def main(argv=None) -> int:
     args = parse_args(argv)
     label = LabelConfig(lanes=args.mixed_lanes if args.mixed else args.lanes, strategy=args.strategy, k=args.k,
-                        depth=args.depth, mixed=args.mixed, unroll=args.unroll)  # checked before any work
+                        depth=args.depth, mixed=args.mixed, unroll=args.unroll,
+                        concurrent=args.concurrent)  # checked before any work
     overrides = {} if args.horizon is None else {"physics.horizon_s": args.horizon}
     if args.families:
         overrides["object.families"] = list(args.families)

@@ -7,6 +7,8 @@
 #   closed_loop    its closed loop on MJX (15)
 #   closed_bench   the closed-loop benchmark at 4,096 worlds (15)
 #   label_device   the device labeller against native at 16,384, and without its rest exit (issue 14)
+#   label_exit     label_device's native and default rows and rollout_exit's full-rollout row in one process (14)
+#   label_concurrent  the buckets' loops launched at once (the default) against one after another (14)
 #   rollout_exit   the device labeller at 16,384 with full-length nominal rollouts beside the default (rollouts end
 #                  at the fall or at rest: 40% of rollout frames on the CPU; 14; after label_device: its cache)
 #   label_lanes    the per-bucket labeller on fewer lanes than a bucket's scenarios (LANES_PB, default "2048 1024"):
@@ -31,9 +33,10 @@
 # the device labeller with and without the rest exit and at 2 and 3 levels a round, the MJX paper build (112 s)
 # and the A/B without images, later on 2026-12-22 (gpu_h200_2026-12-22b.md); the one-loop labeller (label.mixed),
 # the K-ary and warm-cache labellers, XLA's command buffers and the scan unroll on an H100, later still
-# (gpu_h100_2026-12-22c.md). Still missing, first in the default order: the rollout exit's rate (14), the paper
-# build with it, with every bucket in one loop against the per-bucket one in the same hold (14), the solver's
-# iteration caps (14), and the whole MJX closed-loop table (15, resolved).
+# (gpu_h100_2026-12-22c.md); the rollout exit's rate, the paper builds with it (per bucket and in one loop), 2,048
+# lanes a bucket, the solver's iteration caps, the warm cache and the buckets' loops at once for two and three
+# buckets on an H100 (gpu_h100_2026-12-22d.md). Still missing, first in the default order: the buckets' loops at
+# once for all six at 16,384 (14), the paper build with it (14), and the whole MJX closed-loop table (15, resolved).
 # The paper run's best validation came at 1-2 k steps (row 65), so 6 epochs of 512 steps are enough for it.
 #   RES=/tmp/w/res bash benchmarks/gpu_session.sh [SECONDS_BEFORE_EVALUATION]   # EPOCHS=20 for the paper run
 #   STEPS="paper_recipe label_device baselines" bash benchmarks/gpu_session.sh 270   # a short hold
@@ -147,6 +150,16 @@ solver_levers() {  # the Newton solver's iteration caps: native labels against t
   PREFAIL_JAX_CACHE=/tmp/w/xla_levers timeout 540 python3 benchmarks/solver_levers.py --n 4096 --mjx-worlds 16384 \
     --mjx-families cylinder --out "$RES/solver_levers.md" > "$RES/solver_levers.log" 2>&1
 }
+label_exit() {  # native, the device default (rollouts end at the fall or at rest) and full-length rollouts in one
+  # process, cold cache: label_device and rollout_exit in one step, the default labelled once (14)
+  PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 560 python3 benchmarks/bench_label_device.py --n 16384 \
+    --compare-rollout-exit --out "$RES/label_exit.md" > "$RES/label_exit.log" 2>&1
+}
+label_concurrent() {  # every bucket's loop launched at once (label.concurrent, the default) against one after
+  # another, the same compiled programs, 16,384 scenarios (14; 2026-12-22d: 1.19x for two buckets, 1.12x for three)
+  PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 400 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
+    --compare-concurrent --out "$RES/label_concurrent.md" > "$RES/label_concurrent.log" 2>&1
+}
 rollout_exit() {  # the default (rollouts end at the fall or at rest) against full-length rollouts; the default's
   # programs from label_device's cache, the other's compiled cold
   PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 540 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
@@ -166,7 +179,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-label_device rollout_exit label_lanes paper_build paper_build_mixed solver_levers label_cached paper_recipe closed_loop paper_noimages label_depth}; do
+for step in ${STEPS:-label_concurrent paper_build paper_recipe closed_loop paper_noimages label_depth}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done

@@ -73,6 +73,12 @@ class LabelConfig:
     frames hold that frame's state. The labels are those of full rollouts (``benchmarks/rollout_exit.py``:
     no rollout that this rule ends at rest fell later); a failure that goes invalid only after its fall
     stays valid. False: every rollout runs all frames."""
+    concurrent: bool = True
+    """Device labeller, one loop per bucket: the buckets' loops are launched from one host thread each, at
+    once, instead of one after another (False). The labels are the same (each loop is the same program on
+    the same data). A per-bucket tick is latency-bound (H100: 26 ms at 2,048 and at 4,096 lanes), and one
+    loop's kernels fill some of another's waits: on one H100 1.19x the rate for two buckets, 1.12x for
+    three (``bench_label_device.py --compare-concurrent``); 1.18x on a 2-core CPU. No effect with ``mixed``."""
     unroll: int = 1
     """Device labeller: physics substeps per iteration of the scan over a frame's substeps (XLA's
     ``unroll``, 1-200; ``physics.substeps``, 17, unrolls a frame): a longer loop body per launch for a
@@ -94,6 +100,8 @@ class LabelConfig:
         check_scalar("label.rest_speed", self.rest_speed, 0.0, 1.0)
         check_scalar("label.rest_spin", self.rest_spin, 0.0, 10.0)
         check_scalar("label.rest_frames", self.rest_frames, 1, 1000, integer=True)
+        if not isinstance(self.concurrent, bool):
+            raise ConfigError(f"label.concurrent: expected true or false, got {self.concurrent!r}")
         check_scalar("label.unroll", self.unroll, 1, 200, integer=True)
         if not isinstance(self.rollout_exit, bool):
             raise ConfigError(f"label.rollout_exit: expected true or false, got {self.rollout_exit!r}")

@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Callable
 
 import jax
@@ -14,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from prefail_jax.distributed import concurrently
 from prefail_jax.labeling.config import LabelConfig
 from prefail_jax.labeling.curves import class_labels, risk_curves
 from prefail_jax.labeling.search import SearchResult, search_stop_frames
@@ -61,6 +63,16 @@ class Labeler:
         self.stats = {"rounds": 0, "replays": 0, "replay_steps": 0, "invalid_replays": 0, "rest_exits": 0,
                       "rollout_frames": 0, "rollout_rest_exits": 0}
         self._device = None  # the DeviceLabeler, built on the first batch (its size fixes the shapes)
+
+    def sharing_programs(self, cfg: LabelConfig) -> "Labeler":
+        """A labeller of ``cfg`` on the same simulator, with stats of its own, that runs this one's compiled
+        device programs (a benchmark times both ways of launching them without compiling twice). ``cfg``
+        may differ from this labeller's config in ``concurrent`` only; ``ValueError`` otherwise."""
+        if dataclasses.replace(cfg, concurrent=self.cfg.concurrent) != self.cfg:
+            raise ValueError("cfg: a labeller sharing compiled programs may differ in label.concurrent only")
+        other = Labeler(self.sim, cfg)
+        other._device = self._device
+        return other
 
     @property
     def device_labeler(self):
@@ -164,7 +176,8 @@ class Labeler:
     def label_scenarios(self, scn: Scenario, progress: Callable[[int], None] | None = None
                         ) -> tuple[Rollout, Labels]:
         """Simulates ``scn`` from reset, then labels the rollouts: on the device in one jitted loop per
-        shape bucket (``label.mixed``: one for all) where ``on_device``, else a rollout and host-driven replays."""
+        shape bucket (``label.mixed``: one for all; ``label.concurrent``: the buckets' loops launched at once)
+        where ``on_device``, else a rollout and host-driven replays."""
         if not self.on_device:
             rollout = self.sim.rollout(scn)
             return rollout, self.label(scn, rollout, progress)
@@ -176,8 +189,10 @@ class Labeler:
         qpos, qvel = np.empty((b, t, info.nq), np.float32), np.empty((b, t, info.nv), np.float32)
         t_fail, t_stop, valid = np.full(b, -1, np.int32), np.full(b, -1, np.int32), np.zeros(b, bool)
         ticks = used = rounds = steps = 0
-        for family, idx in self._device_jobs(scn):
-            out = self._device.label_bucket(family, scn.take(idx))
+        jobs = self._device_jobs(scn)
+        run = (lambda job: self._device.label_bucket(job[0], scn.take(job[1])))
+        outs = concurrently(run, jobs) if self.cfg.concurrent else map(run, jobs)
+        for (family, idx), out in zip(jobs, outs):
             qpos[idx], qvel[idx], t_fail[idx], t_stop[idx], valid[idx] = (
                 out.qpos, out.qvel, out.t_fail, out.t_stop, out.valid)
             for key in ("rounds", "replays", "rest_exits", "rollout_frames", "rollout_rest_exits"):

@@ -12,7 +12,7 @@ from prefail_jax.labeling import LabelConfig, Labeler
 from prefail_jax.labeling.labeler import bucket_lanes
 from prefail_jax.labeling.config import ConfigError
 from prefail_jax.labeling.device import DeviceLabeler
-from prefail_jax.sim import Simulator, sample_scenarios
+from prefail_jax.sim import SimConfig, Simulator, sample_scenarios
 from prefail_jax.sim.motion import motion_end_time
 from prefail_jax.sim.types import SimState
 
@@ -180,3 +180,57 @@ def test_device_kary_search_ends_on_boundaries(labelled, plain):
     np.testing.assert_array_equal(out.t_fail, labels.t_fail)
     assert_boundaries(cfg, scn, sim, kary, rollout, out)
     assert kary.stats["rounds"] < plain[0].stats["rounds"]
+
+
+class _TimedDevice:
+    """A stand-in for ``DeviceLabeler``: a bucket's labels are a known function of its scenarios and its
+    nominal states C MuJoCo's, after a delay that makes the first bucket finish last."""
+
+    def __init__(self, scn, rollout, delays):
+        self.scn, self.rollout, self.delays, self.spans = scn, rollout, delays, {}
+
+    def compile(self, families, example):
+        return {}
+
+    def label_bucket(self, family, scn):
+        import time
+
+        from prefail_jax.labeling.device import BucketLabels
+
+        t0 = time.perf_counter()
+        time.sleep(self.delays[family])
+        rows = np.array([int(np.flatnonzero(np.asarray(self.scn.object_friction) == f)[0])
+                         for f in np.asarray(scn.object_friction)])
+        self.spans[family] = (t0, time.perf_counter())
+        n = rows.size
+        return BucketLabels(qpos=np.asarray(self.rollout.qpos)[rows], qvel=np.asarray(self.rollout.qvel)[rows],
+                            t_fail=(rows * 3).astype(np.int32), t_stop=(rows * 3 - 1).astype(np.int32),
+                            valid=np.ones(n, bool), stats=dict.fromkeys(
+                                ("rounds", "replays", "rest_exits", "rollout_frames", "rollout_rest_exits", "ticks",
+                                 "replay_frames"), n) | {"lane_use": 0.5})
+
+
+def test_concurrent_buckets_land_in_their_rows():
+    """``label.concurrent``: the buckets' loops overlap in time, the slower first bucket finishes last, and
+    every scenario's labels and states land in its own row, as one after another."""
+    cfg = SimConfig().with_families(["box", "cylinder"]).with_overrides({"physics.horizon_s": 0.5, "object.box_fraction": 0.5})
+    scn = sample_scenarios(jax.random.key(3), cfg, 8)
+    assert len(set(np.asarray(scn.bucket).tolist())) == 2
+    rollout = Simulator(cfg, "native").rollout(scn)
+    results = {}
+    for concurrent in (False, True):
+        labeler = Labeler(Simulator(cfg, "mjx"), LabelConfig(concurrent=concurrent))
+        device = _TimedDevice(scn, rollout, {"box": 0.4, "cylinder": 0.05})
+        labeler._device = device  # the stand-in in place of the compiled labeller
+        _, labels = labeler.label_scenarios(scn)
+        (b0, b1), (c0, c1) = device.spans["box"], device.spans["cylinder"]
+        assert (c0 < b1 and b0 < c1) == concurrent  # the two loops' spans overlap only when concurrent
+        np.testing.assert_array_equal(labels.t_fail, np.arange(8) * 3)
+        np.testing.assert_array_equal(labels.t_stop, np.arange(8) * 3 - 1)
+        assert labeler.stats["replays"] == 8 and labeler.stats["last_ticks"] == 8
+        results[concurrent] = labels
+    np.testing.assert_array_equal(results[True].risk, results[False].risk)
+    other = labeler.sharing_programs(LabelConfig(concurrent=False))  # the same programs, launched in turn
+    assert other.device_labeler is device and other.stats["replays"] == 0
+    with pytest.raises(ValueError, match="concurrent only"):
+        labeler.sharing_programs(LabelConfig(concurrent=True, lanes=8))
