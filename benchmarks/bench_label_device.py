@@ -99,19 +99,16 @@ def parse_args(argv):
                         "(default: LabelConfig's, 2 on the device labeller and 1 for the native row)")
     p.add_argument("--horizon", type=float, default=None, help="physics.horizon_s override (smoke runs)")
     p.add_argument("--families", nargs="+", default=None, help="shape buckets sampled (CPU runs: box alone)")
-    p.add_argument("--skip-native", action="store_true")
-    p.add_argument("--compare-rest", action="store_true",
-                   help="a second device row without the rest exit of replays (label.rest_speed=0), same scenarios")
-    p.add_argument("--compare-rollout-exit", action="store_true",
-                   help="add a row whose nominal rollouts run every frame (label.rollout_exit false)")
-    p.add_argument("--mixed", action="store_true",
-                   help="the device labeller with every bucket in one loop (label.mixed) on --mixed-lanes lanes")
-    p.add_argument("--compare-mixed", action="store_true",
-                   help="a device row with every bucket in one loop (label.mixed), same scenarios")
-    p.add_argument("--concurrent", action="store_true",
-                   help="label.concurrent: the buckets' loops launched at once, one host thread each")
-    p.add_argument("--compare-concurrent", action="store_true",
-                   help="a row of the same compiled labeller launched the other way (label.concurrent toggled)")
+    for flag, text in (
+            ("--skip-native", "no native row"),
+            ("--compare-rest", "a second device row without the rest exit of replays (label.rest_speed=0), same scenarios"),
+            ("--compare-rollout-exit", "add a row whose nominal rollouts run every frame (label.rollout_exit false)"),
+            ("--mixed", "the device labeller with every bucket in one loop (label.mixed) on --mixed-lanes lanes"),
+            ("--compare-mixed", "a device row with every bucket in one loop (label.mixed), same scenarios"),
+            ("--sequential", "label.concurrent false: the buckets' loops one after another, not at once"),
+            ("--compare-concurrent", "a row of the same compiled labeller launched the other way (label.concurrent "
+                                     "toggled)")):
+        p.add_argument(flag, action="store_true", help=text)
     p.add_argument("--unroll", type=int, default=1, help="label.unroll: substeps a scan iteration of the device labeller")
     p.add_argument("--mixed-lanes", type=int, default=16384, help="lanes of the one-loop labeller")
     p.add_argument("--out", default=None, help="markdown table, rewritten after every row")
@@ -158,7 +155,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     label = LabelConfig(lanes=args.mixed_lanes if args.mixed else args.lanes, strategy=args.strategy, k=args.k,
                         depth=args.depth, mixed=args.mixed, unroll=args.unroll,
-                        concurrent=args.concurrent)  # checked before any work
+                        concurrent=not args.sequential)  # checked before any work
     overrides = {} if args.horizon is None else {"physics.horizon_s": args.horizon}
     if args.families:
         overrides["object.families"] = list(args.families)

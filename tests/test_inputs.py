@@ -215,3 +215,24 @@ def test_schema_shapes_match_the_horizons_the_features_are_computed_at():
     assert SCHEMA["carrier_plan"].shape == (6 * len(CARRIER_HORIZONS_S),)
     assert SCHEMA["carrier_stop"].shape == (6 * len(STOP_HORIZONS_S),)
     assert SCHEMA["slide"].shape == (8,)
+
+
+def test_schema_table_loads_and_refuses_bad_rows(tmp_path):
+    """``inputs.toml`` gives the built-in rows in order (the paper's inputs among them, images with their
+    size placeholder); a table with an unknown branch, a missing field or a repeated name is refused with
+    the row named."""
+    from prefail_jax.model.inputs import PAPER_INPUTS, load_table
+
+    assert list(load_table()) == list(SCHEMA)[:len(load_table())] and set(PAPER_INPUTS) <= set(SCHEMA)
+    assert SCHEMA["images"].shape == (2, 0, 0, 3) and SCHEMA["motion"].size == 6
+    row = '[[input]]\nname = "{}"\nsource = "features"\nshape = [3]\ndtype = "float32"\nbranch = "{}"\ndoc = "d"\n'
+    cases = {"branch": row.format("a", "E9"), "fields": row.format("a", "state").replace('doc = "d"\n', ""),
+             "repeated": row.format("a", "state") + row.format("a", "state")}
+    for name, text in cases.items():
+        path = tmp_path / f"{name}.toml"
+        path.write_text(text)
+        with pytest.raises(ValueError, match=r"\.toml, input [01] \('a'\)"):
+            load_table(path)
+    (tmp_path / "ok.toml").write_text(row.format("a", "state") + row.format("b", "observation"))
+    ok = load_table(tmp_path / "ok.toml")
+    assert list(ok) == ["a", "b"] and ok["b"].branch == "observation" and ok["a"].shape == (3,)
