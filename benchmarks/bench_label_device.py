@@ -106,6 +106,7 @@ def parse_args(argv):
             ("--mixed", "the device labeller with every bucket in one loop (label.mixed) on --mixed-lanes lanes"),
             ("--compare-mixed", "a device row with every bucket in one loop (label.mixed), same scenarios"),
             ("--sequential", "label.concurrent false: the buckets' loops one after another, not at once"),
+            ("--no-autotune", "label.autotune false: the device programs compile without XLA's GPU autotuning"),
             ("--compare-concurrent", "a row of the same compiled labeller launched the other way (label.concurrent "
                                      "toggled)")):
         p.add_argument(flag, action="store_true", help=text)
@@ -155,7 +156,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     label = LabelConfig(lanes=args.mixed_lanes if args.mixed else args.lanes, strategy=args.strategy, k=args.k,
                         depth=args.depth, mixed=args.mixed, unroll=args.unroll,
-                        concurrent=not args.sequential)  # checked before any work
+                        concurrent=not args.sequential, autotune=not args.no_autotune)  # checked before any work
     overrides = {} if args.horizon is None else {"physics.horizon_s": args.horizon}
     if args.families:
         overrides["object.families"] = list(args.families)

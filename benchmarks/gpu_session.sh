@@ -9,6 +9,7 @@
 #   label_device   the device labeller against native at 16,384, and without its rest exit (issue 14)
 #   label_exit     label_device's native and default rows and rollout_exit's full-rollout row in one process (14)
 #   label_concurrent  the buckets' loops launched at once (the default) against one after another (14)
+#   label_autotune the device labeller compiled without XLA's GPU autotuning, cold (14: compile time)
 #   rollout_exit   the device labeller at 16,384 with full-length nominal rollouts beside the default (rollouts end
 #                  at the fall or at rest: 40% of rollout frames on the CPU; 14; after label_device: its cache)
 #   label_lanes    the per-bucket labeller on fewer lanes than a bucket's scenarios (LANES_PB, default "2048 1024"):
@@ -160,6 +161,11 @@ label_concurrent() {  # every bucket's loop launched at once (label.concurrent, 
   PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 400 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
     --compare-concurrent --out "$RES/label_concurrent.md" > "$RES/label_concurrent.log" 2>&1
 }
+label_autotune() {  # the device programs compiled without XLA's GPU autotuning (label.autotune false), cold: the
+  # compile time and the rate against label_concurrent's row of the same hold (14: 60-116 s a bucket cold, target 60)
+  PREFAIL_JAX_CACHE=/tmp/w/xla_noautotune timeout 400 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
+    --no-autotune --out "$RES/label_autotune.md" > "$RES/label_autotune.log" 2>&1
+}
 rollout_exit() {  # the default (rollouts end at the fall or at rest) against full-length rollouts; the default's
   # programs from label_device's cache, the other's compiled cold
   PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 540 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
@@ -179,7 +185,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-label_concurrent paper_build paper_recipe closed_loop paper_noimages label_depth}; do
+for step in ${STEPS:-label_concurrent label_autotune paper_build paper_recipe closed_loop paper_noimages label_depth}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done

@@ -79,6 +79,11 @@ class LabelConfig:
     the same data). A per-bucket tick is latency-bound (H100: 26 ms at 2,048 and at 4,096 lanes), and one
     loop's kernels fill some of another's waits: on one H100 1.19x the rate for two buckets, 1.12x for
     three (``bench_label_device.py --compare-concurrent``); 1.18x on a 2-core CPU. No effect with ``mixed``."""
+    autotune: bool = True
+    """Device labeller: XLA's GPU autotuning when its programs compile (False: ``xla_gpu_autotune_level`` 0
+    for them alone). The cold compile of six buckets took 116 s on an H100 in parallel threads, with the
+    autotuner's timing kernels competing on one GPU; whether level 0 compiles faster and what it costs a tick
+    is ``gpu_session.sh``'s step ``label_autotune`` (not measured yet). No effect off the GPU."""
     unroll: int = 1
     """Device labeller: physics substeps per iteration of the scan over a frame's substeps (XLA's
     ``unroll``, 1-200; ``physics.substeps``, 17, unrolls a frame): a longer loop body per launch for a
@@ -100,8 +105,9 @@ class LabelConfig:
         check_scalar("label.rest_speed", self.rest_speed, 0.0, 1.0)
         check_scalar("label.rest_spin", self.rest_spin, 0.0, 10.0)
         check_scalar("label.rest_frames", self.rest_frames, 1, 1000, integer=True)
-        if not isinstance(self.concurrent, bool):
-            raise ConfigError(f"label.concurrent: expected true or false, got {self.concurrent!r}")
+        for name in ("concurrent", "autotune"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"label.{name}: expected true or false, got {getattr(self, name)!r}")
         check_scalar("label.unroll", self.unroll, 1, 200, integer=True)
         if not isinstance(self.rollout_exit, bool):
             raise ConfigError(f"label.rollout_exit: expected true or false, got {self.rollout_exit!r}")

@@ -242,7 +242,8 @@ class DeviceLabeler:
             own = padded if family == MIXED else padded.replace(  # the example as this bucket's scenarios
                 bucket=jnp.full_like(padded.bucket, self.cfg.object.families.index(family)))
             args = (own, jnp.int32(1))
-            return fn.lower(*args).compile(), time.perf_counter() - t0
+            options = {} if self.label_cfg.autotune else {"xla_gpu_autotune_level": 0}
+            return fn.lower(*args).compile(compiler_options=options), time.perf_counter() - t0
 
         for family, (fn, seconds) in zip(todo, concurrently(build, todo)):
             self._fns[family] = fn

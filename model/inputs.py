@@ -60,11 +60,13 @@ def load_table(path: pathlib.Path = TABLE) -> dict[str, InputSpec]:
         if sorted(row) != sorted(fields):
             raise ValueError(f"{where}: expected the fields {fields}, got {sorted(row)}")
         spec = InputSpec(**{**row, "shape": tuple(int(d) for d in row["shape"])})
-        bad = [(k, v, ok) for k, v, ok in (("source", spec.source, SOURCES), ("dtype", spec.dtype, DTYPES),
-                                            ("branch", spec.branch, BRANCHES)) if v not in ok]
-        if bad or any(d < 0 for d in spec.shape) or spec.name in specs:
-            raise ValueError(f"{where}: unknown {bad} (expected one of each tuple), a negative size in "
-                             f"{spec.shape} or a repeated name")
+        problems = [f"{k} {v!r} is not one of {ok}" for k, v, ok in (
+            ("source", spec.source, SOURCES), ("dtype", spec.dtype, DTYPES), ("branch", spec.branch, BRANCHES))
+            if v not in ok]
+        problems += [f"shape {spec.shape} has a negative size"] * any(d < 0 for d in spec.shape)
+        problems += ["the name is taken by an earlier row"] * (spec.name in specs)
+        if problems:
+            raise ValueError(f"{where}: " + "; ".join(problems))
         specs[spec.name] = spec
     return specs
 

@@ -111,6 +111,8 @@ def test_one_config_kit_serves_every_config():
                          (lambda: LabelConfig(k=0), "label.k"), (lambda: LoopConfig(min_speed=2.0), "loop.min_speed"),
                          (lambda: LabelConfig(mixed="yes"), "label.mixed"), (lambda: LabelConfig(unroll=0), "label.unroll"),
                          (lambda: LabelConfig(rollout_exit=1), "label.rollout_exit"),
+                         (lambda: LabelConfig(concurrent="no"), "label.concurrent"),
+                         (lambda: LabelConfig(autotune=0), "label.autotune"),
                          (lambda: IngestConfig(image_size=4), "ingest.image_size"),
                          (lambda: SimConfig().with_overrides(["physics.horizon_s=0"]), "physics.horizon_s")):
         with pytest.raises(configkit.ConfigError, match=field.replace(".", r"\.")):

@@ -228,10 +228,11 @@ def test_schema_table_loads_and_refuses_bad_rows(tmp_path):
     row = '[[input]]\nname = "{}"\nsource = "features"\nshape = [3]\ndtype = "float32"\nbranch = "{}"\ndoc = "d"\n'
     cases = {"branch": row.format("a", "E9"), "fields": row.format("a", "state").replace('doc = "d"\n', ""),
              "repeated": row.format("a", "state") + row.format("a", "state")}
+    reasons = {"branch": "branch 'E9' is not one of", "fields": "expected the fields", "repeated": "name is taken"}
     for name, text in cases.items():
         path = tmp_path / f"{name}.toml"
         path.write_text(text)
-        with pytest.raises(ValueError, match=r"\.toml, input [01] \('a'\)"):
+        with pytest.raises(ValueError, match=rf"\.toml, input [01] \('a'\): .*{reasons[name]}"):
             load_table(path)
     (tmp_path / "ok.toml").write_text(row.format("a", "state") + row.format("b", "observation"))
     ok = load_table(tmp_path / "ok.toml")
