@@ -20,6 +20,7 @@ adds a row of full-length rollouts).
     python benchmarks/bench_label_device.py --n 16384 --compare-mixed            # + every bucket in one loop
     python benchmarks/bench_label_device.py --n 16384 --skip-native --compare-rollout-exit  # + full rollouts
     python benchmarks/bench_label_device.py --n 16384 --compare-concurrent       # + the buckets' loops at once
+    python benchmarks/bench_label_device.py --n 16384 --mjx-impl warp --compare-impl  # MuJoCo Warp, + MJX-JAX
 """
 
 from __future__ import annotations
@@ -64,7 +65,9 @@ def agreement(dev, ref) -> tuple[str, str]:
 def device_labelers(lab, sim, label, args, scn, compiled: dict):
     """(name, labeller) of the device rows: the prepared one, (``--compare-concurrent``) its compiled
     programs launched the other way (``label.concurrent``), then (``--compare-rest``) one without the
-    rest exit, (``--compare-rollout-exit``) one whose rollouts run every frame and (``--compare-mixed``) one of every bucket in one loop on ``--mixed-lanes`` lanes, each
+    rest exit, (``--compare-rollout-exit``) one whose rollouts run every frame, (``--compare-mixed``) one of
+    every bucket in one loop on ``--mixed-lanes`` lanes and (``--compare-impl``) one on MJX's other
+    implementation (``physics.mjx_impl``), each
     compiled before it runs (its compile time is not in its rate; ``compiled``: name -> seconds)."""
     yield "device labeller" + (", all buckets in one loop" if label.mixed else "") + (
         ", buckets at once" if label.concurrent else ""), lab
@@ -79,8 +82,13 @@ def device_labelers(lab, sim, label, args, scn, compiled: dict):
     if args.compare_mixed and not label.mixed:
         variants.append(("device labeller, all buckets in one loop",
                          dataclasses.replace(label, mixed=True, lanes=args.mixed_lanes)))
-    for name, cfg in variants:
-        other = Labeler(sim, cfg)
+    variants = [(name, cfg, sim) for name, cfg in variants]
+    if args.compare_impl:
+        impl = "jax" if sim.cfg.physics.mjx_impl == "warp" else "warp"
+        variants.append((f"device labeller, MJX-{impl}", label,
+                         Simulator(sim.cfg.with_overrides({"physics.mjx_impl": impl}), "mjx")))
+    for name, cfg, on in variants:
+        other = Labeler(on, cfg)
         t0 = time.perf_counter()
         other.prepare(scn)
         compiled[f"n = {scn.batch_size}, {name}"] = time.perf_counter() - t0
@@ -99,6 +107,8 @@ def parse_args(argv):
                         "(default: LabelConfig's, 2 on the device labeller and 1 for the native row)")
     p.add_argument("--horizon", type=float, default=None, help="physics.horizon_s override (smoke runs)")
     p.add_argument("--families", nargs="+", default=None, help="shape buckets sampled (CPU runs: box alone)")
+    p.add_argument("--mjx-impl", choices=("jax", "warp"), default="jax",
+                   help="physics.mjx_impl of the device labeller: MJX's JAX code or MuJoCo Warp through MJX")
     for flag, text in (
             ("--skip-native", "no native row"),
             ("--compare-rest", "a second device row without the rest exit of replays (label.rest_speed=0), same scenarios"),
@@ -108,7 +118,8 @@ def parse_args(argv):
             ("--sequential", "label.concurrent false: the buckets' loops one after another, not at once"),
             ("--no-autotune", "label.autotune false: the device programs compile without XLA's GPU autotuning"),
             ("--compare-concurrent", "a row of the same compiled labeller launched the other way (label.concurrent "
-                                     "toggled)")):
+                                     "toggled)"),
+            ("--compare-impl", "a row on MJX's other implementation (physics.mjx_impl: jax <-> warp)")):
         p.add_argument(flag, action="store_true", help=text)
     p.add_argument("--unroll", type=int, default=1, help="label.unroll: substeps a scan iteration of the device labeller")
     p.add_argument("--mixed-lanes", type=int, default=16384, help="lanes of the one-loop labeller")
@@ -158,6 +169,8 @@ def main(argv=None) -> int:
                         depth=args.depth, mixed=args.mixed, unroll=args.unroll,
                         concurrent=not args.sequential, autotune=not args.no_autotune)  # checked before any work
     overrides = {} if args.horizon is None else {"physics.horizon_s": args.horizon}
+    if args.mjx_impl != "jax":
+        overrides["physics.mjx_impl"] = args.mjx_impl
     if args.families:
         overrides["object.families"] = list(args.families)
     cfg, _ = scenarios(max(args.n), 0, overrides)

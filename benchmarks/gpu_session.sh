@@ -10,6 +10,7 @@
 #   label_exit     label_device's native and default rows and rollout_exit's full-rollout row in one process (14)
 #   label_concurrent  the buckets' loops launched at once (the default) against one after another (14)
 #   label_autotune the device labeller compiled without XLA's GPU autotuning, cold (14: compile time)
+#   label_warp     the device labeller on MuJoCo Warp through MJX beside MJX-JAX and native (14; needs warp-lang)
 #   rollout_exit   the device labeller at 16,384 with full-length nominal rollouts beside the default (rollouts end
 #                  at the fall or at rest: 40% of rollout frames on the CPU; 14; after label_device: its cache)
 #   label_lanes    the per-bucket labeller on fewer lanes than a bucket's scenarios (LANES_PB, default "2048 1024"):
@@ -166,6 +167,13 @@ label_autotune() {  # the device programs compiled without XLA's GPU autotuning 
   PREFAIL_JAX_CACHE=/tmp/w/xla_noautotune timeout 400 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
     --no-autotune --out "$RES/label_autotune.md" > "$RES/label_autotune.log" 2>&1
 }
+label_warp() {  # the device labeller on MuJoCo Warp through MJX (physics.mjx_impl=warp) beside MJX-JAX and native,
+  # 16,384 scenarios (14: on the CPU 4-5x MJX-JAX's rate with the same labels, compiles in seconds). Needs warp-lang
+  # in /tmp/site first: benchmarks/warp_parts.sh's parts carried one a call, joined and installed (its header)
+  python3 -c "import warp" || { echo "warp-lang is not installed (benchmarks/warp_parts.sh)" > "$RES/label_warp.log"; return 1; }
+  PREFAIL_JAX_CACHE=/tmp/w/xla_warp timeout 560 python3 benchmarks/bench_label_device.py --n 16384 --mjx-impl warp \
+    --compare-impl --out "$RES/label_warp.md" > "$RES/label_warp.log" 2>&1
+}
 rollout_exit() {  # the default (rollouts end at the fall or at rest) against full-length rollouts; the default's
   # programs from label_device's cache, the other's compiled cold
   PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 540 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
@@ -185,7 +193,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-label_concurrent label_autotune paper_build paper_recipe closed_loop paper_noimages label_depth}; do
+for step in ${STEPS:-label_warp label_concurrent label_autotune paper_build paper_recipe closed_loop paper_noimages label_depth}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done

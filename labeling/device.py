@@ -39,7 +39,7 @@ from prefail_jax.labeling.config import LabelConfig
 from prefail_jax.labeling.search import Round
 from prefail_jax.sim import world
 from prefail_jax.sim.config import SimConfig
-from prefail_jax.sim.mjx_backend import frame_stepper, put_model
+from prefail_jax.sim.mjx_backend import blank_data, frame_stepper, put_model
 from prefail_jax.sim.motion import NEVER, motion_end_time
 from prefail_jax.sim.scene import MIXED, compile_scene
 from prefail_jax.sim.types import Scenario
@@ -92,6 +92,7 @@ class _Ctx(NamedTuple):
     info: Any  # the bucket's SceneInfo
     model: mjx.Model
     fresh: mjx.Data  # (L, ...) a lane's data before its job's state is set
+    per_lane: Any  # bools like ``fresh``: the leaf has the lanes' axis (MuJoCo Warp's shared buffers do not)
     reset: Any  # SimState (W,) of every scenario's reset
     replay_frames: int
     count: jax.Array  # () int32 real scenarios of the call
@@ -173,9 +174,14 @@ def _gather(tree, idx):
     return jax.tree.map(lambda x: x[idx], tree)
 
 
-def _where(mask, new, old):
-    """Per-lane choice between two batched pytrees (mask (L,))."""
-    return jax.tree.map(lambda a, b: jnp.where(mask.reshape((-1,) + (1,) * (b.ndim - 1)), a, b), new, old)
+def _where(mask, new, old, per_lane=None):
+    """Per-lane choice between two batched pytrees (mask (L,)). ``per_lane``: a pytree of bools like
+    them, False for a leaf without the lanes' axis (MuJoCo Warp's contact and constraint buffers, which
+    every world of a call shares and each step rebuilds), taken from ``new``; None: every leaf has it."""
+    def pick(a, b, lane=True):
+        return jnp.where(mask.reshape((-1,) + (1,) * (b.ndim - 1)), a, b) if lane else a
+
+    return jax.tree.map(pick, new, old) if per_lane is None else jax.tree.map(pick, new, old, per_lane)
 
 
 class DeviceLabeler:
@@ -293,13 +299,15 @@ def _label(cfg: SimConfig, family: str, model: mjx.Model, lanes: int, rule: Roun
     info = compile_scene(cfg, family)
     w, t, k = scn.batch_size, cfg.physics.num_frames, rule.slots
     reset = world.reset_state(cfg, scn)
-    d0 = mjx.make_data(model)
-    fresh = jax.tree.map(lambda x: jnp.broadcast_to(x, (lanes,) + x.shape), d0)
+    d0 = blank_data(cfg, family, lanes)
+    # vmap, not a broadcast of every leaf: MJX's Warp data keeps its shared buffers without the lanes' axis
+    fresh = jax.vmap(lambda _: d0)(jnp.arange(lanes))
+    per_lane = jax.tree.map(lambda f, b: f.ndim > b.ndim, fresh, d0)
     idle = _Lanes(world=jnp.full(lanes, w, jnp.int32), slot=jnp.zeros(lanes, jnp.int32),
                   kind=jnp.zeros(lanes, jnp.int32), frame=jnp.zeros(lanes, jnp.int32),
                   end=jnp.zeros(lanes, jnp.int32), stop=jnp.full(lanes, NEVER, jnp.float32),
                   fell=jnp.zeros(lanes, bool), rest=jnp.zeros(lanes, jnp.int32), data=fresh)
-    ctx = _Ctx(cfg, info, model, fresh, reset, replay_frames, count, rest, rule, unroll, rollout_exit)
+    ctx = _Ctx(cfg, info, model, fresh, per_lane, reset, replay_frames, count, rest, rule, unroll, rollout_exit)
     worlds, lanes_, next_world, replays = _assign(ctx, _fresh_worlds(cfg, info, scn, count, k), idle,
                                                   jnp.ones(lanes, bool), jnp.int32(0), jnp.int32(0))
     zero = jnp.int32(0)
@@ -451,7 +459,7 @@ def _assign(ctx, worlds: _Worlds, lanes: _Lanes, free, next_world, replays):
                       lanes.end),
         stop=jnp.where(assigned, jnp.where(take_rep, start / cfg.physics.frame_rate_hz, NEVER), lanes.stop),
         fell=jnp.where(assigned, False, lanes.fell), rest=jnp.where(assigned, 0, lanes.rest),
-        data=_where(assigned, fresh.replace(qpos=q0, qvel=v0), lanes.data))
+        data=_where(assigned, fresh.replace(qpos=q0, qvel=v0), lanes.data, ctx.per_lane))
     worlds = worlds.replace(
         outcome=worlds.outcome.at[jnp.where(take_rep, rw, w), rs].set(RUNNING, mode="drop"),
         phase=worlds.phase.at[nom_rows].set(ROLLING, mode="drop"),

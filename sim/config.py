@@ -23,6 +23,10 @@ MIN_FRICTION = 0.05  # MJX float32 box-box contacts misbehave below this (MJX fl
 Range = tuple[float, float]
 
 
+MJX_IMPLS = ("jax", "warp")
+"""MJX's implementations the ``mjx`` backend can run (``physics.mjx_impl``)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class PhysicsConfig:
     """Integration and solver settings, chosen for MJX speed and stability (see README, "Scene").
@@ -47,6 +51,11 @@ class PhysicsConfig:
     """solref[0] of the object's contacts; must be at least twice the step."""
     max_speed: float = 10.0
     """A rollout whose object moves faster than this (m/s), or goes NaN, is invalid, never failed."""
+    mjx_impl: str = "jax"
+    """The ``mjx`` backend's implementation of the physics: ``jax`` (MJX's JAX code) or ``warp`` (MuJoCo
+    Warp through MJX, ``mjx.put_model(..., impl="warp")``; needs warp-lang, ``pip install -e ".[warp]"``).
+    The same model and solver settings; float32 both, rounded differently (README, "MJX's Warp
+    implementation")."""
 
     @property
     def timestep(self) -> float:
@@ -64,6 +73,7 @@ class PhysicsConfig:
         check_scalar("physics.ls_iterations", self.ls_iterations, 1, 100, integer=True)
         check_scalar("physics.impratio", self.impratio, 1.0, 100.0)
         check_scalar("physics.max_speed", self.max_speed, 0.1, 1000.0)
+        check_choice("physics.mjx_impl", self.mjx_impl, MJX_IMPLS)
         if not 0.001 - 1e-9 <= self.timestep <= 0.002 + 1e-9:
             raise ConfigError(
                 f"physics.substeps: step {self.timestep * 1e3:.3f} ms must lie within [1, 2] ms")

@@ -11,6 +11,7 @@ repeated calls (labelling rounds) reuse compilations.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import io
 
@@ -45,7 +46,7 @@ class MjxRunner:
             # Worlds are independent: each device simulates its own slice of the batch.
             model = put_model(self.cfg, family)
             self._fns[family] = (
-                jax.jit(per_device(lambda q, v: start_data(model, q, v))),
+                jax.jit(per_device(lambda q, v: start_data(blank_data(self.cfg, family, q.shape[0]), q, v))),
                 jax.jit(per_device(functools.partial(advance, self.cfg, family, model, self.unroll,
                                                      self.chunk))))
         return self._fns[family]
@@ -81,13 +82,63 @@ class MjxRunner:
 
 @functools.lru_cache(maxsize=None)
 def put_model(cfg: SimConfig, family: str) -> mjx.Model:
-    """The MJX model of one shape bucket (on the default device), built once per config and bucket."""
-    return mjx.put_model(compile_scene(cfg, family).model)
+    """The MJX model of one shape bucket (on the default device, ``physics.mjx_impl``'s implementation),
+    built once per config and bucket."""
+    impl = cfg.physics.mjx_impl
+    if impl == "warp":
+        if not mjx_warp_installed():
+            raise RuntimeError('physics.mjx_impl "warp" needs warp-lang: pip install -e ".[warp]"')
+        import warp
+
+        warp.config.quiet = True  # no line per kernel module it loads (hundreds a model)
+    model = mjx.put_model(compile_scene(cfg, family).model, impl=impl)
+    return model if impl == "jax" else quiet_iterations(model)
 
 
-def start_data(model: mjx.Model, qpos0, qvel0):
-    """Fresh MJX data of B worlds at the given states (B, nq) / (B, nv) (jittable)."""
-    return jax.vmap(lambda q, v: mjx.make_data(model).replace(qpos=q, qvel=v))(qpos0, qvel0)
+def mjx_warp_installed() -> bool:
+    """warp-lang is importable, so MJX can run its Warp implementation."""
+    try:
+        import warp  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def quiet_iterations(model: mjx.Model) -> mjx.Model:
+    """A Warp model that does not print a line whenever the Newton solver or its line search stops at
+    its iteration cap: the scene's caps (``physics.solver_iterations``, ``ls_iterations``) are chosen, as
+    MJX's JAX code and C MuJoCo apply them silently. Every other overflow warning (contact and
+    constraint buffers) stays on. Models of MuJoCo Warp versions without these flags are returned as
+    they are."""
+    from mujoco.mjx.third_party import mujoco_warp as mjw
+
+    opt = model.opt._impl  # MJX keeps the Warp-only options there
+    kinds = getattr(mjw, "OverflowType", None)
+    if kinds is None or not hasattr(opt, "warn_overflow"):
+        return model
+    mask = int(kinds.ITERATIONS) | int(kinds.LS_ITERATIONS)
+    return model.replace(opt=model.opt.replace(_impl=opt.replace(warn_overflow=int(opt.warn_overflow) & ~mask)))
+
+
+@functools.lru_cache(maxsize=None)
+def blank_data(cfg: SimConfig, family: str, worlds: int):
+    """MJX data of one world of bucket ``family`` at the model's defaults, in ``physics.mjx_impl``'s
+    layout, for calls that step ``worlds`` worlds at once: MuJoCo Warp's contact buffer is shared by
+    every world of a call, so it holds as many contacts as one world's default buffer times ``worlds``
+    (a world whose contacts do not fit gets none, and its object falls through the panel)."""
+    m = compile_scene(cfg, family).model
+    if cfg.physics.mjx_impl == "jax":
+        return mjx.make_data(m, impl="jax")
+    one = mjx.make_data(m, impl="warp")  # its contact buffer (every ``contact__*`` field) is sized for one world
+    per_world = next(getattr(one._impl, f.name).shape[0] for f in dataclasses.fields(one._impl)
+                     if f.name.startswith("contact__"))
+    return mjx.make_data(m, impl="warp", naconmax=per_world * worlds)
+
+
+def start_data(blank, qpos0, qvel0):
+    """Fresh MJX data of B worlds at the given states (B, nq) / (B, nv) from ``blank`` (``blank_data``)
+    (jittable)."""
+    return jax.vmap(lambda q, v: blank.replace(qpos=q, qvel=v))(qpos0, qvel0)
 
 
 def advance(cfg: SimConfig, family: str, model: mjx.Model, unroll: int, chunk: int, scn: Scenario,
