@@ -69,8 +69,9 @@ def device_labelers(lab, sim, label, args, scn, compiled: dict):
     every bucket in one loop on ``--mixed-lanes`` lanes and (``--compare-impl``) one on MJX's other
     implementation (``physics.mjx_impl``), each
     compiled before it runs (its compile time is not in its rate; ``compiled``: name -> seconds)."""
+    impl = sim.cfg.physics.mjx_impl
     yield "device labeller" + (", all buckets in one loop" if label.mixed else "") + (
-        ", buckets at once" if label.concurrent else ""), lab
+        ", buckets at once" if label.concurrent else "") + (f", MJX-{impl}" if impl != "jax" else ""), lab
     if args.compare_concurrent and not label.mixed:  # the same compiled programs, launched the other way
         other = lab.sharing_programs(dataclasses.replace(label, concurrent=not label.concurrent))
         yield "device labeller, " + ("buckets one after another" if label.concurrent else "buckets at once"), other
