@@ -37,8 +37,10 @@
 # the K-ary and warm-cache labellers, XLA's command buffers and the scan unroll on an H100, later still
 # (gpu_h100_2026-12-22c.md); the rollout exit's rate, the paper builds with it (per bucket and in one loop), 2,048
 # lanes a bucket, the solver's iteration caps, the warm cache and the buckets' loops at once for two and three
-# buckets on an H100 (gpu_h100_2026-12-22d.md). Still missing, first in the default order: the buckets' loops at
-# once for all six at 16,384 (14), the paper build with it (14), and the whole MJX closed-loop table (15, resolved).
+# buckets on an H100 (gpu_h100_2026-12-22d.md). Still missing, first in the default order: MuJoCo Warp through MJX
+# (label_warp: 9x MJX-JAX's rate on the CPU; warp-lang first, benchmarks/warp_parts.sh), the buckets' loops at once
+# for all six at 16,384, compiles without autotuning, the paper build with them (14), and the whole MJX
+# closed-loop table (15, resolved).
 # The paper run's best validation came at 1-2 k steps (row 65), so 6 epochs of 512 steps are enough for it.
 #   RES=/tmp/w/res bash benchmarks/gpu_session.sh [SECONDS_BEFORE_EVALUATION]   # EPOCHS=20 for the paper run
 #   STEPS="paper_recipe label_device baselines" bash benchmarks/gpu_session.sh 270   # a short hold
