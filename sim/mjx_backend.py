@@ -120,12 +120,12 @@ def quiet_iterations(model: mjx.Model) -> mjx.Model:
     return model.replace(opt=model.opt.replace(_impl=opt.replace(warn_overflow=int(opt.warn_overflow) & ~mask)))
 
 
-@functools.lru_cache(maxsize=None)
 def blank_data(cfg: SimConfig, family: str, worlds: int):
     """MJX data of one world of bucket ``family`` at the model's defaults, in ``physics.mjx_impl``'s
     layout, for calls that step ``worlds`` worlds at once: MuJoCo Warp's contact buffer is shared by
     every world of a call, so it holds as many contacts as one world's default buffer times ``worlds``
-    (a world whose contacts do not fit gets none, and its object falls through the panel)."""
+    (a world whose contacts do not fit gets none, and its object falls through the panel). Called inside
+    the traced function that uses it (not cached: inside a trace its arrays are the trace's)."""
     m = compile_scene(cfg, family).model
     if cfg.physics.mjx_impl == "jax":
         return mjx.make_data(m, impl="jax")

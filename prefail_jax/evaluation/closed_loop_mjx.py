@@ -74,7 +74,8 @@ def _bucket_loop(model, params, scn: Scenario, qpos0, qvel0, rate, *, sim_cfg: S
     b, nq = qpos0.shape
     step = _frame_fn(model, params, scn, rate, sim_cfg, family, cfg, watcher)
     minus = jnp.full(b, -1, jnp.int32)
-    carry = dict(f=jnp.int32(0), over=jnp.bool_(False), data=start_data(blank_data(sim_cfg, family, b), qpos0, qvel0), phase=jnp.zeros(b),
+    data = start_data(blank_data(sim_cfg, family, b), qpos0, qvel0)
+    carry = dict(f=jnp.int32(0), over=jnp.bool_(False), data=data, phase=jnp.zeros(b),
                  applied=jnp.ones(b), fail=minus, done=minus, cycle=jnp.full(b, jnp.nan),
                  watch=None if watcher is None else watcher.init(b), qpos=jnp.zeros((b, max_frames, nq)),
                  risk=jnp.zeros((b, max_frames)), rate=jnp.zeros((b, max_frames)))
