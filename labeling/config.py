@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping
 
-from prefail_jax.configkit import ConfigError, check_choice, check_scalar
+from prefail_jax.configkit import ConfigError, check_bool, check_choice, check_scalar
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.labeling.curves import CURVES
 from prefail_jax.labeling.search import MAX_DEPTH, STRATEGIES
@@ -100,17 +100,12 @@ class LabelConfig:
         if self.device == "on" and self.strategy == "sweep":
             raise ConfigError("label.device: the device labeller runs bisection and kary, not the sweep")
         check_scalar("label.lanes", self.lanes, 1, 1 << 20, integer=True)
-        if not isinstance(self.mixed, bool):
-            raise ConfigError(f"label.mixed: expected true or false, got {self.mixed!r}")
         check_scalar("label.rest_speed", self.rest_speed, 0.0, 1.0)
         check_scalar("label.rest_spin", self.rest_spin, 0.0, 10.0)
         check_scalar("label.rest_frames", self.rest_frames, 1, 1000, integer=True)
-        for name in ("concurrent", "autotune"):
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(f"label.{name}: expected true or false, got {getattr(self, name)!r}")
         check_scalar("label.unroll", self.unroll, 1, 200, integer=True)
-        if not isinstance(self.rollout_exit, bool):
-            raise ConfigError(f"label.rollout_exit: expected true or false, got {self.rollout_exit!r}")
+        for name in ("mixed", "rollout_exit", "concurrent", "autotune"):
+            check_bool(f"label.{name}", getattr(self, name))
 
     def search_depth(self, on_device: bool) -> int:
         """Bisection levels a round of the search: ``depth``, or where it is None, ``DEVICE_DEPTH`` for the

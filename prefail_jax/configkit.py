@@ -41,6 +41,12 @@ def check_range(name: str, value: Any, low: float = -math.inf, high: float = mat
         raise ConfigError(f"{name}: {value!r} must lie within [{low}, {high}]")
 
 
+def check_bool(name: str, value: Any) -> None:
+    """True or False (not a number or a string that reads like one)."""
+    if not isinstance(value, bool):
+        raise ConfigError(f"{name}: expected true or false, got {value!r}")
+
+
 def check_choice(name: str, value: Any, choices: Iterable) -> None:
     """One of ``choices``."""
     choices = tuple(choices)
