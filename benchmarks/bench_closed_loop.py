@@ -31,7 +31,7 @@ from prefail_jax.model.config import ModelConfig, RunConfig
 from prefail_jax.model.network import init_variables
 from prefail_jax.predictor import Checkpoint, init_stream, step_features
 from prefail_jax.sim import SimConfig, Simulator, motion, sample_scenarios, world
-from prefail_jax.sim.mjx_backend import blank_data, physics_stepper, put_model, start_data
+from prefail_jax.sim.mjx_backend import physics_stepper, put_model, start_data
 from prefail_jax.sim.motion import NEVER
 
 
@@ -53,7 +53,7 @@ def frame_parts(sim_cfg: SimConfig, ckpt: Checkpoint, scn, reps: int) -> dict:
     ph, size = sim_cfg.physics, ckpt.image_size
     times = jnp.broadcast_to(jnp.arange(ph.substeps) * ph.timestep, (scn.batch_size, ph.substeps))
     ctrl = jax.vmap(lambda s, t: motion.controls(s, t, NEVER, sim_cfg.estop, servo=sim_cfg.servo))(scn, times)
-    data = start_data(blank_data(sim_cfg, "box", qpos.shape[0]), qpos, qvel)
+    data = start_data(sim_cfg, "box", qpos, qvel)
     physics = jax.jit(lambda d, u: physics_stepper(sim_cfg, "box", model, scn)(d, u))
     out = world.frame_outputs(sim_cfg, scn, qpos[:, None], qvel[:, None], 0)
     poses = tuple(jnp.asarray(getattr(out, k), jnp.float32) for k in ("object_pos", "object_quat", "carrier_pos",

@@ -38,6 +38,7 @@ import numpy as np
 from prefail_jax.labeling import DatasetConfig, LabelConfig, Labeler
 from prefail_jax.labeling.pipeline import shard_scenarios
 from prefail_jax.sim import SimConfig, Simulator
+from prefail_jax.sim.config import MJX_IMPLS
 from prefail_jax.sim.native import default_threads
 
 
@@ -108,7 +109,7 @@ def parse_args(argv):
                         "(default: LabelConfig's, 2 on the device labeller and 1 for the native row)")
     p.add_argument("--horizon", type=float, default=None, help="physics.horizon_s override (smoke runs)")
     p.add_argument("--families", nargs="+", default=None, help="shape buckets sampled (CPU runs: box alone)")
-    p.add_argument("--mjx-impl", choices=("jax", "warp"), default="jax",
+    p.add_argument("--mjx-impl", choices=MJX_IMPLS, default="jax",
                    help="physics.mjx_impl of the device labeller: MJX's JAX code or MuJoCo Warp through MJX")
     for flag, text in (
             ("--skip-native", "no native row"),

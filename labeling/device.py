@@ -174,14 +174,14 @@ def _gather(tree, idx):
     return jax.tree.map(lambda x: x[idx], tree)
 
 
-def _where(mask, new, old, per_lane=None):
+def _where(mask, new, old, per_lane):
     """Per-lane choice between two batched pytrees (mask (L,)). ``per_lane``: a pytree of bools like
     them, False for a leaf without the lanes' axis (MuJoCo Warp's contact and constraint buffers, which
-    every world of a call shares and each step rebuilds), taken from ``new``; None: every leaf has it."""
-    def pick(a, b, lane=True):
+    every world of a call shares and each step rebuilds), taken from ``new``."""
+    def pick(a, b, lane):
         return jnp.where(mask.reshape((-1,) + (1,) * (b.ndim - 1)), a, b) if lane else a
 
-    return jax.tree.map(pick, new, old) if per_lane is None else jax.tree.map(pick, new, old, per_lane)
+    return jax.tree.map(pick, new, old, per_lane)
 
 
 class DeviceLabeler:

@@ -190,7 +190,7 @@ class Labeler:
         t_fail, t_stop, valid = np.full(b, -1, np.int32), np.full(b, -1, np.int32), np.zeros(b, bool)
         ticks = used = rounds = steps = 0
         jobs = self._device_jobs(scn)
-        run = (lambda job: self._device.label_bucket(job[0], scn.take(job[1])))
+        run = lambda job: self._device.label_bucket(job[0], scn.take(job[1]))
         outs = concurrently(run, jobs) if self.cfg.concurrent else map(run, jobs)
         for (family, idx), out in zip(jobs, outs):
             qpos[idx], qvel[idx], t_fail[idx], t_stop[idx], valid[idx] = (

@@ -46,7 +46,7 @@ class MjxRunner:
             # Worlds are independent: each device simulates its own slice of the batch.
             model = put_model(self.cfg, family)
             self._fns[family] = (
-                jax.jit(per_device(lambda q, v: start_data(blank_data(self.cfg, family, q.shape[0]), q, v))),
+                jax.jit(per_device(lambda q, v: start_data(self.cfg, family, q, v))),
                 jax.jit(per_device(functools.partial(advance, self.cfg, family, model, self.unroll,
                                                      self.chunk))))
         return self._fns[family]
@@ -135,9 +135,10 @@ def blank_data(cfg: SimConfig, family: str, worlds: int):
     return mjx.make_data(m, impl="warp", naconmax=per_world * worlds)
 
 
-def start_data(blank, qpos0, qvel0):
-    """Fresh MJX data of B worlds at the given states (B, nq) / (B, nv) from ``blank`` (``blank_data``)
-    (jittable)."""
+def start_data(cfg: SimConfig, family: str, qpos0, qvel0):
+    """Fresh MJX data of B worlds of bucket ``family`` at the given states (B, nq) / (B, nv), in one
+    call's layout (``blank_data`` for B worlds) (jittable)."""
+    blank = blank_data(cfg, family, qpos0.shape[0])
     return jax.vmap(lambda q, v: blank.replace(qpos=q, qvel=v))(qpos0, qvel0)
 
 

@@ -54,7 +54,7 @@ def main(tmp: Path) -> dict:
     chunk = mjx_backend.MjxRunner(mjx_cfg).chunk
     advance = jax.jit(lambda *a: mjx_backend.advance(mjx_cfg, "box", model, 1, chunk, *a))
     state = world.reset_state(mjx_cfg, mscn)
-    data = mjx_backend.start_data(mjx_backend.blank_data(mjx_cfg, "box", 2), jnp.asarray(state.qpos, jnp.float32), jnp.asarray(state.qvel, jnp.float32))
+    data = mjx_backend.start_data(mjx_cfg, "box", jnp.asarray(state.qpos, jnp.float32), jnp.asarray(state.qvel, jnp.float32))
     data, qpos_one, _ = advance(mscn, data, jnp.zeros(2, jnp.int32), jnp.full((2,), 1e6))
     qpos_one = jnp.concatenate([jnp.asarray(state.qpos, jnp.float32)[:, None], qpos_one], 1)[:, :two.qpos.shape[1]]
     out["mjx_max_diff"] = float(jnp.max(jnp.abs(jnp.asarray(two.qpos) - qpos_one)))

@@ -25,7 +25,7 @@ from prefail_jax.evaluation.closed_loop import FrameObs, LoopConfig, SpeedOutcom
 from prefail_jax.distributed import concurrently, round_up, shard
 from prefail_jax.sim import Simulator, motion, world
 from prefail_jax.sim.config import SimConfig
-from prefail_jax.sim.mjx_backend import blank_data, physics_stepper, put_model, start_data
+from prefail_jax.sim.mjx_backend import physics_stepper, put_model, start_data
 from prefail_jax.sim.motion import NEVER
 from prefail_jax.sim.scenario import bucket_rows, validate_scenarios
 from prefail_jax.sim.types import Scenario
@@ -74,9 +74,8 @@ def _bucket_loop(model, params, scn: Scenario, qpos0, qvel0, rate, *, sim_cfg: S
     b, nq = qpos0.shape
     step = _frame_fn(model, params, scn, rate, sim_cfg, family, cfg, watcher)
     minus = jnp.full(b, -1, jnp.int32)
-    data = start_data(blank_data(sim_cfg, family, b), qpos0, qvel0)
-    carry = dict(f=jnp.int32(0), over=jnp.bool_(False), data=data, phase=jnp.zeros(b),
-                 applied=jnp.ones(b), fail=minus, done=minus, cycle=jnp.full(b, jnp.nan),
+    carry = dict(f=jnp.int32(0), over=jnp.bool_(False), data=start_data(sim_cfg, family, qpos0, qvel0),
+                 phase=jnp.zeros(b), applied=jnp.ones(b), fail=minus, done=minus, cycle=jnp.full(b, jnp.nan),
                  watch=None if watcher is None else watcher.init(b), qpos=jnp.zeros((b, max_frames, nq)),
                  risk=jnp.zeros((b, max_frames)), rate=jnp.zeros((b, max_frames)))
     last = jax.lax.while_loop(lambda c: ~c["over"] & (c["f"] < max_frames), step, carry)
