@@ -169,12 +169,24 @@ label_autotune() {  # the device programs compiled without XLA's GPU autotuning 
   PREFAIL_JAX_CACHE=/tmp/w/xla_noautotune timeout 400 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
     --no-autotune --out "$RES/label_autotune.md" > "$RES/label_autotune.log" 2>&1
 }
-label_warp() {  # the device labeller on MuJoCo Warp through MJX (physics.mjx_impl=warp) beside MJX-JAX and native,
-  # 16,384 scenarios (14: on the CPU 4-5x MJX-JAX's rate with the same labels, compiles in seconds). Needs warp-lang
-  # in /tmp/site first: benchmarks/warp_parts.sh's parts carried one a call, joined and installed (its header)
-  python3 -c "import warp" || { echo "warp-lang is not installed (benchmarks/warp_parts.sh)" > "$RES/label_warp.log"; return 1; }
-  PREFAIL_JAX_CACHE=/tmp/w/xla_warp timeout 560 python3 benchmarks/bench_label_device.py --n 16384 --mjx-impl warp \
-    --compare-impl --out "$RES/label_warp.md" > "$RES/label_warp.log" 2>&1
+label_warp() {  # the device labeller on MuJoCo Warp through MJX (physics.mjx_impl=warp) beside native (14; on the
+  # CPU 9x MJX-JAX's rate with the same labels, compiles in seconds; label_concurrent's default row is MJX-JAX's in
+  # the same hold). Needs warp-lang in /tmp/site: benchmarks/warp_parts.sh's parts carried one a call while this
+  # job runs, then joined and installed (its header); waits WARP_WAIT seconds (default 300) for it. A 2,048-scenario
+  # warp-only row first (does it run, what does it compile in), then 16,384 beside native; if the buckets' loops at
+  # once fail on Warp, once more one after another (label.concurrent false)
+  local t0=$(date +%s)
+  until python3 -c "import warp" 2> /dev/null; do
+    [ $(( $(date +%s) - t0 )) -ge "${WARP_WAIT:-300}" ] && { echo "warp-lang is not installed (benchmarks/warp_parts.sh)" > "$RES/label_warp.log"; return 1; }
+    sleep 10
+  done
+  stamp "warp importable after $(( $(date +%s) - t0 )) s"
+  PREFAIL_JAX_CACHE=/tmp/w/xla_warp timeout 240 python3 benchmarks/bench_label_device.py --n 2048 --mjx-impl warp \
+    --skip-native --out "$RES/label_warp_small.md" > "$RES/label_warp_small.log" 2>&1
+  local rc=$?; stamp "label_warp small rc $rc"
+  local order=""; [ $rc -ne 0 ] && order="--sequential"
+  PREFAIL_JAX_CACHE=/tmp/w/xla_warp timeout 480 python3 benchmarks/bench_label_device.py --n 16384 --mjx-impl warp \
+    $order --out "$RES/label_warp.md" > "$RES/label_warp.log" 2>&1
 }
 rollout_exit() {  # the default (rollouts end at the fall or at rest) against full-length rollouts; the default's
   # programs from label_device's cache, the other's compiled cold
@@ -195,7 +207,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-label_warp label_concurrent label_autotune paper_build paper_recipe closed_loop paper_noimages label_depth}; do
+for step in ${STEPS:-label_concurrent label_warp label_autotune paper_build paper_recipe closed_loop paper_noimages label_depth}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done
