@@ -38,7 +38,7 @@ import numpy as np
 from prefail_jax.labeling import DatasetConfig, LabelConfig, Labeler
 from prefail_jax.labeling.pipeline import shard_scenarios
 from prefail_jax.sim import SimConfig, Simulator
-from prefail_jax.sim.config import MJX_IMPLS
+from prefail_jax.sim.config import MJX_IMPLS, WARP_GRAPHS
 from prefail_jax.sim.native import default_threads
 
 
@@ -111,13 +111,15 @@ def parse_args(argv):
     p.add_argument("--families", nargs="+", default=None, help="shape buckets sampled (CPU runs: box alone)")
     p.add_argument("--mjx-impl", choices=MJX_IMPLS, default="jax",
                    help="physics.mjx_impl of the device labeller: MJX's JAX code or MuJoCo Warp through MJX")
+    p.add_argument("--warp-graph", choices=WARP_GRAPHS, default="auto",
+                   help="physics.warp_graph: how Warp graphs its step (with --mjx-impl warp)")
     for flag, text in (
             ("--skip-native", "no native row"),
             ("--compare-rest", "a second device row without the rest exit of replays (label.rest_speed=0), same scenarios"),
             ("--compare-rollout-exit", "add a row whose nominal rollouts run every frame (label.rollout_exit false)"),
             ("--mixed", "the device labeller with every bucket in one loop (label.mixed) on --mixed-lanes lanes"),
             ("--compare-mixed", "a device row with every bucket in one loop (label.mixed), same scenarios"),
-            ("--sequential", "label.concurrent false: the buckets' loops one after another, not at once"),
+            ("--concurrent", "label.concurrent true: the buckets' loops launched at once, not one after another"),
             ("--no-autotune", "label.autotune false: the device programs compile without XLA's GPU autotuning"),
             ("--compare-concurrent", "a row of the same compiled labeller launched the other way (label.concurrent "
                                      "toggled)"),
@@ -169,10 +171,12 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     label = LabelConfig(lanes=args.mixed_lanes if args.mixed else args.lanes, strategy=args.strategy, k=args.k,
                         depth=args.depth, mixed=args.mixed, unroll=args.unroll,
-                        concurrent=not args.sequential, autotune=not args.no_autotune)  # checked before any work
+                        concurrent=args.concurrent, autotune=not args.no_autotune)  # checked before any work
     overrides = {} if args.horizon is None else {"physics.horizon_s": args.horizon}
     if args.mjx_impl != "jax":
         overrides["physics.mjx_impl"] = args.mjx_impl
+    if args.warp_graph != "auto":
+        overrides["physics.warp_graph"] = args.warp_graph
     if args.families:
         overrides["object.families"] = list(args.families)
     cfg, _ = scenarios(max(args.n), 0, overrides)

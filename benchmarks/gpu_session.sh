@@ -37,10 +37,9 @@
 # the K-ary and warm-cache labellers, XLA's command buffers and the scan unroll on an H100, later still
 # (gpu_h100_2026-12-22c.md); the rollout exit's rate, the paper builds with it (per bucket and in one loop), 2,048
 # lanes a bucket, the solver's iteration caps, the warm cache and the buckets' loops at once for two and three
-# buckets on an H100 (gpu_h100_2026-12-22d.md). Still missing, first in the default order: MuJoCo Warp through MJX
-# (label_warp: 9x MJX-JAX's rate on the CPU; warp-lang first, benchmarks/warp_parts.sh), the buckets' loops at once
-# for all six at 16,384, compiles without autotuning, the paper build with them (14), and the whole MJX
-# closed-loop table (15, resolved).
+# buckets on an H100 (gpu_h100_2026-12-22d.md); MuJoCo Warp through MJX (5.7x slower than MJX-JAX there), the
+# six buckets' loops at once (no gain), compiles without autotuning (no gain) and the paper build (166 s) on an
+# H100 (gpu_h100_2026-12-22e.md). Still missing: the whole MJX closed-loop table (15, resolved).
 # The paper run's best validation came at 1-2 k steps (row 65), so 6 epochs of 512 steps are enough for it.
 #   RES=/tmp/w/res bash benchmarks/gpu_session.sh [SECONDS_BEFORE_EVALUATION]   # EPOCHS=20 for the paper run
 #   STEPS="paper_recipe label_device baselines" bash benchmarks/gpu_session.sh 270   # a short hold
@@ -159,8 +158,9 @@ label_exit() {  # native, the device default (rollouts end at the fall or at res
   PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 560 python3 benchmarks/bench_label_device.py --n 16384 \
     --compare-rollout-exit --out "$RES/label_exit.md" > "$RES/label_exit.log" 2>&1
 }
-label_concurrent() {  # every bucket's loop launched at once (label.concurrent, the default) against one after
-  # another, the same compiled programs, 16,384 scenarios (14; 2026-12-22d: 1.19x for two buckets, 1.12x for three)
+label_concurrent() {  # every bucket's loop launched one after another (the default) against at once (label.concurrent),
+  # the same compiled programs, 16,384 scenarios (14; 2026-12-22d: at once 1.19x for two buckets, 1.12x for three;
+  # 2026-12-22e, six buckets: 0.86x at once first, 0.98x with the rows the other way round)
   PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 400 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
     --compare-concurrent --out "$RES/label_concurrent.md" > "$RES/label_concurrent.log" 2>&1
 }
@@ -169,24 +169,24 @@ label_autotune() {  # the device programs compiled without XLA's GPU autotuning 
   PREFAIL_JAX_CACHE=/tmp/w/xla_noautotune timeout 400 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
     --no-autotune --out "$RES/label_autotune.md" > "$RES/label_autotune.log" 2>&1
 }
-label_warp() {  # the device labeller on MuJoCo Warp through MJX (physics.mjx_impl=warp) beside native (14; on the
-  # CPU 9x MJX-JAX's rate with the same labels, compiles in seconds; label_concurrent's default row is MJX-JAX's in
-  # the same hold). Needs warp-lang in /tmp/site: benchmarks/warp_parts.sh's parts carried one a call while this
-  # job runs, then joined and installed (its header); waits WARP_WAIT seconds (default 300) for it. A 2,048-scenario
-  # warp-only row first (does it run, what does it compile in), then 16,384 beside native; if the buckets' loops at
-  # once fail on Warp, once more one after another (label.concurrent false)
+label_warp() {  # the device labeller on MuJoCo Warp through MJX (physics.mjx_impl=warp) under each of Warp's graph
+  # modes (physics.warp_graph: "auto", then WARP_GRAPHS, default "warp_staged warp_staged_ex none"), 4,096 scenarios
+  # each (14). 2026-12-22e (H100, `bench_label_device.py --n 16384 --mjx-impl warp`, auto): 62/s against native's
+  # 140 and MJX-JAX's 355, 176 ms a tick against 27 (on the CPU 9x MJX-JAX's rate). Needs warp-lang in /tmp/site:
+  # benchmarks/warp_parts.sh's parts copied out of the tree (/tmp/warp) one a call while this job runs, then joined
+  # and installed (its header); waits WARP_WAIT seconds (default 300) for it
   local t0=$(date +%s)
   until python3 -c "import warp" 2> /dev/null; do
     [ $(( $(date +%s) - t0 )) -ge "${WARP_WAIT:-300}" ] && { echo "warp-lang is not installed (benchmarks/warp_parts.sh)" > "$RES/label_warp.log"; return 1; }
     sleep 10
   done
   stamp "warp importable after $(( $(date +%s) - t0 )) s"
-  PREFAIL_JAX_CACHE=/tmp/w/xla_warp timeout 240 python3 benchmarks/bench_label_device.py --n 2048 --mjx-impl warp \
-    --skip-native --out "$RES/label_warp_small.md" > "$RES/label_warp_small.log" 2>&1
-  local rc=$?; stamp "label_warp small rc $rc"
-  local order=""; [ $rc -ne 0 ] && order="--sequential"
-  PREFAIL_JAX_CACHE=/tmp/w/xla_warp timeout 480 python3 benchmarks/bench_label_device.py --n 16384 --mjx-impl warp \
-    $order --out "$RES/label_warp.md" > "$RES/label_warp.log" 2>&1
+  local g
+  for g in auto ${WARP_GRAPHS:-warp_staged warp_staged_ex none}; do
+    PREFAIL_JAX_CACHE=/tmp/w/xla_warp timeout 240 python3 benchmarks/bench_label_device.py --n 4096 --mjx-impl warp \
+      --warp-graph "$g" --skip-native --out "$RES/label_warp_$g.md" > "$RES/label_warp_$g.log" 2>&1
+    stamp "label_warp $g rc $?"
+  done
 }
 rollout_exit() {  # the default (rollouts end at the fall or at rest) against full-length rollouts; the default's
   # programs from label_device's cache, the other's compiled cold
@@ -207,7 +207,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-label_concurrent label_warp label_autotune paper_build paper_recipe closed_loop paper_noimages label_depth}; do
+for step in ${STEPS:-label_warp paper_recipe closed_loop paper_noimages label_depth}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done

@@ -73,17 +73,20 @@ class LabelConfig:
     frames hold that frame's state. The labels are those of full rollouts (``benchmarks/rollout_exit.py``:
     no rollout that this rule ends at rest fell later); a failure that goes invalid only after its fall
     stays valid. False: every rollout runs all frames."""
-    concurrent: bool = True
+    concurrent: bool = False
     """Device labeller, one loop per bucket: the buckets' loops are launched from one host thread each, at
-    once, instead of one after another (False). The labels are the same (each loop is the same program on
-    the same data). A per-bucket tick is latency-bound (H100: 26 ms at 2,048 and at 4,096 lanes), and one
-    loop's kernels fill some of another's waits: on one H100 1.19x the rate for two buckets, 1.12x for
-    three (``bench_label_device.py --compare-concurrent``); 1.18x on a 2-core CPU. No effect with ``mixed``."""
+    once, instead of one after another (the default). The labels are the same (each loop is the same program
+    on the same data). A per-bucket tick is latency-bound (H100: 26 ms at 2,048 and at 4,096 lanes), and one
+    loop's kernels fill some of another's waits for a few buckets: on one H100 1.19x the rate for two buckets,
+    1.12x for three, 1.18x for two on a 2-core CPU; but for the default's six buckets at 16,384 scenarios
+    0.86x and 0.98x (the rows in either order; ``bench_label_device.py --compare-concurrent``,
+    ``benchmarks/results/gpu_h100_2026-12-22e.md``). Not with ``physics.mjx_impl="warp"`` on a GPU (XLA
+    aborted executing Warp programs from several threads): ``Labeler`` refuses it. No effect with ``mixed``."""
     autotune: bool = True
     """Device labeller: XLA's GPU autotuning when its programs compile (False: ``xla_gpu_autotune_level`` 0
-    for them alone). The cold compile of six buckets took 116 s on an H100 in parallel threads, with the
-    autotuner's timing kernels competing on one GPU; whether level 0 compiles faster and what it costs a tick
-    is ``gpu_session.sh``'s step ``label_autotune`` (not measured yet). No effect off the GPU."""
+    for them alone). On one H100, six buckets at 16,384 from a cold cache: 95 s to compile in parallel
+    threads without it against 100 s with it, 291 labelled/s against 311 (``gpu_session.sh`` step
+    ``label_autotune``): not the compile's bottleneck. No effect off the GPU."""
     unroll: int = 1
     """Device labeller: physics substeps per iteration of the scan over a frame's substeps (XLA's
     ``unroll``, 1-200; ``physics.substeps``, 17, unrolls a frame): a longer loop body per launch for a

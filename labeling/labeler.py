@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from prefail_jax.configkit import ConfigError
 from prefail_jax.distributed import concurrently
 from prefail_jax.labeling.config import LabelConfig
 from prefail_jax.labeling.curves import class_labels, risk_curves
@@ -54,12 +55,22 @@ def bucket_lanes(families, counts: np.ndarray, cap: int) -> dict[str, int]:
     return {f: min(cap, -(-int(1.1 * c + 0.5) // 64) * 64) for f, c in zip(families, counts) if c}
 
 
+def check_launch(cfg: LabelConfig, mjx_impl: str, platform: str) -> None:
+    """``ConfigError`` for a launch that is known to fail: ``label.concurrent`` with MuJoCo Warp
+    (``physics.mjx_impl="warp"``) on a GPU, where XLA aborted the process when several host threads ran
+    the buckets' Warp programs at once (one H100, 2026-12-22; on the CPU it runs)."""
+    if cfg.concurrent and mjx_impl == "warp" and platform == "gpu":
+        raise ConfigError("label.concurrent: not with physics.mjx_impl='warp' on a GPU (XLA aborts running "
+                          "Warp programs from several threads); set label.concurrent=false")
+
+
 class Labeler:
     """Finds t_stop for the failures of a batch by replays on ``sim`` (either backend)."""
 
     def __init__(self, sim: Simulator, cfg: LabelConfig | None = None):
         self.sim = sim
         self.cfg = cfg or LabelConfig()
+        check_launch(self.cfg, sim.cfg.physics.mjx_impl, jax.default_backend())
         self.stats = {"rounds": 0, "replays": 0, "replay_steps": 0, "invalid_replays": 0, "rest_exits": 0,
                       "rollout_frames": 0, "rollout_rest_exits": 0}
         self._device = None  # the DeviceLabeler, built on the first batch (its size fixes the shapes)

@@ -25,6 +25,8 @@ Range = tuple[float, float]
 
 MJX_IMPLS = ("jax", "warp")
 """MJX's implementations the ``mjx`` backend can run (``physics.mjx_impl``)."""
+WARP_GRAPHS = ("auto", "warp", "warp_staged", "warp_staged_ex", "none")
+"""CUDA graph modes of MuJoCo Warp's calls (``physics.warp_graph``; warp-lang's ``JaxCallableGraphMode``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +58,12 @@ class PhysicsConfig:
     Warp through MJX, ``mjx.put_model(..., impl="warp")``; needs warp-lang, ``pip install -e ".[warp]"``).
     The same model and solver settings; float32 both, rounded differently (README, "MJX's Warp
     implementation")."""
+    warp_graph: str = "auto"
+    """With ``mjx_impl="warp"``: how Warp graphs its step (``mjx.put_model``'s ``graph_mode``). ``auto``:
+    MJX's choice (``warp`` on a GPU: a graph captured per set of buffer addresses, reused when they recur);
+    ``warp_staged`` / ``warp_staged_ex``: one graph over staging buffers, the inputs and outputs copied
+    each call (inside / outside the graph); ``none``: no graph. The staged and ``warp`` modes need CUDA.
+    On one H100 the ``auto`` labeller's tick cost 6.5x MJX-JAX's (README, "MJX's Warp implementation")."""
 
     @property
     def timestep(self) -> float:
@@ -74,6 +82,7 @@ class PhysicsConfig:
         check_scalar("physics.impratio", self.impratio, 1.0, 100.0)
         check_scalar("physics.max_speed", self.max_speed, 0.1, 1000.0)
         check_choice("physics.mjx_impl", self.mjx_impl, MJX_IMPLS)
+        check_choice("physics.warp_graph", self.warp_graph, WARP_GRAPHS)
         if not 0.001 - 1e-9 <= self.timestep <= 0.002 + 1e-9:
             raise ConfigError(
                 f"physics.substeps: step {self.timestep * 1e3:.3f} ms must lie within [1, 2] ms")

@@ -91,7 +91,9 @@ def put_model(cfg: SimConfig, family: str) -> mjx.Model:
         import warp
 
         warp.config.quiet = True  # no line per kernel module it loads (hundreds a model)
-    model = mjx.put_model(compile_scene(cfg, family).model, impl=impl)
+    graph = cfg.physics.warp_graph
+    mode = {} if impl == "jax" or graph == "auto" else {"graph_mode": getattr(warp.JaxCallableGraphMode, graph.upper())}
+    model = mjx.put_model(compile_scene(cfg, family).model, impl=impl, **mode)
     return model if impl == "jax" else quiet_iterations(model)
 
 

@@ -123,6 +123,21 @@ def test_one_config_kit_serves_every_config():
         RunConfig.from_dict({"modle": {}})
 
 
+def test_warp_buckets_at_once_are_refused_on_a_gpu_only():
+    """``label.concurrent`` with MuJoCo Warp aborted the process on a GPU: ``check_launch`` refuses that one
+    launch with the field's name and lets every other pairing through (the CPU runs it)."""
+    from prefail_jax import configkit
+    from prefail_jax.labeling.config import LabelConfig
+    from prefail_jax.labeling.labeler import check_launch
+
+    assert LabelConfig().concurrent is False  # one loop after another: the faster at six buckets (H100)
+    with pytest.raises(configkit.ConfigError, match=r"label\.concurrent"):
+        check_launch(LabelConfig(concurrent=True), "warp", "gpu")
+    for cfg, impl, platform in ((LabelConfig(concurrent=True), "warp", "cpu"), (LabelConfig(concurrent=True), "jax", "gpu"),
+                                (LabelConfig(), "warp", "gpu")):
+        assert check_launch(cfg, impl, platform) is None
+
+
 def test_label_depth_defaults_to_where_the_search_runs():
     """``label.depth`` None: 2 levels a round on the device labeller (latency-bound), 1 for the host
     search (work-bound); a set depth holds for both; out of range is refused."""

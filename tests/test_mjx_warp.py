@@ -57,3 +57,17 @@ def test_mjx_impl_is_checked(monkeypatch):
     monkeypatch.setattr(mjx_backend, "mjx_warp_installed", lambda: False)
     with pytest.raises(RuntimeError, match=r"warp-lang: pip install -e \"\.\[warp\]\""):
         mjx_backend.put_model(warp_config(**{"physics.horizon_s": 0.7}), "box")
+
+
+def test_warp_graph_mode_reaches_the_model():
+    """``physics.warp_graph`` picks the graph mode MJX hands Warp (``auto``: MJX's own, JAX on a CPU);
+    a mode that is not one of warp-lang's is refused with the field's name."""
+    import warp
+
+    from prefail_jax.sim import ConfigError
+    from prefail_jax.sim.mjx_backend import put_model
+
+    modes = {g: put_model(warp_config(**{"physics.warp_graph": g}), "box").opt._impl.graph_mode for g in ("auto", "none")}
+    assert modes == {"auto": warp.JaxCallableGraphMode.JAX, "none": warp.JaxCallableGraphMode.NONE}
+    with pytest.raises(ConfigError, match=r"physics\.warp_graph"):
+        warp_config(**{"physics.warp_graph": "staged"})

@@ -35,8 +35,22 @@ def test_risk_at_a_frame_reads_no_later_frame(mode):
 
 def test_window_model_predicts_announced_failures(tmp_path):
     data = load_dataset(make_synthetic_dataset(tmp_path / "syn", n=160, length=24), check_finite=False)
-    src = sequence_model.Trajectories(data, load_features(data), ["motion", "joint_vel"], anticipation=2)
-    args = argparse.Namespace(seed=0, lr=3e-3, steps=120, batch=16, high=0.3, evals=2)
+    src = sequence_model.Trajectories(data, load_features(data), ["motion", "joint_vel"], anticipation=2, window=5)
+    args = argparse.Namespace(seed=0, lr=3e-3, steps=120, batch=16, high=0.3, evals=2, window=5, traj_temp=1.0)
     result = sequence_model.train(src, "window", args)
     constant = 1.0 - data.trajectories["failed"][data.split("test")].mean()  # never alarm
     assert constant == 0.5 and result["accuracy"] >= 0.9 and result["recall"] == 1.0, result  # seed 0: all 16 right
+
+
+def test_trajectory_loss_is_the_outcome_of_its_highest_in_time_frame():
+    """The soft maximum at a low temperature is the highest logit of the in-time frames, so the term is
+    the BCE of that frame against the outcome; a frame outside them (after t_stop) does not count, and a
+    failure without in-time frames is left out of the mean."""
+    logit = jnp.array([[-4.0, 2.0, -1.0, 9.0], [-3.0, -2.0, -5.0, -6.0], [1.0, 1.0, 1.0, 1.0]])
+    in_time = jnp.array([[True, True, True, False], [True, True, True, True], [False] * 4])
+    failed = jnp.array([1.0, 0.0, 1.0])
+    got = float(sequence_model.trajectory_loss(logit, in_time, failed, temp=0.01))
+    want = (np.log1p(np.exp(-2.0)) + np.log1p(np.exp(-2.0))) / 2  # failure's best 2 (not 9); success's 2 -> -2
+    assert got == pytest.approx(want, rel=1e-4)
+    src_mask = sequence_model.trajectory_loss(logit, in_time.at[0, 3].set(True), failed, temp=0.01)
+    assert float(src_mask) < got  # frame 3 (logit 9) in time: the failure is caught
