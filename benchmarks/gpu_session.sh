@@ -174,9 +174,11 @@ label_warp() {  # the device labeller on MuJoCo Warp through MJX (physics.mjx_im
   # each (14). 2026-12-22e (H100, `bench_label_device.py --n 16384 --mjx-impl warp`, auto): 62/s against native's
   # 140 and MJX-JAX's 355, 176 ms a tick against 27 (on the CPU 9x MJX-JAX's rate). Needs warp-lang in /tmp/site:
   # benchmarks/warp_parts.sh's parts copied out of the tree (/tmp/warp) one a call while this job runs, then joined
-  # and installed (its header); waits WARP_WAIT seconds (default 300) for it
+  # and installed (its header); waits WARP_WAIT seconds (default 300) for it while the parts are arriving
+  # (/tmp/warp/NAME there), returns at once where none are
   local t0=$(date +%s)
   until python3 -c "import warp" 2> /dev/null; do
+    [ -f /tmp/warp/NAME ] || { echo "warp-lang is not installed and no parts in /tmp/warp (benchmarks/warp_parts.sh)" > "$RES/label_warp.log"; return 1; }
     [ $(( $(date +%s) - t0 )) -ge "${WARP_WAIT:-300}" ] && { echo "warp-lang is not installed (benchmarks/warp_parts.sh)" > "$RES/label_warp.log"; return 1; }
     sleep 10
   done
