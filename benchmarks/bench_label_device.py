@@ -86,9 +86,9 @@ def device_labelers(lab, sim, label, args, scn, compiled: dict):
                          dataclasses.replace(label, mixed=True, lanes=args.mixed_lanes)))
     variants = [(name, cfg, sim) for name, cfg in variants]
     if args.compare_impl:
-        impl = "jax" if sim.cfg.physics.mjx_impl == "warp" else "warp"
-        variants.append((f"device labeller, MJX-{impl}", label,
-                         Simulator(sim.cfg.with_overrides({"physics.mjx_impl": impl}), "mjx")))
+        other_impl = "jax" if impl == "warp" else "warp"
+        variants.append((f"device labeller, MJX-{other_impl}", label,
+                         Simulator(sim.cfg.with_overrides({"physics.mjx_impl": other_impl}), "mjx")))
     for name, cfg, on in variants:
         other = Labeler(on, cfg)
         t0 = time.perf_counter()

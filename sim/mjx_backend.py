@@ -84,17 +84,16 @@ class MjxRunner:
 def put_model(cfg: SimConfig, family: str) -> mjx.Model:
     """The MJX model of one shape bucket (on the default device, ``physics.mjx_impl``'s implementation),
     built once per config and bucket."""
-    impl = cfg.physics.mjx_impl
-    if impl == "warp":
-        if not mjx_warp_installed():
-            raise RuntimeError('physics.mjx_impl "warp" needs warp-lang: pip install -e ".[warp]"')
-        import warp
+    impl, graph = cfg.physics.mjx_impl, cfg.physics.warp_graph
+    if impl == "jax":
+        return mjx.put_model(compile_scene(cfg, family).model, impl=impl)
+    if not mjx_warp_installed():
+        raise RuntimeError('physics.mjx_impl "warp" needs warp-lang: pip install -e ".[warp]"')
+    import warp
 
-        warp.config.quiet = True  # no line per kernel module it loads (hundreds a model)
-    graph = cfg.physics.warp_graph
-    mode = {} if impl == "jax" or graph == "auto" else {"graph_mode": getattr(warp.JaxCallableGraphMode, graph.upper())}
-    model = mjx.put_model(compile_scene(cfg, family).model, impl=impl, **mode)
-    return model if impl == "jax" else quiet_iterations(model)
+    warp.config.quiet = True  # no line per kernel module it loads (hundreds a model)
+    mode = {} if graph == "auto" else {"graph_mode": getattr(warp.JaxCallableGraphMode, graph.upper())}
+    return quiet_iterations(mjx.put_model(compile_scene(cfg, family).model, impl=impl, **mode))
 
 
 def mjx_warp_installed() -> bool:
