@@ -39,7 +39,7 @@ from prefail_jax.labeling.config import LabelConfig
 from prefail_jax.labeling.search import Round
 from prefail_jax.sim import world
 from prefail_jax.sim.config import SimConfig
-from prefail_jax.sim.mjx_backend import blank_data, frame_stepper, put_model
+from prefail_jax.sim.mjx_backend import blank_data, compiler_options, frame_stepper, put_model
 from prefail_jax.sim.motion import NEVER, motion_end_time
 from prefail_jax.sim.scene import MIXED, compile_scene
 from prefail_jax.sim.types import Scenario
@@ -248,7 +248,7 @@ class DeviceLabeler:
             own = padded if family == MIXED else padded.replace(  # the example as this bucket's scenarios
                 bucket=jnp.full_like(padded.bucket, self.cfg.object.families.index(family)))
             args = (own, jnp.int32(1))
-            options = {} if self.label_cfg.autotune else {"xla_gpu_autotune_level": 0}
+            options = compiler_options() | ({} if self.label_cfg.autotune else {"xla_gpu_autotune_level": 0})
             return fn.lower(*args).compile(compiler_options=options), time.perf_counter() - t0
 
         for family, (fn, seconds) in zip(todo, concurrently(build, todo)):

@@ -5,7 +5,8 @@ the rest of the model shared. One compiled function per shape bucket and batch s
 of frames from a carried MJX state, as many as an e-stop replay needs after its stop frame (40 by
 default: latency + ramp + settle); any frame count runs as a host loop over chunks, so
 150-frame rollouts and 41-frame replays share it. Batches are padded to a few fixed sizes so that
-repeated calls (labelling rounds) reuse compilations.
+repeated calls (labelling rounds) reuse compilations. Every program that steps MJX is compiled with
+``compiler_options()`` (on a CPU, XLA's legacy loop emitter: 30-60x faster steps).
 """
 
 from __future__ import annotations
@@ -30,6 +31,28 @@ from prefail_jax.sim.scene import compile_scene
 from prefail_jax.sim.types import Scenario, SimState
 
 
+CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+"""XLA options of MJX programs on a CPU. XLA:CPU's fusion emitters recompute a fused producer for every
+element that reads it, so a chain of quaternion products down the arm's bodies (``mjx.kinematics``)
+costs exponentially in its depth: 5 ms a world on the 2-core CPU, 99% of a step. The legacy loop
+emitter computes each once: kinematics 700x faster, a whole ``mjx.step`` 31x, the project's frame 58x
+(16 box worlds; ``benchmarks/profile_step.py``)."""
+
+
+@functools.cache
+def compiler_options() -> dict:
+    """``CPU_OPTIONS`` where the default backend is a CPU whose XLA knows them, else ``{}``: pass it to
+    ``jax.jit(..., compiler_options=...)`` of every program that steps MJX (GPU programs are left as
+    XLA makes them)."""
+    if jax.default_backend() != "cpu":
+        return {}
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=CPU_OPTIONS).lower(1.0).compile()
+    except jax.errors.JaxRuntimeError:  # an XLA that has retired the option (and its legacy emitter)
+        return {}
+    return dict(CPU_OPTIONS)
+
+
 class MjxRunner:
     """Runs batches of worlds of one shape bucket on MJX, the batch split over all devices."""
 
@@ -47,8 +70,8 @@ class MjxRunner:
             model = put_model(self.cfg, family)
             self._fns[family] = (
                 jax.jit(per_device(lambda q, v: start_data(self.cfg, family, q, v))),
-                jax.jit(per_device(functools.partial(advance, self.cfg, family, model, self.unroll,
-                                                     self.chunk))))
+                jax.jit(per_device(functools.partial(advance, self.cfg, family, model, self.unroll, self.chunk)),
+                        compiler_options=compiler_options()))
         return self._fns[family]
 
     def run_bucket(self, family: str, scn: Scenario, state: SimState, start_frame: np.ndarray,

@@ -1,4 +1,4 @@
-"""MJX backend against C MuJoCo. MJX on CPU is slow (minutes to compile, ~1k steps/s), so every
+"""MJX backend against C MuJoCo. MJX on CPU is slow (a minute to compile), so every
 test here shares one compiled simulator and one batch of box scenarios (one shape bucket)."""
 
 import jax
@@ -13,7 +13,7 @@ N_WORLDS = 32
 
 @pytest.fixture(scope="module")
 def cfg():
-    # 2 s rollouts: MJX on CPU runs about 5 batched steps per second, and 8 of these 32 worlds fail
+    # 2 s rollouts: MJX on this CPU runs some hundreds of batched steps per second, and 8 of these 32 worlds fail
     # within 2 s (native). A settle time that makes the runner's chunk 30 frames: the 59 steps of a
     # rollout run as 2 chunks, the 29 of the replay from frame 30 as one.
     return box_config(**{"physics.horizon_s": 2.0, "estop.settle_s": 0.676})
@@ -60,3 +60,29 @@ def test_replay_reproduces_t_fail(both, cfg):
     np.testing.assert_array_equal(rep.failed[later], mjx_r.failed[later])
     fell = later & mjx_r.failed
     assert np.all(np.abs(rep.fail_frame[fell] - mjx_r.fail_frame[fell]) <= 1)
+
+
+def test_cpu_compiler_options_keep_mjx_numbers_and_its_kinematics_cheap(cfg):
+    """On a CPU every MJX program is compiled with ``mjx_backend.compiler_options()`` (XLA's legacy loop
+    emitter; the fusion emitters recompute the arm's chain of rotations per element: 5 ms a world of
+    kinematics on the 2-core CPU, 99% of a step). Known answer: the same positions of every body as the
+    default emitter gives, and as C MuJoCo's kinematics."""
+    import mujoco
+    from mujoco import mjx
+
+    from prefail_jax.sim import mjx_backend, world
+
+    opts = mjx_backend.compiler_options()
+    assert opts == mjx_backend.CPU_OPTIONS  # the suite runs on a CPU whose XLA has the legacy emitter
+    info = world.compile_scene(cfg, "box")
+    model = mjx_backend.put_model(cfg, "box")
+    qpos = np.asarray(info.model.qpos0, np.float32).copy()
+    qpos[:6] = [0.3, -1.2, 1.1, -0.5, 0.7, 0.2]  # the arm bent at every joint: a chain of 6 rotations
+    data = mjx.make_data(info.model, impl="jax").replace(qpos=qpos)
+    kin = lambda d: mjx.kinematics(model, d).xpos
+    legacy = np.asarray(jax.jit(kin, compiler_options=opts)(data))
+    np.testing.assert_allclose(legacy, np.asarray(jax.jit(kin)(data)), atol=1e-6)
+    d = mujoco.MjData(info.model)
+    d.qpos[:] = qpos
+    mujoco.mj_kinematics(info.model, d)
+    np.testing.assert_allclose(legacy, d.xpos, atol=1e-5)

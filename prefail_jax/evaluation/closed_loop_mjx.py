@@ -25,7 +25,7 @@ from prefail_jax.evaluation.closed_loop import FrameObs, LoopConfig, SpeedOutcom
 from prefail_jax.distributed import concurrently, round_up, shard
 from prefail_jax.sim import Simulator, motion, world
 from prefail_jax.sim.config import SimConfig
-from prefail_jax.sim.mjx_backend import physics_stepper, put_model, start_data
+from prefail_jax.sim.mjx_backend import compiler_options, physics_stepper, put_model, start_data
 from prefail_jax.sim.motion import NEVER
 from prefail_jax.sim.scenario import bucket_rows, validate_scenarios
 from prefail_jax.sim.types import Scenario
@@ -55,7 +55,7 @@ def speed_loop_mjx(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None,
         params = None if watcher is None else watcher.params_for(rows)
         args = shard((jax.tree.map(jnp.asarray, scn.take(rows)), jnp.asarray(reset.qpos[rows], jnp.float32),
                       jnp.asarray(reset.qvel[rows], jnp.float32)))
-        out = _bucket_loop(put_model(sim.cfg, family), params, *args, shard(jnp.asarray(rates[rows])),
+        out = _jitted_loop()(put_model(sim.cfg, family), params, *args, shard(jnp.asarray(rates[rows])),
                            sim_cfg=sim.cfg, family=family, cfg=cfg, watcher=watcher, max_frames=max_frames)
         out = jax.tree.map(np.asarray, out)
         return idx, {k: (v if k == "frames" else v[:idx.size]) for k, v in out.items()}
@@ -64,7 +64,13 @@ def speed_loop_mjx(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None,
     return _merge(concurrently(run, bucket_rows(sim.cfg, scn)), scn.batch_size)
 
 
-@functools.partial(jax.jit, static_argnames=("sim_cfg", "family", "cfg", "watcher", "max_frames"))
+@functools.cache
+def _jitted_loop():
+    """``_bucket_loop`` jitted, with MJX's compiler options (chosen once the backend is known)."""
+    return jax.jit(_bucket_loop, static_argnames=("sim_cfg", "family", "cfg", "watcher", "max_frames"),
+                   compiler_options=compiler_options())
+
+
 def _bucket_loop(model, params, scn: Scenario, qpos0, qvel0, rate, *, sim_cfg: SimConfig, family: str,
                  cfg: LoopConfig, watcher, max_frames: int) -> dict:
     """B worlds of one bucket from their reset states (B, nq) / (B, nv), frame by frame (a
