@@ -73,7 +73,8 @@ def test_cpu_compiler_options_keep_mjx_numbers_and_its_kinematics_cheap(cfg):
     from prefail_jax.sim import mjx_backend, world
 
     opts = mjx_backend.compiler_options()
-    assert opts == mjx_backend.CPU_OPTIONS  # the suite runs on a CPU whose XLA has the legacy emitter
+    # the suite's CPU machines have an XLA with the legacy emitter; a GPU compiles as XLA chooses
+    assert opts == (mjx_backend.CPU_OPTIONS if jax.default_backend() == "cpu" else {})
     info = world.compile_scene(cfg, "box")
     model = mjx_backend.put_model(cfg, "box")
     qpos = np.asarray(info.model.qpos0, np.float32).copy()
