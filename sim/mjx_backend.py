@@ -34,9 +34,9 @@ from prefail_jax.sim.types import Scenario, SimState
 CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 """XLA options of MJX programs on a CPU. XLA:CPU's fusion emitters recompute a fused producer for every
 element that reads it, so a chain of quaternion products down the arm's bodies (``mjx.kinematics``)
-costs exponentially in its depth: 5 ms a world on the 2-core CPU, 99% of a step. The legacy loop
-emitter computes each once: kinematics 700x faster, a whole ``mjx.step`` 31x, the project's frame 58x
-(16 box worlds; ``benchmarks/profile_step.py``)."""
+costs exponentially in its depth: 5 ms a world on the 2-core CPU, 93-99% of a step. The legacy loop
+emitter computes each once: kinematics 700x faster, a whole ``mjx.step`` 39x, the project's frame 67x
+(16 box worlds; ``benchmarks/profile_step.py``, ``benchmarks/results/mjx_cpu_emitters_cpu.md``)."""
 
 
 @functools.cache

@@ -62,7 +62,7 @@ def test_replay_reproduces_t_fail(both, cfg):
     assert np.all(np.abs(rep.fail_frame[fell] - mjx_r.fail_frame[fell]) <= 1)
 
 
-def test_cpu_compiler_options_keep_mjx_numbers_and_its_kinematics_cheap(cfg):
+def test_cpu_compiler_options_keep_mjx_kinematics_exact(cfg):
     """On a CPU every MJX program is compiled with ``mjx_backend.compiler_options()`` (XLA's legacy loop
     emitter; the fusion emitters recompute the arm's chain of rotations per element: 5 ms a world of
     kinematics on the 2-core CPU, 99% of a step). Known answer: the same positions of every body as the
@@ -78,7 +78,7 @@ def test_cpu_compiler_options_keep_mjx_numbers_and_its_kinematics_cheap(cfg):
     info = world.compile_scene(cfg, "box")
     model = mjx_backend.put_model(cfg, "box")
     qpos = np.asarray(info.model.qpos0, np.float32).copy()
-    qpos[:6] = [0.3, -1.2, 1.1, -0.5, 0.7, 0.2]  # the arm bent at every joint: a chain of 6 rotations
+    qpos[list(info.arm_qpos_adr)] = [0.3, -1.2, 1.1, -0.5, 0.7, 0.2]  # the arm bent at every joint
     data = mjx.make_data(info.model, impl="jax").replace(qpos=qpos)
     kin = lambda d: mjx.kinematics(model, d).xpos
     legacy = np.asarray(jax.jit(kin, compiler_options=opts)(data))
