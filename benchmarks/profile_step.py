@@ -2,17 +2,17 @@
 
 The device labeller's tick (one frame of every lane: 17 substeps) costs the same busy or idle, so the
 rate is bound by what one ``mjx.step`` of a bucket's worlds costs. This times its stages on the same
-worlds, each jitted on its own and repeated ``--reps`` times inside one call (so a launch's latency is
-one
-launch, the model closed over as in the labeller's loop): the smooth position stage (kinematics, COM, composite inertia, mass-matrix factor), collision,
-constraint rows, velocity stage (transmission, COM velocities, passive and bias forces), actuation and
-smooth acceleration, the constraint solver, the Euler integration; then the whole ``mjx.step``, and the
-project's frame (controls + 17 steps, ``mjx_backend.frame_stepper``) per substep. The worlds are states
-of a native rollout at ``--frame`` (the motion under way, the object on its panel), so their contacts
-are the labeller's. Printed per family and world count: microseconds a call of each stage, its share of
-the step's stages, and the step's ratio to the sum (fusion across stages). Every program is compiled with
-the project's XLA options (``mjx_backend.compiler_options()``); ``--compare-xla`` adds a row compiled as
-XLA would by default, with the speed-up.
+worlds, each jitted on its own with the model closed over as in the labeller's loop (the best of
+``--reps`` calls, one launch each): the smooth position stage (kinematics, COM, composite inertia,
+mass-matrix factor), collision, constraint rows, velocity stage (transmission, COM velocities, passive
+and bias forces), actuation and smooth acceleration, the constraint solver, the Euler integration; then
+the whole ``mjx.step``, and the project's frame (controls + 17 steps, ``mjx_backend.frame_stepper``) per
+substep. The worlds are states of a native rollout at ``--frame`` (the motion under way, the object on
+its panel), so their contacts are the labeller's. Printed per family and world count: microseconds a
+call of each stage, its share of the step's stages, and the step's ratio to the sum (fusion across
+stages). Every program is compiled with the project's XLA options (``mjx_backend.compiler_options()``);
+``--compare-xla`` adds a row compiled as XLA would by default, with the time ratio. ``--together``
+instead times each family's frame alone and all of them in one program.
 
     python benchmarks/profile_step.py --worlds 16 --families box --reps 3 --compare-xla   # CPU
     python benchmarks/profile_step.py --worlds 2752 4096 --out profile.md          # GPU host
@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from prefail_jax.sim import SimConfig, Simulator, motion, sample_scenarios, world
+from prefail_jax.sim import SimConfig, Simulator, motion, sample_scenarios
 from prefail_jax.sim import mjx_backend as mb
 from prefail_jax.sim.config import SHAPE_FAMILIES
 
@@ -69,6 +69,18 @@ def worlds_at(cfg: SimConfig, family: str, n: int, frame: int, seed: int):
     return fcfg, scn, np.asarray(state.qpos, np.float32), np.asarray(state.qvel, np.float32)
 
 
+def frame_case(cfg: SimConfig, family: str, n: int, frame: int, seed: int):
+    """One bucket's worlds at ``frame``: its config, scenarios (on the device), MJX model, fresh data at the
+    native states, and ``step(data)``, the project's frame of those worlds (``mjx_backend.frame_stepper``)."""
+    fcfg, scn, qpos, qvel = worlds_at(cfg, family, n, frame, seed)
+    scn = jax.tree.map(jnp.asarray, scn)
+    model = mb.put_model(fcfg, family)
+    step_frame = mb.frame_stepper(fcfg, family, model, scn)
+    frames, stops = jnp.full((n,), frame, jnp.int32), jnp.full((n,), motion.NEVER)
+    data = mb.start_data(fcfg, family, jnp.asarray(qpos), jnp.asarray(qvel))
+    return fcfg, scn, model, data, lambda d: step_frame(d, frames, stops)
+
+
 def seconds(fn, data, reps: int) -> float:
     """Best of ``reps`` timed calls of the jitted ``fn(data)`` (after one that compiles it). Each call is
     one launch: a loop of calls inside one jit would let XLA hoist a stage whose inputs it does not
@@ -86,20 +98,15 @@ def profile(cfg: SimConfig, family: str, n: int, frame: int, reps: int, seed: in
             options: dict) -> dict[str, float]:
     """Microseconds a call of each stage (and the step, and the project's substep) on n worlds, every
     program compiled with XLA ``options``."""
-    fcfg, scn, qpos, qvel = worlds_at(cfg, family, n, frame, seed)
-    model, in_axes = mb.batched_model(fcfg, family, mb.put_model(fcfg, family), jax.tree.map(jnp.asarray, scn))
+    fcfg, scn, model, data, step = frame_case(cfg, family, n, frame, seed)
+    batched, in_axes = mb.batched_model(fcfg, family, model, scn)
     t = jnp.full((n,), frame / cfg.physics.frame_rate_hz)
     ctrl = jax.vmap(lambda s, tt: motion.controls(s, tt, motion.NEVER, fcfg.estop, servo=fcfg.servo))(scn, t)
-    data = mb.start_data(fcfg, family, jnp.asarray(qpos), jnp.asarray(qvel)).replace(ctrl=ctrl)
     # the model closed over, as the labeller's loop has it (its constants folded into the program)
-    vm = lambda f: jax.jit(lambda d: jax.vmap(f, in_axes=(in_axes, 0))(model, d), compiler_options=options)
-    data = vm(mjx.forward)(data)  # every field a stage reads, contacts included
+    vm = lambda f: jax.jit(lambda d: jax.vmap(f, in_axes=(in_axes, 0))(batched, d), compiler_options=options)
+    data = vm(mjx.forward)(data.replace(ctrl=ctrl))  # every field a stage reads, contacts included
     out = {name: seconds(vm(fn), data, reps) * 1e6 for name, fn in STAGES + ((STEP, mjx.step),)}
-    step_frame = mb.frame_stepper(fcfg, family, mb.put_model(fcfg, family), scn)
-    frames = jnp.full((n,), frame, jnp.int32)
-    stops = jnp.full((n,), motion.NEVER)
-    frame_fn = jax.jit(lambda d: step_frame(d, frames, stops), compiler_options=options)
-    out[FRAME] = seconds(frame_fn, data, reps) * 1e6 / cfg.physics.substeps
+    out[FRAME] = seconds(jax.jit(step, compiler_options=options), data, reps) * 1e6 / cfg.physics.substeps
     return out
 
 
@@ -108,22 +115,13 @@ def together(cfg: SimConfig, families: list[str], n: int, frame: int, reps: int,
     """Microseconds a substep of each family's frame (n worlds) alone, their sum, and of one program that
     steps every family's worlds in the same frame (the buckets' kernels side by side, as one labeller
     loop over all buckets would run them, each with its own model: no world collides another's geoms)."""
-    steps, datas = [], []
-    for family in families:
-        fcfg, scn, qpos, qvel = worlds_at(cfg, family, n, frame, seed)
-        scn = jax.tree.map(jnp.asarray, scn)
-        step_frame = mb.frame_stepper(fcfg, family, mb.put_model(fcfg, family), scn)
-        steps.append(step_frame)
-        datas.append(mb.start_data(fcfg, family, jnp.asarray(qpos), jnp.asarray(qvel)))
-    frames, stops = jnp.full((n,), frame, jnp.int32), jnp.full((n,), motion.NEVER)
+    cases = [frame_case(cfg, family, n, frame, seed)[3:] for family in families]  # (data, step) each
     per = lambda t: t * 1e6 / cfg.physics.substeps
-    out = {}
-    for family, step_frame, data in zip(families, steps, datas):
-        out[family] = per(seconds(jax.jit(lambda d, f=step_frame: f(d, frames, stops), compiler_options=options),
-                                  data, reps))
+    out = {family: per(seconds(jax.jit(step, compiler_options=options), data, reps))
+           for family, (data, step) in zip(families, cases)}
     out["sum alone"] = sum(out[f] for f in families)
-    both = jax.jit(lambda ds: tuple(f(d, frames, stops) for f, d in zip(steps, ds)), compiler_options=options)
-    out["in one program"] = per(seconds(both, tuple(datas), reps))
+    both = jax.jit(lambda ds: tuple(step(d) for (_, step), d in zip(cases, ds)), compiler_options=options)
+    out["in one program"] = per(seconds(both, tuple(data for data, _ in cases), reps))
     return out
 
 
@@ -164,8 +162,7 @@ def main(argv=None) -> int:
     cfg = SimConfig()
     if args.together:
         return main_together(cfg, args)
-    variants = [("default", {})] if args.compare_xla else []
-    variants.insert(0, ("project", mb.compiler_options()))
+    variants = [("project", mb.compiler_options())] + ([("default", {})] if args.compare_xla else [])
     rows = []
     for family in args.families:
         for n in args.worlds:
