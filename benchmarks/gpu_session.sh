@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One GPU hold, most important first, every result written to $RES as soon as it is measured. The steps:
-#   together       the six buckets' frames in one program against one after another (profile_step.py --together;
-#                  14: the tick is latency-bound, 2026-12-23), the lever before any change to the labeller
+#   together       two buckets' frames in one program against one after another (profile_step.py --together;
+#                  14: the tick is latency-bound, 2026-12-23; one scan of two buckets 1.09x the two alone, 2026-12-23b)
 #   paper_recipe   one paper run of the accelerator default (train.py's DEFAULTS; issue 12, README experiment log
 #                  rows 45-65), its dataset built natively on 16 threads
 #   paper_noimages the same run without the images, on the same data (issue 12, row 75: 0.636 against 0.648 with
@@ -42,7 +42,7 @@
 # buckets on an H100 (gpu_h100_2026-12-22d.md); MuJoCo Warp through MJX (5.7x slower than MJX-JAX there), the
 # six buckets' loops at once (no gain), compiles without autotuning (no gain) and the paper build (166 s) on an
 # H100 (gpu_h100_2026-12-22e.md); an MJX step stage by stage and a substep against the worlds on an H100
-# (gpu_h100_2026-12-23.md: latency-bound). Still missing: the whole MJX closed-loop table (15, resolved).
+# (gpu_h100_2026-12-23.md: latency-bound); two buckets' substeps in one scan, no gain (gpu_h100_2026-12-23b.md). Still missing: the whole MJX closed-loop table (15, resolved).
 # The paper run's best validation came at 1-2 k steps (row 65), so 6 epochs of 512 steps are enough for it.
 #   RES=/tmp/w/res bash benchmarks/gpu_session.sh [SECONDS_BEFORE_EVALUATION]   # EPOCHS=20 for the paper run
 #   STEPS="paper_recipe label_device baselines" bash benchmarks/gpu_session.sh 270   # a short hold
@@ -51,11 +51,11 @@ RUN=runs/paper_recipe
 TRAIN_BUDGET=${1:-330}
 stamp() { echo "$(date +%T) $*" >> "$RES/steps.log"; }
 
-together() {  # six buckets' frames (2,752 worlds each, 16,384's bucket lanes) in one program, each with its own
-  # model, against each alone (14). 2026-12-23 (H100): a substep 1.17 ms at 344 box worlds, 2.55 ms at 11,008, so one
-  # program of all buckets would pay the ~1.1 ms floor once instead of six times, if XLA runs their kernels together
-  timeout 420 python3 benchmarks/profile_step.py --together --worlds 2752 1376 --reps 10 --out "$RES/together.md" \
-    > "$RES/together.log" 2>&1
+together() {  # buckets' frames (2,752 worlds each, 16,384's bucket lanes) in one program, each with its own model,
+  # against each alone (14). 2026-12-23b (H100): box + cylinder in one scan 1.09x the two alone (no shared floor);
+  # all six families did not compile and run within 540 s
+  timeout 420 python3 benchmarks/profile_step.py --together --worlds 2752 --families box cylinder --reps 10 \
+    --out "$RES/together.md" > "$RES/together.log" 2>&1
 }
 label_device() {  # with a row without the rest exit of replays (2026-12-22: 273 / 261 per s at one level a round)
   PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 540 python3 benchmarks/bench_label_device.py --n 16384 --compare-rest \
@@ -218,7 +218,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-together label_warp paper_recipe closed_loop paper_noimages label_depth}; do
+for step in ${STEPS:-paper_recipe label_warp closed_loop paper_noimages label_depth}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done

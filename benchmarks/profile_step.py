@@ -12,7 +12,8 @@ its panel), so their contacts are the labeller's. Printed per family and world c
 call of each stage, its share of the step's stages, and the step's ratio to the sum (fusion across
 stages). Every program is compiled with the project's XLA options (``mjx_backend.compiler_options()``);
 ``--compare-xla`` adds a row compiled as XLA would by default, with the time ratio. ``--together``
-instead times each family's frame alone and all of them in one program.
+instead times each family's frame alone, all of them in one program, and one scan over the substeps whose
+body steps every family's worlds.
 
     python benchmarks/profile_step.py --worlds 16 --families box --reps 3 --compare-xla   # CPU
     python benchmarks/profile_step.py --worlds 2752 4096 --out profile.md          # GPU host
@@ -110,18 +111,40 @@ def profile(cfg: SimConfig, family: str, n: int, frame: int, reps: int, seed: in
     return out
 
 
+def substep_case(cfg: SimConfig, family: str, n: int, frame: int, seed: int):
+    """One bucket's worlds at ``frame`` as (data, ctrl (substeps, n, 6), substep(data, u)): the pieces of its
+    frame (``frame_case``) that a loop stepping several buckets' worlds in one body needs."""
+    fcfg, scn, model, data, _ = frame_case(cfg, family, n, frame, seed)
+    batched, in_axes = mb.batched_model(fcfg, family, model, scn)
+    step = jax.vmap(mjx.step, in_axes=(in_axes, 0))
+    ph = fcfg.physics
+    times = (frame * ph.substeps + jnp.arange(ph.substeps)) * ph.timestep
+    ctrl = jax.vmap(lambda t: jax.vmap(lambda s: motion.controls(s, t, motion.NEVER, fcfg.estop,
+                                                                 servo=fcfg.servo))(scn))(times)
+    return data, ctrl, lambda d, u: step(batched, d.replace(ctrl=u))
+
+
 def together(cfg: SimConfig, families: list[str], n: int, frame: int, reps: int, seed: int,
              options: dict) -> dict[str, float]:
-    """Microseconds a substep of each family's frame (n worlds) alone, their sum, and of one program that
-    steps every family's worlds in the same frame (the buckets' kernels side by side, as one labeller
-    loop over all buckets would run them, each with its own model: no world collides another's geoms)."""
+    """Microseconds a substep of each family's frame (n worlds) alone, their sum, of one program that runs
+    every family's frame one after another (each its own scan over the substeps), and of one scan whose
+    body steps every family's worlds (the buckets' kernels side by side, as one labeller loop over all
+    buckets would run them, each with its own model: no world collides another's geoms)."""
     cases = [frame_case(cfg, family, n, frame, seed)[3:] for family in families]  # (data, step) each
     per = lambda t: t * 1e6 / cfg.physics.substeps
     out = {family: per(seconds(jax.jit(step, compiler_options=options), data, reps))
            for family, (data, step) in zip(families, cases)}
     out["sum alone"] = sum(out[f] for f in families)
     both = jax.jit(lambda ds: tuple(step(d) for (_, step), d in zip(cases, ds)), compiler_options=options)
-    out["in one program"] = per(seconds(both, tuple(data for data, _ in cases), reps))
+    out["six scans, one program"] = per(seconds(both, tuple(data for data, _ in cases), reps))
+    del cases
+    subs = [substep_case(cfg, family, n, frame, seed) for family in families]  # (data, ctrl, substep) each
+
+    def one_scan(ds):
+        body = lambda c, us: (tuple(f(d, u) for (_, _, f), d, u in zip(subs, c, us)), None)
+        return jax.lax.scan(body, ds, tuple(ctrl for _, ctrl, _ in subs))[0]
+
+    out["one scan"] = per(seconds(jax.jit(one_scan, compiler_options=options), tuple(d for d, _, _ in subs), reps))
     return out
 
 
@@ -182,13 +205,14 @@ def main(argv=None) -> int:
 
 def main_together(cfg: SimConfig, args) -> int:
     lines = [f"device: {jax.devices()[0].device_kind}; microseconds a substep (a frame / {cfg.physics.substeps})",
-             "", "| worlds a family | " + " | ".join(args.families) + " | sum alone | in one program | ratio |",
-             "|" + "---|" * (len(args.families) + 4)]
+             "", "| worlds a family | " + " | ".join(args.families) +
+             " | sum alone | six scans, one program | one scan | one scan / sum alone |",
+             "|" + "---|" * (len(args.families) + 5)]
     for n in args.worlds:
         us = together(cfg, args.families, n, args.frame, args.reps, args.seed, mb.compiler_options())
         lines.append(f"| {n:,} | " + " | ".join(f"{us[f]:,.0f}" for f in args.families) +
-                     f" | {us['sum alone']:,.0f} | {us['in one program']:,.0f} | "
-                     f"{us['in one program'] / us['sum alone']:.2f} |")
+                     f" | {us['sum alone']:,.0f} | {us['six scans, one program']:,.0f} | {us['one scan']:,.0f} | "
+                     f"{us['one scan'] / us['sum alone']:.2f} |")
         print(lines[-1], flush=True)
         if args.out:
             with open(args.out, "w") as f:
