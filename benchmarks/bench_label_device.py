@@ -38,7 +38,7 @@ import numpy as np
 from prefail_jax.labeling import DatasetConfig, LabelConfig, Labeler
 from prefail_jax.labeling.pipeline import shard_scenarios
 from prefail_jax.sim import SimConfig, Simulator
-from prefail_jax.sim.config import MJX_IMPLS, WARP_GRAPHS
+from prefail_jax.sim.config import GRAPH_SCHEDULES, MJX_IMPLS, WARP_GRAPHS
 from prefail_jax.sim.native import default_threads
 
 
@@ -61,6 +61,24 @@ def agreement(dev, ref) -> tuple[str, str]:
     same = dev.failed & ref.failed & (dev.t_fail == ref.t_fail)
     teq = f"{np.mean(dev.t_stop[same] == ref.t_stop[same]):.3f} ({same.sum()})" if same.any() else "-"
     return f"{np.mean(dev.failed == ref.failed):.3f}", teq
+
+
+def save_labels(path: str | None, saved: dict, key: str, labels) -> None:
+    """Adds one row's labels to ``saved`` and rewrites the .npz at ``path`` (nothing where path is None)."""
+    if path is None:
+        return
+    for field in ("failed", "t_fail", "t_stop"):
+        saved[f"{key}_{field}"] = np.asarray(getattr(labels, field))
+    np.savez(path, **saved)
+
+
+def saved_labels(path: str, key: str):
+    """The labels (failed, t_fail, t_stop) that ``save_labels`` wrote under ``key`` in ``path``."""
+    with np.load(path) as f:
+        if f"{key}_failed" not in f:
+            have = sorted(k.removesuffix("_failed") for k in f if k.endswith("_failed"))
+            raise SystemExit(f"{path} holds no labels {key} (it has {have})")
+        return argparse.Namespace(**{field: f[f"{key}_{field}"] for field in ("failed", "t_fail", "t_stop")})
 
 
 def device_labelers(lab, sim, label, args, scn, compiled: dict):
@@ -128,6 +146,14 @@ def parse_args(argv):
     p.add_argument("--unroll", type=int, default=1, help="label.unroll: substeps a scan iteration of the device labeller")
     p.add_argument("--mixed-lanes", type=int, default=16384, help="lanes of the one-loop labeller")
     p.add_argument("--out", default=None, help="markdown table, rewritten after every row")
+    p.add_argument("--graph-schedule", choices=GRAPH_SCHEDULES, default="lhs",
+                   help="physics.graph_schedule: how XLA schedules the kernels of a CUDA graph on a GPU")
+    p.add_argument("--compare-labels", default=None,
+                   help="a --save-labels file of another process: the first device row's outcome and t_stop "
+                        "agreement with its row of the same key (run-to-run, or across XLA options)")
+    p.add_argument("--save-labels", default=None,
+                   help="also write every row's labels (failed, t_fail, t_stop) to this .npz, keys n<N>_<row>, so "
+                        "that another process's labels (other XLA flags, another machine) can be compared")
     return p.parse_args(argv)
 
 
@@ -177,11 +203,13 @@ def main(argv=None) -> int:
         overrides["physics.mjx_impl"] = args.mjx_impl
     if args.warp_graph != "auto":
         overrides["physics.warp_graph"] = args.warp_graph
+    if args.graph_schedule != "lhs":
+        overrides["physics.graph_schedule"] = args.graph_schedule
     if args.families:
         overrides["object.families"] = list(args.families)
     cfg, _ = scenarios(max(args.n), 0, overrides)
     mjx_sim = Simulator(cfg, "mjx")
-    rows, lines, compiled, compiled_rows = [], [], {}, {}
+    rows, lines, compiled, compiled_rows, saved, compared = [], [], {}, {}, {}, {}
     device = jax.devices()[0].device_kind if jax.default_backend() != "cpu" else "cpu"
 
     def report():
@@ -201,6 +229,8 @@ def main(argv=None) -> int:
             lines.append(f"\nn = {n}: compile of every bucket {wall:.0f} s in parallel threads (cold unless the "
                          "cache held them); per bucket: " + ", ".join(f"{f} {t:.0f}" for f, t in per_bucket.items()))
         lines.extend(f"compile of {name}: {t:.0f} s" for name, t in compiled_rows.items())
+        lines.extend(f"n = {n}: the first device row against {args.compare_labels}: outcome agrees {agree}, "
+                     f"t_stop equal where t_fail equal {teq}" for n, (agree, teq) in compared.items())
         text = "\n".join(lines)
         if args.out:
             with open(args.out, "w") as f:
@@ -221,11 +251,18 @@ def main(argv=None) -> int:
         if not args.skip_native:
             row, ref = native_row(n, cfg, label, scn)
             rows.append(row)
+            save_labels(args.save_labels, saved, f"n{n}_{len(rows) - 1}", ref)
             native_rate = row["rate"]
             progress()
         for name, lab in device_labelers(lab, mjx_sim, label, args, scn, compiled_rows):
+            first = not any(r["n"] == n and r["backend"] != "native" for r in rows)
             row, labels = device_row(n, name, lab, scn, ref, native_rate)
             rows.append(row)
+            save_labels(args.save_labels, saved, f"n{n}_{len(rows) - 1}", labels)
+            if first:  # this size's first device row: under its own key too, and against another process's
+                save_labels(args.save_labels, saved, f"n{n}_device", labels)
+                if args.compare_labels:
+                    compared[n] = agreement(labels, saved_labels(args.compare_labels, f"n{n}_device"))
             ref = labels if ref is None else ref  # no native row: the first device row
             progress()
     print(report())

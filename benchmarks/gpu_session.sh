@@ -8,6 +8,11 @@
 #                  them, seed 0, 2026-12-22)
 #   closed_loop    its closed loop on MJX (15)
 #   closed_bench   the closed-loop benchmark at 4,096 worlds (15)
+#   schedule_labels  the device labeller at 16,384 twice with XLA's default graph scheduling (LHS), their labels
+#                  compared (run-to-run), then with physics.graph_schedule=concurrent against the first (14)
+#   cb_mode        XLA's command-buffer scheduling CONCURRENT against its default LHS (XLA_FLAGS): two buckets'
+#                  substeps and the device labeller at 16,384, labels saved (14; 2026-12-23b: 0.80x a substep,
+#                  1.18x the labeller, outcomes 97.1% the same)
 #   label_device   the device labeller against native at 16,384, and without its rest exit (issue 14)
 #   label_exit     label_device's native and default rows and rollout_exit's full-rollout row in one process (14)
 #   label_concurrent  the buckets' loops launched at once (the default) against one after another (14)
@@ -56,6 +61,33 @@ together() {  # buckets' frames (2,752 worlds each, 16,384's bucket lanes) in on
   # all six families did not compile and run within 540 s
   timeout 420 python3 benchmarks/profile_step.py --together --worlds 2752 --families box cylinder --reps 10 \
     --out "$RES/together.md" > "$RES/together.log" 2>&1
+}
+cb_mode() {  # XLA's command-buffer scheduling (14): the default (LHS) runs a CUDA graph's kernels one after another;
+  # CONCURRENT lets independent ones run side by side (a bucket's own, and two buckets' in one scan). The profile of
+  # two buckets' substeps, then the device labeller at 16,384 (its labels saved to compare the two modes)
+  local mode rc=0
+  for mode in CONCURRENT LHS; do
+    XLA_FLAGS="--xla_gpu_command_buffer_scheduling_mode=$mode" timeout 300 python3 benchmarks/profile_step.py --together \
+      --worlds 2752 --families box cylinder --reps 10 --out "$RES/together_$mode.md" > "$RES/together_$mode.log" 2>&1 || rc=$?
+  done
+  for mode in CONCURRENT LHS; do
+    XLA_FLAGS="--xla_gpu_command_buffer_scheduling_mode=$mode" PREFAIL_JAX_CACHE=/tmp/w/xla_cb_$mode timeout 300 \
+      python3 benchmarks/bench_label_device.py --n 16384 --skip-native --out "$RES/label_cb_$mode.md" \
+      --save-labels "$RES/labels_cb_$mode.npz" > "$RES/label_cb_$mode.log" 2>&1 || rc=$?
+  done
+  return $rc
+}
+schedule_labels() {  # (14) is the 2.9% of outcomes that CONCURRENT changed against LHS (cb_mode, 2026-12-23b) what two
+  # LHS runs give against each other? Then CONCURRENT through the project's own switch (physics.graph_schedule)
+  local rc=0
+  PREFAIL_JAX_CACHE=/tmp/w/xla_sl timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
+    --save-labels "$RES/labels_lhs1.npz" --out "$RES/schedule_lhs1.md" > "$RES/schedule_lhs1.log" 2>&1 || return $?
+  PREFAIL_JAX_CACHE=/tmp/w/xla_sl timeout 240 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
+    --compare-labels "$RES/labels_lhs1.npz" --out "$RES/schedule_lhs2.md" > "$RES/schedule_lhs2.log" 2>&1 || rc=$?
+  PREFAIL_JAX_CACHE=/tmp/w/xla_sl timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
+    --graph-schedule concurrent --compare-labels "$RES/labels_lhs1.npz" --out "$RES/schedule_concurrent.md" \
+    > "$RES/schedule_concurrent.log" 2>&1 || rc=$?
+  return $rc
 }
 label_device() {  # with a row without the rest exit of replays (2026-12-22: 273 / 261 per s at one level a round)
   PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 540 python3 benchmarks/bench_label_device.py --n 16384 --compare-rest \
@@ -218,7 +250,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-paper_recipe label_warp closed_loop paper_noimages label_depth}; do
+for step in ${STEPS:-schedule_labels paper_recipe closed_loop paper_noimages label_warp}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done

@@ -248,7 +248,8 @@ class DeviceLabeler:
             own = padded if family == MIXED else padded.replace(  # the example as this bucket's scenarios
                 bucket=jnp.full_like(padded.bucket, self.cfg.object.families.index(family)))
             args = (own, jnp.int32(1))
-            options = compiler_options() | ({} if self.label_cfg.autotune else {"xla_gpu_autotune_level": 0})
+            options = compiler_options(self.cfg.physics.graph_schedule) | (
+                {} if self.label_cfg.autotune else {"xla_gpu_autotune_level": 0})
             return fn.lower(*args).compile(compiler_options=options), time.perf_counter() - t0
 
         for family, (fn, seconds) in zip(todo, concurrently(build, todo)):

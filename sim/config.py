@@ -27,6 +27,9 @@ MJX_IMPLS = ("jax", "warp")
 """MJX's implementations the ``mjx`` backend can run (``physics.mjx_impl``)."""
 WARP_GRAPHS = ("auto", "warp", "warp_staged", "warp_staged_ex", "none")
 """CUDA graph modes of MuJoCo Warp's calls (``physics.warp_graph``; warp-lang's ``JaxCallableGraphMode``)."""
+GRAPH_SCHEDULES = ("lhs", "concurrent")
+"""How XLA schedules the kernels of a CUDA graph in MJX programs on a GPU (``physics.graph_schedule``; XLA's
+``xla_gpu_command_buffer_scheduling_mode`` LHS and CONCURRENT)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,6 +68,13 @@ class PhysicsConfig:
     each call (inside / outside the graph); ``none``: no graph. The staged and ``warp`` modes need CUDA.
     On one H100 the ``auto`` labeller's tick cost 6.5x MJX-JAX's (README, "MJX's Warp implementation")."""
 
+    graph_schedule: str = "lhs"
+    """On a GPU, how XLA runs the kernels of each CUDA graph of an MJX program (the MJX runner, the device
+    labeller, the MJX closed loop): ``lhs``, XLA's default, one after another; ``concurrent``, independent
+    kernels side by side (``xla_gpu_command_buffer_scheduling_mode=CONCURRENT``). On one H100 ``concurrent``
+    made a substep 0.80x as long and the device labeller 1.18x as fast at 16,384 scenarios, its outcomes
+    agreeing with ``lhs``'s on 97.1% (README, "Labelling on the accelerator"). No effect on a CPU."""
+
     @property
     def timestep(self) -> float:
         return 1.0 / (self.frame_rate_hz * self.substeps)
@@ -83,6 +93,7 @@ class PhysicsConfig:
         check_scalar("physics.max_speed", self.max_speed, 0.1, 1000.0)
         check_choice("physics.mjx_impl", self.mjx_impl, MJX_IMPLS)
         check_choice("physics.warp_graph", self.warp_graph, WARP_GRAPHS)
+        check_choice("physics.graph_schedule", self.graph_schedule, GRAPH_SCHEDULES)
         if not 0.001 - 1e-9 <= self.timestep <= 0.002 + 1e-9:
             raise ConfigError(
                 f"physics.substeps: step {self.timestep * 1e3:.3f} ms must lie within [1, 2] ms")

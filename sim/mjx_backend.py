@@ -6,7 +6,8 @@ of frames from a carried MJX state, as many as an e-stop replay needs after its 
 default: latency + ramp + settle); any frame count runs as a host loop over chunks, so
 150-frame rollouts and 41-frame replays share it. Batches are padded to a few fixed sizes so that
 repeated calls (labelling rounds) reuse compilations. Every program that steps MJX is compiled with
-``compiler_options()`` (on a CPU, XLA's legacy loop emitter: 30-60x faster steps).
+``compiler_options()`` (on a CPU, XLA's legacy loop emitter: 30-60x faster steps; on a GPU, the CUDA graphs'
+scheduling of ``physics.graph_schedule``).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import contextlib
 import dataclasses
 import functools
 import io
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -26,7 +28,7 @@ with contextlib.redirect_stdout(io.StringIO()):  # MJX prints a notice when the 
 from prefail_jax.distributed import per_device, round_up, shard
 from prefail_jax.sim import motion, world
 from prefail_jax.sim.world import padded_size
-from prefail_jax.sim.config import SimConfig
+from prefail_jax.sim.config import GRAPH_SCHEDULES, SimConfig
 from prefail_jax.sim.scene import compile_scene
 from prefail_jax.sim.types import Scenario, SimState
 
@@ -39,18 +41,39 @@ emitter computes each once: kinematics 700x faster, a whole ``mjx.step`` 39x, th
 (16 box worlds; ``benchmarks/profile_step.py``, ``benchmarks/results/mjx_cpu_emitters_cpu.md``)."""
 
 
-@functools.cache
-def compiler_options() -> dict:
-    """``CPU_OPTIONS`` where the default backend is a CPU whose XLA knows them, else ``{}``: pass it to
-    ``jax.jit(..., compiler_options=...)`` of every program that steps MJX (GPU programs are left as
-    XLA makes them)."""
-    if jax.default_backend() != "cpu":
-        return {}
+GRAPH_OPTION = "xla_gpu_command_buffer_scheduling_mode"
+"""XLA's option for how the kernels of a CUDA graph (command buffer) are scheduled on a GPU."""
+
+
+def graph_options(graph_schedule: str) -> dict:
+    """XLA options of MJX programs on a GPU for ``physics.graph_schedule``: none for ``lhs`` (XLA's
+    default, a graph's kernels one after another), ``CONCURRENT`` scheduling for ``concurrent``."""
+    if graph_schedule not in GRAPH_SCHEDULES:
+        raise ValueError(f"graph_schedule must be one of {GRAPH_SCHEDULES}, got {graph_schedule!r}")
+    return {} if graph_schedule == "lhs" else {GRAPH_OPTION: graph_schedule.upper()}
+
+
+def _accepted(options: dict) -> bool:
+    """Whether this process's XLA compiles a program with ``options``."""
     try:
-        jax.jit(lambda x: x + 1, compiler_options=CPU_OPTIONS).lower(1.0).compile()
-    except jax.errors.JaxRuntimeError:  # an XLA that has retired the option (and its legacy emitter)
+        jax.jit(lambda x: x + 1, compiler_options=options).lower(1.0).compile()
+    except jax.errors.JaxRuntimeError:
+        return False
+    return True
+
+
+@functools.cache
+def compiler_options(graph_schedule: str = "lhs") -> dict:
+    """XLA options for ``jax.jit(..., compiler_options=...)`` of every program that steps MJX: on a CPU
+    ``CPU_OPTIONS`` (where its XLA knows them), on a GPU ``graph_options(graph_schedule)``
+    (``physics.graph_schedule``); ``{}`` where XLA has retired an option (with a warning on a GPU)."""
+    if jax.default_backend() == "cpu":
+        return dict(CPU_OPTIONS) if _accepted(CPU_OPTIONS) else {}  # else an XLA without the legacy emitter
+    options = graph_options(graph_schedule)
+    if options and not _accepted(options):
+        warnings.warn(f"this XLA does not take {options}: physics.graph_schedule={graph_schedule!r} has no effect")
         return {}
-    return dict(CPU_OPTIONS)
+    return options
 
 
 class MjxRunner:
@@ -71,7 +94,7 @@ class MjxRunner:
             self._fns[family] = (
                 jax.jit(per_device(lambda q, v: start_data(self.cfg, family, q, v))),
                 jax.jit(per_device(functools.partial(advance, self.cfg, family, model, self.unroll, self.chunk)),
-                        compiler_options=compiler_options()))
+                        compiler_options=compiler_options(self.cfg.physics.graph_schedule)))
         return self._fns[family]
 
     def run_bucket(self, family: str, scn: Scenario, state: SimState, start_frame: np.ndarray,

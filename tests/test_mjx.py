@@ -87,3 +87,26 @@ def test_cpu_compiler_options_keep_mjx_kinematics_exact(cfg):
     d.qpos[:] = qpos
     mujoco.mj_kinematics(info.model, d)
     np.testing.assert_allclose(legacy, d.xpos, atol=1e-5)
+
+
+def test_graph_schedule_picks_xla_command_buffer_scheduling():
+    """``physics.graph_schedule`` reaches XLA as its command-buffer scheduling option (a GPU's CUDA graphs;
+    nothing on a CPU): a value XLA takes, checked by compiling with it, and a bad name refused when the
+    config is built."""
+    from prefail_jax.sim import SimConfig, mjx_backend
+    from prefail_jax.sim.config import ConfigError
+
+    assert mjx_backend.graph_options("lhs") == {}
+    concurrent = mjx_backend.graph_options("concurrent")
+    assert concurrent == {mjx_backend.GRAPH_OPTION: "CONCURRENT"}
+    assert jax.jit(lambda x: x + 1).lower(1.0).compile(compiler_options=concurrent)(1.0) == 2.0
+    with pytest.raises(jax.errors.JaxRuntimeError, match="not a valid enum"):  # XLA checks the value
+        jax.jit(lambda x: x + 1).lower(1.0).compile(compiler_options={mjx_backend.GRAPH_OPTION: "SIDEWAYS"})
+    with pytest.raises(ValueError, match="graph_schedule"):
+        mjx_backend.graph_options("sideways")
+    with pytest.raises(ConfigError, match=r"physics\.graph_schedule"):
+        SimConfig().with_overrides({"physics.graph_schedule": "serial"})
+    if jax.default_backend() == "cpu":  # CPU programs take the CPU options whatever the schedule
+        assert mjx_backend.compiler_options("concurrent") == mjx_backend.compiler_options("lhs")
+    else:
+        assert mjx_backend.compiler_options("concurrent") == concurrent

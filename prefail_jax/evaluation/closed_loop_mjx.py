@@ -55,8 +55,9 @@ def speed_loop_mjx(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None,
         params = None if watcher is None else watcher.params_for(rows)
         args = shard((jax.tree.map(jnp.asarray, scn.take(rows)), jnp.asarray(reset.qpos[rows], jnp.float32),
                       jnp.asarray(reset.qvel[rows], jnp.float32)))
-        out = _jitted_loop()(put_model(sim.cfg, family), params, *args, shard(jnp.asarray(rates[rows])),
-                           sim_cfg=sim.cfg, family=family, cfg=cfg, watcher=watcher, max_frames=max_frames)
+        loop = _jitted_loop(sim.cfg.physics.graph_schedule)
+        out = loop(put_model(sim.cfg, family), params, *args, shard(jnp.asarray(rates[rows])),
+                   sim_cfg=sim.cfg, family=family, cfg=cfg, watcher=watcher, max_frames=max_frames)
         out = jax.tree.map(np.asarray, out)
         return idx, {k: (v if k == "frames" else v[:idx.size]) for k, v in out.items()}
 
@@ -65,10 +66,11 @@ def speed_loop_mjx(sim: Simulator, scn: Scenario, cfg: LoopConfig, watcher=None,
 
 
 @functools.cache
-def _jitted_loop():
-    """``_bucket_loop`` jitted, with MJX's compiler options (chosen once the backend is known)."""
+def _jitted_loop(graph_schedule: str):
+    """``_bucket_loop`` jitted, with MJX's compiler options for ``physics.graph_schedule`` (chosen once
+    the backend is known)."""
     return jax.jit(_bucket_loop, static_argnames=("sim_cfg", "family", "cfg", "watcher", "max_frames"),
-                   compiler_options=compiler_options())
+                   compiler_options=compiler_options(graph_schedule))
 
 
 def _bucket_loop(model, params, scn: Scenario, qpos0, qvel0, rate, *, sim_cfg: SimConfig, family: str,
