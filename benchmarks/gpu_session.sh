@@ -47,7 +47,8 @@
 # buckets on an H100 (gpu_h100_2026-12-22d.md); MuJoCo Warp through MJX (5.7x slower than MJX-JAX there), the
 # six buckets' loops at once (no gain), compiles without autotuning (no gain) and the paper build (166 s) on an
 # H100 (gpu_h100_2026-12-22e.md); an MJX step stage by stage and a substep against the worlds on an H100
-# (gpu_h100_2026-12-23.md: latency-bound); two buckets' substeps in one scan, no gain (gpu_h100_2026-12-23b.md). Still missing: the whole MJX closed-loop table (15, resolved).
+# (gpu_h100_2026-12-23.md: latency-bound); two buckets' substeps in one scan, no gain, and XLA's CONCURRENT graph scheduling (a substep 0.80x, the device
+# labeller 1.18x; gpu_h100_2026-12-23b.md). Still missing: the whole MJX closed-loop table (15, resolved).
 # The paper run's best validation came at 1-2 k steps (row 65), so 6 epochs of 512 steps are enough for it.
 #   RES=/tmp/w/res bash benchmarks/gpu_session.sh [SECONDS_BEFORE_EVALUATION]   # EPOCHS=20 for the paper run
 #   STEPS="paper_recipe label_device baselines" bash benchmarks/gpu_session.sh 270   # a short hold
