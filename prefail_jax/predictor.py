@@ -208,6 +208,9 @@ def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, ite
     (``perception.place.Cell``, the cameras' calibration and the panel's size) is needed by a model that
     reads one of ``SEEN_INPUTS``."""
     _check_frame(frame, state, needs_contours=True)
+    if cell is None and any(n in state.buffers for n in SEEN_INPUTS):  # before any work on the frame
+        raise InputError(f"step: the model reads one of {SEEN_INPUTS}, which need the cell's calibration: "
+                         "pass cell=perception.place.Cell(cameras, panel_half, frame_rate_hz)")
     contours = jnp.stack([jnp.asarray(frame["object_contour"], jnp.float32),
                           jnp.asarray(frame["carrier_contour"], jnp.float32)])  # (2, 2, N, 2)
     steps = jax.vmap(jax.vmap(lambda a, b: icp(a, b, iterations=iterations, trim=trim)))(state.prev_contours,
@@ -239,15 +242,12 @@ def step(variables: dict, state: StreamState, frame: dict, cfg: ModelConfig, ite
     return step_features(variables, state, {k: features[k] for k in state.buffers}, cfg)
 
 
-def _seen(cell: Cell | None, centres: jax.Array, frame: dict, prev: jax.Array, first: jax.Array,
+def _seen(cell: Cell, centres: jax.Array, frame: dict, prev: jax.Array, first: jax.Array,
           forecasts: tuple[str, ...]):
     """The seen place (3,) and the ``seen_place`` (7,) row of one frame and the ``forecasts`` the model reads
     (``seen_slide`` (8,), ``seen_slide_range`` (16,)), as ``perception.features.chunk_seen`` computes them for
     datasets, from the object outlines' ``centres`` (2 cameras, 2), the frame's carrier pose (and
     ``carrier_path`` for the forecasts) and the previous place."""
-    if cell is None:
-        raise InputError(f"step: the model reads one of {SEEN_INPUTS}, which need the cell's calibration: "
-                         "pass cell=perception.place.Cell(cameras, panel_half, frame_rate_hz)")
     where = seen_position(cell.cameras, centres, jnp.asarray(frame["carrier_pos"], jnp.float32),
                           jnp.asarray(frame["carrier_quat"], jnp.float32))
     vel = jnp.where(first, 0.0, (where[:2] - prev[:2]) * cell.frame_rate_hz)

@@ -52,8 +52,8 @@ def main(tmp: Path) -> dict:
     from prefail_jax.sim import mjx_backend, world
     model = mjx_backend.put_model(mjx_cfg, "box")
     chunk = mjx_backend.MjxRunner(mjx_cfg).chunk
-    advance = jax.jit(lambda *a: mjx_backend.advance(mjx_cfg, "box", model, 1, chunk, *a),
-                      compiler_options=mjx_backend.compiler_options(mjx_cfg.physics.graph_schedule))  # as the runner compiles it
+    options = mjx_backend.compiler_options(mjx_cfg.physics.graph_schedule)  # as the runner compiles it
+    advance = jax.jit(lambda *a: mjx_backend.advance(mjx_cfg, "box", model, 1, chunk, *a), compiler_options=options)
     state = world.reset_state(mjx_cfg, mscn)
     data = mjx_backend.start_data(mjx_cfg, "box", jnp.asarray(state.qpos, jnp.float32), jnp.asarray(state.qvel, jnp.float32))
     data, qpos_one, _ = advance(mscn, data, jnp.zeros(2, jnp.int32), jnp.full((2,), 1e6))

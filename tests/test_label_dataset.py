@@ -210,7 +210,8 @@ def test_extracted_features_match_the_per_trajectory_computation(tiny_dataset, t
 
 def _check_streamed_seen_inputs(data, features, cfg, rows):
     """The streaming predictor's step computes seen_place and seen_slide as the extraction did, frame by
-    frame from the same projected contours, the carrier's pose, its carrier_path and the cell's calibration."""
+    frame from the same projected contours, the carrier's pose, its carrier_path and the cell's calibration
+    (over the first frames of each row, as many as the shortest row has: one compile of the stream)."""
     import jax
     import jax.numpy as jnp
 
@@ -223,29 +224,36 @@ def _check_streamed_seen_inputs(data, features, cfg, rows):
     model = ModelConfig(inputs=("motion", "seen_place", "seen_slide", "seen_slide_range", "joint_pos"), window=3,
                         cnn_width=8, image_features=8, motion_features=8, state_features=8, fusion_width=16)
     variables = init_variables(model, 64, jax.random.key(0))
+    names = ("seen_place", "seen_slide", "seen_slide_range")
+
+    @jax.jit
+    def stream(frames, cell):  # one compile for every row: each streams its first `frames_each` frames
+        def body(state, frame):
+            state, _ = step(variables, state, frame, model, cell=cell)
+            return state, {k: state.buffers[k][-1] for k in names}
+
+        return jax.lax.scan(body, init_stream(model, 64), frames)[1]
+
+    frames_each = int(min(data.offsets[i + 1] - data.offsets[i] for i in rows))
     for i in rows:
         tr, scn = data.trajectory(i), data.scenario.take(np.array([i]))
-        poses = [jnp.asarray(np.asarray(tr[k])[None])
+        poses = [jnp.asarray(np.asarray(tr[k])[None, :frames_each])
                  for k in ("object_pos", "object_quat", "carrier_pos", "carrier_quat")]
         obj, car = scenario_contours(cfg, scn, *poses, 64, 64)  # (1, 2 cameras, T, N, 2)
         one = jax.tree.map(lambda x: jnp.asarray(x)[0], scn)
         frames = {"object_contour": jnp.moveaxis(obj[0], 0, 1), "carrier_contour": jnp.moveaxis(car[0], 0, 1),
-                  "carrier_pos": poses[2][0], "carrier_quat": poses[3][0], "joint_pos": jnp.asarray(tr["joint_pos"]),
-                  "carrier_path": carrier_path(cfg, one, jnp.asarray(tr["time"], jnp.float32))}
+                  "carrier_pos": poses[2][0], "carrier_quat": poses[3][0],
+                  "joint_pos": jnp.asarray(tr["joint_pos"][:frames_each]),
+                  "carrier_path": carrier_path(cfg, one, jnp.asarray(tr["time"][:frames_each], jnp.float32))}
         cell = jax.tree.map(lambda x: x[0], scenario_cells(cfg, scn, 64))
-
-        def body(state, frame):
-            state, _ = step(variables, state, frame, model, cell=cell)
-            return state, {k: state.buffers[k][-1] for k in ("seen_place", "seen_slide", "seen_slide_range")}
-
-        _, seen = jax.lax.scan(body, init_stream(model, 64), frames)
-        lo, hi = data.offsets[i], data.offsets[i + 1]
+        seen = stream(frames, cell)
+        lo, hi = data.offsets[i], data.offsets[i] + frames_each
         np.testing.assert_allclose(np.asarray(seen["seen_place"]), features["seen_place"][lo:hi], atol=1e-4)
         for name in ("seen_slide", "seen_slide_range"):  # a stick-slip step can flip on the place's last digits:
             err = np.abs(np.asarray(seen[name]) - features[name][lo:hi])  # 5 of 1,008 entries 0.014 off, measured;
             assert np.mean(err < 1e-3) > 0.98 and err.max() < 0.15, (name, np.mean(err < 1e-3), err.max())  # 0.07
             # with another MuJoCo build (4.2.0: 0.55% of the entries off): a flip early in a forecast moves its end
-        assert np.abs(features["seen_place"][lo + 1:hi, 3:5]).max() > 0.01  # the object moves on the carrier
+        assert np.abs(features["seen_place"][lo + 1:data.offsets[i + 1], 3:5]).max() > 0.01  # it moves on the carrier
     frame = jax.tree.map(lambda x: x[0], frames)
     with pytest.raises(InputError, match="cell's calibration"):
         step(variables, init_stream(model, 64), frame, model)

@@ -71,9 +71,12 @@ OBJECT_STATE = {"position": slice(0, 3), "velocity": slice(3, 6), "margin": slic
 the panel's edges along x and y (fraction of the half size), the gravity direction, the object's up axis."""
 
 
+@functools.partial(jax.jit, static_argnames=("cfg", "n_points", "image_size"))
 def scenario_contours(cfg: SimConfig, scn: Scenario, object_pos, object_quat, carrier_pos, carrier_quat,
                       n_points: int = DEFAULT_POINTS, image_size: int | None = None):
-    """Projected contours of object and carrier, each (B, 2 cameras, T, N, 2), from poses (B, T, ...)."""
+    """Projected contours of object and carrier, each (B, 2 cameras, T, N, 2), from poses (B, T, ...).
+    Jitted: called on its own (a trajectory at a time) it compiles once a shape instead of dispatching its
+    hull and resampling operations one by one (20 s a trajectory on a 2-core CPU, 3 s with the compile)."""
     cams = scenario_cameras(cfg, scn, image_size)
     obj_local, car_local = body_vertices(cfg, scn)
     out = []
