@@ -152,8 +152,9 @@ def parse_args(argv):
                    help="a --save-labels file of another process: the first device row's outcome and t_stop "
                         "agreement with its row of the same key (run-to-run, or across XLA options)")
     p.add_argument("--save-labels", default=None,
-                   help="also write every row's labels (failed, t_fail, t_stop) to this .npz, keys n<N>_<row>, so "
-                        "that another process's labels (other XLA flags, another machine) can be compared")
+                   help="also write every row's labels (failed, t_fail, t_stop) to this .npz, keys n<N>_<row> (and "
+                        "n<N>_device for a size's first device row), so that another process's labels (other "
+                        "XLA flags, another machine) can be compared")
     return p.parse_args(argv)
 
 
