@@ -111,17 +111,18 @@ def profile(cfg: SimConfig, family: str, n: int, frame: int, reps: int, seed: in
     return out
 
 
-def substep_case(cfg: SimConfig, family: str, n: int, frame: int, seed: int):
-    """One bucket's worlds at ``frame`` as (data, ctrl (substeps, n, 6), substep(data, u)): the pieces of its
-    frame (``frame_case``) that a loop stepping several buckets' worlds in one body needs."""
-    fcfg, scn, model, data, _ = frame_case(cfg, family, n, frame, seed)
+def substep_case(case, frame: int):
+    """(ctrl (substeps, n, 6), substep(data, u)) of one bucket's ``frame_case``: the pieces of its frame
+    that a loop stepping several buckets' worlds in one body needs."""
+    fcfg, scn, model, _, _ = case
+    family = fcfg.object.families[0]
     batched, in_axes = mb.batched_model(fcfg, family, model, scn)
     step = jax.vmap(mjx.step, in_axes=(in_axes, 0))
     ph = fcfg.physics
     times = (frame * ph.substeps + jnp.arange(ph.substeps)) * ph.timestep
     ctrl = jax.vmap(lambda t: jax.vmap(lambda s: motion.controls(s, t, motion.NEVER, fcfg.estop,
                                                                  servo=fcfg.servo))(scn))(times)
-    return data, ctrl, lambda d, u: step(batched, d.replace(ctrl=u))
+    return ctrl, lambda d, u: step(batched, d.replace(ctrl=u))
 
 
 def together(cfg: SimConfig, families: list[str], n: int, frame: int, reps: int, seed: int,
@@ -130,21 +131,21 @@ def together(cfg: SimConfig, families: list[str], n: int, frame: int, reps: int,
     every family's frame one after another (each its own scan over the substeps), and of one scan whose
     body steps every family's worlds (the buckets' kernels side by side, as one labeller loop over all
     buckets would run them, each with its own model: no world collides another's geoms)."""
-    cases = [frame_case(cfg, family, n, frame, seed)[3:] for family in families]  # (data, step) each
+    cases = [frame_case(cfg, family, n, frame, seed) for family in families]
+    datas = tuple(case[3] for case in cases)
     per = lambda t: t * 1e6 / cfg.physics.substeps
-    out = {family: per(seconds(jax.jit(step, compiler_options=options), data, reps))
-           for family, (data, step) in zip(families, cases)}
+    out = {family: per(seconds(jax.jit(case[4], compiler_options=options), case[3], reps))
+           for family, case in zip(families, cases)}
     out["sum alone"] = sum(out[f] for f in families)
-    both = jax.jit(lambda ds: tuple(step(d) for (_, step), d in zip(cases, ds)), compiler_options=options)
-    out["six scans, one program"] = per(seconds(both, tuple(data for data, _ in cases), reps))
-    del cases
-    subs = [substep_case(cfg, family, n, frame, seed) for family in families]  # (data, ctrl, substep) each
+    both = jax.jit(lambda ds: tuple(case[4](d) for case, d in zip(cases, ds)), compiler_options=options)
+    out["six scans, one program"] = per(seconds(both, datas, reps))
+    ctrls, substeps = zip(*(substep_case(case, frame) for case in cases))
 
     def one_scan(ds):
-        body = lambda c, us: (tuple(f(d, u) for (_, _, f), d, u in zip(subs, c, us)), None)
-        return jax.lax.scan(body, ds, tuple(ctrl for _, ctrl, _ in subs))[0]
+        body = lambda c, us: (tuple(f(d, u) for f, d, u in zip(substeps, c, us)), None)
+        return jax.lax.scan(body, ds, ctrls)[0]
 
-    out["one scan"] = per(seconds(jax.jit(one_scan, compiler_options=options), tuple(d for d, _, _ in subs), reps))
+    out["one scan"] = per(seconds(jax.jit(one_scan, compiler_options=options), datas, reps))
     return out
 
 
