@@ -113,16 +113,12 @@ def profile(cfg: SimConfig, family: str, n: int, frame: int, reps: int, seed: in
 
 def substep_case(case, frame: int):
     """(ctrl (substeps, n, 6), substep(data, u)) of one bucket's ``frame_case``: the pieces of its frame
-    that a loop stepping several buckets' worlds in one body needs."""
+    that a loop stepping several buckets' worlds in one body needs (``mjx_backend.frame_controls``,
+    ``mjx_backend.substepper``)."""
     fcfg, scn, model, _, _ = case
-    family = fcfg.object.families[0]
-    batched, in_axes = mb.batched_model(fcfg, family, model, scn)
-    step = jax.vmap(mjx.step, in_axes=(in_axes, 0))
-    ph = fcfg.physics
-    times = (frame * ph.substeps + jnp.arange(ph.substeps)) * ph.timestep
-    ctrl = jax.vmap(lambda t: jax.vmap(lambda s: motion.controls(s, t, motion.NEVER, fcfg.estop,
-                                                                 servo=fcfg.servo))(scn))(times)
-    return ctrl, lambda d, u: step(batched, d.replace(ctrl=u))
+    n = scn.batch_size
+    ctrl = mb.frame_controls(fcfg, scn)(jnp.full((n,), frame, jnp.int32), jnp.full((n,), motion.NEVER))
+    return jnp.swapaxes(ctrl, 0, 1), mb.substepper(fcfg, fcfg.object.families[0], model, scn)
 
 
 def together(cfg: SimConfig, families: list[str], n: int, frame: int, reps: int, seed: int,

@@ -211,34 +211,44 @@ def batched_model(cfg: SimConfig, family: str, model: mjx.Model, scn: Scenario):
     return model.tree_replace(fields), in_axes
 
 
-def physics_stepper(cfg: SimConfig, family: str, model: mjx.Model, scn: Scenario, unroll: int = 1):
-    """``advance(data, ctrl)``: B worlds of scenarios ``scn`` (B,) through the substeps of one frame
-    under set-points ``ctrl`` (B, substeps, 6) (jittable). The per-world physics of ``scn`` is
-    batched into the model once here."""
+def substepper(cfg: SimConfig, family: str, model: mjx.Model, scn: Scenario):
+    """``substep(data, u)``: B worlds of scenarios ``scn`` (B,) one physics step on under set-points ``u``
+    (B, 6) (jittable). The per-world physics of ``scn`` is batched into the model once here."""
     batched, in_axes = batched_model(cfg, family, model, scn)
     step = jax.vmap(mjx.step, in_axes=(in_axes, 0))
+    return lambda data, u: step(batched, data.replace(ctrl=u))
+
+
+def physics_stepper(cfg: SimConfig, family: str, model: mjx.Model, scn: Scenario, unroll: int = 1):
+    """``advance(data, ctrl)``: B worlds of scenarios ``scn`` (B,) through the substeps of one frame
+    under set-points ``ctrl`` (B, substeps, 6) (jittable; ``substepper`` for each)."""
+    substep = substepper(cfg, family, model, scn)
 
     def advance(data, ctrl):
-        def substep(d, u):
-            return step(batched, d.replace(ctrl=u)), None
-
-        data, _ = jax.lax.scan(substep, data, jnp.swapaxes(ctrl, 0, 1), unroll=unroll)
+        data, _ = jax.lax.scan(lambda d, u: (substep(d, u), None), data, jnp.swapaxes(ctrl, 0, 1), unroll=unroll)
         return data
 
     return advance
+
+
+def frame_controls(cfg: SimConfig, scn: Scenario):
+    """``controls(frame, stop_time)``: the set-points (B, substeps, 6) of the substeps of each world's
+    ``frame`` (B,) int, e-stop at ``stop_time`` (B,) s, for scenarios ``scn`` (B,) (jittable)."""
+    ph = cfg.physics
+    sub = jnp.arange(ph.substeps)
+    ctrl_fn = jax.vmap(lambda s, t, st: motion.controls(s, t, st, cfg.estop, servo=cfg.servo))
+
+    def controls(frame, stop_time):
+        times = (frame[:, None] * ph.substeps + sub) * ph.timestep  # (B, substeps)
+        return ctrl_fn(scn, times, stop_time)
+
+    return controls
 
 
 def frame_stepper(cfg: SimConfig, family: str, model: mjx.Model, scn: Scenario, unroll: int = 1):
     """``step_frame(data, frame, stop_time)``: B worlds of scenarios ``scn`` (B,), each at its own
     ``frame`` (B,) int, one frame on (the substeps of its controls, e-stop at ``stop_time`` (B,) s).
     Shared by the runner's chunks and the device labeller's lanes (jittable)."""
-    ph = cfg.physics
     advance = physics_stepper(cfg, family, model, scn, unroll)
-    sub = jnp.arange(ph.substeps)
-    ctrl_fn = jax.vmap(lambda s, t, st: motion.controls(s, t, st, cfg.estop, servo=cfg.servo))
-
-    def step_frame(data, frame, stop_time):
-        times = (frame[:, None] * ph.substeps + sub) * ph.timestep  # (B, substeps)
-        return advance(data, ctrl_fn(scn, times, stop_time))  # ctrl (B, substeps, 6)
-
-    return step_frame
+    controls = frame_controls(cfg, scn)
+    return lambda data, frame, stop_time: advance(data, controls(frame, stop_time))
