@@ -38,7 +38,7 @@ import numpy as np
 from prefail_jax.labeling import DatasetConfig, LabelConfig, Labeler
 from prefail_jax.labeling.pipeline import shard_scenarios
 from prefail_jax.sim import SimConfig, Simulator
-from prefail_jax.sim.config import GRAPH_SCHEDULES, MJX_IMPLS, WARP_GRAPHS
+from prefail_jax.sim.config import GRAPH_SCHEDULES, MJX_IMPLS, WARP_GRAPHS, PhysicsConfig
 from prefail_jax.sim.native import default_threads
 
 
@@ -146,8 +146,9 @@ def parse_args(argv):
     p.add_argument("--unroll", type=int, default=1, help="label.unroll: substeps a scan iteration of the device labeller")
     p.add_argument("--mixed-lanes", type=int, default=16384, help="lanes of the one-loop labeller")
     p.add_argument("--out", default=None, help="markdown table, rewritten after every row")
-    p.add_argument("--graph-schedule", choices=GRAPH_SCHEDULES, default="lhs",
-                   help="physics.graph_schedule: how XLA schedules the kernels of a CUDA graph on a GPU")
+    p.add_argument("--graph-schedule", choices=GRAPH_SCHEDULES, default=PhysicsConfig.graph_schedule,
+                   help="physics.graph_schedule: how XLA schedules the kernels of a CUDA graph on a GPU "
+                        "(default: the config's)")
     p.add_argument("--compare-labels", default=None,
                    help="a --save-labels file of another process: the first device row's outcome and t_stop "
                         "agreement with its row of the same key (run-to-run, or across XLA options)")
@@ -204,7 +205,7 @@ def main(argv=None) -> int:
         overrides["physics.mjx_impl"] = args.mjx_impl
     if args.warp_graph != "auto":
         overrides["physics.warp_graph"] = args.warp_graph
-    if args.graph_schedule != "lhs":
+    if args.graph_schedule != PhysicsConfig.graph_schedule:
         overrides["physics.graph_schedule"] = args.graph_schedule
     if args.families:
         overrides["object.families"] = list(args.families)

@@ -8,11 +8,12 @@
 #                  them, seed 0, 2026-12-22)
 #   closed_loop    its closed loop on MJX (15)
 #   closed_bench   the closed-loop benchmark at 4,096 worlds (15)
-#   schedule_labels  the device labeller at 16,384 twice with XLA's default graph scheduling (LHS), their labels
-#                  compared (run-to-run), then with physics.graph_schedule=concurrent against the first (14)
-#   cb_mode        XLA's command-buffer scheduling CONCURRENT against its default LHS (XLA_FLAGS): two buckets'
-#                  substeps and the device labeller at 16,384, labels saved (14; 2026-12-23b: 0.80x a substep,
-#                  1.18x the labeller, outcomes 97.1% the same)
+#   schedule_labels  the device labeller at 16,384 with LHS graph scheduling cold, from its cache, with CONCURRENT, and
+#                  LHS cold again, labels against the first (14; 2026-12-23c: CONCURRENT made the default)
+#   cb_mode        XLA's command-buffer scheduling, CONCURRENT (the default) against LHS (physics.graph_schedule): the
+#                  device labeller at 16,384, labels saved (14; 2026-12-23b: 0.80x a substep, 1.18x the labeller)
+#   mixed_schedule the one-loop labeller (label.mixed) under both graph schedules, labels against schedule_labels' (14;
+#                  2026-12-23c: 235/s with CONCURRENT, no gain)
 #   label_device   the device labeller against native at 16,384, and without its rest exit (issue 14)
 #   label_exit     label_device's native and default rows and rollout_exit's full-rollout row in one process (14)
 #   label_concurrent  the buckets' loops launched at once (the default) against one after another (14)
@@ -48,7 +49,8 @@
 # six buckets' loops at once (no gain), compiles without autotuning (no gain) and the paper build (166 s) on an
 # H100 (gpu_h100_2026-12-22e.md); an MJX step stage by stage and a substep against the worlds on an H100
 # (gpu_h100_2026-12-23.md: latency-bound); two buckets' substeps in one scan, no gain, and XLA's CONCURRENT graph scheduling (a substep 0.80x, the device
-# labeller 1.18x; gpu_h100_2026-12-23b.md). Still missing: the whole MJX closed-loop table (15, resolved).
+# labeller 1.18x; gpu_h100_2026-12-23b.md); its labels against run-to-run and compile-to-compile differences (made the
+# default) and the one-loop labeller with it (gpu_h100_2026-12-23c.md). Still missing: the whole MJX closed-loop table (15, resolved).
 # The paper run's best validation came at 1-2 k steps (row 65), so 6 epochs of 512 steps are enough for it.
 #   RES=/tmp/w/res bash benchmarks/gpu_session.sh [SECONDS_BEFORE_EVALUATION]   # EPOCHS=20 for the paper run
 #   STEPS="paper_recipe label_device baselines" bash benchmarks/gpu_session.sh 270   # a short hold
@@ -63,31 +65,43 @@ together() {  # buckets' frames (2,752 worlds each, 16,384's bucket lanes) in on
   timeout 420 python3 benchmarks/profile_step.py --together --worlds 2752 --families box cylinder --reps 10 \
     --out "$RES/together.md" > "$RES/together.log" 2>&1
 }
-cb_mode() {  # XLA's command-buffer scheduling (14): the default (LHS) runs a CUDA graph's kernels one after another;
-  # CONCURRENT lets independent ones run side by side (a bucket's own, and two buckets' in one scan). The profile of
-  # two buckets' substeps, then the device labeller at 16,384 (its labels saved to compare the two modes)
+cb_mode() {  # XLA's command-buffer scheduling (14): LHS (XLA's default) runs a CUDA graph's kernels one after another;
+  # CONCURRENT (the project's default since 2026-12-23c) lets independent ones run side by side. Each mode through the
+  # project's own switch (physics.graph_schedule, per program; an XLA_FLAGS mode would be overridden by it): the
+  # device labeller at 16,384, labels saved. 2026-12-23b (then through XLA_FLAGS): a substep 0.80x, the labeller 1.18x
   local mode rc=0
-  for mode in CONCURRENT LHS; do
-    XLA_FLAGS="--xla_gpu_command_buffer_scheduling_mode=$mode" timeout 300 python3 benchmarks/profile_step.py --together \
-      --worlds 2752 --families box cylinder --reps 10 --out "$RES/together_$mode.md" > "$RES/together_$mode.log" 2>&1 || rc=$?
-  done
-  for mode in CONCURRENT LHS; do
-    XLA_FLAGS="--xla_gpu_command_buffer_scheduling_mode=$mode" PREFAIL_JAX_CACHE=/tmp/w/xla_cb_$mode timeout 300 \
-      python3 benchmarks/bench_label_device.py --n 16384 --skip-native --out "$RES/label_cb_$mode.md" \
-      --save-labels "$RES/labels_cb_$mode.npz" > "$RES/label_cb_$mode.log" 2>&1 || rc=$?
+  for mode in concurrent lhs; do
+    PREFAIL_JAX_CACHE=/tmp/w/xla_cb_$mode timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
+      --graph-schedule $mode --out "$RES/label_cb_$mode.md" --save-labels "$RES/labels_cb_$mode.npz" \
+      > "$RES/label_cb_$mode.log" 2>&1 || rc=$?
   done
   return $rc
 }
-schedule_labels() {  # (14) is the 2.9% of outcomes that CONCURRENT changed against LHS (cb_mode, 2026-12-23b) what two
-  # LHS runs give against each other? Then CONCURRENT through the project's own switch (physics.graph_schedule)
+schedule_labels() {  # (14) labels of XLA's graph schedules, each run its own process: LHS cold, LHS from that cache
+  # (run-to-run), CONCURRENT (the default since 2026-12-23c) cold, LHS cold again (compile-to-compile). 2026-12-23c: the
+  # cached program repeats its labels exactly; two cold LHS compiles differ as much as CONCURRENT and LHS (2.1 / 2.3%)
   local rc=0
   PREFAIL_JAX_CACHE=/tmp/w/xla_sl timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
-    --save-labels "$RES/labels_lhs1.npz" --out "$RES/schedule_lhs1.md" > "$RES/schedule_lhs1.log" 2>&1 || return $?
+    --graph-schedule lhs --save-labels "$RES/labels_lhs1.npz" --out "$RES/schedule_lhs1.md" > "$RES/schedule_lhs1.log" 2>&1 || return $?
   PREFAIL_JAX_CACHE=/tmp/w/xla_sl timeout 240 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
-    --compare-labels "$RES/labels_lhs1.npz" --out "$RES/schedule_lhs2.md" > "$RES/schedule_lhs2.log" 2>&1 || rc=$?
+    --graph-schedule lhs --compare-labels "$RES/labels_lhs1.npz" --out "$RES/schedule_lhs2.md" > "$RES/schedule_lhs2.log" 2>&1 || rc=$?
   PREFAIL_JAX_CACHE=/tmp/w/xla_sl timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
     --graph-schedule concurrent --compare-labels "$RES/labels_lhs1.npz" --out "$RES/schedule_concurrent.md" \
     > "$RES/schedule_concurrent.log" 2>&1 || rc=$?
+  PREFAIL_JAX_CACHE=/tmp/w/xla_sl_cold2 timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
+    --graph-schedule lhs --compare-labels "$RES/labels_lhs1.npz" --out "$RES/schedule_lhs_cold2.md" \
+    > "$RES/schedule_lhs_cold2.log" 2>&1 || rc=$?
+  return $rc
+}
+mixed_schedule() {  # (14) the one-loop labeller (label.mixed) collides every family's geom in every world: six
+  # independent collision kernels a substep, which CONCURRENT graph scheduling may run side by side. Both schedules,
+  # each from its own cold cache, the labels against schedule_labels' first LHS run
+  local s rc=0
+  for s in lhs concurrent; do
+    PREFAIL_JAX_CACHE=/tmp/w/xla_ms_$s timeout 240 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
+      --mixed --mixed-lanes 16384 --graph-schedule "$s" --compare-labels "$RES/labels_lhs1.npz" \
+      --out "$RES/mixed_$s.md" > "$RES/mixed_$s.log" 2>&1 || rc=$?
+  done
   return $rc
 }
 label_device() {  # with a row without the rest exit of replays (2026-12-22: 273 / 261 per s at one level a round)
@@ -251,7 +265,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-schedule_labels paper_recipe closed_loop paper_noimages label_warp}; do
+for step in ${STEPS:-paper_recipe closed_loop paper_noimages label_device label_warp}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done

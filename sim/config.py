@@ -68,12 +68,13 @@ class PhysicsConfig:
     each call (inside / outside the graph); ``none``: no graph. The staged and ``warp`` modes need CUDA.
     On one H100 the ``auto`` labeller's tick cost 6.5x MJX-JAX's (README, "MJX's Warp implementation")."""
 
-    graph_schedule: str = "lhs"
+    graph_schedule: str = "concurrent"
     """On a GPU, how XLA runs the kernels of each CUDA graph of an MJX program (the MJX runner, the device
-    labeller, the MJX closed loop): ``lhs``, XLA's default, one after another; ``concurrent``, independent
-    kernels side by side (``xla_gpu_command_buffer_scheduling_mode=CONCURRENT``). On one H100 ``concurrent``
-    made a substep 0.80x as long and the device labeller 1.18x as fast at 16,384 scenarios, its outcomes
-    agreeing with ``lhs``'s on 97.1% (README, "Labelling on the accelerator"). No effect on a CPU."""
+    labeller, the MJX closed loop): ``concurrent``, independent kernels side by side
+    (``xla_gpu_command_buffer_scheduling_mode=CONCURRENT``); ``lhs``, XLA's own default, one after another.
+    On one H100 ``concurrent`` made a substep 0.80x as long and the device labeller 1.2x as fast at 16,384
+    scenarios; its labels differ from ``lhs``'s no more than two cold compiles of ``lhs`` differ from each
+    other (README, "Labelling on the accelerator"). No effect on a CPU."""
 
     @property
     def timestep(self) -> float:

@@ -28,7 +28,7 @@ with contextlib.redirect_stdout(io.StringIO()):  # MJX prints a notice when the 
 from prefail_jax.distributed import per_device, round_up, shard
 from prefail_jax.sim import motion, world
 from prefail_jax.sim.world import padded_size
-from prefail_jax.sim.config import GRAPH_SCHEDULES, SimConfig
+from prefail_jax.sim.config import GRAPH_SCHEDULES, PhysicsConfig, SimConfig
 from prefail_jax.sim.scene import compile_scene
 from prefail_jax.sim.types import Scenario, SimState
 
@@ -63,7 +63,7 @@ def _accepted(options: dict) -> bool:
 
 
 @functools.cache
-def compiler_options(graph_schedule: str = "lhs") -> dict:
+def compiler_options(graph_schedule: str = PhysicsConfig.graph_schedule) -> dict:
     """XLA options for ``jax.jit(..., compiler_options=...)`` of every program that steps MJX: on a CPU
     ``CPU_OPTIONS`` (where its XLA knows them), on a GPU ``graph_options(graph_schedule)``
     (``physics.graph_schedule``); ``{}`` where XLA has retired an option (with a warning on a GPU)."""
