@@ -87,9 +87,9 @@ def forecasts(data, sources: dict, variants: dict, desc: str, chunk: int = 256) 
     for lo in tqdm(range(0, len(data), chunk), desc=desc, unit="chunk"):
         idx = np.arange(lo, lo + chunk).clip(max=len(data) - 1)
         frames = data.padded_frames(idx, t_max)
-        scn = jax.tree.map(lambda x: np.asarray(x)[idx], data.scenario)
+        scn = shard(jax.tree.map(lambda x: np.asarray(x)[idx], data.scenario))  # placed as extract_features places
         rows = {k: gather_frames(x, frames) for k, x in {"time": data.frames["time"], **sources}.items()}
-        path = chunk_paths(cfg, scn, rows["time"])  # once for every variant
+        path = chunk_paths(cfg, scn, shard(rows["time"]))  # once for every variant; the extraction's compiled paths
         for name, start in variants.items():
             scatter_padded(out[name], data, lo, np.asarray(slide_along(path, scn, *start(rows))))
     return out

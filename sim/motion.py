@@ -8,6 +8,7 @@ All functions take one scenario (no batch axis); ``jax.vmap`` them over a batch.
 from __future__ import annotations
 
 import jax.numpy as jnp
+from jax import lax
 
 from prefail_jax.sim.config import JOINT_SPEED_LIMIT, EStopConfig, ServoConfig
 from prefail_jax.sim.types import Scenario
@@ -15,20 +16,34 @@ from prefail_jax.sim.types import Scenario
 NEVER = 1e6  # a stop time that never comes (finite, so every expression stays finite)
 
 
+def _where(cond, x, y):
+    """``jnp.where(cond, x, y)`` as one ``lax.select``: the same values without ``jnp.where``'s nested jit,
+    which every caller's ``vmap`` and ``jvp`` (``world.carrier_kinematics`` takes second derivatives of
+    this module) would trace again."""
+    dtype = jnp.result_type(x, y)
+    cond, x, y = jnp.broadcast_arrays(cond, jnp.asarray(x, dtype), jnp.asarray(y, dtype))
+    return lax.select(cond, x, y)
+
+
+def _clip(x, low, high):
+    """``jnp.clip`` (max, then min) without its nested jit (``_where``)."""
+    return jnp.minimum(jnp.maximum(x, low), high)
+
+
 def _trapezoid(tau, length, vmax, amax):
     """Distance and speed along a rest-to-rest trapezoidal (or triangular) profile at time ``tau``."""
     t_acc = jnp.minimum(vmax / amax, jnp.sqrt(length / amax))
     v_peak = amax * t_acc
-    duration = jnp.where(t_acc * vmax < length, length / jnp.maximum(v_peak, 1e-12) + t_acc, 2 * t_acc)
-    tau = jnp.clip(tau, 0.0, duration)
+    duration = _where(t_acc * vmax < length, length / jnp.maximum(v_peak, 1e-12) + t_acc, 2 * t_acc)
+    tau = _clip(tau, 0.0, duration)
     cruise_end = duration - t_acc
-    pos = jnp.where(
+    pos = _where(
         tau < t_acc, 0.5 * amax * tau**2,
-        jnp.where(tau < cruise_end, 0.5 * amax * t_acc**2 + v_peak * (tau - t_acc),
+        _where(tau < cruise_end, 0.5 * amax * t_acc**2 + v_peak * (tau - t_acc),
                   length - 0.5 * amax * (duration - tau) ** 2))
-    vel = jnp.where(tau < t_acc, amax * tau,
-                    jnp.where(tau < cruise_end, v_peak, amax * (duration - tau)))
-    return jnp.clip(pos, 0.0, length), jnp.maximum(vel, 0.0), duration
+    vel = _where(tau < t_acc, amax * tau,
+                    _where(tau < cruise_end, v_peak, amax * (duration - tau)))
+    return _clip(pos, 0.0, length), jnp.maximum(vel, 0.0), duration
 
 
 def segment_times(scn: Scenario):
@@ -93,12 +108,12 @@ def reference(scn: Scenario, t, stop_time=NEVER, estop: EStopConfig = EStopConfi
     q_b, qd_b = nominal_reference(scn, brake)
     ramp = estop.ramp_s  # "max": a fixed deceleration, the ramp as long as the fastest joint needs
     if estop.ramp_from == "max":
-        ramp = ramp * jnp.clip(jnp.max(jnp.abs(qd_b), -1, keepdims=True) / JOINT_SPEED_LIMIT, 1e-3, 1.0)
-    tau = jnp.clip(jnp.asarray(t)[..., None] - brake[..., None], 0.0, ramp)
+        ramp = ramp * _clip(jnp.max(jnp.abs(qd_b), -1, keepdims=True) / JOINT_SPEED_LIMIT, 1e-3, 1.0)
+    tau = _clip(jnp.asarray(t)[..., None] - brake[..., None], 0.0, ramp)
     q_stop = q_b + qd_b * (tau - tau**2 / (2 * ramp))
     qd_stop = qd_b * (1.0 - tau / ramp)
     braking = (jnp.asarray(t) >= brake)[..., None]
-    return jnp.where(braking, q_stop, q_nom), jnp.where(braking, qd_stop, qd_nom)
+    return _where(braking, q_stop, q_nom), _where(braking, qd_stop, qd_nom)
 
 
 def controls(scn: Scenario, t, stop_time=NEVER, estop: EStopConfig = EStopConfig(), rate=1.0,
@@ -113,7 +128,7 @@ def controls(scn: Scenario, t, stop_time=NEVER, estop: EStopConfig = EStopConfig
 def motion_end_time(scn: Scenario):
     """When the last move (and any tilt) has finished."""
     starts, duration = segment_times(scn)
-    tilt_end = scn.tilt_start + jnp.where(scn.tilt_reverse, 2.0, 1.0) * tilt_duration(scn)
+    tilt_end = scn.tilt_start + _where(scn.tilt_reverse, 2.0, 1.0) * tilt_duration(scn)
     return jnp.maximum(starts[-1] + duration[-1], tilt_end)
 
 

@@ -130,24 +130,29 @@ def arm_fk(info: SceneInfo):
     chain = chain[::-1]
     dof_of_body = {int(m.jnt_bodyid[j]): k for k, j in enumerate(
         [int(np.flatnonzero(m.jnt_qposadr == a)[0]) for a in info.arm_qpos_adr])}
-    offsets = [jnp.asarray(m.body_pos[b], jnp.float32) for b in chain]
-    rotations = [jnp.asarray(m.body_quat[b], jnp.float32) for b in chain]
+    # A zero offset or an identity rotation is skipped when tracing (6 of the UR5 chain's 9 rotations), so
+    # that the program (and its second derivatives in ``carrier_kinematics``) holds only the work there is.
+    offsets = [jnp.asarray(m.body_pos[b], jnp.float32) if np.any(m.body_pos[b]) else None for b in chain]
+    rotations = [None if np.array_equal(m.body_quat[b], [1, 0, 0, 0]) else jnp.asarray(m.body_quat[b], jnp.float32)
+                 for b in chain]
     axes = {b: jnp.asarray(m.jnt_axis[int(np.flatnonzero(m.jnt_bodyid == b)[0])], jnp.float32)
             for b in chain if b in dof_of_body}
-    ee_offset = jnp.asarray(m.site_pos[info.ee_site], jnp.float32)
+    ee_offset = jnp.asarray(m.site_pos[info.ee_site], jnp.float32) if np.any(m.site_pos[info.ee_site]) else None
 
     def fk(arm_qpos):
         pos = jnp.zeros(3, arm_qpos.dtype)
         quat = jnp.array([1.0, 0.0, 0.0, 0.0], arm_qpos.dtype)
         flange = pos
         for b, offset, rot in zip(chain, offsets, rotations):
-            pos = pos + rotate(quat, offset)
-            quat = _quat_mul(quat, rot)
+            if offset is not None:
+                pos = pos + rotate(quat, offset)
+            if rot is not None:
+                quat = _quat_mul(quat, rot)
             if b in dof_of_body:
                 half = 0.5 * arm_qpos[dof_of_body[b]]
                 quat = _quat_mul(quat, jnp.concatenate([jnp.cos(half)[None], jnp.sin(half) * axes[b]]))
             if b == info.flange_body:
-                flange = pos + rotate(quat, ee_offset)
+                flange = pos if ee_offset is None else pos + rotate(quat, ee_offset)
             # Materialise each level: XLA would otherwise fuse the whole chain and recompute every
             # parent product per use (exponential in the chain depth on CPU).
             pos, quat = jax.lax.optimization_barrier((pos, quat))
