@@ -14,7 +14,7 @@
 #                  device labeller at 16,384, labels saved (14; 2026-12-23b: 0.80x a substep, 1.18x the labeller)
 #   mixed_schedule the one-loop labeller (label.mixed) under both graph schedules, labels against schedule_labels' (14;
 #                  2026-12-23c: 235/s with CONCURRENT, no gain)
-#   label_device   the device labeller against native at 16,384, and without its rest exit (issue 14)
+#   label_device   the device labeller against native at 16,384 in one process (issue 14)
 #   label_exit     label_device's native and default rows and rollout_exit's full-rollout row in one process (14)
 #   label_concurrent  the buckets' loops launched at once (the default) against one after another (14)
 #   label_autotune the device labeller compiled without XLA's GPU autotuning, cold (14: compile time)
@@ -104,8 +104,9 @@ mixed_schedule() {  # (14) the one-loop labeller (label.mixed) collides every fa
   done
   return $rc
 }
-label_device() {  # with a row without the rest exit of replays (2026-12-22: 273 / 261 per s at one level a round)
-  PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 540 python3 benchmarks/bench_label_device.py --n 16384 --compare-rest \
+label_device() {  # issue 14's ratio: native on 16 threads and the device default (CONCURRENT since 2026-12-23c) in one
+  # process, cold cache (add --compare-rest for a row without the rest exit: 2026-12-22, 273 / 261 per s)
+  PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 540 python3 benchmarks/bench_label_device.py --n 16384 \
     --out "$RES/label_device.md" > "$RES/label_device.log" 2>&1
 }
 paper_build() {  # cold again: the default train.py's dataset step
@@ -265,7 +266,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-paper_recipe closed_loop paper_noimages label_device label_warp}; do
+for step in ${STEPS:-label_device paper_build paper_recipe closed_loop}; do
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done
