@@ -10,8 +10,6 @@
 #   closed_bench   the closed-loop benchmark at 4,096 worlds (15)
 #   schedule_labels  the device labeller at 16,384 with LHS graph scheduling cold, from its cache, with CONCURRENT, and
 #                  LHS cold again, labels against the first (14; 2026-12-23c: CONCURRENT made the default)
-#   cb_mode        XLA's command-buffer scheduling, CONCURRENT (the default) against LHS (physics.graph_schedule): the
-#                  device labeller at 16,384, labels saved (14; 2026-12-23b: 0.80x a substep, 1.18x the labeller)
 #   mixed_schedule the one-loop labeller (label.mixed) under both graph schedules, labels against schedule_labels' (14;
 #                  2026-12-23c: 235/s with CONCURRENT, no gain)
 #   label_device   the device labeller against native at 16,384 in one process (issue 14)
@@ -64,18 +62,6 @@ together() {  # buckets' frames (2,752 worlds each, 16,384's bucket lanes) in on
   # all six families did not compile and run within 540 s
   timeout 420 python3 benchmarks/profile_step.py --together --worlds 2752 --families box cylinder --reps 10 \
     --out "$RES/together.md" > "$RES/together.log" 2>&1
-}
-cb_mode() {  # XLA's command-buffer scheduling (14): LHS (XLA's default) runs a CUDA graph's kernels one after another;
-  # CONCURRENT (the project's default since 2026-12-23c) lets independent ones run side by side. Each mode through the
-  # project's own switch (physics.graph_schedule, per program; an XLA_FLAGS mode would be overridden by it): the
-  # device labeller at 16,384, labels saved. 2026-12-23b (then through XLA_FLAGS): a substep 0.80x, the labeller 1.18x
-  local mode rc=0
-  for mode in concurrent lhs; do
-    PREFAIL_JAX_CACHE=/tmp/w/xla_cb_$mode timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
-      --graph-schedule $mode --out "$RES/label_cb_$mode.md" --save-labels "$RES/labels_cb_$mode.npz" \
-      > "$RES/label_cb_$mode.log" 2>&1 || rc=$?
-  done
-  return $rc
 }
 schedule_labels() {  # (14) labels of XLA's graph schedules, each run its own process: LHS cold, LHS from that cache
   # (run-to-run), CONCURRENT (the default since 2026-12-23c) cold, LHS cold again (compile-to-compile). 2026-12-23c: the

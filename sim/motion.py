@@ -27,7 +27,7 @@ def _where(cond, x, y):
 
 
 def _clip(x, low, high):
-    """``jnp.clip`` (max, then min) without its nested jit (``_where``)."""
+    """``jnp.clip`` (max, then min) without its nested jit, as ``_where``."""
     return jnp.minimum(jnp.maximum(x, low), high)
 
 
