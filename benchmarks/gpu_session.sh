@@ -4,6 +4,8 @@
 #                  14: the tick is latency-bound, 2026-12-23; one scan of two buckets 1.09x the two alone, 2026-12-23b)
 #   paper_recipe   one paper run of the accelerator default (train.py's DEFAULTS; issue 12, README experiment log
 #                  rows 45-65), its dataset built natively on 16 threads
+#   sweep_ab       paper_recipe, then the same scenarios labelled by the sweep and trained on, each run scored
+#                  against both label sets (issue 12: t_stop as the latest safe frame)
 #   paper_noimages the same run without the images, on the same data (issue 12, row 75: 0.636 against 0.648 with
 #                  them, seed 0, 2026-12-22)
 #   closed_loop    its closed loop on MJX (15)
@@ -122,6 +124,28 @@ PY
 }
 paper_recipe() {  # no EXTRA_SET: train.py's accelerator default is the recipe
   OUT="$RES/paper_recipe" RUN=$RUN BASELINES=0 BENCH=0 bash benchmarks/paper_run.sh "$TRAIN_BUDGET" "${EPOCHS:-6}"
+}
+sweep_ab() {  # (12) t_stop by the sweep (the latest safe frame) against bisection's at paper scale: paper_recipe's
+  # run, then the same scenarios labelled by the sweep (native, 16 threads; the same nominal rollouts, so the same
+  # features), the same recipe trained on them, and each run scored against the other's labels too (CPU medium,
+  # log rows 14-15: +0.03 scoring, +0.035 training and scoring)
+  paper_recipe || return $?
+  local t0=$(date +%s)
+  python3 -m prefail_jax.labeling --preset paper --backend native --strategy sweep --out data/paper_sweep 2>&1 \
+    | tr "\r" "\n" | grep -v "^ *$" | tail -n 3 > "$RES/sweep_build.log"
+  [ -f data/paper_sweep/manifest.json ] || return 1
+  stamp "sweep labels in $(( $(date +%s) - t0 )) s"
+  python3 benchmarks/bit_identity.py data/paper data/paper_sweep > "$RES/sweep_identity.log" 2>&1
+  ln -s "$PWD/data/paper/features" data/paper_sweep/features
+  python3 train.py --dataset data/paper_sweep --run runs/paper_sweep --epochs "${EPOCHS:-6}" --no-progress \
+    --set train.batch_size=256 train.steps_per_epoch=500 "train.time_limit_s=$TRAIN_BUDGET" \
+    > "$RES/sweep_train.log" 2>&1 || return $?
+  cp runs/paper_sweep/report.md "$RES/sweep_report.md"; cp runs/paper_sweep/metrics.json "$RES/sweep_metrics.json"
+  stamp "sweep run trained"
+  python3 evaluate.py --run $RUN --dataset data/paper_sweep --out "$RES/bisection_on_sweep" --no-progress \
+    > "$RES/bisection_on_sweep.log" 2>&1
+  python3 evaluate.py --run runs/paper_sweep --dataset data/paper --out "$RES/sweep_on_bisection" --no-progress \
+    > "$RES/sweep_on_bisection.log" 2>&1
 }
 paper_noimages() {  # the accelerator default's inputs less "images"; the dataset and features are paper_recipe's
   local inputs
