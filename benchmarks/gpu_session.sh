@@ -18,6 +18,8 @@
 #   label_exit     label_device's native and default rows and rollout_exit's full-rollout row in one process (14)
 #   label_concurrent  the buckets' loops launched at once (the default) against one after another (14)
 #   label_autotune the device labeller compiled without XLA's GPU autotuning, cold (14: compile time)
+#   autotune_repro two cold compiles without autotuning, the second's labels against the first's (14: a GPU
+#                  dataset reproducible without the same compilation cache?)
 #   label_warp     the device labeller on MuJoCo Warp through MJX beside MJX-JAX and native (14; needs warp-lang)
 #   rollout_exit   the device labeller at 16,384 with full-length nominal rollouts beside the default (rollouts end
 #                  at the fall or at rest: 40% of rollout frames on the CPU; 14; after label_device: its cache)
@@ -235,6 +237,15 @@ label_autotune() {  # the device programs compiled without XLA's GPU autotuning 
   # compile time and the rate against label_concurrent's row of the same hold (14: 60-116 s a bucket cold, target 60)
   PREFAIL_JAX_CACHE=/tmp/w/xla_noautotune timeout 400 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
     --no-autotune --out "$RES/label_autotune.md" > "$RES/label_autotune.log" 2>&1
+}
+autotune_repro() {  # (14) do cold compiles repeat their labels without XLA's GPU autotuning? Two cold compiles of
+  # the device default with label.autotune false, the second's labels against the first's (2026-12-23c, autotuned:
+  # 97.9% of outcomes repeat between two cold compiles, 100% from the same cache)
+  PREFAIL_JAX_CACHE=/tmp/w/xla_na1 timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
+    --no-autotune --save-labels "$RES/labels_na1.npz" --out "$RES/autotune_repro1.md" > "$RES/autotune_repro1.log" 2>&1 \
+    || return $?
+  PREFAIL_JAX_CACHE=/tmp/w/xla_na2 timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
+    --no-autotune --compare-labels "$RES/labels_na1.npz" --out "$RES/autotune_repro2.md" > "$RES/autotune_repro2.log" 2>&1
 }
 label_warp() {  # the device labeller on MuJoCo Warp through MJX (physics.mjx_impl=warp) under each of Warp's graph
   # modes (physics.warp_graph: "auto", then WARP_GRAPHS, default "warp_staged warp_staged_ex none"), 4,096 scenarios
