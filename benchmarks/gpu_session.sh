@@ -52,7 +52,8 @@
 # H100 (gpu_h100_2026-12-22e.md); an MJX step stage by stage and a substep against the worlds on an H100
 # (gpu_h100_2026-12-23.md: latency-bound); two buckets' substeps in one scan, no gain, and XLA's CONCURRENT graph scheduling (a substep 0.80x, the device
 # labeller 1.18x; gpu_h100_2026-12-23b.md); its labels against run-to-run and compile-to-compile differences (made the
-# default) and the one-loop labeller with it (gpu_h100_2026-12-23c.md). Still missing: the whole MJX closed-loop table (15, resolved).
+# default) and the one-loop labeller with it (gpu_h100_2026-12-23c.md). The CONCURRENT default's paper build (102.5 s) and labeller
+# against native (445 against 213/s) on an H200 (gpu_h200_2026-12-23d.md). Still missing: the whole MJX closed-loop table (15, resolved).
 # The paper run's best validation came at 1-2 k steps (row 65), so 6 epochs of 512 steps are enough for it.
 #   RES=/tmp/w/res bash benchmarks/gpu_session.sh [SECONDS_BEFORE_EVALUATION]   # EPOCHS=20 for the paper run
 #   STEPS="paper_recipe label_device baselines" bash benchmarks/gpu_session.sh 270   # a short hold
