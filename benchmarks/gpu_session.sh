@@ -131,7 +131,8 @@ paper_recipe() {  # no EXTRA_SET: train.py's accelerator default is the recipe
 sweep_ab() {  # (12) t_stop by the sweep (the latest safe frame) against bisection's at paper scale: paper_recipe's
   # run, then the same scenarios labelled by the sweep (native, 16 threads; the same nominal rollouts, so the same
   # features), the same recipe trained on them, and each run scored against the other's labels too (CPU medium,
-  # log rows 14-15: +0.03 scoring, +0.035 training and scoring)
+  # log rows 14-15: +0.03 scoring, +0.035 training and scoring; paper scale without images on the CPU, row 77: +0.013
+  # scoring, +0.027 both, three seeds). Not yet run on a GPU (the recipe with images)
   paper_recipe || return $?
   local t0=$(date +%s)
   python3 -m prefail_jax.labeling --preset paper --backend native --strategy sweep --out data/paper_sweep 2>&1 \
