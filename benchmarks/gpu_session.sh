@@ -289,7 +289,7 @@ closed_bench() {  # 2026-12-17 and -21: 4,096 worlds ran past 150 s (two calls a
 }
 
 stamp "start on $(python3 -c 'import jax; print(jax.devices()[0].device_kind)')"
-for step in ${STEPS:-label_device paper_build paper_recipe closed_loop}; do
+for step in ${STEPS:-sweep_ab autotune_repro label_device}; do  # the next hold: 12 with images, 14 reproducibility
   if ! declare -F "$step" > /dev/null; then stamp "unknown step $step"; continue; fi
   "$step"; stamp "$step rc $?"
 done
