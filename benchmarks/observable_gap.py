@@ -37,7 +37,6 @@ import json
 import sys
 from pathlib import Path
 
-import jax
 import numpy as np
 from tqdm import tqdm
 
@@ -48,7 +47,7 @@ from prefail_jax.labeling.dataset import gather_frames, load_dataset, scatter_pa
 from prefail_jax.model.config import RunConfig
 from prefail_jax.model.inputs import SCHEMA, InputSpec, register
 from prefail_jax.perception.features import (OBJECT_STATE, add_features, chunk_centres, chunk_paths, chunk_poses,
-                                             chunk_seen, load_features, slide_along)
+                                             chunk_scenarios, chunk_seen, load_features, slide_along)
 from prefail_jax.perception.place import PLACE, PRIOR_FRICTION, SEEN_FRICTIONS
 from prefail_jax.predictor import SEEN_INPUTS
 from prefail_jax.sim.config import SimConfig
@@ -87,9 +86,9 @@ def forecasts(data, sources: dict, variants: dict, desc: str, chunk: int = 256) 
     for lo in tqdm(range(0, len(data), chunk), desc=desc, unit="chunk"):
         idx = np.arange(lo, lo + chunk).clip(max=len(data) - 1)
         frames = data.padded_frames(idx, t_max)
-        scn = shard(jax.tree.map(lambda x: np.asarray(x)[idx], data.scenario))  # placed as extract_features places
+        scn = chunk_scenarios(data, idx)  # placed as extract_features places them: its compiled paths serve
         rows = {k: gather_frames(x, frames) for k, x in {"time": data.frames["time"], **sources}.items()}
-        path = chunk_paths(cfg, scn, shard(rows["time"]))  # once for every variant; the extraction's compiled paths
+        path = chunk_paths(cfg, scn, shard(rows["time"]))  # once for every variant
         for name, start in variants.items():
             scatter_padded(out[name], data, lo, np.asarray(slide_along(path, scn, *start(rows))))
     return out

@@ -259,6 +259,12 @@ def physics_params(data) -> np.ndarray:
     return np.repeat(per_traj, np.diff(data.offsets), axis=0)
 
 
+def chunk_scenarios(data, idx: np.ndarray) -> Scenario:
+    """The scenarios of trajectories ``idx`` (B,), sharded over the local devices (``idx`` a multiple of their
+    count) as every feature program of a chunk takes them."""
+    return shard(jax.tree.map(lambda x: np.asarray(x)[idx], data.scenario))
+
+
 def chunk_poses(data, idx: np.ndarray, t_max: int):
     """The scenarios of trajectories ``idx`` and their object and carrier poses (position (B, t_max, 3),
     quaternion (B, t_max, 4) each), padded to ``t_max`` frames (the last frame repeated) and sharded
@@ -266,7 +272,7 @@ def chunk_poses(data, idx: np.ndarray, t_max: int):
     from prefail_jax.labeling.dataset import gather_frames
 
     frames = data.padded_frames(idx, t_max)
-    scn = shard(jax.tree.map(lambda x: np.asarray(x)[idx], data.scenario))
+    scn = chunk_scenarios(data, idx)
     poses = shard(tuple(gather_frames(data.frames[name], frames)
                         for name in ("object_pos", "object_quat", "carrier_pos", "carrier_quat")))
     return scn, poses, frames
