@@ -141,11 +141,8 @@ sweep_ab() {  # (12) t_stop by the sweep (the latest safe frame) against bisecti
   stamp "sweep labels in $(( $(date +%s) - t0 )) s"
   python3 benchmarks/bit_identity.py data/paper data/paper_sweep > "$RES/sweep_identity.log" 2>&1
   ln -s "$PWD/data/paper/features" data/paper_sweep/features
-  python3 train.py --dataset data/paper_sweep --run runs/paper_sweep --epochs "${EPOCHS:-6}" --no-progress \
-    --set train.batch_size=256 train.steps_per_epoch=500 "train.time_limit_s=$TRAIN_BUDGET" \
-    > "$RES/sweep_train.log" 2>&1 || return $?
-  cp runs/paper_sweep/report.md "$RES/sweep_report.md"; cp runs/paper_sweep/metrics.json "$RES/sweep_metrics.json"
-  stamp "sweep run trained"
+  DATA=data/paper_sweep OUT="$RES/paper_sweep" RUN=runs/paper_sweep BASELINES=0 BENCH=0 \
+    bash benchmarks/paper_run.sh "$TRAIN_BUDGET" "${EPOCHS:-6}" || return $?
   python3 evaluate.py --run $RUN --dataset data/paper_sweep --out "$RES/bisection_on_sweep" --no-progress \
     > "$RES/bisection_on_sweep.log" 2>&1
   python3 evaluate.py --run runs/paper_sweep --dataset data/paper --out "$RES/sweep_on_bisection" --no-progress \
