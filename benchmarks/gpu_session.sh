@@ -62,6 +62,13 @@ RUN=runs/paper_recipe
 TRAIN_BUDGET=${1:-330}
 stamp() { echo "$(date +%T) $*" >> "$RES/steps.log"; }
 
+bench_device() {  # NAME CACHE SECONDS ARGS...: bench_label_device.py ARGS from the compilation cache /tmp/w/CACHE, at most
+  # SECONDS, its table in $RES/NAME.md and its output in $RES/NAME.log
+  local name=$1 cache=$2 seconds=$3
+  shift 3
+  PREFAIL_JAX_CACHE="/tmp/w/$cache" timeout "$seconds" python3 benchmarks/bench_label_device.py "$@" --out "$RES/$name.md" \
+    > "$RES/$name.log" 2>&1
+}
 together() {  # buckets' frames (2,752 worlds each, 16,384's bucket lanes) in one program, each with its own model,
   # against each alone (14). 2026-12-23b (H100): box + cylinder in one scan 1.09x the two alone (no shared floor);
   # all six families did not compile and run within 540 s
@@ -72,16 +79,13 @@ schedule_labels() {  # (14) labels of XLA's graph schedules, each run its own pr
   # (run-to-run), CONCURRENT (the default since 2026-12-23c) cold, LHS cold again (compile-to-compile). 2026-12-23c: the
   # cached program repeats its labels exactly; two cold LHS compiles differ as much as CONCURRENT and LHS (2.1 / 2.3%)
   local rc=0
-  PREFAIL_JAX_CACHE=/tmp/w/xla_sl timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
-    --graph-schedule lhs --save-labels "$RES/labels_lhs1.npz" --out "$RES/schedule_lhs1.md" > "$RES/schedule_lhs1.log" 2>&1 || return $?
-  PREFAIL_JAX_CACHE=/tmp/w/xla_sl timeout 240 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
-    --graph-schedule lhs --compare-labels "$RES/labels_lhs1.npz" --out "$RES/schedule_lhs2.md" > "$RES/schedule_lhs2.log" 2>&1 || rc=$?
-  PREFAIL_JAX_CACHE=/tmp/w/xla_sl timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
-    --graph-schedule concurrent --compare-labels "$RES/labels_lhs1.npz" --out "$RES/schedule_concurrent.md" \
-    > "$RES/schedule_concurrent.log" 2>&1 || rc=$?
-  PREFAIL_JAX_CACHE=/tmp/w/xla_sl_cold2 timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
-    --graph-schedule lhs --compare-labels "$RES/labels_lhs1.npz" --out "$RES/schedule_lhs_cold2.md" \
-    > "$RES/schedule_lhs_cold2.log" 2>&1 || rc=$?
+  bench_device schedule_lhs1 xla_sl 300 --n 16384 --skip-native --graph-schedule lhs --save-labels "$RES/labels_lhs1.npz" || return $?
+  bench_device schedule_lhs2 xla_sl 240 --n 16384 --skip-native --graph-schedule lhs --compare-labels "$RES/labels_lhs1.npz" \
+    || rc=$?
+  bench_device schedule_concurrent xla_sl 300 --n 16384 --skip-native --graph-schedule concurrent \
+    --compare-labels "$RES/labels_lhs1.npz" || rc=$?
+  bench_device schedule_lhs_cold2 xla_sl_cold2 300 --n 16384 --skip-native --graph-schedule lhs \
+    --compare-labels "$RES/labels_lhs1.npz" || rc=$?
   return $rc
 }
 mixed_schedule() {  # (14) the one-loop labeller (label.mixed) collides every family's geom in every world: six
@@ -89,16 +93,14 @@ mixed_schedule() {  # (14) the one-loop labeller (label.mixed) collides every fa
   # each from its own cold cache, the labels against schedule_labels' first LHS run
   local s rc=0
   for s in lhs concurrent; do
-    PREFAIL_JAX_CACHE=/tmp/w/xla_ms_$s timeout 240 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
-      --mixed --mixed-lanes 16384 --graph-schedule "$s" --compare-labels "$RES/labels_lhs1.npz" \
-      --out "$RES/mixed_$s.md" > "$RES/mixed_$s.log" 2>&1 || rc=$?
+    bench_device mixed_$s xla_ms_$s 240 --n 16384 --skip-native --mixed --mixed-lanes 16384 --graph-schedule "$s" \
+      --compare-labels "$RES/labels_lhs1.npz" || rc=$?
   done
   return $rc
 }
 label_device() {  # issue 14's ratio: native on 16 threads and the device default (CONCURRENT since 2026-12-23c) in one
   # process, cold cache (add --compare-rest for a row without the rest exit: 2026-12-22, 273 / 261 per s)
-  PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 540 python3 benchmarks/bench_label_device.py --n 16384 \
-    --out "$RES/label_device.md" > "$RES/label_device.log" 2>&1
+  bench_device label_device xla_cold 540 --n 16384
 }
 paper_build() {  # cold again: the default train.py's dataset step
   PREFAIL_JAX_CACHE=/tmp/w/xla_paper timeout 300 python3 - > "$RES/paper_build.log" 2>&1 <<'PY'
@@ -164,28 +166,24 @@ closed_loop() {  # 2026-12-22: 3 rows in 540 s, then the 8-loop uniform bisectio
     --no-progress > "$RES/closed_loop_paper.log" 2>&1
 }
 label_kary() {
-  PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
-    --strategy kary --k 3 --out "$RES/label_kary.md" > "$RES/label_kary.log" 2>&1
+  bench_device label_kary xla_cold 300 --n 16384 --skip-native --strategy kary --k 3
 }
 label_depth() {  # d levels of the bisection tree a round: bisection's labels in ceil(rounds / d) rounds (14); a
   # tick is latency-bound (25 ms at 2,752-4,096 lanes), so fewer rounds pay: 2026-12-22 gave 273 / 328 / 314 per s
   # at 1 / 2 / 3 levels, and 2 became the device default (label_device runs it); DEPTHS="1 3" here, a table each
   local d rc=0
   for d in ${DEPTHS:-1 3}; do
-    PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 240 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
-      --depth "$d" --out "$RES/label_depth$d.md" > "$RES/label_depth$d.log" 2>&1 || rc=$?
+    bench_device label_depth$d xla_cold 240 --n 16384 --skip-native --depth "$d" || rc=$?
   done
   return $rc
 }
 label_mixed() {  # every bucket in one loop on one MJX model (label.mixed) beside the per-bucket default and native
-  PREFAIL_JAX_CACHE=/tmp/w/xla_mixed timeout 560 python3 benchmarks/bench_label_device.py --n 16384 --compare-mixed \
-    --mixed-lanes "${MIXED_LANES:-16384}" --out "$RES/label_mixed.md" > "$RES/label_mixed.log" 2>&1
+  bench_device label_mixed xla_mixed 560 --n 16384 --compare-mixed --mixed-lanes "${MIXED_LANES:-16384}"
 }
 mixed_lanes() {  # the one-loop labeller on other lane counts (LANES), from the warm cache of label_mixed
   local l rc=0
   for l in ${LANES:-8192}; do
-    PREFAIL_JAX_CACHE=/tmp/w/xla_mixed timeout 200 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
-      --mixed --mixed-lanes "$l" --out "$RES/mixed_lanes$l.md" > "$RES/mixed_lanes$l.log" 2>&1 || rc=$?
+    bench_device mixed_lanes$l xla_mixed 200 --n 16384 --skip-native --mixed --mixed-lanes "$l" || rc=$?
   done
   return $rc
 }
@@ -193,8 +191,7 @@ label_lanes() {  # at most LANES_PB lanes a bucket (the default gives a bucket 1
   # 3,264): a tick's cost goes with its lanes, so fewer lanes that stay busy may label faster
   local l rc=0
   for l in ${LANES_PB:-2048 1024}; do
-    PREFAIL_JAX_CACHE=/tmp/w/xla_lanes$l timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
-      --lanes "$l" --out "$RES/label_lanes$l.md" > "$RES/label_lanes$l.log" 2>&1 || rc=$?
+    bench_device label_lanes$l xla_lanes$l 300 --n 16384 --skip-native --lanes "$l" || rc=$?
   done
   return $rc
 }
@@ -212,8 +209,7 @@ xla_graphs() {  # one bucket's device labeller under XLA's command-buffer (CUDA 
 unroll() {  # one bucket's device labeller with 1, 6 and 17 physics substeps a scan iteration (label.unroll; 14)
   local u
   for u in ${UNROLLS:-1 6 17}; do
-    PREFAIL_JAX_CACHE=/tmp/w/xla_unroll timeout 240 python3 benchmarks/bench_label_device.py --n 4096 --families cylinder \
-      --skip-native --unroll "$u" --out "$RES/unroll$u.md" > "$RES/unroll$u.log" 2>&1
+    bench_device unroll$u xla_unroll 240 --n 4096 --families cylinder --skip-native --unroll "$u"
   done
 }
 solver_levers() {  # the Newton solver's iteration caps: native labels against the default's, and MJX rollout time
@@ -223,28 +219,23 @@ solver_levers() {  # the Newton solver's iteration caps: native labels against t
 }
 label_exit() {  # native, the device default (rollouts end at the fall or at rest) and full-length rollouts in one
   # process, cold cache: label_device and rollout_exit in one step, the default labelled once (14)
-  PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 560 python3 benchmarks/bench_label_device.py --n 16384 \
-    --compare-rollout-exit --out "$RES/label_exit.md" > "$RES/label_exit.log" 2>&1
+  bench_device label_exit xla_cold 560 --n 16384 --compare-rollout-exit
 }
 label_concurrent() {  # every bucket's loop launched one after another (the default) against at once (label.concurrent),
   # the same compiled programs, 16,384 scenarios (14; 2026-12-22d: at once 1.19x for two buckets, 1.12x for three;
   # 2026-12-22e, six buckets: 0.86x at once first, 0.98x with the rows the other way round)
-  PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 400 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
-    --compare-concurrent --out "$RES/label_concurrent.md" > "$RES/label_concurrent.log" 2>&1
+  bench_device label_concurrent xla_cold 400 --n 16384 --skip-native --compare-concurrent
 }
 label_autotune() {  # the device programs compiled without XLA's GPU autotuning (label.autotune false), cold: the
   # compile time and the rate against label_concurrent's row of the same hold (14: 60-116 s a bucket cold, target 60)
-  PREFAIL_JAX_CACHE=/tmp/w/xla_noautotune timeout 400 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
-    --no-autotune --out "$RES/label_autotune.md" > "$RES/label_autotune.log" 2>&1
+  bench_device label_autotune xla_noautotune 400 --n 16384 --skip-native --no-autotune
 }
 autotune_repro() {  # (14) do cold compiles repeat their labels without XLA's GPU autotuning? Two cold compiles of
   # the device default with label.autotune false, the second's labels against the first's (2026-12-23c, autotuned:
   # 97.9% of outcomes repeat between two cold compiles, 100% from the same cache)
-  PREFAIL_JAX_CACHE=/tmp/w/xla_na1 timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
-    --no-autotune --save-labels "$RES/labels_na1.npz" --out "$RES/autotune_repro1.md" > "$RES/autotune_repro1.log" 2>&1 \
+  bench_device autotune_repro1 xla_na1 300 --n 16384 --skip-native --no-autotune --save-labels "$RES/labels_na1.npz" \
     || return $?
-  PREFAIL_JAX_CACHE=/tmp/w/xla_na2 timeout 300 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
-    --no-autotune --compare-labels "$RES/labels_na1.npz" --out "$RES/autotune_repro2.md" > "$RES/autotune_repro2.log" 2>&1
+  bench_device autotune_repro2 xla_na2 300 --n 16384 --skip-native --no-autotune --compare-labels "$RES/labels_na1.npz"
 }
 label_warp() {  # the device labeller on MuJoCo Warp through MJX (physics.mjx_impl=warp) under each of Warp's graph
   # modes (physics.warp_graph: "auto", then WARP_GRAPHS, default "warp_staged warp_staged_ex none"), 4,096 scenarios
@@ -262,19 +253,16 @@ label_warp() {  # the device labeller on MuJoCo Warp through MJX (physics.mjx_im
   stamp "warp importable after $(( $(date +%s) - t0 )) s"
   local g
   for g in auto ${WARP_GRAPHS:-warp_staged warp_staged_ex none}; do
-    PREFAIL_JAX_CACHE=/tmp/w/xla_warp timeout 240 python3 benchmarks/bench_label_device.py --n 4096 --mjx-impl warp \
-      --warp-graph "$g" --skip-native --out "$RES/label_warp_$g.md" > "$RES/label_warp_$g.log" 2>&1
+    bench_device label_warp_$g xla_warp 240 --n 4096 --mjx-impl warp --warp-graph "$g" --skip-native
     stamp "label_warp $g rc $?"
   done
 }
 rollout_exit() {  # the default (rollouts end at the fall or at rest) against full-length rollouts; the default's
   # programs from label_device's cache, the other's compiled cold
-  PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 540 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
-    --compare-rollout-exit --out "$RES/rollout_exit.md" > "$RES/rollout_exit.log" 2>&1
+  bench_device rollout_exit xla_cold 540 --n 16384 --skip-native --compare-rollout-exit
 }
 label_cached() {
-  PREFAIL_JAX_CACHE=/tmp/w/xla_cold timeout 120 python3 benchmarks/bench_label_device.py --n 16384 --skip-native \
-    --out "$RES/label_device_cached.md" > "$RES/label_device_cached.log" 2>&1
+  bench_device label_device_cached xla_cold 120 --n 16384 --skip-native
 }
 native() {
   timeout 150 python3 benchmarks/bench_native.py --worlds 128 --threads 1 16 --repeats 2 --json "$RES/native.json" \
