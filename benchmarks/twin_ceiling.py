@@ -1,0 +1,191 @@
+"""How far does the simulator itself foresee the falls? A physics-twin ceiling (issue 12, README log row 79).
+
+The learned ceilings (rows 25-37, 72) give a network every privileged input and reach 0.69-0.74 precision.
+This asks the simulator instead: at every ``--stride``-th frame of a test trajectory, C MuJoCo is restarted
+from the true state of that frame (perfect perception) under a hypothesis of the hidden constants and
+runs the plan on for ``--look`` frames (does the object fall?) and, from that continuation, an e-stop
+``lead`` frames later (does the stop still save it?). Alarm rules from those flags are scored with the
+paper's rule against the dataset's labels. With the true constants the twin is the labeller itself, so
+what it misses are the stops the paper's rule cannot grade (non-monotone failures, successes an e-stop
+would spoil); under the constants' prior it says what a robot with a perfect state estimate and a
+perfect model, but no knowledge of friction, mass and centre of mass, could foresee.
+
+    python benchmarks/twin_ceiling.py --dataset data/paper --n 192 --stride 2 --out benchmarks/results/twin_ceiling_cpu_paper.md
+
+Needs a simulated dataset (its scenarios); the rollouts are re-simulated natively (C MuJoCo is
+deterministic, so the states are the labelled ones).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from prefail_jax.evaluation.metrics import classify, summarize
+from prefail_jax.labeling.dataset import load_dataset
+from prefail_jax.sim.config import SimConfig
+from prefail_jax.sim.simulator import Simulator
+from prefail_jax.sim.types import Scenario, SimState
+
+PRIOR_FRICTION = 0.7  # the middle of the task's contact friction (both surfaces 0.45-1.0, geometric mean)
+
+
+def hypothesis(scn: Scenario, name: str, mass_prior: float) -> Scenario:
+    """The scenarios as a twin that knows only some hidden constants would simulate them.
+
+    ``name`` is ``true`` (as sampled) or ``+``-joined changes to the true constants: ``friction`` (the
+    contact friction at its prior, 0.7), ``friction=0.45`` (at that value), ``friction*0.9`` (the true
+    one scaled), ``mass_com`` (mass at ``mass_prior`` with the inertia scaled to it, the centre of mass
+    at the shape's centre); ``prior`` is ``friction+mass_com``."""
+    if name == "true":
+        return scn
+    ones = np.ones_like(np.asarray(scn.object_friction))
+    out = scn
+    for part in name.replace("prior", "friction+mass_com").split("+"):
+        if part == "mass_com":
+            ratio = mass_prior / np.asarray(scn.object_mass)
+            out = out.replace(object_mass=mass_prior * ones, object_com=np.zeros_like(np.asarray(scn.object_com)),
+                              object_inertia=np.asarray(scn.object_inertia) * ratio[:, None])
+        elif part == "friction" or part.startswith("friction="):
+            mu = float(part.partition("=")[2] or PRIOR_FRICTION)  # both surfaces: the contact's geometric mean
+            out = out.replace(object_friction=mu * ones, panel_friction=mu * ones)
+        elif part.startswith("friction*"):
+            f = float(part.partition("*")[2])
+            out = out.replace(object_friction=scn.object_friction * f, panel_friction=scn.panel_friction * f)
+        else:
+            raise ValueError(f"twin {name!r}: unknown part {part!r} (friction, friction=MU, friction*F, mass_com, "
+                             "prior)")
+    return out
+
+
+def twin_flags(sim: Simulator, scn: Scenario, states: SimState, frames: np.ndarray, leads: list[int], look: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Flags of restarts from ``states`` (one per row of ``scn``, saved at ``frames``).
+
+    Returns:
+      fall_in: (B,) frames from now until the twin's object falls on the plan; ``look`` + 1 if it does
+        not within ``look`` (an invalid continuation counts as a fall now).
+      stop_fails: (B, len(leads)) bool, an e-stop ``lead`` frames on (from the twin's own continuation)
+        still loses the object (or the continuation fell before it).
+    """
+    fps = sim.cfg.physics.frame_rate_hz
+    nominal = sim.replay(scn, states, frames, look)
+    fail_at = np.asarray(nominal.fail_frame)
+    fall_in = np.where(fail_at >= 0, fail_at - frames, look + 1)
+    fall_in = np.where(np.asarray(nominal.valid), fall_in, 0)
+    stop_fails = np.empty((frames.size, len(leads)), bool)
+    for k, lead in enumerate(leads):
+        state = SimState(np.asarray(nominal.qpos)[:, lead], np.asarray(nominal.qvel)[:, lead])
+        rep = sim.replay(scn, state, frames + lead, sim.cfg.replay_frames, stop_time=(frames + lead) / fps)
+        fell_before = (fail_at >= 0) & (fail_at <= frames + lead)
+        stop_fails[:, k] = (np.asarray(rep.fail_frame) >= 0) | ~np.asarray(rep.valid) | fell_before
+    return fall_in, stop_fails
+
+
+def first_alarm(flag: np.ndarray, grid: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """(N,) first grid frame whose flag is set and that lies within the trajectory, -1 if none."""
+    ok = flag & (grid[None] < length[:, None])
+    return np.where(ok.any(1), grid[ok.argmax(1)], -1)
+
+
+def score(t_pred: np.ndarray, failed: np.ndarray, t_stop: np.ndarray) -> dict:
+    return summarize(classify(t_pred, failed, t_stop), t_pred, t_stop)
+
+
+def run_hypothesis(sim, scn, rollout, grid, length, leads, look, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+    """(N, G) fall_in and (N, G, L) stop_fails of every trajectory at every grid frame inside it."""
+    n = length.size
+    fall_in = np.full((n, grid.size), look + 1)
+    stop_fails = np.zeros((n, grid.size, len(leads)), bool)
+    rows, cols = np.nonzero(grid[None] < length[:, None])
+    qpos, qvel = np.asarray(rollout.qpos), np.asarray(rollout.qvel)
+    for lo in range(0, rows.size, chunk):
+        r, c = rows[lo:lo + chunk], cols[lo:lo + chunk]
+        f = grid[c]
+        a, b = twin_flags(sim, scn.take(r), SimState(qpos[r, f], qvel[r, f]), f, leads, look)
+        fall_in[r, c], stop_fails[r, c] = a, b
+    return fall_in, stop_fails
+
+
+def rule_rows(name, fall_in, stop_fails, grid, length, failed, t_stop, leads, look) -> dict[str, dict]:
+    rows = {}
+    for horizon in sorted({look // 3, 2 * look // 3, look}):
+        rows[f"{name}: falls within {horizon} frames"] = score(
+            first_alarm(fall_in <= horizon, grid, length), failed, t_stop)
+    falls = fall_in <= look
+    for k, lead in enumerate(leads):
+        rows[f"{name}: a stop {lead} frames on fails"] = score(
+            first_alarm(stop_fails[..., k], grid, length), failed, t_stop)
+        rows[f"{name}: both, lead {lead}"] = score(
+            first_alarm(stop_fails[..., k] & falls, grid, length), failed, t_stop)
+    return rows
+
+
+def table(rows: dict[str, dict]) -> str:
+    keys = ("precision", "accuracy", "recall", "TP", "TN", "FN", "FP-1", "FP-2")
+    lines = ["| twin / rule | " + " | ".join(keys) + " |", "|---|" + "---:|" * len(keys)]
+    for name, r in rows.items():
+        lines.append(f"| {name} | " + " | ".join(f"{r[k]:.3f}" if isinstance(r[k], float) else str(r[k])
+                                                  for k in keys) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--dataset", default="data/paper")
+    p.add_argument("--split", default="test", choices=("train", "val", "test"))
+    p.add_argument("--n", type=int, default=192, help="trajectories of the split (a seeded sample)")
+    p.add_argument("--stride", type=int, default=2, help="restart every stride-th frame")
+    p.add_argument("--look", type=int, default=45, help="frames the twin runs the plan on")
+    p.add_argument("--leads", type=int, nargs="+", default=[2, 5, 8], help="frames from now to the twin's e-stop")
+    p.add_argument("--twins", nargs="+", default=["true", "prior", "friction", "mass_com", "friction-10%"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=None, help="write the table there too (markdown)")
+    p.add_argument("--save", type=Path, default=None, help="every twin's flags, the grid and the labels (.npz)")
+    args = p.parse_args(argv)
+    if args.look <= max(args.leads):
+        p.error("--look must exceed every lead (the stop is taken from the twin's continuation)")
+    data = load_dataset(args.dataset)
+    cfg = SimConfig.from_dict(data.manifest["sim"])
+    pool = data.split(args.split)
+    pick = np.sort(np.random.default_rng(args.seed).choice(pool, min(args.n, pool.size), replace=False))
+    scn = jax.tree.map(lambda x: np.asarray(x)[pick], data.scenario)
+    tr = data.trajectories
+    length, failed, t_stop = (np.asarray(tr[k])[pick] for k in ("length", "failed", "t_stop"))
+    failed = failed.astype(bool)
+    sim = Simulator(cfg, backend="native")
+    t0 = time.perf_counter()
+    rollout = sim.rollout(scn)
+    if not np.array_equal(np.asarray(rollout.fail_frame) >= 0, failed):
+        print("warning: the re-simulated outcomes differ from the dataset's", file=sys.stderr)
+    grid = np.arange(0, int(length.max()), args.stride)
+    mass_prior = float(np.mean(cfg.object.mass))
+    rows, saved = {}, {"grid": grid, "length": length, "failed": failed, "t_stop": t_stop, "pick": pick}
+    for name in args.twins:
+        ts = time.perf_counter()
+        fall_in, stop_fails = run_hypothesis(sim, hypothesis(scn, name, mass_prior), rollout, grid, length,
+                                             args.leads, args.look)
+        saved[f"fall_in/{name}"], saved[f"stop_fails/{name}"] = fall_in, stop_fails
+        rows.update(rule_rows(name, fall_in, stop_fails, grid, length, failed, t_stop, args.leads, args.look))
+        print(f"{name}: {time.perf_counter() - ts:.0f} s", file=sys.stderr, flush=True)
+        print(table({k: v for k, v in rows.items() if k.startswith(name + ":")}), flush=True)
+    head = (f"Physics twin restarted from the true state every {args.stride} frames, {args.look} frames of plan, "
+            f"e-stop leads {args.leads}; {pick.size} {args.split} trajectories of {args.dataset} "
+            f"({int(failed.sum())} failures), paper rule; {time.perf_counter() - t0:.0f} s in all")
+    if args.save:
+        np.savez_compressed(args.save, **saved)
+    text = head + "\n\n" + table(rows)
+    print("\n" + text)
+    if args.out:
+        args.out.write_text(f"# Physics-twin ceiling\n\n`python benchmarks/twin_ceiling.py {' '.join(argv or sys.argv[1:])}`\n\n"
+                            + text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

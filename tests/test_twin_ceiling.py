@@ -1,0 +1,55 @@
+"""benchmarks/twin_ceiling.py (experiment log row 79): a twin with the true constants restarted from a rollout's
+own states repeats that rollout, and the hypotheses change exactly the constants they name."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+
+SPEC = importlib.util.spec_from_file_location("twin_ceiling", Path(__file__).resolve().parents[1] / "benchmarks" /
+                                              "twin_ceiling.py")
+twin_ceiling = importlib.util.module_from_spec(SPEC)
+SPEC.loader.exec_module(twin_ceiling)
+
+
+def test_true_twin_repeats_the_rollout(native_sim, native_batch):
+    scn, rollout = native_batch
+    t_fail = np.asarray(rollout.fail_frame)
+    assert (t_fail >= 0).sum() >= 3, "the fixture should hold a few failures"
+    t = np.asarray(rollout.time).shape[1]
+    length = np.where(t_fail >= 0, t_fail + 1, t)
+    grid, look = np.arange(0, t, 25), 12
+    fall_in, stop_fails = twin_ceiling.run_hypothesis(native_sim, scn, rollout, grid, length, [3], look)
+    inside = grid[None] < length[:, None]
+    expect = np.where((t_fail[:, None] >= 0) & (t_fail[:, None] - grid[None] <= look), t_fail[:, None] - grid[None],
+                      look + 1)
+    np.testing.assert_array_equal(fall_in[inside], expect[inside])
+    assert (fall_in[~inside] == look + 1).all() and not stop_fails[~inside].any()
+    # a restart whose object falls before the stop counts the stop as failed
+    assert stop_fails[..., 0][inside & (fall_in <= 3)].all()
+
+
+def test_hypotheses_change_the_named_constants(native_batch):
+    scn, _ = native_batch
+    prior = twin_ceiling.hypothesis(scn, "prior", 0.65)
+    np.testing.assert_allclose(prior.contact_friction, 0.7)
+    np.testing.assert_allclose(prior.object_mass, 0.65)
+    np.testing.assert_array_equal(prior.object_com, 0.0)
+    np.testing.assert_allclose(prior.object_inertia, np.asarray(scn.object_inertia) * (0.65 / np.asarray(
+        scn.object_mass))[:, None], rtol=1e-6)
+    low = twin_ceiling.hypothesis(scn, "friction=0.45+mass_com", 0.65)
+    np.testing.assert_allclose(low.contact_friction, 0.45)
+    scaled = twin_ceiling.hypothesis(scn, "friction*0.9", 0.65)
+    np.testing.assert_allclose(scaled.contact_friction, 0.9 * np.asarray(scn.contact_friction), rtol=1e-6)
+    np.testing.assert_array_equal(scaled.object_mass, scn.object_mass)
+    assert twin_ceiling.hypothesis(scn, "true", 0.65) is scn
+    with pytest.raises(ValueError, match="unknown part 'mass'"):
+        twin_ceiling.hypothesis(scn, "friction+mass", 0.65)
+
+
+def test_first_alarm_takes_the_first_flag_inside_the_trajectory():
+    grid = np.array([0, 3, 6, 9])
+    flag = np.array([[False, True, True, False], [False, False, False, True], [False] * 4])
+    np.testing.assert_array_equal(twin_ceiling.first_alarm(flag, grid, np.array([10, 8, 10])), [3, -1, -1])
