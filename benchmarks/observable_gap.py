@@ -20,6 +20,8 @@ stand-ins for the one that helps most, the sliding forecast:
     gravity_up    gravity + the object's up axis in the carrier's frame (PRIVILEGED: its tilt)
     range         seen_both + ``seen_slide_range`` (the seen forecast at the ends of the friction range)
     range5        range + the seen forecast at two frictions between (``MID_FRICTIONS``: five in all)
+    twin          range + ``twin_prior`` (PRIVILEGED: C MuJoCo restarted from the true state every 3rd frame
+                  under the constants' prior, 45 frames of plan; written by ``twin_ceiling.py --write-feature``)
 
     python benchmarks/observable_gap.py --dataset data/large --seeds 0 1 --sets base slide seen_slide
     python benchmarks/observable_gap.py --dataset data/large --sets range --set train.high_risk_fraction=0.05 \\
@@ -62,7 +64,8 @@ SETS = {"base": [], "params": ["physics_params"], "state": ["object_state"], "fa
         "gravity": ["seen_place", "seen_slide", "carrier_gravity"],
         "gravity_up": ["seen_place", "seen_slide", "carrier_gravity", "object_up"],
         "range": ["seen_place", "seen_slide", "seen_slide_range"],
-        "range5": ["seen_place", "seen_slide", "seen_slide_range", "seen_slide_mid"]}
+        "range5": ["seen_place", "seen_slide", "seen_slide_range", "seen_slide_mid"],
+        "twin": ["seen_place", "seen_slide", "seen_slide_range", "twin_prior"]}
 MID_FRICTIONS = {"seen_slide_mid": (0.575, 0.85)}
 """Stand-in forecasts (8 columns per friction) halfway between ``place.SEEN_FRICTIONS``' prior and range ends."""
 STAND_INS = (InputSpec("family", "features", (6,), "float32", "state", "PRIVILEGED: the shape family, one-hot"),
@@ -72,7 +75,12 @@ STAND_INS = (InputSpec("family", "features", (6,), "float32", "state", "PRIVILEG
                        "gravity in the carrier's frame (the arm's kinematics; from object_state)"),
              InputSpec("object_up", "features", (3,), "float32", "state", "PRIVILEGED: the object's up axis"),
              *(InputSpec(name, "features", (8 * len(mus),), "float32", "state", f"the seen forecast at {mus}")
-               for name, mus in MID_FRICTIONS.items()))
+               for name, mus in MID_FRICTIONS.items()),
+             InputSpec("twin_prior", "features", (2,), "float32", "state",
+                       "PRIVILEGED: C MuJoCo restarted from the true state under the constants' prior "
+                       "(benchmarks/twin_ceiling.py --write-feature twin_prior)"))
+EXTERNAL = {"twin_prior": "python benchmarks/twin_ceiling.py --dataset DIR --twins prior --write-feature twin_prior"}
+"""Stand-ins another script writes (too slow to compute here), with the command that does."""
 STATE_PARTS = {"carrier_gravity": "gravity", "object_up": "up"}
 
 
@@ -138,6 +146,8 @@ def seen_inputs(data, features, chunk: int = 256) -> dict[str, np.ndarray]:
 def stand_ins(data, features, sets):
     """Writes the stand-ins ``sets`` read and lack into the features; returns the features anew."""
     needed = {name for s in sets for name in SETS[s]} - set(features)
+    for name in needed & set(EXTERNAL):
+        raise SystemExit(f"features/{name}.npy is missing: run {EXTERNAL[name]} first")
     arrays = {}
     if "family" in needed:
         family = np.repeat(np.asarray(data.trajectories["family"]), np.diff(data.offsets))

@@ -135,6 +135,38 @@ def table(rows: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
+def twin_feature(fall_in: np.ndarray, grid: np.ndarray, stride: int, look: int, offsets: np.ndarray) -> np.ndarray:
+    """(F, 2) float32 per frame of the dataset, from the twin's latest restart at or before it: the frames
+    until its object falls, counted down since that restart, over ``look`` + 1 (1: no fall within the
+    restart's look-ahead), and 1 where it falls within the look-ahead. Causal: frame t reads only restarts
+    <= t."""
+    out = np.empty((int(offsets[-1]), 2), np.float32)
+    for i in range(offsets.size - 1):
+        t = np.arange(offsets[i + 1] - offsets[i])
+        g = np.minimum(t // stride, grid.size - 1)
+        left = np.where(fall_in[i, g] > look, look + 1, np.clip(fall_in[i, g] - (t - grid[g]), 0, look))
+        out[offsets[i]:offsets[i + 1]] = np.stack([left / (look + 1), left <= look], 1)
+    return out
+
+
+def write_feature(data, name: str, twin: str, stride: int, look: int) -> None:
+    """Adds ``name`` (``twin_feature`` of the twin ``twin``) for every trajectory of ``data`` to its features."""
+    from prefail_jax.perception.features import add_features
+
+    cfg = SimConfig.from_dict(data.manifest["sim"])
+    sim = Simulator(cfg, backend="native")
+    scn = jax.tree.map(np.asarray, data.scenario)
+    length = np.asarray(data.trajectories["length"])
+    grid = np.arange(0, int(length.max()), stride)
+    t0 = time.perf_counter()
+    rollout = sim.rollout(scn)
+    fall_in, _ = run_hypothesis(sim, hypothesis(scn, twin, float(np.mean(cfg.object.mass))), rollout, grid, length,
+                                [], look)
+    np.savez_compressed(data.path / "features" / f"{name}_grid.npz", fall_in=fall_in, grid=grid, look=look)
+    add_features(data, {name: twin_feature(fall_in, grid, stride, look, np.asarray(data.offsets))}, overwrite=True)
+    print(f"{name}: twin {twin!r} for {length.size} trajectories in {time.perf_counter() - t0:.0f} s", flush=True)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--dataset", default="data/paper")
@@ -146,11 +178,16 @@ def main(argv=None) -> int:
     p.add_argument("--twins", nargs="+", default=["true", "prior", "friction", "mass_com", "friction-10%"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=None, help="write the table there too (markdown)")
+    p.add_argument("--write-feature", metavar="NAME", default=None,
+                   help="instead: add twin_feature of the first --twins for every trajectory as features/NAME.npy")
     p.add_argument("--save", type=Path, default=None, help="every twin's flags, the grid and the labels (.npz)")
     args = p.parse_args(argv)
     if args.look <= max(args.leads):
         p.error("--look must exceed every lead (the stop is taken from the twin's continuation)")
     data = load_dataset(args.dataset)
+    if args.write_feature:
+        write_feature(data, args.write_feature, args.twins[0], args.stride, args.look)
+        return 0
     cfg = SimConfig.from_dict(data.manifest["sim"])
     pool = data.split(args.split)
     pick = np.sort(np.random.default_rng(args.seed).choice(pool, min(args.n, pool.size), replace=False))
