@@ -167,6 +167,26 @@ def write_feature(data, name: str, twin: str, stride: int, look: int) -> None:
     print(f"{name}: twin {twin!r} for {length.size} trajectories in {time.perf_counter() - t0:.0f} s", flush=True)
 
 
+def score_feature(data, name: str, look: int) -> dict[str, dict]:
+    """The paper-rule scores of a written ``twin_feature`` as a predictor, on the validation and test splits:
+    alarm where it foresees a fall within ``look`` and within two thirds of it."""
+    from prefail_jax.perception.features import load_features
+
+    feature, tr = np.asarray(load_features(data)[name]), data.trajectories
+    rows = {}
+    for split in ("val", "test"):
+        idx = data.split(split)
+        length = np.asarray(tr["length"])[idx]
+        frames_left = np.full((idx.size, int(length.max())), look + 1.0)
+        for k, i in enumerate(idx):
+            frames_left[k, :length[k]] = feature[data.offsets[i]:data.offsets[i + 1], 0] * (look + 1)
+        for horizon in (2 * look // 3, look):
+            t_pred = first_alarm(frames_left <= horizon + 1e-3, np.arange(frames_left.shape[1]), length)
+            rows[f"{name}, {split} split ({idx.size}): falls within {horizon} frames"] = score(
+                t_pred, np.asarray(tr["failed"])[idx].astype(bool), np.asarray(tr["t_stop"])[idx])
+    return rows
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--dataset", default="data/paper")
@@ -180,11 +200,16 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=None, help="write the table there too (markdown)")
     p.add_argument("--write-feature", metavar="NAME", default=None,
                    help="instead: add twin_feature of the first --twins for every trajectory as features/NAME.npy")
+    p.add_argument("--score-feature", metavar="NAME", default=None,
+                   help="instead: score a feature --write-feature wrote as the predictor, validation and test")
     p.add_argument("--save", type=Path, default=None, help="every twin's flags, the grid and the labels (.npz)")
     args = p.parse_args(argv)
     if args.look <= max(args.leads):
         p.error("--look must exceed every lead (the stop is taken from the twin's continuation)")
     data = load_dataset(args.dataset)
+    if args.score_feature:
+        print(table(score_feature(data, args.score_feature, args.look)))
+        return 0
     if args.write_feature:
         write_feature(data, args.write_feature, args.twins[0], args.stride, args.look)
         return 0
