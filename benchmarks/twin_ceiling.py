@@ -126,6 +126,17 @@ def rule_rows(name, fall_in, stop_fails, grid, length, failed, t_stop, leads, lo
     return rows
 
 
+def agree_rows(fall_in: dict[str, np.ndarray], grid, length, failed, t_stop, look: int) -> dict[str, dict]:
+    """Rows of the rule "every twin named foresees a fall within the horizon" (a constant known to an
+    interval: its ends agree)."""
+    names = " & ".join(fall_in)
+    rows = {}
+    for horizon in sorted({2 * look // 3, look}):
+        flag = np.logical_and.reduce([f <= horizon for f in fall_in.values()])
+        rows[f"{names}: all fall within {horizon} frames"] = score(first_alarm(flag, grid, length), failed, t_stop)
+    return rows
+
+
 def table(rows: dict[str, dict]) -> str:
     keys = ("precision", "accuracy", "recall", "TP", "TN", "FN", "FP-1", "FP-2")
     lines = ["| twin / rule | " + " | ".join(keys) + " |", "|---|" + "---:|" * len(keys)]
@@ -196,6 +207,8 @@ def main(argv=None) -> int:
     p.add_argument("--look", type=int, default=45, help="frames the twin runs the plan on")
     p.add_argument("--leads", type=int, nargs="+", default=[2, 5, 8], help="frames from now to the twin's e-stop")
     p.add_argument("--twins", nargs="+", default=["true", "prior", "friction", "mass_com", "friction-10%"])
+    p.add_argument("--agree", nargs="+", default=[], metavar="TWIN",
+                   help="also the rule: all these twins (of --twins) foresee the fall")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=None, help="write the table there too (markdown)")
     p.add_argument("--write-feature", metavar="NAME", default=None,
@@ -204,6 +217,8 @@ def main(argv=None) -> int:
                    help="instead: score a feature --write-feature wrote as the predictor, validation and test")
     p.add_argument("--save", type=Path, default=None, help="every twin's flags, the grid and the labels (.npz)")
     args = p.parse_args(argv)
+    if set(args.agree) - set(args.twins):
+        p.error("--agree names twins that --twins does not run")
     if args.look <= max(args.leads):
         p.error("--look must exceed every lead (the stop is taken from the twin's continuation)")
     data = load_dataset(args.dataset)
@@ -239,6 +254,8 @@ def main(argv=None) -> int:
     head = (f"Physics twin restarted from the true state every {args.stride} frames, {args.look} frames of plan, "
             f"e-stop leads {args.leads}; {pick.size} {args.split} trajectories of {args.dataset} "
             f"({int(failed.sum())} failures), paper rule; {time.perf_counter() - t0:.0f} s in all")
+    if args.agree:
+        rows.update(agree_rows({n: saved[f"fall_in/{n}"] for n in args.agree}, grid, length, failed, t_stop, args.look))
     if args.save:
         np.savez_compressed(args.save, **saved)
     text = head + "\n\n" + table(rows)

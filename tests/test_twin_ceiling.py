@@ -63,3 +63,16 @@ def test_twin_feature_counts_down_from_the_latest_restart():
     np.testing.assert_array_equal(out[:7, 1], [0, 0, 0, 1, 1, 1, 0])
     np.testing.assert_allclose(out[7:, 0] * 5, [0, 0, 0])
     assert out.dtype == np.float32 and out.shape == (10, 2)
+
+
+def test_agree_rows_alarm_only_where_every_twin_foresees_the_fall():
+    grid, length = np.array([0, 3, 6]), np.array([8, 10])
+    a = np.array([[40, 10, 2], [50, 50, 50]])  # twin A: the first trajectory's fall within 30 from frame 3
+    b = np.array([[50, 50, 5], [50, 20, 50]])  # twin B: from frame 6 only; the second's never both
+    rows = twin_ceiling.agree_rows({"a": a, "b": b}, grid, length, np.array([True, False]), np.array([6, -1]), 45)
+    within30 = rows["a & b: all fall within 30 frames"]
+    assert (within30["TP"], within30["TN"], within30["FP-1"]) == (1, 1, 0)
+    within45 = rows["a & b: all fall within 45 frames"]  # frames 0 and 3: B sees none; frame 6 <= t_stop 6: in time
+    assert (within45["TP"], within45["TN"], within45["FP-2"]) == (1, 1, 0)
+    late = twin_ceiling.agree_rows({"a": a, "b": b}, grid, length, np.array([True, False]), np.array([5, -1]), 45)
+    assert late["a & b: all fall within 45 frames"]["FP-2"] == 1  # the same alarm after an earlier t_stop
