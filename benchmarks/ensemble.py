@@ -23,6 +23,8 @@ from prefail_jax.labeling.dataset import load_dataset
 from prefail_jax.model.checkpoint import load_checkpoint
 from prefail_jax.perception.features import load_features
 
+from observable_gap import register_stand_ins  # beside this script: runs on its stand-in inputs load too
+
 COLUMNS = ("precision", "accuracy", "recall", "eta")
 
 
@@ -34,6 +36,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if len(args.runs) < 2:
         p.error("--runs: name at least two runs")
+    register_stand_ins()
     data = load_dataset(args.dataset, check_finite=False)
     features = load_features(data)
     traj = data.split(args.split)

@@ -143,6 +143,13 @@ def seen_inputs(data, features, chunk: int = 256) -> dict[str, np.ndarray]:
     return out
 
 
+def register_stand_ins() -> None:
+    """Adds ``STAND_INS`` to the input schema (once a process), so that runs reading them train and load."""
+    for spec in STAND_INS:
+        if spec.name not in SCHEMA:
+            register(spec)
+
+
 def stand_ins(data, features, sets):
     """Writes the stand-ins ``sets`` read and lack into the features; returns the features anew."""
     needed = {name for s in sets for name in SETS[s]} - set(features)
@@ -177,9 +184,7 @@ def main(argv=None) -> int:
         recipe = RunConfig().with_overrides(RECIPE + args.set)
     except ConfigError as e:
         p.error(f"--set: {e}")
-    for spec in STAND_INS:
-        if spec.name not in SCHEMA:
-            register(spec)
+    register_stand_ins()
     data = load_dataset(args.dataset, check_finite=False)
     features = stand_ins(data, load_features(data), args.sets)
     out = Path(args.out)
