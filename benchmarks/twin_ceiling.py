@@ -10,7 +10,10 @@ what it misses are the stops the paper's rule cannot grade (non-monotone failure
 would spoil); under the constants' prior it says what a robot with a perfect state estimate and a
 perfect model, but no knowledge of friction, mass and centre of mass, could foresee.
 
-    python benchmarks/twin_ceiling.py --dataset data/paper --n 192 --stride 2 --out benchmarks/results/twin_ceiling_cpu_paper.md
+    python benchmarks/twin_ceiling.py --dataset data/paper --n 192 --out runs/twin.md       # true prior friction mass_com
+    python benchmarks/twin_ceiling.py --twins "friction*0.9" "friction*1.1" --agree "friction*0.9" "friction*1.1"
+    python benchmarks/twin_ceiling.py --twins prior --write-feature twin_prior    # every trajectory: an input
+    python benchmarks/twin_ceiling.py --score-feature twin_prior                  # that input as the predictor
 
 Needs a simulated dataset (its scenarios); the rollouts are re-simulated natively (C MuJoCo is
 deterministic, so the states are the labelled ones).
@@ -25,6 +28,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from tqdm import tqdm
 
 from prefail_jax.evaluation.metrics import classify, summarize
 from prefail_jax.labeling.dataset import load_dataset
@@ -97,18 +101,23 @@ def score(t_pred: np.ndarray, failed: np.ndarray, t_stop: np.ndarray) -> dict:
     return summarize(classify(t_pred, failed, t_stop), t_pred, t_stop)
 
 
-def run_hypothesis(sim, scn, rollout, grid, length, leads, look, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
-    """(N, G) fall_in and (N, G, L) stop_fails of every trajectory at every grid frame inside it."""
+def run_hypothesis(sim, scn, rollout, grid, length, leads, look, chunk: int = 2048, desc: str | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(N, G) fall_in and (N, G, L) stop_fails of every trajectory at every grid frame inside it; ``desc``:
+    a progress bar of the restarts with that label."""
     n = length.size
     fall_in = np.full((n, grid.size), look + 1)
     stop_fails = np.zeros((n, grid.size, len(leads)), bool)
     rows, cols = np.nonzero(grid[None] < length[:, None])
     qpos, qvel = np.asarray(rollout.qpos), np.asarray(rollout.qvel)
+    bar = tqdm(total=rows.size, desc=f"{desc}: restarts", unit="restart", disable=desc is None)
     for lo in range(0, rows.size, chunk):
         r, c = rows[lo:lo + chunk], cols[lo:lo + chunk]
         f = grid[c]
         a, b = twin_flags(sim, scn.take(r), SimState(qpos[r, f], qvel[r, f]), f, leads, look)
         fall_in[r, c], stop_fails[r, c] = a, b
+        bar.update(r.size)
+    bar.close()
     return fall_in, stop_fails
 
 
@@ -172,7 +181,7 @@ def write_feature(data, name: str, twin: str, stride: int, look: int) -> None:
     t0 = time.perf_counter()
     rollout = sim.rollout(scn)
     fall_in, _ = run_hypothesis(sim, hypothesis(scn, twin, float(np.mean(cfg.object.mass))), rollout, grid, length,
-                                [], look)
+                                [], look, desc=twin)
     np.savez_compressed(data.path / "features" / f"{name}_grid.npz", fall_in=fall_in, grid=grid, look=look)
     add_features(data, {name: twin_feature(fall_in, grid, stride, look, np.asarray(data.offsets))}, overwrite=True)
     print(f"{name}: twin {twin!r} for {length.size} trajectories in {time.perf_counter() - t0:.0f} s", flush=True)
@@ -198,15 +207,15 @@ def score_feature(data, name: str, look: int) -> dict[str, dict]:
     return rows
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--dataset", default="data/paper")
     p.add_argument("--split", default="test", choices=("train", "val", "test"))
     p.add_argument("--n", type=int, default=192, help="trajectories of the split (a seeded sample)")
-    p.add_argument("--stride", type=int, default=2, help="restart every stride-th frame")
+    p.add_argument("--stride", type=int, default=3, help="restart every stride-th frame")
     p.add_argument("--look", type=int, default=45, help="frames the twin runs the plan on")
-    p.add_argument("--leads", type=int, nargs="+", default=[2, 5, 8], help="frames from now to the twin's e-stop")
-    p.add_argument("--twins", nargs="+", default=["true", "prior", "friction", "mass_com", "friction-10%"])
+    p.add_argument("--leads", type=int, nargs="+", default=[3, 6], help="frames from now to the twin's e-stop")
+    p.add_argument("--twins", nargs="+", default=["true", "prior", "friction", "mass_com"])
     p.add_argument("--agree", nargs="+", default=[], metavar="TWIN",
                    help="also the rule: all these twins (of --twins) foresee the fall")
     p.add_argument("--seed", type=int, default=0)
@@ -216,6 +225,43 @@ def main(argv=None) -> int:
     p.add_argument("--score-feature", metavar="NAME", default=None,
                    help="instead: score a feature --write-feature wrote as the predictor, validation and test")
     p.add_argument("--save", type=Path, default=None, help="every twin's flags, the grid and the labels (.npz)")
+    return p
+
+
+def ceiling(data, args) -> str:
+    """Every twin of ``args.twins`` on a sample of ``args.split``: its rule rows (printed as they come),
+    then the whole table with a heading, returned."""
+    cfg = SimConfig.from_dict(data.manifest["sim"])
+    pool = data.split(args.split)
+    pick = np.sort(np.random.default_rng(args.seed).choice(pool, min(args.n, pool.size), replace=False))
+    scn = jax.tree.map(lambda x: np.asarray(x)[pick], data.scenario)
+    length, failed, t_stop = (np.asarray(data.trajectories[k])[pick] for k in ("length", "failed", "t_stop"))
+    failed = failed.astype(bool)
+    mass_prior = float(np.mean(cfg.object.mass))
+    twins = {name: hypothesis(scn, name, mass_prior) for name in args.twins}  # a bad name fails before any work
+    sim = Simulator(cfg, backend="native")
+    t0 = time.perf_counter()
+    rollout = sim.rollout(scn)
+    if not np.array_equal(np.asarray(rollout.fail_frame) >= 0, failed):
+        print("warning: the re-simulated outcomes differ from the dataset's", file=sys.stderr)
+    grid = np.arange(0, int(length.max()), args.stride)
+    rows, saved = {}, {"grid": grid, "length": length, "failed": failed, "t_stop": t_stop, "pick": pick}
+    for name, twin in twins.items():
+        fall_in, stop_fails = run_hypothesis(sim, twin, rollout, grid, length, args.leads, args.look, desc=name)
+        saved[f"fall_in/{name}"], saved[f"stop_fails/{name}"] = fall_in, stop_fails
+        rows.update(rule_rows(name, fall_in, stop_fails, grid, length, failed, t_stop, args.leads, args.look))
+        print(table({k: v for k, v in rows.items() if k.startswith(name + ":")}), flush=True)
+    if args.agree:
+        rows.update(agree_rows({n: saved[f"fall_in/{n}"] for n in args.agree}, grid, length, failed, t_stop, args.look))
+    if args.save:
+        np.savez_compressed(args.save, **saved)
+    return (f"Physics twin restarted from the true state every {args.stride} frames, {args.look} frames of plan, "
+            f"e-stop leads {args.leads}; {pick.size} {args.split} trajectories of {args.dataset} "
+            f"({int(failed.sum())} failures), paper rule; {time.perf_counter() - t0:.0f} s in all\n\n" + table(rows))
+
+
+def main(argv=None) -> int:
+    p = parser()
     args = p.parse_args(argv)
     if set(args.agree) - set(args.twins):
         p.error("--agree names twins that --twins does not run")
@@ -228,37 +274,7 @@ def main(argv=None) -> int:
     if args.write_feature:
         write_feature(data, args.write_feature, args.twins[0], args.stride, args.look)
         return 0
-    cfg = SimConfig.from_dict(data.manifest["sim"])
-    pool = data.split(args.split)
-    pick = np.sort(np.random.default_rng(args.seed).choice(pool, min(args.n, pool.size), replace=False))
-    scn = jax.tree.map(lambda x: np.asarray(x)[pick], data.scenario)
-    tr = data.trajectories
-    length, failed, t_stop = (np.asarray(tr[k])[pick] for k in ("length", "failed", "t_stop"))
-    failed = failed.astype(bool)
-    sim = Simulator(cfg, backend="native")
-    t0 = time.perf_counter()
-    rollout = sim.rollout(scn)
-    if not np.array_equal(np.asarray(rollout.fail_frame) >= 0, failed):
-        print("warning: the re-simulated outcomes differ from the dataset's", file=sys.stderr)
-    grid = np.arange(0, int(length.max()), args.stride)
-    mass_prior = float(np.mean(cfg.object.mass))
-    rows, saved = {}, {"grid": grid, "length": length, "failed": failed, "t_stop": t_stop, "pick": pick}
-    for name in args.twins:
-        ts = time.perf_counter()
-        fall_in, stop_fails = run_hypothesis(sim, hypothesis(scn, name, mass_prior), rollout, grid, length,
-                                             args.leads, args.look)
-        saved[f"fall_in/{name}"], saved[f"stop_fails/{name}"] = fall_in, stop_fails
-        rows.update(rule_rows(name, fall_in, stop_fails, grid, length, failed, t_stop, args.leads, args.look))
-        print(f"{name}: {time.perf_counter() - ts:.0f} s", file=sys.stderr, flush=True)
-        print(table({k: v for k, v in rows.items() if k.startswith(name + ":")}), flush=True)
-    head = (f"Physics twin restarted from the true state every {args.stride} frames, {args.look} frames of plan, "
-            f"e-stop leads {args.leads}; {pick.size} {args.split} trajectories of {args.dataset} "
-            f"({int(failed.sum())} failures), paper rule; {time.perf_counter() - t0:.0f} s in all")
-    if args.agree:
-        rows.update(agree_rows({n: saved[f"fall_in/{n}"] for n in args.agree}, grid, length, failed, t_stop, args.look))
-    if args.save:
-        np.savez_compressed(args.save, **saved)
-    text = head + "\n\n" + table(rows)
+    text = ceiling(data, args)
     print("\n" + text)
     if args.out:
         args.out.write_text(f"# Physics-twin ceiling\n\n`python benchmarks/twin_ceiling.py {' '.join(argv or sys.argv[1:])}`\n\n"
