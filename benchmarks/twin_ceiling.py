@@ -33,6 +33,7 @@ from tqdm import tqdm
 from prefail_jax.evaluation.metrics import classify, summarize
 from prefail_jax.labeling.dataset import load_dataset
 from prefail_jax.sim.config import SimConfig
+from prefail_jax.sim import world
 from prefail_jax.sim.simulator import Simulator
 from prefail_jax.sim.types import Scenario, SimState
 
@@ -101,20 +102,25 @@ def score(t_pred: np.ndarray, failed: np.ndarray, t_stop: np.ndarray) -> dict:
     return summarize(classify(t_pred, failed, t_stop), t_pred, t_stop)
 
 
-def run_hypothesis(sim, scn, rollout, grid, length, leads, look, chunk: int = 2048, desc: str | None = None
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def run_hypothesis(sim, scn, rollout, grid, length, leads, look, chunk: int = 2048, desc: str | None = None,
+                   place_noise: float = 0.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """(N, G) fall_in and (N, G, L) stop_fails of every trajectory at every grid frame inside it; ``desc``:
-    a progress bar of the restarts with that label."""
+    a progress bar of the restarts with that label. ``place_noise`` (m): each restart's object moved
+    horizontally by a Gaussian of that standard deviation per axis (a seen place's error; ``seed``)."""
     n = length.size
     fall_in = np.full((n, grid.size), look + 1)
     stop_fails = np.zeros((n, grid.size, len(leads)), bool)
     rows, cols = np.nonzero(grid[None] < length[:, None])
     qpos, qvel = np.asarray(rollout.qpos), np.asarray(rollout.qvel)
+    adr = world.compile_scene(sim.cfg, sim.cfg.object.families[0]).object_qpos_adr  # the same in every bucket
+    rng = np.random.default_rng(seed)
     bar = tqdm(total=rows.size, desc=f"{desc}: restarts", unit="restart", disable=desc is None)
     for lo in range(0, rows.size, chunk):
         r, c = rows[lo:lo + chunk], cols[lo:lo + chunk]
         f = grid[c]
-        a, b = twin_flags(sim, scn.take(r), SimState(qpos[r, f], qvel[r, f]), f, leads, look)
+        start = qpos[r, f].copy()
+        start[:, adr:adr + 2] += rng.normal(0.0, place_noise, (r.size, 2)) if place_noise else 0.0
+        a, b = twin_flags(sim, scn.take(r), SimState(start, qvel[r, f]), f, leads, look)
         fall_in[r, c], stop_fails[r, c] = a, b
         bar.update(r.size)
     bar.close()
@@ -219,6 +225,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--agree", nargs="+", default=[], metavar="TWIN",
                    help="also the rule: all these twins (of --twins) foresee the fall")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--place-noise", type=float, default=0.0, metavar="MM",
+                   help="each restart's object moved horizontally by a Gaussian of this standard deviation (mm)")
     p.add_argument("--out", type=Path, default=None, help="write the table there too (markdown)")
     p.add_argument("--write-feature", metavar="NAME", default=None,
                    help="instead: add twin_feature of the first --twins for every trajectory as features/NAME.npy")
@@ -247,7 +255,8 @@ def ceiling(data, args) -> str:
     grid = np.arange(0, int(length.max()), args.stride)
     rows, saved = {}, {"grid": grid, "length": length, "failed": failed, "t_stop": t_stop, "pick": pick}
     for name, twin in twins.items():
-        fall_in, stop_fails = run_hypothesis(sim, twin, rollout, grid, length, args.leads, args.look, desc=name)
+        fall_in, stop_fails = run_hypothesis(sim, twin, rollout, grid, length, args.leads, args.look, desc=name,
+                                             place_noise=args.place_noise * 1e-3, seed=args.seed)
         saved[f"fall_in/{name}"], saved[f"stop_fails/{name}"] = fall_in, stop_fails
         rows.update(rule_rows(name, fall_in, stop_fails, grid, length, failed, t_stop, args.leads, args.look))
         print(table({k: v for k, v in rows.items() if k.startswith(name + ":")}), flush=True)
@@ -255,7 +264,8 @@ def ceiling(data, args) -> str:
         rows.update(agree_rows({n: saved[f"fall_in/{n}"] for n in args.agree}, grid, length, failed, t_stop, args.look))
     if args.save:
         np.savez_compressed(args.save, **saved)
-    return (f"Physics twin restarted from the true state every {args.stride} frames, {args.look} frames of plan, "
+    state = f"the true state (object moved {args.place_noise} mm rms per axis)" if args.place_noise else "the true state"
+    return (f"Physics twin restarted from {state} every {args.stride} frames, {args.look} frames of plan, "
             f"e-stop leads {args.leads}; {pick.size} {args.split} trajectories of {args.dataset} "
             f"({int(failed.sum())} failures), paper rule; {time.perf_counter() - t0:.0f} s in all\n\n" + table(rows))
 

@@ -76,3 +76,15 @@ def test_agree_rows_alarm_only_where_every_twin_foresees_the_fall():
     assert (within45["TP"], within45["TN"], within45["FP-2"]) == (1, 1, 0)
     late = twin_ceiling.agree_rows({"a": a, "b": b}, grid, length, np.array([True, False]), np.array([5, -1]), 45)
     assert late["a & b: all fall within 45 frames"]["FP-2"] == 1  # the same alarm after an earlier t_stop
+
+
+def test_place_noise_moves_the_restarted_object(native_sim, native_batch):
+    scn, rollout = native_batch
+    t = np.asarray(rollout.time).shape[1]
+    length, grid = np.full(scn.batch_size, t), np.array([10, 60])
+    exact, _ = twin_ceiling.run_hypothesis(native_sim, scn, rollout, grid, length, [], 5)
+    far, _ = twin_ceiling.run_hypothesis(native_sim, scn, rollout, grid, length, [], 5, place_noise=5.0)
+    assert (exact == 6).mean() > 0.5 and (far <= 5).all()  # metres off the panel: it drops within 5 frames
+    again, _ = twin_ceiling.run_hypothesis(native_sim, scn, rollout, grid, length, [], 5, place_noise=1e-3, seed=3)
+    same, _ = twin_ceiling.run_hypothesis(native_sim, scn, rollout, grid, length, [], 5, place_noise=1e-3, seed=3)
+    np.testing.assert_array_equal(again, same)  # the seed fixes the error
