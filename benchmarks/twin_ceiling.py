@@ -32,19 +32,18 @@ from tqdm import tqdm
 
 from prefail_jax.evaluation.metrics import classify, summarize
 from prefail_jax.labeling.dataset import load_dataset
-from prefail_jax.sim.config import SimConfig
+from prefail_jax.perception.place import PRIOR_FRICTION  # the seen forecasts' friction, the twin's too
 from prefail_jax.sim import world
+from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.simulator import Simulator
 from prefail_jax.sim.types import Scenario, SimState
-
-PRIOR_FRICTION = 0.7  # the middle of the task's contact friction (both surfaces 0.45-1.0, geometric mean)
 
 
 def hypothesis(scn: Scenario, name: str, mass_prior: float) -> Scenario:
     """The scenarios as a twin that knows only some hidden constants would simulate them.
 
     ``name`` is ``true`` (as sampled) or ``+``-joined changes to the true constants: ``friction`` (the
-    contact friction at its prior, 0.7), ``friction=0.45`` (at that value), ``friction*0.9`` (the true
+    contact friction at its prior, ``place.PRIOR_FRICTION``), ``friction=0.45`` (at that value), ``friction*0.9`` (the true
     one scaled), ``mass_com`` (mass at ``mass_prior`` with the inertia scaled to it, the centre of mass
     at the shape's centre); ``prior`` is ``friction+mass_com``."""
     if name == "true":
