@@ -30,8 +30,8 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from prefail_jax.evaluation.metrics import classify, summarize
-from prefail_jax.labeling.dataset import load_dataset
+from prefail_jax.evaluation.metrics import alarm_frames, classify, summarize
+from prefail_jax.labeling.dataset import gather_frames, load_dataset
 from prefail_jax.perception.place import PRIOR_FRICTION  # the seen forecasts' friction, the twin's too
 from prefail_jax.sim import world
 from prefail_jax.sim.config import SimConfig
@@ -92,9 +92,10 @@ def twin_flags(sim: Simulator, scn: Scenario, states: SimState, frames: np.ndarr
 
 
 def first_alarm(flag: np.ndarray, grid: np.ndarray, length: np.ndarray) -> np.ndarray:
-    """(N,) first grid frame whose flag is set and that lies within the trajectory, -1 if none."""
-    ok = flag & (grid[None] < length[:, None])
-    return np.where(ok.any(1), grid[ok.argmax(1)], -1)
+    """(N,) first grid frame whose flag is set and that lies within the trajectory, -1 if none: the paper's
+    rule (``metrics.alarm_frames``) over each trajectory's restarts."""
+    first = alarm_frames(flag, np.searchsorted(grid, length), 0.5)
+    return np.where(first >= 0, grid[first], -1)
 
 
 def score(t_pred: np.ndarray, failed: np.ndarray, t_stop: np.ndarray) -> dict:
@@ -202,11 +203,9 @@ def score_feature(data, name: str, look: int) -> dict[str, dict]:
     for split in ("val", "test"):
         idx = data.split(split)
         length = np.asarray(tr["length"])[idx]
-        frames_left = np.full((idx.size, int(length.max())), look + 1.0)
-        for k, i in enumerate(idx):
-            frames_left[k, :length[k]] = feature[data.offsets[i]:data.offsets[i + 1], 0] * (look + 1)
+        frames_left = gather_frames(feature[:, 0], data.padded_frames(idx, int(length.max()))) * (look + 1)
         for horizon in (2 * look // 3, look):
-            t_pred = first_alarm(frames_left <= horizon + 1e-3, np.arange(frames_left.shape[1]), length)
+            t_pred = alarm_frames(frames_left <= horizon + 1e-3, length, 0.5)
             rows[f"{name}, {split} split ({idx.size}): falls within {horizon} frames"] = score(
                 t_pred, np.asarray(tr["failed"])[idx].astype(bool), np.asarray(tr["t_stop"])[idx])
     return rows
@@ -241,7 +240,7 @@ def ceiling(data, args) -> str:
     cfg = SimConfig.from_dict(data.manifest["sim"])
     pool = data.split(args.split)
     pick = np.sort(np.random.default_rng(args.seed).choice(pool, min(args.n, pool.size), replace=False))
-    scn = jax.tree.map(lambda x: np.asarray(x)[pick], data.scenario)
+    scn = data.scenario.take(pick)
     length, failed, t_stop = (np.asarray(data.trajectories[k])[pick] for k in ("length", "failed", "t_stop"))
     failed = failed.astype(bool)
     mass_prior = float(np.mean(cfg.object.mass))
