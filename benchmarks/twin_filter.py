@@ -23,8 +23,12 @@ without simulating.
     python benchmarks/twin_filter.py --dataset data/paper --n 96 --particles 16 --save runs/filter.npz
     python benchmarks/twin_filter.py --load runs/filter.npz                   # rescore, no simulation
 
-Restarts start from the true state of the frame (object tilt and spin included): what is measured is the
-identification of the constants, with perfect state estimation.
+By default restarts start from the true state of the frame (object tilt and spin included): what is measured
+is the identification of the constants, with perfect state estimation. ``--velocity carried`` replaces the
+object's velocity by what the arm's joint states give (the carrier's rigid motion at the object's place: no
+slip, no spin of its own), ``--velocity seen`` adds its motion on the carrier from the places seen a stride
+apart (with ``--place-noise``'s error); with ``--place-noise`` and ``--tilt-noise`` that is a restart from
+what a robot can know, the constants aside.
 """
 
 from __future__ import annotations
@@ -44,7 +48,7 @@ from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.scenario import bucket_tables, solid_inertia
 from prefail_jax.sim.simulator import Simulator
 from prefail_jax.sim.types import Scenario, SimState
-from prefail_jax.sim.world import GRAVITY, compile_scene, in_frame, rotate
+from prefail_jax.sim.world import GRAVITY, carried_velocity, compile_scene, in_frame, rotate
 
 from twin_ceiling import first_alarm, sample_split, score, table  # beside this script
 
@@ -144,13 +148,17 @@ def turned(quat: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
 
 
 def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, rows: np.ndarray, frame: int,
-                 look: int, stride: int, noise: np.ndarray, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+                 look: int, stride: int, noise: np.ndarray, velocity: str = "true", slip: np.ndarray | None = None,
+                 chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
     """Every hypothesis of the trajectories ``rows`` (M,) restarted from their state at ``frame``.
 
     Args:
       params: (M, K, 8) their hypotheses.
       noise: (M, 6) the seen state's error, the same for every hypothesis: m added to the object's position,
         then a rotation vector (rad) that turns its orientation (``turned``).
+      velocity: the object's velocity at the restart: ``true`` the simulator's, ``carried`` the carrier's rigid
+        motion at the restart's place (the arm's joint states: what a robot knows), ``seen`` that plus
+        ``slip`` (M, 4), its motion on the carrier seen from the places (``seen_slip``).
     Returns:
       fall_in: (M, K) frames until the hypothesis's object falls on the plan (``look`` + 1: not within
         ``look``; an invalid continuation: 0).
@@ -159,12 +167,16 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
     m, k = params.shape[:2]
     r = np.repeat(rows, k)
     flat = params.reshape(m * k, -1)
-    adr = compile_scene(sim.cfg, sim.cfg.object.families[0]).object_qpos_adr
-    start = np.asarray(rollout.qpos)[r, frame].copy()
-    start[:, adr:adr + 3] += np.repeat(noise[:, :3], k, axis=0)
+    info = compile_scene(sim.cfg, sim.cfg.object.families[0])
+    adr, dof = info.object_qpos_adr, info.object_dof_adr
+    start, qvel = np.asarray(rollout.qpos)[rows, frame].copy(), np.asarray(rollout.qvel)[rows, frame].copy()
+    start[:, adr:adr + 3] += noise[:, :3]
     if np.any(noise[:, 3:]):  # else the saved orientation as it is (a renormalised one may differ in the last bit)
-        start[:, adr + 3:adr + 7] = turned(start[:, adr + 3:adr + 7], np.repeat(noise[:, 3:], k, axis=0))
-    qvel = np.asarray(rollout.qvel)[r, frame]
+        start[:, adr + 3:adr + 7] = turned(start[:, adr + 3:adr + 7], noise[:, 3:])
+    if velocity != "true":
+        qvel[:, dof:dof + 6] = known_velocity(sim.cfg, rollout, rows, frame, start[:, adr:adr + 7],
+                                              slip if velocity == "seen" else None)
+    start, qvel = np.repeat(start, k, axis=0), np.repeat(qvel, k, axis=0)
     fall_in, pose = np.empty(m * k, np.int64), np.empty((m * k, 9))
     for lo in range(0, m * k, chunk):
         sl = slice(lo, lo + chunk)
@@ -174,6 +186,43 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
         fall_in[sl] = np.where(np.asarray(out.valid), np.where(fail_at >= 0, fail_at - frame, look + 1), 0)
         pose[sl] = seen_poses(out, np.full((fall_in[sl].size, 1), stride))[:, 0]
     return fall_in.reshape(m, k), pose.reshape(m, k, 9)
+
+
+VELOCITIES = ("true", "carried", "seen")
+"""What a restart's object velocity is (``restart_step``)."""
+
+
+def known_velocity(cfg: SimConfig, rollout, rows: np.ndarray, frame: int, pose: np.ndarray,
+                   slip: np.ndarray | None) -> np.ndarray:
+    """(M, 6) the object's free-joint velocity at ``frame`` as a robot can know it: carried rigidly by the
+    carrier at the restart's ``pose`` (M, 7: position, wxyz), from the arm's joint states
+    (``world.carried_velocity``), plus, where ``slip`` (M, 4) is given, its seen motion on the carrier (m/s
+    in the carrier's frame, then the yaw rate about the carrier's normal, rad/s)."""
+    info = compile_scene(cfg, cfg.object.families[0])
+    qpos, qvel = np.asarray(rollout.qpos)[rows, frame], np.asarray(rollout.qvel)[rows, frame]
+    vel = carried_velocity(cfg, qpos[:, info.arm_qpos_adr], qvel[:, info.arm_dof_adr], pose[:, :3], pose[:, 3:])
+    if slip is not None:
+        qc, slip = np.asarray(rollout.carrier_quat, np.float32)[rows, frame], np.float32(slip)
+        normal = np.asarray(rotate(qc, np.broadcast_to(np.float32([0.0, 0.0, 1.0]), (rows.size, 3))))
+        flip = np.float32([1.0, -1.0, -1.0, -1.0])
+        vel[:, :3] += np.asarray(rotate(qc, slip[:, :3]))
+        vel[:, 3:] += np.asarray(rotate(np.float32(pose[:, 3:]) * flip, normal * slip[:, 3:]))
+    return vel
+
+
+def seen_slip(first: np.ndarray, seen: np.ndarray, stride: int, dt: float) -> np.ndarray:
+    """(N, G, 4) the object's motion on the carrier at each grid frame from the poses seen: the backward
+    difference over one stride of its seen place (m/s, the carrier's frame) and of its yaw there (rad/s).
+
+    Args:
+      first: (N, 9) the pose seen at grid frame 0 (``seen_poses``, the place with its error).
+      seen: (N, G, 9) the poses seen a stride after each grid frame; grid frame g's own is ``seen[:, g - 1]``.
+    """
+    places = np.concatenate([first[:, None], seen[:, :-1]], axis=1)  # (N, G, 9) seen at each grid frame
+    before = np.concatenate([places[:, :1], places[:, :-1]], axis=1)
+    yaw = lambda p: np.arctan2(p[..., 4], p[..., 3])
+    turn = np.angle(np.exp(1j * (yaw(places) - yaw(before))))
+    return np.concatenate([places[..., :3] - before[..., :3], turn[..., None]], -1) / (stride * dt)
 
 
 GROUPS = {"friction": slice(0, 1), "mass": slice(1, 2), "inertia": slice(2, 5), "com": slice(5, 8)}
@@ -209,14 +258,18 @@ def true_params(cfg: SimConfig, scn: Scenario) -> np.ndarray:
 
 
 def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.ndarray, noise: np.ndarray,
-               params: np.ndarray, key: jax.Array, args, desc: str | None = None) -> dict[str, np.ndarray]:
+               params: np.ndarray, key: jax.Array, args, desc: str | None = None,
+               slip: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The particle filter over every trajectory, one grid frame at a time (all trajectories in one batch).
 
     Args:
       seen: (N, G, 9) the pose seen a stride after each grid frame (``seen_poses``).
       noise: (N, G, 6) the seen state's error at each grid frame (``restart_step``), the place's also in ``seen``.
       params: (N, K, 8) the initial hypotheses (``prior_params``); ``key`` the resamplings'.
-      args: ``look``, ``stride``, ``sigma_mm``, ``sigma_deg``, ``resample_below``, ``shrink`` (the CLI's).
+      args: ``look``, ``stride``, ``sigma_mm``, ``sigma_deg``, ``resample_below``, ``shrink``, ``velocity`` (the
+        CLI's).
+      slip: (N, G, 4) the object's motion on the carrier seen at each grid frame (``seen_slip``; for the
+        ``seen`` velocity).
     Returns:
       ``fall_in`` (N, K, G) each hypothesis's frames to a fall, ``weight`` (N, K, G) the weights it had
       when it was restarted (from the places seen before; they sum to 1), ``params`` (N, K, 8) the final
@@ -233,7 +286,8 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
         w = np.exp(logw[rows] - logw[rows].max(1, keepdims=True))
         weight[rows, :, g] = w / w.sum(1, keepdims=True)
         fall_in[rows, :, g], pose = restart_step(sim, scn, params[rows], rollout, rows, int(grid[g]), args.look,
-                                                  args.stride, noise[rows, g])
+                                                  args.stride, noise[rows, g], args.velocity,
+                                                  None if slip is None else slip[rows, g])
         later = grid[g] + args.stride < length[rows]
         ll = pose_loglik(pose, seen[rows, g][:, None], args.sigma_mm * 1e-3, np.radians(args.sigma_deg))
         logw[rows] += np.where(later[:, None], ll, 0.0)
@@ -296,11 +350,16 @@ def simulate_split(inputs: dict, split: str, args, key: jax.Array) -> dict[str, 
     later = np.minimum(grid + args.stride, np.asarray(rollout.time).shape[1] - 1)
     seen = seen_poses(rollout, np.broadcast_to(later, (pick.size, grid.size)))
     seen[..., :3] += noise[:, 1:, :3]
+    slip = None
+    if args.velocity == "seen":
+        first = seen_poses(rollout, np.zeros((pick.size, 1), np.int64))[:, 0]
+        first[:, :3] += noise[:, 0, :3]
+        slip = seen_slip(first, seen, args.stride, 1.0 / cfg.physics.frame_rate_hz)
     k2, k1 = jax.random.split(key)  # k1 the prior's draw, k2 the resamplings'
     k3 = jax.random.fold_in(key, 1)  # the measurement's
     params = measured_params(prior_params(k1, cfg, pick.size, args.particles), true_params(cfg, scn), args.known,
                              args.known_error, k3, args.weight_error)
-    out = run_filter(sim, scn, rollout, grid, length, seen, noise[:, :-1], params, k2, args, desc=split)
+    out = run_filter(sim, scn, rollout, grid, length, seen, noise[:, :-1], params, k2, args, desc=split, slip=slip)
     return {**out, "grid": grid, "length": length, "pick": pick, "t_stop": inputs["t_stop"],
             "failed": inputs["failed"].astype(bool)}
 
@@ -331,7 +390,7 @@ def report(runs: dict[str, dict], args) -> str:
             f"{args.look} frames, likelihood sigma {args.sigma_mm:g} mm and {args.sigma_deg:g} deg, resampled below "
             f"an effective share of "
             f"{args.resample_below:g} (jitter h = {args.shrink:g}); place noise {args.place_noise} mm, tilt noise "
-            f"{vars(args).get('tilt_noise', 0.0)} deg; "
+            f"{vars(args).get('tilt_noise', 0.0)} deg, velocity {vars(args).get('velocity', 'true')}; "
             + (f"measured: {', '.join(args.known)} (error {args.known_error:g}, weight "
                f"{vars(args).get('weight_error', 0.0):g} N); " if args.known else "") + "rule picked "
             f"on {args.pick} ({runs[args.pick]['pick'].size}), scored on {args.score} ({sc['pick'].size}, "
@@ -343,7 +402,7 @@ def report(runs: dict[str, dict], args) -> str:
 
 
 SIMULATION_ARGS = ("particles", "stride", "look", "sigma_mm", "sigma_deg", "resample_below", "shrink", "place_noise",
-                   "tilt_noise", "known", "known_error", "weight_error", "seed")
+                   "tilt_noise", "velocity", "known", "known_error", "weight_error", "seed")
 """The settings a ``--save``d run keeps (``--load`` reports them)."""
 
 
@@ -367,6 +426,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--tilt-noise", type=float, default=0.0, metavar="DEG",
                    help="each restart's object tilted by a Gaussian of this standard deviation about both horizontal "
                    "axes (an orientation estimate's error)")
+    p.add_argument("--velocity", default="true", choices=VELOCITIES,
+                   help="each restart's object velocity: the simulator's (true), the carrier's rigid motion at the "
+                   "restart's place from the arm's joints (carried), or that plus its motion on the carrier from the "
+                   "places seen a stride apart (seen)")
     p.add_argument("--known", nargs="*", default=[], choices=tuple(GROUPS),
                    help="constants measured, not identified (mass and com: a wrist force-torque sensor's payload)")
     p.add_argument("--known-error", type=float, default=0.0,

@@ -259,6 +259,40 @@ def _carrier_velocity(cfg: SimConfig):
     return jax.jit(jax.vmap(one))
 
 
+def carried_velocity(cfg: SimConfig, joint_pos, joint_vel, point, body_quat) -> np.ndarray:
+    """(J, 6) the free-joint velocity of a body that moves rigidly with the carrier: an object held by
+    friction, neither sliding nor spinning on it, as the arm's joint states tell (no sensor on the object).
+
+    Args:
+      joint_pos: (J, 6) arm joint angles (rad); joint_vel: (J, 6) their speeds (rad/s).
+      point: (J, 3) the body's frame origin (m, world); body_quat: (J, 4) its orientation (wxyz, world).
+    Returns:
+      MuJoCo's free-joint ``qvel`` layout: the origin's linear velocity in the world frame (m/s), then the
+      angular velocity in the body's own frame (rad/s): the carrier's, from forward mode through
+      ``arm_fk`` along the joint speeds."""
+    rows = [np.asarray(a, np.float32) for a in (joint_pos, joint_vel, point, body_quat)]
+    want = ((6,), (6,), (3,), (4,))
+    if len({r.shape[0] if r.ndim else -1 for r in rows}) != 1 or any(r.shape[1:] != w for r, w in zip(rows, want)):
+        raise ValueError("carried_velocity: joint_pos (J, 6), joint_vel (J, 6), point (J, 3), body_quat (J, 4), "
+                         f"got {[r.shape for r in rows]}")
+    lin, ang = _in_padded_rows(_carried_velocity(cfg), *rows)
+    return np.concatenate([lin, ang], axis=-1)
+
+
+@functools.lru_cache(maxsize=8)
+def _carried_velocity(cfg: SimConfig):
+    """The jitted ``carried_velocity``, once per config."""
+    fk = arm_fk(compile_scene(cfg, cfg.object.families[0]))
+    flip = jnp.array([1.0, -1.0, -1.0, -1.0], jnp.float32)
+
+    def one(q, qd, point, body_quat):
+        (pos, quat, _), (vel, dquat, _) = jax.jvp(fk, (q,), (qd,))
+        omega = 2.0 * _quat_mul(dquat, quat * flip)[1:]  # world frame: dq/dt = omega (x) q / 2
+        return vel + jnp.cross(omega, point - pos), rotate(body_quat * flip, omega)
+
+    return jax.jit(jax.vmap(one))
+
+
 def coulomb_slide(force, pos, vel, mu, dt: float):
     """A point mass sliding on the carrier under Coulomb friction: where an object would go along a path.
 

@@ -125,6 +125,34 @@ def test_carrier_force_from_logged_joints_matches_the_reference_paths():
         world.carrier_force(cfg, stamps, q[:10], qd)
 
 
+def test_carried_velocity_is_mujocos_rigid_motion_of_the_carrier():
+    """Oracle: for random arm states, the velocity ``carried_velocity`` gives a point fixed to the carrier is
+    C MuJoCo's (``mj_jac`` of that point on the carrier body times qvel), and the angular velocity in a
+    frame is the carrier's (``mj_objectVelocity``) turned into it; bad shapes are refused."""
+    cfg = SimConfig()
+    info = compile_scene(cfg, cfg.object.families[0])
+    m, d = info.model, mujoco.MjData(info.model)
+    rng = np.random.default_rng(3)
+    q, qd = rng.uniform(-2.0, 2.0, (5, 6)), rng.uniform(-3.0, 3.0, (5, 6))
+    point, quat = rng.uniform(-0.5, 0.5, (5, 3)), rng.normal(size=(5, 4))
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    got = world.carried_velocity(cfg, q, qd, point, quat)
+    for i in range(5):
+        d.qpos[:], d.qvel[:] = 0.0, 0.0
+        d.qpos[info.arm_qpos_adr], d.qvel[info.arm_dof_adr] = q[i], qd[i]
+        mujoco.mj_forward(m, d)
+        jacp, spin = np.zeros((3, m.nv)), np.zeros(6)
+        mujoco.mj_jac(m, d, jacp, None, point[i], info.carrier_body)
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, info.carrier_body, spin, 0)
+        body = np.zeros(3)
+        mujoco.mju_rotVecQuat(body, spin[:3], quat[i] * [1, -1, -1, -1])
+        np.testing.assert_allclose(got[i, :3], jacp @ d.qvel, rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(got[i, 3:], body, rtol=1e-4, atol=1e-4)
+    assert np.abs(got).max() > 1.0  # the states move the carrier
+    with pytest.raises(ValueError, match=r"point \(J, 3\)"):
+        world.carried_velocity(cfg, q, qd, point[:, :2], quat)
+
+
 def test_coulomb_slide_known_answers():
     """A point mass on the carrier: pushed harder than friction holds it slides at (|f| - mu f_z) g, held
     it stays, and a slide on a level carrier at rest stops after v^2 / (2 mu g) (within a step)."""

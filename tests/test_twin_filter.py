@@ -50,7 +50,8 @@ def test_true_hypothesis_repeats_the_rollout_and_keeps_the_top_weight(default_cf
     seen = twin_filter.seen_poses(sub, np.broadcast_to(np.minimum(grid + stride, t - 1), (rows.size, grid.size)))
     prior = twin_filter.prior_params(jax.random.key(1), default_cfg, rows.size, 3)
     params = np.concatenate([twin_filter.true_params(default_cfg, scn.take(rows))[:, None], prior], axis=1)
-    args = SimpleNamespace(look=look, stride=stride, sigma_mm=2.0, sigma_deg=2.0, resample_below=0.0, shrink=0.2)
+    args = SimpleNamespace(look=look, stride=stride, sigma_mm=2.0, sigma_deg=2.0, resample_below=0.0, shrink=0.2,
+                           velocity="true")
     noise = np.zeros((rows.size, grid.size, 6))  # a perfect seen state
     out = twin_filter.run_filter(native_sim, scn.take(rows), sub, grid, length, seen, noise, params, jax.random.key(2),
                                  args)
@@ -148,3 +149,45 @@ def test_restart_noise_moves_and_tilts_the_object(default_cfg, native_sim, nativ
     lean = np.arccos(np.clip(np.sum(start[:, 6:9] * now[:, 6:9], axis=1), -1.0, 1.0))
     # 10 degrees where the up axis is square to the world's x (an object that already leans turns a little less)
     assert np.all(np.degrees(lean) <= 10.0 + 1e-3) and np.all(np.degrees(lean) > 9.5), np.degrees(lean)
+
+
+def test_seen_slip_known_answers():
+    """Places seen moving 3 mm a stride along x and turning 0.1 rad a stride in the carrier's frame: the
+    backward difference gives 3 mm / (stride dt) and 0.1 rad / (stride dt), and 0 at grid frame 0."""
+    g, stride, dt = 5, 3, 1 / 30
+    steps = np.arange(g + 1)  # grid frames 0..g: the first seen at frame 0, ``seen`` a stride after each
+    poses = np.zeros((1, g + 1, 9))
+    poses[0, :, 0] = 0.003 * steps
+    poses[0, :, 3], poses[0, :, 4] = np.cos(0.1 * steps + 3.1), np.sin(0.1 * steps + 3.1)  # across +-pi
+    poses[0, :, 8] = 1.0
+    slip = twin_filter.seen_slip(poses[:, 0], poses[:, 1:], stride, dt)
+    assert slip.shape == (1, g, 4)
+    np.testing.assert_allclose(slip[0, 0], 0.0, atol=1e-12)
+    np.testing.assert_allclose(slip[0, 1:, 0], 0.003 / (stride * dt))
+    np.testing.assert_allclose(slip[0, 1:, 3], 0.1 / (stride * dt))
+    np.testing.assert_allclose(slip[0, :, 1:3], 0.0, atol=1e-12)
+
+
+def test_known_velocity_is_the_carriers_plus_the_seen_slip(default_cfg, native_batch):
+    """An object held by friction moves with the carrier: the velocity the arm's joints give is the
+    simulator's to centimetres a second where the object moves at decimetres a second; the slip seen a
+    stride apart halves the worst error (the objects that slide)."""
+    scn, rollout = native_batch
+    n, stride, frame = scn.batch_size, 3, 45
+    grid = np.arange(0, 150 - stride, stride)
+    seen = twin_filter.seen_poses(rollout, np.broadcast_to(grid + stride, (n, grid.size)))
+    first = twin_filter.seen_poses(rollout, np.zeros((n, 1), np.int64))[:, 0]
+    slip = twin_filter.seen_slip(first, seen, stride, 1 / default_cfg.physics.frame_rate_hz)
+    info = twin_filter.compile_scene(default_cfg, default_cfg.object.families[0])
+    adr, dof = info.object_qpos_adr, info.object_dof_adr
+    fail = np.asarray(rollout.fail_frame)
+    rows = np.nonzero((fail < 0) | (fail > frame + stride))[0]
+    pose = np.asarray(rollout.qpos)[rows, frame, adr:adr + 7]
+    truth = np.asarray(rollout.qvel)[rows, frame, dof:dof + 3]
+    err = {}
+    for name, s in (("carried", None), ("seen", slip[rows, frame // stride])):
+        vel = twin_filter.known_velocity(default_cfg, rollout, rows, frame, pose, s)
+        err[name] = np.linalg.norm(vel[:, :3] - truth, axis=1)
+    assert rows.size > 12 and np.median(np.linalg.norm(truth, axis=1)) > 0.2
+    assert np.median(err["carried"]) < 0.03 and np.median(err["seen"]) < 0.03, err
+    assert err["seen"].max() < 0.6 * err["carried"].max(), err
