@@ -10,8 +10,13 @@
 #   known288    known96 on 288 trajectories of each split
 #   knownerr288 knownerr96 with each restart's object and seen place 1.4 mm off (--place-noise 1.4), 288 of each
 #   knownall    known96 on the whole splits
+#   seen288     known288 restarted with the velocity a robot knows (--velocity seen: the carrier's rigid motion
+#               from the arm's joints plus the slip seen from the places a stride apart), the run kept (.npz)
+#   robot288    seen288 with knownerr288's errors and a 2-degree tilt error in every restart: what a robot with a
+#               payload sensor and the two calibrated cameras can know, the run kept
+#   known288s   known288 again with the run kept (which failures does it miss, and why?)
 # known96 and knownerr96 ran on the CPU (2026-12-24, 940-960 s each on 2 cores; about 170 s expected on 16 threads,
-# 3x that for the 288 samples: 380 s each on one H200 host the same day), so the default runs what is left.
+# 3x that for the 288 samples: 380 s each on one H200 host the same day); the default runs the seen-state steps.
 #   RES=/tmp/w/res STEPS="known288 k64" bash benchmarks/gpu_filter.sh
 RES=${RES:-/tmp/w/res}; mkdir -p "$RES"
 step() {
@@ -20,7 +25,7 @@ step() {
   python3 benchmarks/twin_filter.py "$@" --out "$RES/$name.md" >> "$RES/steps.log" 2>&1
   echo "$name: rc $? in $(( $(date +%s) - t0 )) s (twin_filter.py $*)" >> "$RES/times.log"
 }
-for s in ${STEPS:-pose96 k64 knownall}; do
+for s in ${STEPS:-seen288 robot288 known288s}; do
   case $s in
     known96) step known96 --inputs runs/filter_inputs_96.npz --particles 16 --known mass com ;;
     knownerr96) step knownerr96 --inputs runs/filter_inputs_96.npz --particles 16 --known mass com --known-error 0.05 ;;
@@ -29,6 +34,12 @@ for s in ${STEPS:-pose96 k64 knownall}; do
     known288) step known288 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com ;;
     knownerr288) step knownerr288 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com --known-error 0.05 \
       --place-noise 1.4 ;;
+    seen288) step seen288 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com --velocity seen \
+      --save "$RES/seen288.npz" ;;
+    robot288) step robot288 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com --known-error 0.05 \
+      --place-noise 1.4 --tilt-noise 2 --velocity seen --save "$RES/robot288.npz" ;;
+    known288s) step known288s --inputs runs/filter_inputs_288.npz --particles 16 --known mass com \
+      --save "$RES/known288s.npz" ;;
     knownall) step knownall --inputs runs/filter_inputs_all.npz --particles 16 --known mass com ;;
     *) echo "unknown step $s" >> "$RES/times.log" ;;
   esac
