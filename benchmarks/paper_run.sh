@@ -8,7 +8,8 @@
 #   RUN=runs/paper_b EXTRA_SET="train.anticipation=10" ...  # another run on the same data, more overrides
 #   DATA=data/paper_sweep RUN=runs/paper_sweep ...           # another dataset directory (default data/paper)
 # Training gets whatever is left of SCRIPT_SECONDS_BEFORE_EVALUATION (default 360) after the dataset
-# and features, at least 60 s.
+# and features, at least 60 s; TRAIN_S=300 fixes it instead (A/B runs whose steps find the data built or not).
+# The script exits with train.py's status.
 set -o pipefail
 OUT=${OUT:-runs/paper_out}
 DATA=${DATA:-data/paper}
@@ -28,15 +29,18 @@ if [ ! -f "$DATA/features/manifest.json" ]; then
     >> "$OUT/timeline.txt" 2>&1
 fi
 stamp "features ready"
-TRAIN_S=$(( BUDGET_S - ($(date +%s) - start) ))
-[ "$TRAIN_S" -lt 60 ] && TRAIN_S=60
+if [ -z "${TRAIN_S:-}" ]; then
+  TRAIN_S=$(( BUDGET_S - ($(date +%s) - start) ))
+  [ "$TRAIN_S" -lt 60 ] && TRAIN_S=60
+fi
 RUN=${RUN:-runs/paper}
 # Validation on the whole split (train.py's default): 192 trajectories picked worse epochs (experiment log row 67).
 # shellcheck disable=SC2086  # EXTRA_SET: whitespace-separated overrides
 python train.py --dataset "$DATA" --run "$RUN" --epochs "$EPOCHS" --no-progress \
   --set train.batch_size=256 train.steps_per_epoch=500 \
         "train.time_limit_s=$TRAIN_S" ${EXTRA_SET:-} > "$OUT/train.log" 2>&1
-stamp "trained and evaluated (rc $?)"
+train_rc=$?
+stamp "trained and evaluated (rc $train_rc, $TRAIN_S s of training)"
 cp "$RUN"/report.md "$RUN"/metrics.json "$RUN"/risk_curves.png "$RUN"/threshold_sweep.png "$OUT/" 2>/dev/null
 if [ "${BASELINES:-0}" = 1 ]; then  # issue 16: Fail-Detect and FIPER beside this run (ResNet-18 policy)
   python evaluate.py --run "$RUN" --baselines --out "$OUT/baselines" --no-progress > "$OUT/baselines.log" 2>&1
@@ -49,3 +53,4 @@ timeout 25 python benchmarks/bench_render.py --batch 16 128 >> "$OUT/bench.md" 2
 timeout 45 python benchmarks/bench_train.py --batch 256 --dataset "$DATA" >> "$OUT/bench.md" 2>/dev/null
 fi
 stamp "done"
+exit "$train_rc"
