@@ -26,9 +26,9 @@ without simulating.
 By default restarts start from the true state of the frame (object tilt and spin included): what is measured
 is the identification of the constants, with perfect state estimation. ``--velocity carried`` replaces the
 object's velocity by what the arm's joint states give (the carrier's rigid motion at the object's place: no
-slip, no spin of its own), ``--velocity seen`` adds its motion on the carrier from the places seen a stride
-apart (with ``--place-noise``'s error); with ``--place-noise`` and ``--tilt-noise`` that is a restart from
-what a robot can know, the constants aside.
+slip, no spin of its own), ``--velocity seen`` adds its motion on the carrier as the cameras see it (the
+difference of its place and orientation over ``--slip-frames``, each sight with the noise options' errors);
+with ``--place-noise`` and ``--tilt-noise`` that is a restart from what a robot can know, the constants aside.
 """
 
 from __future__ import annotations
@@ -137,13 +137,25 @@ def pose_loglik(pred: np.ndarray, seen: np.ndarray, sigma_m: float, sigma_rad: f
     return ll - 0.5 * np.sum((pred[..., 3:] - seen[..., 3:]) ** 2, -1) / sigma_rad ** 2
 
 
+def quat_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(..., 4) the Hamilton products of quaternions ``a`` and ``b`` (..., 4), wxyz; shapes broadcast."""
+    aw, av, bw, bv = a[..., :1], a[..., 1:], b[..., :1], b[..., 1:]
+    return np.concatenate([aw * bw - np.sum(av * bv, -1, keepdims=True), aw * bv + bw * av + np.cross(av, bv)], -1)
+
+
+def quat_rotvec(q: np.ndarray) -> np.ndarray:
+    """(..., 3) the rotation vectors (rad) of unit quaternions (..., 4), wxyz: the shorter way round."""
+    q = np.where(q[..., :1] < 0, -q, q)
+    norm = np.linalg.norm(q[..., 1:], axis=-1, keepdims=True)
+    return 2.0 * np.arctan2(norm, q[..., :1]) * q[..., 1:] / np.maximum(norm, 1e-12)
+
+
 def turned(quat: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
     """(M, 4) the unit quaternions ``quat`` (M, 4), wxyz, turned by the world-frame rotation vectors
     ``rotvec`` (M, 3) (rad): an orientation seen with that error."""
     angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
-    w, v = np.cos(angle / 2), rotvec / np.maximum(angle, 1e-12) * np.sin(angle / 2)
-    qw, qv = quat[:, :1], quat[:, 1:]
-    out = np.concatenate([w * qw - np.sum(v * qv, -1, keepdims=True), w * qv + qw * v + np.cross(v, qv)], -1)
+    turn = np.concatenate([np.cos(angle / 2), rotvec / np.maximum(angle, 1e-12) * np.sin(angle / 2)], -1)
+    out = quat_product(turn, quat)
     return out / np.linalg.norm(out, axis=-1, keepdims=True)
 
 
@@ -158,7 +170,7 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
         then a rotation vector (rad) that turns its orientation (``turned``).
       velocity: the object's velocity at the restart: ``true`` the simulator's, ``carried`` the carrier's rigid
         motion at the restart's place (the arm's joint states: what a robot knows), ``seen`` that plus
-        ``slip`` (M, 4), its motion on the carrier seen from the places (``seen_slip``).
+        ``slip`` (M, 6), its motion on the carrier seen from the last frames (``seen_motion``).
     Returns:
       fall_in: (M, K) frames until the hypothesis's object falls on the plan (``look`` + 1: not within
         ``look``; an invalid continuation: 0).
@@ -196,33 +208,49 @@ def known_velocity(cfg: SimConfig, rollout, rows: np.ndarray, frame: int, pose: 
                    slip: np.ndarray | None) -> np.ndarray:
     """(M, 6) the object's free-joint velocity at ``frame`` as a robot can know it: carried rigidly by the
     carrier at the restart's ``pose`` (M, 7: position, wxyz), from the arm's joint states
-    (``world.carried_velocity``), plus, where ``slip`` (M, 4) is given, its seen motion on the carrier (m/s
-    in the carrier's frame, then the yaw rate about the carrier's normal, rad/s)."""
+    (``world.carried_velocity``), plus, where ``slip`` (M, 6) is given, its seen motion on the carrier
+    (``seen_motion``: linear, m/s, then angular, rad/s, in the carrier's frame)."""
     info = compile_scene(cfg, cfg.object.families[0])
     qpos, qvel = np.asarray(rollout.qpos)[rows, frame], np.asarray(rollout.qvel)[rows, frame]
     vel = carried_velocity(cfg, qpos[:, info.arm_qpos_adr], qvel[:, info.arm_dof_adr], pose[:, :3], pose[:, 3:])
     if slip is not None:
         qc, slip = np.asarray(rollout.carrier_quat, np.float32)[rows, frame], np.float32(slip)
-        normal = np.asarray(rotate(qc, np.broadcast_to(np.float32([0.0, 0.0, 1.0]), (rows.size, 3))))
         flip = np.float32([1.0, -1.0, -1.0, -1.0])
         vel[:, :3] += np.asarray(rotate(qc, slip[:, :3]))
-        vel[:, 3:] += np.asarray(rotate(np.float32(pose[:, 3:]) * flip, normal * slip[:, 3:]))
+        vel[:, 3:] += np.asarray(rotate(np.float32(pose[:, 3:]) * flip, rotate(qc, slip[:, 3:])))
     return vel
 
 
-def seen_slip(first: np.ndarray, seen: np.ndarray, stride: int, dt: float) -> np.ndarray:
-    """(N, G, 4) the object's motion on the carrier at each grid frame from the poses seen: the backward
-    difference over one stride of its seen place (m/s, the carrier's frame) and of its yaw there (rad/s).
+def seen_relative(rollout, frames: np.ndarray, noise: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The object as seen in the carrier's frame at ``frames`` (N, G) of a rollout, with the seen state's
+    error ``noise`` (N, G, 6; ``restart_step``'s): its place (N, G, 3) (m) and orientation (N, G, 4) (wxyz)."""
+    rows = np.arange(frames.shape[0])[:, None]
+    pick = lambda x: np.asarray(x, np.float64)[rows, frames]
+    qc, qo = pick(rollout.carrier_quat), pick(rollout.object_quat)
+    qo = turned(qo.reshape(-1, 4), noise[..., 3:].reshape(-1, 3)).reshape(qo.shape)
+    flip = np.array([1.0, -1.0, -1.0, -1.0])
+    place = np.asarray(in_frame(np.float32(qc), np.float32(pick(rollout.carrier_pos)),
+                                np.float32(pick(rollout.object_pos) + noise[..., :3])), np.float64)
+    return place, quat_product(qc * flip, qo)
+
+
+def seen_motion(rollout, grid: np.ndarray, span: int, noise: np.ndarray, before: np.ndarray,
+                dt: float) -> np.ndarray:
+    """(N, G, 6) the object's motion on the carrier at each grid frame as the cameras see it: the backward
+    difference over ``span`` frames of its seen place (m/s), then the rotation between its seen orientations
+    (rad/s), both in the carrier's frame; 0 at frame 0 (it starts at rest).
 
     Args:
-      first: (N, 9) the pose seen at grid frame 0 (``seen_poses``, the place with its error).
-      seen: (N, G, 9) the poses seen a stride after each grid frame; grid frame g's own is ``seen[:, g - 1]``.
+      grid: (G,) the frames; noise: (N, G, 6) the seen state's error at each (``restart_step``); before:
+        (N, G, 6) the error of the sight ``span`` frames earlier (an independent draw).
     """
-    places = np.concatenate([first[:, None], seen[:, :-1]], axis=1)  # (N, G, 9) seen at each grid frame
-    before = np.concatenate([places[:, :1], places[:, :-1]], axis=1)
-    yaw = lambda p: np.arctan2(p[..., 4], p[..., 3])
-    turn = np.angle(np.exp(1j * (yaw(places) - yaw(before))))
-    return np.concatenate([places[..., :3] - before[..., :3], turn[..., None]], -1) / (stride * dt)
+    now = np.broadcast_to(grid, (noise.shape[0], grid.size))
+    then = np.maximum(now - span, 0)
+    (p1, q1), (p0, q0) = seen_relative(rollout, now, noise), seen_relative(rollout, then, before)
+    flip = np.array([1.0, -1.0, -1.0, -1.0])
+    steps = np.maximum(now - then, 1)[..., None] * dt
+    motion = np.concatenate([p1 - p0, quat_rotvec(quat_product(q1, q0 * flip))], -1) / steps
+    return np.where((now > then)[..., None], motion, 0.0)
 
 
 GROUPS = {"friction": slice(0, 1), "mass": slice(1, 2), "inertia": slice(2, 5), "com": slice(5, 8)}
@@ -268,7 +296,7 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
       params: (N, K, 8) the initial hypotheses (``prior_params``); ``key`` the resamplings'.
       args: ``look``, ``stride``, ``sigma_mm``, ``sigma_deg``, ``resample_below``, ``shrink``, ``velocity`` (the
         CLI's).
-      slip: (N, G, 4) the object's motion on the carrier seen at each grid frame (``seen_slip``; for the
+      slip: (N, G, 6) the object's motion on the carrier seen at each grid frame (``seen_motion``; for the
         ``seen`` velocity).
     Returns:
       ``fall_in`` (N, K, G) each hypothesis's frames to a fall, ``weight`` (N, K, G) the weights it had
@@ -351,10 +379,12 @@ def simulate_split(inputs: dict, split: str, args, key: jax.Array) -> dict[str, 
     seen = seen_poses(rollout, np.broadcast_to(later, (pick.size, grid.size)))
     seen[..., :3] += noise[:, 1:, :3]
     slip = None
-    if args.velocity == "seen":
-        first = seen_poses(rollout, np.zeros((pick.size, 1), np.int64))[:, 0]
-        first[:, :3] += noise[:, 0, :3]
-        slip = seen_slip(first, seen, args.stride, 1.0 / cfg.physics.frame_rate_hz)
+    if args.velocity == "seen":  # the sight args.slip_frames earlier has its own error, drawn as the others
+        before = np.zeros((pick.size, grid.size, 6))
+        before[..., :2] = rng.normal(0.0, args.place_noise * 1e-3, before.shape[:2] + (2,))
+        if args.tilt_noise:
+            before[..., 3:5] = rng.normal(0.0, np.radians(args.tilt_noise), before.shape[:2] + (2,))
+        slip = seen_motion(rollout, grid, args.slip_frames, noise[:, :-1], before, 1.0 / cfg.physics.frame_rate_hz)
     k2, k1 = jax.random.split(key)  # k1 the prior's draw, k2 the resamplings'
     k3 = jax.random.fold_in(key, 1)  # the measurement's
     params = measured_params(prior_params(k1, cfg, pick.size, args.particles), true_params(cfg, scn), args.known,
@@ -390,7 +420,8 @@ def report(runs: dict[str, dict], args) -> str:
             f"{args.look} frames, likelihood sigma {args.sigma_mm:g} mm and {args.sigma_deg:g} deg, resampled below "
             f"an effective share of "
             f"{args.resample_below:g} (jitter h = {args.shrink:g}); place noise {args.place_noise} mm, tilt noise "
-            f"{vars(args).get('tilt_noise', 0.0)} deg, velocity {vars(args).get('velocity', 'true')}; "
+            f"{vars(args).get('tilt_noise', 0.0)} deg, velocity {vars(args).get('velocity', 'true')}"
+            + (f" (slip over {args.slip_frames} frames)" if vars(args).get("velocity") == "seen" else "") + "; "
             + (f"measured: {', '.join(args.known)} (error {args.known_error:g}, weight "
                f"{vars(args).get('weight_error', 0.0):g} N); " if args.known else "") + "rule picked "
             f"on {args.pick} ({runs[args.pick]['pick'].size}), scored on {args.score} ({sc['pick'].size}, "
@@ -402,7 +433,7 @@ def report(runs: dict[str, dict], args) -> str:
 
 
 SIMULATION_ARGS = ("particles", "stride", "look", "sigma_mm", "sigma_deg", "resample_below", "shrink", "place_noise",
-                   "tilt_noise", "velocity", "known", "known_error", "weight_error", "seed")
+                   "tilt_noise", "velocity", "slip_frames", "known", "known_error", "weight_error", "seed")
 """The settings a ``--save``d run keeps (``--load`` reports them)."""
 
 
@@ -428,8 +459,10 @@ def parser() -> argparse.ArgumentParser:
                    "axes (an orientation estimate's error)")
     p.add_argument("--velocity", default="true", choices=VELOCITIES,
                    help="each restart's object velocity: the simulator's (true), the carrier's rigid motion at the "
-                   "restart's place from the arm's joints (carried), or that plus its motion on the carrier from the "
-                   "places seen a stride apart (seen)")
+                   "restart's place from the arm's joints (carried), or that plus its motion on the carrier seen "
+                   "(seen: place and orientation --slip-frames apart, each with the noise options' errors)")
+    p.add_argument("--slip-frames", type=int, default=1, metavar="D",
+                   help="--velocity seen: the motion on the carrier from the sights D frames apart")
     p.add_argument("--known", nargs="*", default=[], choices=tuple(GROUPS),
                    help="constants measured, not identified (mass and com: a wrist force-torque sensor's payload)")
     p.add_argument("--known-error", type=float, default=0.0,

@@ -151,43 +151,54 @@ def test_restart_noise_moves_and_tilts_the_object(default_cfg, native_sim, nativ
     assert np.all(np.degrees(lean) <= 10.0 + 1e-3) and np.all(np.degrees(lean) > 9.5), np.degrees(lean)
 
 
-def test_seen_slip_known_answers():
-    """Places seen moving 3 mm a stride along x and turning 0.1 rad a stride in the carrier's frame: the
-    backward difference gives 3 mm / (stride dt) and 0.1 rad / (stride dt), and 0 at grid frame 0."""
-    g, stride, dt = 5, 3, 1 / 30
-    steps = np.arange(g + 1)  # grid frames 0..g: the first seen at frame 0, ``seen`` a stride after each
-    poses = np.zeros((1, g + 1, 9))
-    poses[0, :, 0] = 0.003 * steps
-    poses[0, :, 3], poses[0, :, 4] = np.cos(0.1 * steps + 3.1), np.sin(0.1 * steps + 3.1)  # across +-pi
-    poses[0, :, 8] = 1.0
-    slip = twin_filter.seen_slip(poses[:, 0], poses[:, 1:], stride, dt)
-    assert slip.shape == (1, g, 4)
-    np.testing.assert_allclose(slip[0, 0], 0.0, atol=1e-12)
-    np.testing.assert_allclose(slip[0, 1:, 0], 0.003 / (stride * dt))
-    np.testing.assert_allclose(slip[0, 1:, 3], 0.1 / (stride * dt))
-    np.testing.assert_allclose(slip[0, :, 1:3], 0.0, atol=1e-12)
+def test_seen_motion_known_answers():
+    """A rollout whose object moves 2 mm a frame along the carrier's x and turns 0.05 rad a frame about its
+    normal: the backward differences give 60 mm/s and 1.5 rad/s in the carrier's frame at any span, 0 at
+    frame 0, whatever the carrier's own pose; a seen place's error enters as its difference."""
+    n, frames, dt = 2, 12, 1 / 30
+    t = np.arange(frames)
+    turn = lambda a, axis: np.concatenate([np.cos(a / 2)[..., None], np.sin(a / 2)[..., None] * np.asarray(axis)], -1)
+    qc = np.broadcast_to(turn(np.array([0.3, -1.2]), [1.0, 0.0, 0.0])[:, None], (n, frames, 4))  # carriers tilted
+    pc = np.broadcast_to(np.array([0.1, 0.2, 0.5]), (n, frames, 3))
+    rel_place = np.stack([0.002 * t, np.zeros(frames), np.full(frames, 0.03)], -1)
+    rel_quat = turn(0.05 * t, [0.0, 0.0, 1.0])
+    po = pc + np.stack([np.asarray(twin_filter.rotate(np.float32(qc[i]), np.float32(rel_place))) for i in range(n)])
+    qo = twin_filter.quat_product(qc, rel_quat)
+    rollout = SimpleNamespace(carrier_quat=qc, carrier_pos=pc, object_pos=po, object_quat=qo)
+    grid, zero = np.array([0, 3, 6, 9]), np.zeros((n, 4, 6))
+    for span in (1, 3):
+        motion = twin_filter.seen_motion(rollout, grid, span, zero, zero, dt)
+        np.testing.assert_allclose(motion[:, 0], 0.0)
+        np.testing.assert_allclose(motion[:, 1:], np.broadcast_to([0.06, 0, 0, 0, 0, 1.5], (n, 3, 6)), atol=2e-4)
+    off = zero.copy()
+    off[:, :, 1] = 1e-3  # the later sight 1 mm off along the world's y: the carrier's tilt about x turns it
+    tilt = np.array([0.3, -1.2])[:, None]
+    np.testing.assert_allclose(twin_filter.seen_motion(rollout, grid, 1, off, zero, dt)[:, 1:, :3],
+                               np.stack(np.broadcast_arrays(0.06, 0.03 * np.cos(tilt), -0.03 * np.sin(tilt)), -1)
+                               .repeat(3, axis=1),
+                               atol=2e-4)
+    np.testing.assert_allclose(twin_filter.quat_rotvec(turn(np.array([0.4, 5.0]), [0.0, 1.0, 0.0])),
+                               [[0.0, 0.4, 0.0], [0.0, 5.0 - 2 * np.pi, 0.0]], atol=1e-12)
 
 
-def test_known_velocity_is_the_carriers_plus_the_seen_slip(default_cfg, native_batch):
+def test_known_velocity_is_the_carriers_plus_the_seen_motion(default_cfg, native_batch):
     """An object held by friction moves with the carrier: the velocity the arm's joints give is the
-    simulator's to centimetres a second where the object moves at decimetres a second; the slip seen a
-    stride apart halves the worst error (the objects that slide)."""
+    simulator's to centimetres a second where the object moves at decimetres a second; its motion on the
+    carrier seen a frame earlier halves the worst errors of the objects that slide and tip."""
     scn, rollout = native_batch
-    n, stride, frame = scn.batch_size, 3, 45
-    grid = np.arange(0, 150 - stride, stride)
-    seen = twin_filter.seen_poses(rollout, np.broadcast_to(grid + stride, (n, grid.size)))
-    first = twin_filter.seen_poses(rollout, np.zeros((n, 1), np.int64))[:, 0]
-    slip = twin_filter.seen_slip(first, seen, stride, 1 / default_cfg.physics.frame_rate_hz)
+    n, frame = scn.batch_size, 45
+    grid, zero = np.array([frame]), np.zeros((n, 1, 6))
+    slip = twin_filter.seen_motion(rollout, grid, 1, zero, zero, 1 / default_cfg.physics.frame_rate_hz)
     info = twin_filter.compile_scene(default_cfg, default_cfg.object.families[0])
     adr, dof = info.object_qpos_adr, info.object_dof_adr
     fail = np.asarray(rollout.fail_frame)
-    rows = np.nonzero((fail < 0) | (fail > frame + stride))[0]
+    rows = np.nonzero((fail < 0) | (fail > frame + 3))[0]
     pose = np.asarray(rollout.qpos)[rows, frame, adr:adr + 7]
-    truth = np.asarray(rollout.qvel)[rows, frame, dof:dof + 3]
+    truth = np.asarray(rollout.qvel)[rows, frame, dof:dof + 6]
     err = {}
-    for name, s in (("carried", None), ("seen", slip[rows, frame // stride])):
+    for name, s in (("carried", None), ("seen", slip[rows, 0])):
         vel = twin_filter.known_velocity(default_cfg, rollout, rows, frame, pose, s)
-        err[name] = np.linalg.norm(vel[:, :3] - truth, axis=1)
-    assert rows.size > 12 and np.median(np.linalg.norm(truth, axis=1)) > 0.2
-    assert np.median(err["carried"]) < 0.03 and np.median(err["seen"]) < 0.03, err
-    assert err["seen"].max() < 0.6 * err["carried"].max(), err
+        err[name] = np.abs(vel - truth).reshape(-1, 2, 3).max(-1)  # (rows, linear / angular)
+    assert rows.size > 12 and np.median(np.linalg.norm(truth[:, :3], axis=1)) > 0.2
+    assert (np.median(err["carried"], 0) < [0.03, 0.1]).all() and (np.median(err["seen"], 0) < [0.03, 0.1]).all(), err
+    assert (err["seen"].max(0) < 0.5 * err["carried"].max(0)).all(), err
