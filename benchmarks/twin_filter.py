@@ -487,6 +487,8 @@ def main(argv=None) -> int:
         p.error("--pick and --score must differ (the rule is chosen on one, scored on the other)")
     if not 0 < args.stride < args.look:
         p.error("--stride must be positive and below --look (a restart is checked a stride later)")
+    if args.slip_frames < 1:
+        p.error("--slip-frames must be at least 1 (the sights it differences lie that many frames apart)")
     t0 = time.perf_counter()
     splits = (args.pick, args.score)
     if args.load:
