@@ -11,8 +11,9 @@
 #   knownerr288 knownerr96 with each restart's object and seen place 1.4 mm off (--place-noise 1.4), 288 of each
 #   knownall    known96 on the whole splits
 #   seen288     known288 restarted with the velocity a robot knows (--velocity seen: the carrier's rigid motion
-#               from the arm's joints plus the slip seen from the places a stride apart), the run kept (.npz)
-#   robot288    seen288 with knownerr288's errors and a 2-degree tilt error in every restart: what a robot with a
+#               from the arm's joints plus the object's motion on it from two sights a frame apart, place and
+#               orientation), the run kept (.npz)
+#   robot288    seen288 with knownerr288's errors and a 2-degree tilt error in every sight: what a robot with a
 #               payload sensor and the two calibrated cameras can know, the run kept
 #   known288s   known288 again with the run kept (which failures does it miss, and why?)
 # known96 and knownerr96 ran on the CPU (2026-12-24, 940-960 s each on 2 cores; about 170 s expected on 16 threads,

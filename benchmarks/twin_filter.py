@@ -143,6 +143,11 @@ def quat_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.concatenate([aw * bw - np.sum(av * bv, -1, keepdims=True), aw * bv + bw * av + np.cross(av, bv)], -1)
 
 
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    """(..., 4) the conjugates of quaternions (..., 4), wxyz, in their dtype: the inverse rotations of unit ones."""
+    return q * np.array([1.0, -1.0, -1.0, -1.0], q.dtype)
+
+
 def quat_rotvec(q: np.ndarray) -> np.ndarray:
     """(..., 3) the rotation vectors (rad) of unit quaternions (..., 4), wxyz: the shorter way round."""
     q = np.where(q[..., :1] < 0, -q, q)
@@ -215,9 +220,8 @@ def known_velocity(cfg: SimConfig, rollout, rows: np.ndarray, frame: int, pose: 
     vel = carried_velocity(cfg, qpos[:, info.arm_qpos_adr], qvel[:, info.arm_dof_adr], pose[:, :3], pose[:, 3:])
     if slip is not None:
         qc, slip = np.asarray(rollout.carrier_quat, np.float32)[rows, frame], np.float32(slip)
-        flip = np.float32([1.0, -1.0, -1.0, -1.0])
         vel[:, :3] += np.asarray(rotate(qc, slip[:, :3]))
-        vel[:, 3:] += np.asarray(rotate(np.float32(pose[:, 3:]) * flip, rotate(qc, slip[:, 3:])))
+        vel[:, 3:] += np.asarray(rotate(quat_conj(np.float32(pose[:, 3:])), rotate(qc, slip[:, 3:])))
     return vel
 
 
@@ -228,10 +232,9 @@ def seen_relative(rollout, frames: np.ndarray, noise: np.ndarray) -> tuple[np.nd
     pick = lambda x: np.asarray(x, np.float64)[rows, frames]
     qc, qo = pick(rollout.carrier_quat), pick(rollout.object_quat)
     qo = turned(qo.reshape(-1, 4), noise[..., 3:].reshape(-1, 3)).reshape(qo.shape)
-    flip = np.array([1.0, -1.0, -1.0, -1.0])
     place = np.asarray(in_frame(np.float32(qc), np.float32(pick(rollout.carrier_pos)),
                                 np.float32(pick(rollout.object_pos) + noise[..., :3])), np.float64)
-    return place, quat_product(qc * flip, qo)
+    return place, quat_product(quat_conj(qc), qo)
 
 
 def seen_motion(rollout, grid: np.ndarray, span: int, noise: np.ndarray, before: np.ndarray,
@@ -247,9 +250,8 @@ def seen_motion(rollout, grid: np.ndarray, span: int, noise: np.ndarray, before:
     now = np.broadcast_to(grid, (noise.shape[0], grid.size))
     then = np.maximum(now - span, 0)
     (p1, q1), (p0, q0) = seen_relative(rollout, now, noise), seen_relative(rollout, then, before)
-    flip = np.array([1.0, -1.0, -1.0, -1.0])
     steps = np.maximum(now - then, 1)[..., None] * dt
-    motion = np.concatenate([p1 - p0, quat_rotvec(quat_product(q1, q0 * flip))], -1) / steps
+    motion = np.concatenate([p1 - p0, quat_rotvec(quat_product(q1, quat_conj(q0)))], -1) / steps
     return np.where((now > then)[..., None], motion, 0.0)
 
 
