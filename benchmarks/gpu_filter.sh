@@ -16,8 +16,12 @@
 #   robot288    seen288 with knownerr288's errors and a 2-degree tilt error in every sight: what a robot with a
 #               payload sensor and the two calibrated cameras can know, the run kept
 #   known288s   known288 again with the run kept (which failures does it miss, and why?)
+#   own288      seen288 with the state filter (--velocity own): each hypothesis restarted with its own motion on the
+#               carrier, simulated from its last restart, not the two sights' difference; the run kept
+#   ownrobot288 robot288 with the state filter: what a robot with a payload sensor and the two cameras can know
 # known96 and knownerr96 ran on the CPU (2026-12-24, 940-960 s each on 2 cores; about 170 s expected on 16 threads,
-# 3x that for the 288 samples: 380 s each on one H200 host the same day); the default runs the seen-state steps.
+# 3x that for the 288 samples: 380 s each on one H200 host the same day); the default runs the
+# robot-knowable steps first (state filter, then the sights' difference), then the exact-sight ones.
 #   RES=/tmp/w/res STEPS="known288 k64" bash benchmarks/gpu_filter.sh
 RES=${RES:-/tmp/w/res}; mkdir -p "$RES"
 step() {
@@ -26,7 +30,7 @@ step() {
   python3 benchmarks/twin_filter.py "$@" --out "$RES/$name.md" >> "$RES/steps.log" 2>&1
   echo "$name: rc $? in $(( $(date +%s) - t0 )) s (twin_filter.py $*)" >> "$RES/times.log"
 }
-for s in ${STEPS:-seen288 robot288 known288s}; do
+for s in ${STEPS:-ownrobot288 robot288 own288 seen288 known288s}; do
   case $s in
     known96) step known96 --inputs runs/filter_inputs_96.npz --particles 16 --known mass com ;;
     knownerr96) step knownerr96 --inputs runs/filter_inputs_96.npz --particles 16 --known mass com --known-error 0.05 ;;
@@ -41,6 +45,10 @@ for s in ${STEPS:-seen288 robot288 known288s}; do
       --place-noise 1.4 --tilt-noise 2 --velocity seen --save "$RES/robot288.npz" ;;
     known288s) step known288s --inputs runs/filter_inputs_288.npz --particles 16 --known mass com \
       --save "$RES/known288s.npz" ;;
+    own288) step own288 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com --velocity own \
+      --save "$RES/own288.npz" ;;
+    ownrobot288) step ownrobot288 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com --known-error 0.05 \
+      --place-noise 1.4 --tilt-noise 2 --velocity own --save "$RES/ownrobot288.npz" ;;
     knownall) step knownall --inputs runs/filter_inputs_all.npz --particles 16 --known mass com ;;
     *) echo "unknown step $s" >> "$RES/times.log" ;;
   esac

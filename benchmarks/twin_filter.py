@@ -90,7 +90,7 @@ def particle_scenarios(cfg: SimConfig, scn: Scenario, params: np.ndarray, rows: 
 
 
 def resample(key: jax.Array, logw: np.ndarray, params: np.ndarray, bounds: np.ndarray, shrink: float
-             ) -> tuple[np.ndarray, np.ndarray]:
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Systematic resampling with Liu-West jitter, per trajectory.
 
     Args:
@@ -101,7 +101,8 @@ def resample(key: jax.Array, logw: np.ndarray, params: np.ndarray, bounds: np.nd
       shrink: h in (0, 1): each copy moves towards the weighted mean by 1 - sqrt(1 - h^2) and gets a
         Gaussian kick of h times the weighted spread, so the cloud keeps its mean and variance.
     Returns:
-      (M, K, 8) the new hypotheses and (M, K) log-weights 0.
+      (M, K, 8) the new hypotheses, (M, K) log-weights 0 and (M, K) the hypothesis each was copied from (the
+      index into K: what else a hypothesis carries goes along).
     """
     m, k = logw.shape
     k1, k2 = jax.random.split(key)
@@ -114,7 +115,7 @@ def resample(key: jax.Array, logw: np.ndarray, params: np.ndarray, bounds: np.nd
     chosen = np.take_along_axis(params, idx[..., None], axis=1)
     a = np.sqrt(1.0 - shrink ** 2)
     kick = shrink * spread * np.asarray(jax.random.normal(k2, chosen.shape))
-    return np.clip(a * chosen + (1 - a) * mean + kick, bounds[0], bounds[1]), np.zeros((m, k))
+    return np.clip(a * chosen + (1 - a) * mean + kick, bounds[0], bounds[1]), np.zeros((m, k)), idx
 
 
 def seen_poses(rollout, frames: np.ndarray) -> np.ndarray:
@@ -166,7 +167,7 @@ def turned(quat: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
 
 def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, rows: np.ndarray, frame: int,
                  look: int, stride: int, noise: np.ndarray, velocity: str = "true", slip: np.ndarray | None = None,
-                 chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+                 chunk: int = 2048) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Every hypothesis of the trajectories ``rows`` (M,) restarted from their state at ``frame``.
 
     Args:
@@ -175,11 +176,14 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
         then a rotation vector (rad) that turns its orientation (``turned``).
       velocity: the object's velocity at the restart: ``true`` the simulator's, ``carried`` the carrier's rigid
         motion at the restart's place (the arm's joint states: what a robot knows), ``seen`` that plus
-        ``slip`` (M, 6), its motion on the carrier seen from the last frames (``seen_motion``).
+        ``slip`` (M, 6), its motion on the carrier seen from the last frames (``seen_motion``), ``own`` that
+        plus each hypothesis's own ``slip`` (M, K, 6) (``own_slip`` of its last restart: a state filter).
     Returns:
       fall_in: (M, K) frames until the hypothesis's object falls on the plan (``look`` + 1: not within
         ``look``; an invalid continuation: 0).
       pose: (M, K, 9) where it puts the object ``stride`` frames later (``seen_poses``).
+      own: (M, K, 6) its motion on the carrier then (``own_slip``; 0 where the continuation is invalid), for
+        ``own`` only (else None).
     """
     m, k = params.shape[:2]
     r = np.repeat(rows, k)
@@ -190,31 +194,37 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
     start[:, adr:adr + 3] += noise[:, :3]
     if np.any(noise[:, 3:]):  # else the saved orientation as it is (a renormalised one may differ in the last bit)
         start[:, adr + 3:adr + 7] = turned(start[:, adr + 3:adr + 7], noise[:, 3:])
-    if velocity != "true":
+    if velocity in ("carried", "seen"):
         qvel[:, dof:dof + 6] = known_velocity(sim.cfg, rollout, rows, frame, start[:, adr:adr + 7],
                                               slip if velocity == "seen" else None)
     start, qvel = np.repeat(start, k, axis=0), np.repeat(qvel, k, axis=0)
+    if velocity == "own":  # each hypothesis carries its own motion on the carrier
+        qvel[:, dof:dof + 6] = known_velocity(sim.cfg, rollout, r, frame, start[:, adr:adr + 7], slip.reshape(-1, 6))
     fall_in, pose = np.empty(m * k, np.int64), np.empty((m * k, 9))
+    own = np.zeros((m * k, 6)) if velocity == "own" else None
     for lo in range(0, m * k, chunk):
         sl = slice(lo, lo + chunk)
         out = sim.replay(particle_scenarios(sim.cfg, scn, flat[sl], r[sl]), SimState(start[sl], qvel[sl]), frame,
                          look)
-        fail_at = np.asarray(out.fail_frame)
-        fall_in[sl] = np.where(np.asarray(out.valid), np.where(fail_at >= 0, fail_at - frame, look + 1), 0)
+        fail_at, valid = np.asarray(out.fail_frame), np.asarray(out.valid)
+        fall_in[sl] = np.where(valid, np.where(fail_at >= 0, fail_at - frame, look + 1), 0)
         pose[sl] = seen_poses(out, np.full((fall_in[sl].size, 1), stride))[:, 0]
-    return fall_in.reshape(m, k), pose.reshape(m, k, 9)
+        if own is not None:
+            moving = own_slip(sim.cfg, out, stride)
+            own[sl] = np.where(valid[:, None] & np.isfinite(moving).all(-1, keepdims=True), moving, 0.0)
+    return fall_in.reshape(m, k), pose.reshape(m, k, 9), None if own is None else own.reshape(m, k, 6)
 
 
-VELOCITIES = ("true", "carried", "seen")
+VELOCITIES = ("true", "carried", "seen", "own")
 """What a restart's object velocity is (``restart_step``)."""
 
 
 def known_velocity(cfg: SimConfig, rollout, rows: np.ndarray, frame: int, pose: np.ndarray,
                    slip: np.ndarray | None) -> np.ndarray:
     """(M, 6) the object's free-joint velocity at ``frame`` as a robot can know it: carried rigidly by the
-    carrier at the restart's ``pose`` (M, 7: position, wxyz), from the arm's joint states
-    (``world.carried_velocity``), plus, where ``slip`` (M, 6) is given, its seen motion on the carrier
-    (``seen_motion``: linear, m/s, then angular, rad/s, in the carrier's frame)."""
+    carrier at the restart's ``pose`` (M, 7: position, wxyz), from the arm's joint states of the rollout's
+    ``rows`` (M,) (``world.carried_velocity``), plus, where ``slip`` (M, 6) is given, its motion on the
+    carrier (``seen_motion``: linear, m/s, then angular, rad/s, in the carrier's frame)."""
     info = compile_scene(cfg, cfg.object.families[0])
     qpos, qvel = np.asarray(rollout.qpos)[rows, frame], np.asarray(rollout.qvel)[rows, frame]
     vel = carried_velocity(cfg, qpos[:, info.arm_qpos_adr], qvel[:, info.arm_dof_adr], pose[:, :3], pose[:, 3:])
@@ -223,6 +233,22 @@ def known_velocity(cfg: SimConfig, rollout, rows: np.ndarray, frame: int, pose: 
         vel[:, :3] += np.asarray(rotate(qc, slip[:, :3]))
         vel[:, 3:] += np.asarray(rotate(quat_conj(np.float32(pose[:, 3:])), rotate(qc, slip[:, 3:])))
     return vel
+
+
+def own_slip(cfg: SimConfig, rollout, index: int) -> np.ndarray:
+    """(B, 6) the object's motion on the carrier at frame ``index`` of B rollouts (or replays): its
+    free-joint velocity less the carrier's rigid motion at its place, linear (m/s) then angular (rad/s),
+    in the carrier's frame; ``known_velocity`` adds it back (the two are inverses)."""
+    info = compile_scene(cfg, cfg.object.families[0])
+    adr, dof = info.object_qpos_adr, info.object_dof_adr
+    qpos, qvel = np.asarray(rollout.qpos)[:, index], np.asarray(rollout.qvel)[:, index]
+    pose = qpos[:, adr:adr + 7]
+    vel = qvel[:, dof:dof + 6] - carried_velocity(cfg, qpos[:, info.arm_qpos_adr], qvel[:, info.arm_dof_adr],
+                                                  pose[:, :3], pose[:, 3:])
+    back = quat_conj(np.asarray(rollout.carrier_quat, np.float32)[:, index])
+    vel = np.float32(vel)
+    return np.concatenate([np.asarray(rotate(back, vel[:, :3])),
+                           np.asarray(rotate(back, rotate(np.float32(pose[:, 3:]), vel[:, 3:])))], -1)
 
 
 def seen_relative(rollout, frames: np.ndarray, noise: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -296,10 +322,10 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
       seen: (N, G, 9) the pose seen a stride after each grid frame (``seen_poses``).
       noise: (N, G, 6) the seen state's error at each grid frame (``restart_step``), the place's also in ``seen``.
       params: (N, K, 8) the initial hypotheses (``prior_params``); ``key`` the resamplings'.
-      args: ``look``, ``stride``, ``sigma_mm``, ``sigma_deg``, ``resample_below``, ``shrink``, ``velocity`` (the
-        CLI's).
+      args: ``look``, ``stride``, ``sigma_mm``, ``sigma_deg``, ``resample_below``, ``shrink``, ``velocity`` and
+        for ``own`` ``seen_gain`` (the CLI's).
       slip: (N, G, 6) the object's motion on the carrier seen at each grid frame (``seen_motion``; for the
-        ``seen`` velocity).
+        ``seen`` velocity, and blended into each hypothesis's own by ``seen_gain`` for ``own``).
     Returns:
       ``fall_in`` (N, K, G) each hypothesis's frames to a fall, ``weight`` (N, K, G) the weights it had
       when it was restarted (from the places seen before; they sum to 1), ``params`` (N, K, 8) the final
@@ -311,13 +337,16 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
     logw = np.zeros((n, k))
     fall_in, weight = np.full((n, k, g_all), args.look + 1), np.zeros((n, k, g_all))
     resampled = np.zeros(n, np.int64)
+    own = np.zeros((n, k, 6))  # each hypothesis's motion on the carrier (--velocity own); at rest at frame 0
     for g in tqdm(range(g_all), desc=f"{desc}: frames", unit="frame", disable=desc is None):
         rows = np.nonzero(grid[g] < length)[0]
         w = np.exp(logw[rows] - logw[rows].max(1, keepdims=True))
         weight[rows, :, g] = w / w.sum(1, keepdims=True)
-        fall_in[rows, :, g], pose = restart_step(sim, scn, params[rows], rollout, rows, int(grid[g]), args.look,
-                                                  args.stride, noise[rows, g], args.velocity,
-                                                  None if slip is None else slip[rows, g])
+        fall_in[rows, :, g], pose, moved = restart_step(sim, scn, params[rows], rollout, rows, int(grid[g]),
+                                                         args.look, args.stride, noise[rows, g], args.velocity,
+                                                         restart_slip(args, slip, own, rows, g))
+        if moved is not None:
+            own[rows] = moved
         later = grid[g] + args.stride < length[rows]
         ll = pose_loglik(pose, seen[rows, g][:, None], args.sigma_mm * 1e-3, np.radians(args.sigma_deg))
         logw[rows] += np.where(later[:, None], ll, 0.0)
@@ -325,9 +354,22 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
         low = rows[(w.sum(1) ** 2 / np.sum(w ** 2, 1)) < args.resample_below * k]
         if low.size and args.resample_below > 0:
             key, sub = jax.random.split(key)
-            params[low], logw[low] = resample(sub, logw[low], params[low], bounds, args.shrink)
+            params[low], logw[low], idx = resample(sub, logw[low], params[low], bounds, args.shrink)
+            own[low] = np.take_along_axis(own[low], idx[..., None], axis=1)
             resampled[low] += 1
     return {"fall_in": fall_in, "weight": weight, "params": params, "resampled": resampled}
+
+
+def restart_slip(args, slip: np.ndarray | None, own: np.ndarray, rows: np.ndarray, g: int) -> np.ndarray | None:
+    """The motion on the carrier the restarts of ``rows`` at grid frame ``g`` start with: the seen one (M, 6)
+    for ``--velocity seen``, each hypothesis's own (M, K, 6) for ``own``, moved towards the seen one by
+    ``seen_gain`` (0: its own physics only; 1: the sights only); None for the others."""
+    if args.velocity == "seen":
+        return slip[rows, g]
+    if args.velocity != "own":
+        return None
+    gain = vars(args).get("seen_gain", 0.0)
+    return own[rows] if gain == 0 else (1 - gain) * own[rows] + gain * slip[rows, g][:, None]
 
 
 def posterior_risk(fall_in: np.ndarray, weight: np.ndarray, horizon: int) -> np.ndarray:
@@ -381,7 +423,8 @@ def simulate_split(inputs: dict, split: str, args, key: jax.Array) -> dict[str, 
     seen = seen_poses(rollout, np.broadcast_to(later, (pick.size, grid.size)))
     seen[..., :3] += noise[:, 1:, :3]
     slip = None
-    if args.velocity == "seen":  # the sight args.slip_frames earlier has its own error, drawn as the others
+    if args.velocity == "seen" or vars(args).get("seen_gain", 0.0) > 0:  # the sight args.slip_frames earlier
+        # has its own error, drawn as the others
         before = np.zeros((pick.size, grid.size, 6))
         before[..., :2] = rng.normal(0.0, args.place_noise * 1e-3, before.shape[:2] + (2,))
         if args.tilt_noise:
@@ -423,7 +466,8 @@ def report(runs: dict[str, dict], args) -> str:
             f"an effective share of "
             f"{args.resample_below:g} (jitter h = {args.shrink:g}); place noise {args.place_noise} mm, tilt noise "
             f"{vars(args).get('tilt_noise', 0.0)} deg, velocity {vars(args).get('velocity', 'true')}"
-            + (f" (slip over {args.slip_frames} frames)" if vars(args).get("velocity") == "seen" else "") + "; "
+            + (f" (slip over {args.slip_frames} frames)" if vars(args).get("velocity") == "seen" else "")
+            + (f" (seen gain {args.seen_gain:g})" if vars(args).get("velocity") == "own" else "") + "; "
             + (f"measured: {', '.join(args.known)} (error {args.known_error:g}, weight "
                f"{vars(args).get('weight_error', 0.0):g} N); " if args.known else "") + "rule picked "
             f"on {args.pick} ({runs[args.pick]['pick'].size}), scored on {args.score} ({sc['pick'].size}, "
@@ -435,7 +479,7 @@ def report(runs: dict[str, dict], args) -> str:
 
 
 SIMULATION_ARGS = ("particles", "stride", "look", "sigma_mm", "sigma_deg", "resample_below", "shrink", "place_noise",
-                   "tilt_noise", "velocity", "slip_frames", "known", "known_error", "weight_error", "seed")
+                   "tilt_noise", "velocity", "slip_frames", "seen_gain", "known", "known_error", "weight_error", "seed")
 """The settings a ``--save``d run keeps (``--load`` reports them)."""
 
 
@@ -462,9 +506,14 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--velocity", default="true", choices=VELOCITIES,
                    help="each restart's object velocity: the simulator's (true), the carrier's rigid motion at the "
                    "restart's place from the arm's joints (carried), or that plus its motion on the carrier seen "
-                   "(seen: place and orientation --slip-frames apart, each with the noise options' errors)")
+                   "(seen: place and orientation --slip-frames apart, each with the noise options' errors), or the "
+                   "carrier's plus each hypothesis's own motion on it, simulated from its last restart (own: a "
+                   "state filter, see --seen-gain)")
     p.add_argument("--slip-frames", type=int, default=1, metavar="D",
                    help="--velocity seen: the motion on the carrier from the sights D frames apart")
+    p.add_argument("--seen-gain", type=float, default=0.0, metavar="G",
+                   help="--velocity own: each hypothesis's motion on the carrier moved this share of the way to "
+                   "the seen one at every restart (0: its own physics only)")
     p.add_argument("--known", nargs="*", default=[], choices=tuple(GROUPS),
                    help="constants measured, not identified (mass and com: a wrist force-torque sensor's payload)")
     p.add_argument("--known-error", type=float, default=0.0,
@@ -491,6 +540,8 @@ def main(argv=None) -> int:
         p.error("--stride must be positive and below --look (a restart is checked a stride later)")
     if args.slip_frames < 1:
         p.error("--slip-frames must be at least 1 (the sights it differences lie that many frames apart)")
+    if not 0 <= args.seen_gain <= 1 or (args.seen_gain and args.velocity != "own"):
+        p.error("--seen-gain must lie in [0, 1] and goes with --velocity own (a blend of its motion and the seen)")
     t0 = time.perf_counter()
     splits = (args.pick, args.score)
     if args.load:

@@ -78,11 +78,13 @@ def test_resample_copies_the_heavy_hypothesis_and_keeps_the_cloud():
     bounds = np.array([[0.0] * 8, [1.0] * 8])
     heavy = np.full((5, 8), -1e9)
     heavy[:, 3] = 0.0
-    out, logw = twin_filter.resample(jax.random.key(0), heavy, params, bounds, shrink=0.0)
+    out, logw, idx = twin_filter.resample(jax.random.key(0), heavy, params, bounds, shrink=0.0)
+    assert (idx == 3).all(), "every copy is of the heavy one"
     np.testing.assert_allclose(out, params[:, 3:4].repeat(8, axis=1))
     assert (logw == 0).all()
     even = np.zeros((5, 8))
-    out, _ = twin_filter.resample(jax.random.key(1), even, params, bounds, shrink=0.3)
+    out, _, idx = twin_filter.resample(jax.random.key(1), even, params, bounds, shrink=0.3)
+    np.testing.assert_array_equal(np.sort(idx, 1), np.arange(8)[None].repeat(5, 0))  # even weights: one copy each
     np.testing.assert_allclose(out.mean(1), 0.5, atol=0.15)  # the jitter keeps the mean, within the draw's noise
     assert (out >= 0).all() and (out <= 1).all()
 
@@ -136,7 +138,7 @@ def test_restart_noise_moves_and_tilts_the_object(default_cfg, native_sim, nativ
     truth = twin_filter.true_params(default_cfg, scn.take(rows))[:, None]
 
     def pose(noise, stride):  # the restart's pose ``stride`` frames on (0: the restarted state itself)
-        _, out = twin_filter.restart_step(native_sim, scn.take(rows), truth, sub, rows, frame, 10, stride, noise)
+        _, out, _ = twin_filter.restart_step(native_sim, scn.take(rows), truth, sub, rows, frame, 10, stride, noise)
         return out[:, 0]
 
     later = twin_filter.seen_poses(sub, np.full((4, 1), frame + 5))[:, 0]
@@ -202,3 +204,57 @@ def test_known_velocity_is_the_carriers_plus_the_seen_motion(default_cfg, native
     assert rows.size > 12 and np.median(np.linalg.norm(truth[:, :3], axis=1)) > 0.2
     assert (np.median(err["carried"], 0) < [0.03, 0.1]).all() and (np.median(err["seen"], 0) < [0.03, 0.1]).all(), err
     assert (err["seen"].max(0) < 0.5 * err["carried"].max(0)).all(), err
+
+
+def test_own_slip_inverts_known_velocity_and_repeats_the_seen_motion(default_cfg, native_batch):
+    """An object's motion on the carrier taken out of its velocity (``own_slip``) and added back by
+    ``known_velocity`` gives the simulator's velocity again (float32); on objects that slide it is what two
+    sights a frame apart tell, to the change of a frame."""
+    scn, rollout = native_batch
+    n, frame = scn.batch_size, 45
+    info = twin_filter.compile_scene(default_cfg, default_cfg.object.families[0])
+    adr, dof = info.object_qpos_adr, info.object_dof_adr
+    rows = np.arange(n)
+    slip = twin_filter.own_slip(default_cfg, rollout, frame)
+    back = twin_filter.known_velocity(default_cfg, rollout, rows, frame, np.asarray(rollout.qpos)[:, frame, adr:adr + 7],
+                                      slip)
+    truth = np.asarray(rollout.qvel)[:, frame, dof:dof + 6]
+    np.testing.assert_allclose(back, truth, atol=2e-5 + 2e-5 * np.abs(truth).max())
+    zero = np.zeros((n, 1, 6))
+    seen = twin_filter.seen_motion(rollout, np.array([frame]), 1, zero, zero, 1 / default_cfg.physics.frame_rate_hz)[:, 0]
+    fail = np.asarray(rollout.fail_frame)
+    held = (fail < 0) | (fail > frame + 3)
+    sliding = held & (np.linalg.norm(slip[:, :2], axis=1) > 0.02)
+    assert sliding.sum() >= 3 and np.median(np.linalg.norm(slip[:, :2], axis=1)[held]) < 0.5
+    np.testing.assert_allclose(seen[sliding, :2], slip[sliding, :2], atol=0.3 * np.abs(slip[sliding, :2]).max())
+
+
+def test_own_velocity_filter_of_the_true_hypothesis_repeats_the_rollout(default_cfg, native_sim, native_batch):
+    """The state filter (``--velocity own``): the true hypothesis restarted from the exact place with the motion
+    its own last restart simulated foresees the rollout's falls as the true velocity does (up to the float32
+    round trip of its velocity); a hypothesis's motion goes with it when it is resampled."""
+    scn, rollout = native_batch
+    rows = np.arange(8)
+    t = np.asarray(rollout.time).shape[1]
+    t_fail = np.asarray(rollout.fail_frame)[rows]
+    length = np.where(t_fail >= 0, t_fail + 1, t)
+    stride, look = 5, 20
+    grid = np.arange(0, t - 3, stride)  # own: each restart continues the last one's state, so one a stride
+    sub = rollout_rows(rollout, rows)
+    seen = twin_filter.seen_poses(sub, np.broadcast_to(np.minimum(grid + stride, t - 1), (rows.size, grid.size)))
+    params = twin_filter.true_params(default_cfg, scn.take(rows))[:, None].repeat(2, 1)
+    noise = np.zeros((rows.size, grid.size, 6))
+    args = SimpleNamespace(look=look, stride=stride, sigma_mm=2.0, sigma_deg=float("inf"), resample_below=0.0,
+                           shrink=0.2, velocity="own", seen_gain=0.0)
+    out = twin_filter.run_filter(native_sim, scn.take(rows), sub, grid, length, seen, noise, params, jax.random.key(2),
+                                 args)
+    inside = grid[None] < length[:, None]
+    expect = np.where((t_fail[:, None] >= 0) & (t_fail[:, None] - grid[None] < look), t_fail[:, None] - grid[None],
+                      look + 1)
+    assert (out["fall_in"][:, 0][inside] == expect[inside]).mean() > 0.9
+    ahead = (expect <= look) & inside
+    assert ahead.any() and (np.abs(out["fall_in"][:, 0] - expect)[ahead] <= 2).mean() > 0.9, "falls foreseen"
+    blind = twin_filter.run_filter(native_sim, scn.take(rows), sub, grid, length, seen, noise, params,
+                                   jax.random.key(2), SimpleNamespace(**{**vars(args), "velocity": "carried"}))
+    moving = inside & (expect != blind["fall_in"][:, 0])
+    assert (out["fall_in"][:, 0][moving] == expect[moving]).mean() > (blind["fall_in"][:, 0][moving] == expect[moving]).mean()
