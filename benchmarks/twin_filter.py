@@ -167,7 +167,8 @@ def turned(quat: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
 
 def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, rows: np.ndarray, frame: int,
                  look: int, stride: int, noise: np.ndarray, velocity: str = "true", slip: np.ndarray | None = None,
-                 chunk: int = 2048) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+                 own_pose: np.ndarray | None = None, pose_gain: float = 1.0, chunk: int = 2048
+                 ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray] | None]:
     """Every hypothesis of the trajectories ``rows`` (M,) restarted from their state at ``frame``.
 
     Args:
@@ -178,12 +179,16 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
         motion at the restart's place (the arm's joint states: what a robot knows), ``seen`` that plus
         ``slip`` (M, 6), its motion on the carrier seen from the last frames (``seen_motion``), ``own`` that
         plus each hypothesis's own ``slip`` (M, K, 6) (``own_slip`` of its last restart: a state filter).
+      own_pose: (M, K, 7) for ``own``: each hypothesis's own place and orientation on the carrier (``on_carrier``
+        of its last restart; NaN: none yet), the restart's moved from it towards the seen one by ``pose_gain``
+        (1: the seen one, as for the other velocities; ``nudged``).
     Returns:
       fall_in: (M, K) frames until the hypothesis's object falls on the plan (``look`` + 1: not within
         ``look``; an invalid continuation: 0).
       pose: (M, K, 9) where it puts the object ``stride`` frames later (``seen_poses``).
-      own: (M, K, 6) its motion on the carrier then (``own_slip``; 0 where the continuation is invalid), for
-        ``own`` only (else None).
+      own: for ``own`` only (else None): ``slip`` (M, K, 6) its motion on the carrier then (``own_slip``; 0
+        where the continuation is invalid) and ``pose`` (M, K, 7) its place and orientation there (NaN where
+        invalid).
     """
     m, k = params.shape[:2]
     r = np.repeat(rows, k)
@@ -198,10 +203,15 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
         qvel[:, dof:dof + 6] = known_velocity(sim.cfg, rollout, rows, frame, start[:, adr:adr + 7],
                                               slip if velocity == "seen" else None)
     start, qvel = np.repeat(start, k, axis=0), np.repeat(qvel, k, axis=0)
-    if velocity == "own":  # each hypothesis carries its own motion on the carrier
+    if velocity == "own":  # each hypothesis carries its own motion on the carrier, and its own pose if nudged
+        if own_pose is not None and pose_gain < 1:
+            carrier = [np.asarray(x)[r, frame] for x in (rollout.carrier_pos, rollout.carrier_quat)]
+            rel = nudged(own_pose.reshape(-1, 7), on_carrier(*carrier, start[:, adr:adr + 7]), pose_gain)
+            start[:, adr:adr + 3] = carrier[0] + np.asarray(rotate(np.float32(carrier[1]), np.float32(rel[:, :3])))
+            start[:, adr + 3:adr + 7] = quat_product(carrier[1], rel[:, 3:])
         qvel[:, dof:dof + 6] = known_velocity(sim.cfg, rollout, r, frame, start[:, adr:adr + 7], slip.reshape(-1, 6))
     fall_in, pose = np.empty(m * k, np.int64), np.empty((m * k, 9))
-    own = np.zeros((m * k, 6)) if velocity == "own" else None
+    own = {"slip": np.zeros((m * k, 6)), "pose": np.full((m * k, 7), np.nan)} if velocity == "own" else None
     for lo in range(0, m * k, chunk):
         sl = slice(lo, lo + chunk)
         out = sim.replay(particle_scenarios(sim.cfg, scn, flat[sl], r[sl]), SimState(start[sl], qvel[sl]), frame,
@@ -211,8 +221,13 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
         pose[sl] = seen_poses(out, np.full((fall_in[sl].size, 1), stride))[:, 0]
         if own is not None:
             moving = own_slip(sim.cfg, out, stride)
-            own[sl] = np.where(valid[:, None] & np.isfinite(moving).all(-1, keepdims=True), moving, 0.0)
-    return fall_in.reshape(m, k), pose.reshape(m, k, 9), None if own is None else own.reshape(m, k, 6)
+            own["slip"][sl] = np.where(valid[:, None] & np.isfinite(moving).all(-1, keepdims=True), moving, 0.0)
+            at = [np.asarray(x)[:, stride] for x in (out.carrier_pos, out.carrier_quat, out.object_pos,
+                                                      out.object_quat)]
+            own["pose"][sl] = np.where(valid[:, None], on_carrier(at[0], at[1], np.concatenate(at[2:], -1)), np.nan)
+    if own is not None:
+        own = {name: a.reshape(m, k, -1) for name, a in own.items()}
+    return fall_in.reshape(m, k), pose.reshape(m, k, 9), own
 
 
 VELOCITIES = ("true", "carried", "seen", "own")
@@ -233,6 +248,22 @@ def known_velocity(cfg: SimConfig, rollout, rows: np.ndarray, frame: int, pose: 
         vel[:, :3] += np.asarray(rotate(qc, slip[:, :3]))
         vel[:, 3:] += np.asarray(rotate(quat_conj(np.float32(pose[:, 3:])), rotate(qc, slip[:, 3:])))
     return vel
+
+
+def on_carrier(carrier_pos: np.ndarray, carrier_quat: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """(M, 7) world poses ``pose`` (M, 7: position (m), wxyz) in the frame of the carrier at ``carrier_pos``
+    (M, 3), ``carrier_quat`` (M, 4): place, then orientation."""
+    place = np.asarray(in_frame(np.float32(carrier_quat), np.float32(carrier_pos), np.float32(pose[:, :3])), np.float64)
+    return np.concatenate([place, quat_product(quat_conj(np.float64(carrier_quat)), pose[:, 3:])], -1)
+
+
+def nudged(own: np.ndarray, seen: np.ndarray, gain: float) -> np.ndarray:
+    """(M, 7) poses (place, wxyz; ``on_carrier``'s) moved from each hypothesis's ``own`` (M, 7) the share ``gain``
+    of the way to the ``seen`` (M, 7): linearly for the place, along the shorter rotation for the orientation
+    (0: its own; 1: the seen one); the seen one where it has none (NaN)."""
+    own = np.where(np.isfinite(own).all(-1, keepdims=True), own, seen)
+    turn = quat_rotvec(quat_product(seen[:, 3:], quat_conj(own[:, 3:])))  # the rotation from its own to the seen
+    return np.concatenate([own[:, :3] + gain * (seen[:, :3] - own[:, :3]), turned(own[:, 3:], gain * turn)], -1)
 
 
 def own_slip(cfg: SimConfig, rollout, index: int) -> np.ndarray:
@@ -323,7 +354,7 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
       noise: (N, G, 6) the seen state's error at each grid frame (``restart_step``), the place's also in ``seen``.
       params: (N, K, 8) the initial hypotheses (``prior_params``); ``key`` the resamplings'.
       args: ``look``, ``stride``, ``sigma_mm``, ``sigma_deg``, ``resample_below``, ``shrink``, ``velocity`` and
-        for ``own`` ``seen_gain`` (the CLI's).
+        for ``own`` ``seen_gain`` and ``pose_gain`` (the CLI's).
       slip: (N, G, 6) the object's motion on the carrier seen at each grid frame (``seen_motion``; for the
         ``seen`` velocity, and blended into each hypothesis's own by ``seen_gain`` for ``own``).
     Returns:
@@ -337,16 +368,18 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
     logw = np.zeros((n, k))
     fall_in, weight = np.full((n, k, g_all), args.look + 1), np.zeros((n, k, g_all))
     resampled = np.zeros(n, np.int64)
-    own = np.zeros((n, k, 6))  # each hypothesis's motion on the carrier (--velocity own); at rest at frame 0
+    own = {"slip": np.zeros((n, k, 6)), "pose": np.full((n, k, 7), np.nan)}  # each hypothesis's state on the
+    # carrier (--velocity own): at rest at frame 0, where it is seen
     for g in tqdm(range(g_all), desc=f"{desc}: frames", unit="frame", disable=desc is None):
         rows = np.nonzero(grid[g] < length)[0]
         w = np.exp(logw[rows] - logw[rows].max(1, keepdims=True))
         weight[rows, :, g] = w / w.sum(1, keepdims=True)
         fall_in[rows, :, g], pose, moved = restart_step(sim, scn, params[rows], rollout, rows, int(grid[g]),
                                                          args.look, args.stride, noise[rows, g], args.velocity,
-                                                         restart_slip(args, slip, own, rows, g))
-        if moved is not None:
-            own[rows] = moved
+                                                         restart_slip(args, slip, own["slip"], rows, g),
+                                                         own["pose"][rows], vars(args).get("pose_gain", 1.0))
+        for name, a in (moved or {}).items():
+            own[name][rows] = a
         later = grid[g] + args.stride < length[rows]
         ll = pose_loglik(pose, seen[rows, g][:, None], args.sigma_mm * 1e-3, np.radians(args.sigma_deg))
         logw[rows] += np.where(later[:, None], ll, 0.0)
@@ -355,7 +388,8 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
         if low.size and args.resample_below > 0:
             key, sub = jax.random.split(key)
             params[low], logw[low], idx = resample(sub, logw[low], params[low], bounds, args.shrink)
-            own[low] = np.take_along_axis(own[low], idx[..., None], axis=1)
+            for a in own.values():
+                a[low] = np.take_along_axis(a[low], idx[..., None], axis=1)
             resampled[low] += 1
     return {"fall_in": fall_in, "weight": weight, "params": params, "resampled": resampled}
 
@@ -467,7 +501,8 @@ def report(runs: dict[str, dict], args) -> str:
             f"{args.resample_below:g} (jitter h = {args.shrink:g}); place noise {args.place_noise} mm, tilt noise "
             f"{vars(args).get('tilt_noise', 0.0)} deg, velocity {vars(args).get('velocity', 'true')}"
             + (f" (slip over {args.slip_frames} frames)" if vars(args).get("velocity") == "seen" else "")
-            + (f" (seen gain {args.seen_gain:g})" if vars(args).get("velocity") == "own" else "") + "; "
+            + (f" (seen gain {args.seen_gain:g}, pose gain {vars(args).get('pose_gain', 1.0):g})"
+               if vars(args).get("velocity") == "own" else "") + "; "
             + (f"measured: {', '.join(args.known)} (error {args.known_error:g}, weight "
                f"{vars(args).get('weight_error', 0.0):g} N); " if args.known else "") + "rule picked "
             f"on {args.pick} ({runs[args.pick]['pick'].size}), scored on {args.score} ({sc['pick'].size}, "
@@ -479,7 +514,8 @@ def report(runs: dict[str, dict], args) -> str:
 
 
 SIMULATION_ARGS = ("particles", "stride", "look", "sigma_mm", "sigma_deg", "resample_below", "shrink", "place_noise",
-                   "tilt_noise", "velocity", "slip_frames", "seen_gain", "known", "known_error", "weight_error", "seed")
+                   "tilt_noise", "velocity", "slip_frames", "seen_gain", "pose_gain", "known", "known_error",
+                   "weight_error", "seed")
 """The settings a ``--save``d run keeps (``--load`` reports them)."""
 
 
@@ -514,6 +550,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seen-gain", type=float, default=0.0, metavar="G",
                    help="--velocity own: each hypothesis's motion on the carrier moved this share of the way to "
                    "the seen one at every restart (0: its own physics only)")
+    p.add_argument("--pose-gain", type=float, default=1.0, metavar="A",
+                   help="--velocity own: each restart's place and orientation on the carrier moved this share of the "
+                   "way from the hypothesis's own (simulated from its last restart) to the seen one (1: the seen one)")
     p.add_argument("--known", nargs="*", default=[], choices=tuple(GROUPS),
                    help="constants measured, not identified (mass and com: a wrist force-torque sensor's payload)")
     p.add_argument("--known-error", type=float, default=0.0,
@@ -542,6 +581,8 @@ def main(argv=None) -> int:
         p.error("--slip-frames must be at least 1 (the sights it differences lie that many frames apart)")
     if not 0 <= args.seen_gain <= 1 or (args.seen_gain and args.velocity != "own"):
         p.error("--seen-gain must lie in [0, 1] and goes with --velocity own (a blend of its motion and the seen)")
+    if not 0 < args.pose_gain <= 1 or (args.pose_gain < 1 and args.velocity != "own"):
+        p.error("--pose-gain must lie in (0, 1] and goes with --velocity own (a blend of its pose and the seen)")
     t0 = time.perf_counter()
     splits = (args.pick, args.score)
     if args.load:

@@ -9,6 +9,7 @@ from types import SimpleNamespace
 
 import jax
 import numpy as np
+import pytest
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 sys.path.insert(0, str(BENCH))  # twin_filter imports twin_ceiling beside it
@@ -67,6 +68,11 @@ def test_true_hypothesis_repeats_the_rollout_and_keeps_the_top_weight(default_cf
     assert (w[:, 0][inside] >= 0.5 * w.max(1)[inside]).mean() > 0.9
     assert (w[:, 0][inside] > 0.5).mean() > 0.3, "and wins outright where the object moves"
     assert (out["resampled"] == 0).all()
+
+
+def turn(angle: np.ndarray, axis) -> np.ndarray:
+    """(..., 4) the unit quaternions (wxyz) of turns by ``angle`` (...,) (rad) about the unit ``axis`` (3,)."""
+    return np.concatenate([np.cos(angle / 2)[..., None], np.sin(angle / 2)[..., None] * np.asarray(axis)], -1)
 
 
 def rollout_rows(rollout, rows):
@@ -159,7 +165,6 @@ def test_seen_motion_known_answers():
     frame 0, whatever the carrier's own pose; a seen place's error enters as its difference."""
     n, frames, dt = 2, 12, 1 / 30
     t = np.arange(frames)
-    turn = lambda a, axis: np.concatenate([np.cos(a / 2)[..., None], np.sin(a / 2)[..., None] * np.asarray(axis)], -1)
     qc = np.broadcast_to(turn(np.array([0.3, -1.2]), [1.0, 0.0, 0.0])[:, None], (n, frames, 4))  # carriers tilted
     pc = np.broadcast_to(np.array([0.1, 0.2, 0.5]), (n, frames, 3))
     rel_place = np.stack([0.002 * t, np.zeros(frames), np.full(frames, 0.03)], -1)
@@ -229,32 +234,59 @@ def test_own_slip_inverts_known_velocity_and_repeats_the_seen_motion(default_cfg
     np.testing.assert_allclose(seen[sliding, :2], slip[sliding, :2], atol=0.3 * np.abs(slip[sliding, :2]).max())
 
 
-def test_own_velocity_filter_of_the_true_hypothesis_repeats_the_rollout(default_cfg, native_sim, native_batch):
-    """The state filter (``--velocity own``): the true hypothesis restarted from the exact place with the motion
-    its own last restart simulated foresees the rollout's falls as the true velocity does (up to the float32
-    round trip of its velocity); a hypothesis's motion goes with it when it is resampled."""
+@pytest.mark.parametrize("pose_gain", [1.0, 0.5])
+def test_own_state_filter_of_the_true_hypothesis_repeats_the_rollout(default_cfg, native_sim, native_batch,
+                                                                    pose_gain):
+    """The state filter (``--velocity own``): the true hypothesis restarted with the motion (and, nudged, the
+    pose) its own last restart simulated foresees the rollout's falls as the true state does (up to a float32
+    round trip); a wrong hypothesis resampled into the truth takes the truth's state with it, and the carried
+    velocity alone foresees less."""
     scn, rollout = native_batch
     rows = np.arange(8)
     t = np.asarray(rollout.time).shape[1]
     t_fail = np.asarray(rollout.fail_frame)[rows]
     length = np.where(t_fail >= 0, t_fail + 1, t)
     stride, look = 5, 20
-    grid = np.arange(0, t - 3, stride)  # own: each restart continues the last one's state, so one a stride
+    grid = np.arange(0, t - 3, stride)  # own: each restart continues the last one's, so one a stride
     sub = rollout_rows(rollout, rows)
     seen = twin_filter.seen_poses(sub, np.broadcast_to(np.minimum(grid + stride, t - 1), (rows.size, grid.size)))
-    params = twin_filter.true_params(default_cfg, scn.take(rows))[:, None].repeat(2, 1)
+    wrong = twin_filter.prior_params(jax.random.key(3), default_cfg, rows.size, 1)
+    params = np.concatenate([twin_filter.true_params(default_cfg, scn.take(rows))[:, None], wrong], axis=1)
     noise = np.zeros((rows.size, grid.size, 6))
-    args = SimpleNamespace(look=look, stride=stride, sigma_mm=2.0, sigma_deg=float("inf"), resample_below=0.0,
-                           shrink=0.2, velocity="own", seen_gain=0.0)
-    out = twin_filter.run_filter(native_sim, scn.take(rows), sub, grid, length, seen, noise, params, jax.random.key(2),
-                                 args)
+    args = SimpleNamespace(look=look, stride=stride, sigma_mm=2.0, sigma_deg=float("inf"), resample_below=1.0,
+                           shrink=0.0, velocity="own", seen_gain=0.0, pose_gain=pose_gain)  # resampled at every
+    # unequal weighing, into exact copies
+    run = lambda a: twin_filter.run_filter(native_sim, scn.take(rows), sub, grid, length, seen, noise, params,
+                                           jax.random.key(2), a)["fall_in"]
+    out = run(args)
     inside = grid[None] < length[:, None]
     expect = np.where((t_fail[:, None] >= 0) & (t_fail[:, None] - grid[None] < look), t_fail[:, None] - grid[None],
                       look + 1)
-    assert (out["fall_in"][:, 0][inside] == expect[inside]).mean() > 0.9
+    assert (out[:, 0][inside] == expect[inside]).mean() > 0.9
     ahead = (expect <= look) & inside
-    assert ahead.any() and (np.abs(out["fall_in"][:, 0] - expect)[ahead] <= 2).mean() > 0.9, "falls foreseen"
-    blind = twin_filter.run_filter(native_sim, scn.take(rows), sub, grid, length, seen, noise, params,
-                                   jax.random.key(2), SimpleNamespace(**{**vars(args), "velocity": "carried"}))
-    moving = inside & (expect != blind["fall_in"][:, 0])
-    assert (out["fall_in"][:, 0][moving] == expect[moving]).mean() > (blind["fall_in"][:, 0][moving] == expect[moving]).mean()
+    assert ahead.any() and (np.abs(out[:, 0] - expect)[ahead] <= 2).mean() > 0.9, "falls foreseen"
+    late = inside & (grid[None] >= 4 * stride)  # by then the wrong hypothesis is a copy of the truth, state and all
+    assert (out[:, 1][late] == expect[late]).mean() > 0.85
+    blind = run(SimpleNamespace(**{**vars(args), "velocity": "carried", "pose_gain": 1.0}))
+    moving = inside & (np.abs(expect - blind[:, 0]) > 1)
+    near = lambda fall: (np.abs(fall[:, 0] - expect)[moving] <= 1).mean()  # foreseen to a frame
+    assert moving.sum() >= 5 and near(out) > near(blind) + 0.3, (near(out), near(blind))
+
+
+def test_nudged_pose_known_answers():
+    """A restart's pose moved from a hypothesis's own towards the seen one: the gain's share of the place's
+    difference and of the rotation's angle about the same axis; the seen pose where the hypothesis has none;
+    on_carrier undoes the carrier's pose."""
+    own = np.concatenate([np.array([[0.1, 0.0, 0.02]]), turn(np.array([0.2]), [0.0, 0.0, 1.0])], -1)
+    seen = np.concatenate([np.array([[0.2, -0.1, 0.02]]), turn(np.array([1.0]), [0.0, 0.0, 1.0])], -1)
+    for gain, place, angle in ((0.0, [0.1, 0.0, 0.02], 0.2), (0.25, [0.125, -0.025, 0.02], 0.4),
+                               (1.0, [0.2, -0.1, 0.02], 1.0)):
+        out = twin_filter.nudged(own, seen, gain)
+        np.testing.assert_allclose(out[0, :3], place, atol=1e-12)
+        np.testing.assert_allclose(out[:, 3:], turn(np.array([angle]), [0.0, 0.0, 1.0]), atol=1e-12)
+    np.testing.assert_allclose(twin_filter.nudged(np.full((1, 7), np.nan), seen, 0.3), seen)
+    qc, pc = turn(np.array([0.7]), [1.0, 0.0, 0.0]), np.array([[0.3, 0.4, 0.5]])
+    world = np.concatenate([pc + twin_filter.quat_product(twin_filter.quat_product(qc, np.r_[0.0, own[0, :3]][None]),
+                                                          twin_filter.quat_conj(qc))[:, 1:],
+                            twin_filter.quat_product(qc, own[:, 3:])], -1)
+    np.testing.assert_allclose(twin_filter.on_carrier(pc, qc, world), own, atol=1e-6)
