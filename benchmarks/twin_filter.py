@@ -444,9 +444,10 @@ def simulate_split(inputs: dict, split: str, args, key: jax.Array) -> dict[str, 
     length, pick = inputs["length"], inputs["pick"]
     sim = Simulator(cfg, backend="native")
     rollout = sim.rollout(scn)
-    differ = int(np.sum((np.asarray(rollout.fail_frame) >= 0) != inputs["failed"].astype(bool)))
-    if differ:  # another machine's MuJoCo build may not repeat the labelled rollouts bit for bit
-        print(f"warning: {split}: {differ} re-simulated outcomes differ from the labels", file=sys.stderr)
+    agree = (np.asarray(rollout.fail_frame) >= 0) == inputs["failed"].astype(bool)
+    if not agree.all():  # another machine's MuJoCo build may not repeat the labelled rollouts bit for bit
+        print(f"warning: {split}: {int(np.sum(~agree))} re-simulated outcomes differ from the labels (scored also "
+              "without them)", file=sys.stderr)
     grid = np.arange(0, int(length.max()), args.stride)
     rng = np.random.default_rng(args.seed + 1)
     noise = np.zeros((pick.size, grid.size + 1, 6))
@@ -470,7 +471,7 @@ def simulate_split(inputs: dict, split: str, args, key: jax.Array) -> dict[str, 
                              args.known_error, k3, args.weight_error)
     out = run_filter(sim, scn, rollout, grid, length, seen, noise[:, :-1], params, k2, args, desc=split, slip=slip)
     return {**out, "grid": grid, "length": length, "pick": pick, "t_stop": inputs["t_stop"],
-            "failed": inputs["failed"].astype(bool)}
+            "failed": inputs["failed"].astype(bool), "agree": agree}
 
 
 THRESHOLDS = (0.2, 0.35, 0.5, 0.65, 0.8)
@@ -487,6 +488,12 @@ def rules(run: dict[str, np.ndarray], look: int) -> dict[str, dict]:
             rows[f"within {horizon}, share >= {th:g}"] = score(first_alarm(risk >= th, run["grid"], run["length"]),
                                                                 run["failed"], run["t_stop"])
     return rows
+
+
+def agreeing(run: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """A split's run restricted to the trajectories whose re-simulated outcome is the label's (``agree``)."""
+    keep = run["agree"]
+    return {name: a if name == "grid" else a[keep] for name, a in run.items()}
 
 
 def report(runs: dict[str, dict], args) -> str:
@@ -508,7 +515,12 @@ def report(runs: dict[str, dict], args) -> str:
             f"on {args.pick} ({runs[args.pick]['pick'].size}), scored on {args.score} ({sc['pick'].size}, "
             f"{int(sc['failed'].sum())} failures); resampled a median {np.median(sc['resampled']):.0f} times a "
             "trajectory\n\n")
-    return (head + table({f"picked on {args.pick}: {chosen}": on_score[chosen]})
+    picked = {f"picked on {args.pick}: {chosen}": on_score[chosen]}
+    agree = sc.get("agree", np.ones(sc["pick"].size, bool))
+    if not agree.all():  # the twin simulates another physics than the labels' there: score it without them too
+        kept = rules(agreeing(sc), args.look)[chosen]
+        picked[f"the same on the {int(agree.sum())} whose re-simulated outcome is the label's"] = kept
+    return (head + table(picked)
             + f"\n\n### Every rule, {args.pick}\n\n" + table(on_pick)
             + f"\n\n### Every rule, {args.score}\n\n" + table(on_score))
 

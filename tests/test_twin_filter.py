@@ -290,3 +290,30 @@ def test_nudged_pose_known_answers():
                                                           twin_filter.quat_conj(qc))[:, 1:],
                             twin_filter.quat_product(qc, own[:, 3:])], -1)
     np.testing.assert_allclose(twin_filter.on_carrier(pc, qc, world), own, atol=1e-6)
+
+
+def test_report_scores_the_picked_rule_also_where_the_resimulation_repeats_the_labels():
+    """Where another machine's physics gives a trajectory another outcome than its label, the picked rule is
+    scored on all and, in a second row, without those trajectories: a success that falls there and is foreseen
+    is an FP-1 of the first row only."""
+    look, grid = 45, np.arange(0, 15, 3)
+    failed = np.array([True, False, True, False, False])
+
+    def run(agree):  # one hypothesis: a fall 5 frames ahead at every restart of the failures and of row 3
+        fall_in = np.full((5, 1, grid.size), look + 1)
+        fall_in[[0, 2, 3]] = 5
+        return {"fall_in": fall_in, "weight": np.ones((5, 1, grid.size)), "grid": grid, "length": np.full(5, 15),
+                "pick": np.arange(5), "t_stop": np.where(failed, 9, -1), "failed": failed, "agree": agree,
+                "resampled": np.zeros(5, np.int64), "params": np.zeros((5, 1, 8))}
+
+    args = SimpleNamespace(pick="val", score="test", look=look, particles=1, stride=3, sigma_mm=2.0,
+                           sigma_deg=float("inf"), resample_below=0.5, shrink=0.2, place_noise=0.0, known=[])
+    disagree = np.array([True, True, True, False, True])
+    text = twin_filter.report({"val": run(np.ones(5, bool)), "test": run(disagree)}, args)
+    rows = [line for line in text.splitlines() if line.startswith("| picked") or line.startswith("| the same")]
+    assert len(rows) == 2, text
+    cells = lambda line: [c.strip() for c in line.split("|")[2:-1]]  # precision ... FP-2
+    assert cells(rows[0]) == ["0.667", "0.800", "1.000", "2", "2", "0", "1", "0"]
+    assert "the 4 whose" in rows[1] and cells(rows[1]) == ["1.000", "1.000", "1.000", "2", "2", "0", "0", "0"]
+    single = twin_filter.report({"val": run(np.ones(5, bool)), "test": run(np.ones(5, bool))}, args)
+    assert "the same on" not in single
