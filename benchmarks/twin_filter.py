@@ -205,10 +205,8 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
     start, qvel = np.repeat(start, k, axis=0), np.repeat(qvel, k, axis=0)
     if velocity == "own":  # each hypothesis carries its own motion on the carrier, and its own pose if nudged
         if own_pose is not None and pose_gain < 1:
-            carrier = [np.asarray(x)[r, frame] for x in (rollout.carrier_pos, rollout.carrier_quat)]
-            rel = nudged(own_pose.reshape(-1, 7), on_carrier(*carrier, start[:, adr:adr + 7]), pose_gain)
-            start[:, adr:adr + 3] = carrier[0] + np.asarray(rotate(np.float32(carrier[1]), np.float32(rel[:, :3])))
-            start[:, adr + 3:adr + 7] = quat_product(carrier[1], rel[:, 3:])
+            start[:, adr:adr + 7] = own_restart_pose(rollout, r, frame, start[:, adr:adr + 7],
+                                                     own_pose.reshape(-1, 7), pose_gain)
         qvel[:, dof:dof + 6] = known_velocity(sim.cfg, rollout, r, frame, start[:, adr:adr + 7], slip.reshape(-1, 6))
     fall_in, pose = np.empty(m * k, np.int64), np.empty((m * k, 9))
     own = {"slip": np.zeros((m * k, 6)), "pose": np.full((m * k, 7), np.nan)} if velocity == "own" else None
@@ -220,14 +218,31 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
         fall_in[sl] = np.where(valid, np.where(fail_at >= 0, fail_at - frame, look + 1), 0)
         pose[sl] = seen_poses(out, np.full((fall_in[sl].size, 1), stride))[:, 0]
         if own is not None:
-            moving = own_slip(sim.cfg, out, stride)
-            own["slip"][sl] = np.where(valid[:, None] & np.isfinite(moving).all(-1, keepdims=True), moving, 0.0)
-            at = [np.asarray(x)[:, stride] for x in (out.carrier_pos, out.carrier_quat, out.object_pos,
-                                                      out.object_quat)]
-            own["pose"][sl] = np.where(valid[:, None], on_carrier(at[0], at[1], np.concatenate(at[2:], -1)), np.nan)
+            own["slip"][sl], own["pose"][sl] = own_state(sim.cfg, out, stride)
     if own is not None:
         own = {name: a.reshape(m, k, -1) for name, a in own.items()}
     return fall_in.reshape(m, k), pose.reshape(m, k, 9), own
+
+
+def own_restart_pose(rollout, rows: np.ndarray, frame: int, seen: np.ndarray, own: np.ndarray,
+                     gain: float) -> np.ndarray:
+    """(J, 7) world poses (position, wxyz) of restarts at ``frame`` of the rollout's ``rows`` (J,): each
+    hypothesis's ``own`` pose on the carrier (J, 7; ``on_carrier``'s) moved by ``gain`` towards the ``seen`` world
+    pose (J, 7) (``nudged``), put back on the carrier where it is at that frame."""
+    pos, quat = (np.asarray(x)[rows, frame] for x in (rollout.carrier_pos, rollout.carrier_quat))
+    rel = nudged(own, on_carrier(pos, quat, seen), gain)
+    return np.concatenate([pos + np.asarray(rotate(np.float32(quat), np.float32(rel[:, :3]))),
+                           quat_product(quat, rel[:, 3:])], -1)
+
+
+def own_state(cfg: SimConfig, out, index: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each replay's object state on the carrier at frame ``index`` of the replays ``out`` (B of them): its
+    motion (B, 6) (``own_slip``; 0 where the replay is invalid) and its pose (B, 7) (``on_carrier``; NaN there)."""
+    valid = np.asarray(out.valid)[:, None]
+    moving = own_slip(cfg, out, index)
+    at = [np.asarray(x)[:, index] for x in (out.carrier_pos, out.carrier_quat, out.object_pos, out.object_quat)]
+    pose = on_carrier(at[0], at[1], np.concatenate(at[2:], -1))
+    return np.where(valid & np.isfinite(moving).all(-1, keepdims=True), moving, 0.0), np.where(valid, pose, np.nan)
 
 
 VELOCITIES = ("true", "carried", "seen", "own")
