@@ -20,7 +20,8 @@
 #               carrier, simulated from its last restart, not the two sights' difference; the run kept
 #   ownrobot288 robot288 with the state filter: what a robot with a payload sensor and the two cameras can know
 # known96 and knownerr96 ran on the CPU (2026-12-24, 940-960 s each on 2 cores; about 170 s expected on 16 threads,
-# 3x that for the 288 samples: 380 s each on one H200 host the same day); the default runs the
+# 3x that for the 288 samples: 380 s each on one H200 host the same day; ownrobot288 took 740 s there, its outcomes
+# differing from the labels on 36 of 576 rollouts: that host's MuJoCo build); the default runs the
 # robot-knowable steps first (state filter, then the sights' difference), then the exact-sight ones.
 #   RES=/tmp/w/res STEPS="known288 k64" bash benchmarks/gpu_filter.sh
 RES=${RES:-/tmp/w/res}; mkdir -p "$RES"
