@@ -22,7 +22,8 @@
 # known96 and knownerr96 ran on the CPU (2026-12-24, 940-960 s each on 2 cores; about 170 s expected on 16 threads,
 # 3x that for the 288 samples: 380 s each on one H200 host the same day; ownrobot288 took 740 s there, its outcomes
 # differing from the labels on 36 of 576 rollouts: that host's MuJoCo build); the default runs the
-# robot-knowable steps first (state filter, then the sights' difference), then the exact-sight ones.
+# robot-knowable steps first (state filter, then the sights' difference), then the exact-sight ones; at about
+# 740 s a 288-trajectory step, two fit in one session's 30 minutes of device time (ownrobot288 ran 2026-12-24).
 #   RES=/tmp/w/res STEPS="known288 k64" bash benchmarks/gpu_filter.sh
 RES=${RES:-/tmp/w/res}; mkdir -p "$RES"
 step() {
@@ -31,7 +32,7 @@ step() {
   python3 benchmarks/twin_filter.py "$@" --out "$RES/$name.md" >> "$RES/steps.log" 2>&1
   echo "$name: rc $? in $(( $(date +%s) - t0 )) s (twin_filter.py $*)" >> "$RES/times.log"
 }
-for s in ${STEPS:-ownrobot288 robot288 own288 seen288 known288s}; do
+for s in ${STEPS:-robot288 own288 seen288 known288s ownrobot288}; do
   case $s in
     known96) step known96 --inputs runs/filter_inputs_96.npz --particles 16 --known mass com ;;
     knownerr96) step knownerr96 --inputs runs/filter_inputs_96.npz --particles 16 --known mass com --known-error 0.05 ;;
