@@ -266,10 +266,11 @@ def known_velocity(cfg: SimConfig, rollout, rows: np.ndarray, frame: int, pose: 
 
 
 def on_carrier(carrier_pos: np.ndarray, carrier_quat: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """(M, 7) world poses ``pose`` (M, 7: position (m), wxyz) in the frame of the carrier at ``carrier_pos``
-    (M, 3), ``carrier_quat`` (M, 4): place, then orientation."""
-    place = np.asarray(in_frame(np.float32(carrier_quat), np.float32(carrier_pos), np.float32(pose[:, :3])), np.float64)
-    return np.concatenate([place, quat_product(quat_conj(np.float64(carrier_quat)), pose[:, 3:])], -1)
+    """(..., 7) world poses ``pose`` (..., 7: position (m), wxyz) in the frame of the carrier at ``carrier_pos``
+    (..., 3), ``carrier_quat`` (..., 4): place, then orientation."""
+    place = np.asarray(in_frame(np.float32(carrier_quat), np.float32(carrier_pos), np.float32(pose[..., :3])),
+                       np.float64)
+    return np.concatenate([place, quat_product(quat_conj(np.float64(carrier_quat)), pose[..., 3:])], -1)
 
 
 def nudged(own: np.ndarray, seen: np.ndarray, gain: float) -> np.ndarray:
@@ -302,11 +303,11 @@ def seen_relative(rollout, frames: np.ndarray, noise: np.ndarray) -> tuple[np.nd
     error ``noise`` (N, G, 6; ``restart_step``'s): its place (N, G, 3) (m) and orientation (N, G, 4) (wxyz)."""
     rows = np.arange(frames.shape[0])[:, None]
     pick = lambda x: np.asarray(x, np.float64)[rows, frames]
-    qc, qo = pick(rollout.carrier_quat), pick(rollout.object_quat)
+    qo = pick(rollout.object_quat)
     qo = turned(qo.reshape(-1, 4), noise[..., 3:].reshape(-1, 3)).reshape(qo.shape)
-    place = np.asarray(in_frame(np.float32(qc), np.float32(pick(rollout.carrier_pos)),
-                                np.float32(pick(rollout.object_pos) + noise[..., :3])), np.float64)
-    return place, quat_product(quat_conj(qc), qo)
+    rel = on_carrier(pick(rollout.carrier_pos), pick(rollout.carrier_quat),
+                     np.concatenate([pick(rollout.object_pos) + noise[..., :3], qo], -1))
+    return rel[..., :3], rel[..., 3:]
 
 
 def seen_motion(rollout, grid: np.ndarray, span: int, noise: np.ndarray, before: np.ndarray,
