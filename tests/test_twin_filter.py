@@ -57,8 +57,7 @@ def test_true_hypothesis_repeats_the_rollout_and_keeps_the_top_weight(default_cf
     out = twin_filter.run_filter(native_sim, scn.take(rows), sub, grid, length, seen, noise, params, jax.random.key(2),
                                  args)
     inside = grid[None] < length[:, None]
-    expect = np.where((t_fail[:, None] >= 0) & (t_fail[:, None] - grid[None] < look), t_fail[:, None] - grid[None],
-                      look + 1)
+    expect = frames_to_fall(t_fail, grid, look)
     np.testing.assert_array_equal(out["fall_in"][:, 0][inside], expect[inside])
     w = out["weight"]
     np.testing.assert_allclose(w.sum(1)[inside], 1.0)
@@ -68,6 +67,13 @@ def test_true_hypothesis_repeats_the_rollout_and_keeps_the_top_weight(default_cf
     assert (w[:, 0][inside] >= 0.5 * w.max(1)[inside]).mean() > 0.9
     assert (w[:, 0][inside] > 0.5).mean() > 0.3, "and wins outright where the object moves"
     assert (out["resampled"] == 0).all()
+
+
+def frames_to_fall(t_fail: np.ndarray, grid: np.ndarray, look: int) -> np.ndarray:
+    """(N, G) what a restart at each grid frame must foresee of rollouts failing at ``t_fail`` (N,) (-1: never):
+    the frames to the fall, ``look`` + 1 where it lies beyond the look-ahead or never comes."""
+    ahead = t_fail[:, None] - grid[None]
+    return np.where((t_fail[:, None] >= 0) & (ahead < look), ahead, look + 1)
 
 
 def turn(angle: np.ndarray, axis) -> np.ndarray:
@@ -260,8 +266,7 @@ def test_own_state_filter_of_the_true_hypothesis_repeats_the_rollout(default_cfg
                                            jax.random.key(2), a)["fall_in"]
     out = run(args)
     inside = grid[None] < length[:, None]
-    expect = np.where((t_fail[:, None] >= 0) & (t_fail[:, None] - grid[None] < look), t_fail[:, None] - grid[None],
-                      look + 1)
+    expect = frames_to_fall(t_fail, grid, look)
     assert (out[:, 0][inside] == expect[inside]).mean() > 0.9
     ahead = (expect <= look) & inside
     assert ahead.any() and (np.abs(out[:, 0] - expect)[ahead] <= 2).mean() > 0.9, "falls foreseen"
