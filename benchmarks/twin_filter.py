@@ -43,7 +43,11 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from prefail_jax.configkit import nested_from_dict
+from prefail_jax.labeling.config import LabelConfig
 from prefail_jax.labeling.dataset import load_dataset
+from prefail_jax.labeling.labeler import Labeler
+from prefail_jax.perception.camera import body_vertices
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.scenario import bucket_tables, solid_inertia
 from prefail_jax.sim.simulator import Simulator
@@ -167,8 +171,8 @@ def turned(quat: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
 
 def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, rows: np.ndarray, frame: int,
                  look: int, stride: int, noise: np.ndarray, velocity: str = "true", slip: np.ndarray | None = None,
-                 own_pose: np.ndarray | None = None, pose_gain: float = 1.0, chunk: int = 2048
-                 ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray] | None]:
+                 own_pose: np.ndarray | None = None, pose_gain: float = 1.0, seat: bool = False,
+                 chunk: int = 2048) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray] | None]:
     """Every hypothesis of the trajectories ``rows`` (M,) restarted from their state at ``frame``.
 
     Args:
@@ -182,6 +186,7 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
       own_pose: (M, K, 7) for ``own``: each hypothesis's own place and orientation on the carrier (``on_carrier``
         of its last restart; NaN: none yet), the restart's moved from it towards the seen one by ``pose_gain``
         (1: the seen one, as for the other velocities; ``nudged``).
+      seat: the seen pose lifted where its error sinks the object into the carrier (``seated``).
     Returns:
       fall_in: (M, K) frames until the hypothesis's object falls on the plan (``look`` + 1: not within
         ``look``; an invalid continuation: 0).
@@ -199,6 +204,8 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
     start[:, adr:adr + 3] += noise[:, :3]
     if np.any(noise[:, 3:]):  # else the saved orientation as it is (a renormalised one may differ in the last bit)
         start[:, adr + 3:adr + 7] = turned(start[:, adr + 3:adr + 7], noise[:, 3:])
+    if seat:
+        start[:, adr:adr + 7] = seated(sim.cfg, scn, rollout, rows, frame, start[:, adr:adr + 7])
     if velocity in ("carried", "seen"):
         qvel[:, dof:dof + 6] = known_velocity(sim.cfg, rollout, rows, frame, start[:, adr:adr + 7],
                                               slip if velocity == "seen" else None)
@@ -222,6 +229,30 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
     if own is not None:
         own = {name: a.reshape(m, k, -1) for name, a in own.items()}
     return fall_in.reshape(m, k), pose.reshape(m, k, 9), own
+
+
+def lowest_on_carrier(vertices: np.ndarray, carrier_pos: np.ndarray, carrier_quat: np.ndarray,
+                      pose: np.ndarray) -> np.ndarray:
+    """(M,) the height (m) of the lowest of each object's body-frame ``vertices`` (M, V, 3) at world ``pose``
+    (M, 7: position, wxyz) in the frame of the carrier at ``carrier_pos`` (M, 3), ``carrier_quat`` (M, 4)."""
+    rel = on_carrier(carrier_pos, carrier_quat, pose)
+    return rel[:, 2] + np.min(np.asarray(rotate(np.float32(rel[:, None, 3:]), np.float32(vertices)))[..., 2], axis=1)
+
+
+def seated(cfg: SimConfig, scn: Scenario, rollout, rows: np.ndarray, frame: int, pose: np.ndarray) -> np.ndarray:
+    """(M, 7) the seen world poses ``pose`` (M, 7) of the rollout's ``rows`` (M,) at ``frame``, each lifted along
+    the carrier's normal until its lowest point lies no deeper in the carrier than the object's there: an
+    orientation error turns a resting object about its centre and sinks an edge into the panel (2 degrees: about
+    1.7 mm for a 50 mm half-size), which the soft contact would throw back out as a kick the object never had. A
+    robot's estimate has the same constraint: it sees the object resting on a panel whose pose it knows."""
+    info = compile_scene(cfg, cfg.object.families[0])
+    adr = info.object_qpos_adr
+    vertices = np.asarray(body_vertices(cfg, scn.take(rows))[0])
+    pos, quat = (np.asarray(x)[rows, frame] for x in (rollout.carrier_pos, rollout.carrier_quat))
+    truth = np.asarray(rollout.qpos)[rows, frame, adr:adr + 7]
+    lift = np.maximum(lowest_on_carrier(vertices, pos, quat, truth) - lowest_on_carrier(vertices, pos, quat, pose), 0)
+    normal = np.asarray(rotate(np.float32(quat), np.float32([0.0, 0.0, 1.0])), np.float64)
+    return np.concatenate([pose[:, :3] + lift[:, None] * normal, pose[:, 3:]], -1)
 
 
 def own_restart_pose(rollout, rows: np.ndarray, frame: int, seen: np.ndarray, own: np.ndarray,
@@ -393,7 +424,8 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
         fall_in[rows, :, g], pose, moved = restart_step(sim, scn, params[rows], rollout, rows, int(grid[g]),
                                                          args.look, args.stride, noise[rows, g], args.velocity,
                                                          restart_slip(args, slip, own["slip"], rows, g),
-                                                         own["pose"][rows], vars(args).get("pose_gain", 1.0))
+                                                         own["pose"][rows], vars(args).get("pose_gain", 1.0),
+                                                         vars(args).get("seat", False))
         for name, a in (moved or {}).items():
             own[name][rows] = a
         later = grid[g] + args.stride < length[rows]
@@ -434,7 +466,8 @@ def split_inputs(data, split: str, n: int, seed: int, skip: np.ndarray | None = 
     labels."""
     pick = sample_split(data, split, n, seed, skip)
     tr = data.trajectories
-    return {"sim": np.array(json.dumps(data.manifest["sim"])), "pick": pick,
+    return {"sim": np.array(json.dumps(data.manifest["sim"])), "label": np.array(json.dumps(data.manifest["label"])),
+            "pick": pick,
             **{f"scenario.{k}": np.asarray(v) for k, v in vars(data.scenario.take(pick)).items()},
             **{k: np.asarray(tr[k])[pick] for k in ("length", "failed", "t_stop")}}
 
@@ -459,7 +492,10 @@ def simulate_split(inputs: dict, split: str, args, key: jax.Array) -> dict[str, 
     scn = Scenario(**{k.partition(".")[2]: v for k, v in inputs.items() if k.startswith("scenario.")})
     length, pick = inputs["length"], inputs["pick"]
     sim = Simulator(cfg, backend="native")
-    rollout = sim.rollout(scn)
+    if vars(args).get("relabel"):
+        rollout, inputs = relabelled(sim, scn, inputs, split)
+    else:
+        rollout = sim.rollout(scn)
     agree = (np.asarray(rollout.fail_frame) >= 0) == inputs["failed"].astype(bool)
     if not agree.all():  # another machine's MuJoCo build may not repeat the labelled rollouts bit for bit
         print(f"warning: {split}: {int(np.sum(~agree))} re-simulated outcomes differ from the labels (scored also "
@@ -487,7 +523,25 @@ def simulate_split(inputs: dict, split: str, args, key: jax.Array) -> dict[str, 
                              args.known_error, k3, args.weight_error)
     out = run_filter(sim, scn, rollout, grid, length, seen, noise[:, :-1], params, k2, args, desc=split, slip=slip)
     return {**out, "grid": grid, "length": length, "pick": pick, "t_stop": inputs["t_stop"],
-            "failed": inputs["failed"].astype(bool), "agree": agree}
+            "failed": inputs["failed"].astype(bool), "agree": agree,
+            **({"relabelled": inputs["relabelled"]} if "relabelled" in inputs else {})}
+
+
+def relabelled(sim: Simulator, scn: Scenario, inputs: dict, split: str) -> tuple:
+    """The rollouts of a split's ``split_inputs`` simulated and labelled again on this machine (the project's
+    labeller, host-driven search, the export's label settings; ``LabelConfig()`` for an export without them),
+    and those inputs with its labels: where this machine's MuJoCo build does not repeat the labelled rollouts
+    bit for bit, the twin is then scored against the physics it simulates. ``relabelled`` (N,) marks the
+    trajectories whose outcome or t_stop changed."""
+    cfg = nested_from_dict(LabelConfig, json.loads(str(inputs["label"]))) if "label" in inputs else LabelConfig()
+    rollout, labels = Labeler(sim, cfg).label_scenarios(scn)
+    failed, t_stop = np.asarray(labels.failed), np.asarray(labels.t_stop)
+    changed = (failed != inputs["failed"].astype(bool)) | (t_stop != inputs["t_stop"])
+    print(f"{split}: labelled again here: {int(np.sum(failed != inputs['failed'].astype(bool)))} outcomes and "
+          f"{int(np.sum(changed))} labels in all differ from the export's; {int(np.sum(~labels.valid))} invalid",
+          file=sys.stderr)
+    return rollout, {**inputs, "failed": failed, "t_stop": t_stop, "length": np.asarray(labels.length),
+                     "relabelled": changed}
 
 
 THRESHOLDS = (0.2, 0.35, 0.5, 0.65, 0.8)
@@ -522,14 +576,17 @@ def report(runs: dict[str, dict], args) -> str:
             f"{args.look} frames, likelihood sigma {args.sigma_mm:g} mm and {args.sigma_deg:g} deg, resampled below "
             f"an effective share of "
             f"{args.resample_below:g} (jitter h = {args.shrink:g}); place noise {args.place_noise} mm, tilt noise "
-            f"{vars(args).get('tilt_noise', 0.0)} deg, velocity {vars(args).get('velocity', 'true')}"
+            f"{vars(args).get('tilt_noise', 0.0)} deg" + (", seated" if vars(args).get("seat") else "")
+            + f", velocity {vars(args).get('velocity', 'true')}"
             + (f" (slip over {args.slip_frames} frames)" if vars(args).get("velocity") == "seen" else "")
             + (f" (seen gain {args.seen_gain:g}, pose gain {vars(args).get('pose_gain', 1.0):g})"
                if vars(args).get("velocity") == "own" else "") + "; "
             + (f"measured: {', '.join(args.known)} (error {args.known_error:g}, weight "
                f"{vars(args).get('weight_error', 0.0):g} N); " if args.known else "") + "rule picked "
             f"on {args.pick} ({runs[args.pick]['pick'].size}), scored on {args.score} ({sc['pick'].size}, "
-            f"{int(sc['failed'].sum())} failures); resampled a median {np.median(sc['resampled']):.0f} times a "
+            f"{int(sc['failed'].sum())} failures"
+            + (f"; labelled again where the twin ran: {int(sc['relabelled'].sum())} of its labels differ from the "
+               "export's" if "relabelled" in sc else "") + "); resampled a median {np.median(sc['resampled']):.0f} times a "
             "trajectory\n\n")
     picked = {f"picked on {args.pick}: {chosen}": on_score[chosen]}
     agree = sc.get("agree", np.ones(sc["pick"].size, bool))
@@ -543,7 +600,7 @@ def report(runs: dict[str, dict], args) -> str:
 
 SIMULATION_ARGS = ("particles", "stride", "look", "sigma_mm", "sigma_deg", "resample_below", "shrink", "place_noise",
                    "tilt_noise", "velocity", "slip_frames", "seen_gain", "pose_gain", "known", "known_error",
-                   "weight_error", "seed")
+                   "weight_error", "seat", "relabel", "seed")
 """The settings a ``--save``d run keeps (``--load`` reports them)."""
 
 
@@ -567,6 +624,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--tilt-noise", type=float, default=0.0, metavar="DEG",
                    help="each restart's object tilted by a Gaussian of this standard deviation about both horizontal "
                    "axes (an orientation estimate's error)")
+    p.add_argument("--seat", action="store_true",
+                   help="lift each seen pose whose error sinks the object into the carrier until its lowest point "
+                   "lies no deeper than the object's (a resting object seen turned by --tilt-noise)")
+    p.add_argument("--relabel", action="store_true",
+                   help="label the samples again on this machine and score against those labels (where its "
+                   "MuJoCo build does not repeat the labelled rollouts)")
     p.add_argument("--velocity", default="true", choices=VELOCITIES,
                    help="each restart's object velocity: the simulator's (true), the carrier's rigid motion at the "
                    "restart's place from the arm's joints (carried), or that plus its motion on the carrier seen "

@@ -165,6 +165,67 @@ def test_restart_noise_moves_and_tilts_the_object(default_cfg, native_sim, nativ
     assert np.all(np.degrees(lean) <= 10.0 + 1e-3) and np.all(np.degrees(lean) > 9.5), np.degrees(lean)
 
 
+def test_lowest_point_on_the_carrier_known_answers():
+    """A cube of 50 mm half-size centred 50 mm above the carrier rests on it (height 0); turned by theta about
+    an edge-parallel axis its lowest corner sinks to 0.05 - 0.05 (sin theta + cos theta); the same when carrier and
+    object are moved and turned together."""
+    cube = 0.05 * np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)[None]
+    flat = np.array([[0.0, 0.0, 0.05, 1.0, 0.0, 0.0, 0.0]])
+    at_rest = (np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]))
+    np.testing.assert_allclose(twin_filter.lowest_on_carrier(cube, *at_rest, flat), 0.0, atol=1e-8)
+    theta = np.radians(2.0)
+    tilted = np.concatenate([flat[:, :3], turn(np.array([theta]), [1.0, 0, 0])], -1)
+    np.testing.assert_allclose(twin_filter.lowest_on_carrier(cube, *at_rest, tilted),
+                               0.05 - 0.05 * (np.sin(theta) + np.cos(theta)), atol=1e-7)  # -1.7 mm
+    carrier_quat = turn(np.array([0.6]), np.array([1.0, 2.0, 2.0]) / 3)
+    carrier_pos = np.array([[0.3, -0.2, 0.9]])
+    moved = np.concatenate([carrier_pos + np.asarray(twin_filter.rotate(np.float32(carrier_quat),
+                                                                        np.float32(tilted[:, :3]))),
+                            twin_filter.quat_product(carrier_quat, tilted[:, 3:])], -1)
+    np.testing.assert_allclose(twin_filter.lowest_on_carrier(cube, carrier_pos, carrier_quat, moved),
+                               0.05 - 0.05 * (np.sin(theta) + np.cos(theta)), atol=1e-6)
+
+
+def test_seated_lifts_a_sunken_object_to_the_depth_of_the_true_one(default_cfg, native_batch):
+    scn, rollout = native_batch
+    rows, frame = np.arange(8), 20
+    adr = twin_filter.compile_scene(default_cfg, default_cfg.object.families[0]).object_qpos_adr
+    truth = np.asarray(rollout.qpos)[rows, frame, adr:adr + 7]
+    np.testing.assert_array_equal(twin_filter.seated(default_cfg, scn, rollout, rows, frame, truth), truth)
+    seen = truth.copy()
+    seen[:, 3:] = twin_filter.turned(truth[:, 3:], np.tile([np.radians(3.0), np.radians(-2.0), 0.0], (8, 1)))
+    out = twin_filter.seated(default_cfg, scn, rollout, rows, frame, seen)
+    np.testing.assert_array_equal(out[:, 3:], seen[:, 3:])  # the seen orientation stays
+    vertices = np.asarray(twin_filter.body_vertices(default_cfg, scn.take(rows))[0])
+    carrier = [np.asarray(x)[rows, frame] for x in (rollout.carrier_pos, rollout.carrier_quat)]
+    low = {name: twin_filter.lowest_on_carrier(vertices, *carrier, pose)
+           for name, pose in (("truth", truth), ("seen", seen), ("out", out))}
+    sunk = low["seen"] < low["truth"] - 1e-5
+    assert sunk.sum() >= 6, low  # a turn of 3.6 degrees sinks nearly every resting object by millimetres
+    np.testing.assert_allclose(low["out"][sunk], low["truth"][sunk], atol=2e-6)  # float32 frame changes
+    np.testing.assert_array_equal(out[~sunk], seen[~sunk])
+    lift = out[:, :3] - seen[:, :3]  # along the carrier's normal
+    normal = np.asarray(twin_filter.rotate(np.float32(carrier[1]), np.float32([0.0, 0.0, 1.0])))
+    np.testing.assert_allclose(np.cross(lift, normal), 0.0, atol=1e-9)
+    assert (np.sum(lift * normal, axis=1)[sunk] > 1e-3).all()
+
+
+def test_relabelled_inputs_take_this_machines_labels(default_cfg, native_sim, native_batch):
+    scn = native_batch[0].take(np.arange(6))
+    _, labels = twin_filter.Labeler(native_sim).label_scenarios(scn)
+    failed, t_stop = np.asarray(labels.failed), np.asarray(labels.t_stop)
+    assert failed.any() and not failed.all(), failed
+    given = {"failed": failed.copy(), "t_stop": t_stop.copy(), "length": np.asarray(labels.length).copy()}
+    flip = int(np.argmax(failed))  # the export says the first failure succeeded (another machine's build)
+    given["failed"][flip], given["t_stop"][flip] = False, -1
+    rollout, out = twin_filter.relabelled(native_sim, scn, given, "test")
+    np.testing.assert_array_equal(out["failed"], failed)
+    np.testing.assert_array_equal(out["t_stop"], t_stop)
+    np.testing.assert_array_equal(out["length"], np.asarray(labels.length))
+    np.testing.assert_array_equal(out["relabelled"], np.arange(6) == flip)
+    np.testing.assert_array_equal(np.asarray(rollout.fail_frame) >= 0, failed)
+
+
 def test_seen_motion_known_answers():
     """A rollout whose object moves 2 mm a frame along the carrier's x and turns 0.05 rad a frame about its
     normal: the backward differences give 60 mm/s and 1.5 rad/s in the carrier's frame at any span, 0 at
