@@ -29,6 +29,9 @@ object's velocity by what the arm's joint states give (the carrier's rigid motio
 slip, no spin of its own), ``--velocity seen`` adds its motion on the carrier as the cameras see it (the
 difference of its place and orientation over ``--slip-frames``, each sight with the noise options' errors);
 with ``--place-noise`` and ``--tilt-noise`` that is a restart from what a robot can know, the constants aside.
+``--seat`` lifts a seen pose whose tilt error sinks the object into the carrier back to the true depth (a
+robot's estimate knows the object rests on a panel whose pose the arm gives). ``--relabel`` labels the samples
+again on the machine the twin runs on, where another MuJoCo build does not repeat the exported labels.
 """
 
 from __future__ import annotations
@@ -43,7 +46,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from prefail_jax.configkit import nested_from_dict
+from prefail_jax.configkit import build_section
 from prefail_jax.labeling.config import LabelConfig
 from prefail_jax.labeling.dataset import load_dataset
 from prefail_jax.labeling.labeler import Labeler
@@ -533,7 +536,7 @@ def relabelled(sim: Simulator, scn: Scenario, inputs: dict, split: str) -> tuple
     and those inputs with its labels: where this machine's MuJoCo build does not repeat the labelled rollouts
     bit for bit, the twin is then scored against the physics it simulates. ``relabelled`` (N,) marks the
     trajectories whose outcome or t_stop changed."""
-    cfg = nested_from_dict(LabelConfig, json.loads(str(inputs["label"]))) if "label" in inputs else LabelConfig()
+    cfg = build_section("label", LabelConfig, json.loads(str(inputs["label"]))) if "label" in inputs else LabelConfig()
     rollout, labels = Labeler(sim, cfg).label_scenarios(scn)
     failed, t_stop = np.asarray(labels.failed), np.asarray(labels.t_stop)
     changed = (failed != inputs["failed"].astype(bool)) | (t_stop != inputs["t_stop"])
@@ -586,7 +589,7 @@ def report(runs: dict[str, dict], args) -> str:
             f"on {args.pick} ({runs[args.pick]['pick'].size}), scored on {args.score} ({sc['pick'].size}, "
             f"{int(sc['failed'].sum())} failures"
             + (f"; labelled again where the twin ran: {int(sc['relabelled'].sum())} of its labels differ from the "
-               "export's" if "relabelled" in sc else "") + "); resampled a median {np.median(sc['resampled']):.0f} times a "
+               "export's" if "relabelled" in sc else "") + f"); resampled a median {np.median(sc['resampled']):.0f} times a "
             "trajectory\n\n")
     picked = {f"picked on {args.pick}: {chosen}": on_score[chosen]}
     agree = sc.get("agree", np.ones(sc["pick"].size, bool))
