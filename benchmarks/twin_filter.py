@@ -367,12 +367,14 @@ GROUPS = {"friction": slice(0, 1), "mass": slice(1, 2), "inertia": slice(2, 5), 
 
 
 def measured_params(params: np.ndarray, truth: np.ndarray, known: list[str], error: float, key: jax.Array,
-                    weight_error_n: float = 0.0) -> np.ndarray:
+                    weight_error_n: float = 0.0, spread: bool = False) -> np.ndarray:
     """The hypotheses (N, K, 8) with the ``known`` groups of ``GROUPS`` set to each scenario's measured value:
     its truth (N, 8) with a relative Gaussian error of ``error`` on the mass (and one of ``weight_error_n``
     newtons on its weight), an error of ``error`` times the half-extent on the centre of mass, the same for
     every hypothesis (one measurement, a wrist force-torque sensor's); the jitter of a resampling keeps
-    them (their spread is 0) but clips them into the prior's range (its support)."""
+    them (their spread is 0) but clips them into the prior's range (its support). ``spread``: the measurement
+    is a prior, not a fact: each hypothesis draws its own value around the same reading with the
+    measurement's error (the reading itself as without it), which the motion seen then weighs."""
     measured = truth.copy()
     noise = np.asarray(jax.random.normal(key, truth.shape)) * error
     mass, com = GROUPS["mass"], GROUPS["com"]
@@ -381,8 +383,15 @@ def measured_params(params: np.ndarray, truth: np.ndarray, known: list[str], err
                                    0.01)  # a weighing never reads a massless object
     measured[:, com] += noise[:, com]
     out = params.copy()
-    for name in known:
-        out[:, :, GROUPS[name]] = measured[:, None, GROUPS[name]]
+    out[..., :] = measured[:, None]
+    if spread:  # each hypothesis a draw of the truth given the reading (the error's distribution around it)
+        draw = np.asarray(jax.random.normal(jax.random.fold_in(key, 2), params.shape))
+        weigh = np.asarray(jax.random.normal(jax.random.fold_in(key, 3), params.shape[:2])) * weight_error_n
+        out[..., mass] = np.maximum(out[..., mass] * (1.0 + error * draw[..., mass]) + weigh[..., None] / GRAVITY,
+                                    0.01)
+        out[..., com] += error * draw[..., com]
+    for name in set(GROUPS) - set(known):
+        out[:, :, GROUPS[name]] = params[:, :, GROUPS[name]]
     return out
 
 
@@ -523,7 +532,7 @@ def simulate_split(inputs: dict, split: str, args, key: jax.Array) -> dict[str, 
     k2, k1 = jax.random.split(key)  # k1 the prior's draw, k2 the resamplings'
     k3 = jax.random.fold_in(key, 1)  # the measurement's
     params = measured_params(prior_params(k1, cfg, pick.size, args.particles), true_params(cfg, scn), args.known,
-                             args.known_error, k3, args.weight_error)
+                             args.known_error, k3, args.weight_error, vars(args).get("spread_known", False))
     out = run_filter(sim, scn, rollout, grid, length, seen, noise[:, :-1], params, k2, args, desc=split, slip=slip)
     return {**out, "grid": grid, "length": length, "pick": pick, "t_stop": inputs["t_stop"],
             "failed": inputs["failed"].astype(bool), "agree": agree,
@@ -585,7 +594,9 @@ def report(runs: dict[str, dict], args) -> str:
             + (f" (seen gain {args.seen_gain:g}, pose gain {vars(args).get('pose_gain', 1.0):g})"
                if vars(args).get("velocity") == "own" else "") + "; "
             + (f"measured: {', '.join(args.known)} (error {args.known_error:g}, weight "
-               f"{vars(args).get('weight_error', 0.0):g} N); " if args.known else "") + "rule picked "
+               f"{vars(args).get('weight_error', 0.0):g} N"
+               + (", each hypothesis its own draw around the reading" if vars(args).get("spread_known") else "")
+               + "); " if args.known else "") + "rule picked "
             f"on {args.pick} ({runs[args.pick]['pick'].size}), scored on {args.score} ({sc['pick'].size}, "
             f"{int(sc['failed'].sum())} failures"
             + (f"; labelled again where the twin ran: {int(sc['relabelled'].sum())} of its labels differ from the "
@@ -603,7 +614,7 @@ def report(runs: dict[str, dict], args) -> str:
 
 SIMULATION_ARGS = ("particles", "stride", "look", "sigma_mm", "sigma_deg", "resample_below", "shrink", "place_noise",
                    "tilt_noise", "velocity", "slip_frames", "seen_gain", "pose_gain", "known", "known_error",
-                   "weight_error", "seat", "relabel", "seed")
+                   "weight_error", "spread_known", "seat", "relabel", "seed")
 """The settings a ``--save``d run keeps (``--load`` reports them)."""
 
 
@@ -653,6 +664,9 @@ def parser() -> argparse.ArgumentParser:
                    help="their measurement error: relative on the mass, a fraction of the half-extent on the com")
     p.add_argument("--weight-error", type=float, default=0.0, metavar="N",
                    help="and an absolute error on the measured weight (newtons, standard deviation)")
+    p.add_argument("--spread-known", action="store_true",
+                   help="each hypothesis draws its own measured constants around the reading with the measurement's "
+                   "error (--known-error, --weight-error): a prior the motion weighs, not one value for all")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save", type=Path, default=None, help="keep the restarts (.npz) to rescore with --load")
     p.add_argument("--load", type=Path, default=None, help="rescore a --save'd run instead of simulating")

@@ -143,6 +143,21 @@ def test_measured_params_set_the_known_groups_only():
     assert 0.0 < np.abs(off[:, 0, 1] - 0.5).max() < 0.25  # 0.05 kg standard deviation
 
 
+def test_spread_measurements_scatter_the_hypotheses_around_the_one_reading():
+    params = np.zeros((3, 4000, 8))
+    truth = np.tile(np.array([0.7, 0.5, 1.0, 1.0, 1.0, 0.1, -0.1, 0.0]), (3, 1))
+    key = jax.random.key(4)
+    one = twin_filter.measured_params(params, truth, ["mass", "com"], 0.05, key)
+    cloud = twin_filter.measured_params(params, truth, ["mass", "com"], 0.05, key, spread=True)
+    reading = one[:, 0]
+    assert np.abs(reading[:, 1] / 0.5 - 1).max() > 1e-3, "the reading itself is off"
+    np.testing.assert_allclose(cloud[..., 1].mean(1), reading[:, 1], rtol=0.005)  # around the same reading
+    np.testing.assert_allclose(cloud[..., 1].std(1) / reading[:, 1], 0.05, rtol=0.05)  # by the error
+    np.testing.assert_allclose(cloud[..., 5:].mean(1), reading[:, 5:], atol=0.005)
+    np.testing.assert_allclose(cloud[..., 5:].std(1), 0.05, rtol=0.05)
+    assert (cloud[..., [0, 2, 3, 4]] == 0).all()  # the groups not measured stay the hypotheses'
+
+
 def test_restart_noise_moves_and_tilts_the_object(default_cfg, native_sim, native_batch):
     scn, rollout = native_batch
     rows, frame = np.arange(4), 30
