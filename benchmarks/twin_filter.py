@@ -560,16 +560,39 @@ THRESHOLDS = (0.2, 0.35, 0.5, 0.65, 0.8)
 """The posterior shares an alarm rule may require."""
 
 
-def rules(run: dict[str, np.ndarray], look: int) -> dict[str, dict]:
-    """Paper-rule scores of "the posterior share that falls within H frames reaches the threshold" for H of
-    two thirds of ``look`` and ``look``, every threshold of ``THRESHOLDS``."""
-    rows = {}
+def rule_alarms(run: dict[str, np.ndarray], look: int) -> dict[str, np.ndarray]:
+    """(N,) first alarm frame (-1: none) of every rule "the posterior share that falls within H frames reaches
+    the threshold", for H of two thirds of ``look`` and ``look``, every threshold of ``THRESHOLDS``."""
+    alarms = {}
     for horizon in (2 * look // 3, look):
         risk = posterior_risk(run["fall_in"], run["weight"], horizon)
         for th in THRESHOLDS:
-            rows[f"within {horizon}, share >= {th:g}"] = score(first_alarm(risk >= th, run["grid"], run["length"]),
-                                                                run["failed"], run["t_stop"])
-    return rows
+            alarms[f"within {horizon}, share >= {th:g}"] = first_alarm(risk >= th, run["grid"], run["length"])
+    return alarms
+
+
+def rules(run: dict[str, np.ndarray], look: int) -> dict[str, dict]:
+    """Paper-rule scores of every rule of ``rule_alarms``."""
+    return {name: score(first, run["failed"], run["t_stop"]) for name, first in rule_alarms(run, look).items()}
+
+
+def pooled(runs: list[dict[str, np.ndarray]], look: int) -> dict[str, dict]:
+    """Paper-rule scores of every rule of ``rule_alarms`` on the trajectories of all ``runs`` together (both
+    splits): with the mean over the rules, a figure that picks no rule, for comparing two settings on the
+    same samples with less draw noise than one split's picked rule."""
+    alarms = [rule_alarms(run, look) for run in runs]
+    cat = lambda name: np.concatenate([run[name] for run in runs])
+    return {name: score(np.concatenate([a[name] for a in alarms]), cat("failed"), cat("t_stop")) for name in alarms[0]}
+
+
+def pooled_line(runs: list[dict[str, np.ndarray]], look: int) -> str:
+    """One sentence of ``pooled``'s figures: the mean precision and accuracy over the rules, the best rule's."""
+    rows = pooled(runs, look)
+    top = max(rows, key=lambda name: (rows[name]["precision"], rows[name]["accuracy"]))
+    mean = lambda key: np.mean([r[key] for r in rows.values()])
+    return (f"both splits pooled ({sum(run['pick'].size for run in runs)} trajectories): mean over the "
+            f"{len(rows)} rules precision {mean('precision'):.3f}, accuracy {mean('accuracy'):.3f}; best rule "
+            f"({top}) {rows[top]['precision']:.3f} / {rows[top]['accuracy']:.3f}")
 
 
 def agreeing(run: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -607,9 +630,27 @@ def report(runs: dict[str, dict], args) -> str:
     if not agree.all():  # the twin simulates another physics than the labels' there: score it without them too
         kept = rules(agreeing(sc), args.look)[chosen]
         picked[f"the same on the {int(agree.sum())} whose re-simulated outcome is the label's"] = kept
-    return (head + table(picked)
+    return (head + table(picked) + "\n\n" + pooled_line([runs[args.pick], sc], args.look)
             + f"\n\n### Every rule, {args.pick}\n\n" + table(on_pick)
             + f"\n\n### Every rule, {args.score}\n\n" + table(on_score))
+
+
+def compare(paths: list[Path], pick: str, score_on: str, look: int) -> str:
+    """A markdown table of ``--save``d runs of the same samples, a row each: the rule picked on ``pick``, its
+    precision there and on ``score_on``, and ``pooled``'s rule-free mean over both splits."""
+    lines = ["| run | rule picked on " + pick + " | " + pick + " | " + score_on + " | pooled: mean over the rules "
+             "(precision / accuracy) | pooled: best rule |", "|---|---|---:|---:|---:|---:|"]
+    for path in paths:
+        runs = read_splits(path, (pick, score_on))
+        on_pick = rules(runs[pick], look)
+        chosen = max(on_pick, key=lambda name: (on_pick[name]["precision"], on_pick[name]["accuracy"]))
+        rows = pooled([runs[pick], runs[score_on]], look)
+        top = max(rows, key=lambda name: (rows[name]["precision"], rows[name]["accuracy"]))
+        mean = lambda key: np.mean([r[key] for r in rows.values()])
+        lines.append(f"| {path} | {chosen} | {on_pick[chosen]['precision']:.3f} | "
+                     f"{rules(runs[score_on], look)[chosen]['precision']:.3f} | {mean('precision'):.3f} / "
+                     f"{mean('accuracy'):.3f} | {rows[top]['precision']:.3f} / {rows[top]['accuracy']:.3f} |")
+    return "\n".join(lines)
 
 
 SIMULATION_ARGS = ("particles", "stride", "look", "sigma_mm", "sigma_deg", "resample_below", "shrink", "place_noise",
@@ -670,6 +711,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save", type=Path, default=None, help="keep the restarts (.npz) to rescore with --load")
     p.add_argument("--load", type=Path, default=None, help="rescore a --save'd run instead of simulating")
+    p.add_argument("--compare", type=Path, nargs="+", default=None, metavar="RUN",
+                   help="instead: one table of --save'd runs of the same samples (picked rule, pooled figures)")
     p.add_argument("--out", type=Path, default=None, help="write the report there too (markdown)")
     p.add_argument("--export", type=Path, default=None,
                    help="instead: write both splits' samples (scenarios and labels, a small .npz) for --inputs")
@@ -691,6 +734,9 @@ def main(argv=None) -> int:
         p.error("--seen-gain must lie in [0, 1] and goes with --velocity own (a blend of its motion and the seen)")
     if not 0 < args.pose_gain <= 1 or (args.pose_gain < 1 and args.velocity != "own"):
         p.error("--pose-gain must lie in (0, 1] and goes with --velocity own (a blend of its pose and the seen)")
+    if args.compare:
+        print(compare(args.compare, args.pick, args.score, args.look))
+        return 0
     t0 = time.perf_counter()
     splits = (args.pick, args.score)
     if args.load:

@@ -398,3 +398,26 @@ def test_report_scores_the_picked_rule_also_where_the_resimulation_repeats_the_l
     assert "the 4 whose" in rows[1] and cells(rows[1]) == ["1.000", "1.000", "1.000", "2", "2", "0", "0", "0"]
     single = twin_filter.report({"val": run(np.ones(5, bool)), "test": run(np.ones(5, bool))}, args)
     assert "the same on" not in single
+
+
+def test_pooled_scores_every_rule_on_both_splits_together():
+    """Two splits of two trajectories each, one hypothesis: the first split's failure foreseen in time by every
+    rule, its success quiet; the second split's success foreseen to fall 40 frames ahead (seen by the rules
+    within 45 only) and its failure foreseen after its t_stop (FP-2 under every rule)."""
+    look, grid = 45, np.arange(0, 30, 3)
+
+    def run(fall_in, failed, t_stop):
+        return {"fall_in": np.asarray(fall_in)[:, None], "weight": np.ones((2, 1, grid.size)), "grid": grid,
+                "length": np.full(2, 30), "pick": np.arange(2), "failed": np.asarray(failed),
+                "t_stop": np.asarray(t_stop)}
+
+    quiet = np.full(grid.size, look + 1)
+    first = run([np.where(grid >= 6, 5, look + 1), quiet], [True, False], [12, -1])
+    second = run([np.full(grid.size, 40), np.where(grid >= 21, 2, look + 1)], [False, True], [-1, 15])
+    rows = twin_filter.pooled([first, second], look)
+    assert len(rows) == 10
+    within45, within30 = rows["within 45, share >= 0.5"], rows["within 30, share >= 0.5"]
+    assert (within45["TP"], within45["TN"], within45["FP-1"], within45["FP-2"]) == (1, 1, 1, 1), within45
+    assert (within30["TP"], within30["TN"], within30["FP-1"], within30["FP-2"]) == (1, 2, 0, 1), within30
+    line = twin_filter.pooled_line([first, second], look)
+    assert "4 trajectories" in line and "precision 0.417" in line, line  # (1/3 * 5 + 1/2 * 5) / 10
