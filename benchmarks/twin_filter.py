@@ -585,14 +585,21 @@ def pooled(runs: list[dict[str, np.ndarray]], look: int) -> dict[str, dict]:
     return {name: score(np.concatenate([a[name] for a in alarms]), cat("failed"), cat("t_stop")) for name in alarms[0]}
 
 
-def pooled_line(runs: list[dict[str, np.ndarray]], look: int) -> str:
-    """One sentence of ``pooled``'s figures: the mean precision and accuracy over the rules, the best rule's."""
+def pooled_figures(runs: list[dict[str, np.ndarray]], look: int) -> dict:
+    """``pooled``'s summary: the mean precision and accuracy over the rules, the best rule (precision, then
+    accuracy) and its scores."""
     rows = pooled(runs, look)
     top = max(rows, key=lambda name: (rows[name]["precision"], rows[name]["accuracy"]))
-    mean = lambda key: np.mean([r[key] for r in rows.values()])
+    return {"rules": len(rows), "precision": float(np.mean([r["precision"] for r in rows.values()])),
+            "accuracy": float(np.mean([r["accuracy"] for r in rows.values()])), "best": top, "top": rows[top]}
+
+
+def pooled_line(runs: list[dict[str, np.ndarray]], look: int) -> str:
+    """One sentence of ``pooled_figures``."""
+    f = pooled_figures(runs, look)
     return (f"both splits pooled ({sum(run['pick'].size for run in runs)} trajectories): mean over the "
-            f"{len(rows)} rules precision {mean('precision'):.3f}, accuracy {mean('accuracy'):.3f}; best rule "
-            f"({top}) {rows[top]['precision']:.3f} / {rows[top]['accuracy']:.3f}")
+            f"{f['rules']} rules precision {f['precision']:.3f}, accuracy {f['accuracy']:.3f}; best rule "
+            f"({f['best']}) {f['top']['precision']:.3f} / {f['top']['accuracy']:.3f}")
 
 
 def agreeing(run: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -623,8 +630,8 @@ def report(runs: dict[str, dict], args) -> str:
             f"on {args.pick} ({runs[args.pick]['pick'].size}), scored on {args.score} ({sc['pick'].size}, "
             f"{int(sc['failed'].sum())} failures"
             + (f"; labelled again where the twin ran: {int(sc['relabelled'].sum())} of its labels differ from the "
-               "export's" if "relabelled" in sc else "") + f"); resampled a median {np.median(sc['resampled']):.0f} times a "
-            "trajectory\n\n")
+               "export's" if "relabelled" in sc else "")
+            + f"); resampled a median {np.median(sc['resampled']):.0f} times a trajectory\n\n")
     picked = {f"picked on {args.pick}: {chosen}": on_score[chosen]}
     agree = sc.get("agree", np.ones(sc["pick"].size, bool))
     if not agree.all():  # the twin simulates another physics than the labels' there: score it without them too
@@ -644,12 +651,10 @@ def compare(paths: list[Path], pick: str, score_on: str, look: int) -> str:
         runs = read_splits(path, (pick, score_on))
         on_pick = rules(runs[pick], look)
         chosen = max(on_pick, key=lambda name: (on_pick[name]["precision"], on_pick[name]["accuracy"]))
-        rows = pooled([runs[pick], runs[score_on]], look)
-        top = max(rows, key=lambda name: (rows[name]["precision"], rows[name]["accuracy"]))
-        mean = lambda key: np.mean([r[key] for r in rows.values()])
+        f = pooled_figures([runs[pick], runs[score_on]], look)
         lines.append(f"| {path} | {chosen} | {on_pick[chosen]['precision']:.3f} | "
-                     f"{rules(runs[score_on], look)[chosen]['precision']:.3f} | {mean('precision'):.3f} / "
-                     f"{mean('accuracy'):.3f} | {rows[top]['precision']:.3f} / {rows[top]['accuracy']:.3f} |")
+                     f"{rules(runs[score_on], look)[chosen]['precision']:.3f} | {f['precision']:.3f} / "
+                     f"{f['accuracy']:.3f} | {f['top']['precision']:.3f} / {f['top']['accuracy']:.3f} |")
     return "\n".join(lines)
 
 
