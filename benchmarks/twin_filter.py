@@ -382,16 +382,17 @@ def measured_params(params: np.ndarray, truth: np.ndarray, known: list[str], err
     measured[:, mass] = np.maximum(measured[:, mass] * (1.0 + noise[:, mass]) + weighing / GRAVITY,
                                    0.01)  # a weighing never reads a massless object
     measured[:, com] += noise[:, com]
-    out = params.copy()
-    out[..., :] = measured[:, None]
+    # (N, K, 8) one reading for every hypothesis, in the hypotheses' dtype (the spread's draws are made in it)
+    reading = np.repeat(measured[:, None], params.shape[1], axis=1).astype(params.dtype)
     if spread:  # each hypothesis a draw of the truth given the reading (the error's distribution around it)
         draw = np.asarray(jax.random.normal(jax.random.fold_in(key, 2), params.shape))
         weigh = np.asarray(jax.random.normal(jax.random.fold_in(key, 3), params.shape[:2])) * weight_error_n
-        out[..., mass] = np.maximum(out[..., mass] * (1.0 + error * draw[..., mass]) + weigh[..., None] / GRAVITY,
-                                    0.01)
-        out[..., com] += error * draw[..., com]
-    for name in set(GROUPS) - set(known):
-        out[:, :, GROUPS[name]] = params[:, :, GROUPS[name]]
+        reading[..., mass] = np.maximum(reading[..., mass] * (1.0 + error * draw[..., mass])
+                                        + weigh[..., None] / GRAVITY, 0.01)
+        reading[..., com] += error * draw[..., com]
+    out = params.copy()
+    for name in known:
+        out[:, :, GROUPS[name]] = reading[:, :, GROUPS[name]]
     return out
 
 
@@ -548,8 +549,9 @@ def relabelled(sim: Simulator, scn: Scenario, inputs: dict, split: str) -> tuple
     cfg = build_section("label", LabelConfig, json.loads(str(inputs["label"]))) if "label" in inputs else LabelConfig()
     rollout, labels = Labeler(sim, cfg).label_scenarios(scn)
     failed, t_stop = np.asarray(labels.failed), np.asarray(labels.t_stop)
-    changed = (failed != inputs["failed"].astype(bool)) | (t_stop != inputs["t_stop"])
-    print(f"{split}: labelled again here: {int(np.sum(failed != inputs['failed'].astype(bool)))} outcomes and "
+    flipped = failed != inputs["failed"].astype(bool)
+    changed = flipped | (t_stop != inputs["t_stop"])
+    print(f"{split}: labelled again here: {int(np.sum(flipped))} outcomes and "
           f"{int(np.sum(changed))} labels in all differ from the export's; {int(np.sum(~labels.valid))} invalid",
           file=sys.stderr)
     return rollout, {**inputs, "failed": failed, "t_stop": t_stop, "length": np.asarray(labels.length),
@@ -558,6 +560,11 @@ def relabelled(sim: Simulator, scn: Scenario, inputs: dict, split: str) -> tuple
 
 THRESHOLDS = (0.2, 0.35, 0.5, 0.65, 0.8)
 """The posterior shares an alarm rule may require."""
+
+
+def best_rule(rows: dict[str, dict]) -> str:
+    """The name of the rule of the highest precision, then accuracy, among scored ``rows``."""
+    return max(rows, key=lambda name: (rows[name]["precision"], rows[name]["accuracy"]))
 
 
 def rule_alarms(run: dict[str, np.ndarray], look: int) -> dict[str, np.ndarray]:
@@ -589,7 +596,7 @@ def pooled_figures(runs: list[dict[str, np.ndarray]], look: int) -> dict:
     """``pooled``'s summary: the mean precision and accuracy over the rules, the best rule (precision, then
     accuracy) and its scores."""
     rows = pooled(runs, look)
-    top = max(rows, key=lambda name: (rows[name]["precision"], rows[name]["accuracy"]))
+    top = best_rule(rows)
     return {"rules": len(rows), "precision": float(np.mean([r["precision"] for r in rows.values()])),
             "accuracy": float(np.mean([r["accuracy"] for r in rows.values()])), "best": top, "top": rows[top]}
 
@@ -612,7 +619,7 @@ def report(runs: dict[str, dict], args) -> str:
     """Every rule on the score split, and the rule of the best precision (then accuracy) on the pick split
     scored on the score split."""
     on_pick, on_score = rules(runs[args.pick], args.look), rules(runs[args.score], args.look)
-    chosen = max(on_pick, key=lambda name: (on_pick[name]["precision"], on_pick[name]["accuracy"]))
+    chosen = best_rule(on_pick)
     sc = runs[args.score]
     head = (f"{args.particles} hypotheses per trajectory from the prior, restarted every {args.stride} frames for "
             f"{args.look} frames, likelihood sigma {args.sigma_mm:g} mm and {args.sigma_deg:g} deg, resampled below "
@@ -650,7 +657,7 @@ def compare(paths: list[Path], pick: str, score_on: str, look: int) -> str:
     for path in paths:
         runs = read_splits(path, (pick, score_on))
         on_pick = rules(runs[pick], look)
-        chosen = max(on_pick, key=lambda name: (on_pick[name]["precision"], on_pick[name]["accuracy"]))
+        chosen = best_rule(on_pick)
         f = pooled_figures([runs[pick], runs[score_on]], look)
         lines.append(f"| {path} | {chosen} | {on_pick[chosen]['precision']:.3f} | "
                      f"{rules(runs[score_on], look)[chosen]['precision']:.3f} | {f['precision']:.3f} / "

@@ -34,7 +34,7 @@ from prefail_jax.model.checkpoint import load_checkpoint
 from prefail_jax.perception.features import load_features
 
 from twin_ceiling import score, table  # beside this script
-from twin_filter import THRESHOLDS, posterior_risk, read_splits, rules
+from twin_filter import THRESHOLDS, best_rule, posterior_risk, read_splits, rules
 
 SHARES = THRESHOLDS
 """The twin's posterior shares a fused rule may require (``twin_filter``'s)."""
@@ -66,24 +66,26 @@ def fused_rules(run: dict[str, np.ndarray], net: np.ndarray, look: int) -> dict[
     return out
 
 
-def network_risk(data, features, runs: list[str], traj: np.ndarray, length: np.ndarray) -> np.ndarray:
-    """(N, T) the mean causal risk of the runs' best checkpoints on the dataset's trajectories ``traj``; their
-    lengths must be the twin run's (the same labels)."""
-    risks = []
-    for run in runs:
-        ckpt = load_checkpoint(run, "best")
+def causal_runs(runs: list[str]) -> list:
+    """The best checkpoints of the trained ``runs``, refusing one that feeds back its own past risk (the mean of
+    such runs is not a causal predictor)."""
+    ckpts = [load_checkpoint(run, "best") for run in runs]
+    for run, ckpt in zip(runs, ckpts):
         if ckpt.model.use_past_risk:
             raise SystemExit(f"{run}: feeds back its own past risk; the mean of such runs is not a causal predictor")
+    return ckpts
+
+
+def network_risk(data, features, ckpts: list, traj: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """(N, T) the mean causal risk of the checkpoints ``ckpts`` (``causal_runs``) on the dataset's trajectories
+    ``traj``; their lengths must be the twin run's (the same labels)."""
+    risks = []
+    for ckpt in ckpts:
         risk, lengths = predict_dataset(ckpt.variables, ckpt.model, data, features, traj)
         if not np.array_equal(lengths, length):
-            raise SystemExit(f"{run}: the dataset's lengths differ from the twin run's (another dataset or labels)")
+            raise SystemExit("the dataset's lengths differ from the twin run's (another dataset or labels)")
         risks.append(risk)
     return np.mean(risks, 0)
-
-
-def best(rows: dict[str, dict]) -> str:
-    """The rule of the highest precision, then accuracy."""
-    return max(rows, key=lambda name: (rows[name]["precision"], rows[name]["accuracy"]))
 
 
 def main(argv=None) -> int:
@@ -99,25 +101,25 @@ def main(argv=None) -> int:
     look = args.look or int(json.loads(str(settings["args"])).get("look", 45))
     data = load_dataset(args.dataset, check_finite=False)
     features = load_features(data)
-    rows, chosen = {}, {}
+    ckpts = causal_runs(args.runs)
+    rows = {}
     for split in ("val", "test"):
         run = twin[split]
-        net = network_risk(data, features, args.runs, run["pick"], run["length"])
+        net = network_risk(data, features, ckpts, run["pick"], run["length"])
         twin_rows = rules(run, look)
         rows[split] = {"network": score(alarm_frames(net, run["length"], 0.5), run["failed"], run["t_stop"]),
                        **{f"twin: {k}": v for k, v in twin_rows.items()}, **fused_rules(run, net, look)}
-    for kind in ("twin", "both", "mean"):
-        on_val = {k: v for k, v in rows["val"].items() if k.startswith(kind)}
-        name = best(on_val)
-        chosen[f"{kind} (picked on val: {name.partition(': ')[2]})"] = rows["test"][name]
+    picked = [best_rule({k: v for k, v in rows["val"].items() if k.startswith(kind)})
+              for kind in ("twin", "both", "mean")]
+    chosen = {f"{name.partition(':')[0]} (picked on val: {name.partition(': ')[2]})": rows["test"][name]
+              for name in picked}
     text = (f"`{args.twin}` and the mean risk of {len(args.runs)} run(s) ({', '.join(args.runs)}), "
             f"{twin['val']['pick'].size} validation and {twin['test']['pick'].size} test trajectories\n\n"
             "### Test, rules picked on validation\n\n"
             + table({"network at 0.5": rows["test"]["network"], **chosen})
             + "\n\n### Validation (network at 0.5, then the best of each kind)\n\n"
             + table({"network at 0.5": rows["val"]["network"],
-                     **{k: rows["val"][k] for k in (best({n: v for n, v in rows["val"].items() if n.startswith(kind)})
-                                                    for kind in ("twin", "both", "mean"))}}) + "\n")
+                     **{name: rows["val"][name] for name in picked}}) + "\n")
     print(text)
     if args.out:
         args.out.write_text(f"# Twin and network fused\n\n`python benchmarks/twin_network.py "
