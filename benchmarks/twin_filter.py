@@ -175,7 +175,7 @@ def turned(quat: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
 def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, rows: np.ndarray, frame: int,
                  look: int, stride: int, noise: np.ndarray, velocity: str = "true", slip: np.ndarray | None = None,
                  own_pose: np.ndarray | None = None, pose_gain: float = 1.0, seat: bool = False,
-                 chunk: int = 2048) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray] | None]:
+                 turn_gain: float | None = None, velocity_gain: float = 0.0, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray] | None]:
     """Every hypothesis of the trajectories ``rows`` (M,) restarted from their state at ``frame``.
 
     Args:
@@ -188,7 +188,9 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
         plus each hypothesis's own ``slip`` (M, K, 6) (``own_slip`` of its last restart: a state filter).
       own_pose: (M, K, 7) for ``own``: each hypothesis's own place and orientation on the carrier (``on_carrier``
         of its last restart; NaN: none yet), the restart's moved from it towards the seen one by ``pose_gain``
-        (1: the seen one, as for the other velocities; ``nudged``).
+        (1: the seen one, as for the other velocities; ``nudged``), its orientation by ``turn_gain`` (None:
+        ``pose_gain``); with ``velocity_gain`` its motion on the carrier corrected by that share of the seen
+        pose's difference from it over the stride (``pose_innovation``: an alpha-beta filter's second gain).
       seat: the seen pose lifted where its error sinks the object into the carrier (``seated``).
     Returns:
       fall_in: (M, K) frames until the hypothesis's object falls on the plan (``look`` + 1: not within
@@ -214,10 +216,15 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
                                               slip if velocity == "seen" else None)
     start, qvel = np.repeat(start, k, axis=0), np.repeat(qvel, k, axis=0)
     if velocity == "own":  # each hypothesis carries its own motion on the carrier, and its own pose if nudged
-        if own_pose is not None and pose_gain < 1:
+        slip = slip.reshape(-1, 6)
+        if own_pose is not None and velocity_gain > 0:
+            dt = stride / sim.cfg.physics.frame_rate_hz
+            slip = slip + velocity_gain / dt * pose_innovation(rollout, r, frame, start[:, adr:adr + 7],
+                                                               own_pose.reshape(-1, 7))
+        if own_pose is not None and min(pose_gain, pose_gain if turn_gain is None else turn_gain) < 1:
             start[:, adr:adr + 7] = own_restart_pose(rollout, r, frame, start[:, adr:adr + 7],
-                                                     own_pose.reshape(-1, 7), pose_gain)
-        qvel[:, dof:dof + 6] = known_velocity(sim.cfg, rollout, r, frame, start[:, adr:adr + 7], slip.reshape(-1, 6))
+                                                     own_pose.reshape(-1, 7), pose_gain, turn_gain)
+        qvel[:, dof:dof + 6] = known_velocity(sim.cfg, rollout, r, frame, start[:, adr:adr + 7], slip)
     fall_in, pose = np.empty(m * k, np.int64), np.empty((m * k, 9))
     own = {"slip": np.zeros((m * k, 6)), "pose": np.full((m * k, 7), np.nan)} if velocity == "own" else None
     for lo in range(0, m * k, chunk):
@@ -259,14 +266,26 @@ def seated(cfg: SimConfig, scn: Scenario, rollout, rows: np.ndarray, frame: int,
 
 
 def own_restart_pose(rollout, rows: np.ndarray, frame: int, seen: np.ndarray, own: np.ndarray,
-                     gain: float) -> np.ndarray:
+                     gain: float, turn_gain: float | None = None) -> np.ndarray:
     """(J, 7) world poses (position, wxyz) of restarts at ``frame`` of the rollout's ``rows`` (J,): each
-    hypothesis's ``own`` pose on the carrier (J, 7; ``on_carrier``'s) moved by ``gain`` towards the ``seen`` world
-    pose (J, 7) (``nudged``), put back on the carrier where it is at that frame."""
+    hypothesis's ``own`` pose on the carrier (J, 7; ``on_carrier``'s) moved by ``gain`` (its orientation by
+    ``turn_gain``) towards the ``seen`` world pose (J, 7) (``nudged``), put back on the carrier where it is at that
+    frame."""
     pos, quat = (np.asarray(x)[rows, frame] for x in (rollout.carrier_pos, rollout.carrier_quat))
-    rel = nudged(own, on_carrier(pos, quat, seen), gain)
+    rel = nudged(own, on_carrier(pos, quat, seen), gain, turn_gain)
     return np.concatenate([pos + np.asarray(rotate(np.float32(quat), np.float32(rel[:, :3]))),
                            quat_product(quat, rel[:, 3:])], -1)
+
+
+def pose_innovation(rollout, rows: np.ndarray, frame: int, seen: np.ndarray, own: np.ndarray) -> np.ndarray:
+    """(J, 6) how far the ``seen`` world pose (J, 7) at ``frame`` of the rollout's ``rows`` (J,) lies from each
+    hypothesis's ``own`` prediction of it on the carrier (J, 7; ``on_carrier``'s): the place's difference (m), then
+    the rotation vector from its orientation to the seen one (rad), both in the carrier's frame (the frame of
+    ``own_slip``'s motion); 0 where it has none (NaN)."""
+    pos, quat = (np.asarray(x)[rows, frame] for x in (rollout.carrier_pos, rollout.carrier_quat))
+    rel = on_carrier(pos, quat, seen)
+    diff = np.concatenate([rel[:, :3] - own[:, :3], quat_rotvec(quat_product(rel[:, 3:], quat_conj(own[:, 3:])))], -1)
+    return np.where(np.isfinite(own).all(-1, keepdims=True), diff, 0.0)
 
 
 def own_state(cfg: SimConfig, out, index: int) -> tuple[np.ndarray, np.ndarray]:
@@ -307,13 +326,14 @@ def on_carrier(carrier_pos: np.ndarray, carrier_quat: np.ndarray, pose: np.ndarr
     return np.concatenate([place, quat_product(quat_conj(np.float64(carrier_quat)), pose[..., 3:])], -1)
 
 
-def nudged(own: np.ndarray, seen: np.ndarray, gain: float) -> np.ndarray:
+def nudged(own: np.ndarray, seen: np.ndarray, gain: float, turn_gain: float | None = None) -> np.ndarray:
     """(M, 7) poses (place, wxyz; ``on_carrier``'s) moved from each hypothesis's ``own`` (M, 7) the share ``gain``
-    of the way to the ``seen`` (M, 7): linearly for the place, along the shorter rotation for the orientation
-    (0: its own; 1: the seen one); the seen one where it has none (NaN)."""
+    of the way to the ``seen`` (M, 7): linearly for the place, along the shorter rotation for the orientation by
+    ``turn_gain`` (None: ``gain``) (0: its own; 1: the seen one); the seen one where it has none (NaN)."""
+    turn_gain = gain if turn_gain is None else turn_gain
     own = np.where(np.isfinite(own).all(-1, keepdims=True), own, seen)
     turn = quat_rotvec(quat_product(seen[:, 3:], quat_conj(own[:, 3:])))  # the rotation from its own to the seen
-    return np.concatenate([own[:, :3] + gain * (seen[:, :3] - own[:, :3]), turned(own[:, 3:], gain * turn)], -1)
+    return np.concatenate([own[:, :3] + gain * (seen[:, :3] - own[:, :3]), turned(own[:, 3:], turn_gain * turn)], -1)
 
 
 def own_slip(cfg: SimConfig, rollout, index: int) -> np.ndarray:
@@ -414,7 +434,7 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
       noise: (N, G, 6) the seen state's error at each grid frame (``restart_step``), the place's also in ``seen``.
       params: (N, K, 8) the initial hypotheses (``prior_params``); ``key`` the resamplings'.
       args: ``look``, ``stride``, ``sigma_mm``, ``sigma_deg``, ``resample_below``, ``shrink``, ``velocity`` and
-        for ``own`` ``seen_gain`` and ``pose_gain`` (the CLI's).
+        for ``own`` ``seen_gain``, ``pose_gain`` and ``turn_gain`` (the CLI's).
       slip: (N, G, 6) the object's motion on the carrier seen at each grid frame (``seen_motion``; for the
         ``seen`` velocity, and blended into each hypothesis's own by ``seen_gain`` for ``own``).
     Returns:
@@ -438,7 +458,8 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
                                                          args.look, args.stride, noise[rows, g], args.velocity,
                                                          restart_slip(args, slip, own["slip"], rows, g),
                                                          own["pose"][rows], vars(args).get("pose_gain", 1.0),
-                                                         vars(args).get("seat", False))
+                                                         vars(args).get("seat", False), vars(args).get("turn_gain"),
+                                                         vars(args).get("velocity_gain", 0.0))
         for name, a in (moved or {}).items():
             own[name][rows] = a
         later = grid[g] + args.stride < length[rows]
@@ -628,7 +649,9 @@ def report(runs: dict[str, dict], args) -> str:
             f"{vars(args).get('tilt_noise', 0.0)} deg" + (", seated" if vars(args).get("seat") else "")
             + f", velocity {vars(args).get('velocity', 'true')}"
             + (f" (slip over {args.slip_frames} frames)" if vars(args).get("velocity") == "seen" else "")
-            + (f" (seen gain {args.seen_gain:g}, pose gain {vars(args).get('pose_gain', 1.0):g})"
+            + (f" (seen gain {args.seen_gain:g}, pose gain {vars(args).get('pose_gain', 1.0):g}"
+               + (f", orientation gain {args.turn_gain:g}" if vars(args).get("turn_gain") is not None else "")
+               + (f", velocity gain {args.velocity_gain:g}" if vars(args).get("velocity_gain") else "") + ")"
                if vars(args).get("velocity") == "own" else "") + "; "
             + (f"measured: {', '.join(args.known)} (error {args.known_error:g}, weight "
                f"{vars(args).get('weight_error', 0.0):g} N"
@@ -666,7 +689,7 @@ def compare(paths: list[Path], pick: str, score_on: str, look: int) -> str:
 
 
 SIMULATION_ARGS = ("particles", "stride", "look", "sigma_mm", "sigma_deg", "resample_below", "shrink", "place_noise",
-                   "tilt_noise", "velocity", "slip_frames", "seen_gain", "pose_gain", "known", "known_error",
+                   "tilt_noise", "velocity", "slip_frames", "seen_gain", "pose_gain", "turn_gain", "velocity_gain", "known", "known_error",
                    "weight_error", "spread_known", "seat", "relabel", "seed")
 """The settings a ``--save``d run keeps (``--load`` reports them)."""
 
@@ -711,6 +734,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-gain", type=float, default=1.0, metavar="A",
                    help="--velocity own: each restart's place and orientation on the carrier moved this share of the "
                    "way from the hypothesis's own (simulated from its last restart) to the seen one (1: the seen one)")
+    p.add_argument("--turn-gain", type=float, default=None, metavar="A",
+                   help="--velocity own: the same share for the orientation alone (default: --pose-gain's): the seen "
+                   "places and orientations have errors of their own")
+    p.add_argument("--velocity-gain", type=float, default=0.0, metavar="B",
+                   help="--velocity own: each hypothesis's motion on the carrier corrected by this share of the seen "
+                   "pose's difference from its prediction, per stride (0: none; an alpha-beta filter's beta)")
     p.add_argument("--known", nargs="*", default=[], choices=tuple(GROUPS),
                    help="constants measured, not identified (mass and com: a wrist force-torque sensor's payload)")
     p.add_argument("--known-error", type=float, default=0.0,
@@ -746,6 +775,10 @@ def main(argv=None) -> int:
         p.error("--seen-gain must lie in [0, 1] and goes with --velocity own (a blend of its motion and the seen)")
     if not 0 < args.pose_gain <= 1 or (args.pose_gain < 1 and args.velocity != "own"):
         p.error("--pose-gain must lie in (0, 1] and goes with --velocity own (a blend of its pose and the seen)")
+    if args.turn_gain is not None and (not 0 < args.turn_gain <= 1 or args.velocity != "own"):
+        p.error("--turn-gain must lie in (0, 1] and goes with --velocity own (a blend of its orientation and the seen)")
+    if not 0 <= args.velocity_gain <= 1 or (args.velocity_gain and args.velocity != "own"):
+        p.error("--velocity-gain must lie in [0, 1] and goes with --velocity own (a correction of its own motion)")
     if args.compare:
         print(compare(args.compare, args.pick, args.score, args.look))
         return 0

@@ -316,12 +316,12 @@ def test_own_slip_inverts_known_velocity_and_repeats_the_seen_motion(default_cfg
     np.testing.assert_allclose(seen[sliding, :2], slip[sliding, :2], atol=0.3 * np.abs(slip[sliding, :2]).max())
 
 
-@pytest.mark.parametrize("pose_gain", [1.0, 0.5])
+@pytest.mark.parametrize("pose_gain, velocity_gain", [(1.0, 0.0), (0.5, 0.0), (1.0, 0.5)])
 def test_own_state_filter_of_the_true_hypothesis_repeats_the_rollout(default_cfg, native_sim, native_batch,
-                                                                    pose_gain):
+                                                                    pose_gain, velocity_gain):
     """The state filter (``--velocity own``): the true hypothesis restarted with the motion (and, nudged, the
     pose) its own last restart simulated foresees the rollout's falls as the true state does (up to a float32
-    round trip); a wrong hypothesis resampled into the truth takes the truth's state with it, and the carried
+    round trip; its prediction is the seen pose, so a velocity gain corrects nothing); a wrong hypothesis resampled into the truth takes the truth's state with it, and the carried
     velocity alone foresees less."""
     scn, rollout = native_batch
     rows = np.arange(8)
@@ -336,7 +336,8 @@ def test_own_state_filter_of_the_true_hypothesis_repeats_the_rollout(default_cfg
     params = np.concatenate([twin_filter.true_params(default_cfg, scn.take(rows))[:, None], wrong], axis=1)
     noise = np.zeros((rows.size, grid.size, 6))
     args = SimpleNamespace(look=look, stride=stride, sigma_mm=2.0, sigma_deg=float("inf"), resample_below=1.0,
-                           shrink=0.0, velocity="own", seen_gain=0.0, pose_gain=pose_gain)  # resampled at every
+                           shrink=0.0, velocity="own", seen_gain=0.0, pose_gain=pose_gain,
+                           velocity_gain=velocity_gain)  # resampled at every
     # unequal weighing, into exact copies
     run = lambda a: twin_filter.run_filter(native_sim, scn.take(rows), sub, grid, length, seen, noise, params,
                                            jax.random.key(2), a)["fall_in"]
@@ -348,10 +349,29 @@ def test_own_state_filter_of_the_true_hypothesis_repeats_the_rollout(default_cfg
     assert ahead.any() and (np.abs(out[:, 0] - expect)[ahead] <= 2).mean() > 0.9, "falls foreseen"
     late = inside & (grid[None] >= 4 * stride)  # by then the wrong hypothesis is a copy of the truth, state and all
     assert (out[:, 1][late] == expect[late]).mean() > 0.85
-    blind = run(SimpleNamespace(**{**vars(args), "velocity": "carried", "pose_gain": 1.0}))
+    blind = run(SimpleNamespace(**{**vars(args), "velocity": "carried", "pose_gain": 1.0,
+                                             "velocity_gain": 0.0}))
     moving = inside & (np.abs(expect - blind[:, 0]) > 1)
     near = lambda fall: (np.abs(fall[:, 0] - expect)[moving] <= 1).mean()  # foreseen to a frame
     assert moving.sum() >= 5 and near(out) > near(blind) + 0.3, (near(out), near(blind))
+
+
+def test_pose_innovation_known_answers():
+    """The seen pose's difference from a hypothesis's own prediction, in the carrier's frame: the place's
+    difference and the rotation about the carrier's axis between them, whatever the carrier's pose; 0 where the
+    hypothesis has no prediction yet."""
+    qc, pc = turn(np.array([0.7]), [1.0, 0.0, 0.0]), np.array([[0.3, 0.4, 0.5]])
+    rollout = SimpleNamespace(carrier_pos=np.repeat(pc[:, None], 3, 1), carrier_quat=np.repeat(qc[:, None], 3, 1))
+    own = np.concatenate([np.array([[0.1, 0.0, 0.02]]), turn(np.array([0.2]), [0.0, 0.0, 1.0])], -1)
+    rel = np.concatenate([np.array([[0.13, -0.01, 0.02]]), turn(np.array([0.5]), [0.0, 0.0, 1.0])], -1)
+    world = np.concatenate([pc + twin_filter.quat_product(twin_filter.quat_product(qc, np.r_[0.0, rel[0, :3]][None]),
+                                                          twin_filter.quat_conj(qc))[:, 1:],
+                            twin_filter.quat_product(qc, rel[:, 3:])], -1)
+    rows = np.zeros(2, np.int64)
+    out = twin_filter.pose_innovation(rollout, rows, 2, np.repeat(world, 2, 0),
+                                      np.concatenate([own, np.full((1, 7), np.nan)]))
+    np.testing.assert_allclose(out[0], [0.03, -0.01, 0.0, 0.0, 0.0, 0.3], atol=1e-6)
+    np.testing.assert_array_equal(out[1], np.zeros(6))
 
 
 def test_nudged_pose_known_answers():
@@ -366,6 +386,9 @@ def test_nudged_pose_known_answers():
         np.testing.assert_allclose(out[0, :3], place, atol=1e-12)
         np.testing.assert_allclose(out[:, 3:], turn(np.array([angle]), [0.0, 0.0, 1.0]), atol=1e-12)
     np.testing.assert_allclose(twin_filter.nudged(np.full((1, 7), np.nan), seen, 0.3), seen)
+    apart = twin_filter.nudged(own, seen, 1.0, 0.25)  # the seen place, a quarter of the turn (--turn-gain)
+    np.testing.assert_allclose(apart[0, :3], seen[0, :3], atol=1e-12)
+    np.testing.assert_allclose(apart[:, 3:], turn(np.array([0.4]), [0.0, 0.0, 1.0]), atol=1e-12)
     qc, pc = turn(np.array([0.7]), [1.0, 0.0, 0.0]), np.array([[0.3, 0.4, 0.5]])
     world = np.concatenate([pc + twin_filter.quat_product(twin_filter.quat_product(qc, np.r_[0.0, own[0, :3]][None]),
                                                           twin_filter.quat_conj(qc))[:, 1:],
