@@ -175,7 +175,8 @@ def turned(quat: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
 def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, rows: np.ndarray, frame: int,
                  look: int, stride: int, noise: np.ndarray, velocity: str = "true", slip: np.ndarray | None = None,
                  own_pose: np.ndarray | None = None, pose_gain: float = 1.0, seat: bool = False,
-                 turn_gain: float | None = None, velocity_gain: float = 0.0, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray] | None]:
+                 turn_gain: float | None = None, velocity_gain: float = 0.0, spin_gain: float | None = None,
+                 chunk: int = 2048) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray] | None]:
     """Every hypothesis of the trajectories ``rows`` (M,) restarted from their state at ``frame``.
 
     Args:
@@ -190,7 +191,8 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
         of its last restart; NaN: none yet), the restart's moved from it towards the seen one by ``pose_gain``
         (1: the seen one, as for the other velocities; ``nudged``), its orientation by ``turn_gain`` (None:
         ``pose_gain``); with ``velocity_gain`` its motion on the carrier corrected by that share of the seen
-        pose's difference from it over the stride (``pose_innovation``: an alpha-beta filter's second gain).
+        pose's difference from it over the stride (``pose_innovation``: an alpha-beta filter's second gain), its
+        spin by ``spin_gain`` (None: ``velocity_gain``).
       seat: the seen pose lifted where its error sinks the object into the carrier (``seated``).
     Returns:
       fall_in: (M, K) frames until the hypothesis's object falls on the plan (``look`` + 1: not within
@@ -217,10 +219,11 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
     start, qvel = np.repeat(start, k, axis=0), np.repeat(qvel, k, axis=0)
     if velocity == "own":  # each hypothesis carries its own motion on the carrier, and its own pose if nudged
         slip = slip.reshape(-1, 6)
-        if own_pose is not None and velocity_gain > 0:
+        gains = np.repeat([velocity_gain, velocity_gain if spin_gain is None else spin_gain], 3)
+        if own_pose is not None and gains.any():
             dt = stride / sim.cfg.physics.frame_rate_hz
-            slip = slip + velocity_gain / dt * pose_innovation(rollout, r, frame, start[:, adr:adr + 7],
-                                                               own_pose.reshape(-1, 7))
+            seen = start[:, adr:adr + 7]
+            slip = slip + gains / dt * pose_innovation(rollout, r, frame, seen, own_pose.reshape(-1, 7))
         if own_pose is not None and min(pose_gain, pose_gain if turn_gain is None else turn_gain) < 1:
             start[:, adr:adr + 7] = own_restart_pose(rollout, r, frame, start[:, adr:adr + 7],
                                                      own_pose.reshape(-1, 7), pose_gain, turn_gain)
@@ -459,7 +462,8 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
                                                          restart_slip(args, slip, own["slip"], rows, g),
                                                          own["pose"][rows], vars(args).get("pose_gain", 1.0),
                                                          vars(args).get("seat", False), vars(args).get("turn_gain"),
-                                                         vars(args).get("velocity_gain", 0.0))
+                                                         vars(args).get("velocity_gain", 0.0),
+                                                         vars(args).get("spin_gain"))
         for name, a in (moved or {}).items():
             own[name][rows] = a
         later = grid[g] + args.stride < length[rows]
@@ -651,7 +655,8 @@ def report(runs: dict[str, dict], args) -> str:
             + (f" (slip over {args.slip_frames} frames)" if vars(args).get("velocity") == "seen" else "")
             + (f" (seen gain {args.seen_gain:g}, pose gain {vars(args).get('pose_gain', 1.0):g}"
                + (f", orientation gain {args.turn_gain:g}" if vars(args).get("turn_gain") is not None else "")
-               + (f", velocity gain {args.velocity_gain:g}" if vars(args).get("velocity_gain") else "") + ")"
+               + (f", velocity gain {args.velocity_gain:g}" if vars(args).get("velocity_gain") else "")
+               + (f", spin gain {args.spin_gain:g}" if vars(args).get("spin_gain") is not None else "") + ")"
                if vars(args).get("velocity") == "own" else "") + "; "
             + (f"measured: {', '.join(args.known)} (error {args.known_error:g}, weight "
                f"{vars(args).get('weight_error', 0.0):g} N"
@@ -689,8 +694,8 @@ def compare(paths: list[Path], pick: str, score_on: str, look: int) -> str:
 
 
 SIMULATION_ARGS = ("particles", "stride", "look", "sigma_mm", "sigma_deg", "resample_below", "shrink", "place_noise",
-                   "tilt_noise", "velocity", "slip_frames", "seen_gain", "pose_gain", "turn_gain", "velocity_gain", "known", "known_error",
-                   "weight_error", "spread_known", "seat", "relabel", "seed")
+                   "tilt_noise", "velocity", "slip_frames", "seen_gain", "pose_gain", "turn_gain", "velocity_gain",
+                   "spin_gain", "known", "known_error", "weight_error", "spread_known", "seat", "relabel", "seed")
 """The settings a ``--save``d run keeps (``--load`` reports them)."""
 
 
@@ -740,6 +745,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--velocity-gain", type=float, default=0.0, metavar="B",
                    help="--velocity own: each hypothesis's motion on the carrier corrected by this share of the seen "
                    "pose's difference from its prediction, per stride (0: none; an alpha-beta filter's beta)")
+    p.add_argument("--spin-gain", type=float, default=None, metavar="B",
+                   help="--velocity own: the same share for the spin alone, from the orientation's difference "
+                   "(default: --velocity-gain's)")
     p.add_argument("--known", nargs="*", default=[], choices=tuple(GROUPS),
                    help="constants measured, not identified (mass and com: a wrist force-torque sensor's payload)")
     p.add_argument("--known-error", type=float, default=0.0,
@@ -776,9 +784,16 @@ def main(argv=None) -> int:
     if not 0 < args.pose_gain <= 1 or (args.pose_gain < 1 and args.velocity != "own"):
         p.error("--pose-gain must lie in (0, 1] and goes with --velocity own (a blend of its pose and the seen)")
     if args.turn_gain is not None and (not 0 < args.turn_gain <= 1 or args.velocity != "own"):
-        p.error("--turn-gain must lie in (0, 1] and goes with --velocity own (a blend of its orientation and the seen)")
+        p.error("--turn-gain must lie in (0, 1] and goes with --velocity own (a blend of its orientation and the "
+                "seen)")
     if not 0 <= args.velocity_gain <= 1 or (args.velocity_gain and args.velocity != "own"):
         p.error("--velocity-gain must lie in [0, 1] and goes with --velocity own (a correction of its own motion)")
+    if args.spin_gain is not None and (not 0 <= args.spin_gain <= 1 or args.velocity != "own"):
+        p.error("--spin-gain must lie in [0, 1] and goes with --velocity own (a correction of its own spin)")
+    missing = [str(f) for f in [args.inputs, args.load, args.skip, *(args.compare or [])] if f and not f.is_file()]
+    if missing:
+        p.error(f"no such file: {', '.join(missing)} (--inputs and --skip read an --export, --load and --compare a "
+                "--save)")
     if args.compare:
         print(compare(args.compare, args.pick, args.score, args.look))
         return 0

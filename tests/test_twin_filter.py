@@ -321,8 +321,8 @@ def test_own_state_filter_of_the_true_hypothesis_repeats_the_rollout(default_cfg
                                                                     pose_gain, velocity_gain):
     """The state filter (``--velocity own``): the true hypothesis restarted with the motion (and, nudged, the
     pose) its own last restart simulated foresees the rollout's falls as the true state does (up to a float32
-    round trip; its prediction is the seen pose, so a velocity gain corrects nothing); a wrong hypothesis resampled into the truth takes the truth's state with it, and the carried
-    velocity alone foresees less."""
+    round trip; its prediction is the seen pose, so a velocity gain corrects nothing); a wrong hypothesis
+    resampled into the truth takes the truth's state with it, and the carried velocity alone foresees less."""
     scn, rollout = native_batch
     rows = np.arange(8)
     t = np.asarray(rollout.time).shape[1]
@@ -444,3 +444,18 @@ def test_pooled_scores_every_rule_on_both_splits_together():
     assert (within30["TP"], within30["TN"], within30["FP-1"], within30["FP-2"]) == (1, 2, 0, 1), within30
     line = twin_filter.pooled_line([first, second], look)
     assert "4 trajectories" in line and "precision 0.417" in line, line  # (1/3 * 5 + 1/2 * 5) / 10
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--velocity-gain", "0.5"], "--velocity-gain must lie in [0, 1] and goes with --velocity own"),
+    (["--velocity", "own", "--velocity-gain", "1.5"], "--velocity-gain must lie in [0, 1]"),
+    (["--velocity", "own", "--spin-gain", "-0.1"], "--spin-gain must lie in [0, 1]"),
+    (["--turn-gain", "0.1"], "--turn-gain must lie in (0, 1] and goes with --velocity own"),
+    (["--inputs", "no/such/export.npz"], "no such file: no/such/export.npz"),
+])
+def test_bad_settings_are_refused_with_a_reason(capsys, argv, says):
+    """The CLI refuses out-of-range gains, gains without the state filter and missing files before it
+    simulates anything, naming the reason."""
+    with pytest.raises(SystemExit) as stop:
+        twin_filter.main(argv)
+    assert stop.value.code == 2 and says in capsys.readouterr().err
