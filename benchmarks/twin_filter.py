@@ -218,16 +218,9 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
                                               slip if velocity == "seen" else None)
     start, qvel = np.repeat(start, k, axis=0), np.repeat(qvel, k, axis=0)
     if velocity == "own":  # each hypothesis carries its own motion on the carrier, and its own pose if nudged
-        slip = slip.reshape(-1, 6)
-        gains = np.repeat([velocity_gain, velocity_gain if spin_gain is None else spin_gain], 3)
-        if own_pose is not None and gains.any():
-            dt = stride / sim.cfg.physics.frame_rate_hz
-            seen = start[:, adr:adr + 7]
-            slip = slip + gains / dt * pose_innovation(rollout, r, frame, seen, own_pose.reshape(-1, 7))
-        if own_pose is not None and min(pose_gain, pose_gain if turn_gain is None else turn_gain) < 1:
-            start[:, adr:adr + 7] = own_restart_pose(rollout, r, frame, start[:, adr:adr + 7],
-                                                     own_pose.reshape(-1, 7), pose_gain, turn_gain)
-        qvel[:, dof:dof + 6] = known_velocity(sim.cfg, rollout, r, frame, start[:, adr:adr + 7], slip)
+        start[:, adr:adr + 7], qvel[:, dof:dof + 6] = own_restart(
+            sim.cfg, rollout, r, frame, stride, start[:, adr:adr + 7], slip.reshape(-1, 6),
+            None if own_pose is None else own_pose.reshape(-1, 7), (pose_gain, turn_gain), (velocity_gain, spin_gain))
     fall_in, pose = np.empty(m * k, np.int64), np.empty((m * k, 9))
     own = {"slip": np.zeros((m * k, 6)), "pose": np.full((m * k, 7), np.nan)} if velocity == "own" else None
     for lo in range(0, m * k, chunk):
@@ -278,6 +271,32 @@ def own_restart_pose(rollout, rows: np.ndarray, frame: int, seen: np.ndarray, ow
     rel = nudged(own, on_carrier(pos, quat, seen), gain, turn_gain)
     return np.concatenate([pos + np.asarray(rotate(np.float32(quat), np.float32(rel[:, :3]))),
                            quat_product(quat, rel[:, 3:])], -1)
+
+
+def own_restart(cfg: SimConfig, rollout, rows: np.ndarray, frame: int, stride: int, seen: np.ndarray,
+                slip: np.ndarray, own_pose: np.ndarray | None, pose_gains: tuple, velocity_gains: tuple
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The state filter's restart of J hypotheses of the rollout's ``rows`` (J,) at ``frame``.
+
+    Args:
+      seen: (J, 7) the seen world pose (position, wxyz); slip: (J, 6) each hypothesis's own motion on the carrier
+        (``own_slip``); own_pose: (J, 7) its own pose on the carrier, predicted by its last restart ``stride``
+        frames before (``on_carrier``; NaN or None: none yet).
+      pose_gains: (place's, orientation's or None) shares of the way from its own pose to the seen one
+        (``nudged``); velocity_gains: (linear's, spin's or None) shares of the seen pose's difference from its
+        prediction, per stride, that correct its motion (``pose_innovation``).
+    Returns:
+      (J, 7) the restart's world pose and (J, 6) its free-joint velocity (``known_velocity``).
+    """
+    (pose_gain, turn_gain), (velocity_gain, spin_gain) = pose_gains, velocity_gains
+    gains = np.repeat([velocity_gain, velocity_gain if spin_gain is None else spin_gain], 3)
+    if own_pose is not None and gains.any():
+        dt = stride / cfg.physics.frame_rate_hz
+        slip = slip + gains / dt * pose_innovation(rollout, rows, frame, seen, own_pose)
+    pose = seen
+    if own_pose is not None and min(pose_gain, pose_gain if turn_gain is None else turn_gain) < 1:
+        pose = own_restart_pose(rollout, rows, frame, seen, own_pose, pose_gain, turn_gain)
+    return pose, known_velocity(cfg, rollout, rows, frame, pose, slip)
 
 
 def pose_innovation(rollout, rows: np.ndarray, frame: int, seen: np.ndarray, own: np.ndarray) -> np.ndarray:
@@ -699,6 +718,15 @@ SIMULATION_ARGS = ("particles", "stride", "look", "sigma_mm", "sigma_deg", "resa
 """The settings a ``--save``d run keeps (``--load`` reports them)."""
 
 
+GAINS = (("seen_gain", True, 0.0, "a blend of its motion and the seen"),
+         ("pose_gain", False, 1.0, "a blend of its pose and the seen"),
+         ("turn_gain", False, None, "a blend of its orientation and the seen"),
+         ("velocity_gain", True, 0.0, "a correction of its own motion"),
+         ("spin_gain", True, None, "a correction of its own spin"))
+"""The state filter's gains (``--velocity own``): the option, whether 0 is allowed, the value that leaves it
+unused, what it does."""
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--dataset", default="data/paper")
@@ -779,17 +807,13 @@ def main(argv=None) -> int:
         p.error("--stride must be positive and below --look (a restart is checked a stride later)")
     if args.slip_frames < 1:
         p.error("--slip-frames must be at least 1 (the sights it differences lie that many frames apart)")
-    if not 0 <= args.seen_gain <= 1 or (args.seen_gain and args.velocity != "own"):
-        p.error("--seen-gain must lie in [0, 1] and goes with --velocity own (a blend of its motion and the seen)")
-    if not 0 < args.pose_gain <= 1 or (args.pose_gain < 1 and args.velocity != "own"):
-        p.error("--pose-gain must lie in (0, 1] and goes with --velocity own (a blend of its pose and the seen)")
-    if args.turn_gain is not None and (not 0 < args.turn_gain <= 1 or args.velocity != "own"):
-        p.error("--turn-gain must lie in (0, 1] and goes with --velocity own (a blend of its orientation and the "
-                "seen)")
-    if not 0 <= args.velocity_gain <= 1 or (args.velocity_gain and args.velocity != "own"):
-        p.error("--velocity-gain must lie in [0, 1] and goes with --velocity own (a correction of its own motion)")
-    if args.spin_gain is not None and (not 0 <= args.spin_gain <= 1 or args.velocity != "own"):
-        p.error("--spin-gain must lie in [0, 1] and goes with --velocity own (a correction of its own spin)")
+    for name, closed, unused, what in GAINS:
+        value = getattr(args, name)
+        if value is None:
+            continue
+        if not ((0 <= value if closed else 0 < value) and value <= 1) or (value != unused and args.velocity != "own"):
+            p.error(f"--{name.replace('_', '-')} must lie in {'[' if closed else '('}0, 1] and goes with --velocity "
+                    f"own ({what})")
     missing = [str(f) for f in [args.inputs, args.load, args.skip, *(args.compare or [])] if f and not f.is_file()]
     if missing:
         p.error(f"no such file: {', '.join(missing)} (--inputs and --skip read an --export, --load and --compare a "

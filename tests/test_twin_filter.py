@@ -451,6 +451,8 @@ def test_pooled_scores_every_rule_on_both_splits_together():
     (["--velocity", "own", "--velocity-gain", "1.5"], "--velocity-gain must lie in [0, 1]"),
     (["--velocity", "own", "--spin-gain", "-0.1"], "--spin-gain must lie in [0, 1]"),
     (["--turn-gain", "0.1"], "--turn-gain must lie in (0, 1] and goes with --velocity own"),
+    (["--velocity", "own", "--pose-gain", "0"], "--pose-gain must lie in (0, 1]"),
+    (["--velocity", "own", "--seen-gain", "1.2"], "--seen-gain must lie in [0, 1]"),
     (["--inputs", "no/such/export.npz"], "no such file: no/such/export.npz"),
 ])
 def test_bad_settings_are_refused_with_a_reason(capsys, argv, says):
