@@ -26,17 +26,18 @@
 #   ownbest288  ownrobot288r with each hypothesis's own pose moved a tenth of the way to the seen one (--pose-gain 0.1)
 #               and its own draw of the measured mass and COM (--spread-known): the best robot-knowable filter on the
 #               CPU samples (log row 86)
-#   ownbeta288  ownbest288 with each hypothesis's motion corrected by 0.3 of the seen pose's difference from its
-#               prediction per stride (--velocity-gain 0.3: log row 87)
-#   exactbeta288 the state filter with exact sights and payload and a velocity gain of 0.5 (log row 87: 0.905 / 1.000
-#               on the CPU's 96 + 96), against this machine's labels
+#   exactbeta288 the state filter with exact sights and payload and each hypothesis's motion corrected by half the
+#               seen pose's difference from its prediction per stride (--velocity-gain 0.5; log row 87: 0.905 / 1.000
+#               and 0.956 / 0.872 on the CPU's two 96 + 96 samples), against this machine's labels
+#   ownbeta288  ownbest288 with a velocity gain of 0.3 (log row 87: within the noise on the CPU samples)
 # known96 and knownerr96 ran on the CPU (2026-12-24, 940-960 s each on 2 cores; about 170 s expected on 16 threads,
 # 3x that for the 288 samples: 380 s each on one H200 host the same day; ownrobot288 took 740 s there, its outcomes
-# differing from the labels on 36 of 576 rollouts: that host's MuJoCo build); the default runs the best
-# robot-knowable filter first (its A/B against ownbest288, both on this machine's labels), then the velocity gain
-# with exact sights, then the older robot-knowable steps and the exact-sight ones; at 625-980 s a 288-trajectory step, one or two
-# fit in one session's 30 minutes of device time (ownrobot288 and ownseat288 ran 2026-12-24; ownbest288 in 625 s the
-# session after, when the machine's start took 350 s of device time).
+# differing from the labels on 36 of 576 rollouts: that host's MuJoCo build); the default runs the velocity gain
+# with exact sights first (does the state filter hold the bar on 288 + 288?), then with every error (an A/B against
+# ownbest288, both on this machine's labels), then the older robot-knowable steps and the exact-sight ones; at
+# 625-980 s a 288-trajectory step, one or two fit in one session's 30 minutes of device time (ownrobot288 and
+# ownseat288 ran 2026-12-24; ownbest288 in 625 s the session after, when the machine's start took 350 s of device
+# time).
 #   RES=/tmp/w/res STEPS="known288 k64" bash benchmarks/gpu_filter.sh
 RES=${RES:-/tmp/w/res}; mkdir -p "$RES"
 step() {
@@ -45,7 +46,7 @@ step() {
   python3 benchmarks/twin_filter.py "$@" --out "$RES/$name.md" >> "$RES/steps.log" 2>&1
   echo "$name: rc $? in $(( $(date +%s) - t0 )) s (twin_filter.py $*)" >> "$RES/times.log"
 }
-for s in ${STEPS:-ownbeta288 exactbeta288 ownrobot288r own288 robot288 seen288 known288s}; do
+for s in ${STEPS:-exactbeta288 ownbeta288 ownrobot288r own288 robot288 seen288 known288s}; do
   case $s in
     known96) step known96 --inputs runs/filter_inputs_96.npz --particles 16 --known mass com ;;
     knownerr96) step knownerr96 --inputs runs/filter_inputs_96.npz --particles 16 --known mass com --known-error 0.05 ;;
