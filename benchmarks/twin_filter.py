@@ -32,6 +32,10 @@ with ``--place-noise`` and ``--tilt-noise`` that is a restart from what a robot 
 ``--seat`` lifts a seen pose whose tilt error sinks the object into the carrier back to the true depth (a
 robot's estimate knows the object rests on a panel whose pose the arm gives). ``--relabel`` labels the samples
 again on the machine the twin runs on, where another MuJoCo build does not repeat the exported labels.
+``--velocity own`` is a state filter: each hypothesis restarts with the motion on the carrier its own last restart
+simulated, its pose moved from its own prediction towards the seen one by ``--pose-gain`` (``--turn-gain`` for the
+orientation apart) and its motion corrected by ``--velocity-gain`` times the seen pose's difference from that
+prediction per stride (``--spin-gain`` for the spin apart): a fixed-gain alpha-beta filter per hypothesis.
 """
 
 from __future__ import annotations
@@ -456,7 +460,8 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
       noise: (N, G, 6) the seen state's error at each grid frame (``restart_step``), the place's also in ``seen``.
       params: (N, K, 8) the initial hypotheses (``prior_params``); ``key`` the resamplings'.
       args: ``look``, ``stride``, ``sigma_mm``, ``sigma_deg``, ``resample_below``, ``shrink``, ``velocity`` and
-        for ``own`` ``seen_gain``, ``pose_gain`` and ``turn_gain`` (the CLI's).
+        for ``own`` ``seen_gain``, ``pose_gain``, ``turn_gain``, ``velocity_gain`` and ``spin_gain`` (the CLI's;
+        ``GAINS``).
       slip: (N, G, 6) the object's motion on the carrier seen at each grid frame (``seen_motion``; for the
         ``seen`` velocity, and blended into each hypothesis's own by ``seen_gain`` for ``own``).
     Returns:
