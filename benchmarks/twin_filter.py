@@ -176,6 +176,29 @@ def turned(quat: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
     return out / np.linalg.norm(out, axis=-1, keepdims=True)
 
 
+def seen_start(cfg: SimConfig, scn: Scenario, rollout, rows: np.ndarray, frame: int, noise: np.ndarray, seat: bool,
+               velocity: str, slip: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The restart's state of the trajectories ``rows`` (M,) at ``frame`` as seen, before any hypothesis's own.
+
+    Returns:
+      qpos: (M, nq) the saved positions with the object's pose off by ``noise`` (``restart_step``'s) and
+        ``seated`` if ``seat``.
+      qvel: (M, nv) the saved velocities, the object's replaced by ``known_velocity`` for ``carried`` and ``seen``.
+    """
+    info = compile_scene(cfg, cfg.object.families[0])
+    adr, dof = info.object_qpos_adr, info.object_dof_adr
+    start, qvel = np.asarray(rollout.qpos)[rows, frame].copy(), np.asarray(rollout.qvel)[rows, frame].copy()
+    start[:, adr:adr + 3] += noise[:, :3]
+    if np.any(noise[:, 3:]):  # else the saved orientation as it is (a renormalised one may differ in the last bit)
+        start[:, adr + 3:adr + 7] = turned(start[:, adr + 3:adr + 7], noise[:, 3:])
+    if seat:
+        start[:, adr:adr + 7] = seated(cfg, scn, rollout, rows, frame, start[:, adr:adr + 7])
+    if velocity in ("carried", "seen"):
+        qvel[:, dof:dof + 6] = known_velocity(cfg, rollout, rows, frame, start[:, adr:adr + 7],
+                                              slip if velocity == "seen" else None)
+    return start, qvel
+
+
 def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, rows: np.ndarray, frame: int,
                  look: int, stride: int, noise: np.ndarray, velocity: str = "true", slip: np.ndarray | None = None,
                  own_pose: np.ndarray | None = None, pose_gain: float = 1.0, seat: bool = False,
@@ -211,15 +234,7 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
     flat = params.reshape(m * k, -1)
     info = compile_scene(sim.cfg, sim.cfg.object.families[0])
     adr, dof = info.object_qpos_adr, info.object_dof_adr
-    start, qvel = np.asarray(rollout.qpos)[rows, frame].copy(), np.asarray(rollout.qvel)[rows, frame].copy()
-    start[:, adr:adr + 3] += noise[:, :3]
-    if np.any(noise[:, 3:]):  # else the saved orientation as it is (a renormalised one may differ in the last bit)
-        start[:, adr + 3:adr + 7] = turned(start[:, adr + 3:adr + 7], noise[:, 3:])
-    if seat:
-        start[:, adr:adr + 7] = seated(sim.cfg, scn, rollout, rows, frame, start[:, adr:adr + 7])
-    if velocity in ("carried", "seen"):
-        qvel[:, dof:dof + 6] = known_velocity(sim.cfg, rollout, rows, frame, start[:, adr:adr + 7],
-                                              slip if velocity == "seen" else None)
+    start, qvel = seen_start(sim.cfg, scn, rollout, rows, frame, noise, seat, velocity, slip)
     start, qvel = np.repeat(start, k, axis=0), np.repeat(qvel, k, axis=0)
     if velocity == "own":  # each hypothesis carries its own motion on the carrier, and its own pose if nudged
         start[:, adr:adr + 7], qvel[:, dof:dof + 6] = own_restart(
@@ -732,74 +747,98 @@ GAINS = (("seen_gain", True, 0.0, "a blend of its motion and the seen"),
 unused, what it does."""
 
 
-def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--dataset", default="data/paper")
-    p.add_argument("--pick", default="val", choices=("train", "val", "test"), help="split the rule is chosen on")
-    p.add_argument("--score", default="test", choices=("train", "val", "test"), help="split it is scored on")
-    p.add_argument("--n", type=int, default=96, help="trajectories of each split (a seeded sample)")
-    p.add_argument("--particles", type=int, default=16, help="hypotheses of the hidden constants per trajectory")
-    p.add_argument("--stride", type=int, default=3)
-    p.add_argument("--look", type=int, default=45)
-    p.add_argument("--sigma-mm", type=float, default=2.0,
-                   help="the likelihood's standard deviation per axis (mm); inf: no update (the prior's ensemble)")
-    p.add_argument("--sigma-deg", type=float, default=float("inf"),
-                   help="the same for the object's orientation seen in the carrier's frame (deg); inf: unused")
-    p.add_argument("--resample-below", type=float, default=0.5,
-                   help="resample a trajectory's hypotheses when their effective share falls below this (0: never)")
-    p.add_argument("--shrink", type=float, default=0.2, help="Liu-West jitter h of a resampling")
-    p.add_argument("--place-noise", type=float, default=0.0, metavar="MM")
-    p.add_argument("--tilt-noise", type=float, default=0.0, metavar="DEG",
-                   help="each restart's object tilted by a Gaussian of this standard deviation about both horizontal "
-                   "axes (an orientation estimate's error)")
-    p.add_argument("--seat", action="store_true",
-                   help="lift each seen pose whose error sinks the object into the carrier until its lowest point "
-                   "lies no deeper than the object's (a resting object seen turned by --tilt-noise)")
-    p.add_argument("--relabel", action="store_true",
+def add_sample_args(g) -> None:
+    """Which trajectories are sampled, which split picks the rule and which scores it, whose labels."""
+    g.add_argument("--dataset", default="data/paper")
+    g.add_argument("--n", type=int, default=96, help="trajectories of each split (a seeded sample)")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--pick", default="val", choices=("train", "val", "test"), help="split the rule is chosen on")
+    g.add_argument("--score", default="test", choices=("train", "val", "test"), help="split it is scored on")
+    g.add_argument("--relabel", action="store_true",
                    help="label the samples again on this machine and score against those labels (where its "
                    "MuJoCo build does not repeat the labelled rollouts)")
-    p.add_argument("--velocity", default="true", choices=VELOCITIES,
+
+
+def add_filter_args(g) -> None:
+    """The particle filter: hypotheses, restarts, likelihood, resampling."""
+    g.add_argument("--particles", type=int, default=16, help="hypotheses of the hidden constants per trajectory")
+    g.add_argument("--stride", type=int, default=3)
+    g.add_argument("--look", type=int, default=45)
+    g.add_argument("--sigma-mm", type=float, default=2.0,
+                   help="the likelihood's standard deviation per axis (mm); inf: no update (the prior's ensemble)")
+    g.add_argument("--sigma-deg", type=float, default=float("inf"),
+                   help="the same for the object's orientation seen in the carrier's frame (deg); inf: unused")
+    g.add_argument("--resample-below", type=float, default=0.5,
+                   help="resample a trajectory's hypotheses when their effective share falls below this (0: never)")
+    g.add_argument("--shrink", type=float, default=0.2, help="Liu-West jitter h of a resampling")
+
+
+def add_sight_args(g) -> None:
+    """The sights' errors and how each restart's pose and motion are made from them (``--velocity``, gains)."""
+    g.add_argument("--place-noise", type=float, default=0.0, metavar="MM")
+    g.add_argument("--tilt-noise", type=float, default=0.0, metavar="DEG",
+                   help="each restart's object tilted by a Gaussian of this standard deviation about both horizontal "
+                   "axes (an orientation estimate's error)")
+    g.add_argument("--seat", action="store_true",
+                   help="lift each seen pose whose error sinks the object into the carrier until its lowest point "
+                   "lies no deeper than the object's (a resting object seen turned by --tilt-noise)")
+    g.add_argument("--velocity", default="true", choices=VELOCITIES,
                    help="each restart's object velocity: the simulator's (true), the carrier's rigid motion at the "
                    "restart's place from the arm's joints (carried), or that plus its motion on the carrier seen "
                    "(seen: place and orientation --slip-frames apart, each with the noise options' errors), or the "
                    "carrier's plus each hypothesis's own motion on it, simulated from its last restart (own: a "
                    "state filter, see --seen-gain)")
-    p.add_argument("--slip-frames", type=int, default=1, metavar="D",
+    g.add_argument("--slip-frames", type=int, default=1, metavar="D",
                    help="--velocity seen: the motion on the carrier from the sights D frames apart")
-    p.add_argument("--seen-gain", type=float, default=0.0, metavar="G",
+    g.add_argument("--seen-gain", type=float, default=0.0, metavar="G",
                    help="--velocity own: each hypothesis's motion on the carrier moved this share of the way to "
                    "the seen one at every restart (0: its own physics only)")
-    p.add_argument("--pose-gain", type=float, default=1.0, metavar="A",
+    g.add_argument("--pose-gain", type=float, default=1.0, metavar="A",
                    help="--velocity own: each restart's place and orientation on the carrier moved this share of the "
                    "way from the hypothesis's own (simulated from its last restart) to the seen one (1: the seen one)")
-    p.add_argument("--turn-gain", type=float, default=None, metavar="A",
+    g.add_argument("--turn-gain", type=float, default=None, metavar="A",
                    help="--velocity own: the same share for the orientation alone (default: --pose-gain's): the seen "
                    "places and orientations have errors of their own")
-    p.add_argument("--velocity-gain", type=float, default=0.0, metavar="B",
+    g.add_argument("--velocity-gain", type=float, default=0.0, metavar="B",
                    help="--velocity own: each hypothesis's motion on the carrier corrected by this share of the seen "
                    "pose's difference from its prediction, per stride (0: none; an alpha-beta filter's beta)")
-    p.add_argument("--spin-gain", type=float, default=None, metavar="B",
+    g.add_argument("--spin-gain", type=float, default=None, metavar="B",
                    help="--velocity own: the same share for the spin alone, from the orientation's difference "
                    "(default: --velocity-gain's)")
-    p.add_argument("--known", nargs="*", default=[], choices=tuple(GROUPS),
+
+
+def add_payload_args(g) -> None:
+    """The constants measured, not identified, and the measurement's error."""
+    g.add_argument("--known", nargs="*", default=[], choices=tuple(GROUPS),
                    help="constants measured, not identified (mass and com: a wrist force-torque sensor's payload)")
-    p.add_argument("--known-error", type=float, default=0.0,
+    g.add_argument("--known-error", type=float, default=0.0,
                    help="their measurement error: relative on the mass, a fraction of the half-extent on the com")
-    p.add_argument("--weight-error", type=float, default=0.0, metavar="N",
+    g.add_argument("--weight-error", type=float, default=0.0, metavar="N",
                    help="and an absolute error on the measured weight (newtons, standard deviation)")
-    p.add_argument("--spread-known", action="store_true",
+    g.add_argument("--spread-known", action="store_true",
                    help="each hypothesis draws its own measured constants around the reading with the measurement's "
                    "error (--known-error, --weight-error): a prior the motion weighs, not one value for all")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--save", type=Path, default=None, help="keep the restarts (.npz) to rescore with --load")
-    p.add_argument("--load", type=Path, default=None, help="rescore a --save'd run instead of simulating")
-    p.add_argument("--compare", type=Path, nargs="+", default=None, metavar="RUN",
+
+
+def add_file_args(g) -> None:
+    """The files read and written: exports, saved runs, reports."""
+    g.add_argument("--save", type=Path, default=None, help="keep the restarts (.npz) to rescore with --load")
+    g.add_argument("--load", type=Path, default=None, help="rescore a --save'd run instead of simulating")
+    g.add_argument("--compare", type=Path, nargs="+", default=None, metavar="RUN",
                    help="instead: one table of --save'd runs of the same samples (picked rule, pooled figures)")
-    p.add_argument("--out", type=Path, default=None, help="write the report there too (markdown)")
-    p.add_argument("--export", type=Path, default=None,
+    g.add_argument("--out", type=Path, default=None, help="write the report there too (markdown)")
+    g.add_argument("--export", type=Path, default=None,
                    help="instead: write both splits' samples (scenarios and labels, a small .npz) for --inputs")
-    p.add_argument("--skip", type=Path, default=None, help="sample none of the trajectories of this --export'ed file")
-    p.add_argument("--inputs", type=Path, default=None, help="read the samples --export wrote, not the dataset")
+    g.add_argument("--skip", type=Path, default=None, help="sample none of the trajectories of this --export'ed file")
+    g.add_argument("--inputs", type=Path, default=None, help="read the samples --export wrote, not the dataset")
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    for add, title in ((add_sample_args, "the samples and their labels"), (add_filter_args, "the filter"),
+                       (add_sight_args, "what is seen and how the restarts use it"),
+                       (add_payload_args, "the constants measured"), (add_file_args, "files")):
+        add(p.add_argument_group(title))
     return p
 
 
