@@ -35,7 +35,8 @@ again on the machine the twin runs on, where another MuJoCo build does not repea
 ``--velocity own`` is a state filter: each hypothesis restarts with the motion on the carrier its own last restart
 simulated, its pose moved from its own prediction towards the seen one by ``--pose-gain`` (``--turn-gain`` for the
 orientation apart) and its motion corrected by ``--velocity-gain`` times the seen pose's difference from that
-prediction per stride (``--spin-gain`` for the spin apart): a fixed-gain alpha-beta filter per hypothesis.
+prediction per stride (``--spin-gain`` for the spin apart, ``--tip-gain`` for its tipping share): a fixed-gain
+alpha-beta filter per hypothesis.
 """
 
 from __future__ import annotations
@@ -203,7 +204,8 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
                  look: int, stride: int, noise: np.ndarray, velocity: str = "true", slip: np.ndarray | None = None,
                  own_pose: np.ndarray | None = None, pose_gain: float = 1.0, seat: bool = False,
                  turn_gain: float | None = None, velocity_gain: float = 0.0, spin_gain: float | None = None,
-                 chunk: int = 2048) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray] | None]:
+                 tip_gain: float | None = None, chunk: int = 2048
+                 ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray] | None]:
     """Every hypothesis of the trajectories ``rows`` (M,) restarted from their state at ``frame``.
 
     Args:
@@ -219,7 +221,8 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
         (1: the seen one, as for the other velocities; ``nudged``), its orientation by ``turn_gain`` (None:
         ``pose_gain``); with ``velocity_gain`` its motion on the carrier corrected by that share of the seen
         pose's difference from it over the stride (``pose_innovation``: an alpha-beta filter's second gain), its
-        spin by ``spin_gain`` (None: ``velocity_gain``).
+        spin by ``spin_gain`` (None: ``velocity_gain``), its spin about the carrier's horizontal axes (tipping) by
+        ``tip_gain`` (None: ``spin_gain``'s).
       seat: the seen pose lifted where its error sinks the object into the carrier (``seated``).
     Returns:
       fall_in: (M, K) frames until the hypothesis's object falls on the plan (``look`` + 1: not within
@@ -239,7 +242,8 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
     if velocity == "own":  # each hypothesis carries its own motion on the carrier, and its own pose if nudged
         start[:, adr:adr + 7], qvel[:, dof:dof + 6] = own_restart(
             sim.cfg, rollout, r, frame, stride, start[:, adr:adr + 7], slip.reshape(-1, 6),
-            None if own_pose is None else own_pose.reshape(-1, 7), (pose_gain, turn_gain), (velocity_gain, spin_gain))
+            None if own_pose is None else own_pose.reshape(-1, 7), (pose_gain, turn_gain),
+            (velocity_gain, spin_gain, tip_gain))
     fall_in, pose = np.empty(m * k, np.int64), np.empty((m * k, 9))
     own = {"slip": np.zeros((m * k, 6)), "pose": np.full((m * k, 7), np.nan)} if velocity == "own" else None
     for lo in range(0, m * k, chunk):
@@ -302,13 +306,14 @@ def own_restart(cfg: SimConfig, rollout, rows: np.ndarray, frame: int, stride: i
         (``own_slip``); own_pose: (J, 7) its own pose on the carrier, predicted by its last restart ``stride``
         frames before (``on_carrier``; NaN or None: none yet).
       pose_gains: (place's, orientation's or None) shares of the way from its own pose to the seen one
-        (``nudged``); velocity_gains: (linear's, spin's or None) shares of the seen pose's difference from its
-        prediction, per stride, that correct its motion (``pose_innovation``).
+        (``nudged``); velocity_gains: (linear's, spin's or None, tipping spin's or None) shares of the seen pose's
+        difference from its prediction, per stride, that correct its motion (``pose_innovation``): the spin's
+        about the carrier's normal, the tipping spin's about its horizontal axes (None: the one before's).
     Returns:
       (J, 7) the restart's world pose and (J, 6) its free-joint velocity (``known_velocity``).
     """
-    (pose_gain, turn_gain), (velocity_gain, spin_gain) = pose_gains, velocity_gains
-    gains = np.repeat([velocity_gain, velocity_gain if spin_gain is None else spin_gain], 3)
+    pose_gain, turn_gain = pose_gains
+    gains = innovation_gains(*velocity_gains)
     if own_pose is not None and gains.any():
         dt = stride / cfg.physics.frame_rate_hz
         slip = slip + gains / dt * pose_innovation(rollout, rows, frame, seen, own_pose)
@@ -316,6 +321,16 @@ def own_restart(cfg: SimConfig, rollout, rows: np.ndarray, frame: int, stride: i
     if own_pose is not None and min(pose_gain, pose_gain if turn_gain is None else turn_gain) < 1:
         pose = own_restart_pose(rollout, rows, frame, seen, own_pose, pose_gain, turn_gain)
     return pose, known_velocity(cfg, rollout, rows, frame, pose, slip)
+
+
+def innovation_gains(velocity_gain: float, spin_gain: float | None = None, tip_gain: float | None = None
+                     ) -> np.ndarray:
+    """(6,) the shares of ``pose_innovation``'s axes (the carrier's frame: place x, y, z, then rotation about x, y,
+    z) that correct a hypothesis's motion: ``velocity_gain`` on the place, ``spin_gain`` (None: ``velocity_gain``)
+    on the rotation about the carrier's normal, ``tip_gain`` (None: ``spin_gain``'s) about its horizontal axes."""
+    spin_gain = velocity_gain if spin_gain is None else spin_gain
+    tip_gain = spin_gain if tip_gain is None else tip_gain
+    return np.array([velocity_gain] * 3 + [tip_gain, tip_gain, spin_gain], np.float64)
 
 
 def pose_innovation(rollout, rows: np.ndarray, frame: int, seen: np.ndarray, own: np.ndarray) -> np.ndarray:
@@ -475,8 +490,8 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
       noise: (N, G, 6) the seen state's error at each grid frame (``restart_step``), the place's also in ``seen``.
       params: (N, K, 8) the initial hypotheses (``prior_params``); ``key`` the resamplings'.
       args: ``look``, ``stride``, ``sigma_mm``, ``sigma_deg``, ``resample_below``, ``shrink``, ``velocity`` and
-        for ``own`` ``seen_gain``, ``pose_gain``, ``turn_gain``, ``velocity_gain`` and ``spin_gain`` (the CLI's;
-        ``GAINS``).
+        for ``own`` ``seen_gain``, ``pose_gain``, ``turn_gain``, ``velocity_gain``, ``spin_gain`` and ``tip_gain``
+        (the CLI's; ``GAINS``).
       slip: (N, G, 6) the object's motion on the carrier seen at each grid frame (``seen_motion``; for the
         ``seen`` velocity, and blended into each hypothesis's own by ``seen_gain`` for ``own``).
     Returns:
@@ -502,7 +517,7 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
                                                          own["pose"][rows], vars(args).get("pose_gain", 1.0),
                                                          vars(args).get("seat", False), vars(args).get("turn_gain"),
                                                          vars(args).get("velocity_gain", 0.0),
-                                                         vars(args).get("spin_gain"))
+                                                         vars(args).get("spin_gain"), vars(args).get("tip_gain"))
         for name, a in (moved or {}).items():
             own[name][rows] = a
         later = grid[g] + args.stride < length[rows]
@@ -695,7 +710,8 @@ def report(runs: dict[str, dict], args) -> str:
             + (f" (seen gain {args.seen_gain:g}, pose gain {vars(args).get('pose_gain', 1.0):g}"
                + (f", orientation gain {args.turn_gain:g}" if vars(args).get("turn_gain") is not None else "")
                + (f", velocity gain {args.velocity_gain:g}" if vars(args).get("velocity_gain") else "")
-               + (f", spin gain {args.spin_gain:g}" if vars(args).get("spin_gain") is not None else "") + ")"
+               + (f", spin gain {args.spin_gain:g}" if vars(args).get("spin_gain") is not None else "")
+               + (f", tipping spin gain {args.tip_gain:g}" if vars(args).get("tip_gain") is not None else "") + ")"
                if vars(args).get("velocity") == "own" else "") + "; "
             + (f"measured: {', '.join(args.known)} (error {args.known_error:g}, weight "
                f"{vars(args).get('weight_error', 0.0):g} N"
@@ -734,7 +750,8 @@ def compare(paths: list[Path], pick: str, score_on: str, look: int) -> str:
 
 SIMULATION_ARGS = ("particles", "stride", "look", "sigma_mm", "sigma_deg", "resample_below", "shrink", "place_noise",
                    "tilt_noise", "velocity", "slip_frames", "seen_gain", "pose_gain", "turn_gain", "velocity_gain",
-                   "spin_gain", "known", "known_error", "weight_error", "spread_known", "seat", "relabel", "seed")
+                   "spin_gain", "tip_gain", "known", "known_error", "weight_error", "spread_known", "seat", "relabel",
+                   "seed")
 """The settings a ``--save``d run keeps (``--load`` reports them)."""
 
 
@@ -742,7 +759,8 @@ GAINS = (("seen_gain", True, 0.0, "a blend of its motion and the seen"),
          ("pose_gain", False, 1.0, "a blend of its pose and the seen"),
          ("turn_gain", False, None, "a blend of its orientation and the seen"),
          ("velocity_gain", True, 0.0, "a correction of its own motion"),
-         ("spin_gain", True, None, "a correction of its own spin"))
+         ("spin_gain", True, None, "a correction of its own spin"),
+         ("tip_gain", True, None, "a correction of its own tipping spin"))
 """The state filter's gains (``--velocity own``): the option, whether 0 is allowed, the value that leaves it
 unused, what it does."""
 
@@ -805,6 +823,9 @@ def add_sight_args(g) -> None:
     g.add_argument("--spin-gain", type=float, default=None, metavar="B",
                    help="--velocity own: the same share for the spin alone, from the orientation's difference "
                    "(default: --velocity-gain's)")
+    g.add_argument("--tip-gain", type=float, default=None, metavar="B",
+                   help="--velocity own: the same share for the spin about the carrier's horizontal axes alone "
+                   "(tipping; default: --spin-gain's): a seen tilt's error is larger than its heading's")
 
 
 def add_payload_args(g) -> None:

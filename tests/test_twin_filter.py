@@ -374,6 +374,15 @@ def test_pose_innovation_known_answers():
     np.testing.assert_array_equal(out[1], np.zeros(6))
 
 
+def test_innovation_gains_split_the_place_the_heading_and_the_tipping():
+    """The motion's correction per axis of pose_innovation (carrier frame): the velocity gain on the place, the
+    spin gain about the normal, the tipping gain about the horizontal axes, each defaulting to the one before."""
+    np.testing.assert_array_equal(twin_filter.innovation_gains(0.3), [0.3] * 6)
+    np.testing.assert_array_equal(twin_filter.innovation_gains(0.3, 0.5), [0.3] * 3 + [0.5] * 3)
+    np.testing.assert_array_equal(twin_filter.innovation_gains(0.3, None, 0.0), [0.3] * 3 + [0.0, 0.0, 0.3])
+    np.testing.assert_array_equal(twin_filter.innovation_gains(0.3, 0.2, 0.1), [0.3] * 3 + [0.1, 0.1, 0.2])
+
+
 def test_nudged_pose_known_answers():
     """A restart's pose moved from a hypothesis's own towards the seen one: the gain's share of the place's
     difference and of the rotation's angle about the same axis; the seen pose where the hypothesis has none;
@@ -450,6 +459,7 @@ def test_pooled_scores_every_rule_on_both_splits_together():
     (["--velocity-gain", "0.5"], "--velocity-gain must lie in [0, 1] and goes with --velocity own"),
     (["--velocity", "own", "--velocity-gain", "1.5"], "--velocity-gain must lie in [0, 1]"),
     (["--velocity", "own", "--spin-gain", "-0.1"], "--spin-gain must lie in [0, 1]"),
+    (["--tip-gain", "0"], "--tip-gain must lie in [0, 1] and goes with --velocity own"),
     (["--turn-gain", "0.1"], "--turn-gain must lie in (0, 1] and goes with --velocity own"),
     (["--velocity", "own", "--pose-gain", "0"], "--pose-gain must lie in (0, 1]"),
     (["--velocity", "own", "--seen-gain", "1.2"], "--seen-gain must lie in [0, 1]"),
