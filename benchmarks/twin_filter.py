@@ -46,6 +46,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -755,14 +756,40 @@ SIMULATION_ARGS = ("particles", "stride", "look", "sigma_mm", "sigma_deg", "resa
 """The settings a ``--save``d run keeps (``--load`` reports them)."""
 
 
-GAINS = (("seen_gain", True, 0.0, "a blend of its motion and the seen"),
-         ("pose_gain", False, 1.0, "a blend of its pose and the seen"),
-         ("turn_gain", False, None, "a blend of its orientation and the seen"),
-         ("velocity_gain", True, 0.0, "a correction of its own motion"),
-         ("spin_gain", True, None, "a correction of its own spin"),
-         ("tip_gain", True, None, "a correction of its own tipping spin"))
-"""The state filter's gains (``--velocity own``): the option, whether 0 is allowed, the value that leaves it
-unused, what it does."""
+class Gain(NamedTuple):
+    """A gain of the state filter (``--velocity own``): its option, what it does, and its checks."""
+
+    name: str
+    """The option's name, ``--name-with-dashes`` on the command line."""
+    metavar: str
+    closed: bool
+    """Whether 0 is allowed (the range is [0, 1], else (0, 1])."""
+    unused: float | None
+    """The default: the value that leaves it unused (None: the gain it falls back to)."""
+    what: str
+    """What it is, for the refusal's reason."""
+    help: str
+
+
+GAINS = (
+    Gain("seen_gain", "G", True, 0.0, "a blend of its motion and the seen",
+         "each hypothesis's motion on the carrier moved this share of the way to the seen one at every restart "
+         "(0: its own physics only)"),
+    Gain("pose_gain", "A", False, 1.0, "a blend of its pose and the seen",
+         "each restart's place and orientation on the carrier moved this share of the way from the hypothesis's "
+         "own (simulated from its last restart) to the seen one (1: the seen one)"),
+    Gain("turn_gain", "A", False, None, "a blend of its orientation and the seen",
+         "the same share for the orientation alone (default: --pose-gain's): the seen places and orientations "
+         "have errors of their own"),
+    Gain("velocity_gain", "B", True, 0.0, "a correction of its own motion",
+         "each hypothesis's motion on the carrier corrected by this share of the seen pose's difference from its "
+         "prediction, per stride (0: none; an alpha-beta filter's beta)"),
+    Gain("spin_gain", "B", True, None, "a correction of its own spin",
+         "the same share for the spin alone, from the orientation's difference (default: --velocity-gain's)"),
+    Gain("tip_gain", "B", True, None, "a correction of its own tipping spin",
+         "the same share for the spin about the carrier's horizontal axes alone (tipping; default: "
+         "--spin-gain's): a seen tilt's error is larger than its heading's"))
+"""The state filter's gains: ``parser``'s options and ``main``'s checks."""
 
 
 def add_sample_args(g) -> None:
@@ -808,24 +835,9 @@ def add_sight_args(g) -> None:
                    "state filter, see --seen-gain)")
     g.add_argument("--slip-frames", type=int, default=1, metavar="D",
                    help="--velocity seen: the motion on the carrier from the sights D frames apart")
-    g.add_argument("--seen-gain", type=float, default=0.0, metavar="G",
-                   help="--velocity own: each hypothesis's motion on the carrier moved this share of the way to "
-                   "the seen one at every restart (0: its own physics only)")
-    g.add_argument("--pose-gain", type=float, default=1.0, metavar="A",
-                   help="--velocity own: each restart's place and orientation on the carrier moved this share of the "
-                   "way from the hypothesis's own (simulated from its last restart) to the seen one (1: the seen one)")
-    g.add_argument("--turn-gain", type=float, default=None, metavar="A",
-                   help="--velocity own: the same share for the orientation alone (default: --pose-gain's): the seen "
-                   "places and orientations have errors of their own")
-    g.add_argument("--velocity-gain", type=float, default=0.0, metavar="B",
-                   help="--velocity own: each hypothesis's motion on the carrier corrected by this share of the seen "
-                   "pose's difference from its prediction, per stride (0: none; an alpha-beta filter's beta)")
-    g.add_argument("--spin-gain", type=float, default=None, metavar="B",
-                   help="--velocity own: the same share for the spin alone, from the orientation's difference "
-                   "(default: --velocity-gain's)")
-    g.add_argument("--tip-gain", type=float, default=None, metavar="B",
-                   help="--velocity own: the same share for the spin about the carrier's horizontal axes alone "
-                   "(tipping; default: --spin-gain's): a seen tilt's error is larger than its heading's")
+    for gain in GAINS:
+        g.add_argument(f"--{gain.name.replace('_', '-')}", type=float, default=gain.unused, metavar=gain.metavar,
+                       help=f"--velocity own: {gain.help}")
 
 
 def add_payload_args(g) -> None:
@@ -872,7 +884,7 @@ def main(argv=None) -> int:
         p.error("--stride must be positive and below --look (a restart is checked a stride later)")
     if args.slip_frames < 1:
         p.error("--slip-frames must be at least 1 (the sights it differences lie that many frames apart)")
-    for name, closed, unused, what in GAINS:
+    for name, _, closed, unused, what, _ in GAINS:
         value = getattr(args, name)
         if value is None:
             continue
