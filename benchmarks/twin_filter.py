@@ -708,12 +708,7 @@ def report(runs: dict[str, dict], args) -> str:
             f"{vars(args).get('tilt_noise', 0.0)} deg" + (", seated" if vars(args).get("seat") else "")
             + f", velocity {vars(args).get('velocity', 'true')}"
             + (f" (slip over {args.slip_frames} frames)" if vars(args).get("velocity") == "seen" else "")
-            + (f" (seen gain {args.seen_gain:g}, pose gain {vars(args).get('pose_gain', 1.0):g}"
-               + (f", orientation gain {args.turn_gain:g}" if vars(args).get("turn_gain") is not None else "")
-               + (f", velocity gain {args.velocity_gain:g}" if vars(args).get("velocity_gain") else "")
-               + (f", spin gain {args.spin_gain:g}" if vars(args).get("spin_gain") is not None else "")
-               + (f", tipping spin gain {args.tip_gain:g}" if vars(args).get("tip_gain") is not None else "") + ")"
-               if vars(args).get("velocity") == "own" else "") + "; "
+            + (f" ({gains_text(args)})" if vars(args).get("velocity") == "own" else "") + "; "
             + (f"measured: {', '.join(args.known)} (error {args.known_error:g}, weight "
                f"{vars(args).get('weight_error', 0.0):g} N"
                + (", each hypothesis its own draw around the reading" if vars(args).get("spread_known") else "")
@@ -769,27 +764,40 @@ class Gain(NamedTuple):
     what: str
     """What it is, for the refusal's reason."""
     help: str
+    label: str
+    """How the report names it."""
+    always: bool = False
+    """Whether the report names it at its default too."""
 
 
 GAINS = (
     Gain("seen_gain", "G", True, 0.0, "a blend of its motion and the seen",
          "each hypothesis's motion on the carrier moved this share of the way to the seen one at every restart "
-         "(0: its own physics only)"),
+         "(0: its own physics only)", "seen gain", always=True),
     Gain("pose_gain", "A", False, 1.0, "a blend of its pose and the seen",
          "each restart's place and orientation on the carrier moved this share of the way from the hypothesis's "
-         "own (simulated from its last restart) to the seen one (1: the seen one)"),
+         "own (simulated from its last restart) to the seen one (1: the seen one)", "pose gain", always=True),
     Gain("turn_gain", "A", False, None, "a blend of its orientation and the seen",
          "the same share for the orientation alone (default: --pose-gain's): the seen places and orientations "
-         "have errors of their own"),
+         "have errors of their own", "orientation gain"),
     Gain("velocity_gain", "B", True, 0.0, "a correction of its own motion",
          "each hypothesis's motion on the carrier corrected by this share of the seen pose's difference from its "
-         "prediction, per stride (0: none; an alpha-beta filter's beta)"),
+         "prediction, per stride (0: none; an alpha-beta filter's beta)", "velocity gain"),
     Gain("spin_gain", "B", True, None, "a correction of its own spin",
-         "the same share for the spin alone, from the orientation's difference (default: --velocity-gain's)"),
+         "the same share for the spin alone, from the orientation's difference (default: --velocity-gain's)",
+         "spin gain"),
     Gain("tip_gain", "B", True, None, "a correction of its own tipping spin",
          "the same share for the spin about the carrier's horizontal axes alone (tipping; default: "
-         "--spin-gain's): a seen tilt's error is larger than its heading's"))
-"""The state filter's gains: ``parser``'s options and ``main``'s checks."""
+         "--spin-gain's): a seen tilt's error is larger than its heading's", "tipping spin gain"))
+"""The state filter's gains: ``parser``'s options, ``main``'s checks and ``report``'s words."""
+
+
+def gains_text(args) -> str:
+    """The state filter's gains as ``report`` names them: those marked ``always``, the others where set (a
+    ``--load``ed run saved before a gain existed has it at its default)."""
+    values = {gain.name: vars(args).get(gain.name, gain.unused) for gain in GAINS}
+    return ", ".join(f"{gain.label} {values[gain.name]:g}" for gain in GAINS
+                     if gain.always or values[gain.name] not in (None, gain.unused))
 
 
 def add_sample_args(g) -> None:
@@ -884,13 +892,14 @@ def main(argv=None) -> int:
         p.error("--stride must be positive and below --look (a restart is checked a stride later)")
     if args.slip_frames < 1:
         p.error("--slip-frames must be at least 1 (the sights it differences lie that many frames apart)")
-    for name, _, closed, unused, what, _ in GAINS:
-        value = getattr(args, name)
+    for gain in GAINS:
+        value = getattr(args, gain.name)
         if value is None:
             continue
-        if not ((0 <= value if closed else 0 < value) and value <= 1) or (value != unused and args.velocity != "own"):
-            p.error(f"--{name.replace('_', '-')} must lie in {'[' if closed else '('}0, 1] and goes with --velocity "
-                    f"own ({what})")
+        in_range = (0 <= value if gain.closed else 0 < value) and value <= 1
+        if not in_range or (value != gain.unused and args.velocity != "own"):
+            p.error(f"--{gain.name.replace('_', '-')} must lie in {'[' if gain.closed else '('}0, 1] and goes with "
+                    f"--velocity own ({gain.what})")
     missing = [str(f) for f in [args.inputs, args.load, args.skip, *(args.compare or [])] if f and not f.is_file()]
     if missing:
         p.error(f"no such file: {', '.join(missing)} (--inputs and --skip read an --export, --load and --compare a "
