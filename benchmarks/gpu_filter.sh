@@ -37,7 +37,8 @@
 # ownbest288, both on this machine's labels), then the older robot-knowable steps and the exact-sight ones; at
 # 625-980 s a 288-trajectory step, one or two fit in one session's 30 minutes of device time (ownrobot288 and
 # ownseat288 ran 2026-12-24; ownbest288 in 625 s the session after, when the machine's start took 350 s of device
-# time).
+# time); exactbeta288 and ownbeta288 in 717 s and 664 s the session after that (results
+# twin_filter_h200host_2026-12-24e.md).
 #   RES=/tmp/w/res STEPS="known288 k64" bash benchmarks/gpu_filter.sh
 RES=${RES:-/tmp/w/res}; mkdir -p "$RES"
 step() {
