@@ -34,7 +34,7 @@ robot's estimate knows the object rests on a panel whose pose the arm gives). ``
 again on the machine the twin runs on, where another MuJoCo build does not repeat the exported labels.
 ``--velocity own`` is a state filter: each hypothesis restarts with the motion on the carrier its own last restart
 simulated, its pose moved from its own prediction towards the seen one by ``--pose-gain`` (``--turn-gain`` for the
-orientation apart) and its motion corrected by ``--velocity-gain`` times the seen pose's difference from that
+orientation apart, ``--lift-gain`` for what the panel's contact constrains: the height and the tilt) and its motion corrected by ``--velocity-gain`` times the seen pose's difference from that
 prediction per stride (``--spin-gain`` for the spin apart, ``--tip-gain`` for its tipping share): a fixed-gain
 alpha-beta filter per hypothesis.
 """
@@ -203,10 +203,8 @@ def seen_start(cfg: SimConfig, scn: Scenario, rollout, rows: np.ndarray, frame: 
 
 def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, rows: np.ndarray, frame: int,
                  look: int, stride: int, noise: np.ndarray, velocity: str = "true", slip: np.ndarray | None = None,
-                 own_pose: np.ndarray | None = None, pose_gain: float = 1.0, seat: bool = False,
-                 turn_gain: float | None = None, velocity_gain: float = 0.0, spin_gain: float | None = None,
-                 tip_gain: float | None = None, chunk: int = 2048
-                 ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray] | None]:
+                 own_pose: np.ndarray | None = None, gains: StateGains | None = None, seat: bool = False,
+                 chunk: int = 2048) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray] | None]:
     """Every hypothesis of the trajectories ``rows`` (M,) restarted from their state at ``frame``.
 
     Args:
@@ -218,12 +216,10 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
         ``slip`` (M, 6), its motion on the carrier seen from the last frames (``seen_motion``), ``own`` that
         plus each hypothesis's own ``slip`` (M, K, 6) (``own_slip`` of its last restart: a state filter).
       own_pose: (M, K, 7) for ``own``: each hypothesis's own place and orientation on the carrier (``on_carrier``
-        of its last restart; NaN: none yet), the restart's moved from it towards the seen one by ``pose_gain``
-        (1: the seen one, as for the other velocities; ``nudged``), its orientation by ``turn_gain`` (None:
-        ``pose_gain``); with ``velocity_gain`` its motion on the carrier corrected by that share of the seen
-        pose's difference from it over the stride (``pose_innovation``: an alpha-beta filter's second gain), its
-        spin by ``spin_gain`` (None: ``velocity_gain``), its spin about the carrier's horizontal axes (tipping) by
-        ``tip_gain`` (None: ``spin_gain``'s).
+        of its last restart; NaN: none yet), the restart's moved from it towards the seen one by ``gains``'s
+        shares (``StateGains.nudge_shares``; by default the seen one, as for the other velocities; ``nudged``) and
+        its motion on the carrier corrected by their share of the seen pose's difference from it over the stride
+        (``StateGains.innovation_shares``, ``pose_innovation``: an alpha-beta filter's second gain).
       seat: the seen pose lifted where its error sinks the object into the carrier (``seated``).
     Returns:
       fall_in: (M, K) frames until the hypothesis's object falls on the plan (``look`` + 1: not within
@@ -243,8 +239,7 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
     if velocity == "own":  # each hypothesis carries its own motion on the carrier, and its own pose if nudged
         start[:, adr:adr + 7], qvel[:, dof:dof + 6] = own_restart(
             sim.cfg, rollout, r, frame, stride, start[:, adr:adr + 7], slip.reshape(-1, 6),
-            None if own_pose is None else own_pose.reshape(-1, 7), (pose_gain, turn_gain),
-            (velocity_gain, spin_gain, tip_gain))
+            None if own_pose is None else own_pose.reshape(-1, 7), gains or StateGains())
     fall_in, pose = np.empty(m * k, np.int64), np.empty((m * k, 9))
     own = {"slip": np.zeros((m * k, 6)), "pose": np.full((m * k, 7), np.nan)} if velocity == "own" else None
     for lo in range(0, m * k, chunk):
@@ -286,52 +281,77 @@ def seated(cfg: SimConfig, scn: Scenario, rollout, rows: np.ndarray, frame: int,
 
 
 def own_restart_pose(rollout, rows: np.ndarray, frame: int, seen: np.ndarray, own: np.ndarray,
-                     gain: float, turn_gain: float | None = None) -> np.ndarray:
+                     shares: np.ndarray) -> np.ndarray:
     """(J, 7) world poses (position, wxyz) of restarts at ``frame`` of the rollout's ``rows`` (J,): each
-    hypothesis's ``own`` pose on the carrier (J, 7; ``on_carrier``'s) moved by ``gain`` (its orientation by
-    ``turn_gain``) towards the ``seen`` world pose (J, 7) (``nudged``), put back on the carrier where it is at that
-    frame."""
+    hypothesis's ``own`` pose on the carrier (J, 7; ``on_carrier``'s) moved by ``shares`` (6,) towards the ``seen``
+    world pose (J, 7) (``nudged``), put back on the carrier where it is at that frame."""
     pos, quat = (np.asarray(x)[rows, frame] for x in (rollout.carrier_pos, rollout.carrier_quat))
-    rel = nudged(own, on_carrier(pos, quat, seen), gain, turn_gain)
+    rel = nudged(own, on_carrier(pos, quat, seen), shares)
     return np.concatenate([pos + np.asarray(rotate(np.float32(quat), np.float32(rel[:, :3]))),
                            quat_product(quat, rel[:, 3:])], -1)
 
 
 def own_restart(cfg: SimConfig, rollout, rows: np.ndarray, frame: int, stride: int, seen: np.ndarray,
-                slip: np.ndarray, own_pose: np.ndarray | None, pose_gains: tuple, velocity_gains: tuple
-                ) -> tuple[np.ndarray, np.ndarray]:
+                slip: np.ndarray, own_pose: np.ndarray | None, gains: StateGains) -> tuple[np.ndarray, np.ndarray]:
     """The state filter's restart of J hypotheses of the rollout's ``rows`` (J,) at ``frame``.
 
     Args:
       seen: (J, 7) the seen world pose (position, wxyz); slip: (J, 6) each hypothesis's own motion on the carrier
         (``own_slip``); own_pose: (J, 7) its own pose on the carrier, predicted by its last restart ``stride``
         frames before (``on_carrier``; NaN or None: none yet).
-      pose_gains: (place's, orientation's or None) shares of the way from its own pose to the seen one
-        (``nudged``); velocity_gains: (linear's, spin's or None, tipping spin's or None) shares of the seen pose's
-        difference from its prediction, per stride, that correct its motion (``pose_innovation``): the spin's
-        about the carrier's normal, the tipping spin's about its horizontal axes (None: the one before's).
+      gains: the shares of the way from its own pose to the seen one (``StateGains.nudge_shares``, ``nudged``) and
+        of the seen pose's difference from its prediction, per stride, that correct its motion
+        (``StateGains.innovation_shares``, ``pose_innovation``).
     Returns:
       (J, 7) the restart's world pose and (J, 6) its free-joint velocity (``known_velocity``).
     """
-    pose_gain, turn_gain = pose_gains
-    gains = innovation_gains(*velocity_gains)
-    if own_pose is not None and gains.any():
+    correct, shares = gains.innovation_shares(), gains.nudge_shares()
+    if own_pose is not None and correct.any():
         dt = stride / cfg.physics.frame_rate_hz
-        slip = slip + gains / dt * pose_innovation(rollout, rows, frame, seen, own_pose)
+        slip = slip + correct / dt * pose_innovation(rollout, rows, frame, seen, own_pose)
     pose = seen
-    if own_pose is not None and min(pose_gain, pose_gain if turn_gain is None else turn_gain) < 1:
-        pose = own_restart_pose(rollout, rows, frame, seen, own_pose, pose_gain, turn_gain)
+    if own_pose is not None and (shares < 1).any():
+        pose = own_restart_pose(rollout, rows, frame, seen, own_pose, shares)
     return pose, known_velocity(cfg, rollout, rows, frame, pose, slip)
 
 
-def innovation_gains(velocity_gain: float, spin_gain: float | None = None, tip_gain: float | None = None
-                     ) -> np.ndarray:
-    """(6,) the shares of ``pose_innovation``'s axes (the carrier's frame: place x, y, z, then rotation about x, y,
-    z) that correct a hypothesis's motion: ``velocity_gain`` on the place, ``spin_gain`` (None: ``velocity_gain``)
-    on the rotation about the carrier's normal, ``tip_gain`` (None: ``spin_gain``'s) about its horizontal axes."""
-    spin_gain = velocity_gain if spin_gain is None else spin_gain
-    tip_gain = spin_gain if tip_gain is None else tip_gain
-    return np.array([velocity_gain] * 3 + [tip_gain, tip_gain, spin_gain], np.float64)
+class StateGains(NamedTuple):
+    """The state filter's gains (``--velocity own``), fields named as ``GAINS``'s rows (their options), each a
+    share in [0, 1]; None: the one it falls back to. Per axis of the carrier's frame (place x, y, z, then rotation
+    about x, y, z: z the carrier's normal, x and y the tilt)."""
+
+    seen_gain: float = 0.0
+    """each restart's motion on the carrier blended towards the seen one (``restart_slip``)."""
+    pose_gain: float = 1.0
+    """each restart's pose moved from the hypothesis's own towards the seen one: the place."""
+    turn_gain: float | None = None
+    """the orientation (None: ``pose_gain``)."""
+    lift_gain: float | None = None
+    """what the panel's contact constrains: the height along the normal and the tilt (None: ``pose_gain``'s and
+    ``turn_gain``'s); 0: the hypothesis's own simulated contact, the sights moving only the place and heading."""
+    velocity_gain: float = 0.0
+    """each hypothesis's motion corrected by this share of the seen pose's difference from its prediction."""
+    spin_gain: float | None = None
+    """its spin about the normal (None: ``velocity_gain``)."""
+    tip_gain: float | None = None
+    """its spin about the horizontal axes, tipping (None: ``spin_gain``'s)."""
+
+    @classmethod
+    def from_args(cls, args) -> StateGains:
+        """The gains of the CLI's ``args`` (a ``--load``ed run saved before a gain existed: its default)."""
+        return cls(**{name: vars(args).get(name, default) for name, default in cls._field_defaults.items()})
+
+    def nudge_shares(self) -> np.ndarray:
+        """(6,) the shares of the way from a hypothesis's own pose to the seen one per axis (``nudged``)."""
+        turn = self.pose_gain if self.turn_gain is None else self.turn_gain
+        height, tilt = (self.pose_gain, turn) if self.lift_gain is None else (self.lift_gain, self.lift_gain)
+        return np.array([self.pose_gain] * 2 + [height, tilt, tilt, turn], np.float64)
+
+    def innovation_shares(self) -> np.ndarray:
+        """(6,) the shares of ``pose_innovation``'s axes that correct a hypothesis's motion."""
+        spin = self.velocity_gain if self.spin_gain is None else self.spin_gain
+        tip = spin if self.tip_gain is None else self.tip_gain
+        return np.array([self.velocity_gain] * 3 + [tip, tip, spin], np.float64)
 
 
 def pose_innovation(rollout, rows: np.ndarray, frame: int, seen: np.ndarray, own: np.ndarray) -> np.ndarray:
@@ -383,14 +403,34 @@ def on_carrier(carrier_pos: np.ndarray, carrier_quat: np.ndarray, pose: np.ndarr
     return np.concatenate([place, quat_product(quat_conj(np.float64(carrier_quat)), pose[..., 3:])], -1)
 
 
-def nudged(own: np.ndarray, seen: np.ndarray, gain: float, turn_gain: float | None = None) -> np.ndarray:
-    """(M, 7) poses (place, wxyz; ``on_carrier``'s) moved from each hypothesis's ``own`` (M, 7) the share ``gain``
-    of the way to the ``seen`` (M, 7): linearly for the place, along the shorter rotation for the orientation by
-    ``turn_gain`` (None: ``gain``) (0: its own; 1: the seen one); the seen one where it has none (NaN)."""
-    turn_gain = gain if turn_gain is None else turn_gain
+def nudged(own: np.ndarray, seen: np.ndarray, shares) -> np.ndarray:
+    """(M, 7) poses (place, wxyz; ``on_carrier``'s) moved from each hypothesis's ``own`` (M, 7) towards the ``seen``
+    (M, 7) by ``shares`` (a number or (6,): per axis of the carrier's frame, ``StateGains.nudge_shares``; 0: its
+    own, 1: the seen one); the seen one where it has none (NaN). The place moves linearly; the orientation along
+    that share of the rotation from its own to the seen one where the tilt's and the heading's shares agree, else
+    by the tilt's share of that rotation's swing (about a horizontal axis) after the heading's share of its twist
+    (about the carrier's normal): with the tilt's share 0 it only turns about the normal, keeping its contact."""
+    shares = np.broadcast_to(np.asarray(shares, np.float64), (6,))
+    if shares[3] != shares[4]:
+        raise ValueError(f"nudged: the tilt's shares about x and y must agree (got {shares[3]}, {shares[4]})")
     own = np.where(np.isfinite(own).all(-1, keepdims=True), own, seen)
-    turn = quat_rotvec(quat_product(seen[:, 3:], quat_conj(own[:, 3:])))  # the rotation from its own to the seen
-    return np.concatenate([own[:, :3] + gain * (seen[:, :3] - own[:, :3]), turned(own[:, 3:], turn_gain * turn)], -1)
+    place = own[:, :3] + shares[:3] * (seen[:, :3] - own[:, :3])
+    rotation = quat_product(seen[:, 3:], quat_conj(own[:, 3:]))  # from its own orientation to the seen one
+    if shares[3] == shares[5]:
+        return np.concatenate([place, turned(own[:, 3:], shares[3] * quat_rotvec(rotation))], -1)
+    swing, twist = swing_twist(rotation)
+    turn = turned(turned(own[:, 3:], shares[5] * quat_rotvec(twist)), shares[3] * quat_rotvec(swing))
+    return np.concatenate([place, turn], -1)
+
+
+def swing_twist(rotation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit quaternions ``rotation`` (M, 4), wxyz, split into a swing about a horizontal axis after a twist about
+    z (the carrier's normal): ``rotation`` = swing * twist, both (M, 4); the twist is the identity where the
+    rotation turns z upside down (no twist defined)."""
+    twist = rotation * np.array([1.0, 0.0, 0.0, 1.0])
+    norm = np.linalg.norm(twist, axis=-1, keepdims=True)
+    twist = np.where(norm > 1e-9, twist / np.maximum(norm, 1e-12), np.array([1.0, 0.0, 0.0, 0.0]))
+    return quat_product(rotation, quat_conj(twist)), twist
 
 
 def own_slip(cfg: SimConfig, rollout, index: int) -> np.ndarray:
@@ -490,9 +530,8 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
       seen: (N, G, 9) the pose seen a stride after each grid frame (``seen_poses``).
       noise: (N, G, 6) the seen state's error at each grid frame (``restart_step``), the place's also in ``seen``.
       params: (N, K, 8) the initial hypotheses (``prior_params``); ``key`` the resamplings'.
-      args: ``look``, ``stride``, ``sigma_mm``, ``sigma_deg``, ``resample_below``, ``shrink``, ``velocity`` and
-        for ``own`` ``seen_gain``, ``pose_gain``, ``turn_gain``, ``velocity_gain``, ``spin_gain`` and ``tip_gain``
-        (the CLI's; ``GAINS``).
+      args: ``look``, ``stride``, ``sigma_mm``, ``sigma_deg``, ``resample_below``, ``shrink``, ``velocity``,
+        ``seat`` and for ``own`` the gains (the CLI's; ``GAINS``, ``StateGains.from_args``).
       slip: (N, G, 6) the object's motion on the carrier seen at each grid frame (``seen_motion``; for the
         ``seen`` velocity, and blended into each hypothesis's own by ``seen_gain`` for ``own``).
     Returns:
@@ -506,6 +545,7 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
     logw = np.zeros((n, k))
     fall_in, weight = np.full((n, k, g_all), args.look + 1), np.zeros((n, k, g_all))
     resampled = np.zeros(n, np.int64)
+    gains = StateGains.from_args(args)
     own = {"slip": np.zeros((n, k, 6)), "pose": np.full((n, k, 7), np.nan)}  # each hypothesis's state on the
     # carrier (--velocity own): at rest at frame 0, where it is seen
     for g in tqdm(range(g_all), desc=f"{desc}: frames", unit="frame", disable=desc is None):
@@ -515,10 +555,7 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
         fall_in[rows, :, g], pose, moved = restart_step(sim, scn, params[rows], rollout, rows, int(grid[g]),
                                                          args.look, args.stride, noise[rows, g], args.velocity,
                                                          restart_slip(args, slip, own["slip"], rows, g),
-                                                         own["pose"][rows], vars(args).get("pose_gain", 1.0),
-                                                         vars(args).get("seat", False), vars(args).get("turn_gain"),
-                                                         vars(args).get("velocity_gain", 0.0),
-                                                         vars(args).get("spin_gain"), vars(args).get("tip_gain"))
+                                                         own["pose"][rows], gains, vars(args).get("seat", False))
         for name, a in (moved or {}).items():
             own[name][rows] = a
         later = grid[g] + args.stride < length[rows]
@@ -543,7 +580,7 @@ def restart_slip(args, slip: np.ndarray | None, own: np.ndarray, rows: np.ndarra
         return slip[rows, g]
     if args.velocity != "own":
         return None
-    gain = vars(args).get("seen_gain", 0.0)
+    gain = StateGains.from_args(args).seen_gain
     return own[rows] if gain == 0 else (1 - gain) * own[rows] + gain * slip[rows, g][:, None]
 
 
@@ -745,8 +782,8 @@ def compare(paths: list[Path], pick: str, score_on: str, look: int) -> str:
 
 
 SIMULATION_ARGS = ("particles", "stride", "look", "sigma_mm", "sigma_deg", "resample_below", "shrink", "place_noise",
-                   "tilt_noise", "velocity", "slip_frames", "seen_gain", "pose_gain", "turn_gain", "velocity_gain",
-                   "spin_gain", "tip_gain", "known", "known_error", "weight_error", "spread_known", "seat", "relabel",
+                   "tilt_noise", "velocity", "slip_frames", "seen_gain", "pose_gain", "turn_gain", "lift_gain",
+                   "velocity_gain", "spin_gain", "tip_gain", "known", "known_error", "weight_error", "spread_known", "seat", "relabel",
                    "seed")
 """The settings a ``--save``d run keeps (``--load`` reports them)."""
 
@@ -780,6 +817,10 @@ GAINS = (
     Gain("turn_gain", "A", False, None, "a blend of its orientation and the seen",
          "the same share for the orientation alone (default: --pose-gain's): the seen places and orientations "
          "have errors of their own", "orientation gain"),
+    Gain("lift_gain", "A", True, None, "a blend of its contact and the seen",
+         "the same share for what the panel's contact constrains, the height along its normal and the tilt "
+         "(default: --pose-gain's and --turn-gain's; 0: the hypothesis's own simulated contact, the sights moving "
+         "only the place on the panel and the heading): a seen pose's error sinks or lifts an edge", "lift gain"),
     Gain("velocity_gain", "B", True, 0.0, "a correction of its own motion",
          "each hypothesis's motion on the carrier corrected by this share of the seen pose's difference from its "
          "prediction, per stride (0: none; an alpha-beta filter's beta)", "velocity gain"),

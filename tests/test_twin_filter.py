@@ -374,13 +374,28 @@ def test_pose_innovation_known_answers():
     np.testing.assert_array_equal(out[1], np.zeros(6))
 
 
-def test_innovation_gains_split_the_place_the_heading_and_the_tipping():
-    """The motion's correction per axis of pose_innovation (carrier frame): the velocity gain on the place, the
-    spin gain about the normal, the tipping gain about the horizontal axes, each defaulting to the one before."""
-    np.testing.assert_array_equal(twin_filter.innovation_gains(0.3), [0.3] * 6)
-    np.testing.assert_array_equal(twin_filter.innovation_gains(0.3, 0.5), [0.3] * 3 + [0.5] * 3)
-    np.testing.assert_array_equal(twin_filter.innovation_gains(0.3, None, 0.0), [0.3] * 3 + [0.0, 0.0, 0.3])
-    np.testing.assert_array_equal(twin_filter.innovation_gains(0.3, 0.2, 0.1), [0.3] * 3 + [0.1, 0.1, 0.2])
+def test_state_gains_split_the_place_the_heading_and_the_contact():
+    """The shares per axis of the carrier's frame (place x, y, z, rotation about x, y, z): the motion's
+    correction (velocity gain on the place, spin gain about the normal, tipping gain about the horizontal axes)
+    and the pose's nudge (pose gain on the place, turn gain on the heading, lift gain on the height and tilt),
+    each defaulting to the one before; the defaults are the CLI's, whose options are named as the fields."""
+    gains = lambda **kw: twin_filter.StateGains(**kw)
+    np.testing.assert_array_equal(gains(velocity_gain=0.3).innovation_shares(), [0.3] * 6)
+    np.testing.assert_array_equal(gains(velocity_gain=0.3, spin_gain=0.5).innovation_shares(), [0.3] * 3 + [0.5] * 3)
+    np.testing.assert_array_equal(gains(velocity_gain=0.3, tip_gain=0.0).innovation_shares(),
+                                  [0.3] * 3 + [0.0, 0.0, 0.3])
+    np.testing.assert_array_equal(gains(velocity_gain=0.3, spin_gain=0.2, tip_gain=0.1).innovation_shares(),
+                                  [0.3] * 3 + [0.1, 0.1, 0.2])
+    np.testing.assert_array_equal(gains().nudge_shares(), [1.0] * 6)
+    np.testing.assert_array_equal(gains().innovation_shares(), [0.0] * 6)
+    np.testing.assert_array_equal(gains(pose_gain=0.4, turn_gain=0.2).nudge_shares(), [0.4] * 3 + [0.2] * 3)
+    np.testing.assert_array_equal(gains(pose_gain=0.4, turn_gain=0.2, lift_gain=0.0).nudge_shares(),
+                                  [0.4, 0.4, 0.0, 0.0, 0.0, 0.2])
+    assert twin_filter.StateGains._fields == tuple(g.name for g in twin_filter.GAINS)
+    assert tuple(twin_filter.StateGains._field_defaults.values()) == tuple(g.unused for g in twin_filter.GAINS)
+    args = twin_filter.parser().parse_args(["--velocity", "own", "--pose-gain", "0.1", "--lift-gain", "0"])
+    assert twin_filter.StateGains.from_args(args) == gains(pose_gain=0.1, lift_gain=0.0)
+    assert twin_filter.StateGains.from_args(SimpleNamespace(pose_gain=0.5)) == gains(pose_gain=0.5)  # an old run
 
 
 def test_nudged_pose_known_answers():
@@ -395,9 +410,27 @@ def test_nudged_pose_known_answers():
         np.testing.assert_allclose(out[0, :3], place, atol=1e-12)
         np.testing.assert_allclose(out[:, 3:], turn(np.array([angle]), [0.0, 0.0, 1.0]), atol=1e-12)
     np.testing.assert_allclose(twin_filter.nudged(np.full((1, 7), np.nan), seen, 0.3), seen)
-    apart = twin_filter.nudged(own, seen, 1.0, 0.25)  # the seen place, a quarter of the turn (--turn-gain)
+    apart = twin_filter.nudged(own, seen, [1.0] * 3 + [0.25] * 3)  # the seen place, a quarter of the turn
     np.testing.assert_allclose(apart[0, :3], seen[0, :3], atol=1e-12)
     np.testing.assert_allclose(apart[:, 3:], turn(np.array([0.4]), [0.0, 0.0, 1.0]), atol=1e-12)
+    # the lift gain: a tilt about the carrier's x (and a height) the hypothesis's own, the heading and place seen
+    tilted = lambda tilt, yaw: twin_filter.quat_product(turn(np.array([yaw]), [0.0, 0.0, 1.0]),
+                                                        turn(np.array([tilt]), [1.0, 0.0, 0.0]))
+    own_t = np.concatenate([np.array([[0.1, 0.0, 0.02]]), tilted(0.05, 0.2)], -1)
+    seen_t = np.concatenate([np.array([[0.2, -0.1, 0.03]]), tilted(0.05, 1.0)], -1)
+    kept = twin_filter.nudged(own_t, seen_t, twin_filter.StateGains(lift_gain=0.0).nudge_shares())
+    np.testing.assert_allclose(kept[0, :3], [0.2, -0.1, 0.02], atol=1e-12)
+    np.testing.assert_allclose(kept[:, 3:], seen_t[:, 3:], atol=1e-9)  # the same tilt: only the heading turns
+    flat = np.concatenate([np.array([[0.1, 0.0, 0.02]]), turn(np.array([0.3]), [0.0, 0.0, 1.0])], -1)
+    seen_f = np.concatenate([np.array([[0.1, 0.0, 0.02]]), tilted(0.04, 0.3)], -1)  # seen tilted 0.04 about x
+    half = twin_filter.nudged(flat, seen_f, twin_filter.StateGains(lift_gain=0.5).nudge_shares())
+    np.testing.assert_allclose(half[:, 3:], tilted(0.02, 0.3), atol=1e-9)
+    swing, twist = twin_filter.swing_twist(tilted(0.04, 1.2))
+    np.testing.assert_allclose(twist, tilted(0.0, 1.2), atol=1e-12)  # the heading's turn about the normal
+    np.testing.assert_allclose(twin_filter.quat_product(swing, twist), tilted(0.04, 1.2), atol=1e-12)
+    assert abs(twin_filter.quat_rotvec(swing)[0, 2]) < 1e-12  # the swing's axis is horizontal
+    with pytest.raises(ValueError, match="tilt's shares"):
+        twin_filter.nudged(own, seen, [1.0, 1.0, 1.0, 0.5, 0.4, 1.0])
     qc, pc = turn(np.array([0.7]), [1.0, 0.0, 0.0]), np.array([[0.3, 0.4, 0.5]])
     world = np.concatenate([pc + twin_filter.quat_product(twin_filter.quat_product(qc, np.r_[0.0, own[0, :3]][None]),
                                                           twin_filter.quat_conj(qc))[:, 1:],
