@@ -30,11 +30,13 @@
 #               seen pose's difference from its prediction per stride (--velocity-gain 0.5; log row 87: 0.905 / 1.000
 #               and 0.956 / 0.872 on the CPU's two 96 + 96 samples), against this machine's labels
 #   ownbeta288  ownbest288 with a velocity gain of 0.3 (log row 87: within the noise on the CPU samples)
+#   lift288     ownbeta288 with the height and tilt each hypothesis's own (--lift-gain 0: the sights move only the place
+#               on the panel and the heading, the contact stays the simulated one; log row 89)
 # known96 and knownerr96 ran on the CPU (2026-12-24, 940-960 s each on 2 cores; about 170 s expected on 16 threads,
 # 3x that for the 288 samples: 380 s each on one H200 host the same day; ownrobot288 took 740 s there, its outcomes
-# differing from the labels on 36 of 576 rollouts: that host's MuJoCo build); the default runs the velocity gain
-# with exact sights first (does the state filter hold the bar on 288 + 288?), then with every error (an A/B against
-# ownbest288, both on this machine's labels), then the older robot-knowable steps and the exact-sight ones; at
+# differing from the labels on 36 of 576 rollouts: that host's MuJoCo build); the default runs lift288 first (an A/B
+# against ownbeta288, both on this machine's labels), then the velocity gain with exact sights and with every error
+# (both ran: twin_filter_h200host_2026-12-24e.md), then the older robot-knowable steps and the exact-sight ones; at
 # 625-980 s a 288-trajectory step, one or two fit in one session's 30 minutes of device time (ownrobot288 and
 # ownseat288 ran 2026-12-24; ownbest288 in 625 s the session after, when the machine's start took 350 s of device
 # time); exactbeta288 and ownbeta288 in 717 s and 664 s the session after that (results
@@ -47,7 +49,7 @@ step() {
   python3 benchmarks/twin_filter.py "$@" --out "$RES/$name.md" >> "$RES/steps.log" 2>&1
   echo "$name: rc $? in $(( $(date +%s) - t0 )) s (twin_filter.py $*)" >> "$RES/times.log"
 }
-for s in ${STEPS:-exactbeta288 ownbeta288 ownrobot288r own288 robot288 seen288 known288s}; do
+for s in ${STEPS:-lift288 exactbeta288 ownbeta288 ownrobot288r own288 robot288 seen288 known288s}; do
   case $s in
     known96) step known96 --inputs runs/filter_inputs_96.npz --particles 16 --known mass com ;;
     knownerr96) step knownerr96 --inputs runs/filter_inputs_96.npz --particles 16 --known mass com --known-error 0.05 ;;
@@ -75,6 +77,9 @@ for s in ${STEPS:-exactbeta288 ownbeta288 ownrobot288r own288 robot288 seen288 k
     ownbeta288) step ownbeta288 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com --known-error 0.05 \
       --place-noise 1.4 --tilt-noise 2 --velocity own --pose-gain 0.1 --spread-known --velocity-gain 0.3 --relabel \
       --save "$RES/ownbeta288.npz" ;;
+    lift288) step lift288 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com --known-error 0.05 \
+      --place-noise 1.4 --tilt-noise 2 --velocity own --pose-gain 0.1 --lift-gain 0 --spread-known --velocity-gain 0.3 \
+      --relabel --save "$RES/lift288.npz" ;;
     exactbeta288) step exactbeta288 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com --velocity own \
       --velocity-gain 0.5 --relabel --save "$RES/exactbeta288.npz" ;;
     knownall) step knownall --inputs runs/filter_inputs_all.npz --particles 16 --known mass com ;;
