@@ -34,9 +34,10 @@ robot's estimate knows the object rests on a panel whose pose the arm gives). ``
 again on the machine the twin runs on, where another MuJoCo build does not repeat the exported labels.
 ``--velocity own`` is a state filter: each hypothesis restarts with the motion on the carrier its own last restart
 simulated, its pose moved from its own prediction towards the seen one by ``--pose-gain`` (``--turn-gain`` for the
-orientation apart, ``--lift-gain`` for what the panel's contact constrains: the height and the tilt) and its motion corrected by ``--velocity-gain`` times the seen pose's difference from that
-prediction per stride (``--spin-gain`` for the spin apart, ``--tip-gain`` for its tipping share): a fixed-gain
-alpha-beta filter per hypothesis.
+orientation apart, ``--lift-gain`` for what the panel's contact constrains: the height and the tilt) and its
+motion corrected by ``--velocity-gain`` times the seen pose's difference from that prediction per stride
+(``--spin-gain`` for the spin apart, ``--tip-gain`` for its tipping share): a fixed-gain alpha-beta filter per
+hypothesis.
 """
 
 from __future__ import annotations
@@ -552,10 +553,11 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
         rows = np.nonzero(grid[g] < length)[0]
         w = np.exp(logw[rows] - logw[rows].max(1, keepdims=True))
         weight[rows, :, g] = w / w.sum(1, keepdims=True)
+        start_slip = restart_slip(args.velocity, gains.seen_gain, slip, own["slip"], rows, g)
         fall_in[rows, :, g], pose, moved = restart_step(sim, scn, params[rows], rollout, rows, int(grid[g]),
                                                          args.look, args.stride, noise[rows, g], args.velocity,
-                                                         restart_slip(args, slip, own["slip"], rows, g),
-                                                         own["pose"][rows], gains, vars(args).get("seat", False))
+                                                         start_slip, own["pose"][rows], gains,
+                                                         vars(args).get("seat", False))
         for name, a in (moved or {}).items():
             own[name][rows] = a
         later = grid[g] + args.stride < length[rows]
@@ -572,15 +574,15 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
     return {"fall_in": fall_in, "weight": weight, "params": params, "resampled": resampled}
 
 
-def restart_slip(args, slip: np.ndarray | None, own: np.ndarray, rows: np.ndarray, g: int) -> np.ndarray | None:
+def restart_slip(velocity: str, gain: float, slip: np.ndarray | None, own: np.ndarray, rows: np.ndarray, g: int
+                 ) -> np.ndarray | None:
     """The motion on the carrier the restarts of ``rows`` at grid frame ``g`` start with: the seen one (M, 6)
-    for ``--velocity seen``, each hypothesis's own (M, K, 6) for ``own``, moved towards the seen one by
-    ``seen_gain`` (0: its own physics only; 1: the sights only); None for the others."""
-    if args.velocity == "seen":
+    for ``--velocity seen``, each hypothesis's own (M, K, 6) for ``own``, moved towards the seen one by the
+    seen gain ``gain`` (0: its own physics only; 1: the sights only); None for the others."""
+    if velocity == "seen":
         return slip[rows, g]
-    if args.velocity != "own":
+    if velocity != "own":
         return None
-    gain = StateGains.from_args(args).seen_gain
     return own[rows] if gain == 0 else (1 - gain) * own[rows] + gain * slip[rows, g][:, None]
 
 
@@ -783,8 +785,8 @@ def compare(paths: list[Path], pick: str, score_on: str, look: int) -> str:
 
 SIMULATION_ARGS = ("particles", "stride", "look", "sigma_mm", "sigma_deg", "resample_below", "shrink", "place_noise",
                    "tilt_noise", "velocity", "slip_frames", "seen_gain", "pose_gain", "turn_gain", "lift_gain",
-                   "velocity_gain", "spin_gain", "tip_gain", "known", "known_error", "weight_error", "spread_known", "seat", "relabel",
-                   "seed")
+                   "velocity_gain", "spin_gain", "tip_gain", "known", "known_error", "weight_error", "spread_known",
+                   "seat", "relabel", "seed")
 """The settings a ``--save``d run keeps (``--load`` reports them)."""
 
 
