@@ -317,8 +317,8 @@ def own_restart(cfg: SimConfig, rollout, rows: np.ndarray, frame: int, stride: i
 
 
 class StateGains(NamedTuple):
-    """The state filter's gains (``--velocity own``), fields named as ``GAINS``'s rows (their options), each a
-    share in [0, 1]; None: the one it falls back to. Per axis of the carrier's frame (place x, y, z, then rotation
+    """The state filter's gains (``--velocity own``), fields named as ``GAINS``'s rows (their options, whose defaults
+    these are), each a share in [0, 1]; None: the one it falls back to. Per axis of the carrier's frame (place x, y, z, then rotation
     about x, y, z: z the carrier's normal, x and y the tilt)."""
 
     seen_gain: float = 0.0
@@ -798,8 +798,6 @@ class Gain(NamedTuple):
     metavar: str
     closed: bool
     """Whether 0 is allowed (the range is [0, 1], else (0, 1])."""
-    unused: float | None
-    """The default: the value that leaves it unused (None: the gain it falls back to)."""
     what: str
     """What it is, for the refusal's reason."""
     help: str
@@ -808,28 +806,33 @@ class Gain(NamedTuple):
     always: bool = False
     """Whether the report names it at its default too."""
 
+    @property
+    def unused(self) -> float | None:
+        """The default, ``StateGains``'s: the value that leaves it unused (None: the gain it falls back to)."""
+        return StateGains._field_defaults[self.name]
+
 
 GAINS = (
-    Gain("seen_gain", "G", True, 0.0, "a blend of its motion and the seen",
+    Gain("seen_gain", "G", True, "a blend of its motion and the seen",
          "each hypothesis's motion on the carrier moved this share of the way to the seen one at every restart "
          "(0: its own physics only)", "seen gain", always=True),
-    Gain("pose_gain", "A", False, 1.0, "a blend of its pose and the seen",
+    Gain("pose_gain", "A", False, "a blend of its pose and the seen",
          "each restart's place and orientation on the carrier moved this share of the way from the hypothesis's "
          "own (simulated from its last restart) to the seen one (1: the seen one)", "pose gain", always=True),
-    Gain("turn_gain", "A", False, None, "a blend of its orientation and the seen",
+    Gain("turn_gain", "A", False, "a blend of its orientation and the seen",
          "the same share for the orientation alone (default: --pose-gain's): the seen places and orientations "
          "have errors of their own", "orientation gain"),
-    Gain("lift_gain", "A", True, None, "a blend of its contact and the seen",
+    Gain("lift_gain", "A", True, "a blend of its contact and the seen",
          "the same share for what the panel's contact constrains, the height along its normal and the tilt "
          "(default: --pose-gain's and --turn-gain's; 0: the hypothesis's own simulated contact, the sights moving "
          "only the place on the panel and the heading): a seen pose's error sinks or lifts an edge", "lift gain"),
-    Gain("velocity_gain", "B", True, 0.0, "a correction of its own motion",
+    Gain("velocity_gain", "B", True, "a correction of its own motion",
          "each hypothesis's motion on the carrier corrected by this share of the seen pose's difference from its "
          "prediction, per stride (0: none; an alpha-beta filter's beta)", "velocity gain"),
-    Gain("spin_gain", "B", True, None, "a correction of its own spin",
+    Gain("spin_gain", "B", True, "a correction of its own spin",
          "the same share for the spin alone, from the orientation's difference (default: --velocity-gain's)",
          "spin gain"),
-    Gain("tip_gain", "B", True, None, "a correction of its own tipping spin",
+    Gain("tip_gain", "B", True, "a correction of its own tipping spin",
          "the same share for the spin about the carrier's horizontal axes alone (tipping; default: "
          "--spin-gain's): a seen tilt's error is larger than its heading's", "tipping spin gain"))
 """The state filter's gains: ``parser``'s options, ``main``'s checks and ``report``'s words."""
@@ -838,7 +841,7 @@ GAINS = (
 def gains_text(args) -> str:
     """The state filter's gains as ``report`` names them: those marked ``always``, the others where set (a
     ``--load``ed run saved before a gain existed has it at its default)."""
-    values = {gain.name: vars(args).get(gain.name, gain.unused) for gain in GAINS}
+    values = StateGains.from_args(args)._asdict()
     return ", ".join(f"{gain.label} {values[gain.name]:g}" for gain in GAINS
                      if gain.always or values[gain.name] not in (None, gain.unused))
 
