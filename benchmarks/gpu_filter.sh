@@ -32,6 +32,8 @@
 #   ownbeta288  ownbest288 with a velocity gain of 0.3 (log row 87: within the noise on the CPU samples)
 #   lift288     ownbeta288 with the height and tilt each hypothesis's own (--lift-gain 0: the sights move only the place
 #               on the panel and the heading, the contact stays the simulated one; log row 89)
+#   fric288     lift288 with the friction measured too, 5% off (--known friction --friction-error 0.05: a tilt test
+#               before the motion; log row 90)
 # known96 and knownerr96 ran on the CPU (2026-12-24, 940-960 s each on 2 cores; about 170 s expected on 16 threads,
 # 3x that for the 288 samples: 380 s each on one H200 host the same day; ownrobot288 took 740 s there, its outcomes
 # differing from the labels on 36 of 576 rollouts: that host's MuJoCo build); the default runs lift288 first (an A/B
@@ -49,7 +51,7 @@ step() {
   python3 benchmarks/twin_filter.py "$@" --out "$RES/$name.md" >> "$RES/steps.log" 2>&1
   echo "$name: rc $? in $(( $(date +%s) - t0 )) s (twin_filter.py $*)" >> "$RES/times.log"
 }
-for s in ${STEPS:-lift288 exactbeta288 ownbeta288 ownrobot288r own288 robot288 seen288 known288s}; do
+for s in ${STEPS:-lift288 fric288 exactbeta288 ownbeta288 ownrobot288r own288 robot288 seen288 known288s}; do
   case $s in
     known96) step known96 --inputs runs/filter_inputs_96.npz --particles 16 --known mass com ;;
     knownerr96) step knownerr96 --inputs runs/filter_inputs_96.npz --particles 16 --known mass com --known-error 0.05 ;;
@@ -80,6 +82,9 @@ for s in ${STEPS:-lift288 exactbeta288 ownbeta288 ownrobot288r own288 robot288 s
     lift288) step lift288 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com --known-error 0.05 \
       --place-noise 1.4 --tilt-noise 2 --velocity own --pose-gain 0.1 --lift-gain 0 --spread-known --velocity-gain 0.3 \
       --relabel --save "$RES/lift288.npz" ;;
+    fric288) step fric288 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com friction --known-error 0.05 \
+      --friction-error 0.05 --place-noise 1.4 --tilt-noise 2 --velocity own --pose-gain 0.1 --lift-gain 0 --spread-known \
+      --velocity-gain 0.3 --relabel --save "$RES/fric288.npz" ;;
     exactbeta288) step exactbeta288 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com --velocity own \
       --velocity-gain 0.5 --relabel --save "$RES/exactbeta288.npz" ;;
     knownall) step knownall --inputs runs/filter_inputs_all.npz --particles 16 --known mass com ;;

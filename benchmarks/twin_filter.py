@@ -485,14 +485,16 @@ GROUPS = {"friction": slice(0, 1), "mass": slice(1, 2), "inertia": slice(2, 5), 
 
 
 def measured_params(params: np.ndarray, truth: np.ndarray, known: list[str], error: float, key: jax.Array,
-                    weight_error_n: float = 0.0, spread: bool = False) -> np.ndarray:
+                    weight_error_n: float = 0.0, spread: bool = False, friction_error: float = 0.0) -> np.ndarray:
     """The hypotheses (N, K, 8) with the ``known`` groups of ``GROUPS`` set to each scenario's measured value:
     its truth (N, 8) with a relative Gaussian error of ``error`` on the mass (and one of ``weight_error_n``
     newtons on its weight), an error of ``error`` times the half-extent on the centre of mass, the same for
     every hypothesis (one measurement, a wrist force-torque sensor's); the jitter of a resampling keeps
     them (their spread is 0) but clips them into the prior's range (its support). ``spread``: the measurement
     is a prior, not a fact: each hypothesis draws its own value around the same reading with the
-    measurement's error (the reading itself as without it), which the motion seen then weighs."""
+    measurement's error (the reading itself as without it), which the motion seen then weighs.
+    ``friction_error``: a measured friction's relative error (a tilt test's: the slope at which the object
+    starts to slide on the carrier); 0 reads the truth."""
     measured = truth.copy()
     noise = np.asarray(jax.random.normal(key, truth.shape)) * error
     mass, com = GROUPS["mass"], GROUPS["com"]
@@ -500,6 +502,9 @@ def measured_params(params: np.ndarray, truth: np.ndarray, known: list[str], err
     measured[:, mass] = np.maximum(measured[:, mass] * (1.0 + noise[:, mass]) + weighing / GRAVITY,
                                    0.01)  # a weighing never reads a massless object
     measured[:, com] += noise[:, com]
+    friction = GROUPS["friction"]  # its own draw: the payload's readings stay those of a run without it
+    tilt_test = np.asarray(jax.random.normal(jax.random.fold_in(key, 4), truth.shape[:1]))[:, None]
+    measured[:, friction] = np.maximum(measured[:, friction] * (1.0 + friction_error * tilt_test), 0.01)
     # (N, K, 8) one reading for every hypothesis, in the hypotheses' dtype (the spread's draws are made in it)
     reading = np.repeat(measured[:, None], params.shape[1], axis=1).astype(params.dtype)
     if spread:  # each hypothesis a draw of the truth given the reading (the error's distribution around it)
@@ -508,6 +513,8 @@ def measured_params(params: np.ndarray, truth: np.ndarray, known: list[str], err
         reading[..., mass] = np.maximum(reading[..., mass] * (1.0 + error * draw[..., mass])
                                         + weigh[..., None] / GRAVITY, 0.01)
         reading[..., com] += error * draw[..., com]
+        reading[..., friction] = np.maximum(reading[..., friction] * (1.0 + friction_error * draw[..., friction]),
+                                            0.01)
     out = params.copy()
     for name in known:
         out[:, :, GROUPS[name]] = reading[:, :, GROUPS[name]]
@@ -652,7 +659,8 @@ def simulate_split(inputs: dict, split: str, args, key: jax.Array) -> dict[str, 
     k2, k1 = jax.random.split(key)  # k1 the prior's draw, k2 the resamplings'
     k3 = jax.random.fold_in(key, 1)  # the measurement's
     params = measured_params(prior_params(k1, cfg, pick.size, args.particles), true_params(cfg, scn), args.known,
-                             args.known_error, k3, args.weight_error, vars(args).get("spread_known", False))
+                             args.known_error, k3, args.weight_error, vars(args).get("spread_known", False),
+                             vars(args).get("friction_error", 0.0))
     out = run_filter(sim, scn, rollout, grid, length, seen, noise[:, :-1], params, k2, args, desc=split, slip=slip)
     return {**out, "grid": grid, "length": length, "pick": pick, "t_stop": inputs["t_stop"],
             "failed": inputs["failed"].astype(bool), "agree": agree,
@@ -749,7 +757,7 @@ def report(runs: dict[str, dict], args) -> str:
             + (f" (slip over {args.slip_frames} frames)" if vars(args).get("velocity") == "seen" else "")
             + (f" ({gains_text(args)})" if vars(args).get("velocity") == "own" else "") + "; "
             + (f"measured: {', '.join(args.known)} (error {args.known_error:g}, weight "
-               f"{vars(args).get('weight_error', 0.0):g} N"
+               f"{vars(args).get('weight_error', 0.0):g} N, friction {vars(args).get('friction_error', 0.0):g}"
                + (", each hypothesis its own draw around the reading" if vars(args).get("spread_known") else "")
                + "); " if args.known else "") + "rule picked "
             f"on {args.pick} ({runs[args.pick]['pick'].size}), scored on {args.score} ({sc['pick'].size}, "
@@ -786,7 +794,7 @@ def compare(paths: list[Path], pick: str, score_on: str, look: int) -> str:
 SIMULATION_ARGS = ("particles", "stride", "look", "sigma_mm", "sigma_deg", "resample_below", "shrink", "place_noise",
                    "tilt_noise", "velocity", "slip_frames", "seen_gain", "pose_gain", "turn_gain", "lift_gain",
                    "velocity_gain", "spin_gain", "tip_gain", "known", "known_error", "weight_error", "spread_known",
-                   "seat", "relabel", "seed")
+                   "friction_error", "seat", "relabel", "seed")
 """The settings a ``--save``d run keeps (``--load`` reports them)."""
 
 
@@ -902,6 +910,9 @@ def add_payload_args(g) -> None:
                    help="their measurement error: relative on the mass, a fraction of the half-extent on the com")
     g.add_argument("--weight-error", type=float, default=0.0, metavar="N",
                    help="and an absolute error on the measured weight (newtons, standard deviation)")
+    g.add_argument("--friction-error", type=float, default=0.0, metavar="E",
+                   help="with --known friction: the measured friction's relative error (a tilt test before the "
+                   "motion: the slope at which the object starts to slide; standard deviation)")
     g.add_argument("--spread-known", action="store_true",
                    help="each hypothesis draws its own measured constants around the reading with the measurement's "
                    "error (--known-error, --weight-error): a prior the motion weighs, not one value for all")
@@ -938,6 +949,8 @@ def main(argv=None) -> int:
         p.error("--stride must be positive and below --look (a restart is checked a stride later)")
     if args.slip_frames < 1:
         p.error("--slip-frames must be at least 1 (the sights it differences lie that many frames apart)")
+    if args.friction_error and "friction" not in args.known or not 0 <= args.friction_error < 1:
+        p.error("--friction-error must lie in [0, 1) and goes with --known friction (the measured friction's error)")
     for gain in GAINS:
         value = getattr(args, gain.name)
         if value is None:

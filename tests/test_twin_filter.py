@@ -158,6 +158,26 @@ def test_spread_measurements_scatter_the_hypotheses_around_the_one_reading():
     assert (cloud[..., [0, 2, 3, 4]] == 0).all()  # the groups not measured stay the hypotheses'
 
 
+def test_measured_friction_is_one_tilt_test_off_by_its_error_and_leaves_the_payload_as_it_was():
+    params = np.zeros((2000, 3, 8))
+    truth = np.tile(np.array([0.7, 0.5, 1.0, 1.0, 1.0, 0.1, -0.1, 0.0]), (2000, 1))
+    key = jax.random.key(5)
+    payload = twin_filter.measured_params(params, truth, ["mass", "com"], 0.05, key, spread=True)
+    both = twin_filter.measured_params(params, truth, ["friction", "mass", "com"], 0.05, key, spread=True,
+                                       friction_error=0.1)
+    np.testing.assert_array_equal(both[..., 1:], payload[..., 1:])  # the payload's draws unchanged
+    one = twin_filter.measured_params(params, truth, ["friction"], 0.0, key, friction_error=0.1)
+    assert np.ptp(one[..., 0], axis=1).max() == 0.0, "one tilt test, the same reading for every hypothesis"
+    np.testing.assert_allclose(one[:, 0, 0].std() / 0.7, 0.1, rtol=0.05)  # relative error 0.1 across scenarios
+    np.testing.assert_allclose(one[:, 0, 0].mean(), 0.7, rtol=0.01)
+    exact = twin_filter.measured_params(params, truth, ["friction"], 0.05, key)
+    np.testing.assert_array_equal(exact[..., 0], 0.7)  # no friction error: the truth, whatever the payload's
+    spread = both[..., 0] / one[:, :1, 0] - 1.0  # the hypotheses around their scenario's one reading
+    np.testing.assert_allclose(spread.std(), 0.1, rtol=0.05)
+    with pytest.raises(SystemExit):
+        twin_filter.main(["--friction-error", "0.1"])  # without --known friction: refused
+
+
 def test_restart_noise_moves_and_tilts_the_object(default_cfg, native_sim, native_batch):
     scn, rollout = native_batch
     rows, frame = np.arange(4), 30
