@@ -153,10 +153,31 @@ def variant_physics(variants: list[str], n: int, seed: int = 0) -> tuple[str, di
     return "\n".join(lines), rows
 
 
+SENSITIVITY_STEPS = {"object moved": (1e-3, 1e-7), "friction": (1e-2, 1e-7)}
+"""The changes ``sensitivity_table`` makes, each at a size a sensor could resolve and at one far below any
+(0.1 um, a relative 1e-7: a float32 rounding's order): the object's place on the panel (m, a random
+direction a scenario) and both surfaces' friction (relative)."""
+
+
+def changed_scenarios(scn, seed: int) -> dict:
+    """Every change of ``SENSITIVITY_STEPS`` applied to the scenarios ``scn``, by a readable name: (the changed
+    scenarios, whether the change is the rounding-sized one)."""
+    angle = np.random.default_rng(seed + 1).uniform(0, 2 * np.pi, np.asarray(scn.object_xy).shape[0])
+    way = np.stack([np.cos(angle), np.sin(angle)], -1)
+    out = {}
+    for i, step in enumerate(SENSITIVITY_STEPS["object moved"]):
+        out[f"object moved {step * 1e3:g} mm"] = (scn.replace(object_xy=scn.object_xy + step * way), i == 1)
+    for i, step in enumerate(SENSITIVITY_STEPS["friction"]):
+        out[f"friction +{step:g} (relative)"] = (scn.replace(object_friction=scn.object_friction * (1 + step),
+                                                             panel_friction=scn.panel_friction * (1 + step)), i == 1)
+    return out
+
+
 def sensitivity_table(data, n: int, seed: int = 0) -> tuple[str, dict]:
     """How often a tiny change of a scenario flips its outcome: ``n`` test-split scenarios re-simulated
-    on C MuJoCo as saved, with the object moved 1 mm on the panel, and with 1% more friction. Outcomes
-    that flip under changes no sensor resolves bound what any predictor can foresee."""
+    on C MuJoCo as saved and with each change of ``SENSITIVITY_STEPS``. Outcomes that flip under changes
+    no sensor resolves bound what any predictor can foresee; those that flip at a rounding's size are
+    decided by the float arithmetic itself (another CPU's MuJoCo build labels them otherwise)."""
     import jax
 
     from prefail_jax.sim.config import SimConfig
@@ -167,19 +188,18 @@ def sensitivity_table(data, n: int, seed: int = 0) -> tuple[str, dict]:
     scn = jax.tree.map(lambda x: np.asarray(x)[pick], data.scenario)
     sim = Simulator(SimConfig.from_dict(data.manifest["sim"]), backend="native")
     base = sim.rollout(scn)
-    angle = np.random.default_rng(seed + 1).uniform(0, 2 * np.pi, pick.size)
-    changes = {"object moved 1 mm": scn.replace(object_xy=scn.object_xy + 1e-3 * np.stack([np.cos(angle),
-                                                                                            np.sin(angle)], -1)),
-               "friction +1%": scn.replace(object_friction=scn.object_friction * 1.01,
-                                           panel_friction=scn.panel_friction * 1.01)}
-    rows = {"scenarios": int(pick.size), "fail rate": float(np.asarray(base.failed).mean())}
-    for name, changed in changes.items():
+    failed = np.asarray(base.failed)
+    rows = {"scenarios": int(pick.size), "fail rate": float(failed.mean())}
+    tiny = np.zeros(pick.size, bool)
+    for name, (changed, rounding) in changed_scenarios(scn, seed).items():
         other = sim.rollout(changed)
-        flip = np.asarray(base.failed) != np.asarray(other.failed)
+        flip = failed != np.asarray(other.failed)
         rows[f"outcome flips, {name}"] = float(flip.mean())
-        both = np.asarray(base.failed) & np.asarray(other.failed)
+        tiny |= flip & rounding
+        both = failed & np.asarray(other.failed)
         rows[f"median abs t_fail change where both fail, {name}, frames"] = float(
             np.median(np.abs(np.asarray(base.fail_frame) - np.asarray(other.fail_frame))[both])) if both.any() else 0.0
+    rows["outcome flips under either sub-micron change"] = float(tiny.mean())
     lines = ["## Sensitivity of the outcome to changes no camera resolves", "", "| quantity | value |", "|---|---|"]
     lines += [f"| {k} | {v:.3f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in rows.items()]
     return "\n".join(lines), rows

@@ -158,6 +158,30 @@ def agree_rows(fall_in: dict[str, np.ndarray], grid, length, failed, t_stop, loo
     return rows
 
 
+def pooled_rows(paths: list[Path], twin: str, look: int) -> dict[str, dict]:
+    """Rows of the rule "at least k of the K ``--save``d runs' twin ``twin`` foresee a fall within the horizon",
+    for every k: runs of the same sample whose restarts differ only by their ``--seed``'s place noise (an
+    ensemble of twins, each restarted from the state that far off)."""
+    runs = []
+    for path in paths:
+        with np.load(path) as z:
+            if f"fall_in/{twin}" not in z.files:
+                raise SystemExit(f"{path} holds no twin {twin!r} (--twins of that run)")
+            runs.append({k: z[k] for k in ("grid", "length", "failed", "t_stop", "pick", f"fall_in/{twin}")})
+    first = runs[0]
+    if any(not np.array_equal(r["pick"], first["pick"]) or not np.array_equal(r["grid"], first["grid"]) for r in runs):
+        raise SystemExit("--pool: the runs hold different samples or grids (the same --split, --n, --stride)")
+    fall_in = np.stack([r[f"fall_in/{twin}"] for r in runs])  # (K, N, G)
+    rows, size = {}, len(runs)
+    for horizon in (2 * look // 3, look):
+        share = np.mean(fall_in <= horizon, axis=0)
+        for k in range(1, size + 1):
+            rows[f"{twin}, {k} of {size} fall within {horizon} frames"] = score(
+                first_alarm(share >= k / size - 1e-9, first["grid"], first["length"]), first["failed"].astype(bool),
+                first["t_stop"])
+    return rows
+
+
 def table(rows: dict[str, dict]) -> str:
     keys = ("precision", "accuracy", "recall", "TP", "TN", "FN", "FP-1", "FP-2")
     lines = ["| twin / rule | " + " | ".join(keys) + " |", "|---|" + "---:|" * len(keys)]
@@ -237,6 +261,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--score-feature", metavar="NAME", default=None,
                    help="instead: score a feature --write-feature wrote as the predictor, validation and test")
     p.add_argument("--save", type=Path, default=None, help="every twin's flags, the grid and the labels (.npz)")
+    p.add_argument("--pool", type=Path, nargs="+", default=None, metavar="RUN",
+                   help="instead: score --save'd runs of the same sample (each its own --seed's --place-noise) as "
+                   "one ensemble of the first --twins: at least k of them foresee the fall")
     return p
 
 
@@ -280,6 +307,16 @@ def main(argv=None) -> int:
         p.error("--agree names twins that --twins does not run")
     if args.look <= max(args.leads):
         p.error("--look must exceed every lead (the stop is taken from the twin's continuation)")
+    if args.pool:
+        missing = [str(f) for f in args.pool if not f.is_file()]
+        if missing:
+            p.error(f"no such file: {', '.join(missing)} (--pool reads --save'd runs)")
+        text = table(pooled_rows(args.pool, args.twins[0], args.look))
+        print(text)
+        if args.out:
+            args.out.write_text(f"# Physics-twin ensemble\n\n`python benchmarks/twin_ceiling.py "
+                                f"{' '.join(argv or sys.argv[1:])}`\n\n{text}\n")
+        return 0
     data = load_dataset(args.dataset)
     if args.score_feature:
         print(table(score_feature(data, args.score_feature, args.look)))

@@ -664,7 +664,7 @@ def simulate_split(inputs: dict, split: str, args, key: jax.Array) -> dict[str, 
     out = run_filter(sim, scn, rollout, grid, length, seen, noise[:, :-1], params, k2, args, desc=split, slip=slip)
     return {**out, "grid": grid, "length": length, "pick": pick, "t_stop": inputs["t_stop"],
             "failed": inputs["failed"].astype(bool), "agree": agree,
-            **({"relabelled": inputs["relabelled"]} if "relabelled" in inputs else {})}
+            **{k: inputs[k] for k in ("relabelled", "flipped") if k in inputs}}
 
 
 def relabelled(sim: Simulator, scn: Scenario, inputs: dict, split: str) -> tuple:
@@ -672,7 +672,8 @@ def relabelled(sim: Simulator, scn: Scenario, inputs: dict, split: str) -> tuple
     labeller, host-driven search, the export's label settings; ``LabelConfig()`` for an export without them),
     and those inputs with its labels: where this machine's MuJoCo build does not repeat the labelled rollouts
     bit for bit, the twin is then scored against the physics it simulates. ``relabelled`` (N,) marks the
-    trajectories whose outcome or t_stop changed."""
+    trajectories whose outcome or t_stop changed, ``flipped`` (N,) those whose outcome did (decided by the float
+    arithmetic: no predictor can know which way such a one goes)."""
     cfg = build_section("label", LabelConfig, json.loads(str(inputs["label"]))) if "label" in inputs else LabelConfig()
     rollout, labels = Labeler(sim, cfg).label_scenarios(scn)
     failed, t_stop = np.asarray(labels.failed), np.asarray(labels.t_stop)
@@ -682,7 +683,7 @@ def relabelled(sim: Simulator, scn: Scenario, inputs: dict, split: str) -> tuple
           f"{int(np.sum(changed))} labels in all differ from the export's; {int(np.sum(~labels.valid))} invalid",
           file=sys.stderr)
     return rollout, {**inputs, "failed": failed, "t_stop": t_stop, "length": np.asarray(labels.length),
-                     "relabelled": changed}
+                     "relabelled": changed, "flipped": flipped}
 
 
 THRESHOLDS = (0.2, 0.35, 0.5, 0.65, 0.8)
@@ -736,9 +737,10 @@ def pooled_line(runs: list[dict[str, np.ndarray]], look: int) -> str:
             f"({f['best']}) {f['top']['precision']:.3f} / {f['top']['accuracy']:.3f}")
 
 
-def agreeing(run: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """A split's run restricted to the trajectories whose re-simulated outcome is the label's (``agree``)."""
-    keep = run["agree"]
+def agreeing(run: dict[str, np.ndarray], keep: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """A split's run restricted to the trajectories ``keep`` (N,) marks (default: those whose re-simulated
+    outcome is the label's, ``agree``)."""
+    keep = run["agree"] if keep is None else keep
     return {name: a if name == "grid" else a[keep] for name, a in run.items()}
 
 
@@ -770,6 +772,10 @@ def report(runs: dict[str, dict], args) -> str:
     if not agree.all():  # the twin simulates another physics than the labels' there: score it without them too
         kept = rules(agreeing(sc), args.look)[chosen]
         picked[f"the same on the {int(agree.sum())} whose re-simulated outcome is the label's"] = kept
+    if sc.get("flipped", np.zeros(0, bool)).any():  # outcomes the two machines' builds decide otherwise
+        robust = ~sc["flipped"]
+        picked[f"the same on the {int(robust.sum())} whose outcome both builds share"] = rules(
+            agreeing(sc, robust), args.look)[chosen]
     return (head + table(picked) + "\n\n" + pooled_line([runs[args.pick], sc], args.look)
             + f"\n\n### Every rule, {args.pick}\n\n" + table(on_pick)
             + f"\n\n### Every rule, {args.score}\n\n" + table(on_score))

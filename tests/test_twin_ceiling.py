@@ -78,6 +78,30 @@ def test_agree_rows_alarm_only_where_every_twin_foresees_the_fall():
     assert late["a & b: all fall within 45 frames"]["FP-2"] == 1  # the same alarm after an earlier t_stop
 
 
+def test_pooled_rows_alarm_where_k_of_the_saved_runs_foresee_the_fall(tmp_path):
+    grid, length, failed, t_stop = np.array([0, 3, 6]), np.array([8, 10]), np.array([True, False]), np.array([3, -1])
+    runs = [np.array([[40, 10, 2], [50, 50, 50]]),  # the failure's fall foreseen within 30 from frame 3 (in time)
+            np.array([[50, 50, 5], [50, 20, 50]]),  # ... from frame 6 only (late); the success's fall at frame 3
+            np.array([[50, 50, 50], [50, 50, 50]])]  # foresees none
+    paths = []
+    for i, fall_in in enumerate(runs):
+        paths.append(tmp_path / f"run{i}.npz")
+        np.savez(paths[-1], grid=grid, length=length, failed=failed, t_stop=t_stop, pick=np.array([4, 9]),
+                 **{"fall_in/true": fall_in})
+    rows = twin_ceiling.pooled_rows(paths, "true", 45)
+    one = rows["true, 1 of 3 fall within 30 frames"]
+    assert (one["TP"], one["FP-1"], one["TN"]) == (1, 1, 0)  # any run's alarm: the success's too
+    two = rows["true, 2 of 3 fall within 30 frames"]  # both at frame 6 only: after t_stop 3
+    assert (two["TP"], two["FP-2"], two["FP-1"], two["TN"]) == (0, 1, 0, 1)
+    assert rows["true, 3 of 3 fall within 45 frames"]["FN"] == 1  # the third run never foresees it
+    np.savez(tmp_path / "other.npz", grid=grid, length=length, failed=failed, t_stop=t_stop, pick=np.array([4, 8]),
+             **{"fall_in/true": runs[0]})
+    with pytest.raises(SystemExit, match="different samples"):
+        twin_ceiling.pooled_rows([paths[0], tmp_path / "other.npz"], "true", 45)
+    with pytest.raises(SystemExit, match="no twin 'prior'"):
+        twin_ceiling.pooled_rows(paths, "prior", 45)
+
+
 def test_place_noise_moves_the_restarted_object(native_sim, native_batch):
     scn, rollout = native_batch
     t = np.asarray(rollout.time).shape[1]

@@ -258,6 +258,7 @@ def test_relabelled_inputs_take_this_machines_labels(default_cfg, native_sim, na
     np.testing.assert_array_equal(out["t_stop"], t_stop)
     np.testing.assert_array_equal(out["length"], np.asarray(labels.length))
     np.testing.assert_array_equal(out["relabelled"], np.arange(6) == flip)
+    np.testing.assert_array_equal(out["flipped"], np.arange(6) == flip)
     np.testing.assert_array_equal(np.asarray(rollout.fail_frame) >= 0, failed)
 
 
@@ -483,6 +484,11 @@ def test_report_scores_the_picked_rule_also_where_the_resimulation_repeats_the_l
     assert "the 4 whose" in rows[1] and cells(rows[1]) == ["1.000", "1.000", "1.000", "2", "2", "0", "0", "0"]
     single = twin_filter.report({"val": run(np.ones(5, bool)), "test": run(np.ones(5, bool))}, args)
     assert "the same on" not in single
+    flipped = {**run(np.ones(5, bool)), "flipped": ~disagree}  # relabelled here: row 3's outcome was the float's
+    rows = [line for line in twin_filter.report({"val": run(np.ones(5, bool)), "test": flipped}, args).splitlines()
+            if line.startswith("| the same")]
+    assert len(rows) == 1 and "the 4 whose outcome both builds share" in rows[0], rows
+    assert cells(rows[0]) == ["1.000", "1.000", "1.000", "2", "2", "0", "0", "0"]
 
 
 def test_pooled_scores_every_rule_on_both_splits_together():
