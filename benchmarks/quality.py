@@ -328,8 +328,8 @@ def main(argv=None) -> int:
     if unknown:
         p.error(f"unknown ceilings {unknown}; choose from {list(CEILINGS)}")
     data = load_dataset(args.dataset, check_finite=False)
-    features = load_features(data)
-    if "physics_params" not in features:  # features extracted before that input existed: cheap, in memory
+    features = load_features(data) if args.ceilings else {}  # the physics sections need none
+    if args.ceilings and "physics_params" not in features:  # extracted before that input existed: cheap
         features["physics_params"] = physics_params(data)
     args.out.mkdir(parents=True, exist_ok=True)
     tables = args.tables or args.out
@@ -340,8 +340,9 @@ def main(argv=None) -> int:
         sections.append(text)
         print(text, flush=True)
     rows = constant_row(data)
-    for name in args.ceilings:
-        rows.update(train_ceiling(name, CEILINGS[name], args, data, features) or {})
+    for name in [None] + args.ceilings:  # the tables written before the first ceiling and after each
+        if name:
+            rows.update(train_ceiling(name, CEILINGS[name], args, data, features) or {})
         record["ceilings"] = rows
         (tables / "quality.json").write_text(to_json(record))
         (tables / "quality.md").write_text("\n\n".join(sections + [ceiling_table(rows)]) + "\n")
