@@ -34,10 +34,13 @@
 #               on the panel and the heading, the contact stays the simulated one; log row 89)
 #   fric288     lift288 with the friction measured too, 5% off (--known friction --friction-error 0.05: a tilt test
 #               before the motion; log row 90)
+#   fric288s1, lift288s1  the two with seed 1's draws (errors, prior, resamplings)
 # known96 and knownerr96 ran on the CPU (2026-12-24, 940-960 s each on 2 cores; about 170 s expected on 16 threads,
 # 3x that for the 288 samples: 380 s each on one H200 host the same day; ownrobot288 took 740 s there, its outcomes
-# differing from the labels on 36 of 576 rollouts: that host's MuJoCo build); the default runs lift288 first (an A/B
-# against ownbeta288, both on this machine's labels), then the velocity gain with exact sights and with every error
+# differing from the labels on 36 of 576 rollouts: that host's MuJoCo build); fric288 and lift288 ran on an H100 host
+# (721 s and 554 s; twin_filter_h100host_2026-12-24f.md: +0.050 pooled for the friction reading, against -0.010 on
+# the CPU's samples); the default runs them again with seed 1's draws first (fric288s1, lift288s1: is +0.050 the
+# reading's or the draw's?), then the velocity gain with exact sights and with every error
 # (both ran: twin_filter_h200host_2026-12-24e.md), then the older robot-knowable steps and the exact-sight ones; at
 # 625-980 s a 288-trajectory step, one or two fit in one session's 30 minutes of device time (ownrobot288 and
 # ownseat288 ran 2026-12-24; ownbest288 in 625 s the session after, when the machine's start took 350 s of device
@@ -51,7 +54,7 @@ step() {
   python3 benchmarks/twin_filter.py "$@" --out "$RES/$name.md" >> "$RES/steps.log" 2>&1
   echo "$name: rc $? in $(( $(date +%s) - t0 )) s (twin_filter.py $*)" >> "$RES/times.log"
 }
-for s in ${STEPS:-lift288 fric288 exactbeta288 ownbeta288 ownrobot288r own288 robot288 seen288 known288s}; do
+for s in ${STEPS:-fric288s1 lift288s1 fric288 lift288 exactbeta288 ownbeta288 ownrobot288r own288 robot288 seen288 known288s}; do
   case $s in
     known96) step known96 --inputs runs/filter_inputs_96.npz --particles 16 --known mass com ;;
     knownerr96) step knownerr96 --inputs runs/filter_inputs_96.npz --particles 16 --known mass com --known-error 0.05 ;;
@@ -85,6 +88,12 @@ for s in ${STEPS:-lift288 fric288 exactbeta288 ownbeta288 ownrobot288r own288 ro
     fric288) step fric288 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com friction --known-error 0.05 \
       --friction-error 0.05 --place-noise 1.4 --tilt-noise 2 --velocity own --pose-gain 0.1 --lift-gain 0 --spread-known \
       --velocity-gain 0.3 --relabel --save "$RES/fric288.npz" ;;
+    fric288s1) step fric288s1 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com friction --known-error 0.05 \
+      --friction-error 0.05 --place-noise 1.4 --tilt-noise 2 --velocity own --pose-gain 0.1 --lift-gain 0 --spread-known \
+      --velocity-gain 0.3 --relabel --seed 1 --save "$RES/fric288s1.npz" ;;
+    lift288s1) step lift288s1 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com --known-error 0.05 \
+      --place-noise 1.4 --tilt-noise 2 --velocity own --pose-gain 0.1 --lift-gain 0 --spread-known --velocity-gain 0.3 \
+      --relabel --seed 1 --save "$RES/lift288s1.npz" ;;
     exactbeta288) step exactbeta288 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com --velocity own \
       --velocity-gain 0.5 --relabel --save "$RES/exactbeta288.npz" ;;
     knownall) step knownall --inputs runs/filter_inputs_all.npz --particles 16 --known mass com ;;
