@@ -759,7 +759,8 @@ def report(runs: dict[str, dict], args) -> str:
             + (f" (slip over {args.slip_frames} frames)" if vars(args).get("velocity") == "seen" else "")
             + (f" ({gains_text(args)})" if vars(args).get("velocity") == "own" else "") + "; "
             + (f"measured: {', '.join(args.known)} (error {args.known_error:g}, weight "
-               f"{vars(args).get('weight_error', 0.0):g} N, friction {vars(args).get('friction_error', 0.0):g}"
+               f"{vars(args).get('weight_error', 0.0):g} N"
+               + (f", friction {vars(args).get('friction_error', 0.0):g}" if "friction" in args.known else "")
                + (", each hypothesis its own draw around the reading" if vars(args).get("spread_known") else "")
                + "); " if args.known else "") + "rule picked "
             f"on {args.pick} ({runs[args.pick]['pick'].size}), scored on {args.score} ({sc['pick'].size}, "
