@@ -33,6 +33,7 @@ VARIANTS = (
     {"physics.solver_iterations": 2},
     {"physics.ls_iterations": 3},
     {"physics.solver_iterations": 2, "physics.ls_iterations": 3},
+    {"physics.solver_iterations": 20, "physics.ls_iterations": 20},  # converged (log row 90): what it costs MJX
 )
 
 
