@@ -54,6 +54,10 @@ step() {
   python3 benchmarks/twin_filter.py "$@" --out "$RES/$name.md" >> "$RES/steps.log" 2>&1
   echo "$name: rc $? in $(( $(date +%s) - t0 )) s (twin_filter.py $*)" >> "$RES/times.log"
 }
+# lift288's filter (row 89's every-error filter with the contact kept), shared by its variants: the payload 5% off, the
+# places 1.4 mm, the tilts 2 degrees, against this machine's labels
+lift="--inputs runs/filter_inputs_288.npz --particles 16 --known-error 0.05 --place-noise 1.4 --tilt-noise 2 --velocity own
+ --pose-gain 0.1 --lift-gain 0 --spread-known --velocity-gain 0.3 --relabel"
 for s in ${STEPS:-fric288s1 lift288s1 fric288 lift288 exactbeta288 ownbeta288 ownrobot288r own288 robot288 seen288 known288s}; do
   case $s in
     known96) step known96 --inputs runs/filter_inputs_96.npz --particles 16 --known mass com ;;
@@ -82,18 +86,11 @@ for s in ${STEPS:-fric288s1 lift288s1 fric288 lift288 exactbeta288 ownbeta288 ow
     ownbeta288) step ownbeta288 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com --known-error 0.05 \
       --place-noise 1.4 --tilt-noise 2 --velocity own --pose-gain 0.1 --spread-known --velocity-gain 0.3 --relabel \
       --save "$RES/ownbeta288.npz" ;;
-    lift288) step lift288 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com --known-error 0.05 \
-      --place-noise 1.4 --tilt-noise 2 --velocity own --pose-gain 0.1 --lift-gain 0 --spread-known --velocity-gain 0.3 \
-      --relabel --save "$RES/lift288.npz" ;;
-    fric288) step fric288 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com friction --known-error 0.05 \
-      --friction-error 0.05 --place-noise 1.4 --tilt-noise 2 --velocity own --pose-gain 0.1 --lift-gain 0 --spread-known \
-      --velocity-gain 0.3 --relabel --save "$RES/fric288.npz" ;;
-    fric288s1) step fric288s1 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com friction --known-error 0.05 \
-      --friction-error 0.05 --place-noise 1.4 --tilt-noise 2 --velocity own --pose-gain 0.1 --lift-gain 0 --spread-known \
-      --velocity-gain 0.3 --relabel --seed 1 --save "$RES/fric288s1.npz" ;;
-    lift288s1) step lift288s1 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com --known-error 0.05 \
-      --place-noise 1.4 --tilt-noise 2 --velocity own --pose-gain 0.1 --lift-gain 0 --spread-known --velocity-gain 0.3 \
-      --relabel --seed 1 --save "$RES/lift288s1.npz" ;;
+    lift288) step lift288 $lift --known mass com --save "$RES/lift288.npz" ;;
+    fric288) step fric288 $lift --known mass com friction --friction-error 0.05 --save "$RES/fric288.npz" ;;
+    fric288s1) step fric288s1 $lift --known mass com friction --friction-error 0.05 --seed 1 \
+      --save "$RES/fric288s1.npz" ;;
+    lift288s1) step lift288s1 $lift --known mass com --seed 1 --save "$RES/lift288s1.npz" ;;
     exactbeta288) step exactbeta288 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com --velocity own \
       --velocity-gain 0.5 --relabel --save "$RES/exactbeta288.npz" ;;
     knownall) step knownall --inputs runs/filter_inputs_all.npz --particles 16 --known mass com ;;

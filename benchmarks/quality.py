@@ -307,6 +307,13 @@ def measurements(args, data) -> list[tuple[str, object]]:
     return [(key, make) for key, on, make in wanted if on]
 
 
+def write_report(tables: Path, record: dict, sections: list[str]) -> None:
+    """``quality.json`` (``record``) and ``quality.md`` (the physics ``sections`` and the ceilings so far) in
+    ``tables``."""
+    (tables / "quality.json").write_text(to_json(record))
+    (tables / "quality.md").write_text("\n\n".join(sections + [ceiling_table(record["ceilings"])]) + "\n")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--dataset", required=True, type=Path)
@@ -339,13 +346,11 @@ def main(argv=None) -> int:
         text, record[key] = make()
         sections.append(text)
         print(text, flush=True)
-    rows = constant_row(data)
-    for name in [None] + args.ceilings:  # the tables written before the first ceiling and after each
-        if name:
-            rows.update(train_ceiling(name, CEILINGS[name], args, data, features) or {})
-        record["ceilings"] = rows
-        (tables / "quality.json").write_text(to_json(record))
-        (tables / "quality.md").write_text("\n\n".join(sections + [ceiling_table(rows)]) + "\n")
+    rows = record["ceilings"] = constant_row(data)
+    write_report(tables, record, sections)  # the physics sections kept before the first ceiling trains
+    for name in args.ceilings:
+        rows.update(train_ceiling(name, CEILINGS[name], args, data, features) or {})
+        write_report(tables, record, sections)
     print(ceiling_table(rows))
     return 0
 

@@ -313,9 +313,7 @@ def main(argv=None) -> int:
             p.error(f"no such file: {', '.join(missing)} (--pool reads --save'd runs)")
         text = table(pooled_rows(args.pool, args.twins[0], args.look))
         print(text)
-        if args.out:
-            args.out.write_text(f"# Physics-twin ensemble\n\n`python benchmarks/twin_ceiling.py "
-                                f"{' '.join(argv or sys.argv[1:])}`\n\n{text}\n")
+        write_out(args.out, "Physics-twin ensemble", argv, text)
         return 0
     data = load_dataset(args.dataset)
     if args.score_feature:
@@ -326,10 +324,15 @@ def main(argv=None) -> int:
         return 0
     text = ceiling(data, args)
     print("\n" + text)
-    if args.out:
-        args.out.write_text(f"# Physics-twin ceiling\n\n`python benchmarks/twin_ceiling.py {' '.join(argv or sys.argv[1:])}`\n\n"
-                            + text + "\n")
+    write_out(args.out, "Physics-twin ceiling", argv, text)
     return 0
+
+
+def write_out(path: Path | None, title: str, argv, text: str) -> None:
+    """``text`` as a markdown report at ``path`` (None: none), under ``title`` and the command that made it."""
+    if path:
+        command = " ".join(argv or sys.argv[1:])
+        path.write_text(f"# {title}\n\n`python benchmarks/twin_ceiling.py {command}`\n\n{text}\n")
 
 
 if __name__ == "__main__":

@@ -318,8 +318,8 @@ def own_restart(cfg: SimConfig, rollout, rows: np.ndarray, frame: int, stride: i
 
 class StateGains(NamedTuple):
     """The state filter's gains (``--velocity own``), fields named as ``GAINS``'s rows (their options, whose defaults
-    these are), each a share in [0, 1]; None: the one it falls back to. Per axis of the carrier's frame (place x, y, z, then rotation
-    about x, y, z: z the carrier's normal, x and y the tilt)."""
+    these are), each a share in [0, 1]; None: the one it falls back to. Per axis of the carrier's frame (place x,
+    y, z, then rotation about x, y, z: z the carrier's normal, x and y the tilt)."""
 
     seen_gain: float = 0.0
     """each restart's motion on the carrier blended towards the seen one (``restart_slip``)."""
