@@ -49,6 +49,18 @@ def scenarios(n: int, seed: int, sim_overrides: dict):
     return dcfg.sim_config(), shard_scenarios(dcfg, 0)
 
 
+def cap_overrides(cap: str) -> dict:
+    """The ``physics`` overrides of one ``"S/L"`` variant: S Newton iterations, L line-search iterations.
+
+    Raises:
+      ValueError: ``cap`` is not two positive whole numbers joined by ``/``.
+    """
+    parts = cap.split("/")
+    if len(parts) != 2 or not all(x.isdigit() and int(x) > 0 for x in parts):
+        raise ValueError(f"a solver cap is written S/L with two positive whole numbers (4/6), not {cap!r}")
+    return {"physics.solver_iterations": int(parts[0]), "physics.ls_iterations": int(parts[1])}
+
+
 def per_s(rate: float) -> str:
     """A rate for the table: whole numbers from 10 on, two significant digits below (MJX on a CPU labels
     well under one trajectory a second, which a whole-number format printed as 0)."""
@@ -85,8 +97,8 @@ def device_labelers(lab, sim, label, args, scn, compiled: dict):
     """(name, labeller) of the device rows: the prepared one, (``--compare-concurrent``) its compiled
     programs launched the other way (``label.concurrent``), then (``--compare-rest``) one without the
     rest exit, (``--compare-rollout-exit``) one whose rollouts run every frame, (``--compare-mixed``) one of
-    every bucket in one loop on ``--mixed-lanes`` lanes and (``--compare-impl``) one on MJX's other
-    implementation (``physics.mjx_impl``), each
+    every bucket in one loop on ``--mixed-lanes`` lanes, (``--compare-caps``) one per solver cap and
+    (``--compare-impl``) one on MJX's other implementation (``physics.mjx_impl``), each
     compiled before it runs (its compile time is not in its rate; ``compiled``: name -> seconds)."""
     impl = sim.cfg.physics.mjx_impl
     yield "device labeller" + (", all buckets in one loop" if label.mixed else "") + (
@@ -103,6 +115,9 @@ def device_labelers(lab, sim, label, args, scn, compiled: dict):
         variants.append(("device labeller, all buckets in one loop",
                          dataclasses.replace(label, mixed=True, lanes=args.mixed_lanes)))
     variants = [(name, cfg, sim) for name, cfg in variants]
+    for cap in args.compare_caps:  # a converged solver, or a cheaper one: what its step costs the device labeller
+        variants.append((f"device labeller, Newton / line-search caps {cap}", label,
+                         Simulator(sim.cfg.with_overrides(cap_overrides(cap)), "mjx")))
     if args.compare_impl:
         other_impl = "jax" if impl == "warp" else "warp"
         variants.append((f"device labeller, MJX-{other_impl}", label,
@@ -143,6 +158,9 @@ def parse_args(argv):
                                      "toggled)"),
             ("--compare-impl", "a row on MJX's other implementation (physics.mjx_impl: jax <-> warp)")):
         p.add_argument(flag, action="store_true", help=text)
+    p.add_argument("--compare-caps", nargs="+", default=[], metavar="S/L",
+                   help="a device row per S/L: the solver capped at S Newton and L line-search iterations "
+                        "(physics.solver_iterations / ls_iterations; 20/20 converges), same scenarios")
     p.add_argument("--unroll", type=int, default=1, help="label.unroll: substeps a scan iteration of the device labeller")
     p.add_argument("--mixed-lanes", type=int, default=16384, help="lanes of the one-loop labeller")
     p.add_argument("--out", default=None, help="markdown table, rewritten after every row")
@@ -156,7 +174,12 @@ def parse_args(argv):
                    help="also write every row's labels (failed, t_fail, t_stop) to this .npz, keys n<N>_<row> (and "
                         "n<N>_device for a size's first device row), so that another process's labels (other "
                         "XLA flags, another machine) can be compared")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    try:
+        [cap_overrides(c) for c in args.compare_caps]
+    except ValueError as e:
+        p.error(str(e))
+    return args
 
 
 def replay_frames_per_failure(stats: dict, labels, substeps: int) -> float:

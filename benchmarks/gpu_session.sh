@@ -30,6 +30,9 @@
 #   xla_graphs     one bucket's device labeller under three XLA command-buffer (CUDA graph) settings (14)
 #   unroll         one bucket's device labeller at 1, 6 and 17 substeps a scan iteration (UNROLLS; 14)
 #   solver_levers  fewer Newton iterations: the labels they change and the MJX time they save (14)
+#   label_caps     the device labeller with the solver converged (Newton / line-search caps 20/20, log row 90: 2.2% of
+#                  the test outcomes rounding decides against 5.7%) and at 10/10, beside the default and native at
+#                  16,384 in one process: what a converged default costs (12, 14)
 #   label_cached   the device labeller from the warm persistent cache (14; after label_device in the same hold)
 #   label_depth    the device labeller at 1 and 3 levels of the bisection tree a round (DEPTHS; default 2; 14)
 #   label_kary     the device labeller with K-ary rounds (K = 3): more lanes busy, fewer rounds (14; 2026-12-21's
@@ -214,8 +217,9 @@ unroll() {  # one bucket's device labeller with 1, 6 and 17 physics substeps a s
 }
 solver_levers() {  # the Newton solver's iteration caps: native labels against the default's, and MJX rollout time
   # ratios of one bucket at 16,384 worlds (14: a cheaper step per world is what 1,000/s needs)
+  # CAPS: the Newton / line-search caps compared, the first the reference (default: solver_levers.py's six)
   PREFAIL_JAX_CACHE=/tmp/w/xla_levers timeout 540 python3 benchmarks/solver_levers.py --n 4096 --mjx-worlds 16384 \
-    --mjx-families cylinder --out "$RES/solver_levers.md" > "$RES/solver_levers.log" 2>&1
+    --mjx-families cylinder ${CAPS:+--caps $CAPS} --out "$RES/solver_levers.md" > "$RES/solver_levers.log" 2>&1
 }
 label_exit() {  # native, the device default (rollouts end at the fall or at rest) and full-length rollouts in one
   # process, cold cache: label_device and rollout_exit in one step, the default labelled once (14)
@@ -260,6 +264,9 @@ label_warp() {  # the device labeller on MuJoCo Warp through MJX (physics.mjx_im
 rollout_exit() {  # the default (rollouts end at the fall or at rest) against full-length rollouts; the default's
   # programs from label_device's cache, the other's compiled cold
   bench_device rollout_exit xla_cold 540 --n 16384 --skip-native --compare-rollout-exit
+}
+label_caps() {
+  bench_device label_caps xla_caps 560 --n 16384 --compare-caps 20/20 10/10
 }
 label_cached() {
   bench_device label_device_cached xla_cold 120 --n 16384 --skip-native

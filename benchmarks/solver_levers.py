@@ -12,6 +12,7 @@ variant (after its compile), as a ratio too.
     python benchmarks/solver_levers.py --n 1024 --out benchmarks/results/solver_levers_cpu.md
     python benchmarks/solver_levers.py --n 1024 --mjx-worlds 64 --horizon 1.0 --mjx-families box   # CPU MJX ratios
     python benchmarks/solver_levers.py --n 16384 --mjx-worlds 16384     # GPU host: the MJX ratios that count
+    python benchmarks/solver_levers.py --n 4096 --mjx-worlds 16384 --mjx-families cylinder --caps 4/6 20/20 10/10
 """
 
 from __future__ import annotations
@@ -23,18 +24,11 @@ import time
 import jax
 import numpy as np
 
-from bench_label_device import agreement, scenarios
+from bench_label_device import agreement, cap_overrides, scenarios
 from prefail_jax.labeling import LabelConfig, Labeler
 from prefail_jax.sim import Simulator, sample_scenarios
 
-VARIANTS = (
-    {},
-    {"physics.solver_iterations": 3},
-    {"physics.solver_iterations": 2},
-    {"physics.ls_iterations": 3},
-    {"physics.solver_iterations": 2, "physics.ls_iterations": 3},
-    {"physics.solver_iterations": 20, "physics.ls_iterations": 20},  # converged (log row 90): what it costs MJX
-)
+VARIANTS = ("4/6", "3/6", "2/6", "4/3", "2/3", "20/20")  # Newton / line-search caps; 4/6 the default, 20/20 converged
 
 
 def native_labels(cfg, scn):
@@ -61,16 +55,23 @@ def main(argv=None) -> int:
     p.add_argument("--horizon", type=float, default=None, help="physics.horizon_s of the MJX timing (CPU: short)")
     p.add_argument("--mjx-families", nargs="+", default=None,
                    help="shape buckets of the MJX timing (CPU: box alone, one compile a variant)")
+    p.add_argument("--caps", nargs="+", default=list(VARIANTS), metavar="S/L",
+                   help="Newton / line-search caps a row, the first the reference the others are compared with "
+                        "(default: %(default)s)")
     p.add_argument("--out", default=None, help="markdown table, rewritten after every row")
     args = p.parse_args(argv)
     if args.n < 1 or args.mjx_worlds < 0:
         p.error("--n must be at least 1 and --mjx-worlds not negative")
+    try:
+        variants = [cap_overrides(c) for c in args.caps]
+    except ValueError as e:
+        p.error(str(e))
     lines = ["| solver_iterations | ls_iterations | native labelling time ratio | MJX rollout time ratio | "
              "fail rate | outcome agrees | t_fail equal | t_stop equal where t_fail equal |",
              "|---:|---:|---:|---:|---:|---:|---:|---:|"]
     ref = base_s = base_mjx = None
-    for overrides in VARIANTS:
-        cfg, scn = scenarios(args.n, 0, dict(overrides))
+    for overrides in variants:
+        cfg, scn = scenarios(args.n, 0, overrides)
         labels, seconds = native_labels(cfg, scn)
         mjx_s = None
         if args.mjx_worlds:
@@ -88,7 +89,7 @@ def main(argv=None) -> int:
         print(text, file=sys.stderr, flush=True)
         if args.out:
             with open(args.out, "w") as f:
-                f.write(f"Native labels of {args.n} scenarios per variant against the default's (first row)"
+                f.write(f"Native labels of {args.n} scenarios per variant against the first row's"
                         + (f"; MJX rollout of {args.mjx_worlds} worlds ({' '.join(args.mjx_families or ['all'])} "
                            f"buckets, horizon {args.horizon or 'default'} s)" if args.mjx_worlds else "") + "\n\n"
                         + text + "\n")
