@@ -782,19 +782,46 @@ def report(runs: dict[str, dict], args) -> str:
             + f"\n\n### Every rule, {args.score}\n\n" + table(on_score))
 
 
-def compare(paths: list[Path], pick: str, score_on: str, look: int) -> str:
+def ensemble(runs: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """One split's runs of the same trajectories as one run whose risk is their mean: the hypotheses side by side
+    (``fall_in``, ``weight``: (N, K P, G) from K runs of (N, P, G)), each run's weights scaled by 1 / K.
+
+    Raises:
+      ValueError: the runs do not hold the same trajectories on the same grid.
+    """
+    first = runs[0]
+    for run in runs[1:]:
+        if not (np.array_equal(run["pick"], first["pick"]) and np.array_equal(run["grid"], first["grid"])):
+            raise ValueError("an ensemble needs runs of the same trajectories (pick) on the same restart grid")
+    merged = dict(first)
+    merged["fall_in"] = np.concatenate([run["fall_in"] for run in runs], axis=1)
+    merged["weight"] = np.concatenate([run["weight"] for run in runs], axis=1) / len(runs)
+    if "agree" in first:
+        merged["agree"] = np.logical_and.reduce([run["agree"] for run in runs])
+    return merged
+
+
+def compare_row(name: str, runs: dict[str, dict], pick: str, score_on: str, look: int) -> str:
+    """``compare``'s row of one run (``runs``: split -> run)."""
+    on_pick = rules(runs[pick], look)
+    chosen = best_rule(on_pick)
+    f = pooled_figures([runs[pick], runs[score_on]], look)
+    return (f"| {name} | {chosen} | {on_pick[chosen]['precision']:.3f} | "
+            f"{rules(runs[score_on], look)[chosen]['precision']:.3f} | {f['precision']:.3f} / "
+            f"{f['accuracy']:.3f} | {f['top']['precision']:.3f} / {f['top']['accuracy']:.3f} |")
+
+
+def compare(paths: list[Path], pick: str, score_on: str, look: int, mean: bool = False) -> str:
     """A markdown table of ``--save``d runs of the same samples, a row each: the rule picked on ``pick``, its
-    precision there and on ``score_on``, and ``pooled``'s rule-free mean over both splits."""
+    precision there and on ``score_on``, and ``pooled``'s rule-free mean over both splits; ``mean``: a last row
+    of their ``ensemble`` (the mean risk of the runs)."""
     lines = ["| run | rule picked on " + pick + " | " + pick + " | " + score_on + " | pooled: mean over the rules "
              "(precision / accuracy) | pooled: best rule |", "|---|---|---:|---:|---:|---:|"]
-    for path in paths:
-        runs = read_splits(path, (pick, score_on))
-        on_pick = rules(runs[pick], look)
-        chosen = best_rule(on_pick)
-        f = pooled_figures([runs[pick], runs[score_on]], look)
-        lines.append(f"| {path} | {chosen} | {on_pick[chosen]['precision']:.3f} | "
-                     f"{rules(runs[score_on], look)[chosen]['precision']:.3f} | {f['precision']:.3f} / "
-                     f"{f['accuracy']:.3f} | {f['top']['precision']:.3f} / {f['top']['accuracy']:.3f} |")
+    saved = [read_splits(path, (pick, score_on)) for path in paths]
+    lines += [compare_row(str(path), runs, pick, score_on, look) for path, runs in zip(paths, saved)]
+    if mean:
+        merged = {s: ensemble([runs[s] for runs in saved]) for s in (pick, score_on)}
+        lines.append(compare_row(f"the mean risk of the {len(paths)}", merged, pick, score_on, look))
     return "\n".join(lines)
 
 
@@ -931,6 +958,8 @@ def add_file_args(g) -> None:
     g.add_argument("--load", type=Path, default=None, help="rescore a --save'd run instead of simulating")
     g.add_argument("--compare", type=Path, nargs="+", default=None, metavar="RUN",
                    help="instead: one table of --save'd runs of the same samples (picked rule, pooled figures)")
+    g.add_argument("--mean", action="store_true",
+                   help="with --compare: a last row of the runs' mean risk (an ensemble of their hypotheses)")
     g.add_argument("--out", type=Path, default=None, help="write the report there too (markdown)")
     g.add_argument("--export", type=Path, default=None,
                    help="instead: write both splits' samples (scenarios and labels, a small .npz) for --inputs")
@@ -970,8 +999,13 @@ def main(argv=None) -> int:
     if missing:
         p.error(f"no such file: {', '.join(missing)} (--inputs and --skip read an --export, --load and --compare a "
                 "--save)")
+    if args.mean and not args.compare:
+        p.error("--mean goes with --compare (the mean risk of the runs it compares)")
     if args.compare:
-        print(compare(args.compare, args.pick, args.score, args.look))
+        try:
+            print(compare(args.compare, args.pick, args.score, args.look, args.mean))
+        except ValueError as e:
+            p.error(str(e))
         return 0
     t0 = time.perf_counter()
     splits = (args.pick, args.score)

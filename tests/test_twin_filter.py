@@ -514,6 +514,24 @@ def test_pooled_scores_every_rule_on_both_splits_together():
     assert "4 trajectories" in line and "precision 0.417" in line, line  # (1/3 * 5 + 1/2 * 5) / 10
 
 
+def test_ensemble_risk_is_the_mean_of_the_runs_risks_and_refuses_other_trajectories():
+    """Two runs of one trajectory (2 and 3 hypotheses, 2 grid frames): the ensemble's posterior risk is the mean
+    of theirs at every frame; a run of another trajectory is refused."""
+    grid = np.array([0, 3])
+    a = {"fall_in": np.array([[[5, 50], [50, 50]]]), "weight": np.array([[[0.5, 0.2], [0.5, 0.8]]]),
+         "grid": grid, "pick": np.array([7]), "agree": np.array([True])}
+    b = {"fall_in": np.array([[[50, 2], [1, 50], [50, 50]]]), "weight": np.array([[[0.2, 0.6], [0.3, 0.2], [0.5, 0.2]]]),
+         "grid": grid, "pick": np.array([7]), "agree": np.array([False])}
+    merged = twin_filter.ensemble([a, b])
+    assert merged["fall_in"].shape == (1, 5, 2)
+    risk = lambda run: twin_filter.posterior_risk(run["fall_in"], run["weight"], 30)
+    np.testing.assert_allclose(risk(merged), [[(0.5 + 0.3) / 2, (0.0 + 0.6) / 2]])
+    np.testing.assert_allclose(risk(merged), (risk(a) + risk(b)) / 2)
+    assert not merged["agree"][0]  # scored apart where any member's re-simulation differs from the label
+    with pytest.raises(ValueError, match="same trajectories"):
+        twin_filter.ensemble([a, {**b, "pick": np.array([8])}])
+
+
 @pytest.mark.parametrize("argv, says", [
     (["--velocity-gain", "0.5"], "--velocity-gain must lie in [0, 1] and goes with --velocity own"),
     (["--velocity", "own", "--velocity-gain", "1.5"], "--velocity-gain must lie in [0, 1]"),
@@ -523,6 +541,7 @@ def test_pooled_scores_every_rule_on_both_splits_together():
     (["--velocity", "own", "--pose-gain", "0"], "--pose-gain must lie in (0, 1]"),
     (["--velocity", "own", "--seen-gain", "1.2"], "--seen-gain must lie in [0, 1]"),
     (["--inputs", "no/such/export.npz"], "no such file: no/such/export.npz"),
+    (["--mean"], "--mean goes with --compare"),
 ])
 def test_bad_settings_are_refused_with_a_reason(capsys, argv, says):
     """The CLI refuses out-of-range gains, gains without the state filter and missing files before it
