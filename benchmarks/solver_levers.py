@@ -71,7 +71,7 @@ def main(argv=None) -> int:
              "|---:|---:|---:|---:|---:|---:|---:|---:|"]
     ref = base_s = base_mjx = None
     native_labels(*scenarios(args.n, 0, variants[0]))  # warm-up: the first labelling also compiles the host's jitted
-    # sampling and motion (the same for every variant), which made the first row's time 1.8-3.6x its own repeat
+    # sampling and motion (the same for every variant): the first row took 3.6x its repeat (256 scenarios, 2-core CPU)
     for overrides in variants:
         cfg, scn = scenarios(args.n, 0, overrides)
         labels, seconds = native_labels(cfg, scn)
