@@ -40,7 +40,8 @@
 # differing from the labels on 36 of 576 rollouts: that host's MuJoCo build); fric288 and lift288 ran on an H100 host
 # (721 s and 554 s; twin_filter_h100host_2026-12-24f.md: +0.050 pooled for the friction reading, against -0.010 on
 # the CPU's samples); the default runs them again with seed 1's draws first (fric288s1, lift288s1: is +0.050 the
-# reading's or the draw's?), then the velocity gain with exact sights and with every error
+# reading's or the draw's? Row 91 answered it on the CPU, against its own labels: +0.025 and
+# +0.034 pooled for seeds 1 and 0), then the velocity gain with exact sights and with every error
 # (both ran: twin_filter_h200host_2026-12-24e.md), then the older robot-knowable steps and the exact-sight ones; at
 # 625-980 s a 288-trajectory step, one or two fit in one session's 30 minutes of device time (ownrobot288 and
 # ownseat288 ran 2026-12-24; ownbest288 in 625 s the session after, when the machine's start took 350 s of device
