@@ -787,12 +787,13 @@ def ensemble(runs: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     (``fall_in``, ``weight``: (N, K P, G) from K runs of (N, P, G)), each run's weights scaled by 1 / K.
 
     Raises:
-      ValueError: the runs do not hold the same trajectories on the same grid.
+      ValueError: the runs do not hold the same trajectories, labels and grid.
     """
     first = runs[0]
     for run in runs[1:]:
-        if not (np.array_equal(run["pick"], first["pick"]) and np.array_equal(run["grid"], first["grid"])):
-            raise ValueError("an ensemble needs runs of the same trajectories (pick) on the same restart grid")
+        if not all(np.array_equal(run[k], first[k]) for k in ("pick", "grid", "failed", "t_stop")):
+            raise ValueError("an ensemble needs runs of the same trajectories (pick) with the same labels (a run "
+                             "--relabel'led on another machine has its own) on the same restart grid")
     merged = dict(first)
     merged["fall_in"] = np.concatenate([run["fall_in"] for run in runs], axis=1)
     merged["weight"] = np.concatenate([run["weight"] for run in runs], axis=1) / len(runs)

@@ -516,12 +516,13 @@ def test_pooled_scores_every_rule_on_both_splits_together():
 
 def test_ensemble_risk_is_the_mean_of_the_runs_risks_and_refuses_other_trajectories():
     """Two runs of one trajectory (2 and 3 hypotheses, 2 grid frames): the ensemble's posterior risk is the mean
-    of theirs at every frame; a run of another trajectory is refused."""
+    of theirs at every frame; a run of another trajectory or with other labels is refused."""
     grid = np.array([0, 3])
+    labels = {"grid": grid, "pick": np.array([7]), "failed": np.array([True]), "t_stop": np.array([12])}
     a = {"fall_in": np.array([[[5, 50], [50, 50]]]), "weight": np.array([[[0.5, 0.2], [0.5, 0.8]]]),
-         "grid": grid, "pick": np.array([7]), "agree": np.array([True])}
+         "agree": np.array([True]), **labels}
     b = {"fall_in": np.array([[[50, 2], [1, 50], [50, 50]]]), "weight": np.array([[[0.2, 0.6], [0.3, 0.2], [0.5, 0.2]]]),
-         "grid": grid, "pick": np.array([7]), "agree": np.array([False])}
+         "agree": np.array([False]), **labels}
     merged = twin_filter.ensemble([a, b])
     assert merged["fall_in"].shape == (1, 5, 2)
     risk = lambda run: twin_filter.posterior_risk(run["fall_in"], run["weight"], 30)
@@ -530,6 +531,8 @@ def test_ensemble_risk_is_the_mean_of_the_runs_risks_and_refuses_other_trajector
     assert not merged["agree"][0]  # scored apart where any member's re-simulation differs from the label
     with pytest.raises(ValueError, match="same trajectories"):
         twin_filter.ensemble([a, {**b, "pick": np.array([8])}])
+    with pytest.raises(ValueError, match="same labels"):  # relabelled elsewhere: another t_stop
+        twin_filter.ensemble([a, {**b, "t_stop": np.array([14])}])
 
 
 @pytest.mark.parametrize("argv, says", [
