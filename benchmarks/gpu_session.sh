@@ -31,8 +31,8 @@
 #   unroll         one bucket's device labeller at 1, 6 and 17 substeps a scan iteration (UNROLLS; 14)
 #   solver_levers  fewer Newton iterations: the labels they change and the MJX time they save (14)
 #   label_caps     the device labeller with the solver converged (Newton / line-search caps 20/20, log row 90: 2.2% of
-#                  the test outcomes rounding decides against 5.7%) and at 10/10, beside the default and native at
-#                  16,384 in one process: what a converged default costs (12, 14)
+#                  the test outcomes rounding decides against 5.7%; CAPS_ROWS for others, e.g. 10/10), beside the
+#                  default and native at 16,384 in one process: what a converged default costs (12, 14)
 #   label_cached   the device labeller from the warm persistent cache (14; after label_device in the same hold)
 #   label_depth    the device labeller at 1 and 3 levels of the bisection tree a round (DEPTHS; default 2; 14)
 #   label_kary     the device labeller with K-ary rounds (K = 3): more lanes busy, fewer rounds (14; 2026-12-21's
@@ -265,8 +265,8 @@ rollout_exit() {  # the default (rollouts end at the fall or at rest) against fu
   # programs from label_device's cache, the other's compiled cold
   bench_device rollout_exit xla_cold 540 --n 16384 --skip-native --compare-rollout-exit
 }
-label_caps() {
-  bench_device label_caps xla_caps 560 --n 16384 --compare-caps 20/20 10/10
+label_caps() {  # 2026-12-25 (H100): 20 / 20 125/s against 424; a 10 / 10 row did not fit the 560 s as well (CAPS_ROWS)
+  bench_device label_caps xla_caps 560 --n 16384 --compare-caps ${CAPS_ROWS:-20/20}
 }
 label_cached() {
   bench_device label_device_cached xla_cold 120 --n 16384 --skip-native
