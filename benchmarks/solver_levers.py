@@ -70,10 +70,11 @@ def main(argv=None) -> int:
              "fail rate | outcome agrees | t_fail equal | t_stop equal where t_fail equal |",
              "|---:|---:|---:|---:|---:|---:|---:|---:|"]
     ref = base_s = base_mjx = None
-    native_labels(*scenarios(args.n, 0, variants[0]))  # warm-up: the first labelling also compiles the host's jitted
+    base, scn = scenarios(args.n, 0, {})  # the caps change the physics, not the scenarios: sampled once
+    native_labels(base.with_overrides(variants[0]), scn)  # warm-up: the first labelling also compiles the host's jitted
     # sampling and motion (the same for every variant): the first row took 3.6x its repeat (256 scenarios, 2-core CPU)
     for overrides in variants:
-        cfg, scn = scenarios(args.n, 0, overrides)
+        cfg = base.with_overrides(overrides)
         labels, seconds = native_labels(cfg, scn)
         mjx_s = None
         if args.mjx_worlds:
