@@ -802,6 +802,42 @@ def ensemble(runs: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     return merged
 
 
+def joined(runs: list[dict[str, np.ndarray]], look: int) -> dict[str, np.ndarray]:
+    """One split's runs of disjoint samples (another ``--export --skip``'s) as one run of all their trajectories:
+    every per-trajectory array concatenated, the restarts on the longest grid (a shorter run's frames past its
+    grid padded as no restart: ``fall_in`` ``look`` + 1, weight 0; a trajectory's frames past its own length are
+    never scored).
+
+    Raises:
+      ValueError: two runs share a trajectory, or their grids are not one stride's prefixes of each other.
+    """
+    picks = np.concatenate([run["pick"] for run in runs])
+    if np.unique(picks).size != picks.size:
+        raise ValueError("runs joined with + must be of disjoint samples (an --export with --skip of the others): "
+                         "some trajectories are in two of them")
+    grid = max((run["grid"] for run in runs), key=len)
+    if any(not np.array_equal(run["grid"], grid[:run["grid"].size]) for run in runs):
+        raise ValueError("runs joined with + must restart on the same stride (their grids differ)")
+
+    def padded(run, name, fill):
+        a = run[name]
+        return np.pad(a, [(0, 0)] * (a.ndim - 1) + [(0, grid.size - a.shape[-1])], constant_values=fill)
+
+    out = {"grid": grid, "fall_in": np.concatenate([padded(r, "fall_in", look + 1) for r in runs]),
+           "weight": np.concatenate([padded(r, "weight", 0.0) for r in runs])}
+    for name in set(runs[0]) - set(out):
+        if all(name in run for run in runs):
+            out[name] = np.concatenate([run[name] for run in runs])
+    return out
+
+
+def read_runs(group: list[Path], splits, look: int) -> dict[str, dict]:
+    """The ``splits`` of one ``--compare`` argument: one ``--save``d run, or several of disjoint samples
+    joined (``joined``)."""
+    saved = [read_splits(path, splits) for path in group]
+    return {s: saved[0][s] if len(saved) == 1 else joined([runs[s] for runs in saved], look) for s in splits}
+
+
 def compare_row(name: str, runs: dict[str, dict], pick: str, score_on: str, look: int) -> str:
     """``compare``'s row of one run (``runs``: split -> run)."""
     on_pick = rules(runs[pick], look)
@@ -812,14 +848,16 @@ def compare_row(name: str, runs: dict[str, dict], pick: str, score_on: str, look
             f"{f['accuracy']:.3f} | {f['top']['precision']:.3f} / {f['top']['accuracy']:.3f} |")
 
 
-def compare(paths: list[Path], pick: str, score_on: str, look: int, mean: bool = False) -> str:
+def compare(paths: list[list[Path]], pick: str, score_on: str, look: int, mean: bool = False) -> str:
     """A markdown table of ``--save``d runs of the same samples, a row each: the rule picked on ``pick``, its
     precision there and on ``score_on``, and ``pooled``'s rule-free mean over both splits; ``mean``: a last row
-    of their ``ensemble`` (the mean risk of the runs)."""
+    of their ``ensemble`` (the mean risk of the runs). Each row's runs: one, or several of disjoint samples
+    joined (``read_runs``)."""
     lines = ["| run | rule picked on " + pick + " | " + pick + " | " + score_on + " | pooled: mean over the rules "
              "(precision / accuracy) | pooled: best rule |", "|---|---|---:|---:|---:|---:|"]
-    saved = [read_splits(path, (pick, score_on)) for path in paths]
-    lines += [compare_row(str(path), runs, pick, score_on, look) for path, runs in zip(paths, saved)]
+    saved = [read_runs(group, (pick, score_on), look) for group in paths]
+    lines += [compare_row(" + ".join(map(str, group)), runs, pick, score_on, look)
+              for group, runs in zip(paths, saved)]
     if mean:
         merged = {s: ensemble([runs[s] for runs in saved]) for s in (pick, score_on)}
         lines.append(compare_row(f"the mean risk of the {len(paths)}", merged, pick, score_on, look))
@@ -957,8 +995,10 @@ def add_file_args(g) -> None:
     """The files read and written: exports, saved runs, reports."""
     g.add_argument("--save", type=Path, default=None, help="keep the restarts (.npz) to rescore with --load")
     g.add_argument("--load", type=Path, default=None, help="rescore a --save'd run instead of simulating")
-    g.add_argument("--compare", type=Path, nargs="+", default=None, metavar="RUN",
-                   help="instead: one table of --save'd runs of the same samples (picked rule, pooled figures)")
+    g.add_argument("--compare", type=lambda text: [Path(part) for part in text.split("+")], nargs="+",
+                   default=None, metavar="RUN[+RUN]",
+                   help="instead: one table of --save'd runs of the same samples (picked rule, pooled figures); "
+                   "runs of disjoint samples joined with + count as one (a.npz+b.npz: both samples' trajectories)")
     g.add_argument("--mean", action="store_true",
                    help="with --compare: a last row of the runs' mean risk (an ensemble of their hypotheses)")
     g.add_argument("--out", type=Path, default=None, help="write the report there too (markdown)")
@@ -996,7 +1036,8 @@ def main(argv=None) -> int:
         if not in_range or (value != gain.unused and args.velocity != "own"):
             p.error(f"--{gain.name.replace('_', '-')} must lie in {'[' if gain.closed else '('}0, 1] and goes with "
                     f"--velocity own ({gain.what})")
-    missing = [str(f) for f in [args.inputs, args.load, args.skip, *(args.compare or [])] if f and not f.is_file()]
+    compared = [f for group in args.compare or [] for f in group]
+    missing = [str(f) for f in [args.inputs, args.load, args.skip, *compared] if f and not f.is_file()]
     if missing:
         p.error(f"no such file: {', '.join(missing)} (--inputs and --skip read an --export, --load and --compare a "
                 "--save)")

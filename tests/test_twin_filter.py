@@ -535,6 +535,43 @@ def test_ensemble_risk_is_the_mean_of_the_runs_risks_and_refuses_other_trajector
         twin_filter.ensemble([a, {**b, "t_stop": np.array([14])}])
 
 
+def test_joined_samples_score_as_their_trajectories_pooled_and_refuse_overlap(tmp_path, capsys):
+    """Two disjoint samples' runs of one split (grids of 2 and 3 restarts): joined, every rule scores as the
+    two runs' trajectories pooled (the shorter grid's padding alarms nothing), the per-trajectory arrays line
+    up; a shared trajectory or another stride is refused; ``--compare a+b`` reads the pair as one run."""
+    look = 45
+
+    def run(pick, grid, fall_in, failed, t_stop, length):
+        n = len(pick)
+        return {"fall_in": np.asarray(fall_in)[:, None], "weight": np.ones((n, 1, len(grid))), "grid": np.asarray(grid),
+                "length": np.asarray(length), "pick": np.asarray(pick), "failed": np.asarray(failed),
+                "t_stop": np.asarray(t_stop), "agree": np.ones(n, bool), "resampled": np.arange(n)}
+
+    a = run([1, 4], [0, 3], [[50, 5], [50, 50]], [True, False], [9, -1], [6, 6])
+    b = run([2, 7], [0, 3, 6], [[50, 50, 50], [50, 50, 2]], [False, True], [-1, 7], [9, 9])
+    both = twin_filter.joined([a, b], look)
+    assert both["fall_in"].shape == (4, 1, 3) and list(both["pick"]) == [1, 4, 2, 7]
+    assert both["fall_in"][0, 0, 2] == look + 1 and both["weight"][0, 0, 2] == 0.0
+    assert list(both["resampled"]) == [0, 1, 0, 1]
+    rows, pooled = twin_filter.rules(both, look), twin_filter.pooled([a, b], look)
+    assert rows == pooled
+    assert rows["within 45, share >= 0.5"]["TP"] == 2  # the first falls in 5 frames at 3, the fourth in 2 at 6
+    with pytest.raises(ValueError, match="disjoint"):
+        twin_filter.joined([a, {**b, "pick": np.array([4, 7])}], look)
+    with pytest.raises(ValueError, match="same stride"):
+        twin_filter.joined([a, {**b, "grid": np.array([0, 4, 8])}], look)
+    for name, part in (("a", a), ("b", b)):
+        twin_filter.write_splits(tmp_path / f"{name}.npz", {"val": part, "test": part})
+    pair = f"{tmp_path / 'a.npz'}+{tmp_path / 'b.npz'}"
+    assert twin_filter.main(["--compare", pair, pair, "--mean"]) == 0
+    table = capsys.readouterr().out
+    assert table.count(f"| {tmp_path / 'a.npz'} + {tmp_path / 'b.npz'} |") == 2 and "the mean risk of the 2" in table
+    assert table.count(twin_filter.compare_row("x", {"val": both, "test": both}, "val", "test", look)[4:]) == 3
+    with pytest.raises(SystemExit) as stop:  # a run of one sample beside the pair: not the same trajectories
+        twin_filter.main(["--compare", pair, str(tmp_path / "a.npz"), "--mean"])
+    assert stop.value.code == 2 and "same trajectories" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("argv, says", [
     (["--velocity-gain", "0.5"], "--velocity-gain must lie in [0, 1] and goes with --velocity own"),
     (["--velocity", "own", "--velocity-gain", "1.5"], "--velocity-gain must lie in [0, 1]"),
