@@ -59,6 +59,7 @@ from prefail_jax.labeling.dataset import load_dataset
 from prefail_jax.labeling.labeler import Labeler
 from prefail_jax.perception.camera import body_vertices
 from prefail_jax.sim.config import SimConfig
+from prefail_jax.sim.native import default_threads
 from prefail_jax.sim.scenario import bucket_tables, solid_inertia
 from prefail_jax.sim.simulator import Simulator
 from prefail_jax.sim.types import Scenario, SimState
@@ -782,6 +783,20 @@ def report(runs: dict[str, dict], args) -> str:
             + f"\n\n### Every rule, {args.score}\n\n" + table(on_score))
 
 
+def cost_line(runs: list[dict[str, np.ndarray]], cfg: SimConfig, particles: int, look: int, seconds: float,
+              threads: int) -> str:
+    """What the filter cost against the motion it followed: every restart (a grid frame within its trajectory)
+    replays ``particles`` hypotheses for ``look`` frames of ``cfg.physics.substeps`` steps; ``seconds`` of wall
+    time on ``threads`` threads for the runs' frames at ``cfg.physics.frame_rate_hz``, as core-seconds per second
+    of motion (how many cores one trajectory's filter needs to keep up with the robot, this implementation)."""
+    restarts = sum(int(np.sum(run["grid"][None] < run["length"][:, None])) for run in runs)
+    steps = restarts * particles * look * cfg.physics.substeps
+    motion = sum(int(run["length"].sum()) for run in runs) / cfg.physics.frame_rate_hz
+    return (f"cost: {steps / 1e6:.1f} M physics steps ({restarts} restarts of {particles} hypotheses x {look} frames) "
+            f"for {motion:.0f} s of motion, {seconds:.0f} s on {threads} threads: {threads * seconds / motion:.2f} "
+            f"core-seconds per second of motion ({steps / (seconds * threads) / 1e3:.0f} k steps/s a thread)")
+
+
 def ensemble(runs: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     """One split's runs of the same trajectories as one run whose risk is their mean: the hypotheses side by side
     (``fall_in``, ``weight``: (N, K P, G) from K runs of (N, P, G)), each run's weights scaled by 1 / K.
@@ -843,8 +858,9 @@ def compare_row(name: str, runs: dict[str, dict], pick: str, score_on: str, look
     on_pick = rules(runs[pick], look)
     chosen = best_rule(on_pick)
     f = pooled_figures([runs[pick], runs[score_on]], look)
+    scored = rules(runs[score_on], look)[chosen]
     return (f"| {name} | {chosen} | {on_pick[chosen]['precision']:.3f} | "
-            f"{rules(runs[score_on], look)[chosen]['precision']:.3f} | {f['precision']:.3f} / "
+            + " / ".join(f"{scored[k]:.3f}" for k in ("precision", "accuracy", "recall")) + f" | {f['precision']:.3f} / "
             f"{f['accuracy']:.3f} | {f['top']['precision']:.3f} / {f['top']['accuracy']:.3f} |")
 
 
@@ -853,7 +869,8 @@ def compare(paths: list[list[Path]], pick: str, score_on: str, look: int, mean: 
     precision there and on ``score_on``, and ``pooled``'s rule-free mean over both splits; ``mean``: a last row
     of their ``ensemble`` (the mean risk of the runs). Each row's runs: one, or several of disjoint samples
     joined (``read_runs``)."""
-    lines = ["| run | rule picked on " + pick + " | " + pick + " | " + score_on + " | pooled: mean over the rules "
+    lines = ["| run | rule picked on " + pick + " | " + pick + " | " + score_on + " (precision / accuracy / recall) | "
+             "pooled: mean over the rules "
              "(precision / accuracy) | pooled: best rule |", "|---|---|---:|---:|---:|---:|"]
     saved = [read_runs(group, (pick, score_on), look) for group in paths]
     lines += [compare_row(" + ".join(map(str, group)), runs, pick, score_on, look)
@@ -1072,6 +1089,10 @@ def main(argv=None) -> int:
             settings = {"args": np.array(json.dumps({k: getattr(args, k) for k in SIMULATION_ARGS}))}
             write_splits(args.save, {**runs, "run": settings})
     text = report(runs, args) + f"\n\n{time.perf_counter() - t0:.0f} s in all\n"
+    if not args.load:  # the simulation's cost, the labelling included where --relabel
+        cfg = SimConfig.from_dict(json.loads(str(inputs[args.score]["sim"])))
+        text += "\n" + cost_line(list(runs.values()), cfg, args.particles, args.look, time.perf_counter() - t0,
+                                 default_threads()) + "\n"
     print(text)
     if args.out:
         command = " ".join(argv or sys.argv[1:])

@@ -535,6 +535,19 @@ def test_ensemble_risk_is_the_mean_of_the_runs_risks_and_refuses_other_trajector
         twin_filter.ensemble([a, {**b, "t_stop": np.array([14])}])
 
 
+def test_cost_counts_every_restart_within_its_trajectory_against_the_motion(default_cfg):
+    """Two trajectories of 6 and 9 frames on the grid 0, 3, 6: 2 + 3 restarts, each 4 hypotheses x 10 frames x
+    the config's substeps; 15 frames at the frame rate; 2 threads for 3 s."""
+    cfg = default_cfg
+    run = {"grid": np.array([0, 3, 6]), "length": np.array([6, 9])}
+    line = twin_filter.cost_line([run], cfg, 4, 10, 3.0, 2)
+    steps = 5 * 4 * 10 * cfg.physics.substeps
+    motion = 15 / cfg.physics.frame_rate_hz
+    assert f"({5} restarts of 4 hypotheses x 10 frames)" in line, line
+    assert f"{2 * 3.0 / motion:.2f} core-seconds per second of motion" in line, line
+    assert f"({steps / 6.0 / 1e3:.0f} k steps/s a thread)" in line, line
+
+
 def test_joined_samples_score_as_their_trajectories_pooled_and_refuse_overlap(tmp_path, capsys):
     """Two disjoint samples' runs of one split (grids of 2 and 3 restarts): joined, every rule scores as the
     two runs' trajectories pooled (the shorter grid's padding alarms nothing), the per-trajectory arrays line
