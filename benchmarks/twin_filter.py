@@ -486,7 +486,8 @@ GROUPS = {"friction": slice(0, 1), "mass": slice(1, 2), "inertia": slice(2, 5), 
 
 
 def measured_params(params: np.ndarray, truth: np.ndarray, known: list[str], error: float, key: jax.Array,
-                    weight_error_n: float = 0.0, spread: bool = False, friction_error: float = 0.0) -> np.ndarray:
+                    weight_error_n: float = 0.0, spread: bool = False, friction_error: float = 0.0,
+                    spread_key: jax.Array | None = None) -> np.ndarray:
     """The hypotheses (N, K, 8) with the ``known`` groups of ``GROUPS`` set to each scenario's measured value:
     its truth (N, 8) with a relative Gaussian error of ``error`` on the mass (and one of ``weight_error_n``
     newtons on its weight), an error of ``error`` times the half-extent on the centre of mass, the same for
@@ -495,7 +496,8 @@ def measured_params(params: np.ndarray, truth: np.ndarray, known: list[str], err
     is a prior, not a fact: each hypothesis draws its own value around the same reading with the
     measurement's error (the reading itself as without it), which the motion seen then weighs.
     ``friction_error``: a measured friction's relative error (a tilt test's: the slope at which the object
-    starts to slide on the carrier); 0 reads the truth."""
+    starts to slide on the carrier); 0 reads the truth. ``key`` draws the readings (the world's: one robot has
+    one), ``spread_key`` (default ``key``) the hypotheses' draws around them (the filter's own)."""
     measured = truth.copy()
     noise = np.asarray(jax.random.normal(key, truth.shape)) * error
     mass, com = GROUPS["mass"], GROUPS["com"]
@@ -509,8 +511,9 @@ def measured_params(params: np.ndarray, truth: np.ndarray, known: list[str], err
     # (N, K, 8) one reading for every hypothesis, in the hypotheses' dtype (the spread's draws are made in it)
     reading = np.repeat(measured[:, None], params.shape[1], axis=1).astype(params.dtype)
     if spread:  # each hypothesis a draw of the truth given the reading (the error's distribution around it)
-        draw = np.asarray(jax.random.normal(jax.random.fold_in(key, 2), params.shape))
-        weigh = np.asarray(jax.random.normal(jax.random.fold_in(key, 3), params.shape[:2])) * weight_error_n
+        own = key if spread_key is None else spread_key
+        draw = np.asarray(jax.random.normal(jax.random.fold_in(own, 2), params.shape))
+        weigh = np.asarray(jax.random.normal(jax.random.fold_in(own, 3), params.shape[:2])) * weight_error_n
         reading[..., mass] = np.maximum(reading[..., mass] * (1.0 + error * draw[..., mass])
                                         + weigh[..., None] / GRAVITY, 0.01)
         reading[..., com] += error * draw[..., com]
@@ -625,9 +628,12 @@ def read_splits(path: Path, groups) -> dict[str, dict]:
         return {g: {k.partition("/")[2]: z[k] for k in z.files if k.startswith(g + "/")} for g in groups}
 
 
-def simulate_split(inputs: dict, split: str, args, key: jax.Array) -> dict[str, np.ndarray]:
+def simulate_split(inputs: dict, split: str, args, key: jax.Array, filter_key: jax.Array | None = None
+                   ) -> dict[str, np.ndarray]:
     """The filter on one split's ``split_inputs``, with what the scoring needs: the grid, each
-    trajectory's length and labels."""
+    trajectory's length and labels. ``key`` draws the world's errors (the readings; the sights' come from
+    ``args.seed``), ``filter_key`` (default ``key``) the filter's own randomness: the prior's draw, the
+    resamplings and the hypotheses' draws around the readings (``--filter-seed``)."""
     cfg = SimConfig.from_dict(json.loads(str(inputs["sim"])))
     scn = Scenario(**{k.partition(".")[2]: v for k, v in inputs.items() if k.startswith("scenario.")})
     length, pick = inputs["length"], inputs["pick"]
@@ -657,11 +663,12 @@ def simulate_split(inputs: dict, split: str, args, key: jax.Array) -> dict[str, 
         if args.tilt_noise:
             before[..., 3:5] = rng.normal(0.0, np.radians(args.tilt_noise), before.shape[:2] + (2,))
         slip = seen_motion(rollout, grid, args.slip_frames, noise[:, :-1], before, 1.0 / cfg.physics.frame_rate_hz)
-    k2, k1 = jax.random.split(key)  # k1 the prior's draw, k2 the resamplings'
+    own = key if filter_key is None else filter_key
+    k2, k1 = jax.random.split(own)  # k1 the prior's draw, k2 the resamplings'
     k3 = jax.random.fold_in(key, 1)  # the measurement's
     params = measured_params(prior_params(k1, cfg, pick.size, args.particles), true_params(cfg, scn), args.known,
                              args.known_error, k3, args.weight_error, vars(args).get("spread_known", False),
-                             vars(args).get("friction_error", 0.0))
+                             vars(args).get("friction_error", 0.0), jax.random.fold_in(own, 1))
     out = run_filter(sim, scn, rollout, grid, length, seen, noise[:, :-1], params, k2, args, desc=split, slip=slip)
     return {**out, "grid": grid, "length": length, "pick": pick, "t_stop": inputs["t_stop"],
             "failed": inputs["failed"].astype(bool), "agree": agree,
@@ -878,13 +885,23 @@ def compare(paths: list[list[Path]], pick: str, score_on: str, look: int, mean: 
     if mean:
         merged = {s: ensemble([runs[s] for runs in saved]) for s in (pick, score_on)}
         lines.append(compare_row(f"the mean risk of the {len(paths)}", merged, pick, score_on, look))
+        worlds = {world_seed(path) for group in paths for path in group}
+        if len(worlds) > 1:
+            lines.append(f"\nnote: the members saw different sights and readings (--seed {sorted(worlds, key=str)}): "
+                         "an ensemble no robot has; one robot's: one --seed, several --filter-seed")
     return "\n".join(lines)
+
+
+def world_seed(path: Path) -> int | None:
+    """The ``--seed`` a ``--save``d run drew its sights and readings with (None: saved without its settings)."""
+    settings = read_splits(path, ("run",))["run"]
+    return json.loads(str(settings["args"])).get("seed") if "args" in settings else None
 
 
 SIMULATION_ARGS = ("particles", "stride", "look", "sigma_mm", "sigma_deg", "resample_below", "shrink", "place_noise",
                    "tilt_noise", "velocity", "slip_frames", "seen_gain", "pose_gain", "turn_gain", "lift_gain",
                    "velocity_gain", "spin_gain", "tip_gain", "known", "known_error", "weight_error", "spread_known",
-                   "friction_error", "seat", "relabel", "seed")
+                   "friction_error", "seat", "relabel", "seed", "filter_seed")
 """The settings a ``--save``d run keeps (``--load`` reports them)."""
 
 
@@ -948,7 +965,12 @@ def add_sample_args(g) -> None:
     """Which trajectories are sampled, which split picks the rule and which scores it, whose labels."""
     g.add_argument("--dataset", default="data/paper")
     g.add_argument("--n", type=int, default=96, help="trajectories of each split (a seeded sample)")
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--seed", type=int, default=0,
+                   help="the sample's (without --inputs) and the world's draws: the sights' errors and the readings")
+    g.add_argument("--filter-seed", type=int, default=None, metavar="S",
+                   help="the filter's own draws (prior, resamplings, hypotheses around the readings; default "
+                   "--seed's): runs of one --seed and several filter seeds are one robot's ensemble (one set of "
+                   "sights and readings), of several --seeds are not")
     g.add_argument("--pick", default="val", choices=("train", "val", "test"), help="split the rule is chosen on")
     g.add_argument("--score", default="test", choices=("train", "val", "test"), help="split it is scored on")
     g.add_argument("--relabel", action="store_true",
@@ -1084,7 +1106,8 @@ def main(argv=None) -> int:
             write_splits(args.export, inputs)
             return 0
         keys = jax.random.split(jax.random.key(args.seed))
-        runs = {s: simulate_split(inputs[s], s, args, kk) for s, kk in zip(splits, keys)}
+        own = jax.random.split(jax.random.key(args.seed if args.filter_seed is None else args.filter_seed))
+        runs = {s: simulate_split(inputs[s], s, args, kk, ff) for s, kk, ff in zip(splits, keys, own)}
         if args.save:
             settings = {"args": np.array(json.dumps({k: getattr(args, k) for k in SIMULATION_ARGS}))}
             write_splits(args.save, {**runs, "run": settings})

@@ -158,6 +158,23 @@ def test_spread_measurements_scatter_the_hypotheses_around_the_one_reading():
     assert (cloud[..., [0, 2, 3, 4]] == 0).all()  # the groups not measured stay the hypotheses'
 
 
+def test_a_filter_seed_redraws_the_hypotheses_around_the_same_readings():
+    """--filter-seed: the hypotheses' draws around the readings come from ``spread_key``, the readings from
+    ``key``: two spread keys give other clouds about the same reading (one robot's), the default is ``key``."""
+    params = np.zeros((3, 4000, 8))
+    truth = np.tile(np.array([0.7, 0.5, 1.0, 1.0, 1.0, 0.1, -0.1, 0.0]), (3, 1))
+    key, known = jax.random.key(4), ["friction", "mass", "com"]
+    cloud = lambda spread_key: twin_filter.measured_params(params, truth, known, 0.05, key, spread=True,
+                                                           friction_error=0.05, spread_key=spread_key)
+    a, b = cloud(jax.random.key(11)), cloud(jax.random.key(12))
+    reading = twin_filter.measured_params(params, truth, known, 0.05, key, friction_error=0.05)[:, 0]
+    assert not np.array_equal(a, b)
+    for c in (a, b):
+        np.testing.assert_allclose(c[..., :2].mean(1), reading[:, :2], rtol=0.005)  # friction, mass: one reading
+        np.testing.assert_allclose(c[..., 5:].mean(1), reading[:, 5:], atol=0.005)
+    np.testing.assert_array_equal(cloud(None), cloud(key))
+
+
 def test_measured_friction_is_one_tilt_test_off_by_its_error_and_leaves_the_payload_as_it_was():
     params = np.zeros((2000, 3, 8))
     truth = np.tile(np.array([0.7, 0.5, 1.0, 1.0, 1.0, 0.1, -0.1, 0.0]), (2000, 1))
