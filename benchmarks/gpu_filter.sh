@@ -36,7 +36,8 @@
 #               before the motion; log row 90)
 #   fric288s1, lift288s1  the two with seed 1's draws (errors, prior, resamplings)
 #   fricjoin    fric288 on the two disjoint samples at once (filter_inputs_288.npz and _288b.npz: 576 of each split's
-#               578), each on half of the cores, joined (twin_filter.py --compare a+b); SEED the draws' seed
+#               578), each on half of the cores, joined (twin_filter.py --compare a+b); SEED the world's seed (sights,
+#               readings), FSEED the filter's (default SEED's): one robot's ensemble is one SEED's runs of several FSEEDs
 # known96 and knownerr96 ran on the CPU (2026-12-24, 940-960 s each on 2 cores; about 170 s expected on 16 threads,
 # 3x that for the 288 samples: 380 s each on one H200 host the same day; ownrobot288 took 740 s there, its outcomes
 # differing from the labels on 36 of 576 rollouts: that host's MuJoCo build); fric288 and lift288 ran on an H100 host
@@ -99,13 +100,13 @@ for s in ${STEPS:-fric288s1 lift288s1 fric288 lift288 exactbeta288 ownbeta288 ow
     fricjoin) # fric288 on both disjoint samples at once (a: filter_inputs_288.npz; b: filter_inputs_288b.npz, the
       # --export --skip of a: together 576 of each split's 578), each process pinned to half of the cores (the filter's
       # host-side numpy is serial), seed $SEED (default 0), then the two joined as one run (--compare a+b)
-      half=$(( $(nproc) / 2 )); sd=${SEED:-0}
-      ( taskset -cp 0-$(( half - 1 )) $BASHPID > /dev/null; step fricA$sd $lift --known mass com friction \
-        --friction-error 0.05 --seed "$sd" --save "$RES/fricA$sd.npz" ) &
-      ( taskset -cp $half-$(( 2 * half - 1 )) $BASHPID > /dev/null; step fricB$sd ${lift/filter_inputs_288.npz/filter_inputs_288b.npz} \
-        --known mass com friction --friction-error 0.05 --seed "$sd" --save "$RES/fricB$sd.npz" ) &
+      half=$(( $(nproc) / 2 )); sd=${SEED:-0}; fs=${FSEED:-$sd}; tag=$sd${FSEED:+f$FSEED}
+      ( taskset -cp 0-$(( half - 1 )) $BASHPID > /dev/null; step fricA$tag $lift --known mass com friction \
+        --friction-error 0.05 --seed "$sd" --filter-seed "$fs" --save "$RES/fricA$tag.npz" ) &
+      ( taskset -cp $half-$(( 2 * half - 1 )) $BASHPID > /dev/null; step fricB$tag ${lift/filter_inputs_288.npz/filter_inputs_288b.npz} \
+        --known mass com friction --friction-error 0.05 --seed "$sd" --filter-seed "$fs" --save "$RES/fricB$tag.npz" ) &
       wait
-      python3 benchmarks/twin_filter.py --compare "$RES/fricA$sd.npz+$RES/fricB$sd.npz" > "$RES/fricjoin$sd.md" 2>&1 ;;
+      python3 benchmarks/twin_filter.py --compare "$RES/fricA$tag.npz+$RES/fricB$tag.npz" > "$RES/fricjoin$tag.md" 2>&1 ;;
     knownall) step knownall --inputs runs/filter_inputs_all.npz --particles 16 --known mass com ;;
     *) echo "unknown step $s" >> "$RES/times.log" ;;
   esac

@@ -534,36 +534,39 @@ def true_params(cfg: SimConfig, scn: Scenario) -> np.ndarray:
 
 
 def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.ndarray, noise: np.ndarray,
-               params: np.ndarray, key: jax.Array, args, desc: str | None = None,
+               params: np.ndarray, key: jax.Array | list[jax.Array], args, desc: str | None = None,
                slip: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The particle filter over every trajectory, one grid frame at a time (all trajectories in one batch).
 
     Args:
       seen: (N, G, 9) the pose seen a stride after each grid frame (``seen_poses``).
       noise: (N, G, 6) the seen state's error at each grid frame (``restart_step``), the place's also in ``seen``.
-      params: (N, K, 8) the initial hypotheses (``prior_params``); ``key`` the resamplings'.
+      params: (N, M K, 8) the initial hypotheses (``prior_params``) of M members of K each, side by side.
+      key: the resamplings' ``jax.random`` key, or one per member (M of them): M independent filters of the same
+        sights, weighed and resampled each among its own K, their risks averaged (an ensemble; one key: M = 1).
       args: ``look``, ``stride``, ``sigma_mm``, ``sigma_deg``, ``resample_below``, ``shrink``, ``velocity``,
         ``seat`` and for ``own`` the gains (the CLI's; ``GAINS``, ``StateGains.from_args``).
       slip: (N, G, 6) the object's motion on the carrier seen at each grid frame (``seen_motion``; for the
         ``seen`` velocity, and blended into each hypothesis's own by ``seen_gain`` for ``own``).
     Returns:
-      ``fall_in`` (N, K, G) each hypothesis's frames to a fall, ``weight`` (N, K, G) the weights it had
-      when it was restarted (from the places seen before; they sum to 1), ``params`` (N, K, 8) the final
-      hypotheses, ``resampled`` (N,) how often.
+      ``fall_in`` (N, M K, G) each hypothesis's frames to a fall, ``weight`` (N, M K, G) the weights it had
+      when it was restarted (from the places seen before; each member's sum to 1 / M), ``params`` (N, M K, 8)
+      the final hypotheses, ``resampled`` (N,) how often (M = 1; else (N, M), per member).
     """
-    (n, k), g_all = params.shape[:2], grid.size
+    keys = list(key) if isinstance(key, (list, tuple)) else [key]
+    (n, mk), g_all = params.shape[:2], grid.size
+    members, k = len(keys), mk // len(keys)
     params = params.copy()
     bounds = param_bounds(sim.cfg)
-    logw = np.zeros((n, k))
-    fall_in, weight = np.full((n, k, g_all), args.look + 1), np.zeros((n, k, g_all))
-    resampled = np.zeros(n, np.int64)
+    logw = np.zeros((n, mk))
+    fall_in, weight = np.full((n, mk, g_all), args.look + 1), np.zeros((n, mk, g_all))
+    resampled = np.zeros((n, members), np.int64)
     gains = StateGains.from_args(args)
-    own = {"slip": np.zeros((n, k, 6)), "pose": np.full((n, k, 7), np.nan)}  # each hypothesis's state on the
+    own = {"slip": np.zeros((n, mk, 6)), "pose": np.full((n, mk, 7), np.nan)}  # each hypothesis's state on the
     # carrier (--velocity own): at rest at frame 0, where it is seen
     for g in tqdm(range(g_all), desc=f"{desc}: frames", unit="frame", disable=desc is None):
         rows = np.nonzero(grid[g] < length)[0]
-        w = np.exp(logw[rows] - logw[rows].max(1, keepdims=True))
-        weight[rows, :, g] = w / w.sum(1, keepdims=True)
+        weight[rows, :, g] = member_weights(logw[rows], members)
         start_slip = restart_slip(args.velocity, gains.seen_gain, slip, own["slip"], rows, g)
         fall_in[rows, :, g], pose, moved = restart_step(sim, scn, params[rows], rollout, rows, int(grid[g]),
                                                          args.look, args.stride, noise[rows, g], args.velocity,
@@ -574,15 +577,29 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
         later = grid[g] + args.stride < length[rows]
         ll = pose_loglik(pose, seen[rows, g][:, None], args.sigma_mm * 1e-3, np.radians(args.sigma_deg))
         logw[rows] += np.where(later[:, None], ll, 0.0)
-        w = np.exp(logw[rows] - logw[rows].max(1, keepdims=True))
-        low = rows[(w.sum(1) ** 2 / np.sum(w ** 2, 1)) < args.resample_below * k]
-        if low.size and args.resample_below > 0:
-            key, sub = jax.random.split(key)
-            params[low], logw[low], idx = resample(sub, logw[low], params[low], bounds, args.shrink)
-            for a in own.values():
-                a[low] = np.take_along_axis(a[low], idx[..., None], axis=1)
-            resampled[low] += 1
-    return {"fall_in": fall_in, "weight": weight, "params": params, "resampled": resampled}
+        for m in range(members):  # each member resamples among its own hypotheses, with its own key
+            cols = np.arange(m * k, (m + 1) * k)
+            w = np.exp(logw[rows][:, cols] - logw[rows][:, cols].max(1, keepdims=True))
+            low = rows[(w.sum(1) ** 2 / np.sum(w ** 2, 1)) < args.resample_below * k]
+            if low.size and args.resample_below > 0:
+                keys[m], sub = jax.random.split(keys[m])
+                at = np.ix_(low, cols)
+                params[at], logw[at], idx = resample(sub, logw[at], params[at], bounds, args.shrink)
+                for a in own.values():
+                    a[at] = np.take_along_axis(a[at], idx[..., None], axis=1)
+                resampled[low, m] += 1
+    return {"fall_in": fall_in, "weight": weight, "params": params,
+            "resampled": resampled[:, 0] if members == 1 else resampled}
+
+
+def member_weights(logw: np.ndarray, members: int) -> np.ndarray:
+    """(M', M K) the normalised weights of log-weights ``logw`` (M', M K) of ``members`` side by side: each
+    member's K sum to 1 / M (one member: to 1, as ``ensemble`` of M runs scales theirs)."""
+    parts = []
+    for part in np.split(logw, members, axis=1):
+        w = np.exp(part - part.max(1, keepdims=True))
+        parts.append(w / w.sum(1, keepdims=True))
+    return parts[0] if members == 1 else np.concatenate(parts, axis=1) / members
 
 
 def restart_slip(velocity: str, gain: float, slip: np.ndarray | None, own: np.ndarray, rows: np.ndarray, g: int
@@ -628,12 +645,13 @@ def read_splits(path: Path, groups) -> dict[str, dict]:
         return {g: {k.partition("/")[2]: z[k] for k in z.files if k.startswith(g + "/")} for g in groups}
 
 
-def simulate_split(inputs: dict, split: str, args, key: jax.Array, filter_key: jax.Array | None = None
-                   ) -> dict[str, np.ndarray]:
+def simulate_split(inputs: dict, split: str, args, key: jax.Array,
+                   filter_key: jax.Array | list[jax.Array] | None = None) -> dict[str, np.ndarray]:
     """The filter on one split's ``split_inputs``, with what the scoring needs: the grid, each
     trajectory's length and labels. ``key`` draws the world's errors (the readings; the sights' come from
     ``args.seed``), ``filter_key`` (default ``key``) the filter's own randomness: the prior's draw, the
-    resamplings and the hypotheses' draws around the readings (``--filter-seed``)."""
+    resamplings and the hypotheses' draws around the readings (``--filter-seed``); a list of them: that many
+    members of one ensemble (``--members``, ``run_filter``), the same sights and readings for all."""
     cfg = SimConfig.from_dict(json.loads(str(inputs["sim"])))
     scn = Scenario(**{k.partition(".")[2]: v for k, v in inputs.items() if k.startswith("scenario.")})
     length, pick = inputs["length"], inputs["pick"]
@@ -663,13 +681,18 @@ def simulate_split(inputs: dict, split: str, args, key: jax.Array, filter_key: j
         if args.tilt_noise:
             before[..., 3:5] = rng.normal(0.0, np.radians(args.tilt_noise), before.shape[:2] + (2,))
         slip = seen_motion(rollout, grid, args.slip_frames, noise[:, :-1], before, 1.0 / cfg.physics.frame_rate_hz)
-    own = key if filter_key is None else filter_key
-    k2, k1 = jax.random.split(own)  # k1 the prior's draw, k2 the resamplings'
-    k3 = jax.random.fold_in(key, 1)  # the measurement's
-    params = measured_params(prior_params(k1, cfg, pick.size, args.particles), true_params(cfg, scn), args.known,
-                             args.known_error, k3, args.weight_error, vars(args).get("spread_known", False),
-                             vars(args).get("friction_error", 0.0), jax.random.fold_in(own, 1))
-    out = run_filter(sim, scn, rollout, grid, length, seen, noise[:, :-1], params, k2, args, desc=split, slip=slip)
+    owns = [key] if filter_key is None else list(filter_key) if isinstance(filter_key, list) else [filter_key]
+    k3 = jax.random.fold_in(key, 1)  # the measurement's: one robot's readings, every member's
+    parts, resampling = [], []
+    for own in owns:
+        k2, k1 = jax.random.split(own)  # k1 the prior's draw, k2 the resamplings'
+        parts.append(measured_params(prior_params(k1, cfg, pick.size, args.particles), true_params(cfg, scn),
+                                     args.known, args.known_error, k3, args.weight_error,
+                                     vars(args).get("spread_known", False), vars(args).get("friction_error", 0.0),
+                                     jax.random.fold_in(own, 1)))
+        resampling.append(k2)
+    out = run_filter(sim, scn, rollout, grid, length, seen, noise[:, :-1], np.concatenate(parts, axis=1),
+                     resampling if len(owns) > 1 else resampling[0], args, desc=split, slip=slip)
     return {**out, "grid": grid, "length": length, "pick": pick, "t_stop": inputs["t_stop"],
             "failed": inputs["failed"].astype(bool), "agree": agree,
             **{k: inputs[k] for k in ("relabelled", "flipped") if k in inputs}}
@@ -758,7 +781,9 @@ def report(runs: dict[str, dict], args) -> str:
     on_pick, on_score = rules(runs[args.pick], args.look), rules(runs[args.score], args.look)
     chosen = best_rule(on_pick)
     sc = runs[args.score]
-    head = (f"{args.particles} hypotheses per trajectory from the prior, restarted every {args.stride} frames for "
+    members, first = vars(args).get("members", 1), vars(args).get("filter_seed")
+    ensemble_text = f"{members} filters (one ensemble, filter seeds {args.seed if first is None else first} on) of "
+    head = ((ensemble_text if members > 1 else "") + f"{args.particles} hypotheses per trajectory from the prior, restarted every {args.stride} frames for "
             f"{args.look} frames, likelihood sigma {args.sigma_mm:g} mm and {args.sigma_deg:g} deg, resampled below "
             f"an effective share of "
             f"{args.resample_below:g} (jitter h = {args.shrink:g}); place noise {args.place_noise} mm, tilt noise "
@@ -901,7 +926,7 @@ def world_seed(path: Path) -> int | None:
 SIMULATION_ARGS = ("particles", "stride", "look", "sigma_mm", "sigma_deg", "resample_below", "shrink", "place_noise",
                    "tilt_noise", "velocity", "slip_frames", "seen_gain", "pose_gain", "turn_gain", "lift_gain",
                    "velocity_gain", "spin_gain", "tip_gain", "known", "known_error", "weight_error", "spread_known",
-                   "friction_error", "seat", "relabel", "seed", "filter_seed")
+                   "friction_error", "seat", "relabel", "seed", "filter_seed", "members")
 """The settings a ``--save``d run keeps (``--load`` reports them)."""
 
 
@@ -981,6 +1006,10 @@ def add_sample_args(g) -> None:
 def add_filter_args(g) -> None:
     """The particle filter: hypotheses, restarts, likelihood, resampling."""
     g.add_argument("--particles", type=int, default=16, help="hypotheses of the hidden constants per trajectory")
+    g.add_argument("--members", type=int, default=1, metavar="M",
+                   help="M filters of --particles each on the same sights and readings, filter seeds --filter-seed "
+                   "(default --seed) + 0 .. M - 1, their risks averaged: one robot's ensemble in one run (the mean "
+                   "of M runs of those filter seeds, bit for bit)")
     g.add_argument("--stride", type=int, default=3)
     g.add_argument("--look", type=int, default=45)
     g.add_argument("--sigma-mm", type=float, default=2.0,
@@ -1063,6 +1092,8 @@ def main(argv=None) -> int:
         p.error("--pick and --score must differ (the rule is chosen on one, scored on the other)")
     if not 0 < args.stride < args.look:
         p.error("--stride must be positive and below --look (a restart is checked a stride later)")
+    if args.members < 1 or args.particles < 1:
+        p.error("--members and --particles must be at least 1 (filters, and hypotheses a filter)")
     if args.slip_frames < 1:
         p.error("--slip-frames must be at least 1 (the sights it differences lie that many frames apart)")
     if args.friction_error and "friction" not in args.known or not 0 <= args.friction_error < 1:
@@ -1106,15 +1137,17 @@ def main(argv=None) -> int:
             write_splits(args.export, inputs)
             return 0
         keys = jax.random.split(jax.random.key(args.seed))
-        own = jax.random.split(jax.random.key(args.seed if args.filter_seed is None else args.filter_seed))
-        runs = {s: simulate_split(inputs[s], s, args, kk, ff) for s, kk, ff in zip(splits, keys, own)}
+        first = args.seed if args.filter_seed is None else args.filter_seed
+        own = [jax.random.split(jax.random.key(first + m)) for m in range(args.members)]  # member m: filter seed + m
+        runs = {s: simulate_split(inputs[s], s, args, keys[i], [o[i] for o in own] if args.members > 1 else own[0][i])
+                for i, s in enumerate(splits)}
         if args.save:
             settings = {"args": np.array(json.dumps({k: getattr(args, k) for k in SIMULATION_ARGS}))}
             write_splits(args.save, {**runs, "run": settings})
     text = report(runs, args) + f"\n\n{time.perf_counter() - t0:.0f} s in all\n"
     if not args.load:  # the simulation's cost, the labelling included where --relabel
         cfg = SimConfig.from_dict(json.loads(str(inputs[args.score]["sim"])))
-        text += "\n" + cost_line(list(runs.values()), cfg, args.particles, args.look, time.perf_counter() - t0,
+        text += "\n" + cost_line(list(runs.values()), cfg, args.particles * args.members, args.look, time.perf_counter() - t0,
                                  default_threads()) + "\n"
     print(text)
     if args.out:

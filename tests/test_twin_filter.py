@@ -394,6 +394,38 @@ def test_own_state_filter_of_the_true_hypothesis_repeats_the_rollout(default_cfg
     assert moving.sum() >= 5 and near(out) > near(blind) + 0.3, (near(out), near(blind))
 
 
+def test_members_side_by_side_are_the_ensemble_of_their_separate_runs(default_cfg, native_sim, native_batch):
+    """Two members of 2 hypotheses in one ``run_filter`` (resampled at every unequal weighing, each among its own
+    with its own key) give, bit for bit, the ``ensemble`` of the two members run apart: one robot's ensemble in
+    one run; each member's weights sum to 1 / 2."""
+    scn, rollout = native_batch
+    rows = np.arange(6)
+    t = np.asarray(rollout.time).shape[1]
+    t_fail = np.asarray(rollout.fail_frame)[rows]
+    length = np.where(t_fail >= 0, t_fail + 1, t)
+    stride, look = 5, 15
+    grid = np.arange(0, t - 3, stride)
+    sub = rollout_rows(rollout, rows)
+    seen = twin_filter.seen_poses(sub, np.broadcast_to(np.minimum(grid + stride, t - 1), (rows.size, grid.size)))
+    noise = np.zeros((rows.size, grid.size, 6))
+    args = SimpleNamespace(look=look, stride=stride, sigma_mm=2.0, sigma_deg=float("inf"), resample_below=1.0,
+                           shrink=0.2, velocity="own", seen_gain=0.0, pose_gain=0.5, velocity_gain=0.3)
+    params = [twin_filter.prior_params(jax.random.key(10 + m), default_cfg, rows.size, 2) for m in range(2)]
+    keys = [jax.random.key(20 + m) for m in range(2)]
+    run = lambda p, key: twin_filter.run_filter(native_sim, scn.take(rows), sub, grid, length, seen, noise, p, key,
+                                                args)
+    apart = [run(p, key) for p, key in zip(params, keys)]
+    both = run(np.concatenate(params, axis=1), keys)
+    merged = twin_filter.ensemble([{**a, "grid": grid, "pick": rows, "failed": t_fail >= 0, "t_stop": t_fail}
+                                   for a in apart])
+    np.testing.assert_array_equal(both["fall_in"], merged["fall_in"])
+    np.testing.assert_array_equal(both["weight"], merged["weight"])
+    np.testing.assert_array_equal(both["resampled"], np.stack([a["resampled"] for a in apart], 1))
+    assert both["resampled"].max() > 0, "the members resampled"
+    inside = grid[None] < length[:, None]
+    np.testing.assert_allclose(both["weight"][:, :2].sum(1)[inside], 0.5)
+
+
 def test_pose_innovation_known_answers():
     """The seen pose's difference from a hypothesis's own prediction, in the carrier's frame: the place's
     difference and the rotation about the carrier's axis between them, whatever the carrier's pose; 0 where the
@@ -612,6 +644,7 @@ def test_joined_samples_score_as_their_trajectories_pooled_and_refuse_overlap(tm
     (["--velocity", "own", "--seen-gain", "1.2"], "--seen-gain must lie in [0, 1]"),
     (["--inputs", "no/such/export.npz"], "no such file: no/such/export.npz"),
     (["--mean"], "--mean goes with --compare"),
+    (["--members", "0"], "--members and --particles must be at least 1"),
 ])
 def test_bad_settings_are_refused_with_a_reason(capsys, argv, says):
     """The CLI refuses out-of-range gains, gains without the state filter and missing files before it
