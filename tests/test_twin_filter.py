@@ -40,15 +40,23 @@ def test_true_params_round_trip_to_the_scenario(default_cfg, native_batch):
     np.testing.assert_array_equal(back.object_xy, scn.object_xy)  # what is seen stays
 
 
-def test_true_hypothesis_repeats_the_rollout_and_keeps_the_top_weight(default_cfg, native_sim, native_batch):
-    scn, rollout = native_batch
-    rows = np.arange(8)
+def filter_case(rollout, n: int, stride: int):
+    """The first ``n`` rollouts as a filter's inputs, restarted every ``stride`` frames: their rows, labels
+    (``t_fail``, -1: none), lengths, the grid, the rollouts themselves and the poses seen a stride on."""
+    rows = np.arange(n)
     t = np.asarray(rollout.time).shape[1]
     t_fail = np.asarray(rollout.fail_frame)[rows]
     length = np.where(t_fail >= 0, t_fail + 1, t)
-    grid, stride, look = np.arange(0, t - 3, 10), 10, 20
+    grid = np.arange(0, t - 3, stride)
     sub = rollout_rows(rollout, rows)
     seen = twin_filter.seen_poses(sub, np.broadcast_to(np.minimum(grid + stride, t - 1), (rows.size, grid.size)))
+    return rows, t_fail, length, grid, sub, seen
+
+
+def test_true_hypothesis_repeats_the_rollout_and_keeps_the_top_weight(default_cfg, native_sim, native_batch):
+    scn, rollout = native_batch
+    stride, look = 10, 20
+    rows, t_fail, length, grid, sub, seen = filter_case(rollout, 8, stride)
     prior = twin_filter.prior_params(jax.random.key(1), default_cfg, rows.size, 3)
     params = np.concatenate([twin_filter.true_params(default_cfg, scn.take(rows))[:, None], prior], axis=1)
     args = SimpleNamespace(look=look, stride=stride, sigma_mm=2.0, sigma_deg=2.0, resample_below=0.0, shrink=0.2,
@@ -362,14 +370,8 @@ def test_own_state_filter_of_the_true_hypothesis_repeats_the_rollout(default_cfg
     round trip; its prediction is the seen pose, so a velocity gain corrects nothing); a wrong hypothesis
     resampled into the truth takes the truth's state with it, and the carried velocity alone foresees less."""
     scn, rollout = native_batch
-    rows = np.arange(8)
-    t = np.asarray(rollout.time).shape[1]
-    t_fail = np.asarray(rollout.fail_frame)[rows]
-    length = np.where(t_fail >= 0, t_fail + 1, t)
-    stride, look = 5, 20
-    grid = np.arange(0, t - 3, stride)  # own: each restart continues the last one's, so one a stride
-    sub = rollout_rows(rollout, rows)
-    seen = twin_filter.seen_poses(sub, np.broadcast_to(np.minimum(grid + stride, t - 1), (rows.size, grid.size)))
+    stride, look = 5, 20  # own: each restart continues the last one's, so one a stride
+    rows, t_fail, length, grid, sub, seen = filter_case(rollout, 8, stride)
     wrong = twin_filter.prior_params(jax.random.key(3), default_cfg, rows.size, 1)
     params = np.concatenate([twin_filter.true_params(default_cfg, scn.take(rows))[:, None], wrong], axis=1)
     noise = np.zeros((rows.size, grid.size, 6))
@@ -399,14 +401,8 @@ def test_members_side_by_side_are_the_ensemble_of_their_separate_runs(default_cf
     with its own key) give, bit for bit, the ``ensemble`` of the two members run apart: one robot's ensemble in
     one run; each member's weights sum to 1 / 2."""
     scn, rollout = native_batch
-    rows = np.arange(6)
-    t = np.asarray(rollout.time).shape[1]
-    t_fail = np.asarray(rollout.fail_frame)[rows]
-    length = np.where(t_fail >= 0, t_fail + 1, t)
     stride, look = 5, 15
-    grid = np.arange(0, t - 3, stride)
-    sub = rollout_rows(rollout, rows)
-    seen = twin_filter.seen_poses(sub, np.broadcast_to(np.minimum(grid + stride, t - 1), (rows.size, grid.size)))
+    rows, t_fail, length, grid, sub, seen = filter_case(rollout, 6, stride)
     noise = np.zeros((rows.size, grid.size, 6))
     args = SimpleNamespace(look=look, stride=stride, sigma_mm=2.0, sigma_deg=float("inf"), resample_below=1.0,
                            shrink=0.2, velocity="own", seen_gain=0.0, pose_gain=0.5, velocity_gain=0.3)
