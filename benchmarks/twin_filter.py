@@ -781,9 +781,7 @@ def report(runs: dict[str, dict], args) -> str:
     on_pick, on_score = rules(runs[args.pick], args.look), rules(runs[args.score], args.look)
     chosen = best_rule(on_pick)
     sc = runs[args.score]
-    members, first = vars(args).get("members", 1), vars(args).get("filter_seed")
-    ensemble_text = f"{members} filters (one ensemble, filter seeds {args.seed if first is None else first} on) of "
-    head = ((ensemble_text if members > 1 else "") + f"{args.particles} hypotheses per trajectory from the prior, restarted every {args.stride} frames for "
+    head = (members_text(args) + f"{args.particles} hypotheses per trajectory from the prior, restarted every {args.stride} frames for "
             f"{args.look} frames, likelihood sigma {args.sigma_mm:g} mm and {args.sigma_deg:g} deg, resampled below "
             f"an effective share of "
             f"{args.resample_below:g} (jitter h = {args.shrink:g}); place noise {args.place_noise} mm, tilt noise "
@@ -827,6 +825,14 @@ def cost_line(runs: list[dict[str, np.ndarray]], cfg: SimConfig, particles: int,
     return (f"cost: {steps / 1e6:.1f} M physics steps ({restarts} restarts of {particles} hypotheses x {look} frames) "
             f"for {motion:.0f} s of motion, {seconds:.0f} s on {threads} threads: {threads * seconds / motion:.2f} "
             f"core-seconds per second of motion ({steps / (seconds * threads) / 1e3:.0f} k steps/s a thread)")
+
+
+def members_text(args) -> str:
+    """How ``report`` names an ensemble run (``--members`` above 1; else nothing)."""
+    members, first = vars(args).get("members", 1), vars(args).get("filter_seed")
+    if members == 1:
+        return ""
+    return f"{members} filters (one ensemble, filter seeds {args.seed if first is None else first} on) of "
 
 
 def ensemble(runs: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
