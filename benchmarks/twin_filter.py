@@ -814,17 +814,19 @@ def report(runs: dict[str, dict], args) -> str:
 
 
 def cost_line(runs: list[dict[str, np.ndarray]], cfg: SimConfig, particles: int, look: int, seconds: float,
-              threads: int) -> str:
+              threads: int, cpu_seconds: float) -> str:
     """What the filter cost against the motion it followed: every restart (a grid frame within its trajectory)
     replays ``particles`` hypotheses for ``look`` frames of ``cfg.physics.substeps`` steps; ``seconds`` of wall
-    time on ``threads`` threads for the runs' frames at ``cfg.physics.frame_rate_hz``, as core-seconds per second
-    of motion (how many cores one trajectory's filter needs to keep up with the robot, this implementation)."""
+    time on ``threads`` threads and ``cpu_seconds`` of the process's CPU time (all its threads) for the runs'
+    frames at ``cfg.physics.frame_rate_hz``: CPU-seconds per second of motion, what one trajectory's filter
+    needs to keep up with the robot (this implementation; wall x threads counts idle and shared cores too)."""
     restarts = sum(int(np.sum(run["grid"][None] < run["length"][:, None])) for run in runs)
     steps = restarts * particles * look * cfg.physics.substeps
     motion = sum(int(run["length"].sum()) for run in runs) / cfg.physics.frame_rate_hz
     return (f"cost: {steps / 1e6:.1f} M physics steps ({restarts} restarts of {particles} hypotheses x {look} frames) "
-            f"for {motion:.0f} s of motion, {seconds:.0f} s on {threads} threads: {threads * seconds / motion:.2f} "
-            f"core-seconds per second of motion ({steps / (seconds * threads) / 1e3:.0f} k steps/s a thread)")
+            f"for {motion:.0f} s of motion, {seconds:.0f} s on {threads} threads, {cpu_seconds:.0f} s of CPU time: "
+            f"{cpu_seconds / motion:.2f} CPU-seconds per second of motion ({steps / cpu_seconds / 1e3:.0f} k steps "
+            f"per CPU-second; wall x threads {threads * seconds / motion:.2f} per second of motion)")
 
 
 def members_text(args) -> str:
@@ -1125,7 +1127,7 @@ def main(argv=None) -> int:
         except ValueError as e:
             p.error(str(e))
         return 0
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     splits = (args.pick, args.score)
     if args.load:
         runs = read_splits(args.load, splits + ("run",))
@@ -1154,7 +1156,7 @@ def main(argv=None) -> int:
     if not args.load:  # the simulation's cost, the labelling included where --relabel
         cfg = SimConfig.from_dict(json.loads(str(inputs[args.score]["sim"])))
         text += "\n" + cost_line(list(runs.values()), cfg, args.particles * args.members, args.look, time.perf_counter() - t0,
-                                 default_threads()) + "\n"
+                                 default_threads(), time.process_time() - cpu0) + "\n"
     print(text)
     if args.out:
         command = " ".join(argv or sys.argv[1:])

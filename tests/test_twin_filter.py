@@ -582,15 +582,15 @@ def test_ensemble_risk_is_the_mean_of_the_runs_risks_and_refuses_other_trajector
 
 def test_cost_counts_every_restart_within_its_trajectory_against_the_motion(default_cfg):
     """Two trajectories of 6 and 9 frames on the grid 0, 3, 6: 2 + 3 restarts, each 4 hypotheses x 10 frames x
-    the config's substeps; 15 frames at the frame rate; 2 threads for 3 s."""
+    the config's substeps; 15 frames at the frame rate; 2 threads for 3 s of wall time, 4.5 s of CPU time."""
     cfg = default_cfg
     run = {"grid": np.array([0, 3, 6]), "length": np.array([6, 9])}
-    line = twin_filter.cost_line([run], cfg, 4, 10, 3.0, 2)
+    line = twin_filter.cost_line([run], cfg, 4, 10, 3.0, 2, 4.5)
     steps = 5 * 4 * 10 * cfg.physics.substeps
     motion = 15 / cfg.physics.frame_rate_hz
-    assert f"({5} restarts of 4 hypotheses x 10 frames)" in line, line
-    assert f"{2 * 3.0 / motion:.2f} core-seconds per second of motion" in line, line
-    assert f"({steps / 6.0 / 1e3:.0f} k steps/s a thread)" in line, line
+    assert "(5 restarts of 4 hypotheses x 10 frames)" in line, line
+    assert f"{4.5 / motion:.2f} CPU-seconds per second of motion" in line, line
+    assert f"({steps / 4.5 / 1e3:.0f} k steps per CPU-second; wall x threads {2 * 3.0 / motion:.2f}" in line, line
 
 
 def test_joined_samples_score_as_their_trajectories_pooled_and_refuse_overlap(tmp_path, capsys):
