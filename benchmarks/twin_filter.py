@@ -781,10 +781,9 @@ def report(runs: dict[str, dict], args) -> str:
     on_pick, on_score = rules(runs[args.pick], args.look), rules(runs[args.score], args.look)
     chosen = best_rule(on_pick)
     sc = runs[args.score]
-    head = (members_text(args) + f"{args.particles} hypotheses per trajectory from the prior, restarted every {args.stride} frames for "
-            f"{args.look} frames, likelihood sigma {args.sigma_mm:g} mm and {args.sigma_deg:g} deg, resampled below "
-            f"an effective share of "
-            f"{args.resample_below:g} (jitter h = {args.shrink:g}); place noise {args.place_noise} mm, tilt noise "
+    head = (members_text(args) + f"{args.particles} hypotheses per trajectory from the prior, restarted every "
+            f"{args.stride} frames for {args.look} frames, likelihood sigma {args.sigma_mm:g} mm and "
+            f"{args.sigma_deg:g} deg, resampled below an effective share of {args.resample_below:g} (jitter h = {args.shrink:g}); place noise {args.place_noise} mm, tilt noise "
             f"{vars(args).get('tilt_noise', 0.0)} deg" + (", seated" if vars(args).get("seat") else "")
             + f", velocity {vars(args).get('velocity', 'true')}"
             + (f" (slip over {args.slip_frames} frames)" if vars(args).get("velocity") == "seen" else "")
@@ -899,8 +898,8 @@ def compare_row(name: str, runs: dict[str, dict], pick: str, score_on: str, look
     chosen = best_rule(on_pick)
     f = pooled_figures([runs[pick], runs[score_on]], look)
     scored = rules(runs[score_on], look)[chosen]
-    return (f"| {name} | {chosen} | {on_pick[chosen]['precision']:.3f} | "
-            + " / ".join(f"{scored[k]:.3f}" for k in ("precision", "accuracy", "recall")) + f" | {f['precision']:.3f} / "
+    figures = " / ".join(f"{scored[k]:.3f}" for k in ("precision", "accuracy", "recall"))
+    return (f"| {name} | {chosen} | {on_pick[chosen]['precision']:.3f} | {figures} | {f['precision']:.3f} / "
             f"{f['accuracy']:.3f} | {f['top']['precision']:.3f} / {f['top']['accuracy']:.3f} |")
 
 
@@ -1093,6 +1092,16 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def simulate_splits(inputs: dict[str, dict], splits, args) -> dict[str, dict]:
+    """``simulate_split`` of each of ``splits``: the world's key from ``--seed``, the filter's from
+    ``--filter-seed`` (default ``--seed``), member m's from that seed + m (``--members``)."""
+    keys = jax.random.split(jax.random.key(args.seed))
+    first = args.seed if args.filter_seed is None else args.filter_seed
+    own = [jax.random.split(jax.random.key(first + m)) for m in range(args.members)]
+    return {s: simulate_split(inputs[s], s, args, keys[i], [o[i] for o in own] if args.members > 1 else own[0][i])
+            for i, s in enumerate(splits)}
+
+
 def main(argv=None) -> int:
     p = parser()
     args = p.parse_args(argv)
@@ -1144,19 +1153,15 @@ def main(argv=None) -> int:
         if args.export:
             write_splits(args.export, inputs)
             return 0
-        keys = jax.random.split(jax.random.key(args.seed))
-        first = args.seed if args.filter_seed is None else args.filter_seed
-        own = [jax.random.split(jax.random.key(first + m)) for m in range(args.members)]  # member m: filter seed + m
-        runs = {s: simulate_split(inputs[s], s, args, keys[i], [o[i] for o in own] if args.members > 1 else own[0][i])
-                for i, s in enumerate(splits)}
+        runs = simulate_splits(inputs, splits, args)
         if args.save:
             settings = {"args": np.array(json.dumps({k: getattr(args, k) for k in SIMULATION_ARGS}))}
             write_splits(args.save, {**runs, "run": settings})
     text = report(runs, args) + f"\n\n{time.perf_counter() - t0:.0f} s in all\n"
     if not args.load:  # the simulation's cost, the labelling included where --relabel
         cfg = SimConfig.from_dict(json.loads(str(inputs[args.score]["sim"])))
-        text += "\n" + cost_line(list(runs.values()), cfg, args.particles * args.members, args.look, time.perf_counter() - t0,
-                                 default_threads(), time.process_time() - cpu0) + "\n"
+        text += "\n" + cost_line(list(runs.values()), cfg, args.particles * args.members, args.look,
+                                 time.perf_counter() - t0, default_threads(), time.process_time() - cpu0) + "\n"
     print(text)
     if args.out:
         command = " ".join(argv or sys.argv[1:])
