@@ -577,19 +577,35 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
         later = grid[g] + args.stride < length[rows]
         ll = pose_loglik(pose, seen[rows, g][:, None], args.sigma_mm * 1e-3, np.radians(args.sigma_deg))
         logw[rows] += np.where(later[:, None], ll, 0.0)
-        for m in range(members):  # each member resamples among its own hypotheses, with its own key
-            cols = np.arange(m * k, (m + 1) * k)
-            w = np.exp(logw[rows][:, cols] - logw[rows][:, cols].max(1, keepdims=True))
-            low = rows[(w.sum(1) ** 2 / np.sum(w ** 2, 1)) < args.resample_below * k]
-            if low.size and args.resample_below > 0:
-                keys[m], sub = jax.random.split(keys[m])
-                at = np.ix_(low, cols)
-                params[at], logw[at], idx = resample(sub, logw[at], params[at], bounds, args.shrink)
-                for a in own.values():
-                    a[at] = np.take_along_axis(a[at], idx[..., None], axis=1)
-                resampled[low, m] += 1
+        for m in range(members if args.resample_below > 0 else 0):  # each member among its own, with its own key
+            keys[m], low = resample_member(keys[m], np.arange(m * k, (m + 1) * k), rows, logw, params, own, bounds,
+                                           args.resample_below, args.shrink)
+            resampled[low, m] += 1
     return {"fall_in": fall_in, "weight": weight, "params": params,
             "resampled": resampled[:, 0] if members == 1 else resampled}
+
+
+def resample_member(key: jax.Array, cols: np.ndarray, rows: np.ndarray, logw: np.ndarray, params: np.ndarray,
+                    own: dict[str, np.ndarray], bounds: np.ndarray, below: float, shrink: float
+                    ) -> tuple[jax.Array, np.ndarray]:
+    """One member's resampling, in place: of the trajectories ``rows`` (M,), those whose member hypotheses
+    ``cols`` (K,) have an effective share below ``below`` get them ``resample``d (``params``, ``logw`` and each
+    array of ``own`` (N, M K, ...), the state each hypothesis carries, along).
+
+    Returns:
+      The member's next key (split only where it resampled, as a run of its own does) and the rows resampled.
+    """
+    at = np.ix_(rows, cols)
+    w = np.exp(logw[at] - logw[at].max(1, keepdims=True))
+    low = rows[(w.sum(1) ** 2 / np.sum(w ** 2, 1)) < below * cols.size]
+    if not low.size:
+        return key, low
+    key, sub = jax.random.split(key)
+    at = np.ix_(low, cols)
+    params[at], logw[at], idx = resample(sub, logw[at], params[at], bounds, shrink)
+    for a in own.values():
+        a[at] = np.take_along_axis(a[at], idx[..., None], axis=1)
+    return key, low
 
 
 def member_weights(logw: np.ndarray, members: int) -> np.ndarray:
@@ -646,12 +662,12 @@ def read_splits(path: Path, groups) -> dict[str, dict]:
 
 
 def simulate_split(inputs: dict, split: str, args, key: jax.Array,
-                   filter_key: jax.Array | list[jax.Array] | None = None) -> dict[str, np.ndarray]:
+                   filter_keys: list[jax.Array] | None = None) -> dict[str, np.ndarray]:
     """The filter on one split's ``split_inputs``, with what the scoring needs: the grid, each
     trajectory's length and labels. ``key`` draws the world's errors (the readings; the sights' come from
-    ``args.seed``), ``filter_key`` (default ``key``) the filter's own randomness: the prior's draw, the
-    resamplings and the hypotheses' draws around the readings (``--filter-seed``); a list of them: that many
-    members of one ensemble (``--members``, ``run_filter``), the same sights and readings for all."""
+    ``args.seed``), ``filter_keys`` (default ``[key]``) the filter's own randomness, one key a member of one
+    ensemble (``--filter-seed``, ``--members``, ``run_filter``): the prior's draw, the resamplings and the
+    hypotheses' draws around the readings; the sights and readings are the same for all."""
     cfg = SimConfig.from_dict(json.loads(str(inputs["sim"])))
     scn = Scenario(**{k.partition(".")[2]: v for k, v in inputs.items() if k.startswith("scenario.")})
     length, pick = inputs["length"], inputs["pick"]
@@ -681,7 +697,7 @@ def simulate_split(inputs: dict, split: str, args, key: jax.Array,
         if args.tilt_noise:
             before[..., 3:5] = rng.normal(0.0, np.radians(args.tilt_noise), before.shape[:2] + (2,))
         slip = seen_motion(rollout, grid, args.slip_frames, noise[:, :-1], before, 1.0 / cfg.physics.frame_rate_hz)
-    owns = [key] if filter_key is None else list(filter_key) if isinstance(filter_key, list) else [filter_key]
+    owns = filter_keys or [key]
     k3 = jax.random.fold_in(key, 1)  # the measurement's: one robot's readings, every member's
     parts, resampling = [], []
     for own in owns:
@@ -692,7 +708,7 @@ def simulate_split(inputs: dict, split: str, args, key: jax.Array,
                                      jax.random.fold_in(own, 1)))
         resampling.append(k2)
     out = run_filter(sim, scn, rollout, grid, length, seen, noise[:, :-1], np.concatenate(parts, axis=1),
-                     resampling if len(owns) > 1 else resampling[0], args, desc=split, slip=slip)
+                     resampling, args, desc=split, slip=slip)
     return {**out, "grid": grid, "length": length, "pick": pick, "t_stop": inputs["t_stop"],
             "failed": inputs["failed"].astype(bool), "agree": agree,
             **{k: inputs[k] for k in ("relabelled", "flipped") if k in inputs}}
@@ -783,7 +799,8 @@ def report(runs: dict[str, dict], args) -> str:
     sc = runs[args.score]
     head = (members_text(args) + f"{args.particles} hypotheses per trajectory from the prior, restarted every "
             f"{args.stride} frames for {args.look} frames, likelihood sigma {args.sigma_mm:g} mm and "
-            f"{args.sigma_deg:g} deg, resampled below an effective share of {args.resample_below:g} (jitter h = {args.shrink:g}); place noise {args.place_noise} mm, tilt noise "
+            f"{args.sigma_deg:g} deg, resampled below an effective share of {args.resample_below:g} (jitter h = "
+            f"{args.shrink:g}); place noise {args.place_noise} mm, tilt noise "
             f"{vars(args).get('tilt_noise', 0.0)} deg" + (", seated" if vars(args).get("seat") else "")
             + f", velocity {vars(args).get('velocity', 'true')}"
             + (f" (slip over {args.slip_frames} frames)" if vars(args).get("velocity") == "seen" else "")
@@ -885,11 +902,13 @@ def joined(runs: list[dict[str, np.ndarray]], look: int) -> dict[str, np.ndarray
     return out
 
 
-def read_runs(group: list[Path], splits, look: int) -> dict[str, dict]:
+def read_runs(group: list[Path], splits, look: int) -> tuple[dict[str, dict], set]:
     """The ``splits`` of one ``--compare`` argument: one ``--save``d run, or several of disjoint samples
-    joined (``joined``)."""
-    saved = [read_splits(path, splits) for path in group]
-    return {s: saved[0][s] if len(saved) == 1 else joined([runs[s] for runs in saved], look) for s in splits}
+    joined (``joined``); and the ``--seed``s they drew their sights and readings with (None: saved without
+    their settings)."""
+    saved = [read_splits(path, tuple(splits) + ("run",)) for path in group]
+    seeds = {json.loads(str(runs["run"]["args"])).get("seed") if "args" in runs["run"] else None for runs in saved}
+    return {s: saved[0][s] if len(saved) == 1 else joined([runs[s] for runs in saved], look) for s in splits}, seeds
 
 
 def compare_row(name: str, runs: dict[str, dict], pick: str, score_on: str, look: int) -> str:
@@ -911,23 +930,17 @@ def compare(paths: list[list[Path]], pick: str, score_on: str, look: int, mean: 
     lines = ["| run | rule picked on " + pick + " | " + pick + " | " + score_on + " (precision / accuracy / recall) | "
              "pooled: mean over the rules "
              "(precision / accuracy) | pooled: best rule |", "|---|---|---:|---:|---:|---:|"]
-    saved = [read_runs(group, (pick, score_on), look) for group in paths]
+    saved, seeds = zip(*(read_runs(group, (pick, score_on), look) for group in paths))
     lines += [compare_row(" + ".join(map(str, group)), runs, pick, score_on, look)
               for group, runs in zip(paths, saved)]
     if mean:
         merged = {s: ensemble([runs[s] for runs in saved]) for s in (pick, score_on)}
         lines.append(compare_row(f"the mean risk of the {len(paths)}", merged, pick, score_on, look))
-        worlds = {world_seed(path) for group in paths for path in group}
+        worlds = set().union(*seeds)
         if len(worlds) > 1:
             lines.append(f"\nnote: the members saw different sights and readings (--seed {sorted(worlds, key=str)}): "
                          "an ensemble no robot has; one robot's: one --seed, several --filter-seed")
     return "\n".join(lines)
-
-
-def world_seed(path: Path) -> int | None:
-    """The ``--seed`` a ``--save``d run drew its sights and readings with (None: saved without its settings)."""
-    settings = read_splits(path, ("run",))["run"]
-    return json.loads(str(settings["args"])).get("seed") if "args" in settings else None
 
 
 SIMULATION_ARGS = ("particles", "stride", "look", "sigma_mm", "sigma_deg", "resample_below", "shrink", "place_noise",
@@ -1098,8 +1111,7 @@ def simulate_splits(inputs: dict[str, dict], splits, args) -> dict[str, dict]:
     keys = jax.random.split(jax.random.key(args.seed))
     first = args.seed if args.filter_seed is None else args.filter_seed
     own = [jax.random.split(jax.random.key(first + m)) for m in range(args.members)]
-    return {s: simulate_split(inputs[s], s, args, keys[i], [o[i] for o in own] if args.members > 1 else own[0][i])
-            for i, s in enumerate(splits)}
+    return {s: simulate_split(inputs[s], s, args, keys[i], [o[i] for o in own]) for i, s in enumerate(splits)}
 
 
 def main(argv=None) -> int:
