@@ -1094,6 +1094,12 @@ def add_file_args(g) -> None:
                    help="instead: write both splits' samples (scenarios and labels, a small .npz) for --inputs")
     g.add_argument("--skip", type=Path, default=None, help="sample none of the trajectories of this --export'ed file")
     g.add_argument("--inputs", type=Path, default=None, help="read the samples --export wrote, not the dataset")
+    g.add_argument("--only", default=None, choices=("train", "val", "test"),
+                   help="simulate and --save only this one of --pick and --score (the same draws as the run of both: "
+                   "one process a split, the files joined with --merge)")
+    g.add_argument("--merge", type=Path, nargs="+", default=None, metavar="F",
+                   help="instead: write the splits of the --only runs F ... (one run's settings) into the first "
+                   "path, one --save'd run of them all")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -1111,12 +1117,37 @@ def simulate_splits(inputs: dict[str, dict], splits, args) -> dict[str, dict]:
     keys = jax.random.split(jax.random.key(args.seed))
     first = args.seed if args.filter_seed is None else args.filter_seed
     own = [jax.random.split(jax.random.key(first + m)) for m in range(args.members)]
-    return {s: simulate_split(inputs[s], s, args, keys[i], [o[i] for o in own]) for i, s in enumerate(splits)}
+    only = vars(args).get("only")  # one split: its keys as in the run of both
+    return {s: simulate_split(inputs[s], s, args, keys[i], [o[i] for o in own]) for i, s in enumerate(splits)
+            if only in (None, s)}
 
 
-def main(argv=None) -> int:
-    p = parser()
-    args = p.parse_args(argv)
+def read_saved(path: Path) -> dict[str, dict]:
+    """Every group of a ``write_splits`` file (its splits and ``run``, the settings)."""
+    with np.load(path) as z:
+        names = {k.partition("/")[0] for k in z.files}
+    return read_splits(path, sorted(names))
+
+
+def merged_runs(paths: list[Path]) -> dict[str, dict]:
+    """The ``--only`` runs at ``paths`` as one ``--save``d run: the union of their splits.
+
+    Raises:
+      ValueError: two of them hold the same split, or they were run with other settings.
+    """
+    saved = [read_saved(path) for path in paths]
+    splits = [s for run in saved for s in run if s != "run"]
+    if len(set(splits)) != len(splits):
+        raise ValueError(f"--merge joins runs of different splits (--only); these hold {', '.join(splits)}")
+    settings = {str(run["run"].get("args", "")) for run in saved}
+    if len(settings) != 1:
+        raise ValueError("--merge joins the --only runs of one run's settings; these differ")
+    return {s: a for run in saved for s, a in run.items()}
+
+
+def check_args(p: argparse.ArgumentParser, args) -> None:
+    """Refuse (``p.error``: exit 2 with the reason) settings out of range, options without the ones they go
+    with and files that are not there, before anything is simulated."""
     if args.pick == args.score:
         p.error("--pick and --score must differ (the rule is chosen on one, scored on the other)")
     if not 0 < args.stride < args.look:
@@ -1135,13 +1166,29 @@ def main(argv=None) -> int:
         if not in_range or (value != gain.unused and args.velocity != "own"):
             p.error(f"--{gain.name.replace('_', '-')} must lie in {'[' if gain.closed else '('}0, 1] and goes with "
                     f"--velocity own ({gain.what})")
-    compared = [f for group in args.compare or [] for f in group]
+    compared = [f for group in args.compare or [] for f in group] + (args.merge or [])[1:]
     missing = [str(f) for f in [args.inputs, args.load, args.skip, *compared] if f and not f.is_file()]
     if missing:
         p.error(f"no such file: {', '.join(missing)} (--inputs and --skip read an --export, --load and --compare a "
                 "--save)")
     if args.mean and not args.compare:
         p.error("--mean goes with --compare (the mean risk of the runs it compares)")
+    if args.only and (args.only not in (args.pick, args.score) or not args.save or args.load or args.export):
+        p.error("--only names --pick or --score and goes with --save (one split simulated and kept, for --merge)")
+    if args.merge and len(args.merge) < 3:
+        p.error("--merge OUT F F ...: the file to write, then at least two --only runs")
+
+
+def main(argv=None) -> int:
+    p = parser()
+    args = p.parse_args(argv)
+    check_args(p, args)
+    if args.merge:
+        try:
+            write_splits(args.merge[0], merged_runs(args.merge[1:]))
+        except ValueError as e:
+            p.error(str(e))
+        return 0
     if args.compare:
         try:
             print(compare(args.compare, args.pick, args.score, args.look, args.mean))
@@ -1169,6 +1216,11 @@ def main(argv=None) -> int:
         if args.save:
             settings = {"args": np.array(json.dumps({k: getattr(args, k) for k in SIMULATION_ARGS}))}
             write_splits(args.save, {**runs, "run": settings})
+        if args.only:  # half a run: nothing to score until --merge joins the other split
+            cfg = SimConfig.from_dict(json.loads(str(inputs[args.only]["sim"])))
+            print(cost_line(list(runs.values()), cfg, args.particles * args.members, args.look,
+                            time.perf_counter() - t0, default_threads(), time.process_time() - cpu0))
+            return 0
     text = report(runs, args) + f"\n\n{time.perf_counter() - t0:.0f} s in all\n"
     if not args.load:  # the simulation's cost, the labelling included where --relabel
         cfg = SimConfig.from_dict(json.loads(str(inputs[args.score]["sim"])))

@@ -641,6 +641,9 @@ def test_joined_samples_score_as_their_trajectories_pooled_and_refuse_overlap(tm
     (["--inputs", "no/such/export.npz"], "no such file: no/such/export.npz"),
     (["--mean"], "--mean goes with --compare"),
     (["--members", "0"], "--members and --particles must be at least 1"),
+    (["--only", "test"], "--only names --pick or --score and goes with --save"),
+    (["--only", "train", "--save", "x.npz"], "--only names --pick or --score"),
+    (["--merge", "out.npz", "no/such/run.npz"], "no such file: no/such/run.npz"),
 ])
 def test_bad_settings_are_refused_with_a_reason(capsys, argv, says):
     """The CLI refuses out-of-range gains, gains without the state filter and missing files before it
@@ -648,3 +651,36 @@ def test_bad_settings_are_refused_with_a_reason(capsys, argv, says):
     with pytest.raises(SystemExit) as stop:
         twin_filter.main(argv)
     assert stop.value.code == 2 and says in capsys.readouterr().err
+
+
+def test_one_split_alone_draws_as_in_the_run_of_both_and_merges_back(tmp_path, monkeypatch, capsys):
+    """``--only``: ``simulate_splits`` simulates that split alone with the keys the run of both gives it (the
+    world's and each member's); ``--merge`` writes two such runs as one ``--save``d run, refusing a split held
+    twice and runs of other settings."""
+    calls = {}
+
+    def fake(inputs, split, args, key, own):
+        calls.setdefault(split, []).append((jax.random.key_data(key), [jax.random.key_data(k) for k in own]))
+        return {"x": np.array([len(calls)])}
+
+    monkeypatch.setattr(twin_filter, "simulate_split", fake)
+    args = SimpleNamespace(seed=3, filter_seed=None, members=2)
+    both = twin_filter.simulate_splits({"val": {}, "test": {}}, ("val", "test"), args)
+    alone = twin_filter.simulate_splits({"val": {}, "test": {}}, ("val", "test"), SimpleNamespace(**vars(args),
+                                                                                                   only="test"))
+    assert set(both) == {"val", "test"} and set(alone) == {"test"}
+    (key_both, own_both), (key_alone, own_alone) = calls["test"]
+    assert np.array_equal(key_both, key_alone) and len(own_alone) == 2
+    assert all(np.array_equal(a, b) for a, b in zip(own_both, own_alone))
+    run = lambda split, value, setting: {split: {"x": np.array([value])}, "run": {"args": np.array(setting)}}
+    twin_filter.write_splits(tmp_path / "v.npz", run("val", 1, '{"look": 45}'))
+    twin_filter.write_splits(tmp_path / "t.npz", run("test", 2, '{"look": 45}'))
+    twin_filter.write_splits(tmp_path / "t60.npz", run("test", 2, '{"look": 60}'))
+    assert twin_filter.main(["--merge", str(tmp_path / "m.npz"), str(tmp_path / "v.npz"), str(tmp_path / "t.npz")]) == 0
+    merged = twin_filter.read_saved(tmp_path / "m.npz")
+    assert merged["val"]["x"][0] == 1 and merged["test"]["x"][0] == 2 and "look" in str(merged["run"]["args"])
+    for others, says in (([tmp_path / "t.npz", tmp_path / "t.npz"], "different splits"),
+                         ([tmp_path / "v.npz", tmp_path / "t60.npz"], "settings; these differ")):
+        with pytest.raises(SystemExit) as stop:
+            twin_filter.main(["--merge", str(tmp_path / "x.npz"), *map(str, others)])
+        assert stop.value.code == 2 and says in capsys.readouterr().err
