@@ -51,589 +51,21 @@ from typing import NamedTuple
 
 import jax
 import numpy as np
-from tqdm import tqdm
 
 from prefail_jax.configkit import build_section
 from prefail_jax.labeling.config import LabelConfig
 from prefail_jax.labeling.dataset import load_dataset
 from prefail_jax.labeling.labeler import Labeler
-from prefail_jax.perception.camera import body_vertices
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.native import default_threads
-from prefail_jax.sim.scenario import bucket_tables, solid_inertia
 from prefail_jax.sim.simulator import Simulator
-from prefail_jax.sim.types import Scenario, SimState
-from prefail_jax.sim.world import GRAVITY, carried_velocity, compile_scene, in_frame, rotate
+from prefail_jax.sim.types import Scenario
+from prefail_jax.twin.constants import GROUPS, read_constants, true_params
+from prefail_jax.twin.filter import TwinConfig, member_draws, posterior_risk, run_filter
+from prefail_jax.twin.poses import seen_motion, seen_poses
+from prefail_jax.twin.state import VELOCITIES, StateGains
 
 from twin_ceiling import first_alarm, sample_split, score, table  # beside this script
-
-
-PARAMS = ("friction", "mass", "inertia_x", "inertia_y", "inertia_z", "com_x", "com_y", "com_z")
-"""The columns of a hypothesis (..., 8): contact friction, mass (kg), the inertia's factors on the solid
-body's and the centre of mass as a fraction of the half-extent, per axis."""
-
-
-def param_bounds(cfg: SimConfig) -> np.ndarray:
-    """(2, 8) the prior's ends of every column of ``PARAMS`` (the task's ranges; the contact friction's
-    from both surfaces' ends)."""
-    oc, pc = cfg.object, cfg.panel
-    lo_hi = [tuple(np.sqrt(np.multiply(oc.friction, pc.friction))), oc.mass] + [oc.inertia_scale] * 3 + \
-        [oc.com_offset_frac] * 3
-    return np.array(lo_hi, np.float64).T
-
-
-def prior_params(key: jax.Array, cfg: SimConfig, n: int, k: int) -> np.ndarray:
-    """(N, K, 8) hypotheses drawn from the task's prior: each surface's friction, the mass, the inertia
-    factors and the centre of mass uniform in their ranges (``sim.scenario``), the contact friction the
-    geometric mean of the two surfaces."""
-    oc, pc = cfg.object, cfg.panel
-    keys = jax.random.split(key, 5)
-    u = lambda i, rng, shape: np.asarray(jax.random.uniform(keys[i], shape, minval=rng[0], maxval=rng[1]))
-    mu = np.sqrt(u(0, oc.friction, (n, k)) * u(1, pc.friction, (n, k)))
-    return np.concatenate([mu[..., None], u(2, oc.mass, (n, k))[..., None], u(3, oc.inertia_scale, (n, k, 3)),
-                           u(4, oc.com_offset_frac, (n, k, 3))], axis=-1)
-
-
-def particle_scenarios(cfg: SimConfig, scn: Scenario, params: np.ndarray, rows: np.ndarray) -> Scenario:
-    """The scenarios ``rows`` (M,) under the hypotheses ``params`` (M, 8): everything seen kept (shape, size,
-    placement, motion), the hidden constants replaced (both surfaces at the contact friction)."""
-    out = scn.take(rows)
-    half, mass = np.asarray(out.object_half_size, np.float64), params[:, 1]
-    inertia = solid_inertia(bucket_tables(cfg), np.asarray(out.bucket), half, mass) * params[:, 2:5]
-    return out.replace(object_friction=params[:, 0], panel_friction=params[:, 0], object_mass=mass,
-                       object_inertia=inertia, object_com=half * params[:, 5:8])
-
-
-def resample(key: jax.Array, logw: np.ndarray, params: np.ndarray, bounds: np.ndarray, shrink: float
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Systematic resampling with Liu-West jitter, per trajectory.
-
-    Args:
-      key: ``jax.random`` key of this step.
-      logw: (M, K) log-weights of M trajectories' hypotheses.
-      params: (M, K, 8) the hypotheses.
-      bounds: (2, 8) the prior's ends (the jittered hypotheses are clipped into them).
-      shrink: h in (0, 1): each copy moves towards the weighted mean by 1 - sqrt(1 - h^2) and gets a
-        Gaussian kick of h times the weighted spread, so the cloud keeps its mean and variance.
-    Returns:
-      (M, K, 8) the new hypotheses, (M, K) log-weights 0 and (M, K) the hypothesis each was copied from (the
-      index into K: what else a hypothesis carries goes along).
-    """
-    m, k = logw.shape
-    k1, k2 = jax.random.split(key)
-    w = np.exp(logw - logw.max(1, keepdims=True))
-    w /= w.sum(1, keepdims=True)
-    u = (np.arange(k) + np.asarray(jax.random.uniform(k1, (m, 1)))) / k
-    idx = np.minimum(np.sum(np.cumsum(w, 1)[:, None, :] < u[..., None], axis=-1), k - 1)  # searchsorted per row
-    mean = np.einsum("mk,mkp->mp", w, params)[:, None]
-    spread = np.sqrt(np.einsum("mk,mkp->mp", w, (params - mean) ** 2))[:, None]
-    chosen = np.take_along_axis(params, idx[..., None], axis=1)
-    a = np.sqrt(1.0 - shrink ** 2)
-    kick = shrink * spread * np.asarray(jax.random.normal(k2, chosen.shape))
-    return np.clip(a * chosen + (1 - a) * mean + kick, bounds[0], bounds[1]), np.zeros((m, k)), idx
-
-
-def seen_poses(rollout, frames: np.ndarray) -> np.ndarray:
-    """(..., 9) the object in the carrier's frame at ``frames`` (rows, frame) of a rollout: its position (m),
-    then its body x and z axes (unit vectors: its yaw and tilt)."""
-    rows = np.arange(frames.shape[0])[:, None]
-    pick = lambda x: np.asarray(x)[rows, frames]
-    qc, qo = pick(rollout.carrier_quat), pick(rollout.object_quat)
-    axes = [in_frame(qc, 0.0, rotate(qo, np.broadcast_to(np.eye(3, dtype=qo.dtype)[i], qo.shape[:-1] + (3,))))
-            for i in (0, 2)]
-    return np.concatenate([np.asarray(in_frame(qc, pick(rollout.carrier_pos), pick(rollout.object_pos)))]
-                          + [np.asarray(a) for a in axes], axis=-1)
-
-
-def pose_loglik(pred: np.ndarray, seen: np.ndarray, sigma_m: float, sigma_rad: float) -> np.ndarray:
-    """(...,) Gaussian log-likelihood of predicted poses (..., 9) against seen ones (broadcast; ``seen_poses``):
-    the position per axis with ``sigma_m``, the axes' differences (about the angle, small) with ``sigma_rad``
-    (``inf``: the orientation unused)."""
-    ll = -0.5 * np.sum((pred[..., :3] - seen[..., :3]) ** 2, -1) / sigma_m ** 2
-    return ll - 0.5 * np.sum((pred[..., 3:] - seen[..., 3:]) ** 2, -1) / sigma_rad ** 2
-
-
-def quat_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(..., 4) the Hamilton products of quaternions ``a`` and ``b`` (..., 4), wxyz; shapes broadcast."""
-    aw, av, bw, bv = a[..., :1], a[..., 1:], b[..., :1], b[..., 1:]
-    return np.concatenate([aw * bw - np.sum(av * bv, -1, keepdims=True), aw * bv + bw * av + np.cross(av, bv)], -1)
-
-
-def quat_conj(q: np.ndarray) -> np.ndarray:
-    """(..., 4) the conjugates of quaternions (..., 4), wxyz, in their dtype: the inverse rotations of unit ones."""
-    return q * np.array([1.0, -1.0, -1.0, -1.0], q.dtype)
-
-
-def quat_rotvec(q: np.ndarray) -> np.ndarray:
-    """(..., 3) the rotation vectors (rad) of unit quaternions (..., 4), wxyz: the shorter way round."""
-    q = np.where(q[..., :1] < 0, -q, q)
-    norm = np.linalg.norm(q[..., 1:], axis=-1, keepdims=True)
-    return 2.0 * np.arctan2(norm, q[..., :1]) * q[..., 1:] / np.maximum(norm, 1e-12)
-
-
-def turned(quat: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
-    """(M, 4) the unit quaternions ``quat`` (M, 4), wxyz, turned by the world-frame rotation vectors
-    ``rotvec`` (M, 3) (rad): an orientation seen with that error."""
-    angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
-    turn = np.concatenate([np.cos(angle / 2), rotvec / np.maximum(angle, 1e-12) * np.sin(angle / 2)], -1)
-    out = quat_product(turn, quat)
-    return out / np.linalg.norm(out, axis=-1, keepdims=True)
-
-
-def seen_start(cfg: SimConfig, scn: Scenario, rollout, rows: np.ndarray, frame: int, noise: np.ndarray, seat: bool,
-               velocity: str, slip: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """The restart's state of the trajectories ``rows`` (M,) at ``frame`` as seen, before any hypothesis's own.
-
-    Returns:
-      qpos: (M, nq) the saved positions with the object's pose off by ``noise`` (``restart_step``'s) and
-        ``seated`` if ``seat``.
-      qvel: (M, nv) the saved velocities, the object's replaced by ``known_velocity`` for ``carried`` and ``seen``.
-    """
-    info = compile_scene(cfg, cfg.object.families[0])
-    adr, dof = info.object_qpos_adr, info.object_dof_adr
-    start, qvel = np.asarray(rollout.qpos)[rows, frame].copy(), np.asarray(rollout.qvel)[rows, frame].copy()
-    start[:, adr:adr + 3] += noise[:, :3]
-    if np.any(noise[:, 3:]):  # else the saved orientation as it is (a renormalised one may differ in the last bit)
-        start[:, adr + 3:adr + 7] = turned(start[:, adr + 3:adr + 7], noise[:, 3:])
-    if seat:
-        start[:, adr:adr + 7] = seated(cfg, scn, rollout, rows, frame, start[:, adr:adr + 7])
-    if velocity in ("carried", "seen"):
-        qvel[:, dof:dof + 6] = known_velocity(cfg, rollout, rows, frame, start[:, adr:adr + 7],
-                                              slip if velocity == "seen" else None)
-    return start, qvel
-
-
-def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, rows: np.ndarray, frame: int,
-                 look: int, stride: int, noise: np.ndarray, velocity: str = "true", slip: np.ndarray | None = None,
-                 own_pose: np.ndarray | None = None, gains: StateGains | None = None, seat: bool = False,
-                 chunk: int = 2048) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray] | None]:
-    """Every hypothesis of the trajectories ``rows`` (M,) restarted from their state at ``frame``.
-
-    Args:
-      params: (M, K, 8) their hypotheses.
-      noise: (M, 6) the seen state's error, the same for every hypothesis: m added to the object's position,
-        then a rotation vector (rad) that turns its orientation (``turned``).
-      velocity: the object's velocity at the restart: ``true`` the simulator's, ``carried`` the carrier's rigid
-        motion at the restart's place (the arm's joint states: what a robot knows), ``seen`` that plus
-        ``slip`` (M, 6), its motion on the carrier seen from the last frames (``seen_motion``), ``own`` that
-        plus each hypothesis's own ``slip`` (M, K, 6) (``own_slip`` of its last restart: a state filter).
-      own_pose: (M, K, 7) for ``own``: each hypothesis's own place and orientation on the carrier (``on_carrier``
-        of its last restart; NaN: none yet), the restart's moved from it towards the seen one by ``gains``'s
-        shares (``StateGains.nudge_shares``; by default the seen one, as for the other velocities; ``nudged``) and
-        its motion on the carrier corrected by their share of the seen pose's difference from it over the stride
-        (``StateGains.innovation_shares``, ``pose_innovation``: an alpha-beta filter's second gain).
-      seat: the seen pose lifted where its error sinks the object into the carrier (``seated``).
-    Returns:
-      fall_in: (M, K) frames until the hypothesis's object falls on the plan (``look`` + 1: not within
-        ``look``; an invalid continuation: 0).
-      pose: (M, K, 9) where it puts the object ``stride`` frames later (``seen_poses``).
-      own: for ``own`` only (else None): ``slip`` (M, K, 6) its motion on the carrier then (``own_slip``; 0
-        where the continuation is invalid) and ``pose`` (M, K, 7) its place and orientation there (NaN where
-        invalid).
-    """
-    m, k = params.shape[:2]
-    r = np.repeat(rows, k)
-    flat = params.reshape(m * k, -1)
-    info = compile_scene(sim.cfg, sim.cfg.object.families[0])
-    adr, dof = info.object_qpos_adr, info.object_dof_adr
-    start, qvel = seen_start(sim.cfg, scn, rollout, rows, frame, noise, seat, velocity, slip)
-    start, qvel = np.repeat(start, k, axis=0), np.repeat(qvel, k, axis=0)
-    if velocity == "own":  # each hypothesis carries its own motion on the carrier, and its own pose if nudged
-        start[:, adr:adr + 7], qvel[:, dof:dof + 6] = own_restart(
-            sim.cfg, rollout, r, frame, stride, start[:, adr:adr + 7], slip.reshape(-1, 6),
-            None if own_pose is None else own_pose.reshape(-1, 7), gains or StateGains())
-    fall_in, pose = np.empty(m * k, np.int64), np.empty((m * k, 9))
-    own = {"slip": np.zeros((m * k, 6)), "pose": np.full((m * k, 7), np.nan)} if velocity == "own" else None
-    for lo in range(0, m * k, chunk):
-        sl = slice(lo, lo + chunk)
-        out = sim.replay(particle_scenarios(sim.cfg, scn, flat[sl], r[sl]), SimState(start[sl], qvel[sl]), frame,
-                         look)
-        fail_at, valid = np.asarray(out.fail_frame), np.asarray(out.valid)
-        fall_in[sl] = np.where(valid, np.where(fail_at >= 0, fail_at - frame, look + 1), 0)
-        pose[sl] = seen_poses(out, np.full((fall_in[sl].size, 1), stride))[:, 0]
-        if own is not None:
-            own["slip"][sl], own["pose"][sl] = own_state(sim.cfg, out, stride)
-    if own is not None:
-        own = {name: a.reshape(m, k, -1) for name, a in own.items()}
-    return fall_in.reshape(m, k), pose.reshape(m, k, 9), own
-
-
-def lowest_on_carrier(vertices: np.ndarray, carrier_pos: np.ndarray, carrier_quat: np.ndarray,
-                      pose: np.ndarray) -> np.ndarray:
-    """(M,) the height (m) of the lowest of each object's body-frame ``vertices`` (M, V, 3) at world ``pose``
-    (M, 7: position, wxyz) in the frame of the carrier at ``carrier_pos`` (M, 3), ``carrier_quat`` (M, 4)."""
-    rel = on_carrier(carrier_pos, carrier_quat, pose)
-    return rel[:, 2] + np.min(np.asarray(rotate(np.float32(rel[:, None, 3:]), np.float32(vertices)))[..., 2], axis=1)
-
-
-def seated(cfg: SimConfig, scn: Scenario, rollout, rows: np.ndarray, frame: int, pose: np.ndarray) -> np.ndarray:
-    """(M, 7) the seen world poses ``pose`` (M, 7) of the rollout's ``rows`` (M,) at ``frame``, each lifted along
-    the carrier's normal until its lowest point lies no deeper in the carrier than the object's there: an
-    orientation error turns a resting object about its centre and sinks an edge into the panel (2 degrees: about
-    1.7 mm for a 50 mm half-size), which the soft contact would throw back out as a kick the object never had. A
-    robot's estimate has the same constraint: it sees the object resting on a panel whose pose it knows."""
-    info = compile_scene(cfg, cfg.object.families[0])
-    adr = info.object_qpos_adr
-    vertices = np.asarray(body_vertices(cfg, scn.take(rows))[0])
-    pos, quat = (np.asarray(x)[rows, frame] for x in (rollout.carrier_pos, rollout.carrier_quat))
-    truth = np.asarray(rollout.qpos)[rows, frame, adr:adr + 7]
-    lift = np.maximum(lowest_on_carrier(vertices, pos, quat, truth) - lowest_on_carrier(vertices, pos, quat, pose), 0)
-    normal = np.asarray(rotate(np.float32(quat), np.float32([0.0, 0.0, 1.0])), np.float64)
-    return np.concatenate([pose[:, :3] + lift[:, None] * normal, pose[:, 3:]], -1)
-
-
-def own_restart_pose(rollout, rows: np.ndarray, frame: int, seen: np.ndarray, own: np.ndarray,
-                     shares: np.ndarray) -> np.ndarray:
-    """(J, 7) world poses (position, wxyz) of restarts at ``frame`` of the rollout's ``rows`` (J,): each
-    hypothesis's ``own`` pose on the carrier (J, 7; ``on_carrier``'s) moved by ``shares`` (6,) towards the ``seen``
-    world pose (J, 7) (``nudged``), put back on the carrier where it is at that frame."""
-    pos, quat = (np.asarray(x)[rows, frame] for x in (rollout.carrier_pos, rollout.carrier_quat))
-    rel = nudged(own, on_carrier(pos, quat, seen), shares)
-    return np.concatenate([pos + np.asarray(rotate(np.float32(quat), np.float32(rel[:, :3]))),
-                           quat_product(quat, rel[:, 3:])], -1)
-
-
-def own_restart(cfg: SimConfig, rollout, rows: np.ndarray, frame: int, stride: int, seen: np.ndarray,
-                slip: np.ndarray, own_pose: np.ndarray | None, gains: StateGains) -> tuple[np.ndarray, np.ndarray]:
-    """The state filter's restart of J hypotheses of the rollout's ``rows`` (J,) at ``frame``.
-
-    Args:
-      seen: (J, 7) the seen world pose (position, wxyz); slip: (J, 6) each hypothesis's own motion on the carrier
-        (``own_slip``); own_pose: (J, 7) its own pose on the carrier, predicted by its last restart ``stride``
-        frames before (``on_carrier``; NaN or None: none yet).
-      gains: the shares of the way from its own pose to the seen one (``StateGains.nudge_shares``, ``nudged``) and
-        of the seen pose's difference from its prediction, per stride, that correct its motion
-        (``StateGains.innovation_shares``, ``pose_innovation``).
-    Returns:
-      (J, 7) the restart's world pose and (J, 6) its free-joint velocity (``known_velocity``).
-    """
-    correct, shares = gains.innovation_shares(), gains.nudge_shares()
-    if own_pose is not None and correct.any():
-        dt = stride / cfg.physics.frame_rate_hz
-        slip = slip + correct / dt * pose_innovation(rollout, rows, frame, seen, own_pose)
-    pose = seen
-    if own_pose is not None and (shares < 1).any():
-        pose = own_restart_pose(rollout, rows, frame, seen, own_pose, shares)
-    return pose, known_velocity(cfg, rollout, rows, frame, pose, slip)
-
-
-class StateGains(NamedTuple):
-    """The state filter's gains (``--velocity own``), fields named as ``GAINS``'s rows (their options, whose defaults
-    these are), each a share in [0, 1]; None: the one it falls back to. Per axis of the carrier's frame (place x,
-    y, z, then rotation about x, y, z: z the carrier's normal, x and y the tilt)."""
-
-    seen_gain: float = 0.0
-    """each restart's motion on the carrier blended towards the seen one (``restart_slip``)."""
-    pose_gain: float = 1.0
-    """each restart's pose moved from the hypothesis's own towards the seen one: the place."""
-    turn_gain: float | None = None
-    """the orientation (None: ``pose_gain``)."""
-    lift_gain: float | None = None
-    """what the panel's contact constrains: the height along the normal and the tilt (None: ``pose_gain``'s and
-    ``turn_gain``'s); 0: the hypothesis's own simulated contact, the sights moving only the place and heading."""
-    velocity_gain: float = 0.0
-    """each hypothesis's motion corrected by this share of the seen pose's difference from its prediction."""
-    spin_gain: float | None = None
-    """its spin about the normal (None: ``velocity_gain``)."""
-    tip_gain: float | None = None
-    """its spin about the horizontal axes, tipping (None: ``spin_gain``'s)."""
-
-    @classmethod
-    def from_args(cls, args) -> StateGains:
-        """The gains of the CLI's ``args`` (a ``--load``ed run saved before a gain existed: its default)."""
-        return cls(**{name: vars(args).get(name, default) for name, default in cls._field_defaults.items()})
-
-    def nudge_shares(self) -> np.ndarray:
-        """(6,) the shares of the way from a hypothesis's own pose to the seen one per axis (``nudged``)."""
-        turn = self.pose_gain if self.turn_gain is None else self.turn_gain
-        height, tilt = (self.pose_gain, turn) if self.lift_gain is None else (self.lift_gain, self.lift_gain)
-        return np.array([self.pose_gain] * 2 + [height, tilt, tilt, turn], np.float64)
-
-    def innovation_shares(self) -> np.ndarray:
-        """(6,) the shares of ``pose_innovation``'s axes that correct a hypothesis's motion."""
-        spin = self.velocity_gain if self.spin_gain is None else self.spin_gain
-        tip = spin if self.tip_gain is None else self.tip_gain
-        return np.array([self.velocity_gain] * 3 + [tip, tip, spin], np.float64)
-
-
-def pose_innovation(rollout, rows: np.ndarray, frame: int, seen: np.ndarray, own: np.ndarray) -> np.ndarray:
-    """(J, 6) how far the ``seen`` world pose (J, 7) at ``frame`` of the rollout's ``rows`` (J,) lies from each
-    hypothesis's ``own`` prediction of it on the carrier (J, 7; ``on_carrier``'s): the place's difference (m), then
-    the rotation vector from its orientation to the seen one (rad), both in the carrier's frame (the frame of
-    ``own_slip``'s motion); 0 where it has none (NaN)."""
-    pos, quat = (np.asarray(x)[rows, frame] for x in (rollout.carrier_pos, rollout.carrier_quat))
-    rel = on_carrier(pos, quat, seen)
-    diff = np.concatenate([rel[:, :3] - own[:, :3], quat_rotvec(quat_product(rel[:, 3:], quat_conj(own[:, 3:])))], -1)
-    return np.where(np.isfinite(own).all(-1, keepdims=True), diff, 0.0)
-
-
-def own_state(cfg: SimConfig, out, index: int) -> tuple[np.ndarray, np.ndarray]:
-    """Each replay's object state on the carrier at frame ``index`` of the replays ``out`` (B of them): its
-    motion (B, 6) (``own_slip``; 0 where the replay is invalid) and its pose (B, 7) (``on_carrier``; NaN there)."""
-    valid = np.asarray(out.valid)[:, None]
-    moving = own_slip(cfg, out, index)
-    at = [np.asarray(x)[:, index] for x in (out.carrier_pos, out.carrier_quat, out.object_pos, out.object_quat)]
-    pose = on_carrier(at[0], at[1], np.concatenate(at[2:], -1))
-    return np.where(valid & np.isfinite(moving).all(-1, keepdims=True), moving, 0.0), np.where(valid, pose, np.nan)
-
-
-VELOCITIES = ("true", "carried", "seen", "own")
-"""What a restart's object velocity is (``restart_step``)."""
-
-
-def known_velocity(cfg: SimConfig, rollout, rows: np.ndarray, frame: int, pose: np.ndarray,
-                   slip: np.ndarray | None) -> np.ndarray:
-    """(M, 6) the object's free-joint velocity at ``frame`` as a robot can know it: carried rigidly by the
-    carrier at the restart's ``pose`` (M, 7: position, wxyz), from the arm's joint states of the rollout's
-    ``rows`` (M,) (``world.carried_velocity``), plus, where ``slip`` (M, 6) is given, its motion on the
-    carrier (``seen_motion``: linear, m/s, then angular, rad/s, in the carrier's frame)."""
-    info = compile_scene(cfg, cfg.object.families[0])
-    qpos, qvel = np.asarray(rollout.qpos)[rows, frame], np.asarray(rollout.qvel)[rows, frame]
-    vel = carried_velocity(cfg, qpos[:, info.arm_qpos_adr], qvel[:, info.arm_dof_adr], pose[:, :3], pose[:, 3:])
-    if slip is not None:
-        qc, slip = np.asarray(rollout.carrier_quat, np.float32)[rows, frame], np.float32(slip)
-        vel[:, :3] += np.asarray(rotate(qc, slip[:, :3]))
-        vel[:, 3:] += np.asarray(rotate(quat_conj(np.float32(pose[:, 3:])), rotate(qc, slip[:, 3:])))
-    return vel
-
-
-def on_carrier(carrier_pos: np.ndarray, carrier_quat: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """(..., 7) world poses ``pose`` (..., 7: position (m), wxyz) in the frame of the carrier at ``carrier_pos``
-    (..., 3), ``carrier_quat`` (..., 4): place, then orientation."""
-    place = np.asarray(in_frame(np.float32(carrier_quat), np.float32(carrier_pos), np.float32(pose[..., :3])),
-                       np.float64)
-    return np.concatenate([place, quat_product(quat_conj(np.float64(carrier_quat)), pose[..., 3:])], -1)
-
-
-def nudged(own: np.ndarray, seen: np.ndarray, shares) -> np.ndarray:
-    """(M, 7) poses (place, wxyz; ``on_carrier``'s) moved from each hypothesis's ``own`` (M, 7) towards the ``seen``
-    (M, 7) by ``shares`` (a number or (6,): per axis of the carrier's frame, ``StateGains.nudge_shares``; 0: its
-    own, 1: the seen one); the seen one where it has none (NaN). The place moves linearly; the orientation along
-    that share of the rotation from its own to the seen one where the tilt's and the heading's shares agree, else
-    by the tilt's share of that rotation's swing (about a horizontal axis) after the heading's share of its twist
-    (about the carrier's normal): with the tilt's share 0 it only turns about the normal, keeping its contact."""
-    shares = np.broadcast_to(np.asarray(shares, np.float64), (6,))
-    if shares[3] != shares[4]:
-        raise ValueError(f"nudged: the tilt's shares about x and y must agree (got {shares[3]}, {shares[4]})")
-    own = np.where(np.isfinite(own).all(-1, keepdims=True), own, seen)
-    place = own[:, :3] + shares[:3] * (seen[:, :3] - own[:, :3])
-    rotation = quat_product(seen[:, 3:], quat_conj(own[:, 3:]))  # from its own orientation to the seen one
-    if shares[3] == shares[5]:
-        return np.concatenate([place, turned(own[:, 3:], shares[3] * quat_rotvec(rotation))], -1)
-    swing, twist = swing_twist(rotation)
-    turn = turned(turned(own[:, 3:], shares[5] * quat_rotvec(twist)), shares[3] * quat_rotvec(swing))
-    return np.concatenate([place, turn], -1)
-
-
-def swing_twist(rotation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit quaternions ``rotation`` (M, 4), wxyz, split into a swing about a horizontal axis after a twist about
-    z (the carrier's normal): ``rotation`` = swing * twist, both (M, 4); the twist is the identity where the
-    rotation turns z upside down (no twist defined)."""
-    twist = rotation * np.array([1.0, 0.0, 0.0, 1.0])
-    norm = np.linalg.norm(twist, axis=-1, keepdims=True)
-    twist = np.where(norm > 1e-9, twist / np.maximum(norm, 1e-12), np.array([1.0, 0.0, 0.0, 0.0]))
-    return quat_product(rotation, quat_conj(twist)), twist
-
-
-def own_slip(cfg: SimConfig, rollout, index: int) -> np.ndarray:
-    """(B, 6) the object's motion on the carrier at frame ``index`` of B rollouts (or replays): its
-    free-joint velocity less the carrier's rigid motion at its place, linear (m/s) then angular (rad/s),
-    in the carrier's frame; ``known_velocity`` adds it back (the two are inverses)."""
-    info = compile_scene(cfg, cfg.object.families[0])
-    adr, dof = info.object_qpos_adr, info.object_dof_adr
-    qpos, qvel = np.asarray(rollout.qpos)[:, index], np.asarray(rollout.qvel)[:, index]
-    pose = qpos[:, adr:adr + 7]
-    vel = qvel[:, dof:dof + 6] - carried_velocity(cfg, qpos[:, info.arm_qpos_adr], qvel[:, info.arm_dof_adr],
-                                                  pose[:, :3], pose[:, 3:])
-    back = quat_conj(np.asarray(rollout.carrier_quat, np.float32)[:, index])
-    vel = np.float32(vel)
-    return np.concatenate([np.asarray(rotate(back, vel[:, :3])),
-                           np.asarray(rotate(back, rotate(np.float32(pose[:, 3:]), vel[:, 3:])))], -1)
-
-
-def seen_relative(rollout, frames: np.ndarray, noise: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The object as seen in the carrier's frame at ``frames`` (N, G) of a rollout, with the seen state's
-    error ``noise`` (N, G, 6; ``restart_step``'s): its place (N, G, 3) (m) and orientation (N, G, 4) (wxyz)."""
-    rows = np.arange(frames.shape[0])[:, None]
-    pick = lambda x: np.asarray(x, np.float64)[rows, frames]
-    qo = pick(rollout.object_quat)
-    qo = turned(qo.reshape(-1, 4), noise[..., 3:].reshape(-1, 3)).reshape(qo.shape)
-    rel = on_carrier(pick(rollout.carrier_pos), pick(rollout.carrier_quat),
-                     np.concatenate([pick(rollout.object_pos) + noise[..., :3], qo], -1))
-    return rel[..., :3], rel[..., 3:]
-
-
-def seen_motion(rollout, grid: np.ndarray, span: int, noise: np.ndarray, before: np.ndarray,
-                dt: float) -> np.ndarray:
-    """(N, G, 6) the object's motion on the carrier at each grid frame as the cameras see it: the backward
-    difference over ``span`` frames of its seen place (m/s), then the rotation between its seen orientations
-    (rad/s), both in the carrier's frame; 0 at frame 0 (it starts at rest).
-
-    Args:
-      grid: (G,) the frames; noise: (N, G, 6) the seen state's error at each (``restart_step``); before:
-        (N, G, 6) the error of the sight ``span`` frames earlier (an independent draw).
-    """
-    now = np.broadcast_to(grid, (noise.shape[0], grid.size))
-    then = np.maximum(now - span, 0)
-    (p1, q1), (p0, q0) = seen_relative(rollout, now, noise), seen_relative(rollout, then, before)
-    steps = np.maximum(now - then, 1)[..., None] * dt
-    motion = np.concatenate([p1 - p0, quat_rotvec(quat_product(q1, quat_conj(q0)))], -1) / steps
-    return np.where((now > then)[..., None], motion, 0.0)
-
-
-GROUPS = {"friction": slice(0, 1), "mass": slice(1, 2), "inertia": slice(2, 5), "com": slice(5, 8)}
-"""The constants ``--known`` may name and their columns of ``PARAMS``."""
-
-
-def measured_params(params: np.ndarray, truth: np.ndarray, known: list[str], error: float, key: jax.Array,
-                    weight_error_n: float = 0.0, spread: bool = False, friction_error: float = 0.0,
-                    spread_key: jax.Array | None = None) -> np.ndarray:
-    """The hypotheses (N, K, 8) with the ``known`` groups of ``GROUPS`` set to each scenario's measured value:
-    its truth (N, 8) with a relative Gaussian error of ``error`` on the mass (and one of ``weight_error_n``
-    newtons on its weight), an error of ``error`` times the half-extent on the centre of mass, the same for
-    every hypothesis (one measurement, a wrist force-torque sensor's); the jitter of a resampling keeps
-    them (their spread is 0) but clips them into the prior's range (its support). ``spread``: the measurement
-    is a prior, not a fact: each hypothesis draws its own value around the same reading with the
-    measurement's error (the reading itself as without it), which the motion seen then weighs.
-    ``friction_error``: a measured friction's relative error (a tilt test's: the slope at which the object
-    starts to slide on the carrier); 0 reads the truth. ``key`` draws the readings (the world's: one robot has
-    one), ``spread_key`` (default ``key``) the hypotheses' draws around them (the filter's own)."""
-    measured = truth.copy()
-    noise = np.asarray(jax.random.normal(key, truth.shape)) * error
-    mass, com = GROUPS["mass"], GROUPS["com"]
-    weighing = np.asarray(jax.random.normal(jax.random.fold_in(key, 1), truth.shape[:1]))[:, None] * weight_error_n
-    measured[:, mass] = np.maximum(measured[:, mass] * (1.0 + noise[:, mass]) + weighing / GRAVITY,
-                                   0.01)  # a weighing never reads a massless object
-    measured[:, com] += noise[:, com]
-    friction = GROUPS["friction"]  # its own draw: the payload's readings stay those of a run without it
-    tilt_test = np.asarray(jax.random.normal(jax.random.fold_in(key, 4), truth.shape[:1]))[:, None]
-    measured[:, friction] = np.maximum(measured[:, friction] * (1.0 + friction_error * tilt_test), 0.01)
-    # (N, K, 8) one reading for every hypothesis, in the hypotheses' dtype (the spread's draws are made in it)
-    reading = np.repeat(measured[:, None], params.shape[1], axis=1).astype(params.dtype)
-    if spread:  # each hypothesis a draw of the truth given the reading (the error's distribution around it)
-        own = key if spread_key is None else spread_key
-        draw = np.asarray(jax.random.normal(jax.random.fold_in(own, 2), params.shape))
-        weigh = np.asarray(jax.random.normal(jax.random.fold_in(own, 3), params.shape[:2])) * weight_error_n
-        reading[..., mass] = np.maximum(reading[..., mass] * (1.0 + error * draw[..., mass])
-                                        + weigh[..., None] / GRAVITY, 0.01)
-        reading[..., com] += error * draw[..., com]
-        reading[..., friction] = np.maximum(reading[..., friction] * (1.0 + friction_error * draw[..., friction]),
-                                            0.01)
-    out = params.copy()
-    for name in known:
-        out[:, :, GROUPS[name]] = reading[:, :, GROUPS[name]]
-    return out
-
-
-def true_params(cfg: SimConfig, scn: Scenario) -> np.ndarray:
-    """(N, 8) the hypothesis of ``PARAMS`` that is each scenario's own constants (a known answer)."""
-    half, mass = np.asarray(scn.object_half_size, np.float64), np.asarray(scn.object_mass, np.float64)
-    solid = solid_inertia(bucket_tables(cfg), np.asarray(scn.bucket), half, mass)
-    return np.concatenate([np.asarray(scn.contact_friction, np.float64)[:, None], mass[:, None],
-                           np.asarray(scn.object_inertia) / solid, np.asarray(scn.object_com) / half], axis=1)
-
-
-def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.ndarray, noise: np.ndarray,
-               params: np.ndarray, key: jax.Array | list[jax.Array], args, desc: str | None = None,
-               slip: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """The particle filter over every trajectory, one grid frame at a time (all trajectories in one batch).
-
-    Args:
-      seen: (N, G, 9) the pose seen a stride after each grid frame (``seen_poses``).
-      noise: (N, G, 6) the seen state's error at each grid frame (``restart_step``), the place's also in ``seen``.
-      params: (N, M K, 8) the initial hypotheses (``prior_params``) of M members of K each, side by side.
-      key: the resamplings' ``jax.random`` key, or one per member (M of them): M independent filters of the same
-        sights, weighed and resampled each among its own K, their risks averaged (an ensemble; one key: M = 1).
-      args: ``look``, ``stride``, ``sigma_mm``, ``sigma_deg``, ``resample_below``, ``shrink``, ``velocity``,
-        ``seat`` and for ``own`` the gains (the CLI's; ``GAINS``, ``StateGains.from_args``).
-      slip: (N, G, 6) the object's motion on the carrier seen at each grid frame (``seen_motion``; for the
-        ``seen`` velocity, and blended into each hypothesis's own by ``seen_gain`` for ``own``).
-    Returns:
-      ``fall_in`` (N, M K, G) each hypothesis's frames to a fall, ``weight`` (N, M K, G) the weights it had
-      when it was restarted (from the places seen before; each member's sum to 1 / M), ``params`` (N, M K, 8)
-      the final hypotheses, ``resampled`` (N,) how often (M = 1; else (N, M), per member).
-    """
-    keys = list(key) if isinstance(key, (list, tuple)) else [key]
-    (n, mk), g_all = params.shape[:2], grid.size
-    members, k = len(keys), mk // len(keys)
-    params = params.copy()
-    bounds = param_bounds(sim.cfg)
-    logw = np.zeros((n, mk))
-    fall_in, weight = np.full((n, mk, g_all), args.look + 1), np.zeros((n, mk, g_all))
-    resampled = np.zeros((n, members), np.int64)
-    gains = StateGains.from_args(args)
-    own = {"slip": np.zeros((n, mk, 6)), "pose": np.full((n, mk, 7), np.nan)}  # each hypothesis's state on the
-    # carrier (--velocity own): at rest at frame 0, where it is seen
-    for g in tqdm(range(g_all), desc=f"{desc}: frames", unit="frame", disable=desc is None):
-        rows = np.nonzero(grid[g] < length)[0]
-        weight[rows, :, g] = member_weights(logw[rows], members)
-        start_slip = restart_slip(args.velocity, gains.seen_gain, slip, own["slip"], rows, g)
-        fall_in[rows, :, g], pose, moved = restart_step(sim, scn, params[rows], rollout, rows, int(grid[g]),
-                                                         args.look, args.stride, noise[rows, g], args.velocity,
-                                                         start_slip, own["pose"][rows], gains,
-                                                         vars(args).get("seat", False))
-        for name, a in (moved or {}).items():
-            own[name][rows] = a
-        later = grid[g] + args.stride < length[rows]
-        ll = pose_loglik(pose, seen[rows, g][:, None], args.sigma_mm * 1e-3, np.radians(args.sigma_deg))
-        logw[rows] += np.where(later[:, None], ll, 0.0)
-        for m in range(members if args.resample_below > 0 else 0):  # each member among its own, with its own key
-            keys[m], low = resample_member(keys[m], np.arange(m * k, (m + 1) * k), rows, logw, params, own, bounds,
-                                           args.resample_below, args.shrink)
-            resampled[low, m] += 1
-    return {"fall_in": fall_in, "weight": weight, "params": params,
-            "resampled": resampled[:, 0] if members == 1 else resampled}
-
-
-def resample_member(key: jax.Array, cols: np.ndarray, rows: np.ndarray, logw: np.ndarray, params: np.ndarray,
-                    own: dict[str, np.ndarray], bounds: np.ndarray, below: float, shrink: float
-                    ) -> tuple[jax.Array, np.ndarray]:
-    """One member's resampling, in place: of the trajectories ``rows`` (M,), those whose member hypotheses
-    ``cols`` (K,) have an effective share below ``below`` get them ``resample``d (``params``, ``logw`` and each
-    array of ``own`` (N, M K, ...), the state each hypothesis carries, along).
-
-    Returns:
-      The member's next key (split only where it resampled, as a run of its own does) and the rows resampled.
-    """
-    at = np.ix_(rows, cols)
-    w = np.exp(logw[at] - logw[at].max(1, keepdims=True))
-    low = rows[(w.sum(1) ** 2 / np.sum(w ** 2, 1)) < below * cols.size]
-    if not low.size:
-        return key, low
-    key, sub = jax.random.split(key)
-    at = np.ix_(low, cols)
-    params[at], logw[at], idx = resample(sub, logw[at], params[at], bounds, shrink)
-    for a in own.values():
-        a[at] = np.take_along_axis(a[at], idx[..., None], axis=1)
-    return key, low
-
-
-def member_weights(logw: np.ndarray, members: int) -> np.ndarray:
-    """(M', M K) the normalised weights of log-weights ``logw`` (M', M K) of ``members`` side by side: each
-    member's K sum to 1 / M (one member: to 1, as ``ensemble`` of M runs scales theirs)."""
-    parts = []
-    for part in np.split(logw, members, axis=1):
-        w = np.exp(part - part.max(1, keepdims=True))
-        parts.append(w / w.sum(1, keepdims=True))
-    return parts[0] if members == 1 else np.concatenate(parts, axis=1) / members
-
-
-def restart_slip(velocity: str, gain: float, slip: np.ndarray | None, own: np.ndarray, rows: np.ndarray, g: int
-                 ) -> np.ndarray | None:
-    """The motion on the carrier the restarts of ``rows`` at grid frame ``g`` start with: the seen one (M, 6)
-    for ``--velocity seen``, each hypothesis's own (M, K, 6) for ``own``, moved towards the seen one by the
-    seen gain ``gain`` (0: its own physics only; 1: the sights only); None for the others."""
-    if velocity == "seen":
-        return slip[rows, g]
-    if velocity != "own":
-        return None
-    return own[rows] if gain == 0 else (1 - gain) * own[rows] + gain * slip[rows, g][:, None]
-
-
-def posterior_risk(fall_in: np.ndarray, weight: np.ndarray, horizon: int) -> np.ndarray:
-    """(N, G) the weighted share of hypotheses that foresee a fall within ``horizon`` frames at each grid
-    frame (weights from the places seen before it: causal)."""
-    return np.sum(weight * (fall_in <= horizon), axis=1)
 
 
 def split_inputs(data, split: str, n: int, seed: int, skip: np.ndarray | None = None) -> dict:
@@ -698,17 +130,14 @@ def simulate_split(inputs: dict, split: str, args, key: jax.Array,
             before[..., 3:5] = rng.normal(0.0, np.radians(args.tilt_noise), before.shape[:2] + (2,))
         slip = seen_motion(rollout, grid, args.slip_frames, noise[:, :-1], before, 1.0 / cfg.physics.frame_rate_hz)
     owns = filter_keys or [key]
-    k3 = jax.random.fold_in(key, 1)  # the measurement's: one robot's readings, every member's
-    parts, resampling = [], []
-    for own in owns:
-        k2, k1 = jax.random.split(own)  # k1 the prior's draw, k2 the resamplings'
-        parts.append(measured_params(prior_params(k1, cfg, pick.size, args.particles), true_params(cfg, scn),
-                                     args.known, args.known_error, k3, args.weight_error,
-                                     vars(args).get("spread_known", False), vars(args).get("friction_error", 0.0),
-                                     jax.random.fold_in(own, 1)))
-        resampling.append(k2)
-    out = run_filter(sim, scn, rollout, grid, length, seen, noise[:, :-1], np.concatenate(parts, axis=1),
-                     resampling, args, desc=split, slip=slip)
+    # the world's readings (key's fold 1: one robot's, every member's), then each member's draws around them
+    readings = read_constants(true_params(cfg, scn), args.known_error, jax.random.fold_in(key, 1),
+                              args.weight_error, vars(args).get("friction_error", 0.0))
+    twin = twin_config(args)
+    draws = [member_draws(own, cfg, readings, twin) for own in owns]
+    params = np.concatenate([p for p, _ in draws], axis=1)
+    out = run_filter(sim, scn, rollout, grid, length, seen, noise[:, :-1], params, [k for _, k in draws], twin,
+                     desc=split, slip=slip)
     return {**out, "grid": grid, "length": length, "pick": pick, "t_stop": inputs["t_stop"],
             "failed": inputs["failed"].astype(bool), "agree": agree,
             **{k: inputs[k] for k in ("relabelled", "flipped") if k in inputs}}
@@ -998,10 +427,27 @@ GAINS = (
 """The state filter's gains: ``parser``'s options, ``main``'s checks and ``report``'s words."""
 
 
+def state_gains(args) -> StateGains:
+    """The state filter's gains of the CLI's ``args`` (a ``--load``ed run saved before a gain existed: its default)."""
+    return StateGains(**{name: vars(args).get(name, default) for name, default in StateGains._field_defaults.items()})
+
+
+def twin_config(args) -> TwinConfig:
+    """The library's ``TwinConfig`` of the CLI's ``args`` (its defaults are the robot's; the CLI's the research
+    ones, every option set here)."""
+    get = lambda name, default: vars(args).get(name, default)
+    return TwinConfig(particles=args.particles, members=get("members", 1), stride=args.stride, look=args.look,
+                      sigma_mm=args.sigma_mm, sigma_deg=args.sigma_deg, resample_below=args.resample_below,
+                      shrink=args.shrink, velocity=get("velocity", "true"), seat=get("seat", False),
+                      gains=state_gains(args), known=tuple(args.known), known_error=args.known_error,
+                      friction_error=get("friction_error", 0.0), weight_error=get("weight_error", 0.0),
+                      spread_known=get("spread_known", False))
+
+
 def gains_text(args) -> str:
     """The state filter's gains as ``report`` names them: those marked ``always``, the others where set (a
     ``--load``ed run saved before a gain existed has it at its default)."""
-    values = StateGains.from_args(args)._asdict()
+    values = state_gains(args)._asdict()
     return ", ".join(f"{gain.label} {values[gain.name]:g}" for gain in GAINS
                      if gain.always or values[gain.name] not in (None, gain.unused))
 

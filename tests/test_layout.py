@@ -1,5 +1,5 @@
 """The package imports run one way (issue 18): utilities at the bottom, then ``sim``, ``labeling``,
-perception, ``model``, the predictor, and evaluation / ingest on top; the CLIs above all. A module may
+perception, the twin, ``model``, the predictor, and evaluation / ingest on top; the CLIs above all. A module may
 import its own layer and the layers below it. ``KNOWN`` lists the imports that still run against the
 order (or into what ``APART`` keeps apart), each a piece of work of issue 18 (the test fails on any other, and on a listed one that is gone)."""
 
@@ -12,10 +12,11 @@ DIRS = {"sim": "prefail_jax.sim", "labeling": "prefail_jax.labeling", "model": "
 LAYERS = [("utilities", ("prefail_jax.atomic", "prefail_jax.cache", "prefail_jax.configkit",
                          "prefail_jax.distributed", "prefail_jax")),
           ("sim", ("prefail_jax.sim",)), ("labeling", ("prefail_jax.labeling",)),
-          ("perception", ("prefail_jax.perception",)), ("model", ("prefail_jax.model",)),
+          ("perception", ("prefail_jax.perception",)), ("twin", ("prefail_jax.twin",)),
+          ("model", ("prefail_jax.model",)),
           ("predictor", ("prefail_jax.predictor",)),
           ("top", ("prefail_jax.evaluation", "prefail_jax.ingest", "prefail_jax.synthetic"))]
-APART = {("model", "sim"), ("model", "labeling"), ("model", "perception")}
+APART = {("model", "sim"), ("model", "labeling"), ("model", "perception"), ("model", "twin")}
 """Below it in the order but still not for it: the network takes arrays."""
 KNOWN: dict[tuple[str, str], str] = {}  # (importer layer, imported layer): why it is still there (none now)
 

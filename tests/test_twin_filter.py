@@ -2,6 +2,7 @@
 scenario's own constants round-trip, the true hypothesis restarted repeats the rollout and keeps the
 highest weight, resampling keeps the weighted cloud."""
 
+import dataclasses
 import importlib.util
 import sys
 from pathlib import Path
@@ -11,6 +12,11 @@ import jax
 import numpy as np
 import pytest
 
+from prefail_jax.perception.camera import body_vertices
+from prefail_jax.sim.world import compile_scene, rotate
+from prefail_jax.twin import constants, poses, state
+from prefail_jax.twin import filter as twin_core
+
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 sys.path.insert(0, str(BENCH))  # twin_filter imports twin_ceiling beside it
 SPEC = importlib.util.spec_from_file_location("twin_filter", BENCH / "twin_filter.py")
@@ -19,21 +25,21 @@ SPEC.loader.exec_module(twin_filter)
 
 
 def test_prior_params_lie_in_the_task_ranges(default_cfg):
-    params = twin_filter.prior_params(jax.random.key(0), default_cfg, 50, 40)
-    bounds = twin_filter.param_bounds(default_cfg)
-    assert params.shape == (50, 40, len(twin_filter.PARAMS))
+    params = constants.prior_params(jax.random.key(0), default_cfg, 50, 40)
+    bounds = constants.param_bounds(default_cfg)
+    assert params.shape == (50, 40, len(constants.PARAMS))
     assert (params >= bounds[0]).all() and (params <= bounds[1]).all()
     mid = bounds.mean(0)
     np.testing.assert_allclose(params.reshape(-1, 8)[:, 1:].mean(0), mid[1:], atol=0.02 * (bounds[1] - bounds[0])[1:]
                                .max())
-    again = twin_filter.prior_params(jax.random.key(0), default_cfg, 50, 40)
+    again = constants.prior_params(jax.random.key(0), default_cfg, 50, 40)
     np.testing.assert_array_equal(params, again)
 
 
 def test_true_params_round_trip_to_the_scenario(default_cfg, native_batch):
     scn, _ = native_batch
-    truth = twin_filter.true_params(default_cfg, scn)
-    back = twin_filter.particle_scenarios(default_cfg, scn, truth, np.arange(scn.batch_size))
+    truth = constants.true_params(default_cfg, scn)
+    back = constants.particle_scenarios(default_cfg, scn, truth, np.arange(scn.batch_size))
     np.testing.assert_allclose(back.contact_friction, scn.contact_friction, rtol=1e-6)
     for name in ("object_mass", "object_inertia", "object_com"):
         np.testing.assert_allclose(getattr(back, name), getattr(scn, name), rtol=1e-6, atol=1e-12)
@@ -49,7 +55,7 @@ def filter_case(rollout, n: int, stride: int):
     length = np.where(t_fail >= 0, t_fail + 1, t)
     grid = np.arange(0, t - 3, stride)
     sub = rollout_rows(rollout, rows)
-    seen = twin_filter.seen_poses(sub, np.broadcast_to(np.minimum(grid + stride, t - 1), (rows.size, grid.size)))
+    seen = poses.seen_poses(sub, np.broadcast_to(np.minimum(grid + stride, t - 1), (rows.size, grid.size)))
     return rows, t_fail, length, grid, sub, seen
 
 
@@ -57,13 +63,13 @@ def test_true_hypothesis_repeats_the_rollout_and_keeps_the_top_weight(default_cf
     scn, rollout = native_batch
     stride, look = 10, 20
     rows, t_fail, length, grid, sub, seen = filter_case(rollout, 8, stride)
-    prior = twin_filter.prior_params(jax.random.key(1), default_cfg, rows.size, 3)
-    params = np.concatenate([twin_filter.true_params(default_cfg, scn.take(rows))[:, None], prior], axis=1)
-    args = SimpleNamespace(look=look, stride=stride, sigma_mm=2.0, sigma_deg=2.0, resample_below=0.0, shrink=0.2,
-                           velocity="true")
+    prior = constants.prior_params(jax.random.key(1), default_cfg, rows.size, 3)
+    params = np.concatenate([constants.true_params(default_cfg, scn.take(rows))[:, None], prior], axis=1)
+    twin = twin_core.TwinConfig(look=look, stride=stride, sigma_mm=2.0, sigma_deg=2.0, resample_below=0.0,
+                                velocity="true", gains=state.StateGains())
     noise = np.zeros((rows.size, grid.size, 6))  # a perfect seen state
-    out = twin_filter.run_filter(native_sim, scn.take(rows), sub, grid, length, seen, noise, params, jax.random.key(2),
-                                 args)
+    out = twin_core.run_filter(native_sim, scn.take(rows), sub, grid, length, seen, noise, params, jax.random.key(2),
+                               twin)
     inside = grid[None] < length[:, None]
     expect = frames_to_fall(t_fail, grid, look)
     np.testing.assert_array_equal(out["fall_in"][:, 0][inside], expect[inside])
@@ -98,12 +104,12 @@ def test_resample_copies_the_heavy_hypothesis_and_keeps_the_cloud():
     bounds = np.array([[0.0] * 8, [1.0] * 8])
     heavy = np.full((5, 8), -1e9)
     heavy[:, 3] = 0.0
-    out, logw, idx = twin_filter.resample(jax.random.key(0), heavy, params, bounds, shrink=0.0)
+    out, logw, idx = constants.resample(jax.random.key(0), heavy, params, bounds, shrink=0.0)
     assert (idx == 3).all(), "every copy is of the heavy one"
     np.testing.assert_allclose(out, params[:, 3:4].repeat(8, axis=1))
     assert (logw == 0).all()
     even = np.zeros((5, 8))
-    out, _, idx = twin_filter.resample(jax.random.key(1), even, params, bounds, shrink=0.3)
+    out, _, idx = constants.resample(jax.random.key(1), even, params, bounds, shrink=0.3)
     np.testing.assert_array_equal(np.sort(idx, 1), np.arange(8)[None].repeat(5, 0))  # even weights: one copy each
     np.testing.assert_allclose(out.mean(1), 0.5, atol=0.15)  # the jitter keeps the mean, within the draw's noise
     assert (out >= 0).all() and (out <= 1).all()
@@ -112,41 +118,41 @@ def test_resample_copies_the_heavy_hypothesis_and_keeps_the_cloud():
 def test_posterior_risk_is_the_weighted_share():
     fall_in = np.array([[[5, 50], [50, 50], [10, 2]]])  # 1 trajectory, 3 hypotheses, 2 grid frames
     weight = np.array([[[0.5, 0.2], [0.3, 0.3], [0.2, 0.5]]])
-    np.testing.assert_allclose(twin_filter.posterior_risk(fall_in, weight, 30), [[0.7, 0.5]])
+    np.testing.assert_allclose(twin_core.posterior_risk(fall_in, weight, 30), [[0.7, 0.5]])
 
 
 def test_pose_loglik_known_answers():
     seen = np.concatenate([[0.1, 0.0, 0.02], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     off = seen.copy()
     off[0] += 1e-3  # 1 mm along x
-    np.testing.assert_allclose(twin_filter.pose_loglik(off, seen, 1e-3, np.inf), -0.5)
+    np.testing.assert_allclose(poses.pose_loglik(off, seen, 1e-3, np.inf), -0.5)
     tilted = seen.copy()
     a = np.radians(2.0)  # tipped 2 degrees about y: both axes move by about the angle
     tilted[3:6], tilted[6:9] = [np.cos(a), 0.0, -np.sin(a)], [np.sin(a), 0.0, np.cos(a)]
-    np.testing.assert_allclose(twin_filter.pose_loglik(tilted, seen, 1e-3, np.radians(2.0)), -1.0, rtol=1e-3)
-    assert twin_filter.pose_loglik(tilted, seen, 1e-3, np.inf) == 0.0
+    np.testing.assert_allclose(poses.pose_loglik(tilted, seen, 1e-3, np.radians(2.0)), -1.0, rtol=1e-3)
+    assert poses.pose_loglik(tilted, seen, 1e-3, np.inf) == 0.0
 
 
 def test_turned_rotates_in_the_world_frame():
     ident = np.array([[1.0, 0.0, 0.0, 0.0]])
-    quarter = twin_filter.turned(ident, np.array([[0.0, 0.0, np.pi / 2]]))
+    quarter = poses.turned(ident, np.array([[0.0, 0.0, np.pi / 2]]))
     np.testing.assert_allclose(quarter, [[np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)]], atol=1e-12)
     # a tilt of 5 degrees about x after that yaw: the body's z axis leans towards -y by 5 degrees
-    tilted = twin_filter.turned(quarter, np.array([[np.radians(5.0), 0.0, 0.0]]))
+    tilted = poses.turned(quarter, np.array([[np.radians(5.0), 0.0, 0.0]]))
     w, x, y, z = tilted[0]
     up = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
     np.testing.assert_allclose(up, [0.0, -np.sin(np.radians(5.0)), np.cos(np.radians(5.0))], atol=1e-12)
-    np.testing.assert_array_equal(twin_filter.turned(quarter, np.zeros((1, 3))), quarter)
+    np.testing.assert_array_equal(poses.turned(quarter, np.zeros((1, 3))), quarter)
 
 
 def test_measured_params_set_the_known_groups_only():
     params = np.zeros((3, 4, 8))
     truth = np.tile(np.array([0.7, 0.5, 1.0, 1.0, 1.0, 0.1, -0.1, 0.0]), (3, 1))
-    exact = twin_filter.measured_params(params, truth, ["mass", "com"], 0.0, jax.random.key(0))
+    exact = constants.measured_params(params, truth, ["mass", "com"], 0.0, jax.random.key(0))
     np.testing.assert_array_equal(exact[:, :, 1], 0.5)
     np.testing.assert_array_equal(exact[:, :, 5:], np.broadcast_to(truth[:, None, 5:], (3, 4, 3)))
     assert (exact[:, :, [0, 2, 3, 4]] == 0).all()  # friction and inertia stay the hypotheses'
-    off = twin_filter.measured_params(params, truth, ["mass"], 0.0, jax.random.key(0), weight_error_n=0.49)
+    off = constants.measured_params(params, truth, ["mass"], 0.0, jax.random.key(0), weight_error_n=0.49)
     assert np.ptp(off[0, :, 1]) == 0.0, "one measurement, the same for every hypothesis"
     assert 0.0 < np.abs(off[:, 0, 1] - 0.5).max() < 0.25  # 0.05 kg standard deviation
 
@@ -155,8 +161,8 @@ def test_spread_measurements_scatter_the_hypotheses_around_the_one_reading():
     params = np.zeros((3, 4000, 8))
     truth = np.tile(np.array([0.7, 0.5, 1.0, 1.0, 1.0, 0.1, -0.1, 0.0]), (3, 1))
     key = jax.random.key(4)
-    one = twin_filter.measured_params(params, truth, ["mass", "com"], 0.05, key)
-    cloud = twin_filter.measured_params(params, truth, ["mass", "com"], 0.05, key, spread=True)
+    one = constants.measured_params(params, truth, ["mass", "com"], 0.05, key)
+    cloud = constants.measured_params(params, truth, ["mass", "com"], 0.05, key, spread=True)
     reading = one[:, 0]
     assert np.abs(reading[:, 1] / 0.5 - 1).max() > 1e-3, "the reading itself is off"
     np.testing.assert_allclose(cloud[..., 1].mean(1), reading[:, 1], rtol=0.005)  # around the same reading
@@ -172,10 +178,10 @@ def test_a_filter_seed_redraws_the_hypotheses_around_the_same_readings():
     params = np.zeros((3, 4000, 8))
     truth = np.tile(np.array([0.7, 0.5, 1.0, 1.0, 1.0, 0.1, -0.1, 0.0]), (3, 1))
     key, known = jax.random.key(4), ["friction", "mass", "com"]
-    cloud = lambda spread_key: twin_filter.measured_params(params, truth, known, 0.05, key, spread=True,
+    cloud = lambda spread_key: constants.measured_params(params, truth, known, 0.05, key, spread=True,
                                                            friction_error=0.05, spread_key=spread_key)
     a, b = cloud(jax.random.key(11)), cloud(jax.random.key(12))
-    reading = twin_filter.measured_params(params, truth, known, 0.05, key, friction_error=0.05)[:, 0]
+    reading = constants.measured_params(params, truth, known, 0.05, key, friction_error=0.05)[:, 0]
     assert not np.array_equal(a, b)
     for c in (a, b):
         np.testing.assert_allclose(c[..., :2].mean(1), reading[:, :2], rtol=0.005)  # friction, mass: one reading
@@ -187,15 +193,15 @@ def test_measured_friction_is_one_tilt_test_off_by_its_error_and_leaves_the_payl
     params = np.zeros((2000, 3, 8))
     truth = np.tile(np.array([0.7, 0.5, 1.0, 1.0, 1.0, 0.1, -0.1, 0.0]), (2000, 1))
     key = jax.random.key(5)
-    payload = twin_filter.measured_params(params, truth, ["mass", "com"], 0.05, key, spread=True)
-    both = twin_filter.measured_params(params, truth, ["friction", "mass", "com"], 0.05, key, spread=True,
+    payload = constants.measured_params(params, truth, ["mass", "com"], 0.05, key, spread=True)
+    both = constants.measured_params(params, truth, ["friction", "mass", "com"], 0.05, key, spread=True,
                                        friction_error=0.1)
     np.testing.assert_array_equal(both[..., 1:], payload[..., 1:])  # the payload's draws unchanged
-    one = twin_filter.measured_params(params, truth, ["friction"], 0.0, key, friction_error=0.1)
+    one = constants.measured_params(params, truth, ["friction"], 0.0, key, friction_error=0.1)
     assert np.ptp(one[..., 0], axis=1).max() == 0.0, "one tilt test, the same reading for every hypothesis"
     np.testing.assert_allclose(one[:, 0, 0].std() / 0.7, 0.1, rtol=0.05)  # relative error 0.1 across scenarios
     np.testing.assert_allclose(one[:, 0, 0].mean(), 0.7, rtol=0.01)
-    exact = twin_filter.measured_params(params, truth, ["friction"], 0.05, key)
+    exact = constants.measured_params(params, truth, ["friction"], 0.05, key)
     np.testing.assert_array_equal(exact[..., 0], 0.7)  # no friction error: the truth, whatever the payload's
     spread = both[..., 0] / one[:, :1, 0] - 1.0  # the hypotheses around their scenario's one reading
     np.testing.assert_allclose(spread.std(), 0.1, rtol=0.05)
@@ -207,15 +213,15 @@ def test_restart_noise_moves_and_tilts_the_object(default_cfg, native_sim, nativ
     scn, rollout = native_batch
     rows, frame = np.arange(4), 30
     sub = rollout_rows(rollout, rows)
-    truth = twin_filter.true_params(default_cfg, scn.take(rows))[:, None]
+    truth = constants.true_params(default_cfg, scn.take(rows))[:, None]
 
     def pose(noise, stride):  # the restart's pose ``stride`` frames on (0: the restarted state itself)
-        _, out, _ = twin_filter.restart_step(native_sim, scn.take(rows), truth, sub, rows, frame, 10, stride, noise)
+        _, out, _ = twin_core.restart_step(native_sim, scn.take(rows), truth, sub, rows, frame, 10, stride, noise)
         return out[:, 0]
 
-    later = twin_filter.seen_poses(sub, np.full((4, 1), frame + 5))[:, 0]
+    later = poses.seen_poses(sub, np.full((4, 1), frame + 5))[:, 0]
     np.testing.assert_allclose(pose(np.zeros((4, 6)), 5), later, atol=1e-4)  # the true state: the rollout again
-    now = twin_filter.seen_poses(sub, np.full((4, 1), frame))[:, 0]
+    now = poses.seen_poses(sub, np.full((4, 1), frame))[:, 0]
     noise = np.zeros((4, 6))
     noise[:, 0], noise[:, 3] = 0.01, np.radians(10.0)  # 1 cm along the world's x, tilted 10 degrees about it
     start = pose(noise, 0)
@@ -232,40 +238,40 @@ def test_lowest_point_on_the_carrier_known_answers():
     cube = 0.05 * np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)[None]
     flat = np.array([[0.0, 0.0, 0.05, 1.0, 0.0, 0.0, 0.0]])
     at_rest = (np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]))
-    np.testing.assert_allclose(twin_filter.lowest_on_carrier(cube, *at_rest, flat), 0.0, atol=1e-8)
+    np.testing.assert_allclose(state.lowest_on_carrier(cube, *at_rest, flat), 0.0, atol=1e-8)
     theta = np.radians(2.0)
     tilted = np.concatenate([flat[:, :3], turn(np.array([theta]), [1.0, 0, 0])], -1)
-    np.testing.assert_allclose(twin_filter.lowest_on_carrier(cube, *at_rest, tilted),
+    np.testing.assert_allclose(state.lowest_on_carrier(cube, *at_rest, tilted),
                                0.05 - 0.05 * (np.sin(theta) + np.cos(theta)), atol=1e-7)  # -1.7 mm
     carrier_quat = turn(np.array([0.6]), np.array([1.0, 2.0, 2.0]) / 3)
     carrier_pos = np.array([[0.3, -0.2, 0.9]])
-    moved = np.concatenate([carrier_pos + np.asarray(twin_filter.rotate(np.float32(carrier_quat),
+    moved = np.concatenate([carrier_pos + np.asarray(rotate(np.float32(carrier_quat),
                                                                         np.float32(tilted[:, :3]))),
-                            twin_filter.quat_product(carrier_quat, tilted[:, 3:])], -1)
-    np.testing.assert_allclose(twin_filter.lowest_on_carrier(cube, carrier_pos, carrier_quat, moved),
+                            poses.quat_product(carrier_quat, tilted[:, 3:])], -1)
+    np.testing.assert_allclose(state.lowest_on_carrier(cube, carrier_pos, carrier_quat, moved),
                                0.05 - 0.05 * (np.sin(theta) + np.cos(theta)), atol=1e-6)
 
 
 def test_seated_lifts_a_sunken_object_to_the_depth_of_the_true_one(default_cfg, native_batch):
     scn, rollout = native_batch
     rows, frame = np.arange(8), 20
-    adr = twin_filter.compile_scene(default_cfg, default_cfg.object.families[0]).object_qpos_adr
+    adr = compile_scene(default_cfg, default_cfg.object.families[0]).object_qpos_adr
     truth = np.asarray(rollout.qpos)[rows, frame, adr:adr + 7]
-    np.testing.assert_array_equal(twin_filter.seated(default_cfg, scn, rollout, rows, frame, truth), truth)
+    np.testing.assert_array_equal(state.seated(default_cfg, scn, rollout, rows, frame, truth), truth)
     seen = truth.copy()
-    seen[:, 3:] = twin_filter.turned(truth[:, 3:], np.tile([np.radians(3.0), np.radians(-2.0), 0.0], (8, 1)))
-    out = twin_filter.seated(default_cfg, scn, rollout, rows, frame, seen)
+    seen[:, 3:] = poses.turned(truth[:, 3:], np.tile([np.radians(3.0), np.radians(-2.0), 0.0], (8, 1)))
+    out = state.seated(default_cfg, scn, rollout, rows, frame, seen)
     np.testing.assert_array_equal(out[:, 3:], seen[:, 3:])  # the seen orientation stays
-    vertices = np.asarray(twin_filter.body_vertices(default_cfg, scn.take(rows))[0])
+    vertices = np.asarray(body_vertices(default_cfg, scn.take(rows))[0])
     carrier = [np.asarray(x)[rows, frame] for x in (rollout.carrier_pos, rollout.carrier_quat)]
-    low = {name: twin_filter.lowest_on_carrier(vertices, *carrier, pose)
+    low = {name: state.lowest_on_carrier(vertices, *carrier, pose)
            for name, pose in (("truth", truth), ("seen", seen), ("out", out))}
     sunk = low["seen"] < low["truth"] - 1e-5
     assert sunk.sum() >= 6, low  # a turn of 3.6 degrees sinks nearly every resting object by millimetres
     np.testing.assert_allclose(low["out"][sunk], low["truth"][sunk], atol=2e-6)  # float32 frame changes
     np.testing.assert_array_equal(out[~sunk], seen[~sunk])
     lift = out[:, :3] - seen[:, :3]  # along the carrier's normal
-    normal = np.asarray(twin_filter.rotate(np.float32(carrier[1]), np.float32([0.0, 0.0, 1.0])))
+    normal = np.asarray(rotate(np.float32(carrier[1]), np.float32([0.0, 0.0, 1.0])))
     np.testing.assert_allclose(np.cross(lift, normal), 0.0, atol=1e-9)
     assert (np.sum(lift * normal, axis=1)[sunk] > 1e-3).all()
 
@@ -297,22 +303,22 @@ def test_seen_motion_known_answers():
     pc = np.broadcast_to(np.array([0.1, 0.2, 0.5]), (n, frames, 3))
     rel_place = np.stack([0.002 * t, np.zeros(frames), np.full(frames, 0.03)], -1)
     rel_quat = turn(0.05 * t, [0.0, 0.0, 1.0])
-    po = pc + np.stack([np.asarray(twin_filter.rotate(np.float32(qc[i]), np.float32(rel_place))) for i in range(n)])
-    qo = twin_filter.quat_product(qc, rel_quat)
+    po = pc + np.stack([np.asarray(rotate(np.float32(qc[i]), np.float32(rel_place))) for i in range(n)])
+    qo = poses.quat_product(qc, rel_quat)
     rollout = SimpleNamespace(carrier_quat=qc, carrier_pos=pc, object_pos=po, object_quat=qo)
     grid, zero = np.array([0, 3, 6, 9]), np.zeros((n, 4, 6))
     for span in (1, 3):
-        motion = twin_filter.seen_motion(rollout, grid, span, zero, zero, dt)
+        motion = poses.seen_motion(rollout, grid, span, zero, zero, dt)
         np.testing.assert_allclose(motion[:, 0], 0.0)
         np.testing.assert_allclose(motion[:, 1:], np.broadcast_to([0.06, 0, 0, 0, 0, 1.5], (n, 3, 6)), atol=2e-4)
     off = zero.copy()
     off[:, :, 1] = 1e-3  # the later sight 1 mm off along the world's y: the carrier's tilt about x turns it
     tilt = np.array([0.3, -1.2])[:, None]
-    np.testing.assert_allclose(twin_filter.seen_motion(rollout, grid, 1, off, zero, dt)[:, 1:, :3],
+    np.testing.assert_allclose(poses.seen_motion(rollout, grid, 1, off, zero, dt)[:, 1:, :3],
                                np.stack(np.broadcast_arrays(0.06, 0.03 * np.cos(tilt), -0.03 * np.sin(tilt)), -1)
                                .repeat(3, axis=1),
                                atol=2e-4)
-    np.testing.assert_allclose(twin_filter.quat_rotvec(turn(np.array([0.4, 5.0]), [0.0, 1.0, 0.0])),
+    np.testing.assert_allclose(poses.quat_rotvec(turn(np.array([0.4, 5.0]), [0.0, 1.0, 0.0])),
                                [[0.0, 0.4, 0.0], [0.0, 5.0 - 2 * np.pi, 0.0]], atol=1e-12)
 
 
@@ -323,8 +329,8 @@ def test_known_velocity_is_the_carriers_plus_the_seen_motion(default_cfg, native
     scn, rollout = native_batch
     n, frame = scn.batch_size, 45
     grid, zero = np.array([frame]), np.zeros((n, 1, 6))
-    slip = twin_filter.seen_motion(rollout, grid, 1, zero, zero, 1 / default_cfg.physics.frame_rate_hz)
-    info = twin_filter.compile_scene(default_cfg, default_cfg.object.families[0])
+    slip = poses.seen_motion(rollout, grid, 1, zero, zero, 1 / default_cfg.physics.frame_rate_hz)
+    info = compile_scene(default_cfg, default_cfg.object.families[0])
     adr, dof = info.object_qpos_adr, info.object_dof_adr
     fail = np.asarray(rollout.fail_frame)
     rows = np.nonzero((fail < 0) | (fail > frame + 3))[0]
@@ -332,7 +338,7 @@ def test_known_velocity_is_the_carriers_plus_the_seen_motion(default_cfg, native
     truth = np.asarray(rollout.qvel)[rows, frame, dof:dof + 6]
     err = {}
     for name, s in (("carried", None), ("seen", slip[rows, 0])):
-        vel = twin_filter.known_velocity(default_cfg, rollout, rows, frame, pose, s)
+        vel = state.known_velocity(default_cfg, rollout, rows, frame, pose, s)
         err[name] = np.abs(vel - truth).reshape(-1, 2, 3).max(-1)  # (rows, linear / angular)
     assert rows.size > 12 and np.median(np.linalg.norm(truth[:, :3], axis=1)) > 0.2
     assert (np.median(err["carried"], 0) < [0.03, 0.1]).all() and (np.median(err["seen"], 0) < [0.03, 0.1]).all(), err
@@ -345,16 +351,16 @@ def test_own_slip_inverts_known_velocity_and_repeats_the_seen_motion(default_cfg
     sights a frame apart tell, to the change of a frame."""
     scn, rollout = native_batch
     n, frame = scn.batch_size, 45
-    info = twin_filter.compile_scene(default_cfg, default_cfg.object.families[0])
+    info = compile_scene(default_cfg, default_cfg.object.families[0])
     adr, dof = info.object_qpos_adr, info.object_dof_adr
     rows = np.arange(n)
-    slip = twin_filter.own_slip(default_cfg, rollout, frame)
-    back = twin_filter.known_velocity(default_cfg, rollout, rows, frame, np.asarray(rollout.qpos)[:, frame, adr:adr + 7],
+    slip = state.own_slip(default_cfg, rollout, frame)
+    back = state.known_velocity(default_cfg, rollout, rows, frame, np.asarray(rollout.qpos)[:, frame, adr:adr + 7],
                                       slip)
     truth = np.asarray(rollout.qvel)[:, frame, dof:dof + 6]
     np.testing.assert_allclose(back, truth, atol=2e-5 + 2e-5 * np.abs(truth).max())
     zero = np.zeros((n, 1, 6))
-    seen = twin_filter.seen_motion(rollout, np.array([frame]), 1, zero, zero, 1 / default_cfg.physics.frame_rate_hz)[:, 0]
+    seen = poses.seen_motion(rollout, np.array([frame]), 1, zero, zero, 1 / default_cfg.physics.frame_rate_hz)[:, 0]
     fail = np.asarray(rollout.fail_frame)
     held = (fail < 0) | (fail > frame + 3)
     sliding = held & (np.linalg.norm(slip[:, :2], axis=1) > 0.02)
@@ -372,16 +378,15 @@ def test_own_state_filter_of_the_true_hypothesis_repeats_the_rollout(default_cfg
     scn, rollout = native_batch
     stride, look = 5, 20  # own: each restart continues the last one's, so one a stride
     rows, t_fail, length, grid, sub, seen = filter_case(rollout, 8, stride)
-    wrong = twin_filter.prior_params(jax.random.key(3), default_cfg, rows.size, 1)
-    params = np.concatenate([twin_filter.true_params(default_cfg, scn.take(rows))[:, None], wrong], axis=1)
+    wrong = constants.prior_params(jax.random.key(3), default_cfg, rows.size, 1)
+    params = np.concatenate([constants.true_params(default_cfg, scn.take(rows))[:, None], wrong], axis=1)
     noise = np.zeros((rows.size, grid.size, 6))
-    args = SimpleNamespace(look=look, stride=stride, sigma_mm=2.0, sigma_deg=float("inf"), resample_below=1.0,
-                           shrink=0.0, velocity="own", seen_gain=0.0, pose_gain=pose_gain,
-                           velocity_gain=velocity_gain)  # resampled at every
-    # unequal weighing, into exact copies
-    run = lambda a: twin_filter.run_filter(native_sim, scn.take(rows), sub, grid, length, seen, noise, params,
-                                           jax.random.key(2), a)["fall_in"]
-    out = run(args)
+    twin = twin_core.TwinConfig(look=look, stride=stride, resample_below=1.0, shrink=0.0, velocity="own",
+                                gains=state.StateGains(pose_gain=pose_gain, velocity_gain=velocity_gain))
+    # resampled at every unequal weighing, into exact copies
+    run = lambda a: twin_core.run_filter(native_sim, scn.take(rows), sub, grid, length, seen, noise, params,
+                                         jax.random.key(2), a)["fall_in"]
+    out = run(twin)
     inside = grid[None] < length[:, None]
     expect = frames_to_fall(t_fail, grid, look)
     assert (out[:, 0][inside] == expect[inside]).mean() > 0.9
@@ -389,8 +394,7 @@ def test_own_state_filter_of_the_true_hypothesis_repeats_the_rollout(default_cfg
     assert ahead.any() and (np.abs(out[:, 0] - expect)[ahead] <= 2).mean() > 0.9, "falls foreseen"
     late = inside & (grid[None] >= 4 * stride)  # by then the wrong hypothesis is a copy of the truth, state and all
     assert (out[:, 1][late] == expect[late]).mean() > 0.85
-    blind = run(SimpleNamespace(**{**vars(args), "velocity": "carried", "pose_gain": 1.0,
-                                             "velocity_gain": 0.0}))
+    blind = run(dataclasses.replace(twin, velocity="carried", gains=state.StateGains()))
     moving = inside & (np.abs(expect - blind[:, 0]) > 1)
     near = lambda fall: (np.abs(fall[:, 0] - expect)[moving] <= 1).mean()  # foreseen to a frame
     assert moving.sum() >= 5 and near(out) > near(blind) + 0.3, (near(out), near(blind))
@@ -404,12 +408,12 @@ def test_members_side_by_side_are_the_ensemble_of_their_separate_runs(default_cf
     stride, look = 5, 15
     rows, t_fail, length, grid, sub, seen = filter_case(rollout, 6, stride)
     noise = np.zeros((rows.size, grid.size, 6))
-    args = SimpleNamespace(look=look, stride=stride, sigma_mm=2.0, sigma_deg=float("inf"), resample_below=1.0,
-                           shrink=0.2, velocity="own", seen_gain=0.0, pose_gain=0.5, velocity_gain=0.3)
-    params = [twin_filter.prior_params(jax.random.key(10 + m), default_cfg, rows.size, 2) for m in range(2)]
+    twin = twin_core.TwinConfig(look=look, stride=stride, resample_below=1.0, shrink=0.2, velocity="own",
+                                gains=state.StateGains(pose_gain=0.5, velocity_gain=0.3))
+    params = [constants.prior_params(jax.random.key(10 + m), default_cfg, rows.size, 2) for m in range(2)]
     keys = [jax.random.key(20 + m) for m in range(2)]
-    run = lambda p, key: twin_filter.run_filter(native_sim, scn.take(rows), sub, grid, length, seen, noise, p, key,
-                                                args)
+    run = lambda p, key: twin_core.run_filter(native_sim, scn.take(rows), sub, grid, length, seen, noise, p, key,
+                                              twin)
     apart = [run(p, key) for p, key in zip(params, keys)]
     both = run(np.concatenate(params, axis=1), keys)
     merged = twin_filter.ensemble([{**a, "grid": grid, "pick": rows, "failed": t_fail >= 0, "t_stop": t_fail}
@@ -430,11 +434,11 @@ def test_pose_innovation_known_answers():
     rollout = SimpleNamespace(carrier_pos=np.repeat(pc[:, None], 3, 1), carrier_quat=np.repeat(qc[:, None], 3, 1))
     own = np.concatenate([np.array([[0.1, 0.0, 0.02]]), turn(np.array([0.2]), [0.0, 0.0, 1.0])], -1)
     rel = np.concatenate([np.array([[0.13, -0.01, 0.02]]), turn(np.array([0.5]), [0.0, 0.0, 1.0])], -1)
-    world = np.concatenate([pc + twin_filter.quat_product(twin_filter.quat_product(qc, np.r_[0.0, rel[0, :3]][None]),
-                                                          twin_filter.quat_conj(qc))[:, 1:],
-                            twin_filter.quat_product(qc, rel[:, 3:])], -1)
+    world = np.concatenate([pc + poses.quat_product(poses.quat_product(qc, np.r_[0.0, rel[0, :3]][None]),
+                                                          poses.quat_conj(qc))[:, 1:],
+                            poses.quat_product(qc, rel[:, 3:])], -1)
     rows = np.zeros(2, np.int64)
-    out = twin_filter.pose_innovation(rollout, rows, 2, np.repeat(world, 2, 0),
+    out = state.pose_innovation(rollout, rows, 2, np.repeat(world, 2, 0),
                                       np.concatenate([own, np.full((1, 7), np.nan)]))
     np.testing.assert_allclose(out[0], [0.03, -0.01, 0.0, 0.0, 0.0, 0.3], atol=1e-6)
     np.testing.assert_array_equal(out[1], np.zeros(6))
@@ -445,7 +449,7 @@ def test_state_gains_split_the_place_the_heading_and_the_contact():
     correction (velocity gain on the place, spin gain about the normal, tipping gain about the horizontal axes)
     and the pose's nudge (pose gain on the place, turn gain on the heading, lift gain on the height and tilt),
     each defaulting to the one before; the defaults are the CLI's, whose options are named as the fields."""
-    gains = lambda **kw: twin_filter.StateGains(**kw)
+    gains = lambda **kw: state.StateGains(**kw)
     np.testing.assert_array_equal(gains(velocity_gain=0.3).innovation_shares(), [0.3] * 6)
     np.testing.assert_array_equal(gains(velocity_gain=0.3, spin_gain=0.5).innovation_shares(), [0.3] * 3 + [0.5] * 3)
     np.testing.assert_array_equal(gains(velocity_gain=0.3, tip_gain=0.0).innovation_shares(),
@@ -457,11 +461,11 @@ def test_state_gains_split_the_place_the_heading_and_the_contact():
     np.testing.assert_array_equal(gains(pose_gain=0.4, turn_gain=0.2).nudge_shares(), [0.4] * 3 + [0.2] * 3)
     np.testing.assert_array_equal(gains(pose_gain=0.4, turn_gain=0.2, lift_gain=0.0).nudge_shares(),
                                   [0.4, 0.4, 0.0, 0.0, 0.0, 0.2])
-    assert twin_filter.StateGains._fields == tuple(g.name for g in twin_filter.GAINS)
-    assert tuple(twin_filter.StateGains._field_defaults.values()) == tuple(g.unused for g in twin_filter.GAINS)
+    assert state.StateGains._fields == tuple(g.name for g in twin_filter.GAINS)
+    assert tuple(state.StateGains._field_defaults.values()) == tuple(g.unused for g in twin_filter.GAINS)
     args = twin_filter.parser().parse_args(["--velocity", "own", "--pose-gain", "0.1", "--lift-gain", "0"])
-    assert twin_filter.StateGains.from_args(args) == gains(pose_gain=0.1, lift_gain=0.0)
-    assert twin_filter.StateGains.from_args(SimpleNamespace(pose_gain=0.5)) == gains(pose_gain=0.5)  # an old run
+    assert twin_filter.state_gains(args) == gains(pose_gain=0.1, lift_gain=0.0)
+    assert twin_filter.state_gains(SimpleNamespace(pose_gain=0.5)) == gains(pose_gain=0.5)  # an old run
 
 
 def test_nudged_pose_known_answers():
@@ -472,36 +476,36 @@ def test_nudged_pose_known_answers():
     seen = np.concatenate([np.array([[0.2, -0.1, 0.02]]), turn(np.array([1.0]), [0.0, 0.0, 1.0])], -1)
     for gain, place, angle in ((0.0, [0.1, 0.0, 0.02], 0.2), (0.25, [0.125, -0.025, 0.02], 0.4),
                                (1.0, [0.2, -0.1, 0.02], 1.0)):
-        out = twin_filter.nudged(own, seen, gain)
+        out = poses.nudged(own, seen, gain)
         np.testing.assert_allclose(out[0, :3], place, atol=1e-12)
         np.testing.assert_allclose(out[:, 3:], turn(np.array([angle]), [0.0, 0.0, 1.0]), atol=1e-12)
-    np.testing.assert_allclose(twin_filter.nudged(np.full((1, 7), np.nan), seen, 0.3), seen)
-    apart = twin_filter.nudged(own, seen, [1.0] * 3 + [0.25] * 3)  # the seen place, a quarter of the turn
+    np.testing.assert_allclose(poses.nudged(np.full((1, 7), np.nan), seen, 0.3), seen)
+    apart = poses.nudged(own, seen, [1.0] * 3 + [0.25] * 3)  # the seen place, a quarter of the turn
     np.testing.assert_allclose(apart[0, :3], seen[0, :3], atol=1e-12)
     np.testing.assert_allclose(apart[:, 3:], turn(np.array([0.4]), [0.0, 0.0, 1.0]), atol=1e-12)
     # the lift gain: a tilt about the carrier's x (and a height) the hypothesis's own, the heading and place seen
-    tilted = lambda tilt, yaw: twin_filter.quat_product(turn(np.array([yaw]), [0.0, 0.0, 1.0]),
+    tilted = lambda tilt, yaw: poses.quat_product(turn(np.array([yaw]), [0.0, 0.0, 1.0]),
                                                         turn(np.array([tilt]), [1.0, 0.0, 0.0]))
     own_t = np.concatenate([np.array([[0.1, 0.0, 0.02]]), tilted(0.05, 0.2)], -1)
     seen_t = np.concatenate([np.array([[0.2, -0.1, 0.03]]), tilted(0.05, 1.0)], -1)
-    kept = twin_filter.nudged(own_t, seen_t, twin_filter.StateGains(lift_gain=0.0).nudge_shares())
+    kept = poses.nudged(own_t, seen_t, state.StateGains(lift_gain=0.0).nudge_shares())
     np.testing.assert_allclose(kept[0, :3], [0.2, -0.1, 0.02], atol=1e-12)
     np.testing.assert_allclose(kept[:, 3:], seen_t[:, 3:], atol=1e-9)  # the same tilt: only the heading turns
     flat = np.concatenate([np.array([[0.1, 0.0, 0.02]]), turn(np.array([0.3]), [0.0, 0.0, 1.0])], -1)
     seen_f = np.concatenate([np.array([[0.1, 0.0, 0.02]]), tilted(0.04, 0.3)], -1)  # seen tilted 0.04 about x
-    half = twin_filter.nudged(flat, seen_f, twin_filter.StateGains(lift_gain=0.5).nudge_shares())
+    half = poses.nudged(flat, seen_f, state.StateGains(lift_gain=0.5).nudge_shares())
     np.testing.assert_allclose(half[:, 3:], tilted(0.02, 0.3), atol=1e-9)
-    swing, twist = twin_filter.swing_twist(tilted(0.04, 1.2))
+    swing, twist = poses.swing_twist(tilted(0.04, 1.2))
     np.testing.assert_allclose(twist, tilted(0.0, 1.2), atol=1e-12)  # the heading's turn about the normal
-    np.testing.assert_allclose(twin_filter.quat_product(swing, twist), tilted(0.04, 1.2), atol=1e-12)
-    assert abs(twin_filter.quat_rotvec(swing)[0, 2]) < 1e-12  # the swing's axis is horizontal
+    np.testing.assert_allclose(poses.quat_product(swing, twist), tilted(0.04, 1.2), atol=1e-12)
+    assert abs(poses.quat_rotvec(swing)[0, 2]) < 1e-12  # the swing's axis is horizontal
     with pytest.raises(ValueError, match="tilt's shares"):
-        twin_filter.nudged(own, seen, [1.0, 1.0, 1.0, 0.5, 0.4, 1.0])
+        poses.nudged(own, seen, [1.0, 1.0, 1.0, 0.5, 0.4, 1.0])
     qc, pc = turn(np.array([0.7]), [1.0, 0.0, 0.0]), np.array([[0.3, 0.4, 0.5]])
-    world = np.concatenate([pc + twin_filter.quat_product(twin_filter.quat_product(qc, np.r_[0.0, own[0, :3]][None]),
-                                                          twin_filter.quat_conj(qc))[:, 1:],
-                            twin_filter.quat_product(qc, own[:, 3:])], -1)
-    np.testing.assert_allclose(twin_filter.on_carrier(pc, qc, world), own, atol=1e-6)
+    world = np.concatenate([pc + poses.quat_product(poses.quat_product(qc, np.r_[0.0, own[0, :3]][None]),
+                                                          poses.quat_conj(qc))[:, 1:],
+                            poses.quat_product(qc, own[:, 3:])], -1)
+    np.testing.assert_allclose(poses.on_carrier(pc, qc, world), own, atol=1e-6)
 
 
 def test_report_scores_the_picked_rule_also_where_the_resimulation_repeats_the_labels():
@@ -570,7 +574,7 @@ def test_ensemble_risk_is_the_mean_of_the_runs_risks_and_refuses_other_trajector
          "agree": np.array([False]), **labels}
     merged = twin_filter.ensemble([a, b])
     assert merged["fall_in"].shape == (1, 5, 2)
-    risk = lambda run: twin_filter.posterior_risk(run["fall_in"], run["weight"], 30)
+    risk = lambda run: twin_core.posterior_risk(run["fall_in"], run["weight"], 30)
     np.testing.assert_allclose(risk(merged), [[(0.5 + 0.3) / 2, (0.0 + 0.6) / 2]])
     np.testing.assert_allclose(risk(merged), (risk(a) + risk(b)) / 2)
     assert not merged["agree"][0]  # scored apart where any member's re-simulation differs from the label

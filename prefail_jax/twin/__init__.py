@@ -1,0 +1,20 @@
+"""The particle-filter twin (README "Identifying the constants as the robot goes"): C MuJoCo restarted along the
+plan under hypotheses of the object's hidden constants, from the state a robot knows, weighted by the sights;
+its risk is the weighted share of hypotheses that foresee a fall.
+
+    from prefail_jax.twin import TwinConfig, forecast, seen_rollout
+    seen = seen_rollout(sim.cfg, scn, joint_pos, joint_vel, object_pose)     # a robot's recordings
+    fc = forecast(sim, scn, seen, length, readings, TwinConfig(members=3), jax.random.key(0))
+    alarm = fc.first_alarm(length, horizon=45, share=0.8)
+
+Modules: ``constants`` (the hypotheses' columns, prior and readings), ``poses`` (the object on the carrier),
+``state`` (a restart's state as a robot knows it; the state filter's gains), ``filter`` (the filter, its config
+and the forecast).
+"""
+
+from prefail_jax.twin.constants import GROUPS, PARAMS, read_constants, reading_params, true_params
+from prefail_jax.twin.filter import ROBOT_GAINS, TwinConfig, TwinForecast, forecast, run_filter, seen_rollout
+from prefail_jax.twin.state import VELOCITIES, StateGains
+
+__all__ = ["GROUPS", "PARAMS", "ROBOT_GAINS", "StateGains", "TwinConfig", "TwinForecast", "VELOCITIES", "forecast",
+           "read_constants", "reading_params", "run_filter", "seen_rollout", "true_params"]

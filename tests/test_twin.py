@@ -1,0 +1,124 @@
+"""prefail_jax.twin, the particle-filter twin as a library: a robot's seen rollout holds what it knows and no
+more (the state filter forecasts from it exactly as from the simulator's own rollout), the true constants read
+exactly foresee the falls, members stand side by side, the rule's alarm is the first restart over the share,
+and bad settings and inputs are refused."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from prefail_jax.configkit import ConfigError
+from prefail_jax.sim.world import compile_scene
+from prefail_jax.twin import (GROUPS, StateGains, TwinConfig, TwinForecast, forecast, read_constants, reading_params,
+                              seen_rollout, true_params)
+
+N, STRIDE, LOOK = 6, 5, 20
+EXACT = TwinConfig(particles=2, stride=STRIDE, look=LOOK, known=tuple(GROUPS), known_error=0.0, friction_error=0.0,
+                   spread_known=False)
+"""Every constant read exactly: each hypothesis is the truth."""
+
+
+@pytest.fixture(scope="module")
+def case(default_cfg, native_batch):
+    scn, rollout = native_batch
+    rows = np.arange(N)
+    sub = jax.tree.map(lambda x: np.asarray(x)[rows], rollout)
+    t_fail = np.asarray(sub.fail_frame)
+    length = np.where(t_fail >= 0, t_fail + 1, np.asarray(sub.time).shape[1])
+    info = compile_scene(default_cfg, default_cfg.object.families[0])
+    adr = info.object_qpos_adr
+    seen = seen_rollout(default_cfg, scn.take(rows), sub.qpos[..., info.arm_qpos_adr],
+                        sub.qvel[..., info.arm_dof_adr], sub.qpos[..., adr:adr + 7])
+    return scn.take(rows), sub, seen, t_fail, length, info
+
+
+def test_seen_rollout_keeps_the_arm_and_the_seen_pose_and_knows_no_object_velocity(default_cfg, case):
+    scn, sub, seen, _, _, info = case
+    for name in ("carrier_pos", "carrier_quat", "object_pos", "object_quat", "joint_pos"):
+        np.testing.assert_array_equal(getattr(seen, name), getattr(sub, name))
+    dof = info.object_dof_adr
+    assert (seen.qvel[..., dof:dof + 6] == 0).all()
+    np.testing.assert_array_equal(seen.qvel[..., info.arm_dof_adr], sub.qvel[..., info.arm_dof_adr])
+    with pytest.raises(ValueError, match=r"object_pose \(N, T, 7\)"):
+        seen_rollout(default_cfg, scn, sub.joint_pos, sub.joint_vel, sub.object_pos)
+
+
+def test_the_state_filter_forecasts_from_what_a_robot_knows_only(default_cfg, native_sim, case):
+    """velocity own never reads the object's true velocity: the seen rollout (object velocity 0) forecasts bit
+    for bit as the simulator's own rollout; and with every constant read exactly the hypotheses foresee the
+    rollouts' falls."""
+    scn, sub, seen, t_fail, length, _ = case
+    readings = true_params(default_cfg, scn)
+    robot = forecast(native_sim, scn, seen, length, readings, EXACT, jax.random.key(0))
+    again = forecast(native_sim, scn, sub, length, readings, EXACT, jax.random.key(0))
+    np.testing.assert_array_equal(robot.fall_in, again.fall_in)
+    np.testing.assert_array_equal(robot.weight, again.weight)
+    grid = robot.grid
+    np.testing.assert_array_equal(grid, np.arange(0, length.max(), STRIDE))
+    inside = grid[None] < length[:, None]
+    ahead = t_fail[:, None] - grid[None]
+    expect = np.where((t_fail[:, None] >= 0) & (ahead < LOOK), ahead, LOOK + 1)
+    hit = np.abs(robot.fall_in[:, 0] - expect) <= 2
+    assert hit[inside].mean() > 0.9, hit[inside].mean()
+    np.testing.assert_allclose(robot.weight.sum(1)[inside], 1.0)
+    alarm = robot.first_alarm(length, LOOK, 0.5)
+    failed = t_fail >= 0
+    assert failed.any() and (~failed).any()
+    assert ((alarm >= 0) == failed).mean() >= 5 / 6, (alarm, t_fail)
+
+
+def test_members_stand_side_by_side(default_cfg, native_sim, case):
+    scn, sub, seen, _, length, _ = case
+    twin = dataclasses.replace(EXACT, members=2, known=("mass", "com"), spread_known=True, known_error=0.05)
+    fc = forecast(native_sim, scn, seen, length, read_constants(true_params(default_cfg, scn), 0.05,
+                                                                  jax.random.key(5)), twin, jax.random.key(1))
+    assert fc.fall_in.shape == (N, 4, fc.grid.size) and fc.resampled.shape == (N, 2)
+    inside = fc.grid[None] < length[:, None]
+    np.testing.assert_allclose(fc.weight[:, :2].sum(1)[inside], 0.5)
+    np.testing.assert_allclose(fc.weight[:, 2:].sum(1)[inside], 0.5)
+
+
+def test_first_alarm_is_the_first_restart_over_the_share_within_the_trajectory():
+    fall_in = np.array([[[50, 3, 2, 1]], [[50, 50, 50, 50]], [[50, 50, 50, 2]]])  # (3 trajectories, 1, 4 restarts)
+    fc = TwinForecast(grid=np.array([0, 3, 6, 9]), fall_in=fall_in, weight=np.ones_like(fall_in, float),
+                      params=np.zeros((3, 1, 8)), resampled=np.zeros((3, 1), int))
+    np.testing.assert_array_equal(fc.risk(10), [[0, 1, 1, 1], [0, 0, 0, 0], [0, 0, 0, 1]])
+    np.testing.assert_array_equal(fc.first_alarm(np.array([12, 12, 9]), 10, 0.5), [3, -1, -1])  # the third's
+    # alarm would come at frame 9, past its 9 frames
+
+
+def test_readings_are_set_or_drawn_around_and_bad_ones_refused(default_cfg):
+    truth = np.tile(np.array([0.5, 1.0, 1, 1, 1, 0.1, 0.0, -0.1]), (3, 1))
+    prior = np.zeros((3, 4, 8))
+    exact = reading_params(prior, truth, ("mass", "com"))
+    np.testing.assert_array_equal(exact[..., 1], 1.0)
+    np.testing.assert_array_equal(exact[..., 0], 0.0)  # friction not read: the prior's
+    np.testing.assert_array_equal(exact[..., 5:], np.broadcast_to(truth[:, None, 5:], (3, 4, 3)))
+    drawn = reading_params(prior, truth, ("mass",), error=0.1, spread=True, key=jax.random.key(0))
+    assert np.std(drawn[..., 1]) > 0.02 and abs(np.mean(drawn[..., 1]) - 1.0) < 0.15
+    with pytest.raises(ValueError, match="needs a key"):
+        reading_params(prior, truth, ("mass",), spread=True)
+    with pytest.raises(ValueError, match="unknown constants"):
+        reading_params(prior, truth, ("colour",))
+
+
+@pytest.mark.parametrize("change, says", [
+    ({"stride": 45}, "twin.stride"), ({"particles": 0}, "twin.particles"), ({"velocity": "psychic"}, "twin.velocity"),
+    ({"sigma_mm": 0.0}, "twin.sigma_mm"), ({"gains": StateGains(pose_gain=0.0)}, "pose_gain and turn_gain"),
+    ({"gains": StateGains(velocity_gain=1.5)}, "twin.gains.velocity_gain"), ({"known": ("colour",)}, "twin.known"),
+    ({"shrink": 1.0}, "twin.shrink"),
+])
+def test_bad_twin_settings_are_refused(change, says):
+    with pytest.raises(ConfigError, match=says):
+        TwinConfig(**change)
+
+
+def test_forecast_refuses_inputs_of_other_sizes(default_cfg, native_sim, case):
+    scn, sub, seen, _, length, _ = case
+    readings = true_params(default_cfg, scn)
+    with pytest.raises(ValueError, match="length must be"):
+        forecast(native_sim, scn, seen, length[:2], readings, EXACT, jax.random.key(0))
+    with pytest.raises(ValueError, match="readings must be"):
+        forecast(native_sim, scn, seen, length, readings[:, :5], EXACT, jax.random.key(0))
