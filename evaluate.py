@@ -21,6 +21,10 @@ time-varying conformal band on the validation successes, adds FIPER's rule, and 
 with PREFAIL's metrics (``prefail_jax.evaluation.baselines``); writes ``baselines.md``, ``baselines.json`` and
 ``baselines.png``.
 
+``--twin`` (with ``--dataset``) scores the particle-filter twin (``prefail_jax.twin``: C MuJoCo restarted under
+hypotheses of the hidden constants from what a simulated robot sees and reads) with the same metrics: its alarm
+rule picked on the validation split, scored on ``--split``; writes ``twin.md`` and ``twin.json``.
+
 ``--folds K`` (with ``--dataset``) is the paper's cross-validation of its real-robot set (appendix): K
 runs, fold k the test split and fold k + 1 the validation split, the rest training, folds stratified by
 outcome; writes ``folds.md`` (per-fold table, mean and standard deviation) and ``folds.json``; each
@@ -36,6 +40,7 @@ and writes ``ablation.md`` and ``ablation.json``. Each variant is its own run di
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -174,6 +179,33 @@ def baselines(data, features, args, ckpt=None) -> int:
     return 0
 
 
+def twin(data, args) -> int:
+    """The particle-filter twin (``prefail_jax.evaluation.twin``): its rule picked on val, scored on ``--split``."""
+    import jax
+
+    from prefail_jax.evaluation.twin import evaluate_twin
+    from prefail_jax.twin import TwinConfig
+
+    cfg = TwinConfig(particles=args.particles, members=args.members)
+    pick = "val" if args.split != "val" else "test"
+    result = evaluate_twin(data, cfg, jax.random.key(args.seed), pick, args.split, args.limit,
+                           progress=not args.no_progress)
+    out = Path(args.out or "runs/twin")
+    out.mkdir(parents=True, exist_ok=True)
+    scope = f"the first {args.limit} trajectories of each split" if args.limit else "every trajectory"
+    text = (f"Particle-filter twin on {data.path} ({scope}; {cfg.members} member(s) of {cfg.particles} hypotheses, "
+            f"a restart every {cfg.stride} frames for {cfg.look}; sights 1.4 mm / 2 deg off, mass, centre of mass "
+            f"and friction read {cfg.known_error:g} / {cfg.friction_error:g} off); rule picked on {pick}: "
+            f"{result['rule']}\n\n" + metrics_table({f"{pick} (picked)": result["picked"],
+                                                      args.split: result["overall"]})
+            + "".join(f"\n\nnote: {n} re-simulated outcomes of {s} differ from its labels (another MuJoCo build)"
+                      for s, n in result["differ"].items() if n) + "\n")
+    (out / "twin.md").write_text(f"# Twin\n\n{text}")
+    (out / "twin.json").write_text(to_json({**result, "config": dataclasses.asdict(cfg)}))
+    print(text)
+    return 0
+
+
 def cross_validate(args) -> int:
     """``--folds K``: K trainings on one dataset, each evaluated on its own held-out fold."""
     import numpy as np
@@ -230,7 +262,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--closed-loop", action="store_true", help="policies acting on the risk, re-simulated")
     p.add_argument("--min-speed", type=float, default=0.25, help="closed loop: speed factor at risk 0.5")
     p.add_argument("--alpha", type=float, default=0.05, help="closed loop: target false-stop rate (conformal)")
-    p.add_argument("--limit", type=int, default=0, help="closed loop: the first N scenarios of the split only")
+    p.add_argument("--limit", type=int, default=0,
+                   help="closed loop and twin: the first N scenarios of the split only (0: all)")
     p.add_argument("--loop-backend", choices=("native", "mjx"), default="native",
                    help="closed loop: simulator (mjx: the speed loops run as one jitted loop per bucket)")
     p.add_argument("--baselines", action="store_true",
@@ -239,7 +272,13 @@ def parser() -> argparse.ArgumentParser:
                    help="baselines: the BC policy's image encoder")
     p.add_argument("--policy-steps", type=int, default=2000, help="baselines: BC training steps per head")
     p.add_argument("--score-steps", type=int, default=2000, help="baselines: logpZO / RND training steps")
-    p.add_argument("--seed", type=int, default=0, help="baselines: PRNG seed; folds: the deal of the folds")
+    p.add_argument("--seed", type=int, default=0,
+                   help="baselines: PRNG seed; folds: the deal of the folds; twin: the robot's and the filter's draws")
+    p.add_argument("--twin", action="store_true",
+                   help="score the particle-filter twin (prefail_jax.twin, C MuJoCo) on --dataset instead of a run: "
+                   "rule picked on val, scored on --split; --limit N: the first N trajectories of each")
+    p.add_argument("--members", type=int, default=1, help="twin: filters averaged (one robot's ensemble)")
+    p.add_argument("--particles", type=int, default=16, help="twin: hypotheses per trajectory and member")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -256,6 +295,10 @@ def main(argv: list[str] | None = None) -> int:
             if not args.dataset:
                 p.error("--folds needs --dataset")
             return cross_validate(args)
+        if args.twin:
+            if not args.dataset:
+                p.error("--twin needs --dataset")
+            return twin(load_dataset(Path(args.dataset), check_finite=False), args)
         if args.baselines and not args.run:
             if not args.dataset:
                 p.error("--baselines needs --dataset or --run")

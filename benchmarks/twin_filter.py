@@ -61,11 +61,12 @@ from prefail_jax.sim.native import default_threads
 from prefail_jax.sim.simulator import Simulator
 from prefail_jax.sim.types import Scenario
 from prefail_jax.twin.constants import GROUPS, read_constants, true_params
-from prefail_jax.twin.filter import TwinConfig, member_draws, posterior_risk, run_filter
+from prefail_jax.twin.filter import TwinConfig, TwinForecast, member_draws, run_filter
+from prefail_jax.twin.filter import rule_alarms as twin_rule_alarms
 from prefail_jax.twin.poses import seen_motion, seen_poses
 from prefail_jax.twin.state import VELOCITIES, StateGains
 
-from twin_ceiling import first_alarm, sample_split, score, table  # beside this script
+from twin_ceiling import sample_split, score, table  # beside this script
 
 
 def split_inputs(data, split: str, n: int, seed: int, skip: np.ndarray | None = None) -> dict:
@@ -162,24 +163,16 @@ def relabelled(sim: Simulator, scn: Scenario, inputs: dict, split: str) -> tuple
                      "relabelled": changed, "flipped": flipped}
 
 
-THRESHOLDS = (0.2, 0.35, 0.5, 0.65, 0.8)
-"""The posterior shares an alarm rule may require."""
-
-
 def best_rule(rows: dict[str, dict]) -> str:
     """The name of the rule of the highest precision, then accuracy, among scored ``rows``."""
     return max(rows, key=lambda name: (rows[name]["precision"], rows[name]["accuracy"]))
 
 
 def rule_alarms(run: dict[str, np.ndarray], look: int) -> dict[str, np.ndarray]:
-    """(N,) first alarm frame (-1: none) of every rule "the posterior share that falls within H frames reaches
-    the threshold", for H of two thirds of ``look`` and ``look``, every threshold of ``THRESHOLDS``."""
-    alarms = {}
-    for horizon in (2 * look // 3, look):
-        risk = posterior_risk(run["fall_in"], run["weight"], horizon)
-        for th in THRESHOLDS:
-            alarms[f"within {horizon}, share >= {th:g}"] = first_alarm(risk >= th, run["grid"], run["length"])
-    return alarms
+    """(N,) first alarm frame (-1: none) of every rule of the library's ``rule_alarms`` (horizons two thirds of
+    ``look`` and ``look``, the shares of ``RULE_SHARES``) over a split's run."""
+    fc = TwinForecast(grid=run["grid"], fall_in=run["fall_in"], weight=run["weight"], params=None, resampled=None)
+    return twin_rule_alarms(fc, run["length"], look)
 
 
 def rules(run: dict[str, np.ndarray], look: int) -> dict[str, dict]:

@@ -32,12 +32,12 @@ from prefail_jax.evaluation.split import predict_dataset
 from prefail_jax.labeling.dataset import load_dataset
 from prefail_jax.model.checkpoint import load_checkpoint
 from prefail_jax.perception.features import load_features
-from prefail_jax.twin.filter import posterior_risk
+from prefail_jax.twin.filter import RULE_SHARES, posterior_risk
 
 from twin_ceiling import score, table  # beside this script
-from twin_filter import THRESHOLDS, best_rule, read_splits, rules
+from twin_filter import best_rule, read_splits, rules
 
-SHARES = THRESHOLDS
+SHARES = RULE_SHARES
 """The twin's posterior shares a fused rule may require (``twin_filter``'s)."""
 RISKS = (0.2, 0.35, 0.5, 0.65, 0.8)
 """The network risks ``both`` may require."""

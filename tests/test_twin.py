@@ -12,7 +12,7 @@ import pytest
 from prefail_jax.configkit import ConfigError
 from prefail_jax.sim.world import compile_scene
 from prefail_jax.twin import (GROUPS, StateGains, TwinConfig, TwinForecast, forecast, read_constants, reading_params,
-                              seen_rollout, true_params)
+                              seen_rollout, simulated_robot, true_params)
 
 N, STRIDE, LOOK = 6, 5, 20
 EXACT = TwinConfig(particles=2, stride=STRIDE, look=LOOK, known=tuple(GROUPS), known_error=0.0, friction_error=0.0,
@@ -122,3 +122,49 @@ def test_forecast_refuses_inputs_of_other_sizes(default_cfg, native_sim, case):
         forecast(native_sim, scn, seen, length[:2], readings, EXACT, jax.random.key(0))
     with pytest.raises(ValueError, match="readings must be"):
         forecast(native_sim, scn, seen, length, readings[:, :5], EXACT, jax.random.key(0))
+
+
+def test_simulated_robot_sees_with_its_errors_and_reads_each_constant_once(default_cfg, case):
+    """Sights: the place moved horizontally only (by about its error), the orientation turned by about the tilt
+    error; readings: the mass off by about its relative error, the inertia not read."""
+    scn, sub, _, _, _, _ = case
+    seen, readings = simulated_robot(default_cfg, scn, sub, TwinConfig(known_error=0.05), jax.random.key(3),
+                                     place_mm=1.4, tilt_deg=2.0)
+    moved = np.asarray(seen.object_pos, np.float64) - np.asarray(sub.object_pos, np.float64)
+    assert np.abs(moved[..., 2]).max() < 1e-6
+    assert 1.0e-3 < np.std(moved[..., :2]) < 1.8e-3
+    dot = np.abs(np.sum(np.asarray(seen.object_quat, np.float64) * np.asarray(sub.object_quat, np.float64), -1))
+    angle = np.degrees(2 * np.arccos(np.clip(dot, 0, 1)))
+    assert 1.5 < np.median(angle) < 3.5  # two 2-degree draws: a Rayleigh of median 2.35 degrees
+    truth = true_params(default_cfg, scn)
+    assert 0.0 < np.std(readings[:, 1] / truth[:, 1] - 1) < 0.12
+    np.testing.assert_array_equal(readings[:, 2:5], truth[:, 2:5])
+
+
+def test_evaluate_twin_picks_on_val_and_scores_test(tmp_path, capsys):
+    """``evaluate.py --twin`` on a tiny labelled dataset: the rule of the best validation precision is scored
+    on test, every trajectory counted once, ``twin.md`` and ``twin.json`` written; a pick on the scored split is
+    refused."""
+    import json
+
+    from prefail_jax.evaluation.twin import evaluate_twin
+    from prefail_jax.labeling import DatasetConfig, LabelConfig, generate_dataset
+    import evaluate
+
+    data, _ = generate_dataset(tmp_path / "tiny", DatasetConfig(num_trajectories=12, box_fraction=0.25, seed=5,
+                                                                shard_size=12, split=(0.5, 0.25, 0.25)),
+                               LabelConfig(), progress=False)
+    twin = TwinConfig(particles=2, look=15)
+    result = evaluate_twin(data, twin, jax.random.key(0), limit=2, progress=False)
+    on_val = result["rules"]["val"]
+    assert result["picked"] == on_val[result["rule"]]
+    assert all((r["precision"], r["accuracy"]) <= (result["picked"]["precision"], result["picked"]["accuracy"])
+               for r in on_val.values() if r["precision"] == r["precision"])
+    counts = [sum(r[c] for c in ("TP", "TN", "FN", "FP-1", "FP-2")) for r in result["rules"]["test"].values()]
+    assert counts == [min(2, data.split("test").size)] * len(counts) and result["differ"] == {"val": 0, "test": 0}
+    with pytest.raises(ValueError, match="picked on one split"):
+        evaluate_twin(data, twin, jax.random.key(0), pick="test", limit=2)
+    assert evaluate.main(["--twin", "--dataset", str(tmp_path / "tiny"), "--limit", "1", "--particles", "2",
+                          "--out", str(tmp_path / "tw"), "--no-progress"]) == 0
+    assert "rule picked on val" in (tmp_path / "tw" / "twin.md").read_text()
+    assert json.loads((tmp_path / "tw" / "twin.json").read_text())["config"]["particles"] == 2

@@ -8,13 +8,16 @@ its risk is the weighted share of hypotheses that foresee a fall.
     alarm = fc.first_alarm(length, horizon=45, share=0.8)
 
 Modules: ``constants`` (the hypotheses' columns, prior and readings), ``poses`` (the object on the carrier),
-``state`` (a restart's state as a robot knows it; the state filter's gains), ``filter`` (the filter, its config
-and the forecast).
+``state`` (a restart's state as a robot knows it; the state filter's gains), ``filter`` (the filter, its config,
+the forecast and its alarm rules), ``robot`` (a simulated robot's sights and readings, for scoring).
 """
 
 from prefail_jax.twin.constants import GROUPS, PARAMS, read_constants, reading_params, true_params
-from prefail_jax.twin.filter import ROBOT_GAINS, TwinConfig, TwinForecast, forecast, run_filter, seen_rollout
+from prefail_jax.twin.filter import (ROBOT_GAINS, RULE_SHARES, TwinConfig, TwinForecast, forecast, rule_alarms, run_filter,
+                                     seen_rollout)
+from prefail_jax.twin.robot import simulated_robot
 from prefail_jax.twin.state import VELOCITIES, StateGains
 
-__all__ = ["GROUPS", "PARAMS", "ROBOT_GAINS", "StateGains", "TwinConfig", "TwinForecast", "VELOCITIES", "forecast",
-           "read_constants", "reading_params", "run_filter", "seen_rollout", "true_params"]
+__all__ = ["GROUPS", "PARAMS", "ROBOT_GAINS", "RULE_SHARES", "StateGains", "TwinConfig", "TwinForecast", "VELOCITIES",
+           "forecast", "read_constants", "reading_params", "rule_alarms", "run_filter", "seen_rollout", "simulated_robot",
+           "true_params"]

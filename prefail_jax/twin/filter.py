@@ -23,6 +23,9 @@ from prefail_jax.twin.constants import GROUPS, param_bounds, particle_scenarios,
 from prefail_jax.twin.poses import pose_loglik, seen_motion, seen_poses, turned
 from prefail_jax.twin.state import VELOCITIES, StateGains, known_velocity, own_restart, own_state, seated
 
+RULE_SHARES = (0.2, 0.35, 0.5, 0.65, 0.8)
+"""The posterior shares an alarm rule may require (``rule_alarms``)."""
+
 ROBOT_GAINS = StateGains(pose_gain=0.1, lift_gain=0.0, velocity_gain=0.3)
 """The state filter's gains of the best robot-knowable filter measured (README experiment log rows 87-92): the
 place a tenth of the way to each sight, the contact the hypothesis's own, its motion corrected by 0.3 of the
@@ -383,3 +386,11 @@ def forecast(sim: Simulator, scn: Scenario, rollout, length: np.ndarray, reading
     resampled = out["resampled"].reshape(n, -1)
     return TwinForecast(grid=grid, fall_in=out["fall_in"], weight=out["weight"], params=out["params"],
                         resampled=resampled)
+
+
+def rule_alarms(fc: TwinForecast, length: np.ndarray, look: int) -> dict[str, np.ndarray]:
+    """(N,) first alarm frame (-1: none) of every rule "the posterior share that falls within H frames reaches the
+    share", for H of two thirds of ``look`` and ``look``, every share of ``RULE_SHARES``; named as
+    ``within H, share >= S``. The rule is picked on one split and scored on another (causal throughout)."""
+    return {f"within {h}, share >= {s:g}": fc.first_alarm(length, h, s)
+            for h in (2 * look // 3, look) for s in RULE_SHARES}
