@@ -10,7 +10,8 @@
 #   known288    known96 on 288 trajectories of each split
 #   knownerr288 knownerr96 with each restart's object and seen place 1.4 mm off (--place-noise 1.4), 288 of each
 #   fricsplit   fricjoin in four processes, one a sample's split (--only, then --merge), each on a quarter of the
-#               cores; LOOK the frames of plan a restart runs (default 45)
+#               cores; LOOK the frames of plan a restart runs (default 45); SAMPLES="A" the first sample only (two
+#               processes, half of the cores each)
 #   knownall    known96 on the whole splits
 #   seen288     known288 restarted with the velocity a robot knows (--velocity seen: the carrier's rigid motion
 #               from the arm's joints plus the object's motion on it from two sights a frame apart, place and
@@ -111,8 +112,9 @@ for s in ${STEPS:-fric288s1 lift288s1 fric288 lift288 exactbeta288 ownbeta288 ow
       python3 benchmarks/twin_filter.py --compare "$RES/fricA$tag.npz+$RES/fricB$tag.npz" > "$RES/fricjoin$tag.md" 2>&1 ;;
     fricsplit) # fricjoin with each sample's two splits in processes of their own (--only, then --merge): four
       # processes, each pinned to a quarter of the cores; LOOK frames of plan a restart (default 45)
-      q=$(( $(nproc) / 4 )); sd=${SEED:-0}; fs=${FSEED:-$sd}; lk=${LOOK:-45}; tag=$sd${FSEED:+f$FSEED}l$lk; i=0
-      for ab in A B; do
+      samples=${SAMPLES:-A B}; set -- $samples; q=$(( $(nproc) / (2 * $#) )); [ $q -ge 1 ] || q=1
+      sd=${SEED:-0}; fs=${FSEED:-$sd}; lk=${LOOK:-45}; tag=$sd${FSEED:+f$FSEED}l$lk; i=0
+      for ab in $samples; do
         inp=$lift; [ $ab = B ] && inp=${lift/filter_inputs_288.npz/filter_inputs_288b.npz}
         for sp in val test; do
           ( taskset -cp $(( i * q ))-$(( i * q + q - 1 )) $BASHPID > /dev/null; step fric$ab$tag$sp $inp --known mass com \
@@ -122,11 +124,12 @@ for s in ${STEPS:-fric288s1 lift288s1 fric288 lift288 exactbeta288 ownbeta288 ow
         done
       done
       wait
-      for ab in A B; do
+      joined=""
+      for ab in $samples; do
         python3 benchmarks/twin_filter.py --merge "$RES/fric$ab$tag.npz" "$RES/fric$ab${tag}val.npz" "$RES/fric$ab${tag}test.npz"
+        joined=$joined${joined:++}$RES/fric$ab$tag.npz
       done
-      python3 benchmarks/twin_filter.py --compare "$RES/fricA$tag.npz+$RES/fricB$tag.npz" --look "$lk" \
-        > "$RES/fricsplit$tag.md" 2>&1 ;;
+      python3 benchmarks/twin_filter.py --compare "$joined" --look "$lk" > "$RES/fricsplit$tag.md" 2>&1 ;;
     knownall) step knownall --inputs runs/filter_inputs_all.npz --particles 16 --known mass com ;;
     *) echo "unknown step $s" >> "$RES/times.log" ;;
   esac
