@@ -43,8 +43,8 @@ def twin_split(data, split: str, twin: TwinConfig, key: jax.Array, limit: int = 
 def evaluate_twin(data, twin: TwinConfig, key: jax.Array, pick: str = "val", split: str = "test", limit: int = 0,
                   progress: bool = True) -> dict:
     """The twin's alarm rule picked on ``pick`` (highest precision, then accuracy) and scored on ``split``, both
-    on their first ``limit`` trajectories (0: all); one robot (``key``'s fold 0: its sights and readings) for
-    both splits' worlds apart (each split its own draws).
+    on their first ``limit`` trajectories (0: all); split i's draws (the robot's sights and readings, then the
+    filter's own) from ``fold_in(key, i)``.
 
     Returns:
       ``rule`` the picked rule's name, ``picked`` its metrics on ``pick``, ``overall`` on ``split``, ``rules``
