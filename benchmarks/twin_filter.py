@@ -344,15 +344,34 @@ def compare_row(name: str, runs: dict[str, dict], pick: str, score_on: str, look
             f"{f['accuracy']:.3f} | {f['top']['precision']:.3f} / {f['top']['accuracy']:.3f} |")
 
 
-def compare(paths: list[list[Path]], pick: str, score_on: str, look: int, mean: bool = False) -> str:
+def with_labels(runs: dict[str, dict], data) -> dict[str, dict]:
+    """Each split's run scored against another labelling of the same scenarios (``data``, a dataset of the same
+    trajectories: ``--strategy sweep``'s latest safe frame for t_stop): its ``t_stop`` for the run's ``pick``.
+
+    Raises:
+      ValueError: the dataset's outcomes are not the run's labels' (other scenarios or rollouts).
+    """
+    out = {}
+    for split, run in runs.items():
+        failed = np.asarray(data.trajectories["failed"])[run["pick"]].astype(bool)
+        if not np.array_equal(failed, run["failed"]):
+            raise ValueError(f"--labels: {int(np.sum(failed != run['failed']))} of the {split} run's outcomes differ "
+                             "from that dataset's (not the same scenarios and rollouts)")
+        out[split] = {**run, "t_stop": np.asarray(data.trajectories["t_stop"])[run["pick"]]}
+    return out
+
+
+def compare(paths: list[list[Path]], pick: str, score_on: str, look: int, mean: bool = False, labels=None) -> str:
     """A markdown table of ``--save``d runs of the same samples, a row each: the rule picked on ``pick``, its
     precision there and on ``score_on``, and ``pooled``'s rule-free mean over both splits; ``mean``: a last row
     of their ``ensemble`` (the mean risk of the runs). Each row's runs: one, or several of disjoint samples
-    joined (``read_runs``)."""
+    joined (``read_runs``); ``labels``: a dataset whose t_stop they are scored against (``with_labels``)."""
     lines = ["| run | rule picked on " + pick + " | " + pick + " | " + score_on + " (precision / accuracy / recall) | "
              "pooled: mean over the rules "
              "(precision / accuracy) | pooled: best rule |", "|---|---|---:|---:|---:|---:|"]
     saved, seeds = zip(*(read_runs(group, (pick, score_on), look) for group in paths))
+    if labels is not None:
+        saved = [with_labels(runs, labels) for runs in saved]
     lines += [compare_row(" + ".join(map(str, group)), runs, pick, score_on, look)
               for group, runs in zip(paths, saved)]
     if mean:
@@ -528,6 +547,9 @@ def add_file_args(g) -> None:
                    "runs of disjoint samples joined with + count as one (a.npz+b.npz: both samples' trajectories)")
     g.add_argument("--mean", action="store_true",
                    help="with --compare: a last row of the runs' mean risk (an ensemble of their hypotheses)")
+    g.add_argument("--labels", type=Path, default=None, metavar="DATASET",
+                   help="with --compare: score against this dataset's t_stop (the same scenarios labelled otherwise, "
+                   "e.g. --strategy sweep)")
     g.add_argument("--out", type=Path, default=None, help="write the report there too (markdown)")
     g.add_argument("--export", type=Path, default=None,
                    help="instead: write both splits' samples (scenarios and labels, a small .npz) for --inputs")
@@ -610,8 +632,8 @@ def check_args(p: argparse.ArgumentParser, args) -> None:
     if missing:
         p.error(f"no such file: {', '.join(missing)} (--inputs and --skip read an --export, --load and --compare a "
                 "--save)")
-    if args.mean and not args.compare:
-        p.error("--mean goes with --compare (the mean risk of the runs it compares)")
+    if (args.mean or args.labels) and not args.compare:
+        p.error("--mean and --labels go with --compare (the mean risk of the runs it compares; their labels)")
     if args.only and (args.only not in (args.pick, args.score) or not args.save or args.load or args.export):
         p.error("--only names --pick or --score and goes with --save (one split simulated and kept, for --merge)")
     if args.merge and len(args.merge) < 3:
@@ -630,7 +652,8 @@ def main(argv=None) -> int:
         return 0
     if args.compare:
         try:
-            print(compare(args.compare, args.pick, args.score, args.look, args.mean))
+            labels = load_dataset(args.labels, check_finite=False) if args.labels else None
+            print(compare(args.compare, args.pick, args.score, args.look, args.mean, labels))
         except ValueError as e:
             p.error(str(e))
         return 0

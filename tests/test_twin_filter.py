@@ -643,7 +643,7 @@ def test_joined_samples_score_as_their_trajectories_pooled_and_refuse_overlap(tm
     (["--velocity", "own", "--pose-gain", "0"], "--pose-gain must lie in (0, 1]"),
     (["--velocity", "own", "--seen-gain", "1.2"], "--seen-gain must lie in [0, 1]"),
     (["--inputs", "no/such/export.npz"], "no such file: no/such/export.npz"),
-    (["--mean"], "--mean goes with --compare"),
+    (["--mean"], "--mean and --labels go with --compare"),
     (["--members", "0"], "--members and --particles must be at least 1"),
     (["--only", "test"], "--only names --pick or --score and goes with --save"),
     (["--only", "train", "--save", "x.npz"], "--only names --pick or --score"),
@@ -688,3 +688,17 @@ def test_one_split_alone_draws_as_in_the_run_of_both_and_merges_back(tmp_path, m
         with pytest.raises(SystemExit) as stop:
             twin_filter.main(["--merge", str(tmp_path / "x.npz"), *map(str, others)])
         assert stop.value.code == 2 and says in capsys.readouterr().err
+
+
+def test_runs_are_scored_against_another_labelling_of_the_same_trajectories():
+    """``--labels``: each split's run takes the dataset's t_stop at its picks (a later t_stop turns a late alarm
+    into a timely one), and refuses a dataset whose outcomes are not the run's."""
+    run = {"fall_in": np.array([[[50, 5, 1]]]), "weight": np.ones((1, 1, 3)), "grid": np.array([0, 3, 6]),
+           "length": np.array([9]), "pick": np.array([2]), "failed": np.array([True]), "t_stop": np.array([2])}
+    late = twin_filter.rules(run, 45)["within 45, share >= 0.5"]
+    assert late["FP-2"] == 1  # the alarm at frame 3 comes after t_stop 2
+    data = SimpleNamespace(trajectories={"failed": np.array([False, False, True]), "t_stop": np.array([-1, -1, 4])})
+    sweep = twin_filter.with_labels({"test": run}, data)["test"]
+    assert twin_filter.rules(sweep, 45)["within 45, share >= 0.5"]["TP"] == 1 and sweep["fall_in"] is run["fall_in"]
+    with pytest.raises(ValueError, match="outcomes differ"):
+        twin_filter.with_labels({"test": {**run, "pick": np.array([0])}}, data)
