@@ -11,7 +11,8 @@
 #   knownerr288 knownerr96 with each restart's object and seen place 1.4 mm off (--place-noise 1.4), 288 of each
 #   fricsplit   fricjoin in four processes, one a sample's split (--only, then --merge), each on a quarter of the
 #               cores; LOOK the frames of plan a restart runs (default 45); SAMPLES="A" the first sample only (two
-#               processes, half of the cores each)
+#               processes, half of the cores each). SAMPLES=B LOOK=60 ran in 790 s on one H200 host (2026-12-25,
+#               twin_filter_h200host_2026-12-25b.md: 0.889 / 0.944 / 0.982 against look 45's 0.829 / 0.913 / 0.962)
 #   knownall    known96 on the whole splits
 #   seen288     known288 restarted with the velocity a robot knows (--velocity seen: the carrier's rigid motion
 #               from the arm's joints plus the object's motion on it from two sights a frame apart, place and
