@@ -36,9 +36,10 @@ seen pose's difference from its prediction."""
 class TwinConfig:
     """How the twin filter restarts, weighs and resamples its hypotheses, and what the robot's readings are worth.
 
-    The defaults are the best robot-knowable filter of the README's experiment log (row 92): 16 hypotheses, a
-    restart every 3rd frame for 45 frames of plan, the state filter (``velocity`` ``own``, ``ROBOT_GAINS``),
-    mass, centre of mass and friction read before the motion 5% off, each hypothesis its own draw around them.
+    The defaults are one member of the best robot-knowable filter of the README's experiment log (row 92; its
+    ensemble is ``members=3``): 16 hypotheses, a restart every 3rd frame for 45 frames of plan, the state filter
+    (``velocity`` ``own``, ``ROBOT_GAINS``), mass, centre of mass and friction read before the motion 5% off, each
+    hypothesis its own draw around them.
     """
 
     particles: int = 16
