@@ -15,6 +15,9 @@ motion seen before that frame (causal). ``--place-noise`` moves every restart's 
 by a seen place's error (the same draw for both, shared by the hypotheses); ``--tilt-noise`` tilts every
 restart's object by an orientation estimate's error.
 
+The filter itself is the library's (``prefail_jax.twin``: ``run_filter``, its ``TwinConfig``); this script samples
+the trajectories, makes the world's sights and readings with their errors, and scores, saves and compares runs.
+
 The alarm rule (horizon, threshold) is chosen on the ``--pick`` split's sample and scored on the
 ``--score`` split's: honest where ``twin_ceiling.py``'s best rules were picked on the trajectories they
 score. The restarts are the costly part; ``--save`` keeps them, and ``--load`` rescores them (the rules)
