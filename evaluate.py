@@ -185,6 +185,7 @@ def twin(data, args) -> int:
 
     from prefail_jax.evaluation.twin import evaluate_twin
     from prefail_jax.twin import TwinConfig
+    from prefail_jax.twin.robot import PLACE_NOISE_MM, TILT_NOISE_DEG
 
     cfg = TwinConfig(particles=args.particles, members=args.members)
     pick = "val" if args.split != "val" else "test"
@@ -194,7 +195,8 @@ def twin(data, args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     scope = f"the first {args.limit} trajectories of each split" if args.limit else "every trajectory"
     text = (f"Particle-filter twin on {data.path} ({scope}; {cfg.members} member(s) of {cfg.particles} hypotheses, "
-            f"a restart every {cfg.stride} frames for {cfg.look}; sights 1.4 mm / 2 deg off, mass, centre of mass "
+            f"a restart every {cfg.stride} frames for {cfg.look}; sights {PLACE_NOISE_MM:g} mm / {TILT_NOISE_DEG:g} deg "
+            f"off, mass, centre of mass "
             f"and friction read {cfg.known_error:g} / {cfg.friction_error:g} off); rule picked on {pick}: "
             f"{result['rule']}\n\n" + metrics_table({f"{pick} (picked)": result["picked"],
                                                       args.split: result["overall"]})
