@@ -64,7 +64,7 @@ from prefail_jax.sim.native import default_threads
 from prefail_jax.sim.simulator import Simulator
 from prefail_jax.sim.types import Scenario
 from prefail_jax.twin.constants import GROUPS, read_constants, true_params
-from prefail_jax.twin.filter import TwinConfig, TwinForecast, member_draws, run_filter
+from prefail_jax.twin.filter import TwinConfig, TwinForecast, run_members
 from prefail_jax.twin.filter import rule_alarms as twin_rule_alarms
 from prefail_jax.twin.poses import seen_motion, seen_poses
 from prefail_jax.twin.state import VELOCITIES, StateGains
@@ -137,11 +137,8 @@ def simulate_split(inputs: dict, split: str, args, key: jax.Array,
     # the world's readings (key's fold 1: one robot's, every member's), then each member's draws around them
     readings = read_constants(true_params(cfg, scn), args.known_error, jax.random.fold_in(key, 1),
                               args.weight_error, vars(args).get("friction_error", 0.0))
-    twin = twin_config(args)
-    draws = [member_draws(own, cfg, readings, twin) for own in owns]
-    params = np.concatenate([p for p, _ in draws], axis=1)
-    out = run_filter(sim, scn, rollout, grid, length, seen, noise[:, :-1], params, [k for _, k in draws], twin,
-                     desc=split, slip=slip)
+    out = run_members(sim, scn, rollout, grid, length, seen, noise[:, :-1], readings, owns, twin_config(args),
+                      desc=split, slip=slip)
     return {**out, "grid": grid, "length": length, "pick": pick, "t_stop": inputs["t_stop"],
             "failed": inputs["failed"].astype(bool), "agree": agree,
             **{k: inputs[k] for k in ("relabelled", "flipped") if k in inputs}}
@@ -678,19 +675,19 @@ def main(argv=None) -> int:
             write_splits(args.export, inputs)
             return 0
         runs = simulate_splits(inputs, splits, args)
+        # the simulation's cost, the labelling included where --relabel
+        cost = cost_line(list(runs.values()), SimConfig.from_dict(json.loads(str(inputs[args.score]["sim"]))),
+                         args.particles * args.members, args.look, time.perf_counter() - t0, default_threads(),
+                         time.process_time() - cpu0)
         if args.save:
             settings = {"args": np.array(json.dumps({k: getattr(args, k) for k in SIMULATION_ARGS}))}
             write_splits(args.save, {**runs, "run": settings})
         if args.only:  # half a run: nothing to score until --merge joins the other split
-            cfg = SimConfig.from_dict(json.loads(str(inputs[args.only]["sim"])))
-            print(cost_line(list(runs.values()), cfg, args.particles * args.members, args.look,
-                            time.perf_counter() - t0, default_threads(), time.process_time() - cpu0))
+            print(cost)
             return 0
     text = report(runs, args) + f"\n\n{time.perf_counter() - t0:.0f} s in all\n"
-    if not args.load:  # the simulation's cost, the labelling included where --relabel
-        cfg = SimConfig.from_dict(json.loads(str(inputs[args.score]["sim"])))
-        text += "\n" + cost_line(list(runs.values()), cfg, args.particles * args.members, args.look,
-                                 time.perf_counter() - t0, default_threads(), time.process_time() - cpu0) + "\n"
+    if not args.load:
+        text += "\n" + cost + "\n"
     print(text)
     if args.out:
         command = " ".join(argv or sys.argv[1:])

@@ -350,6 +350,16 @@ def member_draws(key: jax.Array, sim_cfg: SimConfig, readings: np.ndarray, cfg: 
     return params, resampling
 
 
+def run_members(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.ndarray, noise: np.ndarray,
+                readings: np.ndarray, keys: list[jax.Array], cfg: TwinConfig, desc: str | None = None,
+                slip: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """``run_filter`` of one ensemble: member m's hypotheses and resamplings drawn from ``keys[m]``
+    (``member_draws``) around the same ``readings`` (N, 8); the other arguments and the result are ``run_filter``'s."""
+    draws = [member_draws(key, sim.cfg, readings, cfg) for key in keys]
+    return run_filter(sim, scn, rollout, grid, length, seen, noise, np.concatenate([p for p, _ in draws], axis=1),
+                      [k for _, k in draws], cfg, desc, slip)
+
+
 def forecast(sim: Simulator, scn: Scenario, rollout, length: np.ndarray, readings: np.ndarray, cfg: TwinConfig,
              key: jax.Array, desc: str | None = None) -> TwinForecast:
     """The twin filter over N trajectories as a robot runs it: from what it knows (``seen_rollout``: the arm's
@@ -380,10 +390,9 @@ def forecast(sim: Simulator, scn: Scenario, rollout, length: np.ndarray, reading
     slip = None
     if cfg.velocity == "seen" or cfg.gains.seen_gain > 0:
         slip = seen_motion(rollout, grid, 1, still, still, 1.0 / sim.cfg.physics.frame_rate_hz)
-    draws = [member_draws(jax.random.fold_in(key, m), sim.cfg, np.asarray(readings, np.float64), cfg)
-             for m in range(cfg.members)]
-    out = run_filter(sim, scn, rollout, grid, length, seen, still, np.concatenate([p for p, _ in draws], axis=1),
-                     [k for _, k in draws], cfg, desc, slip)
+    keys = [jax.random.fold_in(key, m) for m in range(cfg.members)]
+    out = run_members(sim, scn, rollout, grid, length, seen, still, np.asarray(readings, np.float64), keys, cfg,
+                      desc, slip)
     resampled = out["resampled"].reshape(n, -1)
     return TwinForecast(grid=grid, fall_in=out["fall_in"], weight=out["weight"], params=out["params"],
                         resampled=resampled)
