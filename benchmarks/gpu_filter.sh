@@ -66,6 +66,8 @@ step() {
 # places 1.4 mm, the tilts 2 degrees, against this machine's labels
 lift="--inputs runs/filter_inputs_288.npz --particles 16 --known-error 0.05 --place-noise 1.4 --tilt-noise 2 --velocity own
  --pose-gain 0.1 --lift-gain 0 --spread-known --velocity-gain 0.3 --relabel"
+# fric288's: the friction read too, 5% off (a tilt test); fricb: the same on the second sample (filter_inputs_288b.npz)
+fric="$lift --known mass com friction --friction-error 0.05"; fricb=${fric/filter_inputs_288.npz/filter_inputs_288b.npz}
 for s in ${STEPS:-fric288s1 lift288s1 fric288 lift288 exactbeta288 ownbeta288 ownrobot288r own288 robot288 seen288 known288s}; do
   case $s in
     known96) step known96 --inputs runs/filter_inputs_96.npz --particles 16 --known mass com ;;
@@ -95,9 +97,8 @@ for s in ${STEPS:-fric288s1 lift288s1 fric288 lift288 exactbeta288 ownbeta288 ow
       --place-noise 1.4 --tilt-noise 2 --velocity own --pose-gain 0.1 --spread-known --velocity-gain 0.3 --relabel \
       --save "$RES/ownbeta288.npz" ;;
     lift288) step lift288 $lift --known mass com --save "$RES/lift288.npz" ;;
-    fric288) step fric288 $lift --known mass com friction --friction-error 0.05 --save "$RES/fric288.npz" ;;
-    fric288s1) step fric288s1 $lift --known mass com friction --friction-error 0.05 --seed 1 \
-      --save "$RES/fric288s1.npz" ;;
+    fric288) step fric288 $fric --save "$RES/fric288.npz" ;;
+    fric288s1) step fric288s1 $fric --seed 1 --save "$RES/fric288s1.npz" ;;
     lift288s1) step lift288s1 $lift --known mass com --seed 1 --save "$RES/lift288s1.npz" ;;
     exactbeta288) step exactbeta288 --inputs runs/filter_inputs_288.npz --particles 16 --known mass com --velocity own \
       --velocity-gain 0.5 --relabel --save "$RES/exactbeta288.npz" ;;
@@ -105,10 +106,10 @@ for s in ${STEPS:-fric288s1 lift288s1 fric288 lift288 exactbeta288 ownbeta288 ow
       # --export --skip of a: together 576 of each split's 578), each process pinned to half of the cores (the filter's
       # host-side numpy is serial), seed $SEED (default 0), then the two joined as one run (--compare a+b)
       half=$(( $(nproc) / 2 )); sd=${SEED:-0}; fs=${FSEED:-$sd}; tag=$sd${FSEED:+f$FSEED}
-      ( taskset -cp 0-$(( half - 1 )) $BASHPID > /dev/null; step fricA$tag $lift --known mass com friction \
-        --friction-error 0.05 --seed "$sd" --filter-seed "$fs" --save "$RES/fricA$tag.npz" ) &
-      ( taskset -cp $half-$(( 2 * half - 1 )) $BASHPID > /dev/null; step fricB$tag ${lift/filter_inputs_288.npz/filter_inputs_288b.npz} \
-        --known mass com friction --friction-error 0.05 --seed "$sd" --filter-seed "$fs" --save "$RES/fricB$tag.npz" ) &
+      ( taskset -cp 0-$(( half - 1 )) $BASHPID > /dev/null; step fricA$tag $fric --seed "$sd" --filter-seed "$fs" \
+        --save "$RES/fricA$tag.npz" ) &
+      ( taskset -cp $half-$(( 2 * half - 1 )) $BASHPID > /dev/null; step fricB$tag $fricb --seed "$sd" \
+        --filter-seed "$fs" --save "$RES/fricB$tag.npz" ) &
       wait
       python3 benchmarks/twin_filter.py --compare "$RES/fricA$tag.npz+$RES/fricB$tag.npz" > "$RES/fricjoin$tag.md" 2>&1 ;;
     fricsplit) # fricjoin with each sample's two splits in processes of their own (--only, then --merge): four
@@ -116,11 +117,10 @@ for s in ${STEPS:-fric288s1 lift288s1 fric288 lift288 exactbeta288 ownbeta288 ow
       samples=${SAMPLES:-A B}; set -- $samples; q=$(( $(nproc) / (2 * $#) )); [ $q -ge 1 ] || q=1
       sd=${SEED:-0}; fs=${FSEED:-$sd}; lk=${LOOK:-45}; tag=$sd${FSEED:+f$FSEED}l$lk; i=0
       for ab in $samples; do
-        inp=$lift; [ $ab = B ] && inp=${lift/filter_inputs_288.npz/filter_inputs_288b.npz}
+        inp=$fric; [ $ab = B ] && inp=$fricb
         for sp in val test; do
-          ( taskset -cp $(( i * q ))-$(( i * q + q - 1 )) $BASHPID > /dev/null; step fric$ab$tag$sp $inp --known mass com \
-            friction --friction-error 0.05 --seed "$sd" --filter-seed "$fs" --look "$lk" --only $sp \
-            --save "$RES/fric$ab$tag$sp.npz" ) &
+          ( taskset -cp $(( i * q ))-$(( i * q + q - 1 )) $BASHPID > /dev/null; step fric$ab$tag$sp $inp --seed "$sd" \
+            --filter-seed "$fs" --look "$lk" --only $sp --save "$RES/fric$ab$tag$sp.npz" ) &
           i=$(( i + 1 ))
         done
       done
