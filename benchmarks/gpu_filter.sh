@@ -113,14 +113,17 @@ for s in ${STEPS:-fric288s1 lift288s1 fric288 lift288 exactbeta288 ownbeta288 ow
       wait
       python3 benchmarks/twin_filter.py --compare "$RES/fricA$tag.npz+$RES/fricB$tag.npz" > "$RES/fricjoin$tag.md" 2>&1 ;;
     fricsplit) # fricjoin with each sample's two splits in processes of their own (--only, then --merge): four
-      # processes, each pinned to a quarter of the cores; LOOK frames of plan a restart (default 45)
+      # processes, each pinned to a quarter of the cores; LOOK frames of plan a restart (default 45), SIGHTS the
+      # sights that weigh a restart (--sights, default 1), SIGMA the likelihood's mm (--sigma-mm, default 2)
       samples=${SAMPLES:-A B}; set -- $samples; q=$(( $(nproc) / (2 * $#) )); [ $q -ge 1 ] || q=1
-      sd=${SEED:-0}; fs=${FSEED:-$sd}; lk=${LOOK:-45}; tag=$sd${FSEED:+f$FSEED}l$lk; i=0
+      sd=${SEED:-0}; fs=${FSEED:-$sd}; lk=${LOOK:-45}; i=0
+      tag=$sd${FSEED:+f$FSEED}l$lk${SIGHTS:+s$SIGHTS}${SIGMA:+m$SIGMA}
       for ab in $samples; do
         inp=$fric; [ $ab = B ] && inp=$fricb
         for sp in val test; do
           ( taskset -cp $(( i * q ))-$(( i * q + q - 1 )) $BASHPID > /dev/null; step fric$ab$tag$sp $inp --seed "$sd" \
-            --filter-seed "$fs" --look "$lk" --only $sp --save "$RES/fric$ab$tag$sp.npz" ) &
+            --filter-seed "$fs" --look "$lk" --sights "${SIGHTS:-1}" --sigma-mm "${SIGMA:-2}" --only $sp \
+            --save "$RES/fric$ab$tag$sp.npz" ) &
           i=$(( i + 1 ))
         done
       done

@@ -64,7 +64,7 @@ from prefail_jax.sim.native import default_threads
 from prefail_jax.sim.simulator import Simulator
 from prefail_jax.sim.types import Scenario
 from prefail_jax.twin.constants import GROUPS, read_constants, true_params
-from prefail_jax.twin.filter import TwinConfig, TwinForecast, run_members
+from prefail_jax.twin.filter import TwinConfig, TwinForecast, run_members, sight_offsets
 from prefail_jax.twin.filter import rule_alarms as twin_rule_alarms
 from prefail_jax.twin.poses import seen_motion, seen_poses
 from prefail_jax.twin.state import VELOCITIES, StateGains
@@ -122,9 +122,7 @@ def simulate_split(inputs: dict, split: str, args, key: jax.Array,
     noise[..., :2] = rng.normal(0.0, args.place_noise * 1e-3, (pick.size, grid.size + 1, 3))[..., :2]  # horizontal
     if args.tilt_noise:  # a tilt error: about the world's horizontal axes
         noise[..., 3:5] = rng.normal(0.0, np.radians(args.tilt_noise), noise.shape[:2] + (2,))
-    later = np.minimum(grid + args.stride, np.asarray(rollout.time).shape[1] - 1)
-    seen = seen_poses(rollout, np.broadcast_to(later, (pick.size, grid.size)))
-    seen[..., :3] += noise[:, 1:, :3]
+    seen = stride_sights(rollout, grid, args, noise[:, 1:])
     slip = None
     if args.velocity == "seen" or vars(args).get("seen_gain", 0.0) > 0:  # the sight args.slip_frames earlier
         # has its own error, drawn as the others
@@ -142,6 +140,21 @@ def simulate_split(inputs: dict, split: str, args, key: jax.Array,
     return {**out, "grid": grid, "length": length, "pick": pick, "t_stop": inputs["t_stop"],
             "failed": inputs["failed"].astype(bool), "agree": agree,
             **{k: inputs[k] for k in ("relabelled", "flipped") if k in inputs}}
+
+
+def stride_sights(rollout, grid: np.ndarray, args, last: np.ndarray) -> np.ndarray:
+    """(N, G, S, 9) the poses seen at the ``--sights`` S frames up to a stride after each grid frame (G,): the last
+    off by ``last`` (N, G, 6), the restart's noise a stride on (its place's part), the S - 1 earlier each by its own
+    horizontal draw of ``--place-noise`` (``--seed``'s second stream: the other draws stay as with S = 1)."""
+    n, frames = last.shape[0], np.asarray(rollout.time).shape[1]
+    at = np.minimum(grid[:, None] + sight_offsets(args.stride, vars(args).get("sights", 1))[None], frames - 1)
+    seen = seen_poses(rollout, np.broadcast_to(at.reshape(-1), (n, at.size))).reshape(n, *at.shape, 9)
+    seen[:, :, -1, :3] += last[..., :3]
+    if at.shape[1] > 1:
+        extra = np.random.default_rng([args.seed, 2]).normal(0.0, args.place_noise * 1e-3, seen.shape[:2] + (
+            at.shape[1] - 1, 2))
+        seen[:, :, :-1, :2] += extra
+    return seen
 
 
 def relabelled(sim: Simulator, scn: Scenario, inputs: dict, split: str) -> tuple:
@@ -220,7 +233,8 @@ def report(runs: dict[str, dict], args) -> str:
     chosen = best_rule(on_pick)
     sc = runs[args.score]
     head = (members_text(args) + f"{args.particles} hypotheses per trajectory from the prior, restarted every "
-            f"{args.stride} frames for {args.look} frames, likelihood sigma {args.sigma_mm:g} mm and "
+            f"{args.stride} frames for {args.look} frames, weighed by the sights of the last "
+            f"{vars(args).get('sights', 1)} frames of each stride, likelihood sigma {args.sigma_mm:g} mm and "
             f"{args.sigma_deg:g} deg, resampled below an effective share of {args.resample_below:g} (jitter h = "
             f"{args.shrink:g}); place noise {args.place_noise} mm, tilt noise "
             f"{vars(args).get('tilt_noise', 0.0)} deg" + (", seated" if vars(args).get("seat") else "")
@@ -384,8 +398,8 @@ def compare(paths: list[list[Path]], pick: str, score_on: str, look: int, mean: 
     return "\n".join(lines)
 
 
-SIMULATION_ARGS = ("particles", "stride", "look", "sigma_mm", "sigma_deg", "resample_below", "shrink", "place_noise",
-                   "tilt_noise", "velocity", "slip_frames", "seen_gain", "pose_gain", "turn_gain", "lift_gain",
+SIMULATION_ARGS = ("particles", "stride", "sights", "look", "sigma_mm", "sigma_deg", "resample_below", "shrink",
+                   "place_noise", "tilt_noise", "velocity", "slip_frames", "seen_gain", "pose_gain", "turn_gain", "lift_gain",
                    "velocity_gain", "spin_gain", "tip_gain", "known", "known_error", "weight_error", "spread_known",
                    "friction_error", "seat", "relabel", "seed", "filter_seed", "members")
 """The settings a ``--save``d run keeps (``--load`` reports them)."""
@@ -448,7 +462,8 @@ def twin_config(args) -> TwinConfig:
     """The library's ``TwinConfig`` of the CLI's ``args`` (its defaults are the robot's; the CLI's the research
     ones, every option set here)."""
     get = lambda name, default: vars(args).get(name, default)
-    return TwinConfig(particles=args.particles, members=get("members", 1), stride=args.stride, look=args.look,
+    return TwinConfig(particles=args.particles, members=get("members", 1), stride=args.stride,
+                      sights=get("sights", 1), look=args.look,
                       sigma_mm=args.sigma_mm, sigma_deg=args.sigma_deg, resample_below=args.resample_below,
                       shrink=args.shrink, velocity=get("velocity", "true"), seat=get("seat", False),
                       gains=state_gains(args), known=tuple(args.known), known_error=args.known_error,
@@ -489,6 +504,10 @@ def add_filter_args(g) -> None:
                    "(default --seed) + 0 .. M - 1, their risks averaged: one robot's ensemble in one run (the mean "
                    "of M runs of those filter seeds, bit for bit)")
     g.add_argument("--stride", type=int, default=3)
+    g.add_argument("--sights", type=int, default=1, metavar="S",
+                   help="the sights each restart is weighed by: those of the last S frames of its stride (1: the one "
+                   "a stride later; --stride: every frame's); the S - 1 earlier ones drawn apart, the others' draws "
+                   "unchanged")
     g.add_argument("--look", type=int, default=45)
     g.add_argument("--sigma-mm", type=float, default=2.0,
                    help="the likelihood's standard deviation per axis (mm); inf: no update (the prior's ensemble)")
@@ -613,6 +632,8 @@ def check_args(p: argparse.ArgumentParser, args) -> None:
         p.error("--pick and --score must differ (the rule is chosen on one, scored on the other)")
     if not 0 < args.stride < args.look:
         p.error("--stride must be positive and below --look (a restart is checked a stride later)")
+    if not 1 <= args.sights <= args.stride:
+        p.error("--sights must lie in [1, --stride] (the last frames of a stride whose sights weigh its restart)")
     if args.members < 1 or args.particles < 1:
         p.error("--members and --particles must be at least 1 (filters, and hypotheses a filter)")
     if args.slip_frames < 1:

@@ -69,6 +69,25 @@ def test_the_state_filter_forecasts_from_what_a_robot_knows_only(default_cfg, na
     assert ((alarm >= 0) == failed).mean() >= 5 / 6, (alarm, t_fail)
 
 
+def test_every_sight_weighs_only_what_tells_hypotheses_apart(default_cfg, native_sim, case):
+    """Weighing each restart by all the sights of its stride (``sights`` = stride) changes the weights only
+    where hypotheses differ: with every constant read exactly (identical hypotheses) the forecast is the one
+    sight's bit for bit; with readings 5% off the hypotheses part, and the weights follow the extra sights."""
+    scn, _, seen, _, length, _ = case
+    readings = true_params(default_cfg, scn)
+    every = dataclasses.replace(EXACT, sights=STRIDE)
+    one, each = (forecast(native_sim, scn, seen, length, readings, cfg, jax.random.key(0)) for cfg in (EXACT, every))
+    np.testing.assert_array_equal(one.fall_in, each.fall_in)
+    np.testing.assert_array_equal(one.weight, each.weight)
+    off = dict(known=("mass", "com"), known_error=0.05, spread_known=True, particles=4, resample_below=0.0)
+    apart = [forecast(native_sim, scn, seen, length, readings, dataclasses.replace(cfg, **off), jax.random.key(0))
+             for cfg in (EXACT, every)]
+    inside = apart[0].grid[None] < length[:, None]
+    np.testing.assert_allclose(apart[1].weight.sum(1)[inside], 1.0)
+    assert not np.allclose(apart[0].weight[:, :, 1:], apart[1].weight[:, :, 1:])
+    np.testing.assert_array_equal(apart[0].fall_in, apart[1].fall_in)  # never resampled: the same restarts
+
+
 def test_members_stand_side_by_side(default_cfg, native_sim, case):
     scn, sub, seen, _, length, _ = case
     twin = dataclasses.replace(EXACT, members=2, known=("mass", "com"), spread_known=True, known_error=0.05)
@@ -108,7 +127,7 @@ def test_readings_are_set_or_drawn_around_and_bad_ones_refused(default_cfg):
     ({"stride": 45}, "twin.stride"), ({"particles": 0}, "twin.particles"), ({"velocity": "psychic"}, "twin.velocity"),
     ({"sigma_mm": 0.0}, "twin.sigma_mm"), ({"gains": StateGains(pose_gain=0.0)}, "pose_gain and turn_gain"),
     ({"gains": StateGains(velocity_gain=1.5)}, "twin.gains.velocity_gain"), ({"known": ("colour",)}, "twin.known"),
-    ({"shrink": 1.0}, "twin.shrink"),
+    ({"shrink": 1.0}, "twin.shrink"), ({"sights": 4}, "twin.sights"), ({"sights": 0}, "twin.sights"),
 ])
 def test_bad_twin_settings_are_refused(change, says):
     with pytest.raises(ConfigError, match=says):

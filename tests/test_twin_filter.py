@@ -217,7 +217,7 @@ def test_restart_noise_moves_and_tilts_the_object(default_cfg, native_sim, nativ
 
     def pose(noise, stride):  # the restart's pose ``stride`` frames on (0: the restarted state itself)
         _, out, _ = twin_core.restart_step(native_sim, scn.take(rows), truth, sub, rows, frame, 10, stride, noise)
-        return out[:, 0]
+        return out[:, 0, -1]
 
     later = poses.seen_poses(sub, np.full((4, 1), frame + 5))[:, 0]
     np.testing.assert_allclose(pose(np.zeros((4, 6)), 5), later, atol=1e-4)  # the true state: the rollout again
@@ -229,6 +229,36 @@ def test_restart_noise_moves_and_tilts_the_object(default_cfg, native_sim, nativ
     lean = np.arccos(np.clip(np.sum(start[:, 6:9] * now[:, 6:9], axis=1), -1.0, 1.0))
     # 10 degrees where the up axis is square to the world's x (an object that already leans turns a little less)
     assert np.all(np.degrees(lean) <= 10.0 + 1e-3) and np.all(np.degrees(lean) > 9.5), np.degrees(lean)
+
+
+def test_restart_poses_at_every_sight_of_the_stride_repeat_the_rollout(default_cfg, native_sim, native_batch):
+    """With ``sights`` S a restart returns its poses at the last S frames of the stride: from the true state and
+    constants, the rollout's own poses at those frames (oracle), the last the one ``sights`` 1 returns."""
+    scn, rollout = native_batch
+    rows, frame, stride = np.arange(4), 30, 3
+    sub = rollout_rows(rollout, rows)
+    truth = constants.true_params(default_cfg, scn.take(rows))[:, None]
+    step = lambda s: twin_core.restart_step(native_sim, scn.take(rows), truth, sub, rows, frame, 10, stride,
+                                            np.zeros((4, 6)), sights=s)[1]
+    every, last = step(3), step(1)
+    assert every.shape == (4, 1, 3, 9) and last.shape == (4, 1, 1, 9)
+    np.testing.assert_array_equal(every[:, :, -1], last[:, :, 0])
+    seen = poses.seen_poses(sub, np.broadcast_to(frame + np.arange(1, 4), (4, 3)))
+    np.testing.assert_allclose(every[:, 0], seen, atol=1e-4)
+
+
+def test_sight_loglik_sums_the_sights_within_the_recording():
+    """The log-likelihood of S sights is the sum of ``pose_loglik`` over those inside the trajectory (known
+    answer: 1 mm off along x at every sight, sigma 1 mm: -0.5 each)."""
+    cfg = twin_core.TwinConfig(stride=3, sights=3, sigma_mm=1.0)
+    offsets = twin_core.sight_offsets(cfg.stride, cfg.sights)
+    np.testing.assert_array_equal(offsets, [1, 2, 3])
+    np.testing.assert_array_equal(twin_core.sight_offsets(3, 1), [3])
+    pose = np.zeros((2, 1, 3, 9))
+    seen = np.zeros((2, 3, 9))
+    seen[..., 0] = 1e-3
+    ll = twin_core.sight_loglik(pose, seen, 10, offsets, np.array([20, 12]), cfg)  # the second ends at frame 11
+    np.testing.assert_allclose(ll, [[-1.5], [-0.5]])
 
 
 def test_lowest_point_on_the_carrier_known_answers():
@@ -648,6 +678,7 @@ def test_joined_samples_score_as_their_trajectories_pooled_and_refuse_overlap(tm
     (["--only", "test"], "--only names --pick or --score and goes with --save"),
     (["--only", "train", "--save", "x.npz"], "--only names --pick or --score"),
     (["--merge", "out.npz", "no/such/run.npz"], "no such file: no/such/run.npz"),
+    (["--sights", "4"], "--sights must lie in [1, --stride]"),
 ])
 def test_bad_settings_are_refused_with_a_reason(capsys, argv, says):
     """The CLI refuses out-of-range gains, gains without the state filter and missing files before it

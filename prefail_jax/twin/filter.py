@@ -47,7 +47,10 @@ class TwinConfig:
     members: int = 1
     """independent filters on the same sights and readings, their risks averaged (an ensemble)."""
     stride: int = 3
-    """frames between restarts (a restart is weighed by the sight a stride later)."""
+    """frames between restarts (a restart is weighed by the sights of the frames up to a stride later)."""
+    sights: int = 1
+    """the sights a restart is weighed by, in [1, ``stride``]: those of the last ``sights`` frames of its stride
+    (1: the one a stride later, where the next restart starts; ``stride``: every frame's)."""
     look: int = 45
     """frames of plan each restart simulates (the longest horizon a risk can ask about)."""
     sigma_mm: float = 2.0
@@ -81,6 +84,7 @@ class TwinConfig:
         check_scalar("twin.members", self.members, 1, integer=True)
         check_scalar("twin.look", self.look, 2, integer=True)
         check_scalar("twin.stride", self.stride, 1, self.look - 1, integer=True)
+        check_scalar("twin.sights", self.sights, 1, self.stride, integer=True)
         for name in ("sigma_mm", "sigma_deg"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and value > 0) or math.isnan(value):
@@ -130,7 +134,7 @@ def seen_start(cfg: SimConfig, scn: Scenario, rollout, rows: np.ndarray, frame: 
 def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, rows: np.ndarray, frame: int,
                  look: int, stride: int, noise: np.ndarray, velocity: str = "true", slip: np.ndarray | None = None,
                  own_pose: np.ndarray | None = None, gains: StateGains | None = None, seat: bool = False,
-                 chunk: int = 2048) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray] | None]:
+                 sights: int = 1, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray] | None]:
     """Every hypothesis of the trajectories ``rows`` (M,) restarted from their state at ``frame``.
 
     Args:
@@ -147,10 +151,11 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
         its motion on the carrier corrected by their share of the seen pose's difference from it over the stride
         (``StateGains.innovation_shares``, ``pose_innovation``: an alpha-beta filter's second gain).
       seat: the seen pose lifted where its error sinks the object into the carrier (``seated``).
+      sights: S, the frames whose poses come back: the last S of the stride (``sight_offsets``).
     Returns:
       fall_in: (M, K) frames until the hypothesis's object falls on the plan (``look`` + 1: not within
         ``look``; an invalid continuation: 0).
-      pose: (M, K, 9) where it puts the object ``stride`` frames later (``seen_poses``).
+      pose: (M, K, S, 9) where it puts the object at those frames (``seen_poses``; the last: ``stride`` later).
       own: for ``own`` only (else None): ``slip`` (M, K, 6) its motion on the carrier then (``own_slip``; 0
         where the continuation is invalid) and ``pose`` (M, K, 7) its place and orientation there (NaN where
         invalid).
@@ -166,7 +171,8 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
         start[:, adr:adr + 7], qvel[:, dof:dof + 6] = own_restart(
             sim.cfg, rollout, r, frame, stride, start[:, adr:adr + 7], slip.reshape(-1, 6),
             None if own_pose is None else own_pose.reshape(-1, 7), gains or StateGains())
-    fall_in, pose = np.empty(m * k, np.int64), np.empty((m * k, 9))
+    offsets = sight_offsets(stride, sights)
+    fall_in, pose = np.empty(m * k, np.int64), np.empty((m * k, offsets.size, 9))
     own = {"slip": np.zeros((m * k, 6)), "pose": np.full((m * k, 7), np.nan)} if velocity == "own" else None
     for lo in range(0, m * k, chunk):
         sl = slice(lo, lo + chunk)
@@ -174,12 +180,27 @@ def restart_step(sim: Simulator, scn: Scenario, params: np.ndarray, rollout, row
                          look)
         fail_at, valid = np.asarray(out.fail_frame), np.asarray(out.valid)
         fall_in[sl] = np.where(valid, np.where(fail_at >= 0, fail_at - frame, look + 1), 0)
-        pose[sl] = seen_poses(out, np.full((fall_in[sl].size, 1), stride))[:, 0]
+        pose[sl] = seen_poses(out, np.broadcast_to(offsets, (fall_in[sl].size, offsets.size)))
         if own is not None:
             own["slip"][sl], own["pose"][sl] = own_state(sim.cfg, out, stride)
     if own is not None:
         own = {name: a.reshape(m, k, -1) for name, a in own.items()}
-    return fall_in.reshape(m, k), pose.reshape(m, k, 9), own
+    return fall_in.reshape(m, k), pose.reshape(m, k, offsets.size, 9), own
+
+
+def sight_offsets(stride: int, sights: int) -> np.ndarray:
+    """(S,) the frames after a restart whose sights weigh it: the last ``sights`` of its ``stride``."""
+    return np.arange(stride - sights + 1, stride + 1)
+
+
+def sight_loglik(pose: np.ndarray, seen: np.ndarray, frame: int, offsets: np.ndarray, length: np.ndarray,
+                 cfg: TwinConfig) -> np.ndarray:
+    """(M, K) the log-likelihood of M trajectories' K hypotheses restarted at ``frame``: the sum over the sights
+    at ``frame`` + ``offsets`` (S,) within each trajectory's ``length`` (M,) of ``pose_loglik`` of their poses
+    ``pose`` (M, K, S, 9) against the ``seen`` ones (M, S, 9)."""
+    within = frame + offsets[None] < np.asarray(length)[:, None]  # (M, S): a sight past the recording is none
+    ll = pose_loglik(pose, seen[:, None], cfg.sigma_mm * 1e-3, np.radians(cfg.sigma_deg))
+    return np.sum(np.where(within[:, None], ll, 0.0), axis=-1)
 
 
 def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.ndarray, noise: np.ndarray,
@@ -188,7 +209,8 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
     """The particle filter over every trajectory, one grid frame at a time (all trajectories in one batch).
 
     Args:
-      seen: (N, G, 9) the pose seen a stride after each grid frame (``seen_poses``).
+      seen: (N, G, 9) the pose seen a stride after each grid frame (``seen_poses``), or (N, G, S, 9) those of the
+        ``cfg.sights`` = S frames up to it (``sight_offsets``).
       noise: (N, G, 6) the seen state's error at each grid frame (``restart_step``), the place's also in ``seen``.
       params: (N, M K, 8) the initial hypotheses (``prior_params``) of M members of K each, side by side.
       key: the resamplings' ``jax.random`` key, or one per member (M of them): M independent filters of the same
@@ -211,6 +233,10 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
     fall_in, weight = np.full((n, mk, g_all), cfg.look + 1), np.zeros((n, mk, g_all))
     resampled = np.zeros((n, members), np.int64)
     gains = cfg.gains
+    seen = seen[:, :, None] if seen.ndim == 3 else seen
+    offsets = sight_offsets(cfg.stride, cfg.sights)
+    if seen.shape[2] != offsets.size:
+        raise ValueError(f"run_filter: seen has {seen.shape[2]} sights a restart, the config's sights {cfg.sights}")
     own = {"slip": np.zeros((n, mk, 6)), "pose": np.full((n, mk, 7), np.nan)}  # each hypothesis's state on the
     # carrier (--velocity own): at rest at frame 0, where it is seen
     for g in tqdm(range(g_all), desc=f"{desc}: frames", unit="frame", disable=desc is None):
@@ -219,12 +245,11 @@ def run_filter(sim: Simulator, scn: Scenario, rollout, grid, length, seen: np.nd
         start_slip = restart_slip(cfg.velocity, gains.seen_gain, slip, own["slip"], rows, g)
         fall_in[rows, :, g], pose, moved = restart_step(sim, scn, params[rows], rollout, rows, int(grid[g]),
                                                          cfg.look, cfg.stride, noise[rows, g], cfg.velocity,
-                                                         start_slip, own["pose"][rows], gains, cfg.seat)
+                                                         start_slip, own["pose"][rows], gains, cfg.seat,
+                                                         cfg.sights)
         for name, a in (moved or {}).items():
             own[name][rows] = a
-        later = grid[g] + cfg.stride < length[rows]
-        ll = pose_loglik(pose, seen[rows, g][:, None], cfg.sigma_mm * 1e-3, np.radians(cfg.sigma_deg))
-        logw[rows] += np.where(later[:, None], ll, 0.0)
+        logw[rows] += sight_loglik(pose, seen[rows, g], int(grid[g]), offsets, length[rows], cfg)
         for m in range(members if cfg.resample_below > 0 else 0):  # each member among its own, with its own key
             keys[m], low = resample_member(keys[m], np.arange(m * k, (m + 1) * k), rows, logw, params, own, bounds,
                                            cfg.resample_below, cfg.shrink)
@@ -385,7 +410,8 @@ def forecast(sim: Simulator, scn: Scenario, rollout, length: np.ndarray, reading
         raise ValueError(f"forecast: readings must be (N, 8), got {np.shape(readings)}")
     grid = np.arange(0, int(length.max()), cfg.stride)
     n = length.size
-    seen = seen_poses(rollout, np.broadcast_to(np.minimum(grid + cfg.stride, frames - 1), (n, grid.size)))
+    at = np.minimum(grid[:, None] + sight_offsets(cfg.stride, cfg.sights)[None], frames - 1)  # (G, S)
+    seen = seen_poses(rollout, np.broadcast_to(at.reshape(-1), (n, at.size))).reshape(n, *at.shape, 9)
     still = np.zeros((n, grid.size, 6))  # the sights' errors are the recording's own
     slip = None
     if cfg.velocity == "seen" or cfg.gains.seen_gain > 0:
