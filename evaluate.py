@@ -187,7 +187,7 @@ def twin(data, args) -> int:
     from prefail_jax.twin import TwinConfig
     from prefail_jax.twin.robot import PLACE_NOISE_MM, TILT_NOISE_DEG
 
-    cfg = TwinConfig(particles=args.particles, members=args.members)
+    cfg = TwinConfig(particles=args.particles, members=args.members).with_overrides(args.set)
     pick = "val" if args.split != "val" else "test"
     result = evaluate_twin(data, cfg, jax.random.key(args.seed), pick, args.split, args.limit,
                            progress=not args.no_progress)
@@ -195,8 +195,8 @@ def twin(data, args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     scope = f"the first {args.limit} trajectories of each split" if args.limit else "every trajectory"
     text = (f"Particle-filter twin on {data.path} ({scope}; {cfg.members} member(s) of {cfg.particles} hypotheses, "
-            f"a restart every {cfg.stride} frames for {cfg.look}; sights {PLACE_NOISE_MM:g} mm / {TILT_NOISE_DEG:g} deg "
-            f"off, mass, centre of mass "
+            f"a restart every {cfg.stride} frames for {cfg.look}, weighed by {cfg.sights} sight(s) a stride at "
+            f"{cfg.sigma_mm:g} mm; sights {PLACE_NOISE_MM:g} mm / {TILT_NOISE_DEG:g} deg off, mass, centre of mass "
             f"and friction read {cfg.known_error:g} / {cfg.friction_error:g} off); rule picked on {pick}: "
             f"{result['rule']}\n\n" + metrics_table({f"{pick} (picked)": result["picked"],
                                                       args.split: result["overall"]})
@@ -260,7 +260,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, default=3, help="epochs per ablation variant or fold")
     p.add_argument("--folds", type=int, default=0, help="K-fold cross-validation on --dataset (the paper's 10)")
     p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
-                   help="config overrides shared by every ablation variant")
+                   help="config overrides shared by every ablation variant; with --twin: twin.FIELD=VALUE "
+                   "(TwinConfig's fields, e.g. twin.sights=3 twin.sigma_mm=3.5)")
     p.add_argument("--closed-loop", action="store_true", help="policies acting on the risk, re-simulated")
     p.add_argument("--min-speed", type=float, default=0.25, help="closed loop: speed factor at risk 0.5")
     p.add_argument("--alpha", type=float, default=0.05, help="closed loop: target false-stop rate (conformal)")

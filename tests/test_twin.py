@@ -184,6 +184,23 @@ def test_evaluate_twin_picks_on_val_and_scores_test(tmp_path, capsys):
     with pytest.raises(ValueError, match="picked on one split"):
         evaluate_twin(data, twin, jax.random.key(0), pick="test", limit=2)
     assert evaluate.main(["--twin", "--dataset", str(tmp_path / "tiny"), "--limit", "1", "--particles", "2",
-                          "--out", str(tmp_path / "tw"), "--no-progress"]) == 0
+                          "--set", "twin.sights=3", "twin.sigma_mm=3.5", "--out", str(tmp_path / "tw"),
+                          "--no-progress"]) == 0
     assert "rule picked on val" in (tmp_path / "tw" / "twin.md").read_text()
-    assert json.loads((tmp_path / "tw" / "twin.json").read_text())["config"]["particles"] == 2
+    config = json.loads((tmp_path / "tw" / "twin.json").read_text())["config"]
+    assert (config["particles"], config["sights"], config["sigma_mm"]) == (2, 3, 3.5)
+    capsys.readouterr()
+    assert evaluate.main(["--twin", "--dataset", str(tmp_path / "tiny"), "--set", "twin.sights=4"]) == 2
+    assert "twin.sights" in capsys.readouterr().err
+
+
+def test_twin_config_takes_overrides_and_keeps_its_gains():
+    gains = StateGains(pose_gain=0.5, velocity_gain=0.2)
+    cfg = dataclasses.replace(TwinConfig(particles=8), gains=gains).with_overrides(
+        ["twin.sights=3", "twin.known=[\"mass\"]", "twin.sigma_mm=3.5"])
+    assert (cfg.particles, cfg.sights, cfg.known, cfg.sigma_mm, cfg.gains) == (8, 3, ("mass",), 3.5, gains)
+    assert TwinConfig().with_overrides({"twin.look": 60}).look == 60
+    for bad, says in ((["twin.colour=1"], "unknown field 'colour'"), (["model.window=3"], "unknown section"),
+                      (["twin.stride=2", "twin.sights=3"], "twin.sights")):
+        with pytest.raises(ConfigError, match=says):
+            TwinConfig().with_overrides(bad)

@@ -14,7 +14,8 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from prefail_jax.configkit import ConfigError, check_bool, check_choice, check_scalar
+from prefail_jax.configkit import (ConfigError, apply_overrides, build_section, check_bool, check_choice,
+                                   check_scalar)
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.simulator import Simulator, outputs
 from prefail_jax.sim.types import Rollout, Scenario, SimState
@@ -106,6 +107,17 @@ class TwinConfig:
         check_scalar("twin.known_error", self.known_error, 0.0, 1.0)
         check_scalar("twin.friction_error", self.friction_error, 0.0, 1.0 - 1e-9)
         check_scalar("twin.weight_error", self.weight_error, 0.0)
+
+    def with_overrides(self, overrides) -> TwinConfig:
+        """This config with ``twin.field=value`` overrides applied (strings, as ``--set`` takes them, or a mapping
+        of ``twin.field`` to values) and validated; ``gains`` is kept (set it with ``dataclasses.replace``).
+
+        Raises:
+          ConfigError: an unknown section or field, or a value out of its range.
+        """
+        plain = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "gains"}
+        changed = build_section("twin", TwinConfig, apply_overrides({"twin": plain}, overrides)["twin"])
+        return dataclasses.replace(changed, gains=self.gains)
 
 
 def seen_start(cfg: SimConfig, scn: Scenario, rollout, rows: np.ndarray, frame: int, noise: np.ndarray, seat: bool,
