@@ -1,4 +1,4 @@
-"""Does a learned correction of the twin's forecast beat its alarm rule? (issue 12, log row 94)
+"""Does a learned correction of the twin's forecast, or another rule, beat its alarm rule? (issue 12, row 94)
 
 The twin's rule (``twin_filter.py``: "the posterior share that falls within H frames reaches S", H and S picked on
 val) reads one number of the forecast. Here a classifier reads more of it at every restart (``FEATURES``: the members'
@@ -7,7 +7,8 @@ value, the frame, the mean frames to a fall) and its probability is alarmed on a
 ``--pick`` split's restarts (positives: a failure's restarts from ``--window`` frames before t_stop up to it;
 negatives: every restart of a success; a failure's others left out), the threshold picked on out-of-fold
 probabilities of that split (``--folds``, the highest precision, then accuracy), and scored on ``--score``: the
-same honesty as the rule's. Inputs are ``twin_filter.py --save``d runs of one robot's members (``+`` joins the
+same honesty as the rule's. Beside it, other rule families picked on ``--pick`` the same way
+(``family_flags``: shares up to 0.99, two restarts in a row, k of the members' own risks). Inputs are ``twin_filter.py --save``d runs of one robot's members (``+`` joins the
 disjoint samples of one member, as ``--compare`` does):
 
     python benchmarks/twin_correction.py runs/cpu_fric288.npz+runs/cpu_fric288b_s0.npz \\
@@ -107,6 +108,37 @@ def correction(pick: list[dict], scored: list[dict], kind: str, window: int, fol
             "at_half": score(first_alarm(prob, 0.5, out), out["failed"], out["t_stop"])}
 
 
+FAMILY_SHARES = (0.35, 0.5, 0.65, 0.8, 0.9, 0.95, 0.99)
+
+
+def family_flags(members: list[dict[str, np.ndarray]], horizon: int, share: float) -> dict[str, np.ndarray]:
+    """(N, G) alarm flags of other rules on the members' risks within ``horizon``: the mean risk reaching
+    ``share`` (``mean``), that at two restarts in a row (``twice``), and k of the M members' own risks reaching it
+    (``k of M``, k >= 2)."""
+    risk = np.stack([posterior_risk(m["fall_in"], m["weight"] / np.maximum(m["weight"].sum(1, keepdims=True), 1e-12),
+                                    horizon) for m in members])
+    mean = risk.mean(0) >= share
+    flags = {"mean": mean, "twice": mean & np.pad(mean, ((0, 0), (1, 0)))[:, :-1]}
+    votes = (risk >= share).sum(0)
+    return {**flags, **{f"{k} of {len(members)}": votes >= k for k in range(2, len(members) + 1)}}
+
+
+def rule_families(pick: list[dict], scored: list[dict]) -> dict[str, tuple[str, dict, dict]]:
+    """Each family of ``family_flags`` (horizons 30 and 45, shares ``FAMILY_SHARES``): the rule of the highest
+    precision (then accuracy) on ``pick``, its metrics there and on ``scored``."""
+    def scores(members):
+        run, out = members[0], {}
+        for h in (30, 45):
+            for s in FAMILY_SHARES:
+                for family, flag in family_flags(members, h, s).items():
+                    out.setdefault(family, {})[f"within {h}, share >= {s:g}"] = score(
+                        first_alarm(flag.astype(float), 0.5, run), run["failed"], run["t_stop"])
+        return out
+    on_pick, on_scored = scores(pick), scores(scored)
+    best = {f: max(rows, key=lambda r: (rows[r]["precision"], rows[r]["accuracy"])) for f, rows in on_pick.items()}
+    return {f: (r, on_pick[f][r], on_scored[f][r]) for f, r in best.items()}
+
+
 def figures(r: dict) -> str:
     return f"{r['precision']:.3f} / {r['accuracy']:.3f} / {r['recall']:.3f} | {r['FN']} / {r['FP-1']} / {r['FP-2']}"
 
@@ -137,6 +169,8 @@ def main(argv=None) -> int:
     rule = rules(mean[args.score], 45)[chosen]
     on_pick = rules(mean[args.pick], 45)[chosen]["precision"]
     print(f"| the rule ({len(saved)} members' mean risk) | {chosen} | {on_pick:.3f} | {figures(rule)} | |")
+    for family, (name, picked, scored) in rule_families(split(args.pick), split(args.score)).items():
+        print(f"| rule family: {family} | {name} | {picked['precision']:.3f} | {figures(scored)} | |")
     for kind in args.kinds:
         for window in args.windows:
             r = correction(split(args.pick), split(args.score), kind, window, args.folds)

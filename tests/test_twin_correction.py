@@ -1,5 +1,6 @@
-"""benchmarks/twin_correction.py (log row 94): the restart features' known answers, which restarts train it,
-and a forecast whose risk tells the outcome apart corrected to a perfect score on the other split."""
+"""benchmarks/twin_correction.py (log row 94): the restart features' and the rule families' known answers, which
+restarts train the correction, and a forecast whose risk tells the outcome apart corrected to a perfect score on the
+other split."""
 
 import importlib.util
 import sys
@@ -73,3 +74,19 @@ def test_a_telling_forecast_is_corrected_to_a_perfect_score(tmp_path, capsys):
     assert "| logistic, positives 3 frames before t_stop |" in out
     row = next(line for line in out.splitlines() if line.startswith("| logistic"))
     assert "| 1.000 / 1.000 / 1.000 | 0 / 0 / 0 |" in row, row
+
+
+def test_rule_families_known_answers():
+    """One hypothesis a member: member one's object falls within 45 frames at the first two restarts, member
+    two's at the last two. Mean risk (0.5, 1, 0.5): at share 0.8 it alarms at the middle restart, never twice in
+    a row, both members at the middle; at 0.5 at every restart, twice from the second, both at the middle."""
+    one = member([[[5, 5, 50]]], [[[1.0, 1.0, 1.0]]])
+    two = member([[[50, 5, 5]]], [[[1.0, 1.0, 1.0]]])
+    high, half = (twin_correction.family_flags([one, two], 45, s) for s in (0.8, 0.5))
+    assert set(high) == {"mean", "twice", "2 of 2"}
+    np.testing.assert_array_equal(high["mean"][0], [False, True, False])
+    np.testing.assert_array_equal(high["twice"][0], [False, False, False])
+    np.testing.assert_array_equal(high["2 of 2"][0], [False, True, False])
+    np.testing.assert_array_equal(half["mean"][0], [True, True, True])
+    np.testing.assert_array_equal(half["twice"][0], [False, True, True])
+    np.testing.assert_array_equal(half["2 of 2"][0], [False, True, False])
