@@ -4,12 +4,12 @@ The twin's rule (``twin_filter.py``: "the posterior share that falls within H fr
 val) reads one number of the forecast. Here a classifier reads more of it at every restart (``FEATURES``: the members'
 mean risk over six horizons, their spread, the effective share of the hypotheses, the risk's running maximum and last
 value, the frame, the mean frames to a fall) and its probability is alarmed on at a threshold. It is trained on the
-``--pick`` split's restarts (positives: a failure's restarts from ``--window`` frames before t_stop up to it;
+``--pick`` split's restarts (positives: a failure's restarts from ``--windows`` frames before t_stop up to it;
 negatives: every restart of a success; a failure's others left out), the threshold picked on out-of-fold
 probabilities of that split (``--folds``, the highest precision, then accuracy), and scored on ``--score``: the
-same honesty as the rule's. Beside it, other rule families picked on ``--pick`` the same way
-(``family_flags``: shares up to 0.99, two restarts in a row, k of the members' own risks). Inputs are ``twin_filter.py --save``d runs of one robot's members (``+`` joins the
-disjoint samples of one member, as ``--compare`` does):
+same honesty as the rule's. Beside it, other rule families picked on ``--pick`` the same way (``family_flags``:
+shares up to 0.99, two restarts in a row, k of the members' own risks). Inputs are ``twin_filter.py --save``d runs
+of one robot's members (``+`` joins the disjoint samples of one member, as ``--compare`` does):
 
     python benchmarks/twin_correction.py runs/cpu_fric288.npz+runs/cpu_fric288b_s0.npz \\
         runs/cpu_fric288_f1.npz+runs/cpu_fric288b_f1.npz runs/cpu_fric288_f2.npz+runs/cpu_fric288b_f2.npz \\

@@ -399,9 +399,9 @@ def compare(paths: list[list[Path]], pick: str, score_on: str, look: int, mean: 
 
 
 SIMULATION_ARGS = ("particles", "stride", "sights", "look", "sigma_mm", "sigma_deg", "resample_below", "shrink",
-                   "place_noise", "tilt_noise", "velocity", "slip_frames", "seen_gain", "pose_gain", "turn_gain", "lift_gain",
-                   "velocity_gain", "spin_gain", "tip_gain", "known", "known_error", "weight_error", "spread_known",
-                   "friction_error", "seat", "relabel", "seed", "filter_seed", "members")
+                   "place_noise", "tilt_noise", "velocity", "slip_frames", "seen_gain", "pose_gain", "turn_gain",
+                   "lift_gain", "velocity_gain", "spin_gain", "tip_gain", "known", "known_error", "weight_error",
+                   "spread_known", "friction_error", "seat", "relabel", "seed", "filter_seed", "members")
 """The settings a ``--save``d run keeps (``--load`` reports them)."""
 
 
