@@ -64,9 +64,9 @@ from prefail_jax.sim.native import default_threads
 from prefail_jax.sim.simulator import Simulator
 from prefail_jax.sim.types import Scenario
 from prefail_jax.twin.constants import GROUPS, read_constants, true_params
-from prefail_jax.twin.filter import TwinConfig, TwinForecast, run_members, sight_offsets
+from prefail_jax.twin.filter import TwinConfig, TwinForecast, run_members, stride_poses
 from prefail_jax.twin.filter import rule_alarms as twin_rule_alarms
-from prefail_jax.twin.poses import seen_motion, seen_poses
+from prefail_jax.twin.poses import seen_motion
 from prefail_jax.twin.state import VELOCITIES, StateGains
 
 from twin_ceiling import sample_split, score, table  # beside this script
@@ -146,13 +146,11 @@ def stride_sights(rollout, grid: np.ndarray, args, last: np.ndarray) -> np.ndarr
     """(N, G, S, 9) the poses seen at the ``--sights`` S frames up to a stride after each grid frame (G,): the last
     off by ``last`` (N, G, 6), the restart's noise a stride on (its place's part), the S - 1 earlier each by its own
     horizontal draw of ``--place-noise`` (``--seed``'s second stream: the other draws stay as with S = 1)."""
-    n, frames = last.shape[0], np.asarray(rollout.time).shape[1]
-    at = np.minimum(grid[:, None] + sight_offsets(args.stride, vars(args).get("sights", 1))[None], frames - 1)
-    seen = seen_poses(rollout, np.broadcast_to(at.reshape(-1), (n, at.size))).reshape(n, *at.shape, 9)
+    seen = stride_poses(rollout, grid, args.stride, vars(args).get("sights", 1))
     seen[:, :, -1, :3] += last[..., :3]
-    if at.shape[1] > 1:
+    if seen.shape[2] > 1:
         extra = np.random.default_rng([args.seed, 2]).normal(0.0, args.place_noise * 1e-3, seen.shape[:2] + (
-            at.shape[1] - 1, 2))
+            seen.shape[2] - 1, 2))
         seen[:, :, :-1, :2] += extra
     return seen
 

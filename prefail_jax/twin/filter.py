@@ -205,6 +205,14 @@ def sight_offsets(stride: int, sights: int) -> np.ndarray:
     return np.arange(stride - sights + 1, stride + 1)
 
 
+def stride_poses(rollout, grid: np.ndarray, stride: int, sights: int) -> np.ndarray:
+    """(N, G, S, 9) the poses of N rollouts (``seen_poses``) at the ``sights`` S frames that weigh each restart at
+    ``grid`` (G,) (``sight_offsets``; a frame past the recordings: their last)."""
+    n, frames = np.asarray(rollout.qpos).shape[:2]
+    at = np.minimum(grid[:, None] + sight_offsets(stride, sights)[None], frames - 1)  # (G, S)
+    return seen_poses(rollout, np.broadcast_to(at.reshape(-1), (n, at.size))).reshape(n, *at.shape, 9)
+
+
 def sight_loglik(pose: np.ndarray, seen: np.ndarray, frame: int, offsets: np.ndarray, length: np.ndarray,
                  cfg: TwinConfig) -> np.ndarray:
     """(M, K) the log-likelihood of M trajectories' K hypotheses restarted at ``frame``: the sum over the sights
@@ -422,8 +430,7 @@ def forecast(sim: Simulator, scn: Scenario, rollout, length: np.ndarray, reading
         raise ValueError(f"forecast: readings must be (N, 8), got {np.shape(readings)}")
     grid = np.arange(0, int(length.max()), cfg.stride)
     n = length.size
-    at = np.minimum(grid[:, None] + sight_offsets(cfg.stride, cfg.sights)[None], frames - 1)  # (G, S)
-    seen = seen_poses(rollout, np.broadcast_to(at.reshape(-1), (n, at.size))).reshape(n, *at.shape, 9)
+    seen = stride_poses(rollout, grid, cfg.stride, cfg.sights)
     still = np.zeros((n, grid.size, 6))  # the sights' errors are the recording's own
     slip = None
     if cfg.velocity == "seen" or cfg.gains.seen_gain > 0:
