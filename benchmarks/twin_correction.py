@@ -31,7 +31,7 @@ from prefail_jax.labeling.dataset import load_dataset
 from prefail_jax.twin.filter import posterior_risk
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from twin_filter import best_rule, read_runs, rules, with_labels  # noqa: E402  (beside this script)
+from twin_filter import best_rule, ensemble, read_runs, rules, with_labels  # noqa: E402  (beside this script)
 from twin_ceiling import score  # noqa: E402
 
 HORIZONS = (6, 10, 15, 20, 30, 45)
@@ -44,10 +44,15 @@ weighted mean frames to a fall (capped at 46, / 46)."""
 THRESHOLDS = np.round(np.arange(0.2, 0.96, 0.025), 3)
 
 
+def normalised(member: dict[str, np.ndarray]) -> np.ndarray:
+    """(N, K, G) a member's weights summing to 1 at each restart (0 where it made none)."""
+    return member["weight"] / np.maximum(member["weight"].sum(1, keepdims=True), 1e-12)
+
+
 def restart_features(members: list[dict[str, np.ndarray]]) -> np.ndarray:
     """(N, G, F) ``FEATURES`` of one split's runs of the same trajectories by M members (``fall_in``, ``weight``
     (N, K, G) each); causal: each restart's from its own forecast and the earlier ones."""
-    weights = [m["weight"] / np.maximum(m["weight"].sum(1, keepdims=True), 1e-12) for m in members]
+    weights = [normalised(m) for m in members]
     risk = {h: np.stack([posterior_risk(m["fall_in"], w, h) for m, w in zip(members, weights)]) for h in HORIZONS}
     r45 = risk[45].mean(0)
     ess = np.mean([np.where(w.sum(1) > 0, 1 / np.maximum(np.sum(w ** 2, 1), 1e-12), 0) / w.shape[1]
@@ -115,8 +120,7 @@ def family_flags(members: list[dict[str, np.ndarray]], horizon: int, share: floa
     """(N, G) alarm flags of other rules on the members' risks within ``horizon``: the mean risk reaching
     ``share`` (``mean``), that at two restarts in a row (``twice``), and k of the M members' own risks reaching it
     (``k of M``, k >= 2)."""
-    risk = np.stack([posterior_risk(m["fall_in"], m["weight"] / np.maximum(m["weight"].sum(1, keepdims=True), 1e-12),
-                                    horizon) for m in members])
+    risk = np.stack([posterior_risk(m["fall_in"], normalised(m), horizon) for m in members])
     mean = risk.mean(0) >= share
     flags = {"mean": mean, "twice": mean & np.pad(mean, ((0, 0), (1, 0)))[:, :-1]}
     votes = (risk >= share).sum(0)
@@ -161,8 +165,7 @@ def main(argv=None) -> int:
         data = load_dataset(args.labels, check_finite=False)
         saved = [with_labels(runs, data) for runs in saved]
     split = lambda s: [runs[s] for runs in saved]  # noqa: E731
-    mean = {s: {**split(s)[0], "weight": np.concatenate([m["weight"] for m in split(s)], 1) / len(saved),
-                "fall_in": np.concatenate([m["fall_in"] for m in split(s)], 1)} for s in (args.pick, args.score)}
+    mean = {s: ensemble(split(s)) for s in (args.pick, args.score)}
     chosen = best_rule(rules(mean[args.pick], 45))
     print(f"| forecast read by | picked on {args.pick} | {args.pick} | {args.score} precision / accuracy / recall "
           f"| FN / FP-1 / FP-2 | {args.score} at 0.5 |\n|---|---|---:|---:|---|---:|")
