@@ -114,12 +114,17 @@ for s in ${STEPS:-fric288s1 lift288s1 fric288 lift288 exactbeta288 ownbeta288 ow
       python3 benchmarks/twin_filter.py --compare "$RES/fricA$tag.npz+$RES/fricB$tag.npz" > "$RES/fricjoin$tag.md" 2>&1 ;;
     fricsplit) # fricjoin with each sample's two splits in processes of their own (--only, then --merge): four
       # processes, each pinned to a quarter of the cores; LOOK frames of plan a restart (default 45), SIGHTS the
-      # sights that weigh a restart (--sights, default 1), SIGMA the likelihood's mm (--sigma-mm, default 2)
+      # sights that weigh a restart (--sights, default 1), SIGMA the likelihood's mm (--sigma-mm, default 2); TASK
+      # the exports' suffix (_it20: filter_inputs_288_it20.npz and _288b_it20.npz, `--same-as` exports of another
+      # labelling of the same scenarios); LABELS=export scores against the export's labels (no --relabel: the
+      # sights come from this machine's rollouts, which may not repeat the labelled ones)
       samples=${SAMPLES:-A B}; set -- $samples; q=$(( $(nproc) / (2 * $#) )); [ $q -ge 1 ] || q=1
       sd=${SEED:-0}; fs=${FSEED:-$sd}; lk=${LOOK:-45}; i=0
-      tag=$sd${FSEED:+f$FSEED}l$lk${SIGHTS:+s$SIGHTS}${SIGMA:+m$SIGMA}
+      tag=$sd${FSEED:+f$FSEED}l$lk${SIGHTS:+s$SIGHTS}${SIGMA:+m$SIGMA}${TASK:-}${LABELS:+L$LABELS}
       for ab in $samples; do
         inp=$fric; [ $ab = B ] && inp=$fricb
+        inp=${inp/filter_inputs_288.npz/filter_inputs_288${TASK:-}.npz}; inp=${inp/_288b.npz/_288b${TASK:-}.npz}
+        [ "${LABELS:-}" = export ] && inp=${inp/ --relabel/}
         for sp in val test; do
           ( taskset -cp $(( i * q ))-$(( i * q + q - 1 )) $BASHPID > /dev/null; step fric$ab$tag$sp $inp --seed "$sd" \
             --filter-seed "$fs" --look "$lk" --sights "${SIGHTS:-1}" --sigma-mm "${SIGMA:-2}" --only $sp \

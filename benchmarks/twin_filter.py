@@ -72,16 +72,35 @@ from prefail_jax.twin.state import VELOCITIES, StateGains
 from twin_ceiling import sample_split, score, table  # beside this script
 
 
-def split_inputs(data, split: str, n: int, seed: int, skip: np.ndarray | None = None) -> dict:
+def split_inputs(data, split: str, n: int, seed: int, skip: np.ndarray | None = None,
+                 pick: np.ndarray | None = None) -> dict:
     """What the filter needs of a seeded sample of ``n`` trajectories of ``split`` (none of the indices
-    ``skip``): the task's config (JSON), their scenarios (one array per ``Scenario`` field), their indices and
-    labels."""
-    pick = sample_split(data, split, n, seed, skip)
+    ``skip``), or of the trajectories ``pick`` (another export's, ``same_picks``): the task's config (JSON), their
+    scenarios (one array per ``Scenario`` field), their indices and labels."""
+    pick = sample_split(data, split, n, seed, skip) if pick is None else np.asarray(pick)
     tr = data.trajectories
     return {"sim": np.array(json.dumps(data.manifest["sim"])), "label": np.array(json.dumps(data.manifest["label"])),
             "pick": pick,
             **{f"scenario.{k}": np.asarray(v) for k, v in vars(data.scenario.take(pick)).items()},
             **{k: np.asarray(tr[k])[pick] for k in ("length", "failed", "t_stop")}}
+
+
+def same_picks(data, other: dict) -> np.ndarray:
+    """(N,) the trajectory indices ``pick`` of another export's split ``other`` (``read_splits``), checked to name
+    the same scenarios in ``data`` (the same scenarios labelled otherwise, e.g. with other solver settings).
+
+    Raises:
+      ValueError: an index past the dataset, or a scenario that differs from the export's.
+    """
+    pick = np.asarray(other["pick"])
+    if pick.size and (pick.min() < 0 or pick.max() >= len(data)):
+        raise ValueError(f"--same-as: indices up to {int(pick.max())}, the dataset has {len(data)}")
+    ours = vars(data.scenario.take(pick))
+    differ = [k for k, v in ours.items() if not np.array_equal(np.asarray(v), other[f"scenario.{k}"])]
+    if differ:
+        raise ValueError(f"--same-as: the dataset's scenarios at the export's indices differ in {', '.join(differ)} "
+                         "(not the same scenarios)")
+    return pick
 
 
 def write_splits(path: Path, groups: dict[str, dict]) -> None:
@@ -571,6 +590,9 @@ def add_file_args(g) -> None:
     g.add_argument("--export", type=Path, default=None,
                    help="instead: write both splits' samples (scenarios and labels, a small .npz) for --inputs")
     g.add_argument("--skip", type=Path, default=None, help="sample none of the trajectories of this --export'ed file")
+    g.add_argument("--same-as", type=Path, default=None, metavar="EXPORT",
+                   help="with --export: the trajectories of this --export'ed file (the same indices, their scenarios "
+                   "checked), labelled by --dataset (e.g. another solver setting's labelling of the same scenarios)")
     g.add_argument("--inputs", type=Path, default=None, help="read the samples --export wrote, not the dataset")
     g.add_argument("--only", default=None, choices=("train", "val", "test"),
                    help="simulate and --save only this one of --pick and --score (the same draws as the run of both: "
@@ -647,7 +669,9 @@ def check_args(p: argparse.ArgumentParser, args) -> None:
             p.error(f"--{gain.name.replace('_', '-')} must lie in {'[' if gain.closed else '('}0, 1] and goes with "
                     f"--velocity own ({gain.what})")
     compared = [f for group in args.compare or [] for f in group] + (args.merge or [])[1:]
-    missing = [str(f) for f in [args.inputs, args.load, args.skip, *compared] if f and not f.is_file()]
+    if args.same_as and (not args.export or args.skip or args.inputs):
+        p.error("--same-as goes with --export from --dataset (the export's trajectories), not with --skip or --inputs")
+    missing = [str(f) for f in [args.inputs, args.load, args.skip, args.same_as, *compared] if f and not f.is_file()]
     if missing:
         p.error(f"no such file: {', '.join(missing)} (--inputs and --skip read an --export, --load and --compare a "
                 "--save)")
@@ -689,7 +713,13 @@ def main(argv=None) -> int:
         else:
             data = load_dataset(args.dataset)
             skip = read_splits(args.skip, splits) if args.skip else {}
-            inputs = {s: split_inputs(data, s, args.n, args.seed, skip.get(s, {}).get("pick")) for s in splits}
+            try:
+                same = {s: same_picks(data, g) for s, g in read_splits(args.same_as, splits).items()} \
+                    if args.same_as else {}
+            except ValueError as e:
+                p.error(str(e))
+            inputs = {s: split_inputs(data, s, args.n, args.seed, skip.get(s, {}).get("pick"), same.get(s))
+                      for s in splits}
         if args.export:
             write_splits(args.export, inputs)
             return 0

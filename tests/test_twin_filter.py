@@ -679,6 +679,7 @@ def test_joined_samples_score_as_their_trajectories_pooled_and_refuse_overlap(tm
     (["--only", "train", "--save", "x.npz"], "--only names --pick or --score"),
     (["--merge", "out.npz", "no/such/run.npz"], "no such file: no/such/run.npz"),
     (["--sights", "4"], "--sights must lie in [1, --stride]"),
+    (["--same-as", "a.npz"], "--same-as goes with --export from --dataset"),
 ])
 def test_bad_settings_are_refused_with_a_reason(capsys, argv, says):
     """The CLI refuses out-of-range gains, gains without the state filter and missing files before it
@@ -733,3 +734,24 @@ def test_runs_are_scored_against_another_labelling_of_the_same_trajectories():
     assert twin_filter.rules(sweep, 45)["within 45, share >= 0.5"]["TP"] == 1 and sweep["fall_in"] is run["fall_in"]
     with pytest.raises(ValueError, match="outcomes differ"):
         twin_filter.with_labels({"test": {**run, "pick": np.array([0])}}, data)
+
+
+def test_same_as_takes_the_exports_trajectories_and_refuses_other_scenarios():
+    """``--same-as``: an export of another labelling takes the other export's indices where the dataset holds the
+    same scenarios there, and refuses indices past it or scenarios that differ."""
+
+    class Data:
+        def __init__(self, mass):
+            self.scenario = SimpleNamespace(take=lambda i: SimpleNamespace(object_mass=mass[i]))
+            self.size = mass.size
+
+        def __len__(self):
+            return self.size
+
+    mass = np.array([0.1, 0.2, 0.3, 0.4])
+    other = {"pick": np.array([1, 3]), "scenario.object_mass": mass[[1, 3]]}
+    assert np.array_equal(twin_filter.same_picks(Data(mass), other), [1, 3])
+    with pytest.raises(ValueError, match="differ in object_mass"):
+        twin_filter.same_picks(Data(mass + 1e-6), other)
+    with pytest.raises(ValueError, match="the dataset has 2"):
+        twin_filter.same_picks(Data(mass[:2]), other)
