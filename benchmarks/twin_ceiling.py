@@ -37,6 +37,7 @@ from prefail_jax.sim import world
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.simulator import Simulator
 from prefail_jax.sim.types import Scenario, SimState
+from prefail_jax.twin.filter import grid_alarms
 
 
 def hypothesis(scn: Scenario, name: str, mass_prior: float) -> Scenario:
@@ -91,13 +92,6 @@ def twin_flags(sim: Simulator, scn: Scenario, states: SimState, frames: np.ndarr
     return fall_in, stop_fails
 
 
-def first_alarm(flag: np.ndarray, grid: np.ndarray, length: np.ndarray) -> np.ndarray:
-    """(N,) first grid frame whose flag is set and that lies within the trajectory, -1 if none: the paper's
-    rule (``metrics.alarm_frames``) over each trajectory's restarts."""
-    first = alarm_frames(flag, np.searchsorted(grid, length), 0.5)
-    return np.where(first >= 0, grid[first], -1)
-
-
 def sample_split(data, split: str, n: int, seed: int, skip: np.ndarray | None = None) -> np.ndarray:
     """(n,) sorted indices of a seeded sample of ``split`` (all of it if smaller), none of them in ``skip``."""
     pool = np.setdiff1d(data.split(split), [] if skip is None else skip)
@@ -137,13 +131,13 @@ def rule_rows(name, fall_in, stop_fails, grid, length, failed, t_stop, leads, lo
     rows = {}
     for horizon in sorted({look // 3, 2 * look // 3, look}):
         rows[f"{name}: falls within {horizon} frames"] = score(
-            first_alarm(fall_in <= horizon, grid, length), failed, t_stop)
+            grid_alarms(fall_in <= horizon, grid, length), failed, t_stop)
     falls = fall_in <= look
     for k, lead in enumerate(leads):
         rows[f"{name}: a stop {lead} frames on fails"] = score(
-            first_alarm(stop_fails[..., k], grid, length), failed, t_stop)
+            grid_alarms(stop_fails[..., k], grid, length), failed, t_stop)
         rows[f"{name}: both, lead {lead}"] = score(
-            first_alarm(stop_fails[..., k] & falls, grid, length), failed, t_stop)
+            grid_alarms(stop_fails[..., k] & falls, grid, length), failed, t_stop)
     return rows
 
 
@@ -154,7 +148,7 @@ def agree_rows(fall_in: dict[str, np.ndarray], grid, length, failed, t_stop, loo
     rows = {}
     for horizon in sorted({2 * look // 3, look}):
         flag = np.logical_and.reduce([f <= horizon for f in fall_in.values()])
-        rows[f"{names}: all fall within {horizon} frames"] = score(first_alarm(flag, grid, length), failed, t_stop)
+        rows[f"{names}: all fall within {horizon} frames"] = score(grid_alarms(flag, grid, length), failed, t_stop)
     return rows
 
 
@@ -177,7 +171,7 @@ def pooled_rows(paths: list[Path], twin: str, look: int) -> dict[str, dict]:
         share = np.mean(fall_in <= horizon, axis=0)
         for k in range(1, size + 1):
             rows[f"{twin}, {k} of {size} fall within {horizon} frames"] = score(
-                first_alarm(share >= k / size - 1e-9, first["grid"], first["length"]), first["failed"].astype(bool),
+                grid_alarms(share >= k / size - 1e-9, first["grid"], first["length"]), first["failed"].astype(bool),
                 first["t_stop"])
     return rows
 

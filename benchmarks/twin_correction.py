@@ -28,7 +28,7 @@ from sklearn.linear_model import LogisticRegression
 from sklearn.model_selection import KFold
 
 from prefail_jax.labeling.dataset import load_dataset
-from prefail_jax.twin.filter import posterior_risk
+from prefail_jax.twin.filter import grid_alarms, posterior_risk
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from twin_filter import best_rule, ensemble, read_runs, rules, with_labels  # noqa: E402  (beside this script)
@@ -77,8 +77,7 @@ def training_rows(x: np.ndarray, run: dict[str, np.ndarray], keep: np.ndarray, w
 
 def first_alarm(prob: np.ndarray, threshold: float, run: dict[str, np.ndarray]) -> np.ndarray:
     """(N,) the first restart frame within each trajectory at which ``prob`` (N, G) reaches ``threshold`` (-1)."""
-    flag = (prob >= threshold) & (run["grid"][None] < run["length"][:, None])
-    return np.where(flag.any(1), run["grid"][np.argmax(flag, 1)], -1)
+    return grid_alarms(prob >= threshold, run["grid"], run["length"])
 
 
 def classifier(kind: str):

@@ -11,8 +11,8 @@ import pytest
 
 from prefail_jax.configkit import ConfigError
 from prefail_jax.sim.world import compile_scene
-from prefail_jax.twin import (GROUPS, StateGains, TwinConfig, TwinForecast, forecast, read_constants, reading_params,
-                              seen_rollout, simulated_robot, true_params)
+from prefail_jax.twin import (GROUPS, StateGains, TwinConfig, TwinForecast, forecast, grid_alarms, read_constants,
+                              reading_params, seen_rollout, simulated_robot, true_params)
 
 N, STRIDE, LOOK = 6, 5, 20
 EXACT = TwinConfig(particles=2, stride=STRIDE, look=LOOK, known=tuple(GROUPS), known_error=0.0, friction_error=0.0,
@@ -106,6 +106,13 @@ def test_first_alarm_is_the_first_restart_over_the_share_within_the_trajectory()
     np.testing.assert_array_equal(fc.risk(10), [[0, 1, 1, 1], [0, 0, 0, 0], [0, 0, 0, 1]])
     np.testing.assert_array_equal(fc.first_alarm(np.array([12, 12, 9]), 10, 0.5), [3, -1, -1])  # the third's
     # alarm would come at frame 9, past its 9 frames
+
+
+def test_grid_alarms_take_the_first_flag_inside_the_trajectory():
+    grid = np.array([0, 3, 6, 9])
+    flag = np.array([[False, True, True, False], [False, False, False, True], [False] * 4])
+    np.testing.assert_array_equal(grid_alarms(flag, grid, np.array([10, 8, 10])), [3, -1, -1])  # the second's
+    # flag at frame 9 lies past its 8 frames
 
 
 def test_readings_are_set_or_drawn_around_and_bad_ones_refused(default_cfg):

@@ -49,12 +49,6 @@ def test_hypotheses_change_the_named_constants(native_batch):
         twin_ceiling.hypothesis(scn, "friction+mass", 0.65)
 
 
-def test_first_alarm_takes_the_first_flag_inside_the_trajectory():
-    grid = np.array([0, 3, 6, 9])
-    flag = np.array([[False, True, True, False], [False, False, False, True], [False] * 4])
-    np.testing.assert_array_equal(twin_ceiling.first_alarm(flag, grid, np.array([10, 8, 10])), [3, -1, -1])
-
-
 def test_twin_feature_counts_down_from_the_latest_restart():
     # restarts at 0, 3, 6 (look 4): no fall seen, a fall 2 frames on, none again; then a second trajectory
     fall_in = np.array([[5, 2, 5], [0, 5, 5]])

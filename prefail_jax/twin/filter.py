@@ -351,8 +351,14 @@ class TwinForecast(NamedTuple):
     def first_alarm(self, length: np.ndarray, horizon: int, share: float) -> np.ndarray:
         """(N,) the first restart frame within each trajectory's ``length`` (N,) frames at which the ``risk`` over
         ``horizon`` reaches ``share``: the alarm of that rule, -1 where it never fires."""
-        flag = (self.risk(horizon) >= share) & (self.grid[None] < np.asarray(length)[:, None])
-        return np.where(flag.any(1), self.grid[np.argmax(flag, axis=1)], -1)
+        return grid_alarms(self.risk(horizon) >= share, self.grid, length)
+
+
+def grid_alarms(flag: np.ndarray, grid: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """(N,) the first restart frame of ``grid`` (G,) within each trajectory's ``length`` (N,) frames whose ``flag``
+    (N, G) is set: the alarm of a rule read at the restarts, -1 where it never fires."""
+    flag = np.asarray(flag, bool) & (grid[None] < np.asarray(length)[:, None])
+    return np.where(flag.any(1), grid[np.argmax(flag, axis=1)], -1)
 
 
 def seen_rollout(cfg: SimConfig, scn: Scenario, joint_pos: np.ndarray, joint_vel: np.ndarray,
