@@ -29,7 +29,7 @@ from prefail_jax.configkit import ConfigError, split_override
 from prefail_jax.distributed import initialize_from_env
 from prefail_jax.evaluation import evaluate_split, result_table, split_validator
 from prefail_jax.perception.features import extract_features, load_features
-from prefail_jax.labeling import LabelConfig, generate_dataset, load_dataset, preset
+from prefail_jax.labeling import PRESETS, LabelConfig, generate_dataset, load_dataset, preset
 from prefail_jax.labeling.dataset import DatasetError
 from prefail_jax.model.config import RunConfig
 from prefail_jax.model.inputs import SCHEMA
@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     accel = jax.default_backend() != "cpu"
     defaults = DEFAULTS["accelerator" if accel else "cpu"]
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", choices=("small", "paper"), default=defaults["preset"],
+    p.add_argument("--preset", choices=sorted(PRESETS), default=defaults["preset"],
                    help=f"dataset preset when building one (default here: {defaults['preset']})")
     p.add_argument("--dataset", default=None, help="dataset directory (default data/<preset>)")
     p.add_argument("--backend", choices=("mjx", "native"), default=None,

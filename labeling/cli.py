@@ -45,9 +45,7 @@ def main(argv: list[str] | None = None) -> int:
         fields = {"num_trajectories": args.n, "box_fraction": args.box_fraction, "seed": args.seed,
                   "shard_size": args.shard_size}
         fields = {k: v for k, v in fields.items() if v is not None}
-        base = PRESETS[args.preset]
-        sim = {**dict(base.sim), **dict(split_override(o) for o in args.set)}
-        dcfg = preset(args.preset, **fields, sim=sim)
+        dcfg = preset(args.preset, **fields, sim=dict(split_override(o) for o in args.set))
         lcfg = LabelConfig(strategy=args.strategy, k=args.k, depth=args.depth, curve=args.curve)
         data, stats = generate_dataset(args.out, dcfg, lcfg, backend=args.backend, nthread=args.threads)
     except (ConfigError, FileExistsError, ValueError) as err:

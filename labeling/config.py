@@ -158,13 +158,22 @@ class DatasetConfig:
 PRESETS: dict[str, DatasetConfig] = {
     # The paper's simulated set: about 540 box and 5,240 diverse-object trajectories (5,780 in all).
     "paper": DatasetConfig(num_trajectories=5780, box_fraction=540 / 5780, shard_size=2048),
+    # The same scenarios simulated with a converged contact solver: Newton caps 20 / 20 instead of the speed-chosen
+    # 4 / 6 (README, "Outcomes the float arithmetic decides"): 6.0% of the outcomes differ, half as many are
+    # decided by sub-micron changes, and the twin foresees the falls better (experiment log row 95).
+    "paper_converged": DatasetConfig(num_trajectories=5780, box_fraction=540 / 5780, shard_size=2048,
+                                     sim={"physics.solver_iterations": 20, "physics.ls_iterations": 20}),
     # The default `python train.py` on a 2-core CPU: a few hundred trajectories, labelled in a minute.
     "small": DatasetConfig(num_trajectories=384, box_fraction=0.25, shard_size=192),
 }
 
 
 def preset(name: str, **overrides) -> DatasetConfig:
-    """A named preset (``paper`` or ``small``) with field overrides."""
+    """A named preset (``PRESETS``: ``paper``, ``paper_converged`` or ``small``) with field overrides; a ``sim``
+    override adds to the preset's own (``section.field`` keys; the override's value where both name one)."""
     if name not in PRESETS:
         raise ConfigError(f"dataset preset: unknown {name!r}; choose from {sorted(PRESETS)}")
-    return dataclasses.replace(PRESETS[name], **overrides)
+    base = PRESETS[name]
+    if "sim" in overrides:
+        overrides = {**overrides, "sim": {**dict(base.sim), **dict(overrides["sim"])}}
+    return dataclasses.replace(base, **overrides)

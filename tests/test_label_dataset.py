@@ -1,5 +1,6 @@
 """Datasets on disk: stratified splits, validation on load, atomic and resumable sharded runs."""
 
+import dataclasses
 import json
 import shutil
 
@@ -7,7 +8,8 @@ import numpy as np
 import pytest
 
 from prefail_jax.labeling import (DatasetConfig, DatasetError, LabelConfig, generate_dataset,
-                                  load_dataset, stratified_split)
+                                  load_dataset, preset, stratified_split)
+from prefail_jax.configkit import ConfigError
 from prefail_jax.labeling import labeler as labeler_module
 from prefail_jax.labeling.cli import main as label_cli
 from prefail_jax.sim import Simulator
@@ -125,6 +127,21 @@ def test_interrupted_run_resumes_without_redoing_shards(tiny_dataset, tiny_sim, 
     for group in ("frames", "trajectories"):
         for k, v in getattr(reference, group).items():
             np.testing.assert_array_equal(getattr(data, group)[k], v, err_msg=k)
+
+
+def test_converged_preset_is_the_paper_preset_with_the_solver_converged_and_overrides_add_to_it():
+    """``paper_converged`` samples the paper preset's scenarios (everything but the physics the same) with Newton
+    caps 20 / 20; a ``sim`` override adds to a preset's own instead of replacing them."""
+    converged = preset("paper_converged")
+    assert dataclasses.replace(converged, sim={}) == preset("paper")
+    physics = converged.sim_config().physics
+    assert (physics.solver_iterations, physics.ls_iterations) == (20, 20)
+    assert preset("paper").sim_config().physics.solver_iterations == 4
+    longer = preset("paper_converged", sim={"physics.horizon_s": 4.0, "physics.ls_iterations": 10})
+    assert dict(longer.sim) == {"physics.solver_iterations": 20, "physics.ls_iterations": 10,
+                                "physics.horizon_s": 4.0}
+    with pytest.raises(ConfigError, match="unknown 'paper_slow'"):
+        preset("paper_slow")
 
 
 def test_cli_rejects_bad_input(tmp_path, capsys):
