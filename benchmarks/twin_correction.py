@@ -135,7 +135,7 @@ def rule_families(pick: list[dict], scored: list[dict]) -> dict[str, tuple[str, 
             for s in FAMILY_SHARES:
                 for family, flag in family_flags(members, h, s).items():
                     out.setdefault(family, {})[f"within {h}, share >= {s:g}"] = score(
-                        first_alarm(flag.astype(float), 0.5, run), run["failed"], run["t_stop"])
+                        grid_alarms(flag, run["grid"], run["length"]), run["failed"], run["t_stop"])
         return out
     on_pick, on_scored = scores(pick), scores(scored)
     best = {f: max(rows, key=lambda r: (rows[r]["precision"], rows[r]["accuracy"])) for f, rows in on_pick.items()}
@@ -165,11 +165,12 @@ def main(argv=None) -> int:
         saved = [with_labels(runs, data) for runs in saved]
     split = lambda s: [runs[s] for runs in saved]  # noqa: E731
     mean = {s: ensemble(split(s)) for s in (args.pick, args.score)}
-    chosen = best_rule(rules(mean[args.pick], 45))
+    picked = rules(mean[args.pick], 45)
+    chosen = best_rule(picked)
     print(f"| forecast read by | picked on {args.pick} | {args.pick} | {args.score} precision / accuracy / recall "
           f"| FN / FP-1 / FP-2 | {args.score} at 0.5 |\n|---|---|---:|---:|---|---:|")
     rule = rules(mean[args.score], 45)[chosen]
-    on_pick = rules(mean[args.pick], 45)[chosen]["precision"]
+    on_pick = picked[chosen]["precision"]
     print(f"| the rule ({len(saved)} members' mean risk) | {chosen} | {on_pick:.3f} | {figures(rule)} | |")
     for family, (name, picked, scored) in rule_families(split(args.pick), split(args.score)).items():
         print(f"| rule family: {family} | {name} | {picked['precision']:.3f} | {figures(scored)} | |")

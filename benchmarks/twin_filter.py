@@ -90,8 +90,10 @@ def same_picks(data, other: dict) -> np.ndarray:
     the same scenarios in ``data`` (the same scenarios labelled otherwise, e.g. with other solver settings).
 
     Raises:
-      ValueError: an index past the dataset, or a scenario that differs from the export's.
+      ValueError: the split missing, an index past the dataset, or a scenario that differs from the export's.
     """
+    if "pick" not in other:
+        raise ValueError("--same-as: the export holds no such split (an --export writes both --pick and --score)")
     pick = np.asarray(other["pick"])
     if pick.size and (pick.min() < 0 or pick.max() >= len(data)):
         raise ValueError(f"--same-as: indices up to {int(pick.max())}, the dataset has {len(data)}")
@@ -713,11 +715,12 @@ def main(argv=None) -> int:
         else:
             data = load_dataset(args.dataset)
             skip = read_splits(args.skip, splits) if args.skip else {}
-            try:
-                same = {s: same_picks(data, g) for s, g in read_splits(args.same_as, splits).items()} \
-                    if args.same_as else {}
-            except ValueError as e:
-                p.error(str(e))
+            same = {}
+            if args.same_as:
+                try:
+                    same = {s: same_picks(data, g) for s, g in read_splits(args.same_as, splits).items()}
+                except ValueError as e:
+                    p.error(str(e))
             inputs = {s: split_inputs(data, s, args.n, args.seed, skip.get(s, {}).get("pick"), same.get(s))
                       for s in splits}
         if args.export:

@@ -738,7 +738,7 @@ def test_runs_are_scored_against_another_labelling_of_the_same_trajectories():
 
 def test_same_as_takes_the_exports_trajectories_and_refuses_other_scenarios():
     """``--same-as``: an export of another labelling takes the other export's indices where the dataset holds the
-    same scenarios there, and refuses indices past it or scenarios that differ."""
+    same scenarios there, and refuses a split it lacks, indices past the dataset or scenarios that differ."""
 
     class Data:
         def __init__(self, mass):
@@ -755,3 +755,5 @@ def test_same_as_takes_the_exports_trajectories_and_refuses_other_scenarios():
         twin_filter.same_picks(Data(mass + 1e-6), other)
     with pytest.raises(ValueError, match="the dataset has 2"):
         twin_filter.same_picks(Data(mass[:2]), other)
+    with pytest.raises(ValueError, match="no such split"):
+        twin_filter.same_picks(Data(mass), {})
