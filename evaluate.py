@@ -23,7 +23,8 @@ with PREFAIL's metrics (``prefail_jax.evaluation.baselines``); writes ``baseline
 
 ``--twin`` (with ``--dataset``) scores the particle-filter twin (``prefail_jax.twin``: C MuJoCo restarted under
 hypotheses of the hidden constants from what a simulated robot sees and reads) with the same metrics: its alarm
-rule picked on the validation split, scored on ``--split``; writes ``twin.md`` and ``twin.json``.
+rule picked on the validation split (``--rule paper``: the paper's, its risk over the look-ahead at 0.5, and only
+``--split`` simulated), scored on ``--split``; writes ``twin.md`` and ``twin.json``.
 
 ``--folds K`` (with ``--dataset``) is the paper's cross-validation of its real-robot set (appendix): K
 runs, fold k the test split and fold k + 1 the validation split, the rest training, folds stratified by
@@ -40,7 +41,6 @@ and writes ``ablation.md`` and ``ablation.json``. Each variant is its own run di
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -180,31 +180,18 @@ def baselines(data, features, args, ckpt=None) -> int:
 
 
 def twin(data, args) -> int:
-    """The particle-filter twin (``prefail_jax.evaluation.twin``): its rule picked on val, scored on ``--split``."""
+    """The particle-filter twin (``prefail_jax.evaluation.twin``): its rule picked on val (``--rule paper``: the
+    paper's, fixed), scored on ``--split``."""
     import jax
 
-    from prefail_jax.evaluation.twin import evaluate_twin
+    from prefail_jax.evaluation.twin import evaluate_twin, write_twin
     from prefail_jax.twin import TwinConfig
-    from prefail_jax.twin.robot import PLACE_NOISE_MM, TILT_NOISE_DEG
 
     cfg = TwinConfig(particles=args.particles, members=args.members).with_overrides(args.set)
-    pick = "val" if args.split != "val" else "test"
+    pick = None if args.rule == "paper" else "val" if args.split != "val" else "test"
     result = evaluate_twin(data, cfg, jax.random.key(args.seed), pick, args.split, args.limit,
                            progress=not args.no_progress)
-    out = Path(args.out or "runs/twin")
-    out.mkdir(parents=True, exist_ok=True)
-    scope = f"the first {args.limit} trajectories of each split" if args.limit else "every trajectory"
-    text = (f"Particle-filter twin on {data.path} ({scope}; {cfg.members} member(s) of {cfg.particles} hypotheses, "
-            f"a restart every {cfg.stride} frames for {cfg.look}, weighed by {cfg.sights} sight(s) a stride at "
-            f"{cfg.sigma_mm:g} mm; sights {PLACE_NOISE_MM:g} mm / {TILT_NOISE_DEG:g} deg off, mass, centre of mass "
-            f"and friction read {cfg.known_error:g} / {cfg.friction_error:g} off); rule picked on {pick}: "
-            f"{result['rule']}\n\n" + metrics_table({f"{pick} (picked)": result["picked"],
-                                                      args.split: result["overall"]})
-            + "".join(f"\n\nnote: {n} re-simulated outcomes of {s} differ from its labels (another MuJoCo build)"
-                      for s, n in result["differ"].items() if n) + "\n")
-    (out / "twin.md").write_text(f"# Twin\n\n{text}")
-    (out / "twin.json").write_text(to_json({**result, "config": dataclasses.asdict(cfg)}))
-    print(text)
+    print(write_twin(Path(args.out or "runs/twin"), result, cfg, data, args.split, args.limit))
     return 0
 
 
@@ -282,6 +269,9 @@ def parser() -> argparse.ArgumentParser:
                    "rule picked on val, scored on --split; --limit N: the first N trajectories of each")
     p.add_argument("--members", type=int, default=1, help="twin: filters averaged (one robot's ensemble)")
     p.add_argument("--particles", type=int, default=16, help="twin: hypotheses per trajectory and member")
+    p.add_argument("--rule", choices=("picked", "paper"), default="picked",
+                   help="twin: the alarm rule picked on val (or on test with --split val), or the paper's (risk "
+                   "over the look-ahead >= 0.5: only --split is simulated)")
     p.add_argument("--no-progress", action="store_true")
     return p
 

@@ -6,13 +6,16 @@ With no arguments, ``python train.py``:
   2. adds its features if absent (relative motion by 2D ICP, images of both cameras);
   3. trains the two-branch network (or resumes the run in ``runs/<name>``);
   4. evaluates the best checkpoint causally on the test split and prints the metrics table;
-  5. writes ``runs/<name>/``: ``checkpoints/``, ``metrics.jsonl``, ``metrics.json``, ``report.md``
-     and the plots.
+  5. with an accelerator (or ``--twin``): scores the particle-filter twin (``prefail_jax.twin``, C MuJoCo on the
+     host's cores; three filters, the paper's rule) on the test split beside the network;
+  6. writes ``runs/<name>/``: ``checkpoints/``, ``metrics.jsonl``, ``metrics.json``, ``report.md``,
+     the plots, and ``twin.md`` / ``twin.json``.
 
 Examples:
   python train.py --epochs 2 --run runs/quick
   python train.py --set model.backbone=resnet18 train.alpha=1.0 --run runs/cls_only
   python train.py --dataset data/mine --backend native
+  python train.py --twin --set twin.members=1   # the twin on a CPU too, one filter
 """
 
 from __future__ import annotations
@@ -22,6 +25,8 @@ import json
 import sys
 import time
 from pathlib import Path
+
+import dataclasses
 
 import jax
 
@@ -36,6 +41,9 @@ from prefail_jax.model.inputs import SCHEMA
 from prefail_jax.model.training import fit
 from prefail_jax.predictor import SEEN_INPUTS, load_checkpoint
 from prefail_jax.evaluation.report import write_report
+from prefail_jax.evaluation.twin import evaluate_twin, write_twin
+from prefail_jax.predictor import to_json
+from prefail_jax.twin import TwinConfig
 
 # The default run per machine kind: the CPU run fits the 15-minute budget of a 2-core machine (the
 # paper's inputs and target); with an accelerator, the best observable recipe of the experiment log
@@ -51,11 +59,18 @@ from prefail_jax.evaluation.report import write_report
 # keeps the paper run's 30 epochs, as the CPU runs, within the decay's ramp). Every input is computed by the
 # streaming predictor and the closed loops; a recording (no calibration) trains on the same list without
 # the seen place (``CELL_INPUTS``).
-DEFAULTS = {"cpu": {"preset": "small", "epochs": 3, "set": []},
-            "accelerator": {"preset": "paper", "epochs": 30, "set": [
+# The accelerator's default also scores the twin (README "The twin as a predictor"; log rows 92-95: one robot's
+# three filters, the best predictor of the project): on the paper preset's scenarios labelled with a converged
+# contact solver (``paper_converged``; at the default caps the solver decides 6% of the outcomes), built with C
+# MuJoCo (``backend`` native), whose physics the twin re-simulates (MJX's outcomes agree with it on 93%).
+# On a CPU the twin is ``--twin`` (the 15-minute budget); either way it is ``TWIN``'s ensemble unless ``--set twin.*``.
+DEFAULTS = {"cpu": {"preset": "small", "backend": None, "epochs": 3, "twin": False, "set": []},
+            "accelerator": {"preset": "paper_converged", "backend": "native", "epochs": 30, "twin": True, "set": [
                 'model.inputs=["images", "motion", "rel_pose", "rel_size", "plan", "slip_bound", "seen_place", '
                 '"seen_slide", "seen_slide_range", "ee_pos", "joint_pos", "joint_vel"]', "model.window=10",
                 "train.anticipation=10", "train.high_risk_fraction=0.15", "train.batch_size=256", "train.ema=0.9999"]}}
+TWIN = ["twin.members=3"]
+"""The twin train.py scores (``TwinConfig`` overrides): one robot's three filters of log row 92."""
 CELL_INPUTS = SEEN_INPUTS
 """Default inputs that need the cameras' calibration, which recordings lack: the default leaves them out there."""
 
@@ -114,32 +129,69 @@ def without_cell_inputs(cfg: RunConfig, data, features) -> RunConfig:
     return cfg.with_overrides(["model.inputs=" + json.dumps([n for n in cfg.model.inputs if n not in drop])])
 
 
-def main(argv: list[str] | None = None) -> int:
-    initialize_from_env()  # a multi-host launch (JAX_COORDINATOR_ADDRESS, ...): join it first
-    accel = jax.default_backend() != "cpu"
-    defaults = DEFAULTS["accelerator" if accel else "cpu"]
+def score_twin(data, run_dir: Path, overrides: list[str], progress: bool = True) -> tuple[dict, str]:
+    """The twin (``TwinConfig`` with ``overrides``) scored with the paper's rule on the test split, written as
+    ``run_dir/twin.md`` and ``twin.json``; a run that has them for the same config and dataset reuses them.
+
+    Returns:
+      ``evaluate_twin``'s result and the Markdown text of ``twin.md`` (without its title).
+    """
+    cfg = TwinConfig().with_overrides(overrides)
+    record = json.loads(to_json({"config": dataclasses.asdict(cfg), "dataset": str(data.path)}))
+    saved = run_dir / "twin.json"
+    if saved.exists() and (run_dir / "twin.md").exists():
+        done = json.loads(saved.read_text())
+        if {k: done.get(k) for k in record} == record:
+            return done, (run_dir / "twin.md").read_text().removeprefix("# Twin\n\n")
+    print(f"scoring the twin on {data.path}'s test split ({cfg.members} member(s), C MuJoCo)", file=sys.stderr)
+    result = evaluate_twin(data, cfg, jax.random.key(0), None, "test", progress=progress) | record
+    return result, write_twin(run_dir, result, cfg, data, "test")
+
+
+def split_twin(overrides: list[str]) -> tuple[list[str], list[str]]:
+    """``--set`` overrides parted into the run's and the twin's (``twin.FIELD=VALUE``)."""
+    twin = [o for o in overrides if o.strip().startswith("twin.")]
+    return [o for o in overrides if o not in twin], twin
+
+
+def parser(defaults: dict) -> argparse.ArgumentParser:
+    """train.py's command line, its defaults this machine's (``DEFAULTS``)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=sorted(PRESETS), default=defaults["preset"],
                    help=f"dataset preset when building one (default here: {defaults['preset']})")
     p.add_argument("--dataset", default=None, help="dataset directory (default data/<preset>)")
-    p.add_argument("--backend", choices=("mjx", "native"), default=None,
-                   help="simulator backend for a new dataset (default: mjx with an accelerator, else native)")
+    p.add_argument("--backend", choices=("mjx", "native"), default=defaults["backend"],
+                   help="simulator backend for a new dataset (default: native; mjx is the faster labeller on an "
+                   "accelerator, whose outcomes the twin's C MuJoCo repeats on 93%%)")
     p.add_argument("--sim", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
                    help="simulator config overrides for a new dataset, e.g. physics.horizon_s=4")
     p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
-                   help="model/train config overrides, e.g. model.backbone=resnet18 train.batch_size=128")
+                   help="model/train config overrides, e.g. model.backbone=resnet18 train.batch_size=128; "
+                   "twin.FIELD=VALUE: the twin's (TwinConfig), e.g. twin.members=1")
+    p.add_argument("--twin", action=argparse.BooleanOptionalAction, default=defaults["twin"],
+                   help=f"score the particle-filter twin on the test split too (default here: "
+                   f"{'on' if defaults['twin'] else 'off'})")
     p.add_argument("--epochs", type=int, default=None, help=f"training epochs (default here: {defaults['epochs']})")
     p.add_argument("--run", default=None, help="run directory (default runs/<preset>_<backbone>)")
     p.add_argument("--fresh", action="store_true", help="refuse to resume: fail if the run directory exists")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    initialize_from_env()  # a multi-host launch (JAX_COORDINATOR_ADDRESS, ...): join it first
+    defaults = DEFAULTS["accelerator" if jax.default_backend() != "cpu" else "cpu"]
+    args = parser(defaults).parse_args(argv)
     t0 = time.time()
     try:
+        run_set, twin_set = split_twin(args.set)
+        twin_set = TWIN + twin_set
+        TwinConfig().with_overrides(twin_set)  # a bad twin override fails before any work
         cfg = RunConfig().with_overrides([f"train.epochs={args.epochs or defaults['epochs']}"] + defaults["set"]
-                                         + args.set)
+                                         + run_set)
         path = Path(args.dataset or f"data/{args.preset}")
         run_dir = Path(args.run or f"runs/{args.preset if args.dataset is None else path.name}_{cfg.model.backbone}")
-        default_inputs = not any(o.strip().startswith("model.inputs=") for o in args.set)
+        default_inputs = not any(o.strip().startswith("model.inputs=") for o in run_set)
         data, features = ensure_dataset(path, args.preset, args.backend, args.sim, cfg.model.inputs,
                                         CELL_INPUTS if default_inputs else ())
         cfg = without_cell_inputs(cfg, data, features) if default_inputs else cfg
@@ -148,6 +200,11 @@ def main(argv: list[str] | None = None) -> int:
                    progress=not args.no_progress, resume=not args.fresh)
         ckpt = load_checkpoint(run_dir, "best")
         result = evaluate_split(ckpt.variables, ckpt.model, data, features, "test", progress=not args.no_progress)
+        twin = None
+        if args.twin and data.scenario is None:
+            print(f"{path}: a recording has no scenarios to re-simulate; no twin", file=sys.stderr)
+        elif args.twin:
+            twin = score_twin(data, run_dir, twin_set, progress=not args.no_progress)
     except (ConfigError, DatasetError, FileExistsError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -155,8 +212,13 @@ def main(argv: list[str] | None = None) -> int:
             "best_step": ckpt.step, "epochs": cfg.train.epochs, "steps": done["steps"],
             "train_samples_per_s": round(done["samples_per_s"], 1), "wall_s": round(time.time() - t0, 1),
             "validation_history": done["history"], "config": cfg.to_dict()}
+    if twin is not None:
+        info["twin"] = {"rule": twin[0]["rule"], "test": twin[0]["overall"], "config": twin[0]["config"]}
     paths = write_report(run_dir, result, data, info)
     print(result_table(result, "test"))
+    if twin is not None:
+        print(f"\n{twin[1]}")
+        paths["twin"] = run_dir / "twin.md"
     print(json.dumps({k: str(v) for k, v in paths.items()}, indent=2))
     return 0
 

@@ -11,7 +11,8 @@ import pytest
 
 from prefail_jax.configkit import ConfigError
 from prefail_jax.sim.world import compile_scene
-from prefail_jax.twin import (GROUPS, StateGains, TwinConfig, TwinForecast, forecast, grid_alarms, read_constants,
+from prefail_jax.twin import (GROUPS, StateGains, TwinConfig, TwinForecast, forecast, grid_alarms, paper_rule,
+                              read_constants,
                               reading_params, seen_rollout, simulated_robot, true_params)
 
 N, STRIDE, LOOK = 6, 5, 20
@@ -167,19 +168,27 @@ def test_simulated_robot_sees_with_its_errors_and_reads_each_constant_once(defau
     np.testing.assert_array_equal(readings[:, 2:5], truth[:, 2:5])
 
 
-def test_evaluate_twin_picks_on_val_and_scores_test(tmp_path, capsys):
+@pytest.fixture(scope="module")
+def tiny_labelled(tmp_path_factory):
+    """12 labelled scenarios (6 / 3 / 3 in train / val / test), C MuJoCo."""
+    from prefail_jax.labeling import DatasetConfig, LabelConfig, generate_dataset
+
+    data, _ = generate_dataset(tmp_path_factory.mktemp("twin") / "tiny",
+                               DatasetConfig(num_trajectories=12, box_fraction=0.25, seed=5, shard_size=12,
+                                             split=(0.5, 0.25, 0.25)), LabelConfig(), progress=False)
+    return data
+
+
+def test_evaluate_twin_picks_on_val_and_scores_test(tiny_labelled, tmp_path, capsys):
     """``evaluate.py --twin`` on a tiny labelled dataset: the rule of the best validation precision is scored
     on test, every trajectory counted once, ``twin.md`` and ``twin.json`` written; a pick on the scored split is
     refused."""
     import json
 
     from prefail_jax.evaluation.twin import evaluate_twin
-    from prefail_jax.labeling import DatasetConfig, LabelConfig, generate_dataset
     import evaluate
 
-    data, _ = generate_dataset(tmp_path / "tiny", DatasetConfig(num_trajectories=12, box_fraction=0.25, seed=5,
-                                                                shard_size=12, split=(0.5, 0.25, 0.25)),
-                               LabelConfig(), progress=False)
+    data = tiny_labelled
     twin = TwinConfig(particles=2, look=15)
     result = evaluate_twin(data, twin, jax.random.key(0), limit=2, progress=False)
     on_val = result["rules"]["val"]
@@ -190,15 +199,51 @@ def test_evaluate_twin_picks_on_val_and_scores_test(tmp_path, capsys):
     assert counts == [min(2, data.split("test").size)] * len(counts) and result["differ"] == {"val": 0, "test": 0}
     with pytest.raises(ValueError, match="picked on one split"):
         evaluate_twin(data, twin, jax.random.key(0), pick="test", limit=2)
-    assert evaluate.main(["--twin", "--dataset", str(tmp_path / "tiny"), "--limit", "1", "--particles", "2",
+    # The paper's rule, fixed: only test simulated, with the same draws, so its figures are the picked run's row.
+    fixed = evaluate_twin(data, twin, jax.random.key(0), pick=None, limit=2, progress=False)
+    assert fixed["rule"] == paper_rule(15) == "within 15, share >= 0.5" and fixed["picked"] is None
+    assert list(fixed["rules"]) == ["test"]
+    np.testing.assert_equal(fixed["overall"], result["rules"]["test"][paper_rule(15)])  # NaN where no failure
+    assert evaluate.main(["--twin", "--dataset", str(data.path), "--limit", "1", "--particles", "2",
                           "--set", "twin.sights=3", "twin.sigma_mm=3.5", "--out", str(tmp_path / "tw"),
                           "--no-progress"]) == 0
     assert "rule picked on val" in (tmp_path / "tw" / "twin.md").read_text()
+    assert evaluate.main(["--twin", "--dataset", str(data.path), "--limit", "1", "--particles", "2",
+                          "--rule", "paper", "--out", str(tmp_path / "tp"), "--no-progress"]) == 0
+    assert "the paper's rule (no split picks it): within 45, share >= 0.5" in (tmp_path / "tp" / "twin.md").read_text()
     config = json.loads((tmp_path / "tw" / "twin.json").read_text())["config"]
     assert (config["particles"], config["sights"], config["sigma_mm"]) == (2, 3, 3.5)
     capsys.readouterr()
-    assert evaluate.main(["--twin", "--dataset", str(tmp_path / "tiny"), "--set", "twin.sights=4"]) == 2
+    assert evaluate.main(["--twin", "--dataset", str(data.path), "--set", "twin.sights=4"]) == 2
     assert "twin.sights" in capsys.readouterr().err
+
+
+def test_train_py_scores_the_twin_once_per_config(tiny_labelled, tmp_path, monkeypatch):
+    """train.py's twin stage: the paper's rule on test with key 0, what ``evaluate_twin(pick=None)`` gives; written
+    to the run and reused by a resumed run of the same config, scored again for another; ``--set twin.*`` parted
+    from the run's overrides, a bad one refused before any work."""
+    import importlib.util
+    from pathlib import Path
+
+    from prefail_jax.evaluation.twin import evaluate_twin
+
+    spec = importlib.util.spec_from_file_location("train_cli", Path(__file__).resolve().parents[1] / "train.py")
+    train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train)
+    data, run = tiny_labelled, tmp_path / "run"
+    result, text = train.score_twin(data, run, ["twin.particles=2", "twin.look=15"], progress=False)
+    again = evaluate_twin(data, TwinConfig(particles=2, look=15), jax.random.key(0), None, progress=False)
+    np.testing.assert_equal(result["overall"], again["overall"])
+    assert result["rule"] == "within 15, share >= 0.5" and "the paper's rule" in (run / "twin.md").read_text()
+    calls = []
+    monkeypatch.setattr(train, "evaluate_twin", lambda *a, **k: calls.append(a) or again)
+    reused, text_again = train.score_twin(data, run, ["twin.particles=2", "twin.look=15"], progress=False)
+    assert calls == [] and text_again == text and reused["rule"] == result["rule"]
+    train.score_twin(data, run, ["twin.particles=3", "twin.look=15"], progress=False)
+    assert len(calls) == 1 and calls[0][1].particles == 3
+    assert train.split_twin(["model.window=3", " twin.members=2"]) == (["model.window=3"], [" twin.members=2"])
+    assert train.main(["--dataset", str(data.path), "--run", str(tmp_path / "bad"), "--set", "twin.sights=9"]) == 2
+    assert not (tmp_path / "bad").exists()
 
 
 def test_twin_config_takes_overrides_and_keeps_its_gains():

@@ -4,13 +4,19 @@ another with the paper's metrics (``metrics``)."""
 
 from __future__ import annotations
 
+import dataclasses
+from pathlib import Path
+
 import jax
 import numpy as np
 
 from prefail_jax.evaluation.metrics import classify, summarize
+from prefail_jax.evaluation.split import metrics_table
 from prefail_jax.sim.config import SimConfig
 from prefail_jax.sim.simulator import Simulator
-from prefail_jax.twin import TwinConfig, forecast, rule_alarms, simulated_robot
+from prefail_jax.predictor import to_json
+from prefail_jax.twin import TwinConfig, forecast, paper_rule, rule_alarms, simulated_robot
+from prefail_jax.twin.robot import PLACE_NOISE_MM, TILT_NOISE_DEG
 
 
 def twin_split(data, split: str, twin: TwinConfig, key: jax.Array, limit: int = 0, sim: Simulator | None = None,
@@ -40,22 +46,49 @@ def twin_split(data, split: str, twin: TwinConfig, key: jax.Array, limit: int = 
     return {"rules": rules, "alarms": alarms, "index": index, "differ": differ}
 
 
-def evaluate_twin(data, twin: TwinConfig, key: jax.Array, pick: str = "val", split: str = "test", limit: int = 0,
-                  progress: bool = True) -> dict:
+def evaluate_twin(data, twin: TwinConfig, key: jax.Array, pick: str | None = "val", split: str = "test",
+                  limit: int = 0, progress: bool = True) -> dict:
     """The twin's alarm rule picked on ``pick`` (highest precision, then accuracy) and scored on ``split``, both
-    on their first ``limit`` trajectories (0: all); split i's draws (the robot's sights and readings, then the
-    filter's own) from ``fold_in(key, i)``.
+    on their first ``limit`` trajectories (0: all); ``pick`` None: the paper's rule (``paper_rule``), nothing
+    picked and only ``split`` simulated. The draws (the robot's sights and readings, then the filter's own) of
+    ``pick`` come from ``fold_in(key, 0)``, of ``split`` from ``fold_in(key, 1)``: ``split``'s figures for a
+    rule are the same whether it was picked or fixed.
 
     Returns:
-      ``rule`` the picked rule's name, ``picked`` its metrics on ``pick``, ``overall`` on ``split``, ``rules``
-      (split -> every rule's metrics), ``differ`` (split -> re-simulated outcomes not the labels').
+      ``rule`` the rule's name, ``picked`` its metrics on ``pick`` (None without), ``overall`` on ``split``,
+      ``rules`` (split -> every rule's metrics), ``differ`` (split -> re-simulated outcomes not the labels').
     """
     if pick == split:
         raise ValueError("evaluate_twin: the rule is picked on one split and scored on another")
     sim = Simulator(SimConfig.from_dict(data.manifest["sim"]), "native")
-    parts = {s: twin_split(data, s, twin, jax.random.fold_in(key, i), limit, sim, progress)
-             for i, s in enumerate((pick, split))}
-    on_pick = parts[pick]["rules"]
-    rule = max(on_pick, key=lambda name: (on_pick[name]["precision"], on_pick[name]["accuracy"]))
-    return {"rule": rule, "picked": on_pick[rule], "overall": parts[split]["rules"][rule],
+    splits = ((pick, 0),) * (pick is not None) + ((split, 1),)
+    parts = {s: twin_split(data, s, twin, jax.random.fold_in(key, i), limit, sim, progress) for s, i in splits}
+    if pick is None:
+        rule, picked = paper_rule(twin.look), None
+    else:
+        on_pick = parts[pick]["rules"]
+        rule = max(on_pick, key=lambda name: (on_pick[name]["precision"], on_pick[name]["accuracy"]))
+        picked = on_pick[rule]
+    return {"rule": rule, "picked": picked, "overall": parts[split]["rules"][rule],
             "rules": {s: p["rules"] for s, p in parts.items()}, "differ": {s: p["differ"] for s, p in parts.items()}}
+
+
+def write_twin(out: Path, result: dict, twin: TwinConfig, data, split: str, limit: int = 0) -> str:
+    """Writes ``evaluate_twin``'s ``result`` as ``out/twin.md`` (what was run and the metrics table) and
+    ``out/twin.json`` (the result and ``twin``'s fields); returns the Markdown's text, without its title."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    pick = next((s for s in result["rules"] if s != split), None)
+    scope = f"the first {limit} trajectories of each split" if limit else "every trajectory"
+    how = f"rule picked on {pick}" if pick else "the paper's rule (no split picks it)"
+    rows = ({f"{pick} (picked)": result["picked"]} if pick else {}) | {split: result["overall"]}
+    text = (f"Particle-filter twin on {data.path} ({scope}; {twin.members} member(s) of {twin.particles} "
+            f"hypotheses, a restart every {twin.stride} frames for {twin.look}, weighed by {twin.sights} sight(s) a "
+            f"stride at {twin.sigma_mm:g} mm; sights {PLACE_NOISE_MM:g} mm / {TILT_NOISE_DEG:g} deg off, mass, "
+            f"centre of mass and friction read {twin.known_error:g} / {twin.friction_error:g} off); {how}: "
+            f"{result['rule']}\n\n" + metrics_table(rows)
+            + "".join(f"\n\nnote: {n} re-simulated outcomes of {s} differ from its labels (another MuJoCo build)"
+                      for s, n in result["differ"].items() if n) + "\n")
+    (out / "twin.md").write_text(f"# Twin\n\n{text}")
+    (out / "twin.json").write_text(to_json({**result, "config": dataclasses.asdict(twin)}))
+    return text

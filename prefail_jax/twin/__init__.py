@@ -13,11 +13,11 @@ the forecast and its alarm rules), ``robot`` (a simulated robot's sights and rea
 """
 
 from prefail_jax.twin.constants import GROUPS, PARAMS, read_constants, reading_params, true_params
-from prefail_jax.twin.filter import (ROBOT_GAINS, RULE_SHARES, TwinConfig, TwinForecast, forecast, grid_alarms,
-                                     rule_alarms, run_filter, seen_rollout)
+from prefail_jax.twin.filter import (PAPER_SHARE, ROBOT_GAINS, RULE_SHARES, TwinConfig, TwinForecast, forecast,
+                                     grid_alarms, paper_rule, rule_alarms, run_filter, seen_rollout)
 from prefail_jax.twin.robot import simulated_robot
 from prefail_jax.twin.state import VELOCITIES, StateGains
 
-__all__ = ["GROUPS", "PARAMS", "ROBOT_GAINS", "RULE_SHARES", "StateGains", "TwinConfig", "TwinForecast", "VELOCITIES",
-           "forecast", "grid_alarms", "read_constants", "reading_params", "rule_alarms", "run_filter", "seen_rollout",
+__all__ = ["GROUPS", "PAPER_SHARE", "PARAMS", "ROBOT_GAINS", "RULE_SHARES", "StateGains", "TwinConfig", "TwinForecast", "VELOCITIES",
+           "forecast", "grid_alarms", "paper_rule", "read_constants", "reading_params", "rule_alarms", "run_filter", "seen_rollout",
            "simulated_robot", "true_params"]

@@ -27,6 +27,9 @@ from prefail_jax.twin.state import VELOCITIES, StateGains, known_velocity, own_r
 RULE_SHARES = (0.2, 0.35, 0.5, 0.65, 0.8)
 """The posterior shares an alarm rule may require (``rule_alarms``)."""
 
+PAPER_SHARE = 0.5
+"""The paper's alarm threshold: the twin's risk over its whole look-ahead at 0.5 (``paper_rule``)."""
+
 ROBOT_GAINS = StateGains(pose_gain=0.1, lift_gain=0.0, velocity_gain=0.3)
 """The state filter's gains of the best robot-knowable filter measured (README experiment log rows 87-92): the
 place a tenth of the way to each sight, the contact the hypothesis's own, its motion corrected by 0.3 of the
@@ -447,6 +450,13 @@ def forecast(sim: Simulator, scn: Scenario, rollout, length: np.ndarray, reading
     resampled = out["resampled"].reshape(n, -1)
     return TwinForecast(grid=grid, fall_in=out["fall_in"], weight=out["weight"], params=out["params"],
                         resampled=resampled)
+
+
+def paper_rule(look: int) -> str:
+    """The name (a key of ``rule_alarms``) of the paper's rule for the twin: an alarm at the first restart whose
+    risk over the whole look-ahead, the weighted share of hypotheses that fall within ``look`` frames, reaches
+    ``PAPER_SHARE``. It needs no split to be picked on."""
+    return f"within {look}, share >= {PAPER_SHARE:g}"
 
 
 def rule_alarms(fc: TwinForecast, length: np.ndarray, look: int) -> dict[str, np.ndarray]:
