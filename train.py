@@ -131,21 +131,23 @@ def without_cell_inputs(cfg: RunConfig, data, features) -> RunConfig:
 
 def score_twin(data, run_dir: Path, overrides: list[str], progress: bool = True) -> tuple[dict, str]:
     """The twin (``TwinConfig`` with ``overrides``) scored with the paper's rule on the test split, written as
-    ``run_dir/twin.md`` and ``twin.json``; a run that has them for the same config and dataset reuses them.
+    ``run_dir/twin.md`` and ``twin.json``; a run that has them for the same config and dataset reuses them
+    (``evaluate.py --twin --rule paper --members 3 --out RUN`` writes the same).
 
     Returns:
       ``evaluate_twin``'s result and the Markdown text of ``twin.md`` (without its title).
     """
     cfg = TwinConfig().with_overrides(overrides)
-    record = json.loads(to_json({"config": dataclasses.asdict(cfg), "dataset": str(data.path)}))
+    record = json.loads(to_json({"config": dataclasses.asdict(cfg), "dataset": str(Path(data.path).resolve())}))
     saved = run_dir / "twin.json"
     if saved.exists() and (run_dir / "twin.md").exists():
         done = json.loads(saved.read_text())
         if {k: done.get(k) for k in record} == record:
             return done, (run_dir / "twin.md").read_text().removeprefix("# Twin\n\n")
     print(f"scoring the twin on {data.path}'s test split ({cfg.members} member(s), C MuJoCo)", file=sys.stderr)
-    result = evaluate_twin(data, cfg, jax.random.key(0), None, "test", progress=progress) | record
-    return result, write_twin(run_dir, result, cfg, data, "test")
+    result = evaluate_twin(data, cfg, jax.random.key(0), None, "test", progress=progress)
+    text = write_twin(run_dir, result, cfg, data, "test")
+    return result | record, text
 
 
 def split_twin(overrides: list[str]) -> tuple[list[str], list[str]]:
@@ -200,25 +202,23 @@ def main(argv: list[str] | None = None) -> int:
                    progress=not args.no_progress, resume=not args.fresh)
         ckpt = load_checkpoint(run_dir, "best")
         result = evaluate_split(ckpt.variables, ckpt.model, data, features, "test", progress=not args.no_progress)
-        twin = None
+        info = {"run": str(run_dir), "dataset": str(path), "device": jax.default_backend(),
+                "best_step": ckpt.step, "epochs": cfg.train.epochs, "steps": done["steps"],
+                "train_samples_per_s": round(done["samples_per_s"], 1), "wall_s": round(time.time() - t0, 1),
+                "validation_history": done["history"], "config": cfg.to_dict()}
+        paths = write_report(run_dir, result, data, info)  # the network's, before the twin's longer work
+        print(result_table(result, "test"))
         if args.twin and data.scenario is None:
             print(f"{path}: a recording has no scenarios to re-simulate; no twin", file=sys.stderr)
         elif args.twin:
-            twin = score_twin(data, run_dir, twin_set, progress=not args.no_progress)
+            twin, text = score_twin(data, run_dir, twin_set, progress=not args.no_progress)
+            info["twin"] = {"rule": twin["rule"], "test": twin["overall"], "config": twin["config"]}
+            info["wall_s"] = round(time.time() - t0, 1)
+            paths = write_report(run_dir, result, data, info) | {"twin": run_dir / "twin.md"}
+            print(f"\n{text}")
     except (ConfigError, DatasetError, FileExistsError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    info = {"run": str(run_dir), "dataset": str(path), "device": jax.default_backend(),
-            "best_step": ckpt.step, "epochs": cfg.train.epochs, "steps": done["steps"],
-            "train_samples_per_s": round(done["samples_per_s"], 1), "wall_s": round(time.time() - t0, 1),
-            "validation_history": done["history"], "config": cfg.to_dict()}
-    if twin is not None:
-        info["twin"] = {"rule": twin[0]["rule"], "test": twin[0]["overall"], "config": twin[0]["config"]}
-    paths = write_report(run_dir, result, data, info)
-    print(result_table(result, "test"))
-    if twin is not None:
-        print(f"\n{twin[1]}")
-        paths["twin"] = run_dir / "twin.md"
     print(json.dumps({k: str(v) for k, v in paths.items()}, indent=2))
     return 0
 

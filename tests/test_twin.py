@@ -223,9 +223,11 @@ def test_train_py_scores_the_twin_once_per_config(tiny_labelled, tmp_path, monke
     to the run and reused by a resumed run of the same config, scored again for another; ``--set twin.*`` parted
     from the run's overrides, a bad one refused before any work."""
     import importlib.util
+    import json
     from pathlib import Path
 
     from prefail_jax.evaluation.twin import evaluate_twin
+    from prefail_jax.predictor import to_json
 
     spec = importlib.util.spec_from_file_location("train_cli", Path(__file__).resolve().parents[1] / "train.py")
     train = importlib.util.module_from_spec(spec)
@@ -241,6 +243,12 @@ def test_train_py_scores_the_twin_once_per_config(tiny_labelled, tmp_path, monke
     assert calls == [] and text_again == text and reused["rule"] == result["rule"]
     train.score_twin(data, run, ["twin.particles=3", "twin.look=15"], progress=False)
     assert len(calls) == 1 and calls[0][1].particles == 3
+    import evaluate  # evaluate.py's paper rule writes what the stage reuses
+
+    assert evaluate.main(["--twin", "--dataset", str(data.path), "--particles", "2", "--rule", "paper", "--set",
+                          "twin.look=15", "--out", str(tmp_path / "ev"), "--no-progress"]) == 0
+    reused, _ = train.score_twin(data, tmp_path / "ev", ["twin.particles=2", "twin.look=15"], progress=False)
+    assert len(calls) == 1 and reused["overall"] == json.loads(to_json(result["overall"]))
     assert train.split_twin(["model.window=3", " twin.members=2"]) == (["model.window=3"], [" twin.members=2"])
     assert train.main(["--dataset", str(data.path), "--run", str(tmp_path / "bad"), "--set", "twin.sights=9"]) == 2
     assert not (tmp_path / "bad").exists()

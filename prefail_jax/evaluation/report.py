@@ -100,8 +100,12 @@ def write_report(out_dir: Path, result: dict, data, info: dict) -> dict[str, Pat
              result_table(result), "",
              "## Beside the paper (simulated data; theirs, not ours)", "",
              "| | precision | accuracy | recall | eta |", "|---|---:|---:|---:|---:|",
-             f"| this run | {fmt(o['precision'])} | {fmt(o['accuracy'])} | {fmt(o['recall'])} | {fmt(o['eta'])} |",
-             f"| paper, PREFAIL (ResNet-18/50/152) | {PAPER_SIM['precision']} | {PAPER_SIM['accuracy']} | "
+             f"| this run | {fmt(o['precision'])} | {fmt(o['accuracy'])} | {fmt(o['recall'])} | {fmt(o['eta'])} |"]
+    if "twin" in info:  # train.py's twin stage: twin.md
+        t = info["twin"]["test"]
+        lines += [f"| the twin, {info['twin']['rule']} (twin.md) | {fmt(t['precision'])} | {fmt(t['accuracy'])} | "
+                  f"{fmt(t['recall'])} | {fmt(t['eta'])} |"]
+    lines += [f"| paper, PREFAIL (ResNet-18/50/152) | {PAPER_SIM['precision']} | {PAPER_SIM['accuracy']} | "
              f"{PAPER_SIM['recall']} | {PAPER_SIM['eta']} |", "",
              "![risk curves](risk_curves.png)", ""]
     if "sweep" in paths:

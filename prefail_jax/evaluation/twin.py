@@ -75,7 +75,8 @@ def evaluate_twin(data, twin: TwinConfig, key: jax.Array, pick: str | None = "va
 
 def write_twin(out: Path, result: dict, twin: TwinConfig, data, split: str, limit: int = 0) -> str:
     """Writes ``evaluate_twin``'s ``result`` as ``out/twin.md`` (what was run and the metrics table) and
-    ``out/twin.json`` (the result and ``twin``'s fields); returns the Markdown's text, without its title."""
+    ``out/twin.json`` (the result, ``twin``'s fields under ``config`` and the dataset's resolved path under
+    ``dataset``); returns the Markdown's text, without its title."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     pick = next((s for s in result["rules"] if s != split), None)
@@ -90,5 +91,6 @@ def write_twin(out: Path, result: dict, twin: TwinConfig, data, split: str, limi
             + "".join(f"\n\nnote: {n} re-simulated outcomes of {s} differ from its labels (another MuJoCo build)"
                       for s, n in result["differ"].items() if n) + "\n")
     (out / "twin.md").write_text(f"# Twin\n\n{text}")
-    (out / "twin.json").write_text(to_json({**result, "config": dataclasses.asdict(twin)}))
+    (out / "twin.json").write_text(to_json({**result, "config": dataclasses.asdict(twin),
+                                            "dataset": str(Path(data.path).resolve())}))
     return text
