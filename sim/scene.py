@@ -234,8 +234,8 @@ class SceneInfo:
 
 def _config_key(cfg: SimConfig) -> str:
     import json
-    return json.dumps({k: cfg.to_dict()[k] for k in ("physics", "panel", "object", "visual", "servo")},
-                      sort_keys=True)
+    sections = cfg.to_dict()  # once: the twin asks for a key per restart and bucket
+    return json.dumps({k: sections[k] for k in ("physics", "panel", "object", "visual", "servo")}, sort_keys=True)
 
 
 @functools.lru_cache(maxsize=32)
