@@ -1,8 +1,8 @@
 """PREFAIL-JAX main job: dataset -> features -> training -> causal evaluation -> report.
 
 With no arguments, ``python train.py``:
-  1. builds the labelled dataset ``data/<preset>`` if absent (``small`` preset with C MuJoCo on a CPU,
-     ``paper`` preset with MJX when an accelerator is present; resumable after an interruption);
+  1. builds the labelled dataset ``data/<preset>`` if absent (``small`` preset on a CPU, ``paper_converged``
+     when an accelerator is present, both with C MuJoCo; resumable after an interruption);
   2. adds its features if absent (relative motion by 2D ICP, images of both cameras);
   3. trains the two-branch network (or resumes the run in ``runs/<name>``);
   4. evaluates the best checkpoint causally on the test split and prints the metrics table;
@@ -21,12 +21,11 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
 from pathlib import Path
-
-import dataclasses
 
 import jax
 
