@@ -16,7 +16,7 @@ stamp label_device_cached
 python3 benchmarks/bench_label_device.py --n 4096 --skip-native --out "$RES/label_device_cached.md" \
   > "$RES/label_device_cached.log" 2>&1
 stamp paper_build
-export PREFAIL_JAX_CACHE=/tmp/w/xla_paper  # cold again: the default train.py's dataset step
+export PREFAIL_JAX_CACHE=/tmp/w/xla_paper  # cold again: train.py --preset paper --backend mjx's dataset step (issue 14; the default's until 2026-12-25)
 python3 - > "$RES/paper_build.log" 2>&1 <<'PY'
 import time
 t0 = time.perf_counter()

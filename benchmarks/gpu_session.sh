@@ -105,7 +105,7 @@ label_device() {  # issue 14's ratio: native on 16 threads and the device defaul
   # process, cold cache (add --compare-rest for a row without the rest exit: 2026-12-22, 273 / 261 per s)
   bench_device label_device xla_cold 540 --n 16384
 }
-paper_build() {  # cold again: the default train.py's dataset step
+paper_build() {  # cold again: train.py --preset paper --backend mjx's dataset step (issue 14; the default's until 2026-12-25)
   PREFAIL_JAX_CACHE=/tmp/w/xla_paper timeout 300 python3 - > "$RES/paper_build.log" 2>&1 <<'PY'
 import time
 t0 = time.perf_counter()

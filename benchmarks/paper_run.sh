@@ -7,6 +7,7 @@
 #   BENCH=0 ...                                          # without the perception benchmarks at the end
 #   RUN=runs/paper_b EXTRA_SET="train.anticipation=10" ...  # another run on the same data, more overrides
 #   DATA=data/paper_sweep RUN=runs/paper_sweep ...           # another dataset directory (default data/paper)
+#   TWIN=1 ...                                               # and train.py's twin stage (about 27 min on 16 cores)
 # Training gets whatever is left of SCRIPT_SECONDS_BEFORE_EVALUATION (default 360) after the dataset
 # and features, at least 60 s; TRAIN_S=300 fixes it instead (A/B runs whose steps find the data built or not).
 # The script exits with train.py's status.
@@ -36,7 +37,8 @@ fi
 RUN=${RUN:-runs/paper}
 # Validation on the whole split (train.py's default): 192 trajectories picked worse epochs (experiment log row 67).
 # shellcheck disable=SC2086  # EXTRA_SET: whitespace-separated overrides
-python train.py --dataset "$DATA" --run "$RUN" --epochs "$EPOCHS" --no-progress \
+TWIN_FLAG=--no-twin; [ "${TWIN:-0}" = 1 ] && TWIN_FLAG=--twin  # the twin's stage outlasts a hold's budget
+python train.py --dataset "$DATA" --run "$RUN" --epochs "$EPOCHS" --no-progress "$TWIN_FLAG" \
   --set train.batch_size=256 train.steps_per_epoch=500 \
         "train.time_limit_s=$TRAIN_S" ${EXTRA_SET:-} > "$OUT/train.log" 2>&1
 train_rc=$?
