@@ -332,24 +332,40 @@ def coulomb_slide(force, pos, vel, mu, dt: float):
     return jnp.moveaxis(path, 0, -2), jnp.moveaxis(sliding, 0, -1)
 
 
-def _quat_mul(a, b):
+def _quat_mul(a, b, xp=jnp):
     w1, x1, y1, z1 = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     w2, x2, y2, z2 = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return jnp.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], -1)
+    return xp.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], -1)
+
+
+def _host_float32(*arrays):
+    """The arrays as float32 NumPy where none is a JAX array or tracer (what eager JAX would compute them in,
+    each operation rounded alike, without a dispatch per operation), else None."""
+    if any(isinstance(a, jax.Array) for a in arrays):
+        return None
+    return [np.asarray(a, np.float32) for a in arrays]
 
 
 def rotate(q, v):
-    """Rotates vectors v (..., 3) by unit quaternions q (..., 4), wxyz; shapes broadcast."""
-    qv = jnp.concatenate([jnp.zeros(v.shape[:-1] + (1,), v.dtype), v], -1)
-    conj = q * jnp.array([1.0, -1.0, -1.0, -1.0], q.dtype)
-    return _quat_mul(_quat_mul(q, qv), conj)[..., 1:]
+    """Rotates vectors v (..., 3) by unit quaternions q (..., 4), wxyz; shapes broadcast. Host (NumPy) inputs
+    are rotated in float32 NumPy, JAX arrays and tracers in JAX."""
+    host = _host_float32(q, v)
+    xp = np if host else jnp
+    q, v = host or (q, v)
+    qv = xp.concatenate([xp.zeros(v.shape[:-1] + (1,), v.dtype), v], -1)
+    conj = q * xp.array([1.0, -1.0, -1.0, -1.0], q.dtype)
+    out = _quat_mul(_quat_mul(q, qv, xp), conj, xp)[..., 1:]
+    return jnp.asarray(out) if host else out
 
 
 def in_frame(q, origin, p):
     """Points p (..., 3) in the frame at ``origin`` (..., 3) rotated by unit quaternions q (..., 4), wxyz:
     the inverse rotation of ``p - origin``; shapes broadcast."""
-    return rotate(q * jnp.array([1.0, -1.0, -1.0, -1.0], q.dtype), p - origin)
+    host = _host_float32(q, origin, p)
+    xp = np if host else jnp
+    q, origin, p = host or (q, origin, p)
+    return rotate(q * xp.array([1.0, -1.0, -1.0, -1.0], q.dtype), p - origin)
 
 
 RESET_BLOCK = 64

@@ -296,3 +296,23 @@ def test_mixed_scene_forces_equal_each_buckets_own_on_mjx():
     own, mixed = forces("cylinder"), forces(MIXED)
     assert np.abs(own).max() > 0.1  # the panel holds the object up
     np.testing.assert_allclose(mixed, own, rtol=1e-4, atol=1e-4)
+
+
+def test_rotate_on_host_arrays_repeats_jax_bit_for_bit():
+    """``world.rotate`` / ``in_frame`` take NumPy inputs through float32 NumPy (no dispatch per operation) and give
+    what the JAX path gives to the bit, float64 inputs computed in float32 as JAX does; a quarter turn about z
+    takes x to y (known answer); inside ``jit`` the JAX path runs."""
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(64, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    v, origin = rng.normal(size=(64, 3)), rng.normal(size=(64, 3))
+    on_host = np.asarray(world.rotate(q, v))
+    assert on_host.dtype == np.float32
+    as_jax = lambda *arrays: [jnp.asarray(a, jnp.float32) for a in arrays]
+    np.testing.assert_array_equal(on_host, np.asarray(world.rotate(*as_jax(q, v))))
+    np.testing.assert_array_equal(np.asarray(world.in_frame(q, origin, v)),
+                                  np.asarray(world.in_frame(*as_jax(q, origin, v))))
+    quarter = np.array([np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)])
+    np.testing.assert_allclose(np.asarray(world.rotate(quarter, np.array([1.0, 0.0, 0.0]))), [0.0, 1.0, 0.0], atol=1e-7)
+    jitted = jax.jit(world.rotate)(*as_jax(q, v))
+    np.testing.assert_allclose(np.asarray(jitted), on_host, atol=1e-6)

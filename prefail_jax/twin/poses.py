@@ -55,8 +55,8 @@ def seen_poses(rollout, frames: np.ndarray) -> np.ndarray:
     rows = np.arange(frames.shape[0])[:, None]
     pick = lambda x: np.asarray(x)[rows, frames]
     qc, qo = pick(rollout.carrier_quat), pick(rollout.object_quat)
-    axes = [in_frame(qc, 0.0, rotate(qo, np.broadcast_to(np.eye(3, dtype=qo.dtype)[i], qo.shape[:-1] + (3,))))
-            for i in (0, 2)]
+    unit = lambda i: np.broadcast_to(np.eye(3, dtype=qo.dtype)[i], qo.shape[:-1] + (3,))
+    axes = [in_frame(qc, 0.0, np.asarray(rotate(qo, unit(i)))) for i in (0, 2)]
     return np.concatenate([np.asarray(in_frame(qc, pick(rollout.carrier_pos), pick(rollout.object_pos)))]
                           + [np.asarray(a) for a in axes], axis=-1)
 
