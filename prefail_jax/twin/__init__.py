@@ -18,6 +18,6 @@ from prefail_jax.twin.filter import (PAPER_SHARE, ROBOT_GAINS, RULE_SHARES, Twin
 from prefail_jax.twin.robot import simulated_robot
 from prefail_jax.twin.state import VELOCITIES, StateGains
 
-__all__ = ["GROUPS", "PAPER_SHARE", "PARAMS", "ROBOT_GAINS", "RULE_SHARES", "StateGains", "TwinConfig", "TwinForecast", "VELOCITIES",
-           "forecast", "grid_alarms", "paper_rule", "read_constants", "reading_params", "rule_alarms", "run_filter", "seen_rollout",
-           "simulated_robot", "true_params"]
+__all__ = ["GROUPS", "PAPER_SHARE", "PARAMS", "ROBOT_GAINS", "RULE_SHARES", "StateGains", "TwinConfig", "TwinForecast",
+           "VELOCITIES", "forecast", "grid_alarms", "paper_rule", "read_constants", "reading_params", "rule_alarms",
+           "run_filter", "seen_rollout", "simulated_robot", "true_params"]
