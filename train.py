@@ -21,7 +21,6 @@ Examples:
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -40,8 +39,7 @@ from prefail_jax.model.inputs import SCHEMA
 from prefail_jax.model.training import fit
 from prefail_jax.predictor import SEEN_INPUTS, load_checkpoint
 from prefail_jax.evaluation.report import write_report
-from prefail_jax.evaluation.twin import evaluate_twin, write_twin
-from prefail_jax.predictor import to_json
+from prefail_jax.evaluation.twin import evaluate_twin, read_twin, twin_record, write_twin
 from prefail_jax.twin import TwinConfig
 
 # The default run per machine kind: the CPU run fits the 15-minute budget of a 2-core machine (the
@@ -128,25 +126,21 @@ def without_cell_inputs(cfg: RunConfig, data, features) -> RunConfig:
     return cfg.with_overrides(["model.inputs=" + json.dumps([n for n in cfg.model.inputs if n not in drop])])
 
 
-def score_twin(data, run_dir: Path, overrides: list[str], progress: bool = True) -> tuple[dict, str]:
-    """The twin (``TwinConfig`` with ``overrides``) scored with the paper's rule on the test split, written as
-    ``run_dir/twin.md`` and ``twin.json``; a run that has them for the same config and dataset reuses them
-    (``evaluate.py --twin --rule paper --members 3 --out RUN`` writes the same).
+def score_twin(data, run_dir: Path, twin: TwinConfig, progress: bool = True) -> tuple[dict, str]:
+    """``twin`` scored with the paper's rule on the test split, written as ``run_dir/twin.md`` and ``twin.json``;
+    a run that has them for the same config and dataset reuses them (``read_twin``; ``evaluate.py --twin --rule
+    paper --members 3 --out RUN`` writes the same).
 
     Returns:
-      ``evaluate_twin``'s result and the Markdown text of ``twin.md`` (without its title).
+      ``evaluate_twin``'s result (with its ``twin_record``) and the Markdown text of ``twin.md`` (without its title).
     """
-    cfg = TwinConfig().with_overrides(overrides)
-    record = json.loads(to_json({"config": dataclasses.asdict(cfg), "dataset": str(Path(data.path).resolve())}))
-    saved = run_dir / "twin.json"
-    if saved.exists() and (run_dir / "twin.md").exists():
-        done = json.loads(saved.read_text())
-        if {k: done.get(k) for k in record} == record:
-            return done, (run_dir / "twin.md").read_text().removeprefix("# Twin\n\n")
-    print(f"scoring the twin on {data.path}'s test split ({cfg.members} member(s), C MuJoCo)", file=sys.stderr)
-    result = evaluate_twin(data, cfg, jax.random.key(0), None, "test", progress=progress)
-    text = write_twin(run_dir, result, cfg, data, "test")
-    return result | record, text
+    done = read_twin(run_dir, twin, data)
+    if done is not None:
+        return done
+    print(f"scoring the twin on {data.path}'s test split ({twin.members} member(s), C MuJoCo)", file=sys.stderr)
+    result = evaluate_twin(data, twin, jax.random.key(0), None, "test", progress=progress)
+    text = write_twin(run_dir, result, twin, data, "test")
+    return result | twin_record(twin, data), text
 
 
 def split_twin(overrides: list[str]) -> tuple[list[str], list[str]]:
@@ -186,8 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     try:
         run_set, twin_set = split_twin(args.set)
-        twin_set = TWIN + twin_set
-        TwinConfig().with_overrides(twin_set)  # a bad twin override fails before any work
+        twin_cfg = TwinConfig().with_overrides(TWIN + twin_set)  # a bad twin override fails before any work
         cfg = RunConfig().with_overrides([f"train.epochs={args.epochs or defaults['epochs']}"] + defaults["set"]
                                          + run_set)
         path = Path(args.dataset or f"data/{args.preset}")
@@ -210,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.twin and data.scenario is None:
             print(f"{path}: a recording has no scenarios to re-simulate; no twin", file=sys.stderr)
         elif args.twin:
-            twin, text = score_twin(data, run_dir, twin_set, progress=not args.no_progress)
+            twin, text = score_twin(data, run_dir, twin_cfg, progress=not args.no_progress)
             info["twin"] = {"rule": twin["rule"], "test": twin["overall"], "config": twin["config"]}
             info["wall_s"] = round(time.time() - t0, 1)
             paths = write_report(run_dir, result, data, info) | {"twin": run_dir / "twin.md"}

@@ -165,12 +165,12 @@ def main(argv=None) -> int:
         saved = [with_labels(runs, data) for runs in saved]
     split = lambda s: [runs[s] for runs in saved]  # noqa: E731
     mean = {s: ensemble(split(s)) for s in (args.pick, args.score)}
-    picked = rules(mean[args.pick], 45)
-    chosen = best_rule(picked)
+    pick_rules = rules(mean[args.pick], 45)
+    chosen = best_rule(pick_rules)
     print(f"| forecast read by | picked on {args.pick} | {args.pick} | {args.score} precision / accuracy / recall "
           f"| FN / FP-1 / FP-2 | {args.score} at 0.5 |\n|---|---|---:|---:|---|---:|")
     rule = rules(mean[args.score], 45)[chosen]
-    on_pick = picked[chosen]["precision"]
+    on_pick = pick_rules[chosen]["precision"]
     print(f"| the rule ({len(saved)} members' mean risk) | {chosen} | {on_pick:.3f} | {figures(rule)} | |")
     for family, (name, picked, scored) in rule_families(split(args.pick), split(args.score)).items():
         print(f"| rule family: {family} | {name} | {picked['precision']:.3f} | {figures(scored)} | |")

@@ -233,21 +233,21 @@ def test_train_py_scores_the_twin_once_per_config(tiny_labelled, tmp_path, monke
     train = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(train)
     data, run = tiny_labelled, tmp_path / "run"
-    result, text = train.score_twin(data, run, ["twin.particles=2", "twin.look=15"], progress=False)
+    result, text = train.score_twin(data, run, TwinConfig(particles=2, look=15), progress=False)
     again = evaluate_twin(data, TwinConfig(particles=2, look=15), jax.random.key(0), None, progress=False)
     np.testing.assert_equal(result["overall"], again["overall"])
     assert result["rule"] == "within 15, share >= 0.5" and "the paper's rule" in (run / "twin.md").read_text()
     calls = []
     monkeypatch.setattr(train, "evaluate_twin", lambda *a, **k: calls.append(a) or again)
-    reused, text_again = train.score_twin(data, run, ["twin.particles=2", "twin.look=15"], progress=False)
+    reused, text_again = train.score_twin(data, run, TwinConfig(particles=2, look=15), progress=False)
     assert calls == [] and text_again == text and reused["rule"] == result["rule"]
-    train.score_twin(data, run, ["twin.particles=3", "twin.look=15"], progress=False)
+    train.score_twin(data, run, TwinConfig(particles=3, look=15), progress=False)
     assert len(calls) == 1 and calls[0][1].particles == 3
     import evaluate  # evaluate.py's paper rule writes what the stage reuses
 
     assert evaluate.main(["--twin", "--dataset", str(data.path), "--particles", "2", "--rule", "paper", "--set",
                           "twin.look=15", "--out", str(tmp_path / "ev"), "--no-progress"]) == 0
-    reused, _ = train.score_twin(data, tmp_path / "ev", ["twin.particles=2", "twin.look=15"], progress=False)
+    reused, _ = train.score_twin(data, tmp_path / "ev", TwinConfig(particles=2, look=15), progress=False)
     assert len(calls) == 1 and reused["overall"] == json.loads(to_json(result["overall"]))
     assert train.split_twin(["model.window=3", " twin.members=2"]) == (["model.window=3"], [" twin.members=2"])
     assert train.main(["--dataset", str(data.path), "--run", str(tmp_path / "bad"), "--set", "twin.sights=9"]) == 2

@@ -5,6 +5,7 @@ another with the paper's metrics (``metrics``)."""
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import jax
@@ -73,10 +74,19 @@ def evaluate_twin(data, twin: TwinConfig, key: jax.Array, pick: str | None = "va
             "rules": {s: p["rules"] for s, p in parts.items()}, "differ": {s: p["differ"] for s, p in parts.items()}}
 
 
+TITLE = "# Twin\n\n"
+"""The head of ``twin.md`` (``write_twin``, ``read_twin``)."""
+
+
+def twin_record(twin: TwinConfig, data) -> dict:
+    """What names a scored twin in ``twin.json``, as JSON reads it back: ``config`` (``twin``'s fields) and
+    ``dataset`` (the dataset's resolved path)."""
+    return json.loads(to_json({"config": dataclasses.asdict(twin), "dataset": str(Path(data.path).resolve())}))
+
+
 def write_twin(out: Path, result: dict, twin: TwinConfig, data, split: str, limit: int = 0) -> str:
     """Writes ``evaluate_twin``'s ``result`` as ``out/twin.md`` (what was run and the metrics table) and
-    ``out/twin.json`` (the result, ``twin``'s fields under ``config`` and the dataset's resolved path under
-    ``dataset``); returns the Markdown's text, without its title."""
+    ``out/twin.json`` (the result and ``twin_record``); returns the Markdown's text, without its title."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     pick = next((s for s in result["rules"] if s != split), None)
@@ -90,7 +100,18 @@ def write_twin(out: Path, result: dict, twin: TwinConfig, data, split: str, limi
             f"{result['rule']}\n\n" + metrics_table(rows)
             + "".join(f"\n\nnote: {n} re-simulated outcomes of {s} differ from its labels (another MuJoCo build)"
                       for s, n in result["differ"].items() if n) + "\n")
-    (out / "twin.md").write_text(f"# Twin\n\n{text}")
-    (out / "twin.json").write_text(to_json({**result, "config": dataclasses.asdict(twin),
-                                            "dataset": str(Path(data.path).resolve())}))
+    (out / "twin.md").write_text(TITLE + text)
+    (out / "twin.json").write_text(to_json({**result, **twin_record(twin, data)}))
     return text
+
+
+def read_twin(out: Path, twin: TwinConfig, data) -> tuple[dict, str] | None:
+    """What ``write_twin`` wrote in ``out`` for this ``twin`` and dataset: the result as JSON reads it back (with
+    its ``twin_record``) and ``twin.md``'s text without its title; None where ``out`` holds no such twin."""
+    out = Path(out)
+    if not ((out / "twin.json").exists() and (out / "twin.md").exists()):
+        return None
+    done, record = json.loads((out / "twin.json").read_text()), twin_record(twin, data)
+    if {k: done.get(k) for k in record} != record:
+        return None
+    return done, (out / "twin.md").read_text().removeprefix(TITLE)
